@@ -1,1 +1,134 @@
+//! End-to-end: `llarva data check` on the release's formats and on a file with planted faults.
 
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../llarva-prompt/tests/data")
+        .join(name)
+}
+
+fn llarva(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_llarva"))
+        .args(args)
+        .output()
+        .expect("the llarva binary runs")
+}
+
+fn stdout(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+#[test]
+fn release_formats_are_all_ok() {
+    for name in [
+        "rlbench_finetune.json",
+        "rlbench_eval_questions.json",
+        "oxe_with_trace.json",
+        "paper_template.json",
+    ] {
+        let path = fixture(name);
+        let output = llarva(&["data", "check", path.to_str().unwrap()]);
+        assert!(output.status.success(), "{name}: {}", stdout(&output));
+        assert_eq!(stdout(&output), "2 ok, 0 failed\n", "{name}");
+    }
+}
+
+#[test]
+fn broken_records_are_reported_exactly() {
+    let path = fixture("broken.json");
+    let output = llarva(&["data", "check", path.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stdout(&output);
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("3 ok, 5 failed"));
+    let failures: Vec<&str> = lines.collect();
+    assert_eq!(failures.len(), 5, "{text}");
+    for (line, prefix) in failures.iter().zip([
+        "#1 id garbage-1 ",
+        "#3 id count-3 ",
+        "#4 id shape-4 ",
+        "#5 id history-5 ",
+        "#7 id nan-7 ",
+    ]) {
+        assert!(line.starts_with(prefix), "{line}");
+        assert!(line.contains("(file byte "), "{line}");
+    }
+    assert!(failures[0].contains("does not parse at byte 0"));
+}
+
+#[test]
+fn json_report_is_machine_readable() {
+    let path = fixture("broken.json");
+    let output = llarva(&["data", "check", "--json", path.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(report["records"], 8);
+    assert_eq!(report["ok"], 3);
+    assert_eq!(report["failed"], 5);
+    let failures = report["failures"].as_array().unwrap();
+    let indices: Vec<u64> = failures
+        .iter()
+        .map(|f| f["index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(indices, [1, 3, 4, 5, 7]);
+    assert_eq!(failures[0]["id"], "garbage-1");
+    assert_eq!(failures[0]["offset"], 0);
+    assert!(failures[0]["file_offset"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn json_lines_files_are_checked_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let array: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(fixture("paper_template.json")).unwrap())
+            .unwrap();
+    let mut lines: Vec<String> = array.iter().map(|r| r.to_string()).collect();
+    lines.insert(1, "{\"id\": 9, \"conversations\": [".into());
+    let path = dir.path().join("mixed.jsonl");
+    std::fs::write(&path, lines.join("\n")).unwrap();
+    let output = llarva(&["data", "check", path.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stdout(&output);
+    assert!(text.starts_with("2 ok, 1 failed\n#1 id 9 "), "{text}");
+}
+
+#[test]
+fn unreadable_files_are_one_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.json");
+    let output = llarva(&["data", "check", missing.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    assert!(stderr.contains("missing.json"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let not_json = dir.path().join("notes.json");
+    std::fs::write(&not_json, "[this is not json").unwrap();
+    let output = llarva(&["data", "check", not_json.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("notes.json") && stderr.contains("not a JSON array"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn image_root_checks_that_images_exist() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = fixture("rlbench_finetune.json");
+    let output = llarva(&[
+        "data",
+        "check",
+        path.to_str().unwrap(),
+        "--image-root",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stdout(&output);
+    assert!(text.starts_with("0 ok, 2 failed\n"), "{text}");
+    assert!(text.contains("cannot be read"), "{text}");
+}
