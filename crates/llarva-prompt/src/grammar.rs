@@ -108,6 +108,15 @@ fn punct<'a>(input: &'a str, c: u8, expected: &'static str) -> Res<'a, ()> {
     }
 }
 
+/// Whether `input` starts with the ASCII word `word`, ignoring case. Compares bytes, so that a
+/// multi-byte character right after the word's length cannot split a slice.
+fn starts_with_ignore_case(input: &str, word: &str) -> bool {
+    input
+        .as_bytes()
+        .get(..word.len())
+        .is_some_and(|head| head.eq_ignore_ascii_case(word.as_bytes()))
+}
+
 /// Length of the run of ASCII digits at the start of `bytes`.
 fn digits(bytes: &[u8]) -> usize {
     bytes.iter().take_while(|b| b.is_ascii_digit()).count()
@@ -128,7 +137,7 @@ pub(crate) fn number(input: &str) -> Res<'_, f64> {
         // Only the named specials may start without a digit.
         let rest = &input[end..];
         for special in ["nan", "infinity", "inf"] {
-            if rest.len() >= special.len() && rest[..special.len()].eq_ignore_ascii_case(special) {
+            if starts_with_ignore_case(rest, special) {
                 let len = end + special.len();
                 return match input[..len].parse::<f64>() {
                     Ok(value) => Ok((&input[len..], value)),
@@ -212,8 +221,7 @@ pub(crate) fn count(input: &str) -> Res<'_, usize> {
     // Longest first, so that "seventeen" is not read as "seven".
     let mut best: Option<(usize, usize)> = None;
     for (value, word) in WORDS.iter().enumerate() {
-        let matches = input.len() >= word.len() && input[..word.len()].eq_ignore_ascii_case(word);
-        if matches && best.is_none_or(|(_, len)| word.len() > len) {
+        if starts_with_ignore_case(input, word) && best.is_none_or(|(_, len)| word.len() > len) {
             best = Some((value, word.len()));
         }
     }
@@ -365,6 +373,11 @@ mod tests {
         assert_eq!(count("seventeen").unwrap(), ("", 17));
         assert_eq!(count("Sixteen").unwrap(), ("", 16));
         assert!(count("many").is_err());
+        // Found by the fuzzer: a multi-byte character where a number word would end.
+        assert!(count("sevenxč").is_ok());
+        assert!(count("sevenč").is_ok());
+        assert!(count("sevečn").is_err());
+        assert!(number("nač").is_err());
     }
 
     #[test]

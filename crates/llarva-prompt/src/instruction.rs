@@ -41,7 +41,8 @@ pub enum ControlMode {
     DeltaEndEffector,
     /// Absolute end-effector poses.
     AbsoluteEndEffector,
-    /// Any other mode, kept as written (the release's RLBench files say `joint`).
+    /// Any other mode, kept as written (the release's RLBench files say `joint`). The parser
+    /// drops a leading `the`, so text starting with `the ` does not round-trip.
     Other(String),
 }
 
@@ -362,7 +363,11 @@ fn intro(input: &str) -> Res<'_, &str> {
 
 /// control := (`the `)? mode ` control.`
 fn control(input: &str) -> Res<'_, ControlMode> {
-    let input = input.strip_prefix("the ").unwrap_or(input);
+    // Every leading `the`, so that what the printer writes back parses to the same mode.
+    let mut input = input;
+    while let Some(rest) = input.strip_prefix("the ") {
+        input = rest;
+    }
     match input.find(" control.") {
         Some(at) if at > 0 => Ok((
             &input[at + " control.".len()..],
@@ -637,6 +642,18 @@ mod tests {
             let parsed = Instruction::parse(&instruction.to_string()).unwrap();
             assert_eq!(parsed.control, control);
         }
+    }
+
+    #[test]
+    fn repeated_articles_print_back_the_same() {
+        // Found by the fuzzer: "using the the x control" must reach a fixed point at once.
+        let text = Instruction::example()
+            .to_string()
+            .replace("using joint velocity", "using the the x y");
+        let parsed = Instruction::parse(&text).unwrap();
+        assert_eq!(parsed.control, ControlMode::Other("x y".into()));
+        let printed = parsed.to_string();
+        assert_eq!(Instruction::parse(&printed).unwrap().to_string(), printed);
     }
 
     #[test]
