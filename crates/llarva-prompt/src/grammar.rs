@@ -231,43 +231,54 @@ pub(crate) fn count(input: &str) -> Res<'_, usize> {
     }
 }
 
-/// `[` number (`,` number)* `]`, or `[]`.
-pub(crate) fn number_list(input: &str) -> Res<'_, Vec<f64>> {
-    let (mut input, ()) = punct(input, b'[', "`[` opening a list of numbers")?;
-    let mut values = Vec::with_capacity(8);
+/// `[` item (`,` item)* `]`, or `[]`: the one list shape of the grammar.
+///
+/// `opening` and `after_item` name what was expected when the `[` or the separator is missing.
+fn bracketed<'a, T>(
+    input: &'a str,
+    opening: &'static str,
+    after_item: &'static str,
+    capacity: usize,
+    mut item: impl FnMut(&'a str) -> Res<'a, T>,
+) -> Res<'a, Vec<T>> {
+    let (mut input, ()) = punct(input, b'[', opening)?;
+    let mut items = Vec::with_capacity(capacity);
     if let Ok((rest, ())) = punct(input, b']', "") {
-        return Ok((rest, values));
+        return Ok((rest, items));
     }
     loop {
-        let (rest, value) = number(input)?;
-        values.push(value);
+        let (rest, value) = item(input)?;
+        items.push(value);
         let (rest, ()) = ws(rest)?;
         if let Ok((rest, ())) = punct(rest, b',', "") {
             input = rest;
             continue;
         }
-        let (rest, ()) = punct(rest, b']', "`,` or `]` after a number")?;
-        return Ok((rest, values));
+        let (rest, ()) = punct(rest, b']', after_item)?;
+        return Ok((rest, items));
     }
+}
+
+/// `[` number (`,` number)* `]`, or `[]`.
+pub(crate) fn number_list(input: &str) -> Res<'_, Vec<f64>> {
+    bracketed(
+        input,
+        "`[` opening a list of numbers",
+        "`,` or `]` after a number",
+        8,
+        number,
+    )
 }
 
 /// `[` number_list (`,` number_list)* `]`, or `[]`: the history, or a chunk of actions.
 pub(crate) fn list_of_lists(input: &str) -> Res<'_, Vec<Vec<f64>>> {
-    let (mut input, ()) = punct(input, b'[', "`[` opening a list of lists")?;
-    let mut rows = Vec::new();
-    if let Ok((rest, ())) = punct(input, b']', "") {
-        return Ok((rest, rows));
-    }
-    loop {
-        let (rest, row) = number_list(input)?;
-        rows.push(row);
-        if let Ok((rest, ())) = punct(rest, b',', "") {
-            input = rest;
-            continue;
-        }
-        let (rest, ()) = punct(rest, b']', "`,` or `]` after a list")?;
-        return Ok((rest, rows));
-    }
+    bracketed(
+        input,
+        "`[` opening a list of lists",
+        "`,` or `]` after a list",
+        8,
+        number_list,
+    )
 }
 
 /// The actions of an answer: one flat list (n = 1) or a list of lists (a chunk).
@@ -299,21 +310,13 @@ pub(crate) fn point(input: &str) -> Res<'_, Point> {
 
 /// `[` point (`,` point)* `]`, or `[]`: the visual trace in integer pixels.
 pub(crate) fn trace(input: &str) -> Res<'_, Vec<Point>> {
-    let (mut input, ()) = punct(input, b'[', "`[` opening the trace")?;
-    let mut points = Vec::with_capacity(64);
-    if let Ok((rest, ())) = punct(input, b']', "") {
-        return Ok((rest, points));
-    }
-    loop {
-        let (rest, p) = point(input)?;
-        points.push(p);
-        if let Ok((rest, ())) = punct(rest, b',', "") {
-            input = rest;
-            continue;
-        }
-        let (rest, ()) = punct(rest, b']', "`,` or `]` after a trace point")?;
-        return Ok((rest, points));
-    }
+    bracketed(
+        input,
+        "`[` opening the trace",
+        "`,` or `]` after a trace point",
+        64,
+        point,
+    )
 }
 
 /// The end of the text, after optional white space.
