@@ -130,5 +130,5 @@ fn image_root_checks_that_images_exist() {
     assert_eq!(output.status.code(), Some(1));
     let text = stdout(&output);
     assert!(text.starts_with("0 ok, 2 failed\n"), "{text}");
-    assert!(text.contains("cannot be read"), "{text}");
+    assert!(text.contains("cannot read image"), "{text}");
 }

@@ -22,8 +22,8 @@ pub enum DataCommand {
         /// Print a machine-readable JSON report instead.
         #[arg(long)]
         json: bool,
-        /// Also open each record's image under this folder and check that it exists and that
-        /// the trace lies inside it.
+        /// Also decode each record's image under this folder and check that the trace lies
+        /// inside it.
         #[arg(long, value_name = "DIR")]
         image_root: Option<PathBuf>,
     },
@@ -147,9 +147,12 @@ fn check_image(sample: &Sample, root: &Path) -> Result<(), String> {
     };
     // Release paths may start with `/` and still be relative to the root.
     let path = root.join(relative.trim_start_matches('/'));
-    let (width, height) = image::image_dimensions(&path)
-        .map_err(|e| format!("image {} cannot be read: {e}", path.display()))?;
-    let size = ImageSize { width, height };
+    // Decode in full: a dataset with a truncated frame should fail here, not mid-training.
+    let image = crate::image_input::load_rgb(&path).map_err(|e| e.to_string())?;
+    let size = ImageSize {
+        width: image.width(),
+        height: image.height(),
+    };
     match &sample.response {
         Some(response) => response
             .check(&sample.instruction, Some(size))

@@ -9,6 +9,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod data;
+mod image_input;
 mod output;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
