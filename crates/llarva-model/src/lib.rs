@@ -1,19 +1,69 @@
-//! The LLARVA vision-action model (Niu et al., CoRL 2024) on candle.
+//! The LLARVA vision-action model (Niu et al., CoRL 2024, "Vision-Action Instruction Tuning
+//! Enhances Robot Learning") on candle.
 //!
-//! **Not built yet.** This crate will hold a LLaVA-style model: a vision encoder, an MLP
-//! projector and a Llama decoder with LoRA adapters, trained with next-token cross-entropy on
-//! the answer; constrained generation driven by
-//! [`llarva_prompt::ResponsePrefix`](https://docs.rs/llarva-prompt), so the model can only write
-//! answers that parse; Hugging Face style checkpoints (`config.json`, `model.safetensors`,
-//! `tokenizer.json`) and PEFT-layout LoRA adapters.
+//! A LLaVA-style model: a vision encoder ([`VisionTransformer`], CLIP layout), the
+//! `mlp2x_gelu` [`Projector`], and a Llama decoder ([`Llama`]) written from differentiable ops
+//! so that it trains, with LoRA adapters on its Linears. It reads one camera image and a
+//! structured [`llarva_prompt::Instruction`], and answers with the end-effector's 2-D visual
+//! trace and the next actions. Generation is constrained by
+//! [`llarva_prompt::ResponsePrefix`], so every answer parses. Checkpoints are Hugging Face
+//! folders; adapters use PEFT's layout.
 //!
-//! It will depend on `llarva-prompt` only among its siblings.
+//! It promises: a fixed seed gives the same weights, the same training run and the same
+//! samples on the same machine; a frozen base is never changed by training; every answer of
+//! [`Llarva::predict`] parses and has the requested shape.
+//!
+//! # The stages of a prediction
+//! Each is a function that can be called and tested alone; [`Llarva::predict`] chains them.
+//! 1. [`Llarva::preprocess`]: pad to a square with the mean colour, resize, normalise.
+//! 2. [`NormStats::normalize_instruction`]: the history in normalised units (when the
+//!    checkpoint has statistics; a robot it has none for is [`ModelError::MissingStats`]).
+//! 3. [`Llarva::prompt_ids`]: the template around the instruction, tokenised, one image token.
+//! 4. [`Llarva::image_features`] and [`Llarva::embed_sequence`]: ViT, projector, image
+//!    embeddings spliced in at the image token.
+//! 5. [`Llarva::generate`]: prefill with a [`KvCache`], then one token at a time, masked by
+//!    [`llarva_prompt::ResponsePrefix`], until the answer is complete.
+//! 6. [`llarva_prompt::Response::parse`] and [`NormStats::denormalize`]: back to pixels and the
+//!    robot's units.
+//!
+//! Training chains [`Llarva::example`] (normalise, tokenise), [`Llarva::loss`] (masked
+//! cross-entropy on the answer) and [`Trainer`].
+//!
+//! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]
 
-/// Errors of the model crate.
-#[derive(Debug, thiserror::Error)]
-pub enum ModelError {
-    /// The requested feature is not built yet.
-    #[error("llarva-model is not built yet: {0}")]
-    NotBuilt(&'static str),
-}
+mod checkpoint;
+mod config;
+mod error;
+mod gguf;
+mod layers;
+mod llama;
+mod lora;
+mod model;
+mod preprocess;
+mod softmax;
+mod stats;
+mod store;
+mod tokenizer;
+mod train;
+mod vision;
+
+pub use checkpoint::{read_safetensors, write_atomic, AdapterConfig, PEFT_PREFIX};
+pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
+pub use error::{ModelError, Result};
+pub use gguf::read_gguf_llama;
+pub use layers::{Activation, LayerNorm, RmsNorm};
+pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
+pub use lora::{Linear, LoraAdapter, LoraConfig, Mode};
+pub use model::{
+    load_image, Adapter, Generation, GenerationConfig, Llarva, Sampling, TrainExample,
+};
+pub use preprocess::{expand_to_square, preprocess, Augment};
+pub use softmax::scaled_softmax;
+pub use stats::{Moments, NormStats, RobotStats};
+pub use store::{ParamStore, SplitMix64};
+pub use tokenizer::{
+    grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
+};
+pub use train::{LrSchedule, StepReport, TrainConfig, Trainer};
+pub use vision::{Projector, VisionTransformer};

@@ -1,0 +1,331 @@
+//! Checkpoints as Hugging Face folders: `config.json`, `model.safetensors` (or shards),
+//! `tokenizer.json`, `normalization.json`, and LoRA adapters in PEFT's layout
+//! (`adapter_config.json`, `adapter_model.safetensors`, keys
+//! `base_model.model.<module path>.lora_A.weight`), so adapters move between this crate and
+//! Python tools. Every file is written atomically: a temporary file, then a rename.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::error::{ModelError, Result};
+use crate::lora::LoraConfig;
+use crate::model::{Adapter, Llarva, PROJECTOR};
+use crate::stats::NormStats;
+use crate::store::ParamStore;
+use crate::tokenizer::Tokenizer;
+
+/// The prefix PEFT puts before every module path.
+pub const PEFT_PREFIX: &str = "base_model.model.";
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so a
+/// reader never sees a half-written file.
+///
+/// ```
+/// let dir = tempfile::tempdir()?;
+/// let path = dir.path().join("a.txt");
+/// llarva_model::write_atomic(&path, b"hello")?;
+/// assert_eq!(std::fs::read(&path)?, b"hello");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+///
+/// # Errors
+/// [`ModelError::Io`] naming the file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let write = || -> std::io::Result<()> {
+        let mut file = std::fs::File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    write().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        ModelError::io(path, e)
+    })
+}
+
+fn safetensors_bytes(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<Vec<u8>> {
+    let contiguous: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.contiguous()?)))
+        .collect::<Result<_>>()?;
+    safetensors::serialize(contiguous.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| {
+        ModelError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+        )
+    })
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    write_atomic(path, text.as_bytes())
+}
+
+/// Reads a safetensors file into memory (no mmap: the workspace forbids `unsafe`).
+///
+/// # Errors
+/// [`ModelError::Io`] naming the file.
+pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+        ModelError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+        )
+    })?;
+    // Weights are f32 on CPU (bf16 matmuls are widened there anyway).
+    tensors
+        .into_iter()
+        .map(|(k, v)| Ok((k, v.to_dtype(candle_core::DType::F32)?)))
+        .collect()
+}
+
+/// PEFT's `adapter_config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdapterConfig {
+    /// Always `LORA`.
+    pub peft_type: String,
+    /// Always `CAUSAL_LM`.
+    #[serde(default)]
+    pub task_type: Option<String>,
+    /// The rank.
+    pub r: usize,
+    /// The scale numerator.
+    pub lora_alpha: f64,
+    /// Dropout on the adapter's input.
+    #[serde(default)]
+    pub lora_dropout: f32,
+    /// Linear names that carry an adapter.
+    pub target_modules: Vec<String>,
+    /// Modules trained fully and saved with the adapter (the projector).
+    #[serde(default)]
+    pub modules_to_save: Option<Vec<String>>,
+    /// `none`.
+    #[serde(default)]
+    pub bias: Option<String>,
+    /// The base model's folder or hub id.
+    #[serde(default)]
+    pub base_model_name_or_path: Option<String>,
+}
+
+impl AdapterConfig {
+    /// The PEFT file for a LoRA config.
+    pub fn from_lora(lora: &LoraConfig) -> AdapterConfig {
+        AdapterConfig {
+            peft_type: "LORA".into(),
+            task_type: Some("CAUSAL_LM".into()),
+            r: lora.r,
+            lora_alpha: lora.lora_alpha,
+            lora_dropout: lora.lora_dropout,
+            target_modules: lora.target_modules.clone(),
+            modules_to_save: Some(vec![PROJECTOR.into()]),
+            bias: Some("none".into()),
+            base_model_name_or_path: None,
+        }
+    }
+
+    /// The LoRA config it describes.
+    pub fn lora(&self) -> LoraConfig {
+        LoraConfig {
+            r: self.r,
+            lora_alpha: self.lora_alpha,
+            lora_dropout: self.lora_dropout,
+            target_modules: self.target_modules.clone(),
+        }
+    }
+}
+
+impl Llarva {
+    /// Saves the model to `dir`: `config.json`, `model.safetensors` (the base weights, current
+    /// values), `tokenizer.json`, `normalization.json` when it has statistics, and the adapter
+    /// in PEFT's layout when it has one.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] naming the file.
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        write_json(&dir.join("config.json"), self.config())?;
+        let path = dir.join("model.safetensors");
+        write_atomic(&path, &safetensors_bytes(&self.base_tensors()?, &path)?)?;
+        write_atomic(
+            &dir.join("tokenizer.json"),
+            self.tokenizer().to_json()?.as_bytes(),
+        )?;
+        let stats_path = dir.join("normalization.json");
+        match self.stats() {
+            Some(stats) => write_json(&stats_path, stats)?,
+            None if stats_path.exists() => {
+                std::fs::remove_file(&stats_path).map_err(|e| ModelError::io(&stats_path, e))?
+            }
+            None => {}
+        }
+        if self.adapter().is_some() {
+            self.save_adapter(dir)?;
+        }
+        Ok(())
+    }
+
+    /// Saves the adapter to `dir` in PEFT's layout: `adapter_config.json` and
+    /// `adapter_model.safetensors` with keys `base_model.model.<module path>.lora_A.weight`
+    /// (and the projector's weights under `base_model.model.multi_modal_projector.*`).
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] when the model has no adapter, [`ModelError::Io`].
+    pub fn save_adapter(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        let adapter = self
+            .adapter()
+            .ok_or_else(|| ModelError::Config("the model has no adapter to save".into()))?;
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        write_json(
+            &dir.join("adapter_config.json"),
+            &AdapterConfig::from_lora(&adapter.config),
+        )?;
+        let tensors: BTreeMap<String, Tensor> = adapter
+            .store
+            .tensors()?
+            .into_iter()
+            .map(|(k, v)| (format!("{PEFT_PREFIX}{k}"), v))
+            .collect();
+        let path = dir.join("adapter_model.safetensors");
+        write_atomic(&path, &safetensors_bytes(&tensors, &path)?)
+    }
+
+    /// Loads a folder written by [`Llarva::save`], or a llava-hf folder (`config.json` with
+    /// llava-hf keys, `model.safetensors` or `model-*.safetensors` shards, `tokenizer.json`).
+    /// An adapter in the folder (`adapter_config.json`) is loaded too. The base is frozen;
+    /// use [`Llarva::load_trainable`] to train every weight.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`], [`ModelError::Json`] or [`ModelError::Config`] naming the file;
+    /// [`ModelError::Candle`] naming a missing weight.
+    pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<Llarva> {
+        Llarva::load_with(dir.as_ref(), device, false)
+    }
+
+    /// [`Llarva::load`] with every base weight a trainable variable.
+    ///
+    /// # Errors
+    /// As [`Llarva::load`].
+    pub fn load_trainable(dir: impl AsRef<Path>, device: &Device) -> Result<Llarva> {
+        Llarva::load_with(dir.as_ref(), device, true)
+    }
+
+    fn load_with(dir: &Path, device: &Device, trainable: bool) -> Result<Llarva> {
+        let config = Config::from_file(dir.join("config.json"))?;
+        let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+        let mut tensors = BTreeMap::new();
+        for path in weight_files(dir)? {
+            tensors.extend(read_safetensors(&path, device)?);
+        }
+        let stats_path = dir.join("normalization.json");
+        let stats = if stats_path.exists() {
+            Some(NormStats::from_file(&stats_path)?)
+        } else {
+            None
+        };
+        let adapter = if dir.join("adapter_config.json").exists() {
+            Some(read_adapter(dir, device)?)
+        } else {
+            None
+        };
+        Llarva::from_parts(
+            config,
+            tokenizer,
+            ParamStore::from_tensors(tensors, trainable && adapter.is_none()),
+            adapter,
+            stats,
+            device,
+        )
+    }
+
+    /// The same model with the PEFT adapter in `dir` (replacing any it had), base frozen.
+    ///
+    /// # Errors
+    /// As [`Llarva::load`].
+    pub fn with_adapter_from(&self, dir: impl AsRef<Path>) -> Result<Llarva> {
+        let adapter = read_adapter(dir.as_ref(), self.device())?;
+        Llarva::from_parts(
+            self.config().clone(),
+            self.tokenizer().clone(),
+            ParamStore::from_tensors(self.base_tensors()?, false),
+            Some(adapter),
+            self.stats().cloned(),
+            self.device(),
+        )
+    }
+}
+
+/// `model.safetensors`, or every `model-*.safetensors` shard, sorted.
+fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let single = dir.join("model.safetensors");
+    if single.exists() {
+        return Ok(vec![single]);
+    }
+    let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
+    let mut shards: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("model-") && n.ends_with(".safetensors"))
+        })
+        .collect();
+    shards.sort();
+    if shards.is_empty() {
+        return Err(ModelError::io(
+            &single,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "no model.safetensors or model-*.safetensors shards in the folder",
+            ),
+        ));
+    }
+    Ok(shards)
+}
+
+fn read_adapter(dir: &Path, device: &Device) -> Result<Adapter> {
+    let config_path = dir.join("adapter_config.json");
+    let text =
+        std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+    let config: AdapterConfig = serde_json::from_str(&text).map_err(|source| ModelError::Json {
+        path: config_path.clone(),
+        source,
+    })?;
+    if config.peft_type != "LORA" {
+        return Err(ModelError::Config(format!(
+            "{}: peft_type {:?} is not LORA",
+            config_path.display(),
+            config.peft_type
+        )));
+    }
+    let path = dir.join("adapter_model.safetensors");
+    let tensors = read_safetensors(&path, device)?
+        .into_iter()
+        .map(|(k, v)| {
+            // PEFT may insert the adapter name: `.lora_A.default.weight`.
+            let k = k
+                .strip_prefix(PEFT_PREFIX)
+                .unwrap_or(&k)
+                .replace(".default.", ".");
+            (k, v)
+        })
+        .collect();
+    Ok(Adapter {
+        config: config.lora(),
+        store: ParamStore::from_tensors(tensors, true),
+    })
+}

@@ -1,0 +1,406 @@
+//! The model's `config.json`, in llava-hf's layout (`text_config`, `vision_config`,
+//! `image_token_index`, ...), with presets for the default tiny model and LLaVA-1.5-7B.
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::layers::Activation;
+
+/// The Llama decoder's configuration, as Hugging Face's `LlamaConfig` names it.
+///
+/// Missing keys take Llama-2-7B / Vicuna-7B values, as llava-hf's `text_config` expects.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TextConfig {
+    /// Vocabulary size (rows of `embed_tokens`).
+    pub vocab_size: usize,
+    /// Model width.
+    pub hidden_size: usize,
+    /// Width of the SwiGLU MLP.
+    pub intermediate_size: usize,
+    /// Number of decoder layers.
+    pub num_hidden_layers: usize,
+    /// Query heads.
+    pub num_attention_heads: usize,
+    /// Key/value heads (grouped-query attention); the query heads when absent.
+    pub num_key_value_heads: Option<usize>,
+    /// RMSNorm epsilon.
+    pub rms_norm_eps: f64,
+    /// RoPE base.
+    pub rope_theta: f64,
+    /// The longest sequence the RoPE table covers.
+    pub max_position_embeddings: usize,
+    /// Whether `lm_head` reuses `embed_tokens`.
+    pub tie_word_embeddings: bool,
+    /// The token prepended to every prompt, if any.
+    pub bos_token_id: Option<u32>,
+    /// The token that ends an answer.
+    pub eos_token_id: Option<u32>,
+}
+
+impl Default for TextConfig {
+    fn default() -> Self {
+        TextConfig {
+            vocab_size: 32064,
+            hidden_size: 4096,
+            intermediate_size: 11008,
+            num_hidden_layers: 32,
+            num_attention_heads: 32,
+            num_key_value_heads: None,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10000.0,
+            max_position_embeddings: 4096,
+            tie_word_embeddings: false,
+            bos_token_id: Some(1),
+            eos_token_id: Some(2),
+        }
+    }
+}
+
+impl TextConfig {
+    /// Key/value heads.
+    pub fn kv_heads(&self) -> usize {
+        self.num_key_value_heads.unwrap_or(self.num_attention_heads)
+    }
+
+    /// Width of one head.
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads.max(1)
+    }
+
+    /// Checks the dimensions fit together.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the field at fault.
+    pub fn validate(&self) -> Result<()> {
+        let heads = self.num_attention_heads;
+        let fault = if heads == 0 || self.hidden_size % heads != 0 {
+            Some(format!(
+                "text_config.hidden_size {} is not a multiple of num_attention_heads {heads}",
+                self.hidden_size
+            ))
+        } else if self.kv_heads() == 0 || heads % self.kv_heads() != 0 {
+            Some(format!(
+                "text_config.num_attention_heads {heads} is not a multiple of num_key_value_heads {}",
+                self.kv_heads()
+            ))
+        } else if self.head_dim() % 2 != 0 {
+            Some(format!(
+                "text_config head dimension {} is odd",
+                self.head_dim()
+            ))
+        } else if self.vocab_size == 0 || self.num_hidden_layers == 0 {
+            Some("text_config.vocab_size and num_hidden_layers must be positive".to_string())
+        } else {
+            None
+        };
+        fault.map_or(Ok(()), |m| Err(ModelError::Config(m)))
+    }
+}
+
+/// The vision transformer's configuration, as Hugging Face's `CLIPVisionConfig` names it.
+///
+/// Missing keys take CLIP ViT-L/14-336 values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct VisionConfig {
+    /// Model width.
+    pub hidden_size: usize,
+    /// MLP width.
+    pub intermediate_size: usize,
+    /// Number of encoder layers.
+    pub num_hidden_layers: usize,
+    /// Attention heads.
+    pub num_attention_heads: usize,
+    /// Input image side in pixels (square).
+    pub image_size: usize,
+    /// Patch side in pixels.
+    pub patch_size: usize,
+    /// MLP activation.
+    pub hidden_act: Activation,
+    /// LayerNorm epsilon.
+    pub layer_norm_eps: f64,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        VisionConfig {
+            hidden_size: 1024,
+            intermediate_size: 4096,
+            num_hidden_layers: 24,
+            num_attention_heads: 16,
+            image_size: 336,
+            patch_size: 14,
+            hidden_act: Activation::QuickGelu,
+            layer_norm_eps: 1e-5,
+        }
+    }
+}
+
+impl VisionConfig {
+    /// Patches per side.
+    pub fn patches_per_side(&self) -> usize {
+        self.image_size / self.patch_size.max(1)
+    }
+
+    /// Image tokens the encoder yields (the class token dropped).
+    pub fn num_patches(&self) -> usize {
+        self.patches_per_side() * self.patches_per_side()
+    }
+
+    /// Checks the dimensions fit together.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the field at fault.
+    pub fn validate(&self) -> Result<()> {
+        let fault = if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
+            Some(format!(
+                "vision_config.image_size {} is not a multiple of patch_size {}",
+                self.image_size, self.patch_size
+            ))
+        } else if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0
+        {
+            Some(format!(
+                "vision_config.hidden_size {} is not a multiple of num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            ))
+        } else if self.num_hidden_layers == 0 {
+            Some("vision_config.num_hidden_layers must be positive".to_string())
+        } else {
+            None
+        };
+        fault.map_or(Ok(()), |m| Err(ModelError::Config(m)))
+    }
+}
+
+/// The text around the instruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PromptTemplate {
+    /// `<image>\n{instruction}\n`, then the answer (the default model).
+    #[default]
+    Plain,
+    /// Vicuna v1, as LLaVA-1.5 expects: `A chat between ... USER: <image>\n{instruction}
+    /// ASSISTANT:`; the answer follows after a space (SentencePiece's `▁`).
+    VicunaV1,
+}
+
+impl PromptTemplate {
+    /// The prompt text for an instruction (with `image_token` where the image goes). The
+    /// answer follows directly.
+    ///
+    /// ```
+    /// use llarva_model::PromptTemplate;
+    /// assert_eq!(PromptTemplate::Plain.prompt("<image>", "Go."), "<image>\nGo.\n");
+    /// assert!(PromptTemplate::VicunaV1.prompt("<image>", "Go.").ends_with("USER: <image>\nGo. ASSISTANT:"));
+    /// ```
+    pub fn prompt(&self, image_token: &str, instruction: &str) -> String {
+        match self {
+            PromptTemplate::Plain => format!("{image_token}\n{instruction}\n"),
+            PromptTemplate::VicunaV1 => format!(
+                "A chat between a curious user and an artificial intelligence assistant. The \
+                 assistant gives helpful, detailed, and polite answers to the user's questions. \
+                 USER: {image_token}\n{instruction} ASSISTANT:"
+            ),
+        }
+    }
+}
+
+fn default_feature_layer() -> i64 {
+    -2
+}
+fn default_projector_act() -> Activation {
+    Activation::Gelu
+}
+fn default_image_token() -> u32 {
+    32000
+}
+fn default_mean() -> [f32; 3] {
+    [0.481_454_66, 0.457_827_5, 0.408_210_73]
+}
+fn default_std() -> [f32; 3] {
+    [0.268_629_54, 0.261_302_6, 0.275_777_1]
+}
+
+/// The whole model's `config.json`: llava-hf's keys plus LLARVA's prompt and preprocessing.
+///
+/// ```
+/// use llarva_model::Config;
+/// let tiny = Config::llarva_tiny(1400);
+/// assert_eq!(tiny.vision_config.num_patches(), 64);
+/// let json = serde_json::to_string(&tiny).unwrap();
+/// assert_eq!(serde_json::from_str::<Config>(&json).unwrap(), tiny);
+///
+/// // A llava-hf config.json with most keys left to their defaults.
+/// let hf: Config = serde_json::from_str(r#"{"model_type": "llava", "text_config": {"model_type": "llama"},
+///     "vision_config": {"model_type": "clip_vision_model"}}"#).unwrap();
+/// assert_eq!(hf, Config::llava_1_5_7b());
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// The decoder.
+    pub text_config: TextConfig,
+    /// The vision encoder.
+    pub vision_config: VisionConfig,
+    /// The token id that stands for the image in a prompt.
+    #[serde(default = "default_image_token")]
+    pub image_token_index: u32,
+    /// The projector's activation (`mlp2x_gelu`: Linear, GELU, Linear).
+    #[serde(default = "default_projector_act")]
+    pub projector_hidden_act: Activation,
+    /// Which encoder hidden state feeds the projector: -1 the last layer, -2 the one before
+    /// (LLaVA's choice), ...
+    #[serde(default = "default_feature_layer")]
+    pub vision_feature_layer: i64,
+    /// Per-channel mean used to pad and normalise images (CLIP's by default).
+    #[serde(default = "default_mean")]
+    pub image_mean: [f32; 3],
+    /// Per-channel standard deviation used to normalise images.
+    #[serde(default = "default_std")]
+    pub image_std: [f32; 3],
+    /// The text around the instruction (Vicuna v1 when absent, as llava-hf checkpoints expect).
+    #[serde(default = "default_template")]
+    pub prompt_template: PromptTemplate,
+    /// How answers are written (decimals, order of trace and actions).
+    #[serde(default)]
+    pub answer_format: llarva_prompt::Format,
+    /// The action dimension used when the checkpoint has no normalisation statistics.
+    #[serde(default = "default_action_dim")]
+    pub default_action_dim: usize,
+}
+
+fn default_template() -> PromptTemplate {
+    PromptTemplate::VicunaV1
+}
+
+fn default_action_dim() -> usize {
+    8
+}
+
+impl Config {
+    /// The default model: a ViT (width 192, 4 layers, patch 16 on 128x128, 64 image tokens),
+    /// and a Llama decoder of width 256, 4 layers, 8 query and 4 key/value heads, MLP 704,
+    /// over a vocabulary of `vocab_size` tokens (the project's grammar tokenizer).
+    pub fn llarva_tiny(vocab_size: usize) -> Config {
+        Config {
+            text_config: TextConfig {
+                vocab_size,
+                hidden_size: 256,
+                intermediate_size: 704,
+                num_hidden_layers: 4,
+                num_attention_heads: 8,
+                num_key_value_heads: Some(4),
+                rms_norm_eps: 1e-5,
+                rope_theta: 10000.0,
+                max_position_embeddings: 1024,
+                tie_word_embeddings: false,
+                bos_token_id: Some(crate::tokenizer::BOS_ID),
+                eos_token_id: Some(crate::tokenizer::EOS_ID),
+            },
+            vision_config: VisionConfig {
+                hidden_size: 192,
+                intermediate_size: 768,
+                num_hidden_layers: 4,
+                num_attention_heads: 3,
+                image_size: 128,
+                patch_size: 16,
+                hidden_act: Activation::Gelu,
+                layer_norm_eps: 1e-5,
+            },
+            image_token_index: crate::tokenizer::IMAGE_ID,
+            projector_hidden_act: Activation::Gelu,
+            vision_feature_layer: -1,
+            image_mean: [0.5; 3],
+            image_std: [0.5; 3],
+            prompt_template: PromptTemplate::Plain,
+            // Normalised values need no more: two tokens per number (`-0.` `785`).
+            answer_format: llarva_prompt::Format {
+                decimals: 3,
+                order: llarva_prompt::AnswerOrder::TraceFirst,
+            },
+            default_action_dim: 8,
+        }
+    }
+
+    /// LLaVA-1.5-7B: CLIP ViT-L/14-336 (layer -2), `mlp2x_gelu`, Vicuna-7B, as llava-hf writes it.
+    pub fn llava_1_5_7b() -> Config {
+        Config {
+            text_config: TextConfig::default(),
+            vision_config: VisionConfig::default(),
+            image_token_index: 32000,
+            projector_hidden_act: Activation::Gelu,
+            vision_feature_layer: -2,
+            image_mean: default_mean(),
+            image_std: default_std(),
+            prompt_template: PromptTemplate::VicunaV1,
+            answer_format: llarva_prompt::Format::default(),
+            default_action_dim: 8,
+        }
+    }
+
+    /// A config by preset name: `llarva-tiny` (with the grammar tokenizer's vocabulary) or
+    /// `llava-1.5-7b`.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] for an unknown name.
+    pub fn preset(name: &str) -> Result<Config> {
+        match name {
+            "llarva-tiny" => Ok(Config::llarva_tiny(crate::tokenizer::grammar_vocab_size())),
+            "llava-1.5-7b" => Ok(Config::llava_1_5_7b()),
+            other => Err(ModelError::Config(format!(
+                "unknown preset {other:?}; known: llarva-tiny, llava-1.5-7b"
+            ))),
+        }
+    }
+
+    /// Reads `config.json`.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`], [`ModelError::Json`], or [`ModelError::Config`] when the
+    /// dimensions do not fit together.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Config> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let config: Config = serde_json::from_str(&text).map_err(|source| ModelError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every part.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the field at fault.
+    pub fn validate(&self) -> Result<()> {
+        self.text_config.validate()?;
+        self.vision_config.validate()?;
+        let layers = self.vision_config.num_hidden_layers as i64;
+        if self.vision_feature_layer == 0 || self.vision_feature_layer.abs() > layers {
+            return Err(ModelError::Config(format!(
+                "vision_feature_layer {} is outside -{layers}..=-1 and 1..={layers}",
+                self.vision_feature_layer
+            )));
+        }
+        if self.image_std.iter().any(|s| *s <= 0.0 || !s.is_finite()) {
+            return Err(ModelError::Config(format!(
+                "image_std {:?} must be positive",
+                self.image_std
+            )));
+        }
+        Ok(())
+    }
+
+    /// How many encoder layers run: all of them for -1, one fewer for -2, k for k > 0.
+    pub fn vision_layers_used(&self) -> usize {
+        let n = self.vision_config.num_hidden_layers as i64;
+        let used = if self.vision_feature_layer < 0 {
+            n + 1 + self.vision_feature_layer
+        } else {
+            self.vision_feature_layer
+        };
+        used.clamp(0, n) as usize
+    }
+}

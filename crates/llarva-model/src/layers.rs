@@ -1,0 +1,106 @@
+//! Normalisations and activations written from plain, differentiable tensor ops.
+//!
+//! candle 0.11's fused `rms_norm`, `LayerNorm::forward` and `softmax_last_dim` have no backward
+//! pass: gradients stop there without an error. Everything here is built from ops that do.
+use candle_core::{Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+/// RMSNorm (Zhang & Sennrich, 2019) as in Llama: `x / sqrt(mean(x^2) + eps) * weight`.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    /// Reads `weight` (`dim`) from `vb`.
+    ///
+    /// # Errors
+    /// When the weight is missing or has the wrong shape.
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<RmsNorm> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::init::ONE)?;
+        Ok(RmsNorm { weight, eps })
+    }
+
+    /// Normalises over the last dimension.
+    ///
+    /// # Errors
+    /// When the last dimension is not the weight's size.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::rms_norm_slow(x, &self.weight, self.eps as f32)
+    }
+
+    /// [`RmsNorm::forward`] with candle's fused kernel: faster, but gradients stop here.
+    /// For inference only.
+    ///
+    /// # Errors
+    /// When the last dimension is not the weight's size.
+    pub fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps as f32)
+    }
+}
+
+/// LayerNorm with weight and bias, from plain ops.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// Reads `weight` and `bias` (`dim`) from `vb`.
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::init::ONE)?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::init::ZERO)?;
+        Ok(LayerNorm { weight, bias, eps })
+    }
+
+    /// Normalises over the last dimension.
+    ///
+    /// # Errors
+    /// When the last dimension is not the weight's size.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centered = x.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centered.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)
+    }
+}
+
+/// The activations that LLaVA's parts use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// GELU, erf form (the projector's `gelu`).
+    Gelu,
+    /// CLIP's `x * sigmoid(1.702 x)`.
+    QuickGelu,
+    /// `x * sigmoid(x)` (Llama's MLP).
+    Silu,
+}
+
+impl Activation {
+    /// Applies the activation.
+    ///
+    /// # Errors
+    /// Only on backend failure.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Gelu => x.gelu_erf(),
+            Activation::QuickGelu => x * sigmoid(&(x * 1.702)?)?,
+            Activation::Silu => x.silu(),
+        }
+    }
+}
+
+/// `1 / (1 + exp(-x))` from plain ops.
+pub(crate) fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    (x.neg()?.exp()? + 1.0)?.recip()
+}

@@ -1,0 +1,517 @@
+//! The Llama decoder (Touvron et al., 2023), written from differentiable ops so that it trains.
+//!
+//! RMSNorm, rotary position embeddings, grouped-query attention and a SwiGLU MLP, with the
+//! Hugging Face weight names (`model.embed_tokens`, `model.layers.{i}.self_attn.q_proj`, ...,
+//! `model.norm`, `lm_head`). Every Linear can carry a LoRA adapter. Unlike
+//! `candle_transformers::models::llama`, whose fused RMSNorm, softmax and RoPE have no backward
+//! pass, gradients flow through every op here.
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::TextConfig;
+use crate::layers::RmsNorm;
+use crate::lora::{Linear, LoraConfig, Mode};
+
+/// Where LoRA adapters come from: the config and a builder at the same path as the base.
+#[derive(Clone)]
+pub struct LoraSource<'a> {
+    /// The adapter's hyper-parameters.
+    pub config: &'a LoraConfig,
+    /// A builder rooted where the base builder is rooted.
+    pub vb: VarBuilder<'static>,
+}
+
+/// A Linear whose base weight is at `vb.pp(name)`, with an adapter when `lora` targets it.
+pub(crate) fn linear(
+    in_dim: usize,
+    out_dim: usize,
+    bias: bool,
+    vb: &VarBuilder,
+    lora: Option<&LoraSource>,
+    name: &str,
+    mode: &Mode,
+) -> Result<Linear> {
+    let adapter = lora
+        .filter(|l| l.config.targets(name))
+        .map(|l| (l.config, l.vb.pp(name)));
+    Linear::new(in_dim, out_dim, bias, vb.pp(name), adapter, mode.clone())
+}
+
+fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<LoraSource<'a>> {
+    lora.map(|l| LoraSource {
+        config: l.config,
+        vb: l.vb.pp(name),
+    })
+}
+
+/// The key/value cache of one sequence (batch 1 or a batch of equal lengths).
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    layers: Vec<Option<(Tensor, Tensor)>>,
+}
+
+impl KvCache {
+    /// An empty cache.
+    pub fn new() -> KvCache {
+        KvCache::default()
+    }
+
+    /// Positions cached so far.
+    pub fn len(&self) -> usize {
+        self.layers
+            .first()
+            .and_then(|l| l.as_ref())
+            .and_then(|(k, _)| k.dim(2).ok())
+            .unwrap_or(0)
+    }
+
+    /// Whether nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The cos/sin tables of rotary position embeddings.
+#[derive(Debug, Clone)]
+pub struct Rotary {
+    cos: Tensor,
+    sin: Tensor,
+}
+
+impl Rotary {
+    /// Tables for `cfg.max_position_embeddings` positions.
+    ///
+    /// # Errors
+    /// Only on backend failure.
+    pub fn new(cfg: &TextConfig, device: &Device) -> Result<Rotary> {
+        let dim = cfg.head_dim();
+        let inv_freq: Vec<f32> = (0..dim)
+            .step_by(2)
+            .map(|i| 1.0 / cfg.rope_theta.powf(i as f64 / dim as f64) as f32)
+            .collect();
+        let inv_freq = Tensor::from_vec(inv_freq, (1, dim / 2), device)?;
+        let positions = Tensor::arange(0u32, cfg.max_position_embeddings as u32, device)?
+            .to_dtype(DType::F32)?
+            .reshape((cfg.max_position_embeddings, 1))?;
+        let freqs = positions.matmul(&inv_freq)?;
+        Ok(Rotary {
+            cos: freqs.cos()?,
+            sin: freqs.sin()?,
+        })
+    }
+
+    /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`;
+    /// `fused` uses candle's kernel (no backward).
+    fn apply(&self, x: &Tensor, offset: usize, fused: bool) -> Result<Tensor> {
+        let seq = x.dim(2)?;
+        let max = self.cos.dim(0)?;
+        if offset + seq > max {
+            candle_core::bail!(
+                "sequence of {} positions exceeds max_position_embeddings {max}",
+                offset + seq
+            );
+        }
+        let cos = self.cos.narrow(0, offset, seq)?;
+        let sin = self.sin.narrow(0, offset, seq)?;
+        if fused {
+            candle_nn::rotary_emb::rope(&x.contiguous()?, &cos.contiguous()?, &sin.contiguous()?)
+        } else {
+            candle_nn::rotary_emb::rope_slow(x, &cos, &sin)
+        }
+    }
+}
+
+/// Multi-head self-attention with grouped key/value heads.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    /// Reads `q_proj`, `k_proj`, `v_proj`, `o_proj` from `vb`.
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        cfg: &TextConfig,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: &Mode,
+    ) -> Result<Attention> {
+        let d = cfg.hidden_size;
+        let hd = cfg.head_dim();
+        let (h, kvh) = (cfg.num_attention_heads, cfg.kv_heads());
+        Ok(Attention {
+            q_proj: linear(d, h * hd, false, &vb, lora, "q_proj", mode)?,
+            k_proj: linear(d, kvh * hd, false, &vb, lora, "k_proj", mode)?,
+            v_proj: linear(d, kvh * hd, false, &vb, lora, "v_proj", mode)?,
+            o_proj: linear(h * hd, d, false, &vb, lora, "o_proj", mode)?,
+            heads: h,
+            kv_heads: kvh,
+            head_dim: hd,
+        })
+    }
+
+    /// Attends over the cached positions and `x` (`batch x seq x hidden`); `fused` uses
+    /// candle's RoPE kernel, which has no backward pass (inference only).
+    ///
+    /// # Errors
+    /// On shape mismatches.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        fused: bool,
+    ) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let shape = |y: Tensor, heads: usize| {
+            y.reshape((b, t, heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = rotary.apply(&shape(self.q_proj.forward(x)?, self.heads)?, offset, fused)?;
+        let mut k = rotary.apply(
+            &shape(self.k_proj.forward(x)?, self.kv_heads)?,
+            offset,
+            fused,
+        )?;
+        let mut v = shape(self.v_proj.forward(x)?, self.kv_heads)?;
+        if let Some(slot) = cache {
+            if let Some((ck, cv)) = slot.as_ref() {
+                k = Tensor::cat(&[ck, &k], 2)?;
+                v = Tensor::cat(&[cv, &v], 2)?;
+            }
+            *slot = Some((k.clone(), v.clone()));
+        }
+        // Grouped-query attention without copying keys: the `rep` query heads that share a
+        // key/value head are stacked as `rep * t` rows against that head (HF's repeat_kv order:
+        // query head j*rep + r uses key head j).
+        let rep = self.heads / self.kv_heads;
+        let q = q.reshape((b, self.kv_heads, rep * t, self.head_dim))?;
+        let k = k.contiguous()?;
+        let v = v.contiguous()?;
+        // One op for scale, causal mask and softmax, with its own backward pass.
+        let scores = q.matmul(&k.t()?)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let probs = crate::softmax::scaled_softmax_rows(&scores, scale, Some(t))?;
+        let y = probs
+            .matmul(&v)?
+            .reshape((b, self.heads, t, self.head_dim))?;
+        let y = y
+            .transpose(1, 2)?
+            .reshape((b, t, self.heads * self.head_dim))?;
+        self.o_proj.forward(&y)
+    }
+}
+
+/// The SwiGLU MLP: `down(silu(gate(x)) * up(x))`.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    /// Reads `gate_proj`, `up_proj`, `down_proj` from `vb`.
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        cfg: &TextConfig,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: &Mode,
+    ) -> Result<Mlp> {
+        let (d, f) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Mlp {
+            gate_proj: linear(d, f, false, &vb, lora, "gate_proj", mode)?,
+            up_proj: linear(d, f, false, &vb, lora, "up_proj", mode)?,
+            down_proj: linear(f, d, false, &vb, lora, "down_proj", mode)?,
+        })
+    }
+
+    /// Applies the MLP.
+    ///
+    /// # Errors
+    /// On shape mismatches.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let gate = self.gate_proj.forward(x)?.silu()?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+    }
+}
+
+/// One pre-norm decoder layer.
+#[derive(Debug, Clone)]
+pub struct DecoderLayer {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    mlp: Mlp,
+}
+
+impl DecoderLayer {
+    /// Reads the layer at `vb` (`model.layers.{i}`).
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        cfg: &TextConfig,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: &Mode,
+    ) -> Result<DecoderLayer> {
+        let d = cfg.hidden_size;
+        Ok(DecoderLayer {
+            input_layernorm: RmsNorm::new(d, cfg.rms_norm_eps, vb.pp("input_layernorm"))?,
+            self_attn: Attention::new(
+                cfg,
+                vb.pp("self_attn"),
+                child(lora, "self_attn").as_ref(),
+                mode,
+            )?,
+            post_attention_layernorm: RmsNorm::new(
+                d,
+                cfg.rms_norm_eps,
+                vb.pp("post_attention_layernorm"),
+            )?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"), child(lora, "mlp").as_ref(), mode)?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        fused: bool,
+    ) -> Result<Tensor> {
+        let norm = |n: &RmsNorm, x: &Tensor| {
+            if fused {
+                n.forward_fused(x)
+            } else {
+                n.forward(x)
+            }
+        };
+        let attended = self.self_attn.forward(
+            &norm(&self.input_layernorm, x)?,
+            rotary,
+            offset,
+            cache,
+            fused,
+        )?;
+        let h = (x + attended)?;
+        &h + self
+            .mlp
+            .forward(&norm(&self.post_attention_layernorm, &h)?)?
+    }
+}
+
+/// The Llama decoder with its language-model head.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use llarva_model::{Llama, Mode, ParamStore, TextConfig};
+///
+/// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
+///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
+///     max_position_embeddings: 64, ..TextConfig::default() };
+/// let store = ParamStore::random(0, false);
+/// let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+/// let ids = Tensor::new(&[[1u32, 5, 7]], &Device::Cpu)?;
+/// let hidden = llama.forward_embeds(&llama.embed(&ids)?, None)?;
+/// let logits = llama.logits(&hidden)?;
+/// assert_eq!(logits.dims(), &[1, 3, 50]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Llama {
+    embed_tokens: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    rotary: Rotary,
+    cfg: TextConfig,
+}
+
+impl Llama {
+    /// Reads the decoder at `vb` (the root of a Llama checkpoint, or `language_model` inside
+    /// llava-hf's), with adapters from `lora` on the targeted Linears.
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        cfg: &TextConfig,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: Mode,
+    ) -> Result<Llama> {
+        let model = vb.pp("model");
+        let lora_model = child(lora, "model");
+        let embed_tokens = model.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, cfg.hidden_size),
+            "weight",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| {
+                let path = format!("layers.{i}");
+                let lora_layer = lora_model.as_ref().map(|l| LoraSource {
+                    config: l.config,
+                    vb: l.vb.pp(&path),
+                });
+                DecoderLayer::new(cfg, model.pp(&path), lora_layer.as_ref(), &mode)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let norm = RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?;
+        let lm_head = if cfg.tie_word_embeddings {
+            Linear::from_weights(embed_tokens.clone(), None)
+        } else {
+            linear(
+                cfg.hidden_size,
+                cfg.vocab_size,
+                false,
+                &vb,
+                lora,
+                "lm_head",
+                &mode,
+            )?
+        };
+        Ok(Llama {
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            rotary: Rotary::new(cfg, vb.device())?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The decoder's configuration.
+    pub fn config(&self) -> &TextConfig {
+        &self.cfg
+    }
+
+    /// Token embeddings of `ids` (any shape), with one more trailing dimension.
+    ///
+    /// # Errors
+    /// When an id is outside the vocabulary.
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        let mut dims = ids.dims().to_vec();
+        let flat = ids.flatten_all()?;
+        let rows = self.embed_tokens.index_select(&flat, 0)?;
+        dims.push(self.cfg.hidden_size);
+        rows.reshape(dims)
+    }
+
+    /// Runs the layers and the final norm over `x` (`batch x seq x hidden`), returning hidden
+    /// states of the same shape. With a cache, `x` continues the cached positions and the cache
+    /// grows by `seq`. Differentiable throughout.
+    ///
+    /// # Errors
+    /// On shape mismatches or past `max_position_embeddings`.
+    pub fn forward_embeds(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.run(x, cache, false)
+    }
+
+    /// [`Llama::forward_embeds`] with candle's fused RMSNorm, RoPE and softmax kernels: the
+    /// same values (to about 1e-5), faster, but gradients stop. For generation.
+    ///
+    /// # Errors
+    /// As [`Llama::forward_embeds`].
+    pub fn forward_embeds_fused(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.run(x, cache, true)
+    }
+
+    fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, fused: bool) -> Result<Tensor> {
+        let mut x = x.clone();
+        match cache {
+            Some(cache) => {
+                let offset = cache.len();
+                cache.layers.resize(self.layers.len(), None);
+                for (layer, slot) in self.layers.iter().zip(cache.layers.iter_mut()) {
+                    x = layer.forward(&x, &self.rotary, offset, Some(slot), fused)?;
+                }
+            }
+            None => {
+                for layer in &self.layers {
+                    x = layer.forward(&x, &self.rotary, 0, None, fused)?;
+                }
+            }
+        }
+        if fused {
+            self.norm.forward_fused(&x)
+        } else {
+            self.norm.forward(&x)
+        }
+    }
+
+    /// The language-model head over hidden states of any leading shape.
+    ///
+    /// # Errors
+    /// When the last dimension is not the model width.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(hidden)
+    }
+
+    /// Every Linear of the decoder with its module path (`model.layers.0.self_attn.q_proj`,
+    /// ..., `lm_head`).
+    pub fn linears(&self) -> Vec<(String, &Linear)> {
+        let mut out = Vec::new();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let p = format!("model.layers.{i}");
+            let a = &layer.self_attn;
+            for (name, l) in [
+                ("q_proj", &a.q_proj),
+                ("k_proj", &a.k_proj),
+                ("v_proj", &a.v_proj),
+                ("o_proj", &a.o_proj),
+            ] {
+                out.push((format!("{p}.self_attn.{name}"), l));
+            }
+            let m = &layer.mlp;
+            for (name, l) in [
+                ("gate_proj", &m.gate_proj),
+                ("up_proj", &m.up_proj),
+                ("down_proj", &m.down_proj),
+            ] {
+                out.push((format!("{p}.mlp.{name}"), l));
+            }
+        }
+        out.push(("lm_head".to_string(), &self.lm_head));
+        out
+    }
+
+    /// The same decoder with every adapter merged into its base weight.
+    ///
+    /// # Errors
+    /// On a shape mismatch between an adapter and its weight.
+    pub fn merged(&self) -> Result<Llama> {
+        let mut out = self.clone();
+        for layer in &mut out.layers {
+            let a = &mut layer.self_attn;
+            a.q_proj = a.q_proj.merged()?;
+            a.k_proj = a.k_proj.merged()?;
+            a.v_proj = a.v_proj.merged()?;
+            a.o_proj = a.o_proj.merged()?;
+            let m = &mut layer.mlp;
+            m.gate_proj = m.gate_proj.merged()?;
+            m.up_proj = m.up_proj.merged()?;
+            m.down_proj = m.down_proj.merged()?;
+        }
+        out.lm_head = out.lm_head.merged()?;
+        Ok(out)
+    }
+}

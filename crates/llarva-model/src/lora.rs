@@ -1,0 +1,305 @@
+//! LoRA (Hu et al., ICLR 2022) on every Linear: `y = W x + b + (alpha / r) B A x`.
+//!
+//! `A` (`r x in`) starts Kaiming-uniform as in PEFT, `B` (`out x r`) starts at zero, so a fresh
+//! adapter leaves the model unchanged. The base weight is whatever the base store holds (frozen
+//! plain tensors for LoRA training); `A` and `B` come from their own trainable store, under
+//! PEFT's names `<module path>.lora_A.weight` and `<module path>.lora_B.weight`.
+use std::sync::{Arc, Mutex};
+
+use candle_core::{Module, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::store::SplitMix64;
+
+/// A LoRA adapter's hyper-parameters, as PEFT's `adapter_config.json` writes them.
+///
+/// ```
+/// use llarva_model::LoraConfig;
+/// let lora = LoraConfig::paper();
+/// assert_eq!((lora.r, lora.lora_alpha), (128, 256.0));
+/// assert!(lora.targets("q_proj"));
+/// assert!(!lora.targets("lm_head"));
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoraConfig {
+    /// The rank r.
+    pub r: usize,
+    /// The scale numerator: the update is multiplied by `lora_alpha / r`.
+    pub lora_alpha: f64,
+    /// Dropout on the adapter's input during training.
+    #[serde(default)]
+    pub lora_dropout: f32,
+    /// The Linear module names (last path component) that carry an adapter.
+    pub target_modules: Vec<String>,
+}
+
+impl LoraConfig {
+    /// Every decoder Linear: the attention and MLP projections.
+    pub const ALL_DECODER_LINEARS: [&'static str; 7] = [
+        "q_proj",
+        "k_proj",
+        "v_proj",
+        "o_proj",
+        "gate_proj",
+        "up_proj",
+        "down_proj",
+    ];
+
+    /// The paper's adapter: r = 128, alpha = 256, dropout 0.05 on every decoder Linear.
+    pub fn paper() -> LoraConfig {
+        LoraConfig::new(128, 256.0)
+    }
+
+    /// An adapter of rank `r` and scale numerator `alpha` on every decoder Linear, no dropout.
+    pub fn new(r: usize, alpha: f64) -> LoraConfig {
+        LoraConfig {
+            r,
+            lora_alpha: alpha,
+            lora_dropout: if r == 128 { 0.05 } else { 0.0 },
+            target_modules: LoraConfig::ALL_DECODER_LINEARS
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+        }
+    }
+
+    /// Whether a Linear named `module` (its last path component) carries an adapter.
+    pub fn targets(&self, module: &str) -> bool {
+        self.target_modules.iter().any(|t| t == module)
+    }
+
+    /// `lora_alpha / r`.
+    pub fn scale(&self) -> f64 {
+        self.lora_alpha / self.r.max(1) as f64
+    }
+}
+
+/// Training-time switches shared by every layer of one model: whether dropout is on, and the
+/// generator that draws its masks (so a seeded run is reproducible).
+#[derive(Debug, Clone)]
+pub struct Mode {
+    inner: Arc<Mutex<(bool, SplitMix64)>>,
+}
+
+impl Default for Mode {
+    fn default() -> Self {
+        Mode::new(0)
+    }
+}
+
+impl Mode {
+    /// Inference mode, with a dropout generator seeded by `seed`.
+    pub fn new(seed: u64) -> Mode {
+        Mode {
+            inner: Arc::new(Mutex::new((false, SplitMix64::new(seed)))),
+        }
+    }
+
+    /// Restarts the dropout generator from `seed`.
+    pub fn reseed(&self, seed: u64) {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner()).1 = SplitMix64::new(seed);
+    }
+
+    /// Turns training behaviour (dropout) on or off.
+    pub fn set_training(&self, training: bool) {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner()).0 = training;
+    }
+
+    /// Whether training behaviour is on.
+    pub fn is_training(&self) -> bool {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner()).0
+    }
+
+    /// Inverted dropout with probability `p` when training; `x` unchanged otherwise.
+    pub(crate) fn dropout(&self, x: &Tensor, p: f32) -> candle_core::Result<Tensor> {
+        if p <= 0.0 || !self.is_training() {
+            return Ok(x.clone());
+        }
+        let keep = 1.0 - f64::from(p);
+        let mask: Vec<f32> = {
+            let mut guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+            (0..x.elem_count())
+                .map(|_| {
+                    if guard.1.next_f64() < keep {
+                        (1.0 / keep) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        let mask = Tensor::from_vec(mask, x.shape(), x.device())?;
+        x * mask
+    }
+}
+
+/// The adapter of one Linear.
+#[derive(Debug, Clone)]
+pub struct LoraAdapter {
+    /// `r x in`.
+    pub a: Tensor,
+    /// `out x r`.
+    pub b: Tensor,
+    /// `alpha / r`.
+    pub scale: f64,
+    /// Dropout on the adapter's input.
+    pub dropout: f32,
+}
+
+/// A Linear layer `y = x W^T + b`, optionally with a LoRA adapter.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use llarva_model::{LoraConfig, Linear, Mode, ParamStore};
+///
+/// let base = ParamStore::random(1, false);
+/// let lora = ParamStore::random(2, true);
+/// let dev = Device::Cpu;
+/// let layer = Linear::new(4, 3, true, base.var_builder(&dev).pp("q_proj"),
+///     Some((&LoraConfig::new(2, 4.0), lora.var_builder(&dev).pp("q_proj"))), Mode::default())?;
+/// let y = layer.forward(&Tensor::ones((2, 5, 4), candle_core::DType::F32, &dev)?)?;
+/// assert_eq!(y.dims(), &[2, 5, 3]);
+/// // B starts at zero, so merging changes nothing.
+/// let merged = layer.merged()?;
+/// assert_eq!(merged.weight().to_vec2::<f32>()?, layer.weight().to_vec2::<f32>()?);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    lora: Option<LoraAdapter>,
+    mode: Mode,
+}
+
+impl Linear {
+    /// A Linear of `in_dim -> out_dim` reading `weight` (and `bias`) from `vb`; with an adapter
+    /// from `lora`'s builder when given.
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        vb: VarBuilder,
+        lora: Option<(&LoraConfig, VarBuilder)>,
+        mode: Mode,
+    ) -> candle_core::Result<Linear> {
+        let weight = vb.get_with_hints(
+            (out_dim, in_dim),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", candle_nn::init::ZERO)?)
+        } else {
+            None
+        };
+        let lora = match lora {
+            Some((cfg, lvb)) => Some(LoraAdapter {
+                a: lvb.pp("lora_A").get_with_hints(
+                    (cfg.r, in_dim),
+                    "weight",
+                    // PEFT: kaiming_uniform_(a = sqrt(5)), a bound of 1 / sqrt(in).
+                    Init::Uniform {
+                        lo: -1.0 / (in_dim as f64).sqrt(),
+                        up: 1.0 / (in_dim as f64).sqrt(),
+                    },
+                )?,
+                b: lvb.pp("lora_B").get_with_hints(
+                    (out_dim, cfg.r),
+                    "weight",
+                    candle_nn::init::ZERO,
+                )?,
+                scale: cfg.scale(),
+                dropout: cfg.lora_dropout,
+            }),
+            None => None,
+        };
+        Ok(Linear {
+            weight,
+            bias,
+            lora,
+            mode,
+        })
+    }
+
+    /// A Linear from explicit tensors, without adapter.
+    pub fn from_weights(weight: Tensor, bias: Option<Tensor>) -> Linear {
+        Linear {
+            weight,
+            bias,
+            lora: None,
+            mode: Mode::default(),
+        }
+    }
+
+    /// The base weight, `out x in`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// The adapter, if any.
+    pub fn lora(&self) -> Option<&LoraAdapter> {
+        self.lora.as_ref()
+    }
+
+    /// The same layer with the adapter folded into the weight: `W + (alpha/r) B A`.
+    ///
+    /// # Errors
+    /// On a shape mismatch between the adapter and the weight.
+    pub fn merged(&self) -> candle_core::Result<Linear> {
+        let weight = match &self.lora {
+            Some(l) => (&self.weight + (l.b.matmul(&l.a)? * l.scale)?)?.detach(),
+            None => self.weight.clone(),
+        };
+        Ok(Linear {
+            weight,
+            bias: self.bias.clone(),
+            lora: None,
+            mode: self.mode.clone(),
+        })
+    }
+
+    /// `x W^T + b (+ scale · dropout(x) A^T B^T)` over the last dimension of `x`.
+    ///
+    /// # Errors
+    /// When the last dimension of `x` is not the layer's input size.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let Some(&in_dim) = dims.last() else {
+            candle_core::bail!("Linear::forward needs an input of rank 1 or more")
+        };
+        let rows = x.elem_count() / in_dim.max(1);
+        let flat = x.reshape((rows, in_dim))?;
+        let mut y = flat.matmul(&self.weight.t()?)?;
+        if let Some(bias) = &self.bias {
+            y = y.broadcast_add(bias)?;
+        }
+        if let Some(l) = &self.lora {
+            let input = self.mode.dropout(&flat, l.dropout)?;
+            let update = input.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
+            y = (y + (update * l.scale)?)?;
+        }
+        let mut out_dims = dims;
+        let last = out_dims.len() - 1;
+        out_dims[last] = y.dim(D::Minus1)?;
+        y.reshape(out_dims)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        Linear::forward(self, x)
+    }
+}

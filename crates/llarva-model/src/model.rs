@@ -1,0 +1,958 @@
+//! The combined model: vision encoder -> projector -> image embeddings spliced into the prompt
+//! at the `<image>` token -> Llama decoder, with the training loss and constrained generation.
+use candle_core::{DType, Device, IndexOp, Tensor, Var};
+use image::RgbImage;
+use llarva_prompt::{AnswerShape, ImageSize, Instruction, Response, ResponsePrefix};
+
+use crate::config::Config;
+use crate::error::{ModelError, Result};
+use crate::llama::{KvCache, Llama, LoraSource};
+use crate::lora::{LoraConfig, Mode};
+use crate::stats::NormStats;
+use crate::store::{ParamStore, SplitMix64};
+use crate::tokenizer::{Tokenizer, IMAGE_TOKEN};
+use crate::vision::{Projector, VisionTransformer};
+
+/// A LoRA adapter: its hyper-parameters and its trainable store (A/B of every targeted
+/// Linear, and the projector, which LLaVA trains fully).
+#[derive(Debug, Clone)]
+pub struct Adapter {
+    /// The adapter's hyper-parameters.
+    pub config: LoraConfig,
+    /// The adapter's tensors, under their module paths.
+    pub store: ParamStore,
+}
+
+/// One training example, tokenised: the preprocessed image, the prompt ids (with one image
+/// token) and the answer ids (end-of-sequence included), which alone are supervised.
+#[derive(Debug, Clone)]
+pub struct TrainExample {
+    /// `3 x size x size`, normalised.
+    pub image: Tensor,
+    /// The prompt, beginning-of-sequence and one image token included.
+    pub prompt: Vec<u32>,
+    /// The answer, end-of-sequence included.
+    pub answer: Vec<u32>,
+    /// The camera image before preprocessing, kept for augmentation (`None`: never augmented).
+    pub source: Option<std::sync::Arc<RgbImage>>,
+}
+
+/// How to choose each token.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampling {
+    /// The most likely allowed token.
+    Greedy,
+    /// Sampling from the smallest set of allowed tokens whose probability reaches `top_p`,
+    /// after dividing logits by `temperature`.
+    TopP {
+        /// Softmax temperature (positive).
+        temperature: f64,
+        /// Nucleus mass in `(0, 1]`.
+        top_p: f64,
+    },
+}
+
+/// Generation settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GenerationConfig {
+    /// How tokens are chosen.
+    pub sampling: Sampling,
+    /// Seed of the sampler.
+    pub seed: u64,
+    /// The most tokens to generate before giving up.
+    pub max_new_tokens: usize,
+    /// With an actions-first answer, stop once the actions are written (the answer then has
+    /// no trace): the trace trains as an auxiliary target but costs no inference time.
+    pub stop_after_actions: bool,
+}
+
+impl Default for GenerationConfig {
+    fn default() -> Self {
+        GenerationConfig {
+            sampling: Sampling::Greedy,
+            seed: 0,
+            max_new_tokens: 2048,
+            stop_after_actions: false,
+        }
+    }
+}
+
+/// What generation produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    /// The answer text.
+    pub text: String,
+    /// The answer's token ids.
+    pub tokens: Vec<u32>,
+    /// Tokens in the prompt (image embeddings included).
+    pub prompt_positions: usize,
+}
+
+/// Tokens grouped by their first character, for fast masking.
+#[derive(Debug, Clone)]
+struct ConstrainedVocab {
+    by_first: Vec<Vec<(u32, String)>>,
+}
+
+impl ConstrainedVocab {
+    fn new(tokenizer: &Tokenizer) -> ConstrainedVocab {
+        let mut by_first = vec![Vec::new(); 128];
+        for (id, surface) in tokenizer.surfaces().iter().enumerate() {
+            // Special tokens never belong to an answer.
+            if surface.is_empty()
+                || (surface.starts_with('<') && surface.len() > 1 && surface.ends_with('>'))
+            {
+                continue;
+            }
+            if let Some(first) = surface.chars().next().filter(char::is_ascii) {
+                by_first[first as usize].push((id as u32, surface.clone()));
+            }
+        }
+        ConstrainedVocab { by_first }
+    }
+
+    /// Every token that keeps `prefix` a valid prefix, with the state after it. At the start
+    /// of the answer a token may also bring one leading space (SentencePiece's `▁The` after
+    /// `ASSISTANT:`), which is not part of the answer.
+    fn allowed(&self, prefix: &ResponsePrefix) -> Vec<(u32, ResponsePrefix)> {
+        let mut out = Vec::new();
+        for c in prefix.allowed().iter() {
+            for (id, surface) in &self.by_first[c as usize] {
+                let mut next = *prefix;
+                if next.push_str(surface).is_ok() {
+                    out.push((*id, next));
+                }
+            }
+        }
+        if prefix.consumed() == 0 {
+            for (id, surface) in &self.by_first[usize::from(b' ')] {
+                let rest = &surface[1..];
+                let mut next = *prefix;
+                if !rest.is_empty() && next.push_str(rest).is_ok() {
+                    out.push((*id, next));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The LLARVA model.
+///
+/// ```
+/// use candle_core::Device;
+/// use llarva_model::{Config, Llarva, Tokenizer};
+/// use llarva_prompt::Instruction;
+///
+/// let tokenizer = Tokenizer::grammar()?;
+/// let mut config = Config::llarva_tiny(tokenizer.vocab_size());
+/// // Smaller still, for a fast example.
+/// config.text_config.hidden_size = 32;
+/// config.text_config.intermediate_size = 64;
+/// config.text_config.num_hidden_layers = 1;
+/// config.vision_config.hidden_size = 32;
+/// config.vision_config.intermediate_size = 64;
+/// config.vision_config.num_hidden_layers = 1;
+/// config.vision_config.num_attention_heads = 2;
+/// config.vision_config.image_size = 32;
+/// let model = Llarva::random(config, tokenizer, 0, false, &Device::Cpu)?;
+/// let image = image::RgbImage::new(32, 32);
+/// let mut instruction = Instruction::example();
+/// instruction.ask_trace = false;
+/// let answer = model.predict(&image, &instruction)?;
+/// assert_eq!(answer.actions.len(), 1);
+/// assert_eq!(answer.actions[0].len(), 8);
+/// # Ok::<(), llarva_model::ModelError>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Llarva {
+    config: Config,
+    tokenizer: Tokenizer,
+    vision: VisionTransformer,
+    projector: Projector,
+    language_model: Llama,
+    base: ParamStore,
+    adapter: Option<Adapter>,
+    stats: Option<NormStats>,
+    mode: Mode,
+    device: Device,
+    vocab: ConstrainedVocab,
+}
+
+/// The projector's weight names in a checkpoint.
+pub(crate) const PROJECTOR: &str = "multi_modal_projector";
+
+impl Llarva {
+    /// Builds the model from a base store (`vision_tower.*`, `multi_modal_projector.*`,
+    /// `language_model.*`) and an optional adapter, whose store then holds the projector.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] on inconsistent dimensions, [`ModelError::Candle`] naming a
+    /// missing or misshapen weight.
+    pub fn new(
+        config: Config,
+        tokenizer: Tokenizer,
+        base: ParamStore,
+        adapter: Option<Adapter>,
+        device: &Device,
+    ) -> Result<Llarva> {
+        config.validate()?;
+        if tokenizer.vocab_size() > config.text_config.vocab_size {
+            return Err(ModelError::Config(format!(
+                "the tokenizer has {} tokens but text_config.vocab_size is {}",
+                tokenizer.vocab_size(),
+                config.text_config.vocab_size
+            )));
+        }
+        let mode = Mode::new(0x5eed);
+        let vb = base.var_builder(device);
+        let vision = VisionTransformer::new(
+            &config.vision_config,
+            config.vision_layers_used(),
+            vb.pp("vision_tower"),
+            &mode,
+        )?;
+        let projector_vb = match &adapter {
+            Some(a) => a.store.var_builder(device),
+            None => vb.clone(),
+        };
+        let projector = Projector::new(&config, projector_vb.pp(PROJECTOR), &mode)?;
+        let lora = adapter.as_ref().map(|a| LoraSource {
+            config: &a.config,
+            vb: a.store.var_builder(device).pp("language_model"),
+        });
+        let language_model = Llama::new(
+            &config.text_config,
+            vb.pp("language_model"),
+            lora.as_ref(),
+            mode.clone(),
+        )?;
+        let vocab = ConstrainedVocab::new(&tokenizer);
+        Ok(Llarva {
+            config,
+            tokenizer,
+            vision,
+            projector,
+            language_model,
+            base,
+            adapter,
+            stats: None,
+            mode,
+            device: device.clone(),
+            vocab,
+        })
+    }
+
+    /// A randomly initialised model, reproducible from `seed`; `trainable` makes every weight
+    /// a variable (full training), otherwise the weights are frozen tensors.
+    ///
+    /// # Errors
+    /// As [`Llarva::new`].
+    pub fn random(
+        config: Config,
+        tokenizer: Tokenizer,
+        seed: u64,
+        trainable: bool,
+        device: &Device,
+    ) -> Result<Llarva> {
+        Llarva::new(
+            config,
+            tokenizer,
+            ParamStore::random(seed, trainable),
+            None,
+            device,
+        )
+    }
+
+    /// The same model with its base frozen and a fresh LoRA adapter (B = 0, so the outputs do
+    /// not change) on the decoder Linears that `lora` targets; the projector moves into the
+    /// adapter, trainable, starting from the base's values. An existing adapter is merged into
+    /// the base first.
+    ///
+    /// # Errors
+    /// As [`Llarva::new`].
+    pub fn with_new_adapter(&self, lora: LoraConfig, seed: u64) -> Result<Llarva> {
+        if lora.r == 0 {
+            return Err(ModelError::Config("LoRA rank r must be at least 1".into()));
+        }
+        // An adapter already there is folded in first, so step 2 can follow a LoRA step 1.
+        let tensors = match &self.adapter {
+            Some(_) => self.merge_adapter()?.base_tensors()?,
+            None => self.base_tensors()?,
+        };
+        let projector: std::collections::BTreeMap<_, _> = tensors
+            .iter()
+            .filter(|(k, _)| k.starts_with(PROJECTOR))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let adapter = Adapter {
+            config: lora,
+            store: ParamStore::from_tensors_or_random(projector, seed, true),
+        };
+        let base = ParamStore::from_tensors(tensors, false);
+        let mut model = Llarva::new(
+            self.config.clone(),
+            self.tokenizer.clone(),
+            base,
+            Some(adapter),
+            &self.device,
+        )?;
+        model.stats = self.stats.clone();
+        Ok(model)
+    }
+
+    /// The model's configuration.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The tokenizer.
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tokenizer
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The decoder.
+    pub fn language_model(&self) -> &Llama {
+        &self.language_model
+    }
+
+    /// The base weights' store.
+    pub fn base_store(&self) -> &ParamStore {
+        &self.base
+    }
+
+    /// The adapter, if any.
+    pub fn adapter(&self) -> Option<&Adapter> {
+        self.adapter.as_ref()
+    }
+
+    /// The normalisation statistics, if any.
+    pub fn stats(&self) -> Option<&NormStats> {
+        self.stats.as_ref()
+    }
+
+    /// Sets the normalisation statistics.
+    pub fn set_stats(&mut self, stats: Option<NormStats>) {
+        self.stats = stats;
+    }
+
+    /// The training-mode switch shared by the model's layers (dropout).
+    pub fn mode(&self) -> &Mode {
+        &self.mode
+    }
+
+    /// The variables an optimizer should update: every weight of a trainable base, plus the
+    /// adapter's.
+    pub fn trainable_vars(&self) -> Vec<Var> {
+        let mut vars = self.base.vars();
+        if let Some(a) = &self.adapter {
+            vars.extend(a.store.vars());
+        }
+        vars
+    }
+
+    /// The trainable variables by name (adapter names as in the model, not PEFT's).
+    pub fn named_trainable_vars(&self) -> Vec<(String, Var)> {
+        let mut vars: Vec<(String, Var)> = self.base.named_vars().into_iter().collect();
+        if let Some(a) = &self.adapter {
+            vars.extend(a.store.named_vars());
+        }
+        vars
+    }
+
+    /// Every base weight: a snapshot of the current values.
+    ///
+    /// # Errors
+    /// Only on backend failure while copying trainable weights.
+    pub fn base_tensors(&self) -> Result<std::collections::BTreeMap<String, Tensor>> {
+        Ok(self.base.tensors()?)
+    }
+
+    /// Preprocesses an image for this model (pad to square, resize, normalise).
+    ///
+    /// # Errors
+    /// Only on backend failure.
+    pub fn preprocess(&self, image: &RgbImage) -> Result<Tensor> {
+        crate::preprocess::preprocess(
+            image,
+            self.config.vision_config.image_size as u32,
+            self.config.image_mean,
+            self.config.image_std,
+            &self.device,
+        )
+    }
+
+    /// Image embeddings at the decoder's width: `batch x patches x hidden` for `images`
+    /// (`batch x 3 x size x size`).
+    ///
+    /// # Errors
+    /// When the images have the wrong size.
+    pub fn image_features(&self, images: &Tensor) -> Result<Tensor> {
+        Ok(self.projector.forward(&self.vision.forward(images)?)?)
+    }
+
+    /// The prompt ids for an instruction as the model reads it (already normalised): the
+    /// beginning-of-sequence token, then the template with one image token.
+    ///
+    /// # Errors
+    /// [`ModelError::Tokenizer`].
+    pub fn prompt_ids(&self, instruction: &Instruction) -> Result<Vec<u32>> {
+        let text = instruction.to_text(&self.config.answer_format);
+        let prompt = self.config.prompt_template.prompt(IMAGE_TOKEN, &text);
+        let mut ids: Vec<u32> = self.config.text_config.bos_token_id.into_iter().collect();
+        ids.extend(self.tokenizer.encode(&prompt)?);
+        Ok(ids)
+    }
+
+    /// The decoder's input for `ids` with `features` (`patches x hidden`) in place of the one
+    /// image token: `(ids.len() - 1 + patches) x hidden`.
+    ///
+    /// # Errors
+    /// [`ModelError::ImageToken`] unless `ids` holds exactly one image token.
+    pub fn embed_sequence(&self, ids: &[u32], features: &Tensor) -> Result<Tensor> {
+        let token = self.config.image_token_index;
+        let positions: Vec<usize> = ids
+            .iter()
+            .enumerate()
+            .filter(|(_, id)| **id == token)
+            .map(|(i, _)| i)
+            .collect();
+        let [at] = positions[..] else {
+            return Err(ModelError::ImageToken {
+                token,
+                found: positions.len(),
+            });
+        };
+        let vocab = self.config.text_config.vocab_size as u32;
+        if let Some(bad) = ids.iter().find(|id| **id >= vocab && **id != token) {
+            return Err(ModelError::Config(format!(
+                "token id {bad} is outside the vocabulary of {vocab}"
+            )));
+        }
+        // The image token itself may lie outside the embedding table (llava-hf's 32000 does
+        // not, but a tokenizer's added token might): it is never embedded.
+        let mut parts = Vec::with_capacity(3);
+        if at > 0 {
+            parts.push(self.embed_ids(&ids[..at])?);
+        }
+        parts.push(features.clone());
+        if at + 1 < ids.len() {
+            parts.push(self.embed_ids(&ids[at + 1..])?);
+        }
+        Ok(Tensor::cat(&parts, 0)?)
+    }
+
+    fn embed_ids(&self, ids: &[u32]) -> Result<Tensor> {
+        let t = Tensor::new(ids, &self.device)?;
+        Ok(self.language_model.embed(&t)?)
+    }
+
+    /// Tokenises one example: the instruction and answer normalised with the model's
+    /// statistics (when it has some) and written in the model's answer format.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`] or [`ModelError::Tokenizer`].
+    pub fn example(
+        &self,
+        image: Tensor,
+        instruction: &Instruction,
+        response: &Response,
+    ) -> Result<TrainExample> {
+        let (instruction, response) = match &self.stats {
+            Some(stats) => stats.normalize(instruction, response)?,
+            None => (instruction.clone(), response.clone()),
+        };
+        let prompt = self.prompt_ids(&instruction)?;
+        let mut answer = self
+            .tokenizer
+            .encode(&response.to_text(&self.config.answer_format))?;
+        answer.extend(self.config.text_config.eos_token_id);
+        Ok(TrainExample {
+            image,
+            prompt,
+            answer,
+            source: None,
+        })
+    }
+
+    /// [`Llarva::example`] from a camera image, kept so that training can augment it.
+    ///
+    /// # Errors
+    /// As [`Llarva::example`].
+    pub fn example_from_image(
+        &self,
+        image: RgbImage,
+        instruction: &Instruction,
+        response: &Response,
+    ) -> Result<TrainExample> {
+        let mut example = self.example(self.preprocess(&image)?, instruction, response)?;
+        example.source = Some(std::sync::Arc::new(image));
+        Ok(example)
+    }
+
+    /// Training examples from parsed dataset records (llarva-prompt's [`Sample`]s with an
+    /// answer), images read from `image_root`. Records without answer are skipped.
+    ///
+    /// [`Sample`]: llarva_prompt::Sample
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] for a record without image, [`ModelError::Image`] naming an
+    /// image that does not load.
+    pub fn examples_from_samples(
+        &self,
+        samples: &[llarva_prompt::Sample],
+        image_root: &std::path::Path,
+    ) -> Result<Vec<TrainExample>> {
+        let mut out = Vec::with_capacity(samples.len());
+        for sample in samples {
+            let Some(response) = &sample.response else {
+                continue;
+            };
+            let Some(relative) = &sample.image else {
+                return Err(ModelError::Data(format!(
+                    "record {:?} has no image",
+                    sample.id
+                )));
+            };
+            let image = load_image(&image_root.join(relative))?;
+            out.push(self.example_from_image(image, &sample.instruction, response)?);
+        }
+        Ok(out)
+    }
+
+    /// Mean next-token cross-entropy over the answer tokens of `batch` (right-padded; the
+    /// language-model head runs only at supervised positions).
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] for an empty batch or an example without answer tokens.
+    pub fn loss(&self, batch: &[TrainExample]) -> Result<Tensor> {
+        if batch.is_empty() {
+            return Err(ModelError::Data("empty batch".into()));
+        }
+        let images: Vec<&Tensor> = batch.iter().map(|e| &e.image).collect();
+        let features = self.image_features(&Tensor::stack(&images, 0)?)?;
+        let patches = features.dim(1)?;
+        let hidden = self.config.text_config.hidden_size;
+        let mut sequences = Vec::with_capacity(batch.len());
+        let mut positions = Vec::new();
+        let mut targets = Vec::new();
+        let mut lengths = Vec::with_capacity(batch.len());
+        for (i, example) in batch.iter().enumerate() {
+            if example.answer.is_empty() {
+                return Err(ModelError::Data(format!(
+                    "example {i} has no answer tokens"
+                )));
+            }
+            let ids: Vec<u32> = example
+                .prompt
+                .iter()
+                .chain(&example.answer)
+                .copied()
+                .collect();
+            let seq = self.embed_sequence(&ids, &features.get(i)?)?;
+            lengths.push(seq.dim(0)?);
+            sequences.push(seq);
+        }
+        let max_len = lengths.iter().copied().max().unwrap_or(0);
+        let mut padded = Vec::with_capacity(batch.len());
+        for (i, (seq, len)) in sequences.into_iter().zip(&lengths).enumerate() {
+            let example = &batch[i];
+            // Answer token j sits at position prompt - 1 + patches + j in the expanded
+            // sequence; the hidden state one before predicts it.
+            let first = example.prompt.len() - 1 + patches;
+            for (j, token) in example.answer.iter().enumerate() {
+                positions.push((i * max_len + first + j - 1) as u32);
+                targets.push(*token);
+            }
+            padded.push(if *len < max_len {
+                let pad = Tensor::zeros((max_len - len, hidden), DType::F32, &self.device)?;
+                Tensor::cat(&[&seq, &pad], 0)?
+            } else {
+                seq
+            });
+        }
+        let x = Tensor::stack(&padded, 0)?;
+        let states = self.language_model.forward_embeds(&x, None)?;
+        let states = states.reshape((batch.len() * max_len, hidden))?;
+        let positions = Tensor::new(positions, &self.device)?;
+        let logits = self
+            .language_model
+            .logits(&states.index_select(&positions, 0)?)?;
+        let targets = Tensor::new(targets, &self.device)?;
+        Ok(candle_nn::loss::cross_entropy(&logits, &targets)?)
+    }
+
+    /// Logits at every position of the sequence `ids` with `image` (`3 x size x size`) at the
+    /// image token: `positions x vocab`.
+    ///
+    /// # Errors
+    /// As [`Llarva::embed_sequence`].
+    pub fn logits(&self, image: &Tensor, ids: &[u32]) -> Result<Tensor> {
+        let features = self.image_features(&image.unsqueeze(0)?)?;
+        let x = self.embed_sequence(ids, &features.get(0)?)?.unsqueeze(0)?;
+        let states = self.language_model.forward_embeds(&x, None)?;
+        Ok(self.language_model.logits(&states.get(0)?)?)
+    }
+
+    /// Writes an answer of `shape` after `prompt`, one token at a time with a KV cache, every
+    /// token masked to those that keep the text a valid prefix; stops when the answer is
+    /// complete.
+    ///
+    /// # Errors
+    /// [`ModelError::Generation`] when no token fits (a tokenizer without single-character
+    /// tokens) or the answer is not complete after `max_new_tokens`.
+    pub fn generate(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        generation: &GenerationConfig,
+    ) -> Result<Generation> {
+        let mut rng = SplitMix64::new(generation.seed);
+        let sampling = generation.sampling;
+        self.decode_loop(
+            image,
+            prompt,
+            shape,
+            generation.max_new_tokens,
+            generation.stop_after_actions,
+            |scores, candidates, _| Ok(choose(scores, candidates, sampling, &mut rng)),
+        )
+    }
+
+    /// The log-probability of `answer` after `prompt` under constrained decoding (the model's
+    /// distribution renormalised over the allowed tokens at each step), computed along the same
+    /// path as [`Llarva::generate`]: prefill, then one cached step per token. Ranks candidate
+    /// answers, and measures decoding cost for an answer of known length.
+    ///
+    /// # Errors
+    /// [`ModelError::Generation`] when `answer` is not a complete answer of `shape` in this
+    /// tokenizer's greedy segmentation.
+    pub fn score_answer(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        answer: &str,
+    ) -> Result<f64> {
+        let ids = self.tokenizer.encode(answer)?;
+        let mut log_prob = 0f64;
+        let generation = self.decode_loop(
+            image,
+            prompt,
+            shape,
+            ids.len(),
+            false,
+            |scores, candidates, step| {
+                let want = ids.get(step).copied();
+                let pick = candidates
+                    .iter()
+                    .position(|(id, _)| Some(*id) == want)
+                    .ok_or_else(|| {
+                        ModelError::Generation(format!(
+                            "token {want:?} at step {step} of {answer:?} is not allowed there"
+                        ))
+                    })?;
+                let max = candidates
+                    .iter()
+                    .map(|(id, _)| {
+                        scores
+                            .get(*id as usize)
+                            .copied()
+                            .unwrap_or(f32::NEG_INFINITY)
+                    })
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let total: f64 = candidates
+                    .iter()
+                    .map(|(id, _)| {
+                        f64::from(
+                            scores
+                                .get(*id as usize)
+                                .copied()
+                                .unwrap_or(f32::NEG_INFINITY)
+                                - max,
+                        )
+                        .exp()
+                    })
+                    .sum();
+                let chosen = f64::from(
+                    scores
+                        .get(candidates[pick].0 as usize)
+                        .copied()
+                        .unwrap_or(f32::NEG_INFINITY)
+                        - max,
+                );
+                log_prob += chosen - total.ln();
+                Ok(pick)
+            },
+        )?;
+        if generation.tokens != ids {
+            return Err(ModelError::Generation(format!(
+                "{answer:?} is complete after {} of its {} tokens",
+                generation.tokens.len(),
+                ids.len()
+            )));
+        }
+        Ok(log_prob)
+    }
+
+    fn decode_loop(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        max_new_tokens: usize,
+        stop_after_actions: bool,
+        mut pick: impl FnMut(&[f32], &[(u32, ResponsePrefix)], usize) -> Result<usize>,
+    ) -> Result<Generation> {
+        let mut prefix = ResponsePrefix::new(shape)?;
+        let features = self.image_features(&image.unsqueeze(0)?)?;
+        let x = self
+            .embed_sequence(prompt, &features.get(0)?)?
+            .unsqueeze(0)?;
+        let prompt_positions = x.dim(1)?;
+        let mut cache = KvCache::new();
+        let states = self
+            .language_model
+            .forward_embeds_fused(&x, Some(&mut cache))?;
+        let mut logits = self
+            .language_model
+            .logits(&states.i((0, prompt_positions - 1))?)?;
+        let mut tokens = Vec::new();
+        let mut text = String::new();
+        while !prefix.is_complete() {
+            if tokens.len() >= max_new_tokens {
+                return Err(ModelError::Generation(format!(
+                    "the answer was not complete after {max_new_tokens} tokens: {text:?}"
+                )));
+            }
+            if prompt_positions + tokens.len() >= self.config.text_config.max_position_embeddings {
+                return Err(ModelError::Generation(format!(
+                    "the context of {} positions is full before the answer is complete: {text:?}",
+                    self.config.text_config.max_position_embeddings
+                )));
+            }
+            let candidates = self.vocab.allowed(&prefix);
+            if candidates.is_empty() {
+                return Err(ModelError::Generation(format!(
+                    "no token of the vocabulary can follow {text:?}"
+                )));
+            }
+            let scores: Vec<f32> = logits.to_vec1()?;
+            let index = pick(&scores, &candidates, tokens.len())?;
+            let (token, next) = candidates[index.min(candidates.len() - 1)];
+            prefix = next;
+            tokens.push(token);
+            let surface = &self.tokenizer.surfaces()[token as usize];
+            text.push_str(if text.is_empty() {
+                surface.strip_prefix(' ').unwrap_or(surface)
+            } else {
+                surface
+            });
+            if prefix.is_complete() || (stop_after_actions && actions_done(&prefix, &text)) {
+                break;
+            }
+            let x = self.embed_ids(&[token])?.unsqueeze(0)?;
+            let states = self
+                .language_model
+                .forward_embeds_fused(&x, Some(&mut cache))?;
+            logits = self.language_model.logits(&states.i((0, 0))?)?;
+        }
+        Ok(Generation {
+            text,
+            tokens,
+            prompt_positions,
+        })
+    }
+
+    /// The answer shape for an instruction as the model reads it and an image of `size`.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`] when the model has statistics but none for this robot.
+    pub fn answer_shape(&self, instruction: &Instruction, size: ImageSize) -> Result<AnswerShape> {
+        let action_dim = match &self.stats {
+            Some(stats) => stats.action_dim(instruction)?,
+            None => self.config.default_action_dim,
+        };
+        Ok(AnswerShape::for_instruction(instruction, action_dim, size)
+            .with_format(self.config.answer_format))
+    }
+
+    /// Predicts the trace (in pixels of `image`) and the next actions (in the robot's units),
+    /// greedily.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`] for a robot or control mode the checkpoint has no
+    /// statistics for; [`ModelError::Generation`].
+    pub fn predict(&self, image: &RgbImage, instruction: &Instruction) -> Result<Response> {
+        self.predict_with(image, instruction, &GenerationConfig::default())
+    }
+
+    /// [`Llarva::predict`] with explicit generation settings.
+    ///
+    /// # Errors
+    /// As [`Llarva::predict`].
+    pub fn predict_with(
+        &self,
+        image: &RgbImage,
+        instruction: &Instruction,
+        generation: &GenerationConfig,
+    ) -> Result<Response> {
+        instruction.check()?;
+        let normalized = match &self.stats {
+            Some(stats) => stats.normalize_instruction(instruction)?,
+            None => instruction.clone(),
+        };
+        let (width, height) = image.dimensions();
+        let shape = self.answer_shape(instruction, ImageSize { width, height })?;
+        let pixels = self.preprocess(image)?;
+        let prompt = self.prompt_ids(&normalized)?;
+        let out = self.generate(&pixels, &prompt, shape, generation)?;
+        let response = Response::parse(&out.text)?;
+        match &self.stats {
+            Some(stats) => stats.denormalize(instruction, &response),
+            None => Ok(response),
+        }
+    }
+
+    /// The same model with the adapter folded into the base weights (`W + (alpha/r) B A`,
+    /// the adapter's projector replacing the base's), frozen, without adapter.
+    ///
+    /// # Errors
+    /// On a shape mismatch between an adapter and its weight.
+    pub fn merge_adapter(&self) -> Result<Llarva> {
+        let mut tensors = self.base_tensors()?;
+        if let Some(adapter) = &self.adapter {
+            let scale = adapter.config.scale();
+            let lora = adapter.store.tensors()?;
+            for (name, a) in &lora {
+                if let Some(module) = name.strip_suffix(".lora_A.weight") {
+                    let b = lora
+                        .get(&format!("{module}.lora_B.weight"))
+                        .ok_or_else(|| {
+                            ModelError::Config(format!("adapter has {name} but no lora_B"))
+                        })?;
+                    let key = format!("{module}.weight");
+                    let w = tensors.get(&key).ok_or_else(|| {
+                        ModelError::Config(format!("adapter targets {module}, not in the base"))
+                    })?;
+                    let merged = (w + (b.matmul(a)? * scale)?)?;
+                    tensors.insert(key, merged);
+                } else if !name.contains(".lora_") {
+                    tensors.insert(name.clone(), a.clone());
+                }
+            }
+        }
+        let mut model = Llarva::new(
+            self.config.clone(),
+            self.tokenizer.clone(),
+            ParamStore::from_tensors(tensors, false),
+            None,
+            &self.device,
+        )?;
+        model.stats = self.stats.clone();
+        Ok(model)
+    }
+
+    pub(crate) fn from_parts(
+        config: Config,
+        tokenizer: Tokenizer,
+        base: ParamStore,
+        adapter: Option<Adapter>,
+        stats: Option<NormStats>,
+        device: &Device,
+    ) -> Result<Llarva> {
+        let mut model = Llarva::new(config, tokenizer, base, adapter, device)?;
+        model.stats = stats;
+        Ok(model)
+    }
+}
+
+/// Whether an actions-first answer has just closed its actions (only the trace label may
+/// follow).
+fn actions_done(prefix: &ResponsePrefix, text: &str) -> bool {
+    let shape = prefix.shape();
+    shape.trace
+        && shape.format.order == llarva_prompt::AnswerOrder::ActionsFirst
+        && text.ends_with(']')
+        && text.starts_with("The next action step")
+        && !text.contains("The trajectory")
+        && {
+            let mut probe = *prefix;
+            probe.push_str(". The trajectory: [").is_ok()
+        }
+}
+
+/// Reads an image file as RGB.
+///
+/// # Errors
+/// [`ModelError::Image`] naming the file.
+pub fn load_image(path: &std::path::Path) -> Result<RgbImage> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|source| ModelError::Image {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
+/// Picks an index into `candidates` from `scores` (logits by token id).
+fn choose(
+    scores: &[f32],
+    candidates: &[(u32, ResponsePrefix)],
+    sampling: Sampling,
+    rng: &mut SplitMix64,
+) -> usize {
+    let logit = |i: usize| {
+        scores
+            .get(candidates[i].0 as usize)
+            .copied()
+            .unwrap_or(f32::NEG_INFINITY)
+    };
+    let greedy = || {
+        (0..candidates.len())
+            .max_by(|&a, &b| logit(a).total_cmp(&logit(b)))
+            .unwrap_or(0)
+    };
+    match sampling {
+        Sampling::Greedy => greedy(),
+        Sampling::TopP { temperature, top_p } => {
+            if temperature <= 0.0 || !temperature.is_finite() {
+                return greedy();
+            }
+            let max = (0..candidates.len())
+                .map(logit)
+                .fold(f32::NEG_INFINITY, f32::max);
+            let mut probs: Vec<(usize, f64)> = (0..candidates.len())
+                .map(|i| (i, (f64::from(logit(i) - max) / temperature).exp()))
+                .collect();
+            let total: f64 = probs.iter().map(|p| p.1).sum();
+            if !(total > 0.0 && total.is_finite()) {
+                return greedy();
+            }
+            probs.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let mut kept = Vec::new();
+            let mut mass = 0.0;
+            for (i, p) in probs {
+                kept.push((i, p / total));
+                mass += p / total;
+                if mass >= top_p.clamp(0.0, 1.0) {
+                    break;
+                }
+            }
+            let mut draw = rng.next_f64() * mass;
+            for (i, p) in &kept {
+                if draw < *p {
+                    return *i;
+                }
+                draw -= p;
+            }
+            kept.last().map_or(0, |k| k.0)
+        }
+    }
+}

@@ -1,0 +1,220 @@
+//! Normalisation of actions and states, per robot and control mode.
+//!
+//! Statistics are computed at training time and saved with the checkpoint
+//! (`normalization.json`). Instruction histories and answer actions are normalised before
+//! numbers become text and un-normalised after parsing, so that numbers land on the
+//! tokenizer's grid whatever their units (radians, metres).
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use llarva_prompt::{Instruction, Response};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+
+/// Mean and standard deviation per dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Moments {
+    /// Per-dimension mean.
+    pub mean: Vec<f64>,
+    /// Per-dimension standard deviation (at least a small floor, so constant dimensions such
+    /// as a gripper that never moved do not blow up).
+    pub std: Vec<f64>,
+}
+
+impl Moments {
+    /// The smallest standard deviation used.
+    pub const MIN_STD: f64 = 1e-3;
+
+    /// Moments of `rows` (all of one length). `None` when there are no rows.
+    pub fn of(rows: &[&[f64]]) -> Option<Moments> {
+        let dim = rows.first()?.len();
+        let n = rows.len() as f64;
+        let mut mean = vec![0.0; dim];
+        for row in rows {
+            for (m, v) in mean.iter_mut().zip(row.iter()) {
+                *m += v / n;
+            }
+        }
+        let mut var = vec![0.0; dim];
+        for row in rows {
+            for ((s, v), m) in var.iter_mut().zip(row.iter()).zip(&mean) {
+                *s += (v - m) * (v - m) / n;
+            }
+        }
+        let std = var.iter().map(|v| v.sqrt().max(Moments::MIN_STD)).collect();
+        Some(Moments { mean, std })
+    }
+
+    fn apply(&self, row: &[f64]) -> Vec<f64> {
+        row.iter()
+            .enumerate()
+            .map(|(i, v)| match (self.mean.get(i), self.std.get(i)) {
+                (Some(m), Some(s)) => (v - m) / s,
+                _ => *v,
+            })
+            .collect()
+    }
+
+    fn undo(&self, row: &[f64]) -> Vec<f64> {
+        row.iter()
+            .enumerate()
+            .map(|(i, v)| match (self.mean.get(i), self.std.get(i)) {
+                (Some(m), Some(s)) => v * s + m,
+                _ => *v,
+            })
+            .collect()
+    }
+}
+
+/// The statistics of one robot and control mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotStats {
+    /// Statistics of the actions in answers.
+    pub actions: Moments,
+    /// Statistics of the states in instruction histories (`None` when every history was empty).
+    pub states: Option<Moments>,
+}
+
+/// Normalisation statistics keyed by `"robot/control mode"`.
+///
+/// ```
+/// use llarva_model::NormStats;
+/// use llarva_prompt::{Instruction, Response};
+///
+/// let instruction = Instruction::example();
+/// let mut a = Response::example();
+/// let mut b = Response::example();
+/// for v in &mut b.actions[0] { *v += 2.0; }
+/// let stats = NormStats::from_samples([(&instruction, &a), (&instruction, &b)]);
+/// let (_, normed) = stats.normalize(&instruction, &b)?;
+/// assert!((normed.actions[0][0] - 1.0).abs() < 1e-9);
+/// let back = stats.denormalize(&instruction, &normed)?;
+/// assert!((back.actions[0][0] - b.actions[0][0]).abs() < 1e-9);
+/// # Ok::<(), llarva_model::ModelError>(())
+/// ```
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct NormStats {
+    /// Statistics by `"robot/control mode"`.
+    pub robots: BTreeMap<String, RobotStats>,
+}
+
+fn key(instruction: &Instruction) -> String {
+    format!("{}/{}", instruction.robot, instruction.control)
+}
+
+impl NormStats {
+    /// Statistics of the actions and states of `samples`, per robot and control mode.
+    pub fn from_samples<'a>(
+        samples: impl IntoIterator<Item = (&'a Instruction, &'a Response)>,
+    ) -> NormStats {
+        let mut actions: BTreeMap<String, Vec<&[f64]>> = BTreeMap::new();
+        let mut states: BTreeMap<String, Vec<&[f64]>> = BTreeMap::new();
+        for (instruction, response) in samples {
+            let k = key(instruction);
+            actions
+                .entry(k.clone())
+                .or_default()
+                .extend(response.actions.iter().map(Vec::as_slice));
+            states
+                .entry(k)
+                .or_default()
+                .extend(instruction.history.iter().map(Vec::as_slice));
+        }
+        let robots = actions
+            .into_iter()
+            .filter_map(|(k, rows)| {
+                let actions = Moments::of(&rows)?;
+                let states = states.get(&k).and_then(|s| Moments::of(s));
+                Some((k, RobotStats { actions, states }))
+            })
+            .collect();
+        NormStats { robots }
+    }
+
+    /// The statistics for `instruction`'s robot and control mode.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`] naming the pair and the known ones.
+    pub fn get(&self, instruction: &Instruction) -> Result<&RobotStats> {
+        self.robots
+            .get(&key(instruction))
+            .ok_or_else(|| ModelError::MissingStats {
+                robot: instruction.robot.clone(),
+                control: instruction.control.to_string(),
+                known: self.robots.keys().cloned().collect::<Vec<_>>().join(", "),
+            })
+    }
+
+    /// The instruction with its history normalised (the text the model reads).
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`].
+    pub fn normalize_instruction(&self, instruction: &Instruction) -> Result<Instruction> {
+        let stats = self.get(instruction)?;
+        let mut out = instruction.clone();
+        if let Some(states) = &stats.states {
+            out.history = instruction
+                .history
+                .iter()
+                .map(|r| states.apply(r))
+                .collect();
+        }
+        Ok(out)
+    }
+
+    /// The instruction and answer as the model reads and writes them.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`].
+    pub fn normalize(
+        &self,
+        instruction: &Instruction,
+        response: &Response,
+    ) -> Result<(Instruction, Response)> {
+        let stats = self.get(instruction)?;
+        let mut r = response.clone();
+        r.actions = response
+            .actions
+            .iter()
+            .map(|a| stats.actions.apply(a))
+            .collect();
+        Ok((self.normalize_instruction(instruction)?, r))
+    }
+
+    /// The model's answer in the robot's units.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`].
+    pub fn denormalize(&self, instruction: &Instruction, response: &Response) -> Result<Response> {
+        let stats = self.get(instruction)?;
+        let mut r = response.clone();
+        r.actions = response
+            .actions
+            .iter()
+            .map(|a| stats.actions.undo(a))
+            .collect();
+        Ok(r)
+    }
+
+    /// The action dimension for `instruction`'s robot and control mode.
+    ///
+    /// # Errors
+    /// [`ModelError::MissingStats`].
+    pub fn action_dim(&self, instruction: &Instruction) -> Result<usize> {
+        Ok(self.get(instruction)?.actions.mean.len())
+    }
+
+    /// Reads `normalization.json`.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] or [`ModelError::Json`] naming the file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<NormStats> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        serde_json::from_str(&text).map_err(|source| ModelError::Json {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+}

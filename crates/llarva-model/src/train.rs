@@ -1,0 +1,496 @@
+//! Instruction tuning: AdamW on the trainable variables, linear warmup then cosine decay,
+//! global gradient-norm clipping on the `GradStore`, gradient accumulation, padded batches,
+//! image augmentation, checkpoints every N steps with `resume`, and a JSON Lines metrics log.
+//!
+//! What is trained is what the model holds as variables: every weight after
+//! [`Llarva::random`] with `trainable` (step 1, pre-training the tiny model), or the LoRA
+//! adapter and projector after [`Llarva::with_new_adapter`] (step 2, base frozen).
+//!
+//! Reproducibility: the shuffle of epoch e, the augmentation and dropout of step s are drawn
+//! from generators seeded by (seed, e) and (seed, s), and the optimizer's moments are saved with
+//! each checkpoint, so a resumed run continues the same loss curve.
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{backprop::GradStore, Tensor, TensorId, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{read_safetensors, write_atomic};
+use crate::error::{ModelError, Result};
+use crate::model::{Llarva, TrainExample};
+use crate::preprocess::Augment;
+use crate::store::SplitMix64;
+
+/// Linear warmup from 0 to `peak` over `warmup_steps`, then cosine decay to
+/// `peak * min_ratio` at `total_steps`.
+///
+/// ```
+/// use llarva_model::LrSchedule;
+/// let s = LrSchedule { peak: 1e-3, warmup_steps: 10, total_steps: 110, min_ratio: 0.0 };
+/// assert_eq!(s.at(0), 1e-4);
+/// assert_eq!(s.at(9), 1e-3);
+/// assert!((s.at(60) - 5e-4).abs() < 1e-9);
+/// assert!(s.at(110) < 1e-12);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LrSchedule {
+    /// The learning rate after warmup.
+    pub peak: f64,
+    /// Steps of linear warmup.
+    pub warmup_steps: usize,
+    /// The step at which the cosine reaches its minimum.
+    pub total_steps: usize,
+    /// The final learning rate as a fraction of `peak`.
+    pub min_ratio: f64,
+}
+
+impl LrSchedule {
+    /// The learning rate of step `step` (0-based).
+    pub fn at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.peak * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = self.total_steps.saturating_sub(self.warmup_steps).max(1) as f64;
+        let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        self.peak * (self.min_ratio + (1.0 - self.min_ratio) * cosine)
+    }
+}
+
+/// Training hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The learning-rate schedule.
+    pub schedule: LrSchedule,
+    /// AdamW's decoupled weight decay.
+    pub weight_decay: f64,
+    /// AdamW's first-moment decay.
+    pub beta1: f64,
+    /// AdamW's second-moment decay.
+    pub beta2: f64,
+    /// AdamW's epsilon.
+    pub eps: f64,
+    /// Clip the global gradient norm to this, if set.
+    pub max_grad_norm: Option<f64>,
+    /// Examples per optimizer step.
+    pub batch_size: usize,
+    /// Micro-batches per step, whose gradients are summed before the update.
+    pub grad_accum: usize,
+    /// Seed of the shuffle, the augmentation and dropout.
+    pub seed: u64,
+    /// Augmentation of examples that kept their camera image (on by default; `None` turns it
+    /// off).
+    pub augment: Option<Augment>,
+    /// Append one JSON line of metrics per step here, if set.
+    pub log: Option<PathBuf>,
+    /// Write a checkpoint to `checkpoint_dir` every this many steps (and at the end of
+    /// [`Trainer::fit`]), if set.
+    pub checkpoint_every: Option<usize>,
+    /// Where checkpoints go: `<dir>/last` holds the latest.
+    pub checkpoint_dir: Option<PathBuf>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            schedule: LrSchedule {
+                peak: 1e-3,
+                warmup_steps: 20,
+                total_steps: 1000,
+                min_ratio: 0.1,
+            },
+            weight_decay: 0.0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            max_grad_norm: Some(1.0),
+            batch_size: 8,
+            grad_accum: 1,
+            seed: 0,
+            augment: Some(Augment::default()),
+            log: None,
+            checkpoint_every: None,
+            checkpoint_dir: None,
+        }
+    }
+}
+
+/// What one optimizer step did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepReport {
+    /// The step, 0-based.
+    pub step: usize,
+    /// Mean loss over the step's examples.
+    pub loss: f32,
+    /// The global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// The learning rate used.
+    pub lr: f64,
+}
+
+/// The trainer's state file next to a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainerState {
+    step: usize,
+    config: TrainConfig,
+}
+
+const STATE_FILE: &str = "trainer_state.json";
+const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// AdamW (Loshchilov & Hutter, 2019) over named variables, with moments that can be saved.
+#[derive(Debug)]
+struct AdamW {
+    vars: Vec<(String, Var)>,
+    first: HashMap<String, Tensor>,
+    second: HashMap<String, Tensor>,
+    t: usize,
+}
+
+impl AdamW {
+    fn step(&mut self, grads: &GradStore, lr: f64, c: &TrainConfig) -> Result<()> {
+        self.t += 1;
+        let bias1 = 1.0 - c.beta1.powi(self.t as i32);
+        let bias2 = 1.0 - c.beta2.powi(self.t as i32);
+        for (name, var) in &self.vars {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let m = match self.first.get(name) {
+                Some(m) => ((m * c.beta1)? + (g * (1.0 - c.beta1))?)?,
+                None => (g * (1.0 - c.beta1))?,
+            };
+            let v = match self.second.get(name) {
+                Some(v) => ((v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?,
+                None => (g.sqr()? * (1.0 - c.beta2))?,
+            };
+            let update = ((&m / bias1)? / ((&v / bias2)?.sqrt()? + c.eps)?)?;
+            let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
+            var.set(&(decayed - (update * lr)?)?)?;
+            self.first.insert(name.clone(), m);
+            self.second.insert(name.clone(), v);
+        }
+        Ok(())
+    }
+}
+
+/// An optimizer over a model's trainable variables.
+///
+/// ```no_run
+/// # fn run(model: &llarva_model::Llarva, examples: &[llarva_model::TrainExample]) -> llarva_model::Result<()> {
+/// use llarva_model::{TrainConfig, Trainer};
+/// let mut trainer = Trainer::new(model, TrainConfig::default())?;
+/// let losses = trainer.fit(model, examples, 3)?;
+/// println!("{} steps, last loss {:?}", losses.len(), losses.last());
+/// # Ok(()) }
+/// ```
+#[derive(Debug)]
+pub struct Trainer {
+    optimizer: AdamW,
+    config: TrainConfig,
+    step: usize,
+}
+
+impl Trainer {
+    /// An AdamW optimizer over `model`'s trainable variables.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] when the model has nothing to train or the batch settings are
+    /// inconsistent.
+    pub fn new(model: &Llarva, config: TrainConfig) -> Result<Trainer> {
+        let vars = model.named_trainable_vars();
+        if vars.is_empty() {
+            return Err(ModelError::Config(
+                "the model has no trainable variables: load it trainable or add an adapter".into(),
+            ));
+        }
+        if config.batch_size == 0 || config.grad_accum == 0 {
+            return Err(ModelError::Config(
+                "batch_size and grad_accum must be at least 1".into(),
+            ));
+        }
+        if config.checkpoint_every.is_some() && config.checkpoint_dir.is_none() {
+            return Err(ModelError::Config(
+                "checkpoint_every needs a checkpoint_dir".into(),
+            ));
+        }
+        Ok(Trainer {
+            optimizer: AdamW {
+                vars,
+                first: HashMap::new(),
+                second: HashMap::new(),
+                t: 0,
+            },
+            config,
+            step: 0,
+        })
+    }
+
+    /// Steps taken so far.
+    pub fn steps(&self) -> usize {
+        self.step
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// One optimizer step on `batch`: augmented, split into `grad_accum` micro-batches whose
+    /// gradients are summed (each loss weighted by its share of the batch), clipped, applied.
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] for an empty batch; tensor errors.
+    pub fn step(&mut self, model: &Llarva, batch: &[TrainExample]) -> Result<StepReport> {
+        if batch.is_empty() {
+            return Err(ModelError::Data("empty batch".into()));
+        }
+        let batch = self.augment(model, batch)?;
+        model
+            .mode()
+            .reseed(self.config.seed ^ (self.step as u64).wrapping_mul(0x9E37_79B9));
+        model.mode().set_training(true);
+        let result = self.accumulate(model, &batch);
+        model.mode().set_training(false);
+        let (mut grads, loss) = result?;
+        let grad_norm = self.clip(&mut grads)?;
+        let lr = self.config.schedule.at(self.step);
+        self.optimizer.step(&grads, lr, &self.config)?;
+        let report = StepReport {
+            step: self.step,
+            loss,
+            grad_norm,
+            lr,
+        };
+        self.step += 1;
+        if let Some(path) = &self.config.log {
+            let line = serde_json::to_string(&report).map_err(|source| ModelError::Json {
+                path: path.clone(),
+                source,
+            })?;
+            let mut file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .map_err(|e| ModelError::io(path, e))?;
+            writeln!(file, "{line}").map_err(|e| ModelError::io(path, e))?;
+        }
+        Ok(report)
+    }
+
+    fn augment(&self, model: &Llarva, batch: &[TrainExample]) -> Result<Vec<TrainExample>> {
+        let Some(augment) = self.config.augment else {
+            return Ok(batch.to_vec());
+        };
+        let mut rng = SplitMix64::new(self.config.seed ^ 0xA5A5 ^ ((self.step as u64) << 20));
+        batch
+            .iter()
+            .map(|example| match &example.source {
+                Some(raw) => {
+                    let mut out = example.clone();
+                    out.image = model.preprocess(&augment.apply(raw, &mut rng))?;
+                    Ok(out)
+                }
+                None => Ok(example.clone()),
+            })
+            .collect()
+    }
+
+    fn accumulate(&self, model: &Llarva, batch: &[TrainExample]) -> Result<(GradStore, f32)> {
+        let micro = batch
+            .len()
+            .div_ceil(self.config.grad_accum.min(batch.len()));
+        let mut store: Option<GradStore> = None;
+        let mut sums: HashMap<TensorId, Tensor> = HashMap::new();
+        let mut loss_sum = 0f32;
+        for chunk in batch.chunks(micro) {
+            let weight = chunk.len() as f64 / batch.len() as f64;
+            let loss = (model.loss(chunk)? * weight)?;
+            loss_sum += loss.to_scalar::<f32>()?;
+            let grads = loss.backward()?;
+            for (_, var) in &self.optimizer.vars {
+                if let Some(g) = grads.get(var.as_tensor()) {
+                    let id = var.as_tensor().id();
+                    let total = match sums.remove(&id) {
+                        Some(prev) => (prev + g)?,
+                        None => g.clone(),
+                    };
+                    sums.insert(id, total);
+                }
+            }
+            store = Some(grads);
+        }
+        let mut grads =
+            store.ok_or_else(|| ModelError::Data("the batch gave no gradients".into()))?;
+        for (_, var) in &self.optimizer.vars {
+            if let Some(sum) = sums.remove(&var.as_tensor().id()) {
+                grads.insert(var.as_tensor(), sum);
+            }
+        }
+        Ok((grads, loss_sum))
+    }
+
+    /// Scales the gradients so their global norm is at most `max_grad_norm`; returns the norm
+    /// before clipping.
+    fn clip(&self, grads: &mut GradStore) -> Result<f32> {
+        let mut total = 0f64;
+        for (_, var) in &self.optimizer.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+            }
+        }
+        let norm = total.sqrt();
+        if let Some(max) = self.config.max_grad_norm {
+            if norm > max && norm.is_finite() {
+                let scale = max / norm;
+                for (_, var) in &self.optimizer.vars {
+                    if let Some(g) = grads.remove(var.as_tensor()) {
+                        grads.insert(var.as_tensor(), (g * scale)?);
+                    }
+                }
+            }
+        }
+        Ok(norm as f32)
+    }
+
+    /// The examples of step `step` under the seeded per-epoch shuffle.
+    fn batch_indices(&self, len: usize, step: usize) -> Vec<usize> {
+        let per_epoch = len.div_ceil(self.config.batch_size).max(1);
+        let (epoch, index) = (step / per_epoch, step % per_epoch);
+        let mut order: Vec<usize> = (0..len).collect();
+        let mut rng = SplitMix64::new(self.config.seed ^ (epoch as u64).wrapping_mul(0x2545_F491));
+        for i in (1..order.len()).rev() {
+            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+            order.swap(i, j);
+        }
+        order
+            .chunks(self.config.batch_size)
+            .nth(index)
+            .map(<[usize]>::to_vec)
+            .unwrap_or_default()
+    }
+
+    /// Trains until `epochs` passes over `examples` are done (continuing from the trainer's
+    /// step after [`Trainer::resume`]), shuffled with the config's seed, in batches of
+    /// `batch_size`. Writes checkpoints as configured. Returns the loss of each step taken.
+    ///
+    /// # Errors
+    /// As [`Trainer::step`] and [`Trainer::save_checkpoint`].
+    pub fn fit(
+        &mut self,
+        model: &Llarva,
+        examples: &[TrainExample],
+        epochs: usize,
+    ) -> Result<Vec<f32>> {
+        if examples.is_empty() {
+            return Err(ModelError::Data("no training examples".into()));
+        }
+        let total = epochs * examples.len().div_ceil(self.config.batch_size);
+        let mut losses = Vec::new();
+        while self.step < total {
+            let batch: Vec<TrainExample> = self
+                .batch_indices(examples.len(), self.step)
+                .into_iter()
+                .map(|i| examples[i].clone())
+                .collect();
+            losses.push(self.step(model, &batch)?.loss);
+            if let (Some(every), Some(dir)) =
+                (self.config.checkpoint_every, &self.config.checkpoint_dir)
+            {
+                if self.step % every == 0 || self.step == total {
+                    self.save_checkpoint(model, &dir.join("last"))?;
+                }
+            }
+        }
+        Ok(losses)
+    }
+
+    /// Saves the model and the trainer's state (step, config, AdamW moments) to `dir`,
+    /// replacing what was there only once the new checkpoint is complete.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] naming the file.
+    pub fn save_checkpoint(&self, model: &Llarva, dir: &Path) -> Result<()> {
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "checkpoint".into());
+        let staging = dir.with_file_name(format!(".{name}.partial"));
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(|e| ModelError::io(&staging, e))?;
+        }
+        model.save(&staging)?;
+        let mut moments = BTreeMap::new();
+        for (k, v) in &self.optimizer.first {
+            moments.insert(format!("first.{k}"), v.detach());
+        }
+        for (k, v) in &self.optimizer.second {
+            moments.insert(format!("second.{k}"), v.detach());
+        }
+        let path = staging.join(OPTIMIZER_FILE);
+        let map: HashMap<String, Tensor> = moments.into_iter().collect();
+        let bytes = safetensors::serialize(map.iter().map(|(k, v)| (k.as_str(), v)), None)
+            .map_err(|e| {
+                ModelError::io(
+                    &path,
+                    std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+                )
+            })?;
+        write_atomic(&path, &bytes)?;
+        let state = TrainerState {
+            step: self.step,
+            config: self.config.clone(),
+        };
+        let state_path = staging.join(STATE_FILE);
+        let text = serde_json::to_string_pretty(&state).map_err(|source| ModelError::Json {
+            path: state_path.clone(),
+            source,
+        })?;
+        write_atomic(&state_path, text.as_bytes())?;
+        let old = dir.with_file_name(format!(".{name}.old"));
+        if dir.exists() {
+            if old.exists() {
+                std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+            }
+            std::fs::rename(dir, &old).map_err(|e| ModelError::io(dir, e))?;
+        }
+        std::fs::rename(&staging, dir).map_err(|e| ModelError::io(dir, e))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+        }
+        Ok(())
+    }
+
+    /// Loads a checkpoint written by [`Trainer::save_checkpoint`]: the model (trainable as it
+    /// was: adapter or all weights) and a trainer at the saved step with the saved moments.
+    ///
+    /// # Errors
+    /// As [`Llarva::load`], plus the trainer's files.
+    pub fn resume(dir: &Path, device: &candle_core::Device) -> Result<(Llarva, Trainer)> {
+        let model = if dir.join("adapter_config.json").exists() {
+            Llarva::load(dir, device)?
+        } else {
+            Llarva::load_trainable(dir, device)?
+        };
+        let state_path = dir.join(STATE_FILE);
+        let text =
+            std::fs::read_to_string(&state_path).map_err(|e| ModelError::io(&state_path, e))?;
+        let state: TrainerState =
+            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+                path: state_path.clone(),
+                source,
+            })?;
+        let mut trainer = Trainer::new(&model, state.config)?;
+        trainer.step = state.step;
+        trainer.optimizer.t = state.step;
+        for (k, v) in read_safetensors(&dir.join(OPTIMIZER_FILE), device)? {
+            if let Some(name) = k.strip_prefix("first.") {
+                trainer.optimizer.first.insert(name.to_string(), v);
+            } else if let Some(name) = k.strip_prefix("second.") {
+                trainer.optimizer.second.insert(name.to_string(), v);
+            }
+        }
+        Ok((model, trainer))
+    }
+}

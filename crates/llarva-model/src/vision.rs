@@ -1,0 +1,198 @@
+//! The vision side: a CLIP-style ViT (Dosovitskiy et al., 2021; Radford et al., 2021) and
+//! LLaVA-1.5's `mlp2x_gelu` projector (Liu et al., 2024).
+//!
+//! The encoder follows Hugging Face's `CLIPVisionModel` layout and names
+//! (`vision_model.embeddings.patch_embedding`, `pre_layrnorm`, `encoder.layers.{i}.self_attn`,
+//! ...), so the same code runs the default model's small ViT trained from scratch and a frozen
+//! CLIP ViT-L/14-336 from a llava-hf checkpoint. It is written from differentiable ops
+//! (the patch embedding is a reshape and a matmul, LayerNorm from plain ops), so it trains.
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::{Config, VisionConfig};
+use crate::layers::{Activation, LayerNorm};
+use crate::lora::{Linear, Mode};
+
+fn lin(i: usize, o: usize, vb: VarBuilder, mode: &Mode) -> Result<Linear> {
+    Linear::new(i, o, true, vb, None, mode.clone())
+}
+
+#[derive(Debug, Clone)]
+struct EncoderLayer {
+    layer_norm1: LayerNorm,
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    layer_norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    heads: usize,
+    act: Activation,
+}
+
+impl EncoderLayer {
+    fn new(cfg: &VisionConfig, vb: VarBuilder, mode: &Mode) -> Result<EncoderLayer> {
+        let d = cfg.hidden_size;
+        let attn = vb.pp("self_attn");
+        Ok(EncoderLayer {
+            layer_norm1: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("layer_norm1"))?,
+            q_proj: lin(d, d, attn.pp("q_proj"), mode)?,
+            k_proj: lin(d, d, attn.pp("k_proj"), mode)?,
+            v_proj: lin(d, d, attn.pp("v_proj"), mode)?,
+            out_proj: lin(d, d, attn.pp("out_proj"), mode)?,
+            layer_norm2: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("layer_norm2"))?,
+            fc1: lin(d, cfg.intermediate_size, vb.pp("mlp").pp("fc1"), mode)?,
+            fc2: lin(cfg.intermediate_size, d, vb.pp("mlp").pp("fc2"), mode)?,
+            heads: cfg.num_attention_heads,
+            act: cfg.hidden_act,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let h = self.layer_norm1.forward(x)?;
+        let split = |y: Tensor| {
+            y.reshape((b, t, self.heads, hd))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = split(self.q_proj.forward(&h)?)?;
+        let k = split(self.k_proj.forward(&h)?)?;
+        let v = split(self.v_proj.forward(&h)?)?;
+        let probs =
+            crate::softmax::scaled_softmax(&q.matmul(&k.t()?)?, 1.0 / (hd as f64).sqrt(), false)?;
+        let y = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        let x = (x + self.out_proj.forward(&y)?)?;
+        let h = self.layer_norm2.forward(&x)?;
+        let h = self
+            .fc2
+            .forward(&self.act.forward(&self.fc1.forward(&h)?)?)?;
+        x + h
+    }
+}
+
+/// A CLIP-style vision transformer that returns patch features (class token dropped) from the
+/// configured layer.
+#[derive(Debug, Clone)]
+pub struct VisionTransformer {
+    patch_embedding: Tensor,
+    class_embedding: Tensor,
+    position_embedding: Tensor,
+    pre_layrnorm: LayerNorm,
+    layers: Vec<EncoderLayer>,
+    cfg: VisionConfig,
+}
+
+impl VisionTransformer {
+    /// Reads the encoder at `vb` (`vision_tower` in llava-hf), building the first `layers`
+    /// encoder layers (the ones the selected feature layer needs).
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(
+        cfg: &VisionConfig,
+        layers: usize,
+        vb: VarBuilder,
+        mode: &Mode,
+    ) -> Result<VisionTransformer> {
+        let vm = vb.pp("vision_model");
+        let emb = vm.pp("embeddings");
+        let (d, p) = (cfg.hidden_size, cfg.patch_size);
+        let randn = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
+        let patch_embedding =
+            emb.pp("patch_embedding")
+                .get_with_hints((d, 3, p, p), "weight", randn)?;
+        let class_embedding = emb.get_with_hints(d, "class_embedding", randn)?;
+        let position_embedding = emb.pp("position_embedding").get_with_hints(
+            (cfg.num_patches() + 1, d),
+            "weight",
+            randn,
+        )?;
+        let pre_layrnorm = LayerNorm::new(d, cfg.layer_norm_eps, vm.pp("pre_layrnorm"))?;
+        let layers = (0..layers.min(cfg.num_hidden_layers))
+            .map(|i| EncoderLayer::new(cfg, vm.pp("encoder").pp("layers").pp(i), mode))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(VisionTransformer {
+            patch_embedding,
+            class_embedding,
+            position_embedding,
+            pre_layrnorm,
+            layers,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// Patch features of `images` (`batch x 3 x size x size`, normalised): `batch x patches x
+    /// hidden`.
+    ///
+    /// # Errors
+    /// When the images are not `3 x image_size x image_size`.
+    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = images.dims4()?;
+        let (s, p, d) = (
+            self.cfg.image_size,
+            self.cfg.patch_size,
+            self.cfg.hidden_size,
+        );
+        if c != 3 || h != s || w != s {
+            candle_core::bail!("the vision encoder expects 3x{s}x{s} images, got {c}x{h}x{w}");
+        }
+        let n = s / p;
+        // Patchify: b,3,n,p,n,p -> b,n,n,3,p,p -> b,n*n,3*p*p; the conv is then one matmul.
+        let patches = images
+            .reshape((b, 3, n, p, n, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((b, n * n, 3 * p * p))?;
+        let kernel = self.patch_embedding.reshape((d, 3 * p * p))?;
+        let x = patches
+            .reshape((b * n * n, 3 * p * p))?
+            .matmul(&kernel.t()?)?
+            .reshape((b, n * n, d))?;
+        let cls = self.class_embedding.reshape((1, 1, d))?.repeat((b, 1, 1))?;
+        let x =
+            Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
+        let mut x = self.pre_layrnorm.forward(&x)?;
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
+        }
+        x.narrow(1, 1, n * n)
+    }
+}
+
+/// LLaVA-1.5's `mlp2x_gelu` projector: `linear_2(gelu(linear_1(x)))`, from the vision width to
+/// the decoder width.
+#[derive(Debug, Clone)]
+pub struct Projector {
+    linear_1: Linear,
+    linear_2: Linear,
+    act: Activation,
+}
+
+impl Projector {
+    /// Reads `linear_1` and `linear_2` at `vb` (`multi_modal_projector` in llava-hf).
+    ///
+    /// # Errors
+    /// When a weight is missing or has the wrong shape.
+    pub fn new(cfg: &Config, vb: VarBuilder, mode: &Mode) -> Result<Projector> {
+        let (v, t) = (cfg.vision_config.hidden_size, cfg.text_config.hidden_size);
+        Ok(Projector {
+            linear_1: lin(v, t, vb.pp("linear_1"), mode)?,
+            linear_2: lin(t, t, vb.pp("linear_2"), mode)?,
+            act: cfg.projector_hidden_act,
+        })
+    }
+
+    /// Projects features to the decoder width.
+    ///
+    /// # Errors
+    /// When the last dimension is not the vision width.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.linear_2
+            .forward(&self.act.forward(&self.linear_1.forward(x)?)?)
+    }
+}

@@ -1,0 +1,79 @@
+//! Helpers shared by the integration tests: a very small config and synthetic data.
+#![allow(dead_code, clippy::unwrap_used)]
+
+use candle_core::Device;
+use llarva_model::{Config, Llarva, Tokenizer, TrainExample};
+use llarva_prompt::{ControlMode, Instruction, Point, Response};
+
+/// Width 32, 2 layers, 4 query / 2 key-value heads; a 1-layer ViT with patch 16 on 32x32
+/// (4 image tokens).
+pub fn micro_config(tokenizer: &Tokenizer) -> Config {
+    let mut c = Config::llarva_tiny(tokenizer.vocab_size());
+    c.text_config.hidden_size = 32;
+    c.text_config.intermediate_size = 64;
+    c.text_config.num_hidden_layers = 2;
+    c.text_config.num_attention_heads = 4;
+    c.text_config.num_key_value_heads = Some(2);
+    c.text_config.max_position_embeddings = 512;
+    c.vision_config.hidden_size = 32;
+    c.vision_config.intermediate_size = 64;
+    c.vision_config.num_hidden_layers = 2;
+    c.vision_config.num_attention_heads = 2;
+    c.vision_config.image_size = 32;
+    c.vision_config.patch_size = 16;
+    c
+}
+
+pub fn micro_model(seed: u64, trainable: bool) -> Llarva {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let config = micro_config(&tokenizer);
+    Llarva::random(config, tokenizer, seed, trainable, &Device::Cpu).unwrap()
+}
+
+/// A short instruction: robot "Franka", joint velocity, one 2-d state.
+pub fn short_instruction(state: [f64; 2], ask_trace: bool) -> Instruction {
+    Instruction {
+        robot: "Franka".into(),
+        control: ControlMode::JointVelocity,
+        task: "push".into(),
+        history: vec![state.to_vec()],
+        horizon: Some(1),
+        ask_trace,
+    }
+}
+
+/// A solid-colour image: red for `which == 0`, blue otherwise.
+pub fn colour_image(which: usize, size: u32) -> image::RgbImage {
+    let colour = if which == 0 {
+        [220, 30, 30]
+    } else {
+        [30, 30, 220]
+    };
+    image::RgbImage::from_pixel(size, size, image::Rgb(colour))
+}
+
+/// Synthetic records whose answer depends on the image colour and the state.
+pub fn synthetic_examples(model: &Llarva, count: usize) -> Vec<TrainExample> {
+    (0..count)
+        .map(|i| {
+            let which = i % 2;
+            let state = [(i % 3) as f64 * 0.5, 0.0];
+            let instruction = short_instruction(state, true);
+            let response = Response {
+                trace: Some(vec![
+                    Point {
+                        x: 3 + which as i32 * 20,
+                        y: 7,
+                    },
+                    Point {
+                        x: 10,
+                        y: 12 + (i % 3) as i32,
+                    },
+                ]),
+                actions: vec![vec![if which == 0 { 0.5 } else { -0.5 }, state[0]]],
+            };
+            let image = model.preprocess(&colour_image(which, 32)).unwrap();
+            model.example(image, &instruction, &response).unwrap()
+        })
+        .collect()
+}
