@@ -1,19 +1,76 @@
-//! A lightweight simulated robot workbench for LLARVA, built on rapier.
+//! A lightweight simulated robot workbench for LLARVA, built on rapier: a Franka Panda (or a
+//! Sawyer) as a rapier multibody, eight RLBench-style tasks, a CPU ray-casting renderer, a
+//! scripted keyframe expert, an episode recorder, and the [`Policy`] trait with [`evaluate`].
 //!
-//! **Not built yet.** This crate will hold a rapier3d world with a Franka Panda (and a Sawyer)
-//! as multibody arms, a task suite in the spirit of RLBench (reach, pick and lift, stack, destack,
-//! push buttons, slide block, open drawer, put in drawer), a deterministic CPU renderer behind
-//! [`llarva-trace`](https://docs.rs/llarva-trace)'s camera, a scripted keyframe expert, an episode
-//! recorder that writes LLaVA-format datasets, and the `Policy` trait with the evaluation loop
-//! that scores policies by success rate.
+//! **What it guarantees.** The same task, seed, robot, control mode and actions give the same
+//! trajectory and bit-identical images, on every run of the same build: scenes are drawn from
+//! this crate's own [`SimRng`], rapier runs single-threaded, and nothing reads a clock. Bad input
+//! (a NaN or infinite command, a wrong-length vector, an unknown name) is an [`SimError`] that
+//! names the value, and leaves the world as it was. Joint commands are clamped to the joint
+//! position and speed limits.
 //!
-//! It will depend on `llarva-trace` only among its siblings.
+//! **How it is organized.**
+//! - [`Robot`]: robots as data (a kinematic table, limits, link radii, a gripper) with forward
+//!   kinematics, the Jacobian and damped-least-squares IK that respects the limits.
+//! - [`World`]: rapier's sets holding the arm (a multibody with position motors; the fingers
+//!   have force-based motors), the table and objects named by [`ObjectHandle`]s, built with
+//!   [`ObjectBuilder`]; closing the gripper on a graspable object welds it to the hand.
+//! - [`render`]: colour, depth and segmentation through a [`Camera`] from `llarva-trace`.
+//! - [`Task`] and [`Scene`]: scenes from seeds, instructions, success conditions, keyframes.
+//! - [`Env`]: a world, a scene, a camera and a [`ControlMode`], stepped by [`Action`]s at 20 Hz
+//!   with physics substeps.
+//! - [`ExpertPolicy`], [`RandomPolicy`], [`evaluate`]; [`record_episode`] and [`Episode`] for
+//!   datasets on disk.
+//!
+//! ```
+//! use llarva_sim::{evaluate, success_rate, ControlMode, EnvConfig, ExpertPolicy, RobotKind, Task};
+//!
+//! let config = EnvConfig {
+//!     robot: RobotKind::Franka,
+//!     control: ControlMode::JointVelocity,
+//!     render_images: false, // physics only; observations carry no frame
+//!     ..EnvConfig::default()
+//! };
+//! let outcomes = evaluate(&mut ExpertPolicy::new(), &config, Task::PickAndLift, &[0, 1])?;
+//! assert_eq!(success_rate(&outcomes), 1.0);
+//! # Ok::<(), llarva_sim::SimError>(())
+//! ```
+//!
+//! **What it is not.** Not RLBench: the arm's links are seen but collide with nothing (only the
+//! hand touches the scene), grasping is a weld rather than friction, and the shapes are boxes,
+//! capsules, balls and cylinders. The Sawyer carries the Franka's gripper.
 #![warn(missing_docs)]
 
-/// Errors of the simulator.
-#[derive(Debug, thiserror::Error)]
-pub enum SimError {
-    /// The requested feature is not built yet.
-    #[error("llarva-sim is not built yet: {0}")]
-    NotBuilt(&'static str),
-}
+mod control;
+mod env;
+mod error;
+mod math;
+mod policy;
+mod record;
+mod render;
+mod rng;
+mod robot;
+mod tasks;
+mod world;
+
+pub use control::{Action, ControlMode};
+pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
+pub use error::SimError;
+pub use glam;
+pub use llarva_trace::Camera;
+pub use math::{smoothstep, Pose};
+pub use policy::{evaluate, success_rate, EpisodeOutcome, ExpertPolicy, Policy, RandomPolicy};
+pub use record::{frame_name, record_episode, Episode, StepRecord, EPISODE_FORMAT_VERSION};
+pub use render::{render, Frame, RenderSettings};
+pub use rng::SimRng;
+pub use robot::{Gripper, IkOptions, IkSolution, Joint, Robot, RobotKind};
+pub use tasks::{down, Keyframe, Scene, Task, PALETTE};
+pub use world::*;
+
+/// Results of this crate.
+pub type Result<T, E = SimError> = std::result::Result<T, E>;
+
+// Keeps the README's example compiling and true.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+struct ReadmeDoctests;

@@ -1,0 +1,131 @@
+//! The crate's one error type.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the simulator; each message names the value at fault.
+///
+/// ```
+/// use llarva_sim::{Robot, SimError};
+///
+/// let err = Robot::franka().tcp_pose(&[0.0, f64::NAN, 0.0, -1.0, 0.0, 1.0, 0.0]).unwrap_err();
+/// assert!(matches!(err, SimError::NonFinite { .. }));
+/// assert_eq!(
+///     err.to_string(),
+///     "joint positions must be finite, got [0.0, NaN, 0.0, -1.0, 0.0, 1.0, 0.0]"
+/// );
+/// ```
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimError {
+    /// A command, pose or configuration holds NaN or an infinity.
+    #[error("{what} must be finite, got {values:?}")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// The values given.
+        values: Vec<f64>,
+    },
+    /// A vector has the wrong number of entries.
+    #[error("{what} needs {expected} values, got {found}")]
+    WrongLength {
+        /// Which input.
+        what: &'static str,
+        /// Entries wanted.
+        expected: usize,
+        /// Entries given.
+        found: usize,
+    },
+    /// A number is outside the range it must lie in.
+    #[error("{what} must be in {range}, got {value}")]
+    OutOfRange {
+        /// Which input.
+        what: &'static str,
+        /// The range, in words.
+        range: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A name (task, robot, control mode, colour) is not known.
+    #[error("unknown {what} `{name}`; expected one of: {expected}")]
+    UnknownName {
+        /// What kind of name.
+        what: &'static str,
+        /// The name given.
+        name: String,
+        /// The names accepted.
+        expected: &'static str,
+    },
+    /// An action of one control mode was sent to an environment running another.
+    #[error("the environment runs {expected} control, but the action is {found} control")]
+    ControlMismatch {
+        /// The environment's mode.
+        expected: &'static str,
+        /// The action's mode.
+        found: &'static str,
+    },
+    /// `step` was called before `reset` or after the episode ended.
+    #[error("{0}")]
+    EpisodeState(&'static str),
+    /// A handle does not name anything in this world.
+    #[error("{what} handle {index} is not in this world")]
+    InvalidHandle {
+        /// What kind of handle.
+        what: &'static str,
+        /// The handle's index.
+        index: usize,
+    },
+    /// A policy returned an empty chunk of actions.
+    #[error("policy `{0}` returned no actions")]
+    EmptyChunk(String),
+    /// A camera could not be built or used.
+    #[error("camera: {0}")]
+    Camera(#[from] llarva_trace::TraceError),
+    /// Reading or writing a file failed.
+    #[error("could not {action} {path}: {source}")]
+    Io {
+        /// What was being done ("write", "read", "rename").
+        action: &'static str,
+        /// The file or folder.
+        path: PathBuf,
+        /// What the operating system said.
+        source: std::io::Error,
+    },
+    /// Encoding or decoding a PNG failed.
+    #[error("could not {action} PNG {path}: {source}")]
+    Png {
+        /// "encode" or "decode".
+        action: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What the image codec said.
+        source: image::ImageError,
+    },
+    /// An episode file is not valid JSON of the expected shape.
+    #[error("episode file {path} is malformed: {source}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// What serde said.
+        source: serde_json::Error,
+    },
+    /// An episode on disk contradicts itself.
+    #[error("episode {path} is inconsistent: {reason}")]
+    BadEpisode {
+        /// The episode folder.
+        path: PathBuf,
+        /// What does not fit.
+        reason: String,
+    },
+}
+
+/// Errors unless every value is finite.
+pub(crate) fn check_finite(what: &'static str, values: &[f64]) -> Result<(), SimError> {
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(SimError::NonFinite {
+            what,
+            values: values.to_vec(),
+        })
+    }
+}

@@ -1,0 +1,322 @@
+//! Policies and the evaluation loop: the [`Policy`] trait, the scripted [`ExpertPolicy`], a
+//! seeded [`RandomPolicy`], and [`evaluate`], which scores a policy by success rate.
+
+use std::time::Instant;
+
+use glam::DVec3;
+use serde::{Deserialize, Serialize};
+
+use crate::math::rotation_error;
+use crate::{
+    smoothstep, Action, ControlMode, Env, EnvConfig, IkOptions, Keyframe, Observation, Pose, Robot,
+    SimError, SimRng, Task,
+};
+
+/// Something that acts: it sees an observation and returns a chunk of one or more actions,
+/// which the loop applies one per control step before asking again.
+pub trait Policy {
+    /// A name for reports.
+    fn name(&self) -> &str {
+        "policy"
+    }
+
+    /// Called after each [`Env::reset`], before the first [`Policy::act`]. Scripted policies plan
+    /// here from the scene; learned policies usually clear their history.
+    fn reset(&mut self, _env: &Env) -> Result<(), SimError> {
+        Ok(())
+    }
+
+    /// The next actions, in the environment's control mode.
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError>;
+}
+
+/// The scripted expert: follows the scene's keyframes, interpolated with smoothstep in position
+/// and slerp in orientation, solving IK each tick warm-started from the current joints, and
+/// writes the result in the environment's control mode.
+///
+/// ```
+/// use llarva_sim::{evaluate, EnvConfig, ExpertPolicy, Task};
+///
+/// let config = EnvConfig { render_images: false, ..EnvConfig::default() };
+/// let outcomes = evaluate(&mut ExpertPolicy::new(), &config, Task::ReachTarget, &[0, 1])?;
+/// assert!(outcomes.iter().all(|o| o.success));
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct ExpertPolicy {
+    chunk: usize,
+    robot: Option<Robot>,
+    base: Pose,
+    dt: f64,
+    keyframes: Vec<Keyframe>,
+    start: Pose,
+    tick: usize,
+    previous_joints: Vec<f64>,
+    previous_pose: Pose,
+    ik: IkOptions,
+}
+
+impl Default for ExpertPolicy {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ExpertPolicy {
+    /// An expert that returns one action per call.
+    pub fn new() -> Self {
+        Self {
+            chunk: 1,
+            robot: None,
+            base: Pose::IDENTITY,
+            dt: 0.05,
+            keyframes: Vec::new(),
+            start: Pose::IDENTITY,
+            tick: 0,
+            previous_joints: Vec::new(),
+            previous_pose: Pose::IDENTITY,
+            ik: IkOptions::default(),
+        }
+    }
+
+    /// An expert that returns `n` actions per call (at least 1), as chunked policies do.
+    pub fn with_chunk(mut self, n: usize) -> Self {
+        self.chunk = n.max(1);
+        self
+    }
+
+    /// The planned TCP pose at the end of control step `tick` (0-based), world frame, and the
+    /// gripper command during it.
+    pub fn planned(&self, tick: usize) -> (Pose, bool) {
+        let mut from = self.start;
+        let mut t = tick + 1;
+        for kf in &self.keyframes {
+            if t <= kf.ticks {
+                let s = smoothstep(t as f64 / kf.ticks.max(1) as f64);
+                return (from.interpolate(&kf.pose, s), kf.gripper_open);
+            }
+            t -= kf.ticks;
+            from = kf.pose;
+        }
+        let open = self.keyframes.last().is_none_or(|k| k.gripper_open);
+        (from, open)
+    }
+
+    /// Control steps the plan takes.
+    pub fn plan_length(&self) -> usize {
+        self.keyframes.iter().map(|k| k.ticks).sum()
+    }
+
+    fn next_action(
+        &mut self,
+        mode: ControlMode,
+        seed: &[f64],
+    ) -> Result<(Action, Vec<f64>), SimError> {
+        let robot = self.robot.as_ref().ok_or(SimError::EpisodeState(
+            "the expert was not reset with an environment",
+        ))?;
+        let (pose, open) = self.planned(self.tick);
+        let local = self.base.inverse() * pose;
+        let solution = robot.inverse_kinematics(&local, seed, &self.ik)?;
+        let q = solution.joints;
+        let values = match mode {
+            ControlMode::JointPosition => q.clone(),
+            ControlMode::DeltaJointPosition => q
+                .iter()
+                .zip(&self.previous_joints)
+                .map(|(a, b)| a - b)
+                .collect(),
+            ControlMode::JointVelocity => q
+                .iter()
+                .zip(&self.previous_joints)
+                .map(|(a, b)| (a - b) / self.dt)
+                .collect(),
+            ControlMode::DeltaEndEffector => {
+                let dp: DVec3 = pose.translation - self.previous_pose.translation;
+                let dr = rotation_error(pose.rotation, self.previous_pose.rotation);
+                vec![dp.x, dp.y, dp.z, dr.x, dr.y, dr.z]
+            }
+        };
+        self.previous_joints = q.clone();
+        self.previous_pose = pose;
+        self.tick += 1;
+        Ok((Action::new(mode, values, if open { 1.0 } else { 0.0 }), q))
+    }
+}
+
+impl Policy for ExpertPolicy {
+    fn name(&self) -> &str {
+        "expert"
+    }
+
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        let (Some(world), Some(scene)) = (env.world(), env.scene()) else {
+            return Err(SimError::EpisodeState(
+                "reset the environment before the expert",
+            ));
+        };
+        self.robot = Some(world.robot().clone());
+        self.base = world.base();
+        self.dt = world.settings().control_dt_s;
+        self.keyframes = scene.keyframes().to_vec();
+        self.start = world.tcp_pose();
+        self.tick = 0;
+        self.previous_joints = world.joint_targets().to_vec();
+        self.previous_pose = self.start;
+        Ok(())
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        let mut seed = observation.joint_positions.clone();
+        // Velocity and delta commands are taken from the measured joints, so that a command the
+        // environment clamped (a blocked arm, a speed limit) does not leave a lasting offset;
+        // within a chunk, from the joints the previous action asked for.
+        self.previous_joints = seed.clone();
+        let mut chunk = Vec::with_capacity(self.chunk);
+        for _ in 0..self.chunk {
+            let (action, q) = self.next_action(observation.control, &seed)?;
+            chunk.push(action);
+            seed = q;
+        }
+        Ok(chunk)
+    }
+}
+
+/// Uniformly random commands within a fraction of the speed limits, for baselines and fuzzing.
+#[derive(Debug, Clone)]
+pub struct RandomPolicy {
+    rng: SimRng,
+    scale: f64,
+    gripper_open: bool,
+}
+
+impl RandomPolicy {
+    /// A random policy from a seed; commands reach `scale` (0 to 1) of the speed limits.
+    pub fn new(seed: u64, scale: f64) -> Self {
+        Self {
+            rng: SimRng::new(seed),
+            scale: scale.clamp(0.0, 1.0),
+            gripper_open: true,
+        }
+    }
+}
+
+impl Policy for RandomPolicy {
+    fn name(&self) -> &str {
+        "random"
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        let robot = observation.robot.robot();
+        let dt = 0.05;
+        let s = self.scale;
+        let values: Vec<f64> = match observation.control {
+            ControlMode::JointVelocity => robot
+                .joints
+                .iter()
+                .map(|j| s * j.max_speed_rad_s * self.rng.uniform(-1.0, 1.0))
+                .collect(),
+            ControlMode::DeltaJointPosition => robot
+                .joints
+                .iter()
+                .map(|j| s * j.max_speed_rad_s * dt * self.rng.uniform(-1.0, 1.0))
+                .collect(),
+            ControlMode::JointPosition => observation
+                .joint_positions
+                .iter()
+                .zip(&robot.joints)
+                .map(|(q, j)| q + s * j.max_speed_rad_s * dt * self.rng.uniform(-1.0, 1.0))
+                .collect(),
+            ControlMode::DeltaEndEffector => (0..6)
+                .map(|i| s * if i < 3 { 0.02 } else { 0.1 } * self.rng.uniform(-1.0, 1.0))
+                .collect(),
+        };
+        if self.rng.unit() < 0.05 {
+            self.gripper_open = !self.gripper_open;
+        }
+        let open = if self.gripper_open { 1.0 } else { 0.0 };
+        Ok(vec![Action::new(observation.control, values, open)])
+    }
+}
+
+/// One evaluated episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcome {
+    /// The task.
+    pub task: Task,
+    /// The scene seed.
+    pub seed: u64,
+    /// Whether the success condition held before the step limit.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: usize,
+    /// Wall time of the whole episode, seconds.
+    pub wall_time_s: f64,
+    /// Time spent inside the policy, seconds.
+    pub policy_time_s: f64,
+    /// Time spent rendering observations, seconds.
+    pub render_time_s: f64,
+}
+
+/// Runs `policy` on `task` once per seed, each in a fresh scene, until success or the step limit.
+pub fn evaluate(
+    policy: &mut dyn Policy,
+    config: &EnvConfig,
+    task: Task,
+    seeds: &[u64],
+) -> Result<Vec<EpisodeOutcome>, SimError> {
+    let mut env = Env::new(config.clone())?;
+    let mut outcomes = Vec::with_capacity(seeds.len());
+    for &seed in seeds {
+        outcomes.push(run_episode(policy, &mut env, task, seed, |_, _, _| Ok(()))?);
+    }
+    Ok(outcomes)
+}
+
+/// Runs one episode, calling `visit(observation, action, outcome)` for each applied action.
+pub(crate) fn run_episode(
+    policy: &mut dyn Policy,
+    env: &mut Env,
+    task: Task,
+    seed: u64,
+    mut visit: impl FnMut(&Observation, &Action, bool) -> Result<(), SimError>,
+) -> Result<EpisodeOutcome, SimError> {
+    let started = Instant::now();
+    let mut observation = env.reset(task, seed)?;
+    policy.reset(env)?;
+    let mut policy_time_s = 0.0;
+    let success = 'episode: loop {
+        let t = Instant::now();
+        let chunk = policy.act(&observation)?;
+        policy_time_s += t.elapsed().as_secs_f64();
+        if chunk.is_empty() {
+            return Err(SimError::EmptyChunk(policy.name().to_owned()));
+        }
+        for action in &chunk {
+            let outcome = env.step(action)?;
+            visit(&observation, action, outcome.success)?;
+            observation = outcome.observation;
+            if outcome.done {
+                break 'episode outcome.success;
+            }
+        }
+    };
+    Ok(EpisodeOutcome {
+        task,
+        seed,
+        success,
+        steps: env.steps(),
+        wall_time_s: started.elapsed().as_secs_f64(),
+        policy_time_s,
+        render_time_s: env.render_seconds(),
+    })
+}
+
+/// The fraction of successful episodes, 0 for none.
+pub fn success_rate(outcomes: &[EpisodeOutcome]) -> f64 {
+    if outcomes.is_empty() {
+        0.0
+    } else {
+        outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len() as f64
+    }
+}

@@ -1,0 +1,255 @@
+//! Episodes on disk, in the simulator's own terms: PNG frames and a JSON file with joint
+//! positions, gripper state, end-effector poses, actions, the camera and the task text.
+//! Turning episodes into LLaVA records (instructions, answers) is the CLI's job.
+//!
+//! Layout of one episode folder:
+//!
+//! ```text
+//! <folder>/
+//!   episode.json        Episode without the images (format_version, task, seed, descriptions,
+//!                       robot, control, camera, success, steps[])
+//!   front_rgb/000000.png frame of step 0 (before the first action), 000001.png, ...
+//! ```
+//!
+//! `steps[i]` is the state observed at frame `i` and the action applied after it; the last step
+//! has no action (the state the last action led to), so an episode of n actions has n + 1 steps
+//! and n + 1 frames. An episode is written into a temporary sibling folder and renamed into
+//! place, so a reader never sees half an episode.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+use llarva_trace::{Camera, Trace};
+use serde::{Deserialize, Serialize};
+
+use crate::policy::run_episode;
+use crate::{ControlMode, Env, EpisodeOutcome, Policy, RobotKind, SimError, Task};
+
+/// The version of `episode.json` this crate writes.
+pub const EPISODE_FORMAT_VERSION: u32 = 1;
+
+/// The state at one frame and the action applied after it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepRecord {
+    /// Measured joint positions, radians.
+    pub joint_positions: Vec<f64>,
+    /// Measured joint velocities, radians per second.
+    pub joint_velocities: Vec<f64>,
+    /// Gripper state, 1.0 open, 0.0 closed.
+    pub gripper_open: f64,
+    /// Opening of each finger, metres.
+    pub finger_positions_m: [f64; 2],
+    /// Tool-centre-point position, world frame, metres.
+    pub tcp_position_m: [f64; 3],
+    /// Tool-centre-point orientation, a unit quaternion `[x, y, z, w]`, world frame.
+    pub tcp_orientation_xyzw: [f64; 4],
+    /// The action applied after this frame (arm values then gripper); `None` on the last step.
+    pub action: Option<Vec<f64>>,
+}
+
+/// A recorded episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    /// [`EPISODE_FORMAT_VERSION`] when written.
+    pub format_version: u32,
+    /// The task.
+    pub task: Task,
+    /// The scene seed.
+    pub seed: u64,
+    /// The task's variation index.
+    pub variation: usize,
+    /// Phrasings of the instruction, the training one first.
+    pub descriptions: Vec<String>,
+    /// The robot.
+    pub robot: RobotKind,
+    /// How the actions are read.
+    pub control: ControlMode,
+    /// The camera the frames were rendered through.
+    pub camera: Camera,
+    /// Whether the task's success condition held at the end.
+    pub success: bool,
+    /// One per frame.
+    pub steps: Vec<StepRecord>,
+    /// The frames, one per step; stored as PNG files, not in the JSON.
+    #[serde(skip)]
+    pub frames: Vec<RgbImage>,
+}
+
+impl Episode {
+    /// The ground-truth 2-D trace: the TCP of every step projected through the episode's camera
+    /// (frames where it leaves the image are skipped, as `llarva-trace` documents).
+    pub fn trace(&self) -> Result<Trace, SimError> {
+        let positions: Vec<[f64; 3]> = self.steps.iter().map(|s| s.tcp_position_m).collect();
+        Ok(Trace::from_positions(&self.camera, &positions)?)
+    }
+
+    /// Writes the episode into `folder` (created; replaced if it exists) through a temporary
+    /// sibling folder and a rename.
+    pub fn save(&self, folder: impl AsRef<Path>) -> Result<(), SimError> {
+        let folder = folder.as_ref();
+        if self.frames.len() != self.steps.len() {
+            return Err(SimError::BadEpisode {
+                path: folder.to_path_buf(),
+                reason: format!(
+                    "{} frames for {} steps; they must match",
+                    self.frames.len(),
+                    self.steps.len()
+                ),
+            });
+        }
+        let name = folder
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| String::from("episode"));
+        let parent = folder.parent().unwrap_or_else(|| Path::new("."));
+        fs::create_dir_all(parent).map_err(io("create", parent))?;
+        let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+        if tmp.exists() {
+            fs::remove_dir_all(&tmp).map_err(io("remove", &tmp))?;
+        }
+        let images = tmp.join("front_rgb");
+        fs::create_dir_all(&images).map_err(io("create", &images))?;
+        for (i, frame) in self.frames.iter().enumerate() {
+            let path = images.join(frame_name(i));
+            frame.save(&path).map_err(|source| SimError::Png {
+                action: "encode",
+                path: path.clone(),
+                source,
+            })?;
+        }
+        let json_path = tmp.join("episode.json");
+        let json = serde_json::to_vec_pretty(self).map_err(|source| SimError::Json {
+            path: json_path.clone(),
+            source,
+        })?;
+        fs::write(&json_path, json).map_err(io("write", &json_path))?;
+        if folder.exists() {
+            fs::remove_dir_all(folder).map_err(io("remove", folder))?;
+        }
+        fs::rename(&tmp, folder).map_err(io("rename", &tmp))?;
+        Ok(())
+    }
+
+    /// Reads an episode written by [`Episode::save`], frames included.
+    pub fn load(folder: impl AsRef<Path>) -> Result<Episode, SimError> {
+        let folder = folder.as_ref();
+        let json_path = folder.join("episode.json");
+        let bytes = fs::read(&json_path).map_err(io("read", &json_path))?;
+        let mut episode: Episode =
+            serde_json::from_slice(&bytes).map_err(|source| SimError::Json {
+                path: json_path.clone(),
+                source,
+            })?;
+        if episode.format_version != EPISODE_FORMAT_VERSION {
+            return Err(SimError::BadEpisode {
+                path: folder.to_path_buf(),
+                reason: format!(
+                    "format version {} (this crate reads {EPISODE_FORMAT_VERSION})",
+                    episode.format_version
+                ),
+            });
+        }
+        for i in 0..episode.steps.len() {
+            let path = folder.join("front_rgb").join(frame_name(i));
+            let image = image::open(&path).map_err(|source| SimError::Png {
+                action: "decode",
+                path: path.clone(),
+                source,
+            })?;
+            episode.frames.push(image.to_rgb8());
+        }
+        Ok(episode)
+    }
+}
+
+/// The file name of frame `i`: six digits and `.png`.
+pub fn frame_name(i: usize) -> String {
+    format!("{i:06}.png")
+}
+
+fn io(action: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> SimError {
+    let path: PathBuf = path.to_path_buf();
+    move |source| SimError::Io {
+        action,
+        path,
+        source,
+    }
+}
+
+/// Runs `policy` for one episode of `task` from `seed` and records every frame and action.
+/// The environment must render images.
+///
+/// ```
+/// use llarva_sim::{record_episode, CameraSpec, Env, EnvConfig, ExpertPolicy, Task};
+///
+/// let mut env = Env::new(EnvConfig { camera: CameraSpec::front().with_size(32, 32), ..EnvConfig::default() })?;
+/// let (episode, outcome) = record_episode(&mut env, &mut ExpertPolicy::new(), Task::ReachTarget, 5)?;
+/// assert!(outcome.success && episode.success);
+/// assert_eq!(episode.frames.len(), outcome.steps + 1);
+/// assert!(episode.steps.last().unwrap().action.is_none());
+/// let trace = episode.trace()?;
+/// assert!(!trace.is_empty());
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+pub fn record_episode(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+) -> Result<(Episode, EpisodeOutcome), SimError> {
+    if !env.config().render_images {
+        return Err(SimError::EpisodeState(
+            "recording needs an environment that renders images (render_images = true)",
+        ));
+    }
+    let mut steps = Vec::new();
+    let mut frames = Vec::new();
+    let mut last = None;
+    let outcome = run_episode(policy, env, task, seed, |observation, action, _| {
+        steps.push(step_record(observation, Some(action.to_values())));
+        if let Some(frame) = &observation.frame {
+            frames.push(frame.rgb.clone());
+        }
+        Ok(())
+    })?;
+    if let Ok(observation) = env.observe() {
+        last = Some(observation);
+    }
+    if let Some(observation) = last {
+        steps.push(step_record(&observation, None));
+        if let Some(frame) = observation.frame {
+            frames.push(frame.rgb);
+        }
+    }
+    let scene = env
+        .scene()
+        .ok_or(SimError::EpisodeState("the environment lost its scene"))?;
+    let episode = Episode {
+        format_version: EPISODE_FORMAT_VERSION,
+        task,
+        seed,
+        variation: scene.variation,
+        descriptions: scene.descriptions.clone(),
+        robot: env.config().robot,
+        control: env.config().control,
+        camera: *env.camera(),
+        success: outcome.success,
+        steps,
+        frames,
+    };
+    Ok((episode, outcome))
+}
+
+fn step_record(observation: &crate::Observation, action: Option<Vec<f64>>) -> StepRecord {
+    let q = observation.tcp.rotation;
+    StepRecord {
+        joint_positions: observation.joint_positions.clone(),
+        joint_velocities: observation.joint_velocities.clone(),
+        gripper_open: observation.gripper_open,
+        finger_positions_m: observation.finger_positions_m,
+        tcp_position_m: observation.tcp.translation.to_array(),
+        tcp_orientation_xyzw: [q.x, q.y, q.z, q.w],
+        action,
+    }
+}

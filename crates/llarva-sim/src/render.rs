@@ -1,0 +1,376 @@
+//! A deterministic CPU renderer: one ray per pixel cast against rapier's colliders (parry's exact
+//! ray casts, culled by screen tiles), flat colours with Lambert shading and optional hard
+//! shadows, with depth and segmentation images alongside.
+//!
+//! No GPU, no meshes, no textures: what is seen is exactly what collides (plus marker shapes), in
+//! the colour the scene gave it. The same world and camera give the same bytes.
+
+use glam::DVec3;
+use image::{GrayImage, Luma, Rgb as RgbPixel, RgbImage};
+use llarva_trace::{Camera, Pixel};
+use rapier3d::prelude::{Collider, ColliderHandle, Ray, RayIntersection};
+use serde::{Deserialize, Serialize};
+
+use crate::math::to_vector;
+use crate::{Rgb, World, SEGMENT_BACKGROUND};
+
+/// Shading settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RenderSettings {
+    /// Colour where a ray hits nothing.
+    pub background: Rgb,
+    /// Direction towards the light, world frame (normalized when used).
+    pub light_direction: DVec3,
+    /// Light that reaches every surface, 0 to 1.
+    pub ambient: f64,
+    /// Whether surfaces facing the light but blocked from it are darkened.
+    pub shadows: bool,
+    /// Rays stop after this distance, metres.
+    pub max_depth_m: f64,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self {
+            background: [24, 28, 36],
+            light_direction: DVec3::new(0.5, 0.3, 1.0),
+            ambient: 0.35,
+            // Off by default: shadow rays cost about half again a frame (360 instead of 540
+            // frames per second at 128 x 128 on the 2-core machine).
+            shadows: false,
+            max_depth_m: 20.0,
+        }
+    }
+}
+
+/// One rendered view: colour, depth and segmentation, row-major, `width x height`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Shaded colour image.
+    pub rgb: RgbImage,
+    /// Depth along the optical axis (camera z) in metres; `f32::INFINITY` where nothing is hit.
+    pub depth_m: Vec<f32>,
+    /// Segment id per pixel: [`SEGMENT_BACKGROUND`], [`crate::SEGMENT_TABLE`],
+    /// [`crate::SEGMENT_ROBOT`], or [`crate::SEGMENT_FIRST_OBJECT`] plus the object's index.
+    pub segmentation: Vec<u16>,
+}
+
+impl Frame {
+    /// Image width, pixels.
+    pub fn width(&self) -> u32 {
+        self.rgb.width()
+    }
+
+    /// Image height, pixels.
+    pub fn height(&self) -> u32 {
+        self.rgb.height()
+    }
+
+    /// The depth as an 8-bit image for viewing: `near_m` white to `far_m` black, background black.
+    pub fn depth_image(&self, near_m: f32, far_m: f32) -> GrayImage {
+        let span = (far_m - near_m).max(1e-6);
+        GrayImage::from_fn(self.width(), self.height(), |x, y| {
+            let d = self.depth_m[(y * self.width() + x) as usize];
+            let v = if d.is_finite() {
+                (255.0 * (1.0 - ((d - near_m) / span).clamp(0.0, 1.0))).round() as u8
+            } else {
+                0
+            };
+            Luma([v])
+        })
+    }
+
+    /// The segmentation as a false-colour image for viewing (a fixed colour per id).
+    pub fn segmentation_image(&self) -> RgbImage {
+        RgbImage::from_fn(self.width(), self.height(), |x, y| {
+            let id = self.segmentation[(y * self.width() + x) as usize];
+            if id == SEGMENT_BACKGROUND {
+                return RgbPixel([0, 0, 0]);
+            }
+            // A multiplicative hash spreads neighbouring ids over the colour cube.
+            let h = u32::from(id).wrapping_mul(2_654_435_761);
+            RgbPixel([
+                (h >> 24) as u8 | 0x30,
+                (h >> 16) as u8 | 0x30,
+                (h >> 8) as u8 | 0x30,
+            ])
+        })
+    }
+}
+
+/// Renders `world` through `camera`: one ray through each pixel's centre.
+///
+/// ```
+/// use llarva_sim::{render, Camera, RenderSettings, World};
+///
+/// let world = World::builder().build()?;
+/// let camera = Camera::look_at([1.3, 0.0, 1.6], [0.3, 0.0, 0.8], [0.0, 0.0, 1.0], 45.0, 32, 32)?;
+/// let frame = render(&world, &camera, &RenderSettings::default());
+/// assert_eq!((frame.width(), frame.height()), (32, 32));
+/// // The same world and camera give the same bytes.
+/// assert_eq!(frame, render(&world, &camera, &RenderSettings::default()));
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Frame {
+    let k = camera.intrinsics();
+    let (width, height) = (k.width as usize, k.height as usize);
+    let n = width * height;
+    let mut rgb = vec![0u8; 3 * n];
+    let mut depth_m = vec![f32::INFINITY; n];
+    let mut segmentation = vec![SEGMENT_BACKGROUND; n];
+    let light = settings.light_direction.try_normalize().unwrap_or(DVec3::Z);
+    let forward = DVec3::from_array(camera.rotation()[2]);
+    let eye = DVec3::from_array(camera.eye());
+    let max_toi = settings.max_depth_m as f32;
+    let scene = Binned::new(world, camera, light, settings.shadows);
+    for y in 0..height {
+        for x in 0..width {
+            let i = y * width + x;
+            let r = camera.ray(Pixel::new(x as f64 + 0.5, y as f64 + 0.5));
+            let dir = DVec3::from_array(r.direction);
+            let ray = Ray::new(to_vector(eye), to_vector(dir));
+            let Some((collider, hit)) = scene.first_hit(x, y, &ray, max_toi) else {
+                rgb[3 * i..3 * i + 3].copy_from_slice(&settings.background);
+                continue;
+            };
+            let (colour, segment) = world
+                .colours
+                .get(collider.user_data as usize)
+                .copied()
+                .unwrap_or(([255, 0, 255], SEGMENT_BACKGROUND));
+            let toi = f64::from(hit.time_of_impact);
+            let mut normal = hit.normal.as_dvec3();
+            if normal.dot(dir) > 0.0 {
+                normal = -normal;
+            }
+            let mut diffuse = normal.dot(light).max(0.0);
+            if settings.shadows && diffuse > 0.0 {
+                let point = eye + dir * toi + normal * 1e-3;
+                if scene.occluded(point, light, max_toi) {
+                    diffuse *= 0.25;
+                }
+            }
+            // A little light from the camera keeps faces turned from the sun readable.
+            let fill = 0.15 * (-normal.dot(dir)).max(0.0);
+            let shade =
+                (settings.ambient + (1.0 - settings.ambient) * diffuse * 0.85 + fill).min(1.0);
+            for (out, ch) in rgb[3 * i..3 * i + 3].iter_mut().zip(colour) {
+                *out = (f64::from(ch) * shade).round().clamp(0.0, 255.0) as u8;
+            }
+            depth_m[i] = (toi * dir.dot(forward)) as f32;
+            segmentation[i] = segment;
+        }
+    }
+    let rgb = RgbImage::from_raw(k.width, k.height, rgb).unwrap_or_default();
+    Frame {
+        rgb,
+        depth_m,
+        segmentation,
+    }
+}
+
+/// Side of a screen tile, pixels.
+const TILE: usize = 8;
+/// Cells of the light-space grid for shadow rays, per side.
+const SHADOW_CELLS: usize = 32;
+
+/// The scene's colliders binned by where they can appear: screen tiles for camera rays, and a
+/// grid across the light direction for shadow rays. A ray is then tested only against the few
+/// shapes its tile or cell lists (with parry's exact ray casts), instead of walking the whole
+/// tree for every pixel. Colliders are listed in handle order, and the nearest hit wins with
+/// ties going to the first listed, so the result does not depend on anything but the scene.
+struct Binned<'a> {
+    colliders: Vec<&'a Collider>,
+    tiles_x: usize,
+    tiles: Vec<Vec<usize>>,
+    /// Shadow grid: two axes across the light, the grid's extent along them, and the cells.
+    light_axes: [DVec3; 2],
+    light_min: [f64; 2],
+    light_cell: [f64; 2],
+    cells: Vec<Vec<usize>>,
+    /// How far towards the light each collider's box reaches (its top when the light is above
+    /// the horizon): nothing that ends before a point can shade it.
+    light_reach: Vec<f64>,
+}
+
+impl<'a> Binned<'a> {
+    fn new(world: &'a World, camera: &Camera, light: DVec3, shadows: bool) -> Self {
+        let k = camera.intrinsics();
+        let tiles_x = (k.width as usize).div_ceil(TILE);
+        let tiles_y = (k.height as usize).div_ceil(TILE);
+        let mut tiles = vec![Vec::new(); tiles_x * tiles_y];
+        let mut colliders: Vec<(ColliderHandle, &Collider)> =
+            world.physics.colliders.iter().collect();
+        colliders.sort_by_key(|(h, _)| h.into_raw_parts());
+        let colliders: Vec<&Collider> = colliders.into_iter().map(|(_, c)| c).collect();
+        let mut boxes = Vec::with_capacity(colliders.len());
+        for (index, collider) in colliders.iter().enumerate() {
+            let aabb = collider.compute_aabb();
+            let corners = corners(aabb.mins.as_dvec3(), aabb.maxs.as_dvec3());
+            boxes.push(corners);
+            // Screen rectangle of the box; a box reaching behind the camera may be anywhere.
+            let mut lo = [f64::INFINITY; 2];
+            let mut hi = [f64::NEG_INFINITY; 2];
+            let mut everywhere = false;
+            for c in &corners {
+                if camera.world_to_camera(c.to_array())[2] <= 1e-3 {
+                    everywhere = true;
+                    break;
+                }
+                if let Some(p) = camera.project(c.to_array()) {
+                    lo = [lo[0].min(p.x), lo[1].min(p.y)];
+                    hi = [hi[0].max(p.x), hi[1].max(p.y)];
+                }
+            }
+            let (tx0, tx1, ty0, ty1) = if everywhere {
+                (0, tiles_x - 1, 0, tiles_y - 1)
+            } else {
+                if hi[0] < 0.0
+                    || hi[1] < 0.0
+                    || lo[0] >= f64::from(k.width)
+                    || lo[1] >= f64::from(k.height)
+                {
+                    continue;
+                }
+                let tile = |v: f64, n: usize| ((v.max(0.0) as usize) / TILE).min(n - 1);
+                (
+                    tile(lo[0], tiles_x),
+                    tile(hi[0], tiles_x),
+                    tile(lo[1], tiles_y),
+                    tile(hi[1], tiles_y),
+                )
+            };
+            for ty in ty0..=ty1 {
+                for tx in tx0..=tx1 {
+                    tiles[ty * tiles_x + tx].push(index);
+                }
+            }
+        }
+        // Shadow grid: project every box onto the plane across the light.
+        let a = light.any_orthonormal_vector();
+        let light_axes = [a, light.cross(a)];
+        let mut light_min = [f64::INFINITY; 2];
+        let mut light_max = [f64::NEG_INFINITY; 2];
+        let mut spans = Vec::with_capacity(boxes.len());
+        let light_reach: Vec<f64> = boxes
+            .iter()
+            .map(|cs| {
+                cs.iter()
+                    .map(|c| c.dot(light))
+                    .fold(f64::NEG_INFINITY, f64::max)
+            })
+            .collect();
+        for corners in &boxes {
+            let mut lo = [f64::INFINITY; 2];
+            let mut hi = [f64::NEG_INFINITY; 2];
+            for c in corners {
+                for j in 0..2 {
+                    let v = c.dot(light_axes[j]);
+                    lo[j] = lo[j].min(v);
+                    hi[j] = hi[j].max(v);
+                }
+            }
+            for j in 0..2 {
+                light_min[j] = light_min[j].min(lo[j]);
+                light_max[j] = light_max[j].max(hi[j]);
+            }
+            spans.push((lo, hi));
+        }
+        let light_cell =
+            [0, 1].map(|j| ((light_max[j] - light_min[j]) / SHADOW_CELLS as f64).max(1e-6));
+        let mut cells = vec![
+            Vec::new();
+            if shadows {
+                SHADOW_CELLS * SHADOW_CELLS
+            } else {
+                0
+            }
+        ];
+        if shadows {
+            let cell = |v: f64, j: usize| {
+                (((v - light_min[j]) / light_cell[j]).max(0.0) as usize).min(SHADOW_CELLS - 1)
+            };
+            for (index, (lo, hi)) in spans.iter().enumerate() {
+                // Markers cast no shadow.
+                if colliders[index].is_sensor() {
+                    continue;
+                }
+                for cy in cell(lo[1], 1)..=cell(hi[1], 1) {
+                    for cx in cell(lo[0], 0)..=cell(hi[0], 0) {
+                        cells[cy * SHADOW_CELLS + cx].push(index);
+                    }
+                }
+            }
+        }
+        Self {
+            colliders,
+            tiles_x,
+            tiles,
+            light_axes,
+            light_min,
+            light_cell,
+            cells,
+            light_reach,
+        }
+    }
+
+    fn first_hit(
+        &self,
+        x: usize,
+        y: usize,
+        ray: &Ray,
+        max_toi: f32,
+    ) -> Option<(&'a Collider, RayIntersection)> {
+        let list = self.tiles.get((y / TILE) * self.tiles_x + x / TILE)?;
+        let mut best: Option<(&'a Collider, RayIntersection)> = None;
+        let mut limit = max_toi;
+        for &index in list {
+            let c = self.colliders[index];
+            if let Some(hit) = c
+                .shape()
+                .cast_ray_and_get_normal(c.position(), ray, limit, true)
+            {
+                if best.is_none() || hit.time_of_impact < limit {
+                    limit = hit.time_of_impact;
+                    best = Some((c, hit));
+                }
+            }
+        }
+        best
+    }
+
+    fn occluded(&self, point: DVec3, light: DVec3, max_toi: f32) -> bool {
+        let cell = |j: usize| {
+            let v = (point.dot(self.light_axes[j]) - self.light_min[j]) / self.light_cell[j];
+            (v >= 0.0 && v < SHADOW_CELLS as f64).then_some(v as usize)
+        };
+        let (Some(cx), Some(cy)) = (cell(0), cell(1)) else {
+            return false;
+        };
+        let ray = Ray::new(to_vector(point), to_vector(light));
+        let along = if light.z > 0.0 {
+            point.z
+        } else {
+            point.dot(light)
+        };
+        self.cells[cy * SHADOW_CELLS + cx].iter().any(|&index| {
+            if self.light_reach[index] <= along {
+                return false;
+            }
+            let c = self.colliders[index];
+            c.shape()
+                .cast_ray(c.position(), &ray, max_toi, true)
+                .is_some()
+        })
+    }
+}
+
+fn corners(lo: DVec3, hi: DVec3) -> [DVec3; 8] {
+    std::array::from_fn(|i| {
+        DVec3::new(
+            if i & 1 == 0 { lo.x } else { hi.x },
+            if i & 2 == 0 { lo.y } else { hi.y },
+            if i & 4 == 0 { lo.z } else { hi.z },
+        )
+    })
+}

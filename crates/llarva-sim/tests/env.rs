@@ -1,0 +1,218 @@
+//! Control, clamping, bad input, determinism and rendering through the environment.
+
+#![allow(clippy::unwrap_used)] // helpers outside #[test] functions unwrap too
+
+use llarva_sim::{
+    Action, CameraSpec, ControlMode, Env, EnvConfig, ExpertPolicy, Policy, RandomPolicy, SimError,
+    Task, SEGMENT_BACKGROUND, SEGMENT_FIRST_OBJECT, SEGMENT_ROBOT,
+};
+
+fn small_camera() -> EnvConfig {
+    EnvConfig {
+        camera: CameraSpec::front().with_size(48, 48),
+        ..EnvConfig::default()
+    }
+}
+
+#[test]
+fn non_finite_commands_are_errors_and_leave_the_world_untouched() {
+    let mut env = Env::new(EnvConfig {
+        render_images: false,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset(Task::PickAndLift, 1).unwrap();
+    let before = env.observe().unwrap();
+    let steps_before = env.world().unwrap().physics_steps();
+    for bad in [
+        Action::new(
+            ControlMode::JointVelocity,
+            vec![0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0],
+            1.0,
+        ),
+        Action::new(ControlMode::JointVelocity, vec![f64::INFINITY; 7], 1.0),
+        Action::new(ControlMode::JointVelocity, vec![0.0; 7], f64::NAN),
+    ] {
+        let err = env.step(&bad).unwrap_err();
+        assert!(matches!(err, SimError::NonFinite { .. }), "{err}");
+    }
+    let wrong_len = Action::new(ControlMode::JointVelocity, vec![0.0; 6], 1.0);
+    assert!(matches!(
+        env.step(&wrong_len).unwrap_err(),
+        SimError::WrongLength {
+            expected: 7,
+            found: 6,
+            ..
+        }
+    ));
+    let wrong_mode = Action::new(ControlMode::JointPosition, vec![0.0; 7], 1.0);
+    assert!(matches!(
+        env.step(&wrong_mode).unwrap_err(),
+        SimError::ControlMismatch { .. }
+    ));
+    let after = env.observe().unwrap();
+    assert_eq!(before, after);
+    assert_eq!(env.steps(), 0);
+    assert_eq!(env.world().unwrap().physics_steps(), steps_before);
+}
+
+#[test]
+fn commands_are_clamped_to_speed_and_position_limits() {
+    let mut env = Env::new(EnvConfig {
+        render_images: false,
+        control: ControlMode::JointVelocity,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset(Task::ReachTarget, 0).unwrap();
+    let robot = env.world().unwrap().robot().clone();
+    let q0 = env.world().unwrap().joint_targets().to_vec();
+    let fast = Action::new(ControlMode::JointVelocity, vec![100.0; 7], 1.0);
+    let targets = env.joint_targets_for(&fast).unwrap();
+    for ((t, q), j) in targets.iter().zip(&q0).zip(&robot.joints) {
+        assert!(t - q <= j.max_speed_rad_s * 0.05 + 1e-9, "{t} from {q}");
+        assert!(*t <= j.upper_rad);
+    }
+    // Held against the limits for a while, every joint stays inside them.
+    for _ in 0..40 {
+        env.step(&fast).unwrap();
+    }
+    for (q, j) in env
+        .world()
+        .unwrap()
+        .joint_positions()
+        .iter()
+        .zip(&robot.joints)
+    {
+        assert!(
+            *q <= j.upper_rad + 0.01 && *q >= j.lower_rad - 0.01,
+            "{q} outside {j:?}"
+        );
+    }
+}
+
+#[test]
+fn stepping_before_reset_or_after_the_end_is_an_error() {
+    let mut env = Env::new(EnvConfig::default()).unwrap();
+    let still = Action::new(ControlMode::JointVelocity, vec![0.0; 7], 1.0);
+    assert!(matches!(env.step(&still), Err(SimError::EpisodeState(_))));
+    let mut env = Env::new(EnvConfig {
+        render_images: false,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset(Task::ReachTarget, 0).unwrap();
+    while !env.is_done() {
+        env.step(&still).unwrap();
+    }
+    assert_eq!(env.steps(), Task::ReachTarget.step_limit());
+    assert!(matches!(env.step(&still), Err(SimError::EpisodeState(_))));
+}
+
+fn rollout_frames(task: Task, seed: u64) -> Vec<Vec<u8>> {
+    let mut env = Env::new(small_camera()).unwrap();
+    let mut obs = env.reset(task, seed).unwrap();
+    let mut expert = ExpertPolicy::new();
+    expert.reset(&env).unwrap();
+    let mut frames = vec![obs.frame.clone().unwrap().rgb.into_raw()];
+    for _ in 0..12 {
+        let action = expert.act(&obs).unwrap().remove(0);
+        obs = env.step(&action).unwrap().observation;
+        frames.push(obs.frame.clone().unwrap().rgb.into_raw());
+    }
+    frames
+}
+
+#[test]
+fn the_same_seed_gives_bit_identical_images() {
+    let a = rollout_frames(Task::StackBlocks, 7);
+    let b = rollout_frames(Task::StackBlocks, 7);
+    assert_eq!(a, b);
+    let c = rollout_frames(Task::StackBlocks, 8);
+    assert_ne!(a[0], c[0], "different seeds should give different scenes");
+}
+
+#[test]
+fn frames_carry_depth_and_segmentation() {
+    let mut env = Env::new(small_camera()).unwrap();
+    let obs = env.reset(Task::PickAndLift, 2).unwrap();
+    let frame = obs.frame.unwrap();
+    assert_eq!(frame.depth_m.len(), 48 * 48);
+    assert!(frame.segmentation.contains(&SEGMENT_ROBOT));
+    assert!(frame
+        .segmentation
+        .iter()
+        .any(|&s| s >= SEGMENT_FIRST_OBJECT));
+    for (d, s) in frame.depth_m.iter().zip(&frame.segmentation) {
+        if *s == SEGMENT_BACKGROUND {
+            assert!(d.is_infinite());
+        } else {
+            assert!(d.is_finite() && *d > 0.5 && *d < 5.0, "depth {d}");
+        }
+    }
+}
+
+#[test]
+fn random_policy_runs_in_every_mode_without_errors() {
+    for control in ControlMode::ALL {
+        let mut env = Env::new(EnvConfig {
+            render_images: false,
+            control,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        let mut obs = env.reset(Task::SlideBlock, 3).unwrap();
+        let mut policy = RandomPolicy::new(11, 1.0);
+        for _ in 0..25 {
+            let action = policy.act(&obs).unwrap().remove(0);
+            obs = env.step(&action).unwrap().observation;
+            assert!(obs.joint_positions.iter().all(|q| q.is_finite()));
+        }
+    }
+}
+
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn value() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            -10.0f64..10.0,
+            Just(f64::NAN),
+            Just(f64::INFINITY),
+            Just(f64::NEG_INFINITY),
+            Just(1e300),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        /// Whatever a policy sends, the environment answers with a step or an error, never a
+        /// panic, and the joints stay finite and inside their limits.
+        #[test]
+        fn any_command_is_a_step_or_an_error(
+            mode in 0usize..4,
+            commands in prop::collection::vec(prop::collection::vec(value(), 5..9), 1..6),
+        ) {
+            let control = ControlMode::ALL[mode];
+            let mut env = Env::new(EnvConfig { render_images: false, control, ..EnvConfig::default() }).unwrap();
+            env.reset(Task::ReachTarget, 0).unwrap();
+            for values in commands {
+                let steps = env.steps();
+                let (arm, gripper) = values.split_at(values.len() - 1);
+                let action = Action::new(control, arm.to_vec(), gripper[0]);
+                match env.step(&action) {
+                    Ok(out) => {
+                        let robot = env.world().unwrap().robot();
+                        for (q, j) in out.observation.joint_positions.iter().zip(&robot.joints) {
+                            prop_assert!(q.is_finite());
+                            prop_assert!(*q >= j.lower_rad - 0.02 && *q <= j.upper_rad + 0.02);
+                        }
+                    }
+                    Err(_) => prop_assert_eq!(env.steps(), steps),
+                }
+            }
+        }
+    }
+}
