@@ -1,21 +1,28 @@
 //! `llarva`: the LLARVA command line.
 //!
 //! A thin composition of the workspace's libraries: it parses arguments, calls them, and
-//! reports. Today it checks datasets; prediction, training and simulated evaluation join as
-//! their crates land.
+//! reports. It holds no grammar, physics or model code of its own beyond the adapters between
+//! the crates (simulated episodes to dataset records).
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
 mod data;
+mod dataset;
+mod demos;
+mod eval;
 mod image_input;
 mod output;
+mod sim_args;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
 #[derive(Debug, Parser)]
 #[command(name = "llarva", version, about, long_about = None)]
 struct Cli {
+    /// More log output on stderr (-v info, -vv debug, -vvv trace); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -27,12 +34,49 @@ enum Command {
         #[command(subcommand)]
         command: data::DataCommand,
     },
+    /// Record scripted-expert demonstrations in the simulator and write a LLaVA dataset.
+    Demos(demos::DemosArgs),
+    /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
+    Eval(eval::EvalArgs),
+    /// Work with evaluation reports.
+    Report {
+        #[command(subcommand)]
+        command: ReportCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ReportCommand {
+    /// Join the reports of `llarva eval --shard i/n` runs into one table.
+    Merge(eval::MergeArgs),
+}
+
+fn init_logging(verbose: u8) {
+    let level = match verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    init_logging(cli.verbose);
     let result = match cli.command {
         Command::Data { command } => data::run(command),
+        Command::Demos(args) => demos::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Report {
+            command: ReportCommand::Merge(args),
+        } => eval::merge(args).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

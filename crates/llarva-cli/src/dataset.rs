@@ -1,0 +1,205 @@
+//! Simulated episodes to LLaVA records: the bridge between llarva-sim and llarva-prompt.
+//!
+//! For every frame `t` of an episode that has `n` actions after it, one record: the frame as
+//! the image, the last `h` joint positions (zero-padded at the episode's start, as the release
+//! does), the next `n` actions, and the visual trace `P_{t:N}` of the tool centre point,
+//! subsampled the release's way (stride `floor(len / K)`).
+
+use llarva_prompt::{
+    ControlMode as PromptControl, Format, Instruction, Point, Record, RecordId, Response,
+};
+use llarva_sim::{frame_name, ControlMode as SimControl, Episode};
+
+/// How episodes become records.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordOptions {
+    /// Previous states in the instruction (h).
+    pub history: usize,
+    /// Actions in the answer (n).
+    pub steps: usize,
+    /// Whether the answer holds the visual trace.
+    pub trace: bool,
+    /// The release's K: the trace is subsampled with stride `floor(len / K)`.
+    pub trace_points: usize,
+    /// Numbers and order of the texts.
+    pub format: Format,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        RecordOptions {
+            history: 5,
+            steps: 1,
+            trace: true,
+            trace_points: 30,
+            format: Format::default(),
+        }
+    }
+}
+
+/// The instruction's words for a simulator control mode.
+pub fn prompt_control(mode: SimControl) -> PromptControl {
+    match mode {
+        SimControl::JointVelocity => PromptControl::JointVelocity,
+        SimControl::DeltaJointPosition => PromptControl::DeltaJointPosition,
+        SimControl::DeltaEndEffector => PromptControl::DeltaEndEffector,
+        SimControl::JointPosition => PromptControl::AbsoluteJointPosition,
+    }
+}
+
+/// The instruction at step `t` of a rollout whose joint positions so far are `joints`
+/// (`joints[t]` the current one): the last `h` states, zero-padded before the first.
+pub fn instruction_at(
+    robot: &str,
+    control: SimControl,
+    task: &str,
+    joints: &[Vec<f64>],
+    t: usize,
+    options: &RecordOptions,
+) -> Instruction {
+    let dof = joints.first().map_or(0, Vec::len);
+    let history = (0..options.history)
+        .map(|i| {
+            // Position i of the window is step t + 1 - h + i.
+            (t + 1 + i)
+                .checked_sub(options.history)
+                .and_then(|k| joints.get(k))
+                .cloned()
+                .unwrap_or_else(|| vec![0.0; dof])
+        })
+        .collect();
+    Instruction {
+        robot: robot.to_string(),
+        control: prompt_control(control),
+        task: task.to_string(),
+        history,
+        horizon: Some(options.steps),
+        ask_trace: options.trace,
+    }
+}
+
+/// What [`episode_records`] made and skipped.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct RecordCounts {
+    /// Records written.
+    pub records: usize,
+    /// Frames skipped because fewer than `n` actions follow them.
+    pub short_tail: usize,
+    /// Frames skipped because the tool centre point was out of view for the rest of the episode.
+    pub no_trace: usize,
+}
+
+/// The records of one episode whose folder is `folder` (relative to the dataset root, with `/`
+/// separators), ids `"{prefix}_{t}"`. The training phrasing (the first description) is used.
+///
+/// # Errors
+/// When the episode's trace cannot be computed (a broken camera in `episode.json`).
+pub fn episode_records(
+    episode: &Episode,
+    folder: &str,
+    prefix: &str,
+    options: &RecordOptions,
+) -> anyhow::Result<(Vec<Record>, RecordCounts)> {
+    let task = episode.descriptions.first().cloned().unwrap_or_default();
+    let joints: Vec<Vec<f64>> = episode
+        .steps
+        .iter()
+        .map(|s| s.joint_positions.clone())
+        .collect();
+    let actions: Vec<&Vec<f64>> = episode
+        .steps
+        .iter()
+        .filter_map(|s| s.action.as_ref())
+        .collect();
+    let trace = if options.trace {
+        Some(episode.trace()?)
+    } else {
+        None
+    };
+    let mut records = Vec::new();
+    let mut counts = RecordCounts::default();
+    for t in 0..actions.len() {
+        if t + options.steps > actions.len() {
+            counts.short_tail += 1;
+            continue;
+        }
+        let points = match &trace {
+            Some(trace) => {
+                let points: Vec<Point> = trace
+                    .from(t)
+                    .subsample_release(options.trace_points)?
+                    .to_int()
+                    .into_iter()
+                    .map(|p| Point { x: p.x, y: p.y })
+                    .collect();
+                if points.is_empty() {
+                    counts.no_trace += 1;
+                    continue;
+                }
+                Some(points)
+            }
+            None => None,
+        };
+        let instruction = instruction_at(
+            episode.robot.name(),
+            episode.control,
+            &task,
+            &joints,
+            t,
+            options,
+        );
+        let response = Response {
+            trace: points,
+            actions: actions[t..t + options.steps]
+                .iter()
+                .map(|a| (*a).clone())
+                .collect(),
+        };
+        let image = format!("{folder}/front_rgb/{}", frame_name(t));
+        records.push(Record::new(
+            RecordId::Text(format!("{prefix}_{t}")),
+            Some(image),
+            &instruction,
+            &response,
+            &options.format,
+        ));
+        counts.records += 1;
+    }
+    Ok((records, counts))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn history_is_zero_padded_at_the_start() {
+        let joints = vec![vec![1.0, 1.0], vec![2.0, 2.0], vec![3.0, 3.0]];
+        let options = RecordOptions {
+            history: 3,
+            ..RecordOptions::default()
+        };
+        let first = instruction_at(
+            "Franka",
+            SimControl::JointVelocity,
+            "x",
+            &joints,
+            0,
+            &options,
+        );
+        assert_eq!(
+            first.history,
+            vec![vec![0.0, 0.0], vec![0.0, 0.0], vec![1.0, 1.0]]
+        );
+        let last = instruction_at(
+            "Franka",
+            SimControl::JointVelocity,
+            "x",
+            &joints,
+            2,
+            &options,
+        );
+        assert_eq!(last.history, joints);
+        assert_eq!(last.control, PromptControl::JointVelocity);
+    }
+}

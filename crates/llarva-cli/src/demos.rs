@@ -1,0 +1,159 @@
+//! `llarva demos`: scripted-expert episodes and the LLaVA dataset made from them.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use llarva_prompt::{write_dataset, AnswerOrder, Format, Layout};
+use llarva_sim::{record_episode, CameraSpec, Env, EnvConfig, ExpertPolicy};
+use serde::Serialize;
+
+use crate::dataset::{episode_records, RecordCounts, RecordOptions};
+use crate::sim_args::{progress, SceneArgs};
+
+/// Record expert demonstrations and write them as a LLaVA-format dataset.
+///
+/// Writes `OUT/episodes/<task>/<seed>/` (frames and `episode.json`) for each successful
+/// episode, and `OUT/annotations.json`, the records. Failed demos are dropped.
+#[derive(Debug, Args)]
+pub struct DemosArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 10)]
+    episodes: u64,
+    /// The first scene seed; episode e uses seed + e.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Previous joint states in each instruction (h).
+    #[arg(long, default_value_t = 5)]
+    history: usize,
+    /// Actions per answer (n).
+    #[arg(long, default_value_t = 1)]
+    steps: usize,
+    /// Leave the visual trace out of the answers.
+    #[arg(long)]
+    no_trace: bool,
+    /// The release's K: the trace is subsampled with stride floor(len / K).
+    #[arg(long, default_value_t = 30)]
+    trace_points: usize,
+    /// Decimals of the numbers in the texts.
+    #[arg(long, default_value_t = 4)]
+    decimals: u8,
+    /// Write the actions before the trace in each answer.
+    #[arg(long)]
+    actions_first: bool,
+    /// Side of the square camera image, pixels.
+    #[arg(long, default_value_t = 128)]
+    image_size: u32,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct Summary {
+    out: PathBuf,
+    annotations: PathBuf,
+    episodes_kept: usize,
+    episodes_dropped: usize,
+    records: usize,
+    frames_skipped_short_tail: usize,
+    frames_skipped_no_trace: usize,
+}
+
+/// Runs `llarva demos`.
+pub fn run(args: DemosArgs) -> anyhow::Result<()> {
+    let tasks = args.scene.tasks()?;
+    if args.steps == 0 {
+        anyhow::bail!("--steps must be at least 1");
+    }
+    if args.image_size == 0 || args.image_size > 4096 {
+        anyhow::bail!(
+            "--image-size {} must be between 1 and 4096",
+            args.image_size
+        );
+    }
+    let config = EnvConfig {
+        robot: args.scene.robot()?,
+        control: args.scene.control()?,
+        camera: CameraSpec::front().with_size(args.image_size, args.image_size),
+        ..EnvConfig::default()
+    };
+    let options = RecordOptions {
+        history: args.history,
+        steps: args.steps,
+        trace: !args.no_trace,
+        trace_points: args.trace_points.max(1),
+        format: Format {
+            decimals: args.decimals,
+            order: if args.actions_first {
+                AnswerOrder::ActionsFirst
+            } else {
+                AnswerOrder::TraceFirst
+            },
+        },
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
+    let mut env = Env::new(config)?;
+    let bar = progress(tasks.len() as u64 * args.episodes, "demos", args.json);
+    let mut records = Vec::new();
+    let mut totals = RecordCounts::default();
+    let (mut kept, mut dropped) = (0, 0);
+    for &task in &tasks {
+        for e in 0..args.episodes {
+            let seed = args.seed + e;
+            bar.set_message(format!("{task} seed {seed}"));
+            let (episode, outcome) = record_episode(&mut env, &mut ExpertPolicy::new(), task, seed)
+                .with_context(|| format!("recording {task} with seed {seed}"))?;
+            bar.inc(1);
+            if !outcome.success {
+                dropped += 1;
+                tracing::warn!(%task, seed, "the expert failed; demo dropped");
+                continue;
+            }
+            let folder = format!("episodes/{task}/{seed:06}");
+            episode.save(args.out.join(&folder))?;
+            let (mut new, counts) =
+                episode_records(&episode, &folder, &format!("{task}_{seed}"), &options)?;
+            records.append(&mut new);
+            totals.records += counts.records;
+            totals.short_tail += counts.short_tail;
+            totals.no_trace += counts.no_trace;
+            kept += 1;
+        }
+    }
+    bar.finish_and_clear();
+    let annotations = args.out.join("annotations.json");
+    write_dataset(&annotations, &records, Layout::Array)?;
+    let summary = Summary {
+        out: args.out.clone(),
+        annotations,
+        episodes_kept: kept,
+        episodes_dropped: dropped,
+        records: totals.records,
+        frames_skipped_short_tail: totals.short_tail,
+        frames_skipped_no_trace: totals.no_trace,
+    };
+    crate::output::print(|out| {
+        if args.json {
+            serde_json::to_writer_pretty(&mut *out, &summary)?;
+            writeln!(out)
+        } else {
+            writeln!(
+                out,
+                "{} episodes kept, {} dropped (expert failed); {} records in {}",
+                summary.episodes_kept,
+                summary.episodes_dropped,
+                summary.records,
+                summary.annotations.display()
+            )
+        }
+    })
+    .context("writing the summary")?;
+    Ok(())
+}

@@ -1,0 +1,166 @@
+//! End-to-end: `llarva demos` writes a dataset that `llarva data check` accepts, and
+//! `llarva eval --sim` reports success rates that shards merge back into.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn llarva(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_llarva"))
+        .args(args)
+        .output()
+        .expect("the llarva binary runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn path(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn demos_write_a_dataset_that_checks_clean() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos");
+    let run = llarva(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--image-size",
+        "64",
+        "--json",
+        "--out",
+        path(&out),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(summary["episodes_kept"], 2);
+    let records = summary["records"].as_u64().unwrap();
+    assert!(records > 10, "{summary}");
+
+    let annotations = out.join("annotations.json");
+    let check = llarva(&[
+        "data",
+        "check",
+        path(&annotations),
+        "--image-root",
+        path(&out),
+    ]);
+    assert!(check.status.success(), "{}", text(&check.stdout));
+    assert_eq!(text(&check.stdout), format!("{records} ok, 0 failed\n"));
+
+    // Every record asks for the trace and answers with one, inside the 64-pixel image.
+    let samples = llarva_prompt::read_dataset(&annotations).unwrap();
+    for sample in samples {
+        let sample = sample.unwrap();
+        assert_eq!(sample.instruction.history.len(), 5);
+        assert!(sample.instruction.ask_trace);
+        let response = sample.response.unwrap();
+        let size = llarva_prompt::ImageSize {
+            width: 64,
+            height: 64,
+        };
+        response.check(&sample.instruction, Some(size)).unwrap();
+        assert_eq!(response.actions[0].len(), 8);
+    }
+}
+
+#[test]
+fn eval_reports_success_and_shards_merge() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole.json");
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "expert",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--json",
+        path(&whole),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let table = text(&run.stdout);
+    assert!(table.contains("reach_target"), "{table}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&whole).unwrap()).unwrap();
+    assert_eq!(report["runs"].as_array().unwrap().len(), 4);
+    let row = &report["summary"][0];
+    assert_eq!(row["task"], "reach_target");
+    assert_eq!(row["episodes"], 4);
+    assert_eq!(row["success_mean_pct"], 100.0);
+
+    let mut shards = Vec::new();
+    for i in 0..2 {
+        let shard = dir.path().join(format!("shard{i}.json"));
+        let run = llarva(&[
+            "eval",
+            "--sim",
+            "--task",
+            "reach_target",
+            "--episodes",
+            "2",
+            "--seeds",
+            "2",
+            "--shard",
+            &format!("{i}/2"),
+            "--json",
+            path(&shard),
+        ]);
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        shards.push(shard);
+    }
+    let merged = llarva(&[
+        "report",
+        "merge",
+        path(&shards[0]),
+        path(&shards[1]),
+        "--json",
+    ]);
+    assert!(merged.status.success(), "{}", text(&merged.stderr));
+    let merged: serde_json::Value = serde_json::from_slice(&merged.stdout).unwrap();
+    assert_eq!(merged["runs"].as_array().unwrap().len(), 4);
+    assert_eq!(merged["summary"][0]["success_mean_pct"], 100.0);
+    assert_eq!(
+        merged["summary"][0]["per_seed_pct"],
+        report["summary"][0]["per_seed_pct"]
+    );
+
+    // The same shard twice is an error, not a silently doubled count.
+    let twice = llarva(&["report", "merge", path(&shards[0]), path(&shards[0])]);
+    assert_eq!(twice.status.code(), Some(2));
+    assert!(text(&twice.stderr).contains("two reports"));
+}
+
+#[test]
+fn bad_arguments_are_one_clear_error() {
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--task",
+        "fly_to_the_moon",
+        "--episodes",
+        "1",
+    ]);
+    assert_eq!(run.status.code(), Some(2));
+    let stderr = text(&run.stderr);
+    assert!(stderr.contains("fly_to_the_moon"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let run = llarva(&["eval", "--sim", "--shard", "3/2", "--episodes", "1"]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(text(&run.stderr).contains("--shard"));
+
+    let run = llarva(&["eval", "--task", "reach_target"]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(text(&run.stderr).contains("--sim"));
+}
