@@ -45,7 +45,6 @@
 //! - `json` (default): [`read_dataset`], [`parse_dataset`] and [`write_dataset`], with
 //!   `serde_json`. Without it the crate depends on nom, serde and thiserror only.
 #![warn(missing_docs)]
-#![cfg_attr(docsrs, feature(doc_cfg))]
 
 mod error;
 mod format;
