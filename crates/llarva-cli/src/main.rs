@@ -14,6 +14,7 @@ mod demos;
 mod eval;
 mod image_input;
 mod output;
+mod predict;
 mod sim_args;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
@@ -34,6 +35,8 @@ enum Command {
         #[command(subcommand)]
         command: data::DataCommand,
     },
+    /// Predict the visual trace and the next actions for one camera image.
+    Predict(predict::PredictArgs),
     /// Record scripted-expert demonstrations in the simulator and write a LLaVA dataset.
     Demos(demos::DemosArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
     init_logging(cli.verbose);
     let result = match cli.command {
         Command::Data { command } => data::run(command),
+        Command::Predict(args) => predict::run(args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => demos::run(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {

@@ -1,0 +1,156 @@
+//! `llarva predict`: one image and one instruction in, the answer out.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use llarva_model::Llarva;
+use llarva_prompt::{ControlMode, Format, Instruction, Response};
+use llarva_trace::draw::{overlay, save_png, OverlayStyle};
+use llarva_trace::{IntPixel, Trace};
+use serde::Serialize;
+
+use crate::image_input::load_rgb;
+
+/// Predict the visual trace and the next actions for one camera image.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// The camera image: PNG or JPEG, any size, RGB, RGBA or grey, 8 or 16 bit.
+    image: PathBuf,
+    /// The task in words, e.g. "open the top drawer".
+    #[arg(long)]
+    task: String,
+    /// The robot's name, as the instruction writes it.
+    #[arg(long, default_value = "Franka")]
+    robot: String,
+    /// The control mode, as the instruction writes it.
+    #[arg(long, default_value = "joint velocity")]
+    control: String,
+    /// The previous joint states, oldest first, as a JSON list of lists
+    /// (default: five states of 7 zeros, the start of an episode).
+    #[arg(long, conflicts_with = "history_file")]
+    history: Option<String>,
+    /// Read the previous joint states from this JSON file.
+    #[arg(long, value_name = "FILE")]
+    history_file: Option<PathBuf>,
+    /// How many actions to predict (n).
+    #[arg(long, default_value_t = 1)]
+    steps: usize,
+    /// Do not ask for the visual trace.
+    #[arg(long)]
+    no_trace: bool,
+    /// The model folder (config.json, model.safetensors, tokenizer.json).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// A LoRA adapter folder (PEFT layout) to apply on top of the model.
+    #[arg(long, value_name = "DIR")]
+    adapter: Option<PathBuf>,
+    /// Draw the predicted trace on the image and save it as this PNG.
+    #[arg(long, value_name = "PNG")]
+    overlay: Option<PathBuf>,
+    /// Print the answer as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct Prediction<'a> {
+    answer: String,
+    actions: &'a [Vec<f64>],
+    trace: Option<Vec<[i32; 2]>>,
+}
+
+fn read_history(args: &PredictArgs) -> anyhow::Result<Vec<Vec<f64>>> {
+    let (text, source) = match (&args.history, &args.history_file) {
+        (Some(text), _) => (text.clone(), "--history".to_string()),
+        (None, Some(path)) => (
+            std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read --history-file {}", path.display()))?,
+            path.display().to_string(),
+        ),
+        (None, None) => return Ok(vec![vec![0.0; 7]; 5]),
+    };
+    serde_json::from_str(&text).with_context(|| {
+        format!("{source} must be a JSON list of lists of numbers, like [[0.1, 0.2], [0.1, 0.3]]")
+    })
+}
+
+/// Runs `llarva predict`.
+pub fn run(args: PredictArgs) -> anyhow::Result<()> {
+    let history = read_history(&args)?;
+    let instruction = Instruction {
+        robot: args.robot.clone(),
+        control: ControlMode::from_text(&args.control),
+        task: args.task.clone(),
+        history,
+        horizon: Some(args.steps),
+        ask_trace: !args.no_trace,
+    };
+    if args.steps == 0 {
+        anyhow::bail!("--steps must be at least 1");
+    }
+    instruction
+        .check()
+        .context("the previous joint states (--history) are malformed")?;
+    let Some(model_dir) = &args.model else {
+        anyhow::bail!(
+            "no default model is shipped yet: pass --model DIR (a folder with config.json, \
+             model.safetensors and tokenizer.json)"
+        );
+    };
+    if !model_dir.is_dir() {
+        anyhow::bail!("model folder {} does not exist", model_dir.display());
+    }
+    let image = load_rgb(&args.image)?;
+    let device = candle_core::Device::Cpu;
+    let mut model = Llarva::load(model_dir, &device)
+        .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
+    if let Some(adapter) = &args.adapter {
+        model = model.with_adapter_from(adapter).with_context(|| {
+            format!(
+                "cannot apply the adapter in {} to the model in {}",
+                adapter.display(),
+                model_dir.display()
+            )
+        })?;
+    }
+    let response: Response = model
+        .predict(&image, &instruction)
+        .context("prediction failed")?;
+    let answer = response.to_text(&Format::default());
+    let trace: Option<Vec<[i32; 2]>> = response
+        .trace
+        .as_ref()
+        .map(|points| points.iter().map(|p| [p.x, p.y]).collect());
+    if let (Some(path), Some(points)) = (&args.overlay, &trace) {
+        let pixels: Vec<IntPixel> = points.iter().map(|p| IntPixel::new(p[0], p[1])).collect();
+        let predicted = Trace::from_int_pixels(&pixels);
+        // Small camera frames are upscaled so that the trace is legible.
+        let scale = (512 / image.width().max(image.height()).max(1)).clamp(1, 8);
+        let drawn = overlay(&image, None, Some(&predicted), &OverlayStyle::scaled(scale))?;
+        save_png(&drawn, path)?;
+    }
+    let prediction = Prediction {
+        answer,
+        actions: &response.actions,
+        trace,
+    };
+    crate::output::print(|out| {
+        if args.json {
+            serde_json::to_writer_pretty(&mut *out, &prediction)?;
+            return writeln!(out);
+        }
+        writeln!(out, "{}", prediction.answer)?;
+        for (i, action) in prediction.actions.iter().enumerate() {
+            writeln!(out, "action {i}: {action:?}")?;
+        }
+        if let Some(points) = &prediction.trace {
+            writeln!(out, "trace: {} points", points.len())?;
+        }
+        if let Some(path) = &args.overlay {
+            writeln!(out, "overlay written to {}", path.display())?;
+        }
+        Ok(())
+    })
+    .context("writing the prediction")
+}
