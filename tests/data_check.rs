@@ -1,7 +1,11 @@
 //! End-to-end: `llarva data check` on the release's formats and on a file with planted faults.
 
+mod common;
+
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::Output;
+
+use common::llarva;
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -9,15 +13,8 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn llarva(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_llarva"))
-        .args(args)
-        .output()
-        .expect("the llarva binary runs")
-}
-
 fn stdout(output: &Output) -> String {
-    String::from_utf8_lossy(&output.stdout).into_owned()
+    common::text(&output.stdout)
 }
 
 #[test]

@@ -2,25 +2,13 @@
 //! itself, and every bad input as one clear error with a non-zero exit and no panic.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
+use common::{arg as s, llarva, text};
 use llarva_model::{Config, Llarva, LoraConfig, Tokenizer};
-
-fn llarva(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_llarva"))
-        .args(args)
-        .output()
-        .expect("the llarva binary runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// A tiny random model (width `width`, 2 layers, ViT on 32x32) saved in `dir`.
 fn write_model(dir: &Path, width: usize, seed: u64) -> Llarva {

@@ -3,23 +3,9 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn llarva(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_llarva"))
-        .args(args)
-        .output()
-        .expect("the llarva binary runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
-
-fn path(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::{arg as path, llarva, text};
 
 #[test]
 fn demos_write_a_dataset_that_checks_clean() {
