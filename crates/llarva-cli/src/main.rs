@@ -15,6 +15,8 @@ mod eval;
 mod image_input;
 mod output;
 mod predict;
+#[allow(dead_code)] // used by pretrain, fine-tune and eval, landing next
+mod spec;
 mod sim_args;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
