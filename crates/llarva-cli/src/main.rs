@@ -13,11 +13,13 @@ mod dataset;
 mod demos;
 mod eval;
 mod image_input;
+mod models;
 mod output;
+mod plot;
 mod predict;
-#[allow(dead_code)] // used by pretrain, fine-tune and eval, landing next
-mod spec;
 mod sim_args;
+mod spec;
+mod train;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
 #[derive(Debug, Parser)]
@@ -41,6 +43,10 @@ enum Command {
     Predict(predict::PredictArgs),
     /// Record scripted-expert demonstrations in the simulator and write a LLaVA dataset.
     Demos(demos::DemosArgs),
+    /// Step 1: pre-train every weight of a new model on a mix of robots, control modes and tasks.
+    Pretrain(train::PretrainArgs),
+    /// Step 2: fine-tune a LoRA adapter on a pre-trained base for the downstream task(s).
+    FineTune(train::FineTuneArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
     /// Work with evaluation reports.
@@ -79,6 +85,8 @@ fn main() -> ExitCode {
         Command::Data { command } => data::run(command),
         Command::Predict(args) => predict::run(args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => demos::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Pretrain(args) => train::pretrain(args).map(|()| ExitCode::SUCCESS),
+        Command::FineTune(args) => train::fine_tune(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {
             command: ReportCommand::Merge(args),

@@ -4,13 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use llarva_model::Llarva;
 use llarva_prompt::{ControlMode, Format, Instruction, Response};
 use llarva_trace::draw::{overlay, save_png, OverlayStyle};
 use llarva_trace::{IntPixel, Trace};
 use serde::Serialize;
 
 use crate::image_input::load_rgb;
+use crate::spec::PromptSpec;
 
 /// Predict the visual trace and the next actions for one camera image.
 #[derive(Debug, Args)]
@@ -26,16 +26,17 @@ pub struct PredictArgs {
     /// The control mode, as the instruction writes it.
     #[arg(long, default_value = "joint velocity")]
     control: String,
-    /// The previous joint states, oldest first, as a JSON list of lists
-    /// (default: five states of 7 zeros, the start of an episode).
+    /// The previous joint states, oldest first, as a JSON list of lists (default: h states of
+    /// 7 zeros, the start of an episode, with h as the model was trained, else 5).
     #[arg(long, conflicts_with = "history_file")]
     history: Option<String>,
     /// Read the previous joint states from this JSON file.
     #[arg(long, value_name = "FILE")]
     history_file: Option<PathBuf>,
-    /// How many actions to predict (n).
-    #[arg(long, default_value_t = 1)]
-    steps: usize,
+    /// How many actions to predict (n); default: as the model was trained (its
+    /// `llarva_prompt.json`), else 1.
+    #[arg(long)]
+    steps: Option<usize>,
     /// Do not ask for the visual trace.
     #[arg(long)]
     no_trace: bool,
@@ -60,7 +61,7 @@ struct Prediction<'a> {
     trace: Option<Vec<[i32; 2]>>,
 }
 
-fn read_history(args: &PredictArgs) -> anyhow::Result<Vec<Vec<f64>>> {
+fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Vec<f64>>> {
     let (text, source) = match (&args.history, &args.history_file) {
         (Some(text), _) => (text.clone(), "--history".to_string()),
         (None, Some(path)) => (
@@ -68,7 +69,7 @@ fn read_history(args: &PredictArgs) -> anyhow::Result<Vec<Vec<f64>>> {
                 .with_context(|| format!("cannot read --history-file {}", path.display()))?,
             path.display().to_string(),
         ),
-        (None, None) => return Ok(vec![vec![0.0; 7]; 5]),
+        (None, None) => return Ok(vec![vec![0.0; 7]; default_len]),
     };
     serde_json::from_str(&text).with_context(|| {
         format!("{source} must be a JSON list of lists of numbers, like [[0.1, 0.2], [0.1, 0.3]]")
@@ -77,21 +78,6 @@ fn read_history(args: &PredictArgs) -> anyhow::Result<Vec<Vec<f64>>> {
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let history = read_history(&args)?;
-    let instruction = Instruction {
-        robot: args.robot.clone(),
-        control: ControlMode::from_text(&args.control),
-        task: args.task.clone(),
-        history,
-        horizon: Some(args.steps),
-        ask_trace: !args.no_trace,
-    };
-    if args.steps == 0 {
-        anyhow::bail!("--steps must be at least 1");
-    }
-    instruction
-        .check()
-        .context("the previous joint states (--history) are malformed")?;
     let Some(model_dir) = &args.model else {
         anyhow::bail!(
             "no default model is shipped yet: pass --model DIR (a folder with config.json, \
@@ -101,19 +87,25 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     if !model_dir.is_dir() {
         anyhow::bail!("model folder {} does not exist", model_dir.display());
     }
-    let image = load_rgb(&args.image)?;
-    let device = candle_core::Device::Cpu;
-    let mut model = Llarva::load(model_dir, &device)
-        .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
-    if let Some(adapter) = &args.adapter {
-        model = model.with_adapter_from(adapter).with_context(|| {
-            format!(
-                "cannot apply the adapter in {} to the model in {}",
-                adapter.display(),
-                model_dir.display()
-            )
-        })?;
+    let spec = PromptSpec::find(model_dir, args.adapter.as_deref())?;
+    let steps = args.steps.unwrap_or(spec.steps);
+    if steps == 0 {
+        anyhow::bail!("--steps must be at least 1");
     }
+    let history = read_history(&args, spec.history)?;
+    let instruction = Instruction {
+        robot: args.robot.clone(),
+        control: ControlMode::from_text(&args.control),
+        task: args.task.clone(),
+        history,
+        horizon: Some(steps),
+        ask_trace: !args.no_trace,
+    };
+    instruction
+        .check()
+        .context("the previous joint states (--history) are malformed")?;
+    let image = load_rgb(&args.image)?;
+    let model = crate::models::load(model_dir, args.adapter.as_deref())?;
     let response: Response = model
         .predict(&image, &instruction)
         .context("prediction failed")?;

@@ -323,6 +323,32 @@ impl Config {
         }
     }
 
+    /// A very small model for tests and smoke runs, seconds to train: the decoder of
+    /// [`Config::llarva_tiny`] at width 32 with 2 layers and 4 query / 2 key-value heads, and
+    /// a 1-layer ViT of width 32 with patch 16 on 32x32 images (4 image tokens).
+    ///
+    /// ```
+    /// let c = llarva_model::Config::llarva_micro(llarva_model::grammar_vocab_size());
+    /// assert_eq!(c.vision_config.num_patches(), 4);
+    /// c.validate()?;
+    /// # Ok::<(), llarva_model::ModelError>(())
+    /// ```
+    pub fn llarva_micro(vocab_size: usize) -> Config {
+        let mut c = Config::llarva_tiny(vocab_size);
+        c.text_config.hidden_size = 32;
+        c.text_config.intermediate_size = 64;
+        c.text_config.num_hidden_layers = 2;
+        c.text_config.num_attention_heads = 4;
+        c.text_config.num_key_value_heads = Some(2);
+        c.vision_config.hidden_size = 32;
+        c.vision_config.intermediate_size = 64;
+        c.vision_config.num_hidden_layers = 1;
+        c.vision_config.num_attention_heads = 2;
+        c.vision_config.image_size = 32;
+        c.vision_config.patch_size = 16;
+        c
+    }
+
     /// LLaVA-1.5-7B: CLIP ViT-L/14-336 (layer -2), `mlp2x_gelu`, Vicuna-7B, as llava-hf writes it.
     pub fn llava_1_5_7b() -> Config {
         Config {
@@ -339,17 +365,18 @@ impl Config {
         }
     }
 
-    /// A config by preset name: `llarva-tiny` (with the grammar tokenizer's vocabulary) or
-    /// `llava-1.5-7b`.
+    /// A config by preset name: `llarva-tiny` or `llarva-micro` (with the grammar tokenizer's
+    /// vocabulary), or `llava-1.5-7b`.
     ///
     /// # Errors
     /// [`ModelError::Config`] for an unknown name.
     pub fn preset(name: &str) -> Result<Config> {
         match name {
             "llarva-tiny" => Ok(Config::llarva_tiny(crate::tokenizer::grammar_vocab_size())),
+            "llarva-micro" => Ok(Config::llarva_micro(crate::tokenizer::grammar_vocab_size())),
             "llava-1.5-7b" => Ok(Config::llava_1_5_7b()),
             other => Err(ModelError::Config(format!(
-                "unknown preset {other:?}; known: llarva-tiny, llava-1.5-7b"
+                "unknown preset {other:?}; known: llarva-tiny, llarva-micro, llava-1.5-7b"
             ))),
         }
     }

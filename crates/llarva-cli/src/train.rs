@@ -1,0 +1,770 @@
+//! `llarva pretrain` and `llarva fine-tune`: the paper's two training steps.
+//!
+//! Step 1 trains every weight of a fresh model on a mix of robots, control modes and tasks;
+//! step 2 freezes that base and trains a LoRA adapter (and the projector) on the downstream
+//! task(s). Both read LLaVA-format datasets (as `llarva demos` writes them), hold out a few
+//! whole episodes for a validation loss, checkpoint every N steps to `OUT/checkpoints/last`
+//! (so `--resume` continues the same run after an interruption), log one JSON line per step
+//! to `OUT/train_log.jsonl`, and draw `OUT/loss_curve.png` at the end.
+//!
+//! Images are decoded batch by batch rather than held in memory, so a data set of any size
+//! trains in constant memory.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use clap::Args;
+use llarva_model::{
+    Augment, Config, Llarva, LoraConfig, LrSchedule, NormStats, SplitMix64, Tokenizer, TrainConfig,
+    TrainExample, Trainer,
+};
+use llarva_prompt::{read_dataset, Instruction, Response};
+use serde::{Deserialize, Serialize};
+
+use crate::plot::{self, Curve};
+use crate::spec::PromptSpec;
+
+/// Options shared by both training steps.
+#[derive(Debug, Clone, Args)]
+pub struct CommonArgs {
+    /// Dataset files (LLaVA JSON or JSON Lines, as `llarva demos` writes); images are read
+    /// relative to each file's folder.
+    #[arg(long, required = true, num_args = 1.., value_name = "DATASET")]
+    pub data: Vec<PathBuf>,
+    /// The output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Passes over the training records.
+    #[arg(long, default_value_t = 3)]
+    pub epochs: usize,
+    /// Stop after this many optimizer steps in all (instead of the epochs' count).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Peak learning rate (default: 1e-3 for pretrain, 5e-4 for fine-tune).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Records per optimizer step.
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
+    /// Warmup steps (default: 5% of the steps).
+    #[arg(long)]
+    pub warmup: Option<usize>,
+    /// Seed of the initialisation, the split, the shuffle, augmentation and dropout.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write a checkpoint (and compute the validation loss) every this many steps.
+    #[arg(long, default_value_t = 200)]
+    pub checkpoint_every: usize,
+    /// Share of the episodes held out for the validation loss (0 turns it off).
+    #[arg(long, default_value_t = 0.05)]
+    pub val_fraction: f64,
+    /// Validation records used at each evaluation (the first ones of the held-out episodes).
+    #[arg(long, default_value_t = 64)]
+    pub val_records: usize,
+    /// Train without image augmentation.
+    #[arg(long)]
+    pub no_augment: bool,
+    /// Stop after this many steps of this invocation, leaving a checkpoint to `--resume` from
+    /// (for job slots with a time limit).
+    #[arg(long, value_name = "STEPS")]
+    pub stop_after: Option<usize>,
+    /// Continue the run whose checkpoint is in `OUT/checkpoints/last`.
+    #[arg(long, conflicts_with = "overwrite")]
+    pub resume: bool,
+    /// Replace what `OUT` holds.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Step 1: pre-train every weight of a new model.
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// The architecture: `tiny` (llarva-tiny, the default model), `micro` (seconds to train,
+    /// for smoke tests), a preset name, or a `config.json` file.
+    #[arg(long, default_value = "tiny")]
+    config: String,
+}
+
+/// Step 2: fine-tune a LoRA adapter on top of a pre-trained base.
+#[derive(Debug, Args)]
+pub struct FineTuneArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// The pre-trained model folder (from `llarva pretrain`).
+    #[arg(long)]
+    base: PathBuf,
+    /// The adapter's rank.
+    #[arg(long, default_value_t = 16)]
+    lora_r: usize,
+    /// The adapter's scale numerator (the update is scaled by alpha / r).
+    #[arg(long, default_value_t = 32.0)]
+    lora_alpha: f64,
+}
+
+/// One training record, its image decoded when its batch comes.
+#[derive(Debug, Clone)]
+struct Item {
+    image: PathBuf,
+    episode: String,
+    instruction: Instruction,
+    response: Response,
+}
+
+/// Reads every dataset; the first bad record or missing image is an error naming it.
+fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
+    let mut items = Vec::new();
+    for path in paths {
+        let records = read_dataset(path)
+            .with_context(|| format!("cannot read the dataset {}", path.display()))?;
+        let root = path.parent().unwrap_or(Path::new("."));
+        let mut failures = 0usize;
+        let mut first_failure = None;
+        for record in records {
+            match record {
+                Ok(sample) => {
+                    let Some(response) = sample.response else {
+                        continue;
+                    };
+                    let Some(relative) = sample.image else {
+                        bail!(
+                            "{}: record {} has no image; training needs one per record",
+                            path.display(),
+                            sample.id
+                        );
+                    };
+                    let image = root.join(&relative);
+                    if !image.is_file() {
+                        bail!(
+                            "{}: record {} names the image {}, which does not exist",
+                            path.display(),
+                            sample.id,
+                            image.display()
+                        );
+                    }
+                    // Records of one episode share their image's grandparent folder
+                    // (`episodes/<task>/<seed>/front_rgb/<frame>.png`).
+                    let episode = Path::new(&relative)
+                        .parent()
+                        .and_then(Path::parent)
+                        .map(|p| format!("{}:{}", path.display(), p.display()))
+                        .unwrap_or_else(|| format!("{}:{relative}", path.display()));
+                    items.push(Item {
+                        image,
+                        episode,
+                        instruction: sample.instruction,
+                        response,
+                    });
+                }
+                Err(err) => {
+                    failures += 1;
+                    first_failure.get_or_insert(err);
+                }
+            }
+        }
+        if let Some(err) = first_failure {
+            bail!(
+                "{}: {failures} record(s) do not parse, the first: {err} (run `llarva data check {}`)",
+                path.display(),
+                path.display()
+            );
+        }
+    }
+    if items.is_empty() {
+        bail!("the datasets hold no record with an answer to train on");
+    }
+    Ok(items)
+}
+
+/// Splits by episode: a seeded choice of whole episodes is held out.
+fn split(items: Vec<Item>, fraction: f64, seed: u64) -> (Vec<Item>, Vec<Item>) {
+    let mut episodes: Vec<String> = items.iter().map(|i| i.episode.clone()).collect();
+    episodes.sort();
+    episodes.dedup();
+    let held = if fraction <= 0.0 || episodes.len() < 2 {
+        0
+    } else {
+        ((episodes.len() as f64 * fraction).round() as usize).clamp(1, episodes.len() - 1)
+    };
+    let mut rng = SplitMix64::new(seed ^ 0x5EED_5A17);
+    for i in (1..episodes.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        episodes.swap(i, j);
+    }
+    let val: std::collections::HashSet<&String> = episodes[..held].iter().collect();
+    let (val_items, train_items): (Vec<Item>, Vec<Item>) =
+        items.into_iter().partition(|i| val.contains(&i.episode));
+    (train_items, val_items)
+}
+
+/// The records of step `step`: a seeded shuffle per epoch, in batches.
+fn batch_indices(len: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
+    let per_epoch = len.div_ceil(batch).max(1);
+    let (epoch, index) = (step / per_epoch, step % per_epoch);
+    let mut order: Vec<usize> = (0..len).collect();
+    let mut rng = SplitMix64::new(seed ^ (epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    for i in (1..order.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    order
+        .chunks(batch)
+        .nth(index)
+        .map(<[usize]>::to_vec)
+        .unwrap_or_default()
+}
+
+fn examples(model: &Llarva, items: &[&Item]) -> anyhow::Result<Vec<TrainExample>> {
+    items
+        .iter()
+        .map(|item| {
+            let image = crate::image_input::load_rgb(&item.image)
+                .with_context(|| format!("cannot read {}", item.image.display()))?;
+            model
+                .example_from_image(image, &item.instruction, &item.response)
+                .with_context(|| {
+                    format!("cannot make a training example of {}", item.image.display())
+                })
+        })
+        .collect()
+}
+
+/// Mean loss over the validation records, in batches.
+fn validation_loss(
+    model: &Llarva,
+    val: &[Item],
+    limit: usize,
+    batch: usize,
+) -> anyhow::Result<Option<f32>> {
+    if val.is_empty() || limit == 0 {
+        return Ok(None);
+    }
+    // Spread the records over the held-out episodes rather than taking the first episode's.
+    let stride = (val.len() / limit).max(1);
+    let chosen: Vec<&Item> = val.iter().step_by(stride).take(limit).collect();
+    let (mut sum, mut count) = (0f64, 0usize);
+    for chunk in chosen.chunks(batch.max(1)) {
+        let batch = examples(model, chunk)?;
+        let loss = model.loss(&batch)?.to_scalar::<f32>()?;
+        sum += f64::from(loss) * chunk.len() as f64;
+        count += chunk.len();
+    }
+    Ok(Some((sum / count as f64) as f32))
+}
+
+/// What the data file of a checkpoint records, to refuse resuming on other data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct RunData {
+    datasets: Vec<PathBuf>,
+    train_records: usize,
+    val_records: usize,
+}
+
+/// One line of `val_log.jsonl`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+struct ValPoint {
+    step: usize,
+    loss: f32,
+}
+
+/// What a training run did (`OUT/training.json`, and `--json`).
+#[derive(Debug, Clone, Serialize)]
+struct Summary {
+    command: &'static str,
+    out: PathBuf,
+    base: Option<PathBuf>,
+    datasets: Vec<PathBuf>,
+    train_records: usize,
+    val_records: usize,
+    trainable_parameters: usize,
+    steps: usize,
+    batch_size: usize,
+    peak_lr: f64,
+    final_train_loss: Option<f32>,
+    final_val_loss: Option<f32>,
+    wall_time_s: f64,
+    samples_per_s: f64,
+    resumed_from_step: Option<usize>,
+    loss_curve: PathBuf,
+}
+
+/// How a fresh run builds its model.
+enum Start<'a> {
+    Pretrain(&'a str),
+    FineTune { base: &'a Path, lora: LoraConfig },
+}
+
+/// Prepares `OUT`: refuses to clobber a previous run unless asked.
+fn prepare_out(common: &CommonArgs) -> anyhow::Result<()> {
+    let out = &common.out;
+    if common.resume {
+        if !out.join("checkpoints/last").is_dir() {
+            bail!(
+                "--resume: {} holds no checkpoint (checkpoints/last)",
+                out.display()
+            );
+        }
+        return Ok(());
+    }
+    let occupied = out
+        .read_dir()
+        .map(|mut entries| entries.next().is_some())
+        .unwrap_or(false);
+    if occupied {
+        if !common.overwrite {
+            bail!(
+                "the output folder {} is not empty; pass --resume to continue its run, --overwrite to replace it, or choose another --out",
+                out.display()
+            );
+        }
+        for name in [
+            "checkpoints",
+            "train_log.jsonl",
+            "val_log.jsonl",
+            "loss_curve.png",
+        ] {
+            let path = out.join(name);
+            if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+                    .with_context(|| format!("cannot remove {}", path.display()))?;
+            } else if path.exists() {
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("cannot remove {}", path.display()))?;
+            }
+        }
+    }
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create the output folder {}", out.display()))
+}
+
+fn config_for(name: &str) -> anyhow::Result<Config> {
+    let preset = match name {
+        "tiny" => "llarva-tiny",
+        "micro" => "llarva-micro",
+        other => other,
+    };
+    if Path::new(preset).is_file() {
+        return Config::from_file(preset).with_context(|| format!("--config {preset}"));
+    }
+    Config::preset(preset).with_context(|| format!("--config {name:?}: not a preset or a file"))
+}
+
+/// Statistics for the pairs of robot and control mode in `items` that `known` lacks.
+fn extend_stats(known: Option<&NormStats>, items: &[Item]) -> NormStats {
+    let fresh = NormStats::from_samples(items.iter().map(|i| (&i.instruction, &i.response)));
+    let mut stats = known.cloned().unwrap_or_default();
+    for (key, value) in fresh.robots {
+        stats.robots.entry(key).or_insert(value);
+    }
+    stats
+}
+
+fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
+    let command = match start {
+        Start::Pretrain(_) => "pretrain",
+        Start::FineTune { .. } => "fine-tune",
+    };
+    if common.batch_size == 0 {
+        bail!("--batch-size must be at least 1");
+    }
+    if !(0.0..1.0).contains(&common.val_fraction) {
+        bail!("--val-fraction {} must be in [0, 1)", common.val_fraction);
+    }
+    if common.checkpoint_every == 0 {
+        bail!("--checkpoint-every must be at least 1");
+    }
+    let fresh_config = match start {
+        Start::Pretrain(name) if !common.resume => Some(config_for(name)?),
+        _ => None,
+    };
+    prepare_out(common)?;
+    let out = &common.out;
+    let items = read_items(&common.data)?;
+    let (train, val) = split(items, common.val_fraction, common.seed);
+    if train.is_empty() {
+        bail!("no training records are left after the validation split");
+    }
+    let run_data = RunData {
+        datasets: common.data.clone(),
+        train_records: train.len(),
+        val_records: val.len(),
+    };
+    let ckpt = out.join("checkpoints/last");
+    let device = Device::Cpu;
+    let log = out.join("train_log.jsonl");
+    let (model, mut trainer, resumed) = if common.resume {
+        let saved: RunData = serde_json::from_str(
+            &std::fs::read_to_string(ckpt.join("run_data.json"))
+                .with_context(|| format!("cannot read {}", ckpt.join("run_data.json").display()))?,
+        )
+        .with_context(|| format!("{} is not valid", ckpt.join("run_data.json").display()))?;
+        if (saved.train_records, saved.val_records)
+            != (run_data.train_records, run_data.val_records)
+        {
+            bail!(
+                "the checkpoint in {} was trained on {} + {} records ({}), but --data gives {} + {}; resume with the same data",
+                ckpt.display(),
+                saved.train_records,
+                saved.val_records,
+                saved
+                    .datasets
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                run_data.train_records,
+                run_data.val_records
+            );
+        }
+        let (model, trainer) = Trainer::resume(&ckpt, &device)
+            .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
+        let step = trainer.steps();
+        (model, trainer, Some(step))
+    } else {
+        let mut model = match &start {
+            Start::Pretrain(name) => {
+                let config = match fresh_config {
+                    Some(config) => config,
+                    None => config_for(name)?,
+                };
+                let tokenizer = Tokenizer::grammar()?;
+                Llarva::random(config, tokenizer, common.seed, true, &device)?
+            }
+            Start::FineTune { base, lora } => {
+                let base_model = Llarva::load(base, &device)
+                    .with_context(|| format!("cannot load the base model in {}", base.display()))?;
+                if base_model.adapter().is_some() {
+                    bail!(
+                        "{} holds an adapter already; fine-tune a base model (its adapter would be merged)",
+                        base.display()
+                    );
+                }
+                base_model.with_new_adapter(lora.clone(), common.seed)?
+            }
+        };
+        let stats = extend_stats(model.stats(), &train);
+        model.set_stats(Some(stats));
+        let steps_per_epoch = train.len().div_ceil(common.batch_size);
+        let total = common
+            .max_steps
+            .unwrap_or(common.epochs * steps_per_epoch)
+            .max(1);
+        let peak = common.lr.unwrap_or(match start {
+            Start::Pretrain(_) => 1e-3,
+            Start::FineTune { .. } => 5e-4,
+        });
+        let config = TrainConfig {
+            schedule: LrSchedule {
+                peak,
+                warmup_steps: common.warmup.unwrap_or(total / 20).clamp(1, total),
+                total_steps: total,
+                min_ratio: 0.1,
+            },
+            batch_size: common.batch_size,
+            seed: common.seed,
+            augment: (!common.no_augment).then(Augment::default),
+            log: Some(log.clone()),
+            ..TrainConfig::default()
+        };
+        let trainer = Trainer::new(&model, config)?;
+        (model, trainer, None)
+    };
+    let total = trainer.config().schedule.total_steps;
+    let batch_size = trainer.config().batch_size;
+    let seed = trainer.config().seed;
+    let peak_lr = trainer.config().schedule.peak;
+    let trainable: usize = model
+        .trainable_vars()
+        .iter()
+        .map(|v| v.as_tensor().elem_count())
+        .sum();
+    tracing::info!(
+        train = train.len(),
+        val = val.len(),
+        total,
+        trainable,
+        "training"
+    );
+    let val_log = out.join("val_log.jsonl");
+    let bar = crate::sim_args::progress(total as u64, command, common.json);
+    bar.set_position(trainer.steps() as u64);
+    let started = Instant::now();
+    let first_step = trainer.steps();
+    let mut last_loss = None;
+    let mut last_val = None;
+    let save = |trainer: &Trainer, model: &Llarva| -> anyhow::Result<()> {
+        trainer
+            .save_checkpoint(model, &ckpt)
+            .with_context(|| format!("cannot write the checkpoint {}", ckpt.display()))?;
+        llarva_model::write_atomic(
+            &ckpt.join("run_data.json"),
+            serde_json::to_string_pretty(&run_data)?.as_bytes(),
+        )?;
+        Ok(())
+    };
+    while trainer.steps() < total {
+        let step = trainer.steps();
+        let chosen: Vec<&Item> = batch_indices(train.len(), batch_size, seed, step)
+            .into_iter()
+            .map(|i| &train[i])
+            .collect();
+        let batch = examples(&model, &chosen)?;
+        let report = trainer
+            .step(&model, &batch)
+            .with_context(|| format!("training step {step}"))?;
+        if !report.loss.is_finite() {
+            bail!(
+                "the loss became {} at step {step}; lower --lr (now {peak_lr}) and --resume from the last checkpoint",
+                report.loss
+            );
+        }
+        last_loss = Some(report.loss);
+        bar.inc(1);
+        let done = trainer.steps();
+        bar.set_message(format!("loss {:.4} lr {:.2e}", report.loss, report.lr));
+        if done % common.checkpoint_every == 0 || done == total {
+            if let Some(loss) = validation_loss(&model, &val, common.val_records, batch_size)? {
+                append_json_line(&val_log, &ValPoint { step: done, loss })?;
+                last_val = Some(loss);
+                bar.println(format!("step {done}: validation loss {loss:.4}"));
+            }
+            save(&trainer, &model)?;
+        }
+        if common.stop_after == Some(done - first_step) && done < total {
+            save(&trainer, &model)?;
+            bar.finish_and_clear();
+            crate::output::print(|w| {
+                writeln!(
+                    w,
+                    "stopped at step {done} of {total} as asked; the checkpoint is in {}, continue with --resume",
+                    ckpt.display()
+                )
+            })?;
+            return Ok(());
+        }
+    }
+    bar.finish_and_clear();
+    let wall = started.elapsed().as_secs_f64();
+    let steps_run = trainer.steps() - first_step;
+
+    // The trained model (pretrain) or adapter (fine-tune), with its prompt spec.
+    let spec = PromptSpec::from_samples(
+        &train
+            .iter()
+            .map(|i| llarva_prompt::Sample {
+                id: llarva_prompt::RecordId::Number(0),
+                image: None,
+                instruction: i.instruction.clone(),
+                response: None,
+            })
+            .collect::<Vec<_>>(),
+    );
+    let base = match start {
+        Start::Pretrain(_) => {
+            model
+                .save(out)
+                .with_context(|| format!("cannot save the model in {}", out.display()))?;
+            None
+        }
+        Start::FineTune { base, .. } => {
+            model
+                .save_adapter(out)
+                .with_context(|| format!("cannot save the adapter in {}", out.display()))?;
+            // The statistics the adapter was trained with, which may add robots and control
+            // modes to the base's.
+            if let Some(stats) = model.stats() {
+                llarva_model::write_atomic(
+                    &out.join("normalization.json"),
+                    serde_json::to_string_pretty(stats)?.as_bytes(),
+                )?;
+            }
+            Some(base.to_path_buf())
+        }
+    };
+    spec.write(out)?;
+    let curve_path = out.join("loss_curve.png");
+    let train_curve = read_curve(&log)?;
+    let val_curve = read_val(&val_log)?;
+    plot::loss_curve(
+        &curve_path,
+        &format!("llarva {command}: {}", out.display()),
+        &[
+            Curve {
+                name: "train",
+                points: train_curve,
+                smooth: true,
+            },
+            Curve {
+                name: "validation",
+                points: val_curve,
+                smooth: false,
+            },
+        ],
+    )
+    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
+    let summary = Summary {
+        command,
+        out: out.clone(),
+        base,
+        datasets: common.data.clone(),
+        train_records: train.len(),
+        val_records: val.len(),
+        trainable_parameters: trainable,
+        steps: trainer.steps(),
+        batch_size,
+        peak_lr,
+        final_train_loss: last_loss,
+        final_val_loss: last_val,
+        wall_time_s: wall,
+        samples_per_s: (steps_run * batch_size) as f64 / wall.max(1e-9),
+        resumed_from_step: resumed,
+        loss_curve: curve_path,
+    };
+    llarva_model::write_atomic(
+        &out.join("training.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    crate::output::print(|w| {
+        if common.json {
+            serde_json::to_writer_pretty(&mut *w, &summary)?;
+            writeln!(w)
+        } else {
+            writeln!(
+                w,
+                "{command}: {} steps of {} on {} records ({} held out) in {:.1} s, {:.1} samples/s",
+                summary.steps,
+                batch_size,
+                summary.train_records,
+                summary.val_records,
+                wall,
+                summary.samples_per_s
+            )?;
+            if let Some(loss) = summary.final_train_loss {
+                write!(w, "final train loss {loss:.4}")?;
+                if let Some(val) = summary.final_val_loss {
+                    write!(w, ", validation loss {val:.4}")?;
+                }
+                writeln!(w)?;
+            }
+            writeln!(
+                w,
+                "saved {} in {}; loss curve {}",
+                if summary.base.is_some() {
+                    "the adapter"
+                } else {
+                    "the model"
+                },
+                out.display(),
+                summary.loss_curve.display()
+            )
+        }
+    })?;
+    Ok(())
+}
+
+fn append_json_line<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    writeln!(file, "{}", serde_json::to_string(value)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The step losses of `train_log.jsonl`; a step logged twice (a run resumed from an earlier
+/// checkpoint) keeps its last value.
+fn read_curve(path: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut by_step = BTreeMap::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let report: llarva_model::StepReport = serde_json::from_str(line)
+            .with_context(|| format!("{} has a bad line: {line}", path.display()))?;
+        by_step.insert(report.step + 1, f64::from(report.loss));
+    }
+    Ok(by_step.into_iter().map(|(s, l)| (s as f64, l)).collect())
+}
+
+fn read_val(path: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut by_step = BTreeMap::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let point: ValPoint = serde_json::from_str(line)
+            .with_context(|| format!("{} has a bad line: {line}", path.display()))?;
+        by_step.insert(point.step, f64::from(point.loss));
+    }
+    Ok(by_step.into_iter().map(|(s, l)| (s as f64, l)).collect())
+}
+
+/// Runs `llarva pretrain`.
+pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
+    run_training(&args.common, Start::Pretrain(&args.config))
+}
+
+/// Runs `llarva fine-tune`.
+pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
+    if args.lora_r == 0 {
+        bail!("--lora-r must be at least 1");
+    }
+    if !args.common.resume && !args.base.join("config.json").is_file() {
+        bail!(
+            "--base {}: no model there (config.json is missing)",
+            args.base.display()
+        );
+    }
+    run_training(
+        &args.common,
+        Start::FineTune {
+            base: &args.base,
+            lora: LoraConfig::new(args.lora_r, args.lora_alpha),
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn item(episode: &str) -> Item {
+        Item {
+            image: PathBuf::from("x.png"),
+            episode: episode.into(),
+            instruction: Instruction::example(),
+            response: Response::example(),
+        }
+    }
+
+    #[test]
+    fn the_split_holds_out_whole_episodes() {
+        let items: Vec<Item> = (0..40).map(|i| item(&format!("ep{}", i / 4))).collect();
+        let (train, val) = split(items, 0.2, 3);
+        assert_eq!(val.len(), 8);
+        assert_eq!(train.len(), 32);
+        for v in &val {
+            assert!(train.iter().all(|t| t.episode != v.episode));
+        }
+        let (train, val) = split(vec![item("a"), item("a")], 0.5, 0);
+        assert_eq!(
+            (train.len(), val.len()),
+            (2, 0),
+            "one episode cannot be split"
+        );
+    }
+
+    #[test]
+    fn batches_cover_each_epoch_once() {
+        let mut seen: Vec<usize> = (0..3).flat_map(|s| batch_indices(10, 4, 7, s)).collect();
+        seen.sort();
+        assert_eq!(seen, (0..10).collect::<Vec<_>>());
+        assert_ne!(batch_indices(10, 4, 7, 0), batch_indices(10, 4, 7, 3));
+        assert_eq!(batch_indices(10, 4, 7, 5), batch_indices(10, 4, 7, 5));
+    }
+}

@@ -1,0 +1,269 @@
+//! End-to-end: `llarva demos` → `llarva pretrain` (micro config, seconds) → `llarva
+//! fine-tune`, interrupted and resumed → `llarva eval --sim --policy model` with the adapter,
+//! and the report JSON parsed and checked.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+
+use common::{arg as s, llarva, text};
+
+fn ok(args: &[&str]) -> String {
+    let run = llarva(args);
+    assert!(
+        run.status.success(),
+        "llarva {}\n{}",
+        args.join(" "),
+        text(&run.stderr)
+    );
+    text(&run.stdout)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn losses(log: &Path) -> Vec<f64> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn demos_pretrain_fine_tune_resume_and_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let demos = root.join("demos");
+    ok(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--image-size",
+        "32",
+        "--out",
+        s(&demos),
+    ]);
+    let data = demos.join("annotations.json");
+
+    // Step 1: every weight of a micro model.
+    let base = root.join("base");
+    let out = ok(&[
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&base),
+        "--config",
+        "micro",
+        "--max-steps",
+        "6",
+        "--batch-size",
+        "4",
+        "--checkpoint-every",
+        "3",
+        "--val-fraction",
+        "0.5",
+    ]);
+    assert!(out.contains("pretrain: 6 steps"), "{out}");
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "normalization.json",
+        "llarva_prompt.json",
+        "loss_curve.png",
+        "training.json",
+    ] {
+        assert!(
+            base.join(file).is_file(),
+            "{file} missing in {}",
+            base.display()
+        );
+    }
+    let curve = image::open(base.join("loss_curve.png")).unwrap();
+    assert!(curve.width() > 100);
+    let summary = json(&base.join("training.json"));
+    assert_eq!(summary["steps"], 6);
+    assert!(summary["val_records"].as_u64().unwrap() > 0, "{summary}");
+    assert!(summary["final_val_loss"].as_f64().unwrap().is_finite());
+    let spec = json(&base.join("llarva_prompt.json"));
+    assert_eq!(
+        (spec["history"].as_u64(), spec["steps"].as_u64()),
+        (Some(5), Some(1))
+    );
+    assert_eq!(losses(&base.join("train_log.jsonl")).len(), 6);
+
+    // A second run into the same folder refuses to clobber it.
+    let run = llarva(&[
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&base),
+        "--config",
+        "micro",
+    ]);
+    assert_ne!(run.status.code(), Some(0));
+    assert!(
+        text(&run.stderr).contains("--resume"),
+        "{}",
+        text(&run.stderr)
+    );
+
+    // Step 2, in one go and interrupted after 2 steps then resumed: the same loss curve.
+    let fine_tune = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "fine-tune",
+            "--base",
+            s(&base),
+            "--data",
+            s(&data),
+            "--out",
+            s(out),
+            "--max-steps",
+            "5",
+            "--batch-size",
+            "4",
+            "--lora-r",
+            "4",
+            "--checkpoint-every",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        ok(&args)
+    };
+    let whole = root.join("adapter-whole");
+    fine_tune(&whole, &[]);
+    let adapter = root.join("adapter");
+    let out = fine_tune(&adapter, &["--stop-after", "3"]);
+    assert!(out.contains("stopped at step 3 of 5"), "{out}");
+    assert!(!adapter.join("adapter_model.safetensors").exists());
+    fine_tune(&adapter, &["--resume"]);
+    let (a, b) = (
+        losses(&whole.join("train_log.jsonl")),
+        losses(&adapter.join("train_log.jsonl")),
+    );
+    assert_eq!(a.len(), 5);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-4, "{a:?} vs {b:?}");
+    }
+    for file in [
+        "adapter_config.json",
+        "adapter_model.safetensors",
+        "llarva_prompt.json",
+        "loss_curve.png",
+    ] {
+        assert!(adapter.join(file).is_file(), "{file} missing");
+    }
+    assert_eq!(json(&adapter.join("adapter_config.json"))["r"], 4);
+    assert_eq!(json(&adapter.join("training.json"))["resumed_from_step"], 3);
+
+    // Resuming on other data is refused.
+    let run = llarva(&[
+        "fine-tune",
+        "--base",
+        s(&base),
+        "--data",
+        s(&data),
+        "--out",
+        s(&adapter),
+        "--resume",
+        "--val-fraction",
+        "0",
+    ]);
+    assert_ne!(run.status.code(), Some(0));
+    assert!(
+        text(&run.stderr).contains("same data"),
+        "{}",
+        text(&run.stderr)
+    );
+}
+
+#[test]
+fn training_input_errors_are_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let check = |args: &[&str], needle: &str| {
+        let run = llarva(args);
+        let stderr = text(&run.stderr);
+        assert_ne!(run.status.code(), Some(0), "{stderr}");
+        assert!(stderr.starts_with("error: "), "{stderr}");
+        assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    };
+    let missing = root.join("missing.json");
+    let out = root.join("out");
+    check(
+        &["pretrain", "--data", s(&missing), "--out", s(&out)],
+        "missing.json",
+    );
+
+    let broken = root.join("broken.json");
+    std::fs::write(&broken, "[{\"id\": 1, \"conversations\": 3}]").unwrap();
+    check(
+        &["pretrain", "--data", s(&broken), "--out", s(&out)],
+        "broken.json",
+    );
+
+    let no_image = root.join("no_image.json");
+    let record = llarva_prompt::Record::new(
+        llarva_prompt::RecordId::Number(7),
+        Some("frames/0.png".into()),
+        &llarva_prompt::Instruction::example(),
+        &llarva_prompt::Response::example(),
+        &llarva_prompt::Format::default(),
+    );
+    llarva_prompt::write_dataset(&no_image, &[record], llarva_prompt::Layout::Array).unwrap();
+    check(
+        &["pretrain", "--data", s(&no_image), "--out", s(&out)],
+        "frames/0.png",
+    );
+
+    check(
+        &[
+            "pretrain",
+            "--data",
+            s(&no_image),
+            "--out",
+            s(&out),
+            "--config",
+            "huge",
+        ],
+        "huge",
+    );
+    check(
+        &[
+            "fine-tune",
+            "--base",
+            s(&root.join("no-base")),
+            "--data",
+            s(&no_image),
+            "--out",
+            s(&out),
+        ],
+        "no-base",
+    );
+    check(
+        &[
+            "fine-tune",
+            "--base",
+            s(root),
+            "--data",
+            s(&no_image),
+            "--out",
+            s(&out),
+            "--resume",
+        ],
+        "checkpoint",
+    );
+}
