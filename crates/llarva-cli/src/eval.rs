@@ -2,18 +2,38 @@
 //!
 //! Episode `e` of seed `s` plays the scene with seed `EVAL_SEED_BASE + 10_000 s + e`, so that
 //! evaluation scenes never overlap the demo seeds (which start at 0), and a policy's own
-//! randomness is seeded with `s`. The report's source of truth is the list of episode
-//! outcomes; the summary is computed from it, so shards merge exactly.
+//! randomness is seeded with `s`: the same scenes for every policy, so tables compare. The
+//! report's source of truth is the list of episode outcomes; the summary is computed from it,
+//! so shards merge exactly.
+//!
+//! The episode loop is this module's own rather than `llarva_sim::evaluate`, for three things
+//! the library loop does not offer: `--max-steps` (the simulator's step limit is the task's
+//! and has no override), the frames and tool-centre-point positions for `--save-episodes`, and
+//! showing a chunked model policy every observation inside a chunk. It keeps `evaluate`'s
+//! semantics: reset, then ask the policy and apply its chunk one action per control step until
+//! success or the limit.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use llarva_sim::{evaluate, EnvConfig, EpisodeOutcome, ExpertPolicy, Policy, RandomPolicy, Task};
+use image::RgbImage;
+use llarva_model::Llarva;
+use llarva_sim::{
+    Env, EnvConfig, EpisodeOutcome, ExpertPolicy, Observation, Policy, RandomPolicy, SimError, Task,
+};
 use serde::{Deserialize, Serialize};
 
+use crate::dataset::prompt_control;
+use crate::media::{
+    executed_trace, media_paths, predicted_trace, save_gif, save_trace_png, GIF_FPS, GIF_SCALE,
+    TRACE_SCALE,
+};
+use crate::model_policy::{ModelEpisodeStats, ModelPolicy};
 use crate::sim_args::{progress, SceneArgs};
+use crate::spec::PromptSpec;
 
 /// The first scene seed of evaluation episodes.
 pub const EVAL_SEED_BASE: u64 = 1_000_000;
@@ -25,6 +45,8 @@ pub enum PolicyKind {
     Expert,
     /// Uniformly random commands (a lower bound).
     Random,
+    /// A LLARVA model (`--model DIR`, optionally `--adapter DIR`), greedy decoding.
+    Model,
 }
 
 /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
@@ -38,18 +60,36 @@ pub struct EvalArgs {
     /// The policy.
     #[arg(long, value_enum, default_value = "expert")]
     policy: PolicyKind,
+    /// The model folder for `--policy model` (config.json, model.safetensors, tokenizer.json;
+    /// llarva_prompt.json says how it was prompted).
+    #[arg(long, value_name = "DIR")]
+    model: Option<PathBuf>,
+    /// A LoRA adapter folder (PEFT layout) to apply on top of `--model`.
+    #[arg(long, value_name = "DIR")]
+    adapter: Option<PathBuf>,
     /// Episodes per task and seed.
     #[arg(long, default_value_t = 25)]
     episodes: usize,
     /// Seeds; the table shows the mean and spread over them.
     #[arg(long, default_value_t = 5)]
     seeds: usize,
+    /// End each episode after at most N control steps (default: the task's own limit, which
+    /// also caps N).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<usize>,
     /// Run only shard i of n (`i/n`, from 0): every n-th episode, starting at the i-th.
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
     /// Write the report as JSON: to PATH, or to stdout instead of the table.
     #[arg(long, value_name = "PATH", num_args = 0..=1)]
     json: Option<Option<PathBuf>>,
+    /// Also write the table as Markdown to PATH, with the command line that made it.
+    #[arg(long, value_name = "PATH")]
+    report: Option<PathBuf>,
+    /// Write per episode an animated GIF of the frames and a PNG of the traces, as
+    /// DIR/<task>/seed<s>_ep<e>.gif and DIR/<task>/seed<s>_ep<e>_trace.png.
+    #[arg(long, value_name = "DIR")]
+    save_episodes: Option<PathBuf>,
 }
 
 /// One evaluated episode, placed in the grid of seeds and episodes.
@@ -62,6 +102,12 @@ pub struct Run {
     /// What happened.
     #[serde(flatten)]
     pub outcome: EpisodeOutcome,
+    /// Calls to the model (0 for scripted policies and reports from before the field).
+    #[serde(default)]
+    pub predictions: usize,
+    /// Answers that did not parse or had the wrong shape, each replaced by a hold action.
+    #[serde(default)]
+    pub parse_failures: usize,
 }
 
 /// One row of the table.
@@ -79,11 +125,18 @@ pub struct TaskSummary {
     pub per_seed_pct: Vec<f64>,
     /// Mean control steps per episode.
     pub mean_steps: f64,
+    /// Calls to the model over all episodes.
+    #[serde(default)]
+    pub predictions: usize,
+    /// Answers that did not parse or had the wrong shape, over all episodes (must be 0).
+    #[serde(default)]
+    pub parse_failures: usize,
     /// Median over episodes of the policy's time per control step, milliseconds.
     pub policy_ms_per_step_p50: f64,
     /// 95th percentile of the same.
     pub policy_ms_per_step_p95: f64,
-    /// Control steps per second of the environment alone (wall time less policy time).
+    /// Control steps per second of the environment alone (wall time less policy time;
+    /// rendering included).
     pub env_steps_per_s: f64,
 }
 
@@ -92,6 +145,9 @@ pub struct TaskSummary {
 pub struct EvalReport {
     /// The policy's name.
     pub policy: String,
+    /// The model folder (and `+ adapter folder`), for `--policy model`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
     /// The robot.
     pub robot: String,
     /// The control mode.
@@ -100,6 +156,9 @@ pub struct EvalReport {
     pub episodes: usize,
     /// Seeds asked for.
     pub seeds: usize,
+    /// `--max-steps`, when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<usize>,
     /// The shards this report covers (`i/n`), empty for a whole run.
     pub shards: Vec<String>,
     /// Every episode.
@@ -117,11 +176,171 @@ fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
     parsed.with_context(|| format!("--shard {text:?} must be i/n with 0 <= i < n, e.g. 0/4"))
 }
 
+/// A scripted policy; the model policy is built once by [`load_model_policy`].
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
-        PolicyKind::Expert => Box::new(ExpertPolicy::new()),
         PolicyKind::Random => Box::new(RandomPolicy::new(seed_index as u64, 0.5)),
+        PolicyKind::Expert | PolicyKind::Model => Box::new(ExpertPolicy::new()),
     }
+}
+
+/// Loads `--model` (and `--adapter`) and the prompt spec found for them, and warns once when
+/// the evaluation's robot or control mode is not among the ones the model was trained on.
+fn load_model_policy(args: &EvalArgs, config: &EnvConfig) -> anyhow::Result<ModelPolicy> {
+    let Some(model_dir) = &args.model else {
+        anyhow::bail!("--policy model needs --model DIR (no default model ships yet)");
+    };
+    if !model_dir.is_dir() {
+        anyhow::bail!("model folder {} does not exist", model_dir.display());
+    }
+    if let Some(adapter) = &args.adapter {
+        if !adapter.is_dir() {
+            anyhow::bail!("adapter folder {} does not exist", adapter.display());
+        }
+    }
+    let spec = PromptSpec::find(model_dir, args.adapter.as_deref())?;
+    if spec.steps == 0 {
+        anyhow::bail!(
+            "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
+            args.adapter.as_deref().unwrap_or(model_dir).display()
+        );
+    }
+    let device = candle_core::Device::Cpu;
+    let mut model = Llarva::load(model_dir, &device)
+        .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
+    if let Some(adapter) = &args.adapter {
+        model = model.with_adapter_from(adapter).with_context(|| {
+            format!(
+                "cannot apply the adapter in {} to the model in {}",
+                adapter.display(),
+                model_dir.display()
+            )
+        })?;
+    }
+    let control = prompt_control(config.control).to_string();
+    if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
+        let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on {} control, not {control:?}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    let robot = config.robot.name();
+    if !spec.robots.is_empty() && !spec.robots.contains_key(robot) {
+        let known: Vec<&str> = spec.robots.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on the {} robot(s), not the {robot}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    tracing::info!(
+        history = spec.history,
+        steps = spec.steps,
+        trace = spec.trace,
+        "model loaded from {}",
+        model_dir.display()
+    );
+    Ok(ModelPolicy::new(model, spec))
+}
+
+/// One played episode and, when asked for, what it looked like.
+struct Played {
+    outcome: EpisodeOutcome,
+    /// The frames, one per observation (the first before any action); empty unless kept.
+    frames: Vec<RgbImage>,
+    /// The tool-centre-point position at each observation, metres, world frame.
+    tcp_positions_m: Vec<[f64; 3]>,
+}
+
+/// Plays one episode of `task` from `seed`: reset, then ask the policy and apply its chunk one
+/// action per control step until success, the task's step limit, or `max_steps`. `watch` sees
+/// every observation inside a chunk (the policy was not asked about those).
+fn play<P: Policy + ?Sized>(
+    env: &mut Env,
+    policy: &mut P,
+    task: Task,
+    seed: u64,
+    max_steps: Option<usize>,
+    keep_media: bool,
+    mut watch: impl FnMut(&mut P, &Observation),
+) -> Result<Played, SimError> {
+    let started = Instant::now();
+    let mut frames = Vec::new();
+    let mut tcp_positions_m = Vec::new();
+    let mut keep = |observation: &Observation| {
+        if keep_media {
+            if let Some(frame) = &observation.frame {
+                frames.push(frame.rgb.clone());
+            }
+            tcp_positions_m.push(observation.tcp.translation.to_array());
+        }
+    };
+    let mut observation = env.reset(task, seed)?;
+    policy.reset(env)?;
+    keep(&observation);
+    let limit = max_steps.unwrap_or(usize::MAX);
+    let mut policy_time_s = 0.0;
+    let mut success = false;
+    'episode: while env.steps() < limit {
+        let t = Instant::now();
+        let chunk = policy.act(&observation)?;
+        policy_time_s += t.elapsed().as_secs_f64();
+        if chunk.is_empty() {
+            return Err(SimError::EmptyChunk(policy.name().to_owned()));
+        }
+        for action in &chunk {
+            let outcome = env.step(action)?;
+            observation = outcome.observation;
+            keep(&observation);
+            success = outcome.success;
+            if outcome.done || env.steps() >= limit {
+                break 'episode;
+            }
+            watch(policy, &observation);
+        }
+    }
+    Ok(Played {
+        outcome: EpisodeOutcome {
+            task,
+            seed,
+            success,
+            steps: env.steps(),
+            wall_time_s: started.elapsed().as_secs_f64(),
+            policy_time_s,
+            render_time_s: env.render_seconds(),
+        },
+        frames,
+        tcp_positions_m,
+    })
+}
+
+/// Writes the GIF and the trace PNG of one played episode.
+fn save_media(
+    root: &Path,
+    camera: &llarva_sim::Camera,
+    seed_index: usize,
+    episode: usize,
+    played: &Played,
+    stats: Option<&ModelEpisodeStats>,
+) -> anyhow::Result<()> {
+    let paths = media_paths(root, played.outcome.task.name(), seed_index, episode);
+    save_gif(&played.frames, &paths.gif, GIF_SCALE, GIF_FPS)?;
+    let Some(first) = played.frames.first() else {
+        return Ok(());
+    };
+    let executed = executed_trace(camera, &played.tcp_positions_m)?;
+    let predicted = stats
+        .and_then(|s| s.first_trace.as_deref())
+        .map(predicted_trace);
+    save_trace_png(
+        first,
+        &executed,
+        predicted.as_ref(),
+        &paths.trace_png,
+        TRACE_SCALE,
+    )?;
+    tracing::debug!("episode media written to {}", paths.gif.display());
+    Ok(())
 }
 
 /// Runs `llarva eval`.
@@ -131,13 +350,36 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     let tasks = args.scene.tasks()?;
     let shard = args.shard.as_deref().map(parse_shard).transpose()?;
+    if args.max_steps == Some(0) {
+        anyhow::bail!("--max-steps must be at least 1");
+    }
+    let is_model = args.policy == PolicyKind::Model;
+    if !is_model && (args.model.is_some() || args.adapter.is_some()) {
+        anyhow::bail!("--model and --adapter are read only with --policy model");
+    }
     let config = EnvConfig {
         robot: args.scene.robot()?,
         control: args.scene.control()?,
-        // Neither scripted policy looks at images.
-        render_images: false,
+        // The model looks at frames and the media are made of them; the scripted policies
+        // need neither, and physics alone is many times faster.
+        render_images: is_model || args.save_episodes.is_some(),
         ..EnvConfig::default()
     };
+    if let Some(max) = args.max_steps {
+        for task in tasks.iter().filter(|t| t.step_limit() < max) {
+            tracing::warn!(
+                "--max-steps {max} is above {task}'s own limit of {} steps, which the simulator \
+                 keeps",
+                task.step_limit()
+            );
+        }
+    }
+    let mut model_policy = if is_model {
+        Some(load_model_policy(&args, &config)?)
+    } else {
+        None
+    };
+    let mut env = Env::new(config.clone()).context("building the simulator")?;
     // The grid of (task, seed, episode), in a fixed order that shards slice.
     let mut jobs = Vec::new();
     for &task in &tasks {
@@ -153,38 +395,95 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress(jobs.len() as u64, "eval", to_stdout);
+    let keep_media = args.save_episodes.is_some();
     let mut runs = Vec::with_capacity(jobs.len());
     let mut policy_name = String::new();
     for (task, s, e) in jobs {
-        let mut policy = make_policy(args.policy, s);
-        policy_name = policy.name().to_string();
         bar.set_message(format!("{task} seed {s} episode {e}"));
         let scene_seed = EVAL_SEED_BASE + 10_000 * s as u64 + e as u64;
-        let mut outcomes = evaluate(policy.as_mut(), &config, task, &[scene_seed])
-            .with_context(|| format!("evaluating {task} (scene seed {scene_seed})"))?;
-        if let Some(outcome) = outcomes.pop() {
-            runs.push(Run {
-                seed_index: s,
-                episode: e,
-                outcome,
-            });
+        let failed = || format!("evaluating {task} (scene seed {scene_seed})");
+        let (played, stats) = match model_policy.as_mut() {
+            Some(policy) => {
+                policy_name = policy.name().to_string();
+                let played = play(
+                    &mut env,
+                    policy,
+                    task,
+                    scene_seed,
+                    args.max_steps,
+                    keep_media,
+                    |p, observation| p.observe(observation),
+                );
+                let played = match played {
+                    Ok(played) => played,
+                    Err(err) => {
+                        let cause = policy.take_fatal().unwrap_or_else(|| err.into());
+                        return Err(cause.context(failed()));
+                    }
+                };
+                (played, Some(policy.stats().clone()))
+            }
+            None => {
+                let mut policy = make_policy(args.policy, s);
+                policy_name = policy.name().to_string();
+                let played = play(
+                    &mut env,
+                    policy.as_mut(),
+                    task,
+                    scene_seed,
+                    args.max_steps,
+                    keep_media,
+                    |_, _| {},
+                )
+                .with_context(failed)?;
+                (played, None)
+            }
+        };
+        tracing::info!(
+            task = %task,
+            scene_seed,
+            success = played.outcome.success,
+            steps = played.outcome.steps,
+            "episode done"
+        );
+        if let Some(root) = &args.save_episodes {
+            bar.suspend(|| save_media(root, env.camera(), s, e, &played, stats.as_ref()))?;
         }
+        runs.push(Run {
+            seed_index: s,
+            episode: e,
+            outcome: played.outcome,
+            predictions: stats.as_ref().map_or(0, |s| s.predictions),
+            parse_failures: stats.as_ref().map_or(0, |s| s.parse_failures),
+        });
         bar.inc(1);
     }
     bar.finish_and_clear();
     if policy_name.is_empty() {
         policy_name = format!("{:?}", args.policy).to_lowercase();
     }
+    let model = args.model.as_ref().map(|m| match &args.adapter {
+        Some(a) => format!("{} + {}", m.display(), a.display()),
+        None => m.display().to_string(),
+    });
     let report = EvalReport {
         policy: policy_name,
+        model,
         robot: config.robot.name().to_string(),
         control: config.control.name().to_string(),
         episodes: args.episodes,
         seeds: args.seeds,
+        max_steps: args.max_steps,
         shards: args.shard.into_iter().collect(),
         summary: summarize(&runs),
         runs,
     };
+    if let Some(path) = &args.report {
+        write_markdown(&report, path)?;
+    }
+    if let Some(root) = &args.save_episodes {
+        eprintln!("episode media written under {}", root.display());
+    }
     emit(&report, args.json)
 }
 
@@ -271,6 +570,8 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 success_std_pct: std,
                 per_seed_pct,
                 mean_steps: steps as f64 / runs.len() as f64,
+                predictions: runs.iter().map(|r| r.predictions).sum(),
+                parse_failures: runs.iter().map(|r| r.parse_failures).sum(),
                 policy_ms_per_step_p50: percentile(&per_step_ms, 0.5),
                 policy_ms_per_step_p95: percentile(&per_step_ms, 0.95),
                 env_steps_per_s: if env_time > 0.0 {
@@ -283,55 +584,156 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
         .collect()
 }
 
-fn print_table(report: &EvalReport) -> anyhow::Result<()> {
-    crate::output::print(|out| {
-        writeln!(
-            out,
-            "policy {} on {} ({} control), {} episodes x {} seeds per task{}",
-            report.policy,
-            report.robot,
-            report.control,
-            report.episodes,
-            report.seeds,
-            if report.shards.is_empty() {
-                String::new()
-            } else {
-                format!(", shards {}", report.shards.join(" "))
-            }
-        )?;
-        writeln!(
-            out,
-            "{:<15} {:>16} {:>9} {:>11} {:>21} {:>12}",
-            "task", "success %", "episodes", "mean steps", "policy ms/step p50/95", "env steps/s"
-        )?;
-        for row in &report.summary {
-            writeln!(
-                out,
-                "{:<15} {:>16} {:>9} {:>11.1} {:>21} {:>12.0}",
-                row.task.name(),
+/// The table's header cells.
+const COLUMNS: [&str; 7] = [
+    "task",
+    "success %",
+    "episodes",
+    "mean steps",
+    "parse fails",
+    "policy ms/step p50/95",
+    "env steps/s",
+];
+
+/// The line above the table: what was evaluated.
+fn title(report: &EvalReport) -> String {
+    format!(
+        "policy {}{} on {} ({} control), {} episodes x {} seeds per task{}{}",
+        report.policy,
+        report
+            .model
+            .as_ref()
+            .map_or_else(String::new, |m| format!(" ({m})")),
+        report.robot,
+        report.control,
+        report.episodes,
+        report.seeds,
+        report
+            .max_steps
+            .map_or_else(String::new, |n| format!(", at most {n} steps")),
+        if report.shards.is_empty() {
+            String::new()
+        } else {
+            format!(", shards {}", report.shards.join(" "))
+        }
+    )
+}
+
+/// The table's cells, one row per task, then a mean row when there are several tasks. Parse
+/// failures read `failures/predictions`, `-` for a policy that makes no predictions.
+fn table_rows(report: &EvalReport) -> Vec<[String; 7]> {
+    let mut rows: Vec<[String; 7]> = report
+        .summary
+        .iter()
+        .map(|row| {
+            [
+                row.task.name().to_string(),
                 format!("{:.1} ± {:.1}", row.success_mean_pct, row.success_std_pct),
-                row.episodes,
-                row.mean_steps,
+                row.episodes.to_string(),
+                format!("{:.1}", row.mean_steps),
+                if row.predictions == 0 && row.parse_failures == 0 {
+                    "-".to_string()
+                } else {
+                    format!("{}/{}", row.parse_failures, row.predictions)
+                },
                 format!(
                     "{:.3} / {:.3}",
                     row.policy_ms_per_step_p50, row.policy_ms_per_step_p95
                 ),
-                row.env_steps_per_s
-            )?;
+                format!("{:.0}", row.env_steps_per_s),
+            ]
+        })
+        .collect();
+    if report.summary.len() > 1 {
+        let n = report.summary.len() as f64;
+        let mean = report
+            .summary
+            .iter()
+            .map(|r| r.success_mean_pct)
+            .sum::<f64>()
+            / n;
+        let mut last: [String; 7] = Default::default();
+        last[0] = "mean".into();
+        last[1] = format!("{mean:.1}");
+        last[2] = report
+            .summary
+            .iter()
+            .map(|r| r.episodes)
+            .sum::<usize>()
+            .to_string();
+        let (fails, predictions) = report.summary.iter().fold((0, 0), |(f, p), r| {
+            (f + r.parse_failures, p + r.predictions)
+        });
+        if predictions > 0 || fails > 0 {
+            last[4] = format!("{fails}/{predictions}");
         }
-        if report.summary.len() > 1 {
-            let n = report.summary.len() as f64;
-            let mean = report
-                .summary
-                .iter()
-                .map(|r| r.success_mean_pct)
-                .sum::<f64>()
-                / n;
-            writeln!(out, "{:<15} {:>16}", "mean", format!("{mean:.1}"))?;
+        rows.push(last);
+    }
+    rows
+}
+
+fn print_table(report: &EvalReport) -> anyhow::Result<()> {
+    const WIDTHS: [usize; 7] = [15, 16, 9, 11, 12, 21, 12];
+    let line = |cells: &[String]| -> String {
+        let mut text = String::new();
+        for (i, (cell, width)) in cells.iter().zip(WIDTHS).enumerate() {
+            if i == 0 {
+                text.push_str(&format!("{cell:<width$}"));
+            } else {
+                text.push_str(&format!(" {cell:>width$}"));
+            }
+        }
+        text.trim_end().to_string()
+    };
+    crate::output::print(|out| {
+        writeln!(out, "{}", title(report))?;
+        writeln!(out, "{}", line(&COLUMNS.map(String::from)))?;
+        for row in table_rows(report) {
+            writeln!(out, "{}", line(&row))?;
         }
         Ok(())
     })
     .context("writing the table")
+}
+
+/// The command line of this process, shell-quoted where needed, the program as `llarva`.
+fn command_line() -> String {
+    let quote = |arg: String| {
+        let plain = !arg.is_empty()
+            && arg
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
+        if plain {
+            arg
+        } else {
+            format!("'{}'", arg.replace('\'', r"'\''"))
+        }
+    };
+    std::iter::once("llarva".to_string())
+        .chain(std::env::args().skip(1).map(quote))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The report as Markdown: a title, the command in a code block, then the table.
+pub fn markdown(report: &EvalReport, command: &str) -> String {
+    let escape = |cell: &str| cell.replace('|', "\\|");
+    let mut text = format!("## {}\n\n```sh\n{command}\n```\n\n", title(report));
+    text.push_str(&format!("| {} |\n", COLUMNS.join(" | ")));
+    text.push_str("|:--|");
+    text.push_str(&"--:|".repeat(COLUMNS.len() - 1));
+    text.push('\n');
+    for row in table_rows(report) {
+        let cells: Vec<String> = row.iter().map(|c| escape(c)).collect();
+        text.push_str(&format!("| {} |\n", cells.join(" | ")));
+    }
+    text
+}
+
+fn write_markdown(report: &EvalReport, path: &Path) -> anyhow::Result<()> {
+    write_atomic(path, markdown(report, &command_line()).as_bytes())?;
+    eprintln!("table written to {}", path.display());
+    Ok(())
 }
 
 /// Join shard reports.
@@ -357,14 +759,16 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
             None => report,
             Some(mut acc) => {
                 let same = acc.policy == report.policy
+                    && acc.model == report.model
+                    && acc.max_steps == report.max_steps
                     && acc.robot == report.robot
                     && acc.control == report.control
                     && acc.episodes == report.episodes
                     && acc.seeds == report.seeds;
                 if !same {
                     anyhow::bail!(
-                        "{} comes from another evaluation (policy, robot, control, episodes or \
-                         seeds differ from the first report)",
+                        "{} comes from another evaluation (policy, model, robot, control, episodes, \
+                         seeds or step limit differ from the first report)",
                         path.display()
                     );
                 }
@@ -388,4 +792,110 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
     }
     report.summary = summarize(&report.runs);
     emit(&report, args.json)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(seed_index: usize, episode: usize, success: bool, policy_ms: f64) -> Run {
+        Run {
+            seed_index,
+            episode,
+            outcome: EpisodeOutcome {
+                task: Task::ReachTarget,
+                seed: EVAL_SEED_BASE + episode as u64,
+                success,
+                steps: 10,
+                wall_time_s: 1.0,
+                policy_time_s: policy_ms * 10.0 / 1e3,
+                render_time_s: 0.0,
+            },
+            predictions: 10,
+            parse_failures: usize::from(!success),
+        }
+    }
+
+    fn report(runs: Vec<Run>) -> EvalReport {
+        EvalReport {
+            policy: "model".into(),
+            model: Some("m".into()),
+            robot: "Franka".into(),
+            control: "joint velocity".into(),
+            episodes: 2,
+            seeds: 2,
+            max_steps: Some(10),
+            shards: Vec::new(),
+            summary: summarize(&runs),
+            runs,
+        }
+    }
+
+    #[test]
+    fn percentiles_take_the_nearest_rank() {
+        let sorted: Vec<f64> = (1..=20).map(f64::from).collect();
+        assert_eq!(percentile(&sorted, 0.5), 11.0);
+        assert_eq!(percentile(&sorted, 0.95), 19.0);
+        assert_eq!(percentile(&sorted, 0.0), 1.0);
+        assert_eq!(percentile(&sorted, 1.0), 20.0);
+        assert_eq!(percentile(&[], 0.5), 0.0);
+        assert_eq!(percentile(&[3.0], 0.95), 3.0);
+    }
+
+    #[test]
+    fn the_summary_counts_predictions_and_parse_failures() {
+        let report = report(vec![
+            run(0, 0, true, 1.0),
+            run(0, 1, false, 2.0),
+            run(1, 0, true, 3.0),
+            run(1, 1, true, 4.0),
+        ]);
+        let row = &report.summary[0];
+        assert_eq!(row.predictions, 40);
+        assert_eq!(row.parse_failures, 1);
+        assert_eq!(row.per_seed_pct, vec![50.0, 100.0]);
+        assert_eq!(row.success_mean_pct, 75.0);
+        assert!((row.policy_ms_per_step_p50 - 3.0).abs() < 1e-9);
+        assert!((row.policy_ms_per_step_p95 - 4.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn markdown_holds_the_command_and_the_table() {
+        let report = report(vec![run(0, 0, true, 1.0), run(1, 0, false, 1.0)]);
+        let text = markdown(&report, "llarva eval --sim --policy model");
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(
+            lines[0].starts_with("## policy model (m) on Franka"),
+            "{text}"
+        );
+        assert_eq!(lines[2], "```sh");
+        assert_eq!(lines[3], "llarva eval --sim --policy model");
+        assert_eq!(lines[4], "```");
+        assert!(lines[6].starts_with("| task | success % |"), "{text}");
+        assert_eq!(lines[7], "|:--|--:|--:|--:|--:|--:|--:|");
+        assert!(
+            lines[8].starts_with("| reach_target | 50.0 ± 70.7 | 2 | 10.0 | 1/20 |"),
+            "{text}"
+        );
+        assert_eq!(lines.len(), 9);
+    }
+
+    #[test]
+    fn old_reports_without_the_new_fields_still_read() -> anyhow::Result<()> {
+        let old = r#"{"policy": "expert", "robot": "Franka", "control": "joint velocity",
+            "episodes": 1, "seeds": 1, "shards": [],
+            "runs": [{"seed_index": 0, "episode": 0, "task": "reach_target", "seed": 1000000,
+                      "success": true, "steps": 40, "wall_time_s": 0.1, "policy_time_s": 0.01,
+                      "render_time_s": 0.0}],
+            "summary": [{"task": "reach_target", "episodes": 1, "success_mean_pct": 100.0,
+                         "success_std_pct": 0.0, "per_seed_pct": [100.0], "mean_steps": 40.0,
+                         "policy_ms_per_step_p50": 0.25, "policy_ms_per_step_p95": 0.25,
+                         "env_steps_per_s": 444.0}]}"#;
+        let report: EvalReport = serde_json::from_str(old)?;
+        assert_eq!(report.runs[0].parse_failures, 0);
+        assert_eq!(report.summary[0].predictions, 0);
+        assert_eq!(report.max_steps, None);
+        assert_eq!(table_rows(&report)[0][4], "-");
+        Ok(())
+    }
 }

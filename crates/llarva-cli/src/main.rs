@@ -13,11 +13,13 @@ mod dataset;
 mod demos;
 mod eval;
 mod image_input;
+mod media;
+mod model_policy;
 mod output;
 mod predict;
+mod sim_args;
 #[allow(dead_code)] // used by pretrain, fine-tune and eval, landing next
 mod spec;
-mod sim_args;
 
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
 #[derive(Debug, Parser)]

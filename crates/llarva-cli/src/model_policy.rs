@@ -1,0 +1,268 @@
+//! A LLARVA model as a [`Policy`]: the adapter between llarva-model and llarva-sim.
+//!
+//! Each call builds the instruction exactly as `llarva demos` built the training records
+//! ([`instruction_at`] with the model's [`PromptSpec`]: h previous joint states, n actions, the
+//! trace on or off), predicts greedily with the default generation settings, and returns all n
+//! actions of the chunk, which the evaluation loop executes in order before asking again.
+//!
+//! An answer that does not parse, or parses into the wrong shape (not n actions, or an action of
+//! the wrong length or with a non-finite value), does not stop the evaluation: it is counted as
+//! a parse failure, logged at warn with the task, scene seed and step, and replaced by one
+//! *hold* action: zero velocity or zero delta (absolute joint position control: the measured
+//! joints), the gripper kept as it is. Holding is the least surprising thing a robot can do
+//! with no command, and it leaves the next step's observation, and so the next question, as
+//! close as possible to the one that failed. Any other model error (a tensor error, missing
+//! normalization statistics for this robot) would fail at every step, so it ends the
+//! evaluation; [`ModelPolicy::take_fatal`] gives it back with its cause.
+//!
+//! This module holds no model or physics code: it only composes them.
+
+use std::time::Instant;
+
+use image::RgbImage;
+use llarva_model::{GenerationConfig, Llarva, ModelError};
+use llarva_prompt::{Point, Response};
+use llarva_sim::{Action, ControlMode, Env, Observation, Policy, SimError};
+
+use crate::dataset::{instruction_at, RecordOptions};
+use crate::spec::PromptSpec;
+
+/// What one episode of a [`ModelPolicy`] did, for the report and the media.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModelEpisodeStats {
+    /// Calls to the model.
+    pub predictions: usize,
+    /// Answers that did not parse or had the wrong shape (each replaced by a hold action).
+    pub parse_failures: usize,
+    /// Wall time of each call, milliseconds.
+    pub call_ms: Vec<f64>,
+    /// The trace the model predicted at its first call, in pixels of the camera frame.
+    pub first_trace: Option<Vec<Point>>,
+}
+
+/// A [`Llarva`] model driving the simulated robot.
+pub struct ModelPolicy {
+    model: Llarva,
+    spec: PromptSpec,
+    generation: GenerationConfig,
+    /// Measured joint positions, one per control step of this episode (`history[t]` at step t).
+    history: Vec<Vec<f64>>,
+    scene_seed: u64,
+    stats: ModelEpisodeStats,
+    fatal: Option<anyhow::Error>,
+}
+
+impl std::fmt::Debug for ModelPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelPolicy")
+            .field("spec", &self.spec)
+            .field("steps_seen", &self.history.len())
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Why an answer was not usable.
+#[derive(Debug)]
+enum Unusable {
+    /// Counted as a parse failure; the episode goes on with a hold action.
+    Parse(String),
+    /// Ends the evaluation.
+    Fatal(anyhow::Error),
+}
+
+impl ModelPolicy {
+    /// A policy from a loaded model and the prompt it was trained with.
+    pub fn new(model: Llarva, spec: PromptSpec) -> Self {
+        ModelPolicy {
+            model,
+            spec,
+            generation: GenerationConfig::default(),
+            history: Vec::new(),
+            scene_seed: 0,
+            stats: ModelEpisodeStats::default(),
+            fatal: None,
+        }
+    }
+
+    /// Records the measured joints of an observation the policy was not asked to act on (the
+    /// steps inside a chunk), so that the next instruction's history holds every step, as the
+    /// training records did. Calling it for an observation already seen does nothing.
+    pub fn observe(&mut self, observation: &Observation) {
+        // Steps never observed (a loop that only shows the chunk boundaries) are filled with
+        // the nearest later state: the best guess without a library change.
+        while self.history.len() < observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+        if self.history.len() == observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+    }
+
+    /// What the current episode did so far.
+    pub fn stats(&self) -> &ModelEpisodeStats {
+        &self.stats
+    }
+
+    /// The error that stopped the policy, if one did (its `act` then returned an error whose
+    /// text only points here).
+    pub fn take_fatal(&mut self) -> Option<anyhow::Error> {
+        self.fatal.take()
+    }
+
+    fn options(&self) -> RecordOptions {
+        RecordOptions {
+            history: self.spec.history,
+            steps: self.spec.steps,
+            trace: self.spec.trace,
+            ..RecordOptions::default()
+        }
+    }
+
+    /// The n actions of one answer, checked against the environment's shape.
+    fn actions_of(
+        &self,
+        response: &Response,
+        mode: ControlMode,
+        dof: usize,
+    ) -> Result<Vec<Action>, Unusable> {
+        if response.actions.len() != self.spec.steps {
+            return Err(Unusable::Parse(format!(
+                "{} actions in the answer, {} asked for",
+                response.actions.len(),
+                self.spec.steps
+            )));
+        }
+        response
+            .actions
+            .iter()
+            .map(|values| {
+                Action::from_values(mode, values, dof).map_err(|e| Unusable::Parse(e.to_string()))
+            })
+            .collect()
+    }
+
+    fn predict(&mut self, observation: &Observation) -> Result<Vec<Action>, Unusable> {
+        let frame = observation.frame.as_ref().ok_or_else(|| {
+            Unusable::Fatal(anyhow::anyhow!(
+                "the model policy needs camera frames, but the environment renders none"
+            ))
+        })?;
+        let image: &RgbImage = &frame.rgb;
+        let instruction = instruction_at(
+            observation.robot.name(),
+            observation.control,
+            &observation.description,
+            &self.history,
+            observation.step,
+            &self.options(),
+        );
+        let started = Instant::now();
+        let predicted = self
+            .model
+            .predict_with(image, &instruction, &self.generation);
+        self.stats
+            .call_ms
+            .push(1e3 * started.elapsed().as_secs_f64());
+        self.stats.predictions += 1;
+        let response = match predicted {
+            Ok(response) => response,
+            Err(err @ (ModelError::Prompt(_) | ModelError::Generation(_))) => {
+                return Err(Unusable::Parse(err.to_string()))
+            }
+            Err(err) => {
+                return Err(Unusable::Fatal(
+                    anyhow::Error::new(err).context("the model could not predict"),
+                ))
+            }
+        };
+        if self.stats.predictions == 1 {
+            self.stats.first_trace = response.trace.clone();
+        }
+        self.actions_of(
+            &response,
+            observation.control,
+            observation.joint_positions.len(),
+        )
+    }
+}
+
+/// The action that keeps the robot where it is: zero velocity or delta, the measured joints for
+/// absolute joint position control, the gripper as it is.
+pub fn hold_action(observation: &Observation) -> Action {
+    let values = match observation.control {
+        ControlMode::JointPosition => observation.joint_positions.clone(),
+        ControlMode::DeltaEndEffector => vec![0.0; 6],
+        ControlMode::JointVelocity | ControlMode::DeltaJointPosition => {
+            vec![0.0; observation.joint_positions.len()]
+        }
+    };
+    Action::new(observation.control, values, observation.gripper_open)
+}
+
+impl Policy for ModelPolicy {
+    fn name(&self) -> &str {
+        "model"
+    }
+
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        self.history.clear();
+        self.stats = ModelEpisodeStats::default();
+        self.scene_seed = env.scene().map_or(0, |s| s.seed);
+        Ok(())
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        self.observe(observation);
+        match self.predict(observation) {
+            Ok(actions) => Ok(actions),
+            Err(Unusable::Parse(reason)) => {
+                self.stats.parse_failures += 1;
+                tracing::warn!(
+                    task = %observation.task,
+                    scene_seed = self.scene_seed,
+                    step = observation.step,
+                    "unusable answer ({reason}); holding still for one step"
+                );
+                Ok(vec![hold_action(observation)])
+            }
+            Err(Unusable::Fatal(err)) => {
+                self.fatal = Some(err);
+                Err(SimError::EpisodeState("the model policy failed"))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use llarva_sim::{EnvConfig, Task};
+
+    fn observation(control: ControlMode) -> Observation {
+        let mut env = Env::new(EnvConfig {
+            render_images: false,
+            control,
+            ..EnvConfig::default()
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        env.reset(Task::ReachTarget, 0)
+            .unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn hold_actions_have_the_environment_shape_and_keep_the_robot_still() {
+        for control in ControlMode::ALL {
+            let obs = observation(control);
+            let hold = hold_action(&obs);
+            let dof = obs.joint_positions.len();
+            assert!(hold.validate(dof).is_ok(), "{control}");
+            assert_eq!(hold.gripper_open, obs.gripper_open);
+            if control == ControlMode::JointPosition {
+                assert_eq!(hold.values, obs.joint_positions);
+            } else {
+                assert!(hold.values.iter().all(|v| *v == 0.0), "{control}");
+            }
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! End-to-end: `llarva eval --sim --policy model` with a tiny random model the test writes
+//! itself: the report, zero parse failures (constrained decoding keeps even a random model's
+//! answers valid), the episode media, the Markdown table, and clear errors.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+
+use common::{arg as s, llarva, text};
+use llarva_model::{Config, Llarva, Tokenizer};
+
+/// A tiny random model (width 32, 2 layers, ViT on 32x32) saved in `dir`.
+fn write_model(dir: &Path, seed: u64) {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut c = Config::llarva_tiny(tokenizer.vocab_size());
+    c.text_config.hidden_size = 32;
+    c.text_config.intermediate_size = 64;
+    c.text_config.num_hidden_layers = 2;
+    c.text_config.num_attention_heads = 4;
+    c.text_config.num_key_value_heads = Some(2);
+    c.text_config.max_position_embeddings = 2048;
+    c.vision_config.hidden_size = 32;
+    c.vision_config.intermediate_size = 64;
+    c.vision_config.num_hidden_layers = 1;
+    c.vision_config.num_attention_heads = 2;
+    c.vision_config.image_size = 32;
+    c.vision_config.patch_size = 16;
+    let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();
+    model.save(dir).unwrap();
+}
+
+fn assert_clear_error(run: &Output, needle: &str) {
+    assert_ne!(run.status.code(), Some(0));
+    let stderr = text(&run.stderr);
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn a_model_policy_is_evaluated_with_media_and_a_markdown_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    write_model(&model, 1);
+    let json = dir.path().join("out.json");
+    let markdown = dir.path().join("table.md");
+    let media = dir.path().join("media");
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "model",
+        "--model",
+        s(&model),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "5",
+        "--json",
+        s(&json),
+        "--report",
+        s(&markdown),
+        "--save-episodes",
+        s(&media),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let table = text(&run.stdout);
+    assert!(table.contains("reach_target"), "{table}");
+    assert!(table.contains("parse fails"), "{table}");
+
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["policy"], "model");
+    assert_eq!(report["max_steps"], 5);
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for run in runs {
+        assert_eq!(run["steps"], 5, "{run}");
+        assert_eq!(run["parse_failures"], 0, "{run}");
+        // n = 1 (the default prompt spec): one prediction per step.
+        assert_eq!(run["predictions"], 5, "{run}");
+    }
+    let row = &report["summary"][0];
+    assert_eq!(row["parse_failures"], 0);
+    assert_eq!(row["predictions"], 10);
+    assert!(
+        row["policy_ms_per_step_p50"].as_f64().unwrap() > 0.0,
+        "{row}"
+    );
+
+    let md = std::fs::read_to_string(&markdown).unwrap();
+    assert!(
+        md.contains("```sh\nllarva eval --sim --policy model"),
+        "{md}"
+    );
+    assert!(md.contains("| reach_target |"), "{md}");
+    assert!(md.contains("| 0/10 |"), "{md}");
+
+    for e in 0..2 {
+        let gif = media.join(format!("reach_target/seed0_ep{e}.gif"));
+        let file = std::io::BufReader::new(std::fs::File::open(&gif).unwrap());
+        let decoder = image::codecs::gif::GifDecoder::new(file).unwrap();
+        let frames = image::AnimationDecoder::into_frames(decoder)
+            .collect_frames()
+            .unwrap();
+        // The first observation and one per step, each upscaled 2x from 128x128.
+        assert_eq!(frames.len(), 6);
+        assert_eq!(frames[0].buffer().dimensions(), (256, 256));
+        let png = image::open(media.join(format!("reach_target/seed0_ep{e}_trace.png"))).unwrap();
+        assert_eq!((png.width(), png.height()), (512, 512));
+    }
+}
+
+#[test]
+fn scripted_policies_save_media_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let media = dir.path().join("media");
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "expert",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "8",
+        "--json",
+        "--save-episodes",
+        s(&media),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["runs"][0]["steps"], 8);
+    assert_eq!(report["runs"][0]["predictions"], 0);
+    assert!(media.join("reach_target/seed0_ep0.gif").is_file());
+    image::open(media.join("reach_target/seed0_ep0_trace.png")).unwrap();
+}
+
+#[test]
+fn model_policy_errors_are_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = ["eval", "--sim", "--task", "reach_target", "--episodes", "1"];
+    let with = |extra: &[&str]| {
+        let mut args = base.to_vec();
+        args.extend_from_slice(extra);
+        llarva(&args)
+    };
+    assert_clear_error(
+        &with(&["--policy", "model"]),
+        "--policy model needs --model DIR",
+    );
+    let missing = dir.path().join("no-such-model");
+    assert_clear_error(
+        &with(&["--policy", "model", "--model", s(&missing)]),
+        "no-such-model",
+    );
+    // A folder that exists but holds no model names the file it lacks.
+    let empty = dir.path().join("empty-model");
+    std::fs::create_dir(&empty).unwrap();
+    assert_clear_error(
+        &with(&["--policy", "model", "--model", s(&empty)]),
+        "empty-model",
+    );
+    assert_clear_error(
+        &with(&["--policy", "expert", "--model", s(&empty)]),
+        "--policy model",
+    );
+    assert_clear_error(&with(&["--max-steps", "0"]), "--max-steps");
+}
