@@ -118,6 +118,125 @@ fn a_model_policy_is_evaluated_with_media_and_a_markdown_table() {
 }
 
 #[test]
+fn unusable_answers_are_counted_and_held_not_fatal() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    write_model(&model, 2);
+    // The model was trained (so says its prompt spec) on joint velocity only.
+    std::fs::write(
+        model.join("llarva_prompt.json"),
+        r#"{"history": 5, "steps": 1, "trace": false, "controls": {"joint velocity": 10}}"#,
+    )
+    .unwrap();
+    // Delta end-effector actions have 7 values; this model writes 8 (7 joints and the
+    // gripper), so every answer has the wrong shape.
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "model",
+        "--model",
+        s(&model),
+        "--control",
+        "delta end-effector",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "3",
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let stderr = text(&run.stderr);
+    assert_eq!(
+        stderr.matches("trained on joint velocity control").count(),
+        1,
+        "{stderr}"
+    );
+    assert_eq!(stderr.matches("unusable answer").count(), 3, "{stderr}");
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["runs"][0]["steps"], 3);
+    assert_eq!(report["summary"][0]["predictions"], 3);
+    assert_eq!(report["summary"][0]["parse_failures"], 3);
+}
+
+#[test]
+fn a_chunked_model_predicts_once_per_n_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    write_model(&model, 4);
+    std::fs::write(
+        model.join("llarva_prompt.json"),
+        r#"{"history": 3, "steps": 2, "trace": false}"#,
+    )
+    .unwrap();
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "model",
+        "--model",
+        s(&model),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "4",
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["runs"][0]["steps"], 4);
+    assert_eq!(report["runs"][0]["predictions"], 2);
+    assert_eq!(report["runs"][0]["parse_failures"], 0);
+}
+
+#[test]
+fn model_shards_merge_with_their_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    write_model(&model, 3);
+    let mut shards = Vec::new();
+    for i in 0..2 {
+        let shard = dir.path().join(format!("shard{i}.json"));
+        let run = llarva(&[
+            "eval",
+            "--sim",
+            "--policy",
+            "model",
+            "--model",
+            s(&model),
+            "--task",
+            "reach_target",
+            "--episodes",
+            "2",
+            "--seeds",
+            "1",
+            "--max-steps",
+            "2",
+            "--shard",
+            &format!("{i}/2"),
+            "--json",
+            s(&shard),
+        ]);
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        shards.push(shard);
+    }
+    let merged = llarva(&["report", "merge", s(&shards[0]), s(&shards[1]), "--json"]);
+    assert!(merged.status.success(), "{}", text(&merged.stderr));
+    let merged: serde_json::Value = serde_json::from_slice(&merged.stdout).unwrap();
+    assert_eq!(merged["runs"].as_array().unwrap().len(), 2);
+    assert_eq!(merged["summary"][0]["predictions"], 4);
+    assert_eq!(merged["summary"][0]["parse_failures"], 0);
+}
+
+#[test]
 fn scripted_policies_save_media_too() {
     let dir = tempfile::tempdir().unwrap();
     let media = dir.path().join("media");

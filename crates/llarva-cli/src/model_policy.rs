@@ -176,6 +176,12 @@ impl ModelPolicy {
                 ))
             }
         };
+        tracing::debug!(
+            step = observation.step,
+            trace_points = response.trace.as_ref().map_or(0, Vec::len),
+            actions = response.actions.len(),
+            "prediction"
+        );
         if self.stats.predictions == 1 {
             self.stats.first_trace = response.trace.clone();
         }
