@@ -9,10 +9,10 @@ use std::path::Path;
 use std::process::Output;
 
 use common::{arg as s, llarva, text};
-use llarva_model::{Config, Llarva, Tokenizer};
+use llarva_model::{Config, Llarva, LoraConfig, Tokenizer};
 
 /// A tiny random model (width 32, 2 layers, ViT on 32x32) saved in `dir`.
-fn write_model(dir: &Path, seed: u64) {
+fn write_model(dir: &Path, seed: u64) -> Llarva {
     let tokenizer = Tokenizer::grammar().unwrap();
     let mut c = Config::llarva_tiny(tokenizer.vocab_size());
     c.text_config.hidden_size = 32;
@@ -29,6 +29,7 @@ fn write_model(dir: &Path, seed: u64) {
     c.vision_config.patch_size = 16;
     let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();
     model.save(dir).unwrap();
+    model
 }
 
 fn assert_clear_error(run: &Output, needle: &str) {
@@ -164,12 +165,18 @@ fn unusable_answers_are_counted_and_held_not_fatal() {
 }
 
 #[test]
-fn a_chunked_model_predicts_once_per_n_steps() {
+fn a_chunked_adapter_predicts_once_per_n_steps() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 4);
+    let adapter = dir.path().join("adapter");
+    write_model(&model, 4)
+        .with_new_adapter(LoraConfig::new(4, 8.0), 5)
+        .unwrap()
+        .save_adapter(&adapter)
+        .unwrap();
+    // The adapter's prompt spec wins over the model's (which has none: h = 5, n = 1).
     std::fs::write(
-        model.join("llarva_prompt.json"),
+        adapter.join("llarva_prompt.json"),
         r#"{"history": 3, "steps": 2, "trace": false}"#,
     )
     .unwrap();
@@ -180,6 +187,8 @@ fn a_chunked_model_predicts_once_per_n_steps() {
         "model",
         "--model",
         s(&model),
+        "--adapter",
+        s(&adapter),
         "--task",
         "reach_target",
         "--episodes",
@@ -192,6 +201,7 @@ fn a_chunked_model_predicts_once_per_n_steps() {
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["adapter"], s(&adapter));
     assert_eq!(report["runs"][0]["steps"], 4);
     assert_eq!(report["runs"][0]["predictions"], 2);
     assert_eq!(report["runs"][0]["parse_failures"], 0);

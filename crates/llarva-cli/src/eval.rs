@@ -145,9 +145,12 @@ pub struct TaskSummary {
 pub struct EvalReport {
     /// The policy's name.
     pub policy: String,
-    /// The model folder (and `+ adapter folder`), for `--policy model`.
+    /// The model folder, for `--policy model`, as given on the command line.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<String>,
+    /// The adapter folder, as given on the command line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<String>,
     /// The robot.
     pub robot: String,
     /// The control mode.
@@ -462,13 +465,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if policy_name.is_empty() {
         policy_name = format!("{:?}", args.policy).to_lowercase();
     }
-    let model = args.model.as_ref().map(|m| match &args.adapter {
-        Some(a) => format!("{} + {}", m.display(), a.display()),
-        None => m.display().to_string(),
-    });
     let report = EvalReport {
         policy: policy_name,
-        model,
+        model: args.model.as_ref().map(|m| m.display().to_string()),
+        adapter: args.adapter.as_ref().map(|a| a.display().to_string()),
         robot: config.robot.name().to_string(),
         control: config.control.name().to_string(),
         episodes: args.episodes,
@@ -600,10 +600,11 @@ fn title(report: &EvalReport) -> String {
     format!(
         "policy {}{} on {} ({} control), {} episodes x {} seeds per task{}{}",
         report.policy,
-        report
-            .model
-            .as_ref()
-            .map_or_else(String::new, |m| format!(" ({m})")),
+        match (&report.model, &report.adapter) {
+            (Some(m), Some(a)) => format!(" ({m} + adapter {a})"),
+            (Some(m), None) => format!(" ({m})"),
+            _ => String::new(),
+        },
         report.robot,
         report.control,
         report.episodes,
@@ -747,6 +748,16 @@ pub struct MergeArgs {
     json: Option<Option<PathBuf>>,
 }
 
+/// Whether two reports name the same model (or adapter) folder: the same last path component,
+/// so that shards run from different working directories or machines still merge.
+fn same_folder(a: &Option<String>, b: &Option<String>) -> bool {
+    let name = |p: &Option<String>| {
+        p.as_deref()
+            .map(|p| Path::new(p).file_name().map(|n| n.to_os_string()))
+    };
+    name(a) == name(b)
+}
+
 /// Runs `llarva report merge`.
 pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
     let mut merged: Option<EvalReport> = None;
@@ -759,7 +770,8 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
             None => report,
             Some(mut acc) => {
                 let same = acc.policy == report.policy
-                    && acc.model == report.model
+                    && same_folder(&acc.model, &report.model)
+                    && same_folder(&acc.adapter, &report.adapter)
                     && acc.max_steps == report.max_steps
                     && acc.robot == report.robot
                     && acc.control == report.control
@@ -820,6 +832,7 @@ mod tests {
         EvalReport {
             policy: "model".into(),
             model: Some("m".into()),
+            adapter: None,
             robot: "Franka".into(),
             control: "joint velocity".into(),
             episodes: 2,
@@ -829,6 +842,16 @@ mod tests {
             summary: summarize(&runs),
             runs,
         }
+    }
+
+    #[test]
+    fn shards_name_the_same_folder_by_its_last_component() {
+        let some = |p: &str| Some(p.to_string());
+        assert!(same_folder(&some("/a/b/tiny"), &some("tiny")));
+        assert!(same_folder(&some("runs/tiny/"), &some("/x/tiny")));
+        assert!(!same_folder(&some("tiny"), &some("small")));
+        assert!(!same_folder(&some("tiny"), &None));
+        assert!(same_folder(&None, &None));
     }
 
     #[test]
