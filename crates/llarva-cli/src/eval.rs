@@ -450,7 +450,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "episode done"
         );
         if let Some(root) = &args.save_episodes {
-            bar.suspend(|| save_media(root, env.camera(), s, e, &played, stats.as_ref()))?;
+            save_media(root, env.camera(), s, e, &played, stats.as_ref())?;
         }
         runs.push(Run {
             seed_index: s,
@@ -852,6 +852,51 @@ mod tests {
         assert!(!same_folder(&some("tiny"), &some("small")));
         assert!(!same_folder(&some("tiny"), &None));
         assert!(same_folder(&None, &None));
+    }
+
+    #[test]
+    fn the_episode_loop_matches_the_library_loop() -> anyhow::Result<()> {
+        let config = EnvConfig {
+            render_images: false,
+            ..EnvConfig::default()
+        };
+        let mut env = Env::new(config.clone())?;
+        for kind in [PolicyKind::Expert, PolicyKind::Random] {
+            for seed in [EVAL_SEED_BASE, EVAL_SEED_BASE + 10_001] {
+                let ours = play(
+                    &mut env,
+                    make_policy(kind, 1).as_mut(),
+                    Task::ReachTarget,
+                    seed,
+                    None,
+                    false,
+                    |_, _| {},
+                )?
+                .outcome;
+                let library = llarva_sim::evaluate(
+                    make_policy(kind, 1).as_mut(),
+                    &config,
+                    Task::ReachTarget,
+                    &[seed],
+                )?;
+                assert_eq!(ours.steps, library[0].steps, "{kind:?} {seed}");
+                assert_eq!(ours.success, library[0].success, "{kind:?} {seed}");
+            }
+        }
+        // --max-steps ends the episode early.
+        let short = play(
+            &mut env,
+            make_policy(PolicyKind::Random, 0).as_mut(),
+            Task::ReachTarget,
+            EVAL_SEED_BASE,
+            Some(3),
+            true,
+            |_, _| {},
+        )?;
+        assert_eq!(short.outcome.steps, 3);
+        assert_eq!(short.tcp_positions_m.len(), 4);
+        assert!(short.frames.is_empty(), "no frames without rendering");
+        Ok(())
     }
 
     #[test]
