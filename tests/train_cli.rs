@@ -168,6 +168,53 @@ fn demos_pretrain_fine_tune_resume_and_eval() {
     assert_eq!(json(&adapter.join("adapter_config.json"))["r"], 4);
     assert_eq!(json(&adapter.join("training.json"))["resumed_from_step"], 3);
 
+    // The adapter drives the simulated robot; the report is parsed and checked.
+    let report = root.join("report.json");
+    let media = root.join("media");
+    let table = ok(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "model",
+        "--model",
+        s(&base),
+        "--adapter",
+        s(&adapter),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "4",
+        "--json",
+        s(&report),
+        "--save-episodes",
+        s(&media),
+    ]);
+    assert!(table.contains("reach_target"), "{table}");
+    let report = json(&report);
+    assert_eq!(report["policy"], "model");
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for run in runs {
+        assert_eq!(run["task"], "reach_target");
+        assert!(run["steps"].as_u64().unwrap() <= 4, "{run}");
+        assert!(run["success"].is_boolean());
+    }
+    let summary = &report["summary"][0];
+    assert_eq!(summary["episodes"], 2);
+    assert_eq!(summary["parse_failures"], 0, "{summary}");
+    assert!(summary["predictions"].as_u64().unwrap() >= 2, "{summary}");
+    let gif = media.join("reach_target/seed0_ep0.gif");
+    assert!(
+        image::open(&gif).is_ok(),
+        "{} does not decode",
+        gif.display()
+    );
+    assert!(media.join("reach_target/seed0_ep1_trace.png").is_file());
+
     // Resuming on other data is refused.
     let run = llarva(&[
         "fine-tune",

@@ -13,6 +13,8 @@ mod dataset;
 mod demos;
 mod eval;
 mod image_input;
+mod media;
+mod model_policy;
 mod models;
 mod output;
 mod plot;
