@@ -284,9 +284,13 @@ fn model_policy_errors_are_clear() {
         args.extend_from_slice(extra);
         llarva(&args)
     };
+    // Without --model, $LLARVA_MODEL names the default model.
+    let missing_default = dir.path().join("no-such-default");
+    let mut args = base.to_vec();
+    args.extend_from_slice(&["--policy", "model"]);
     assert_clear_error(
-        &with(&["--policy", "model"]),
-        "--policy model needs --model DIR",
+        &common::llarva_env(&args, &[("LLARVA_MODEL", &missing_default)]),
+        "no-such-default",
     );
     let missing = dir.path().join("no-such-model");
     assert_clear_error(

@@ -12,6 +12,16 @@ pub fn llarva(args: &[&str]) -> Output {
         .expect("the llarva binary runs")
 }
 
+/// Runs `llarva` with `args` and the environment variables `envs` set.
+pub fn llarva_env(args: &[&str], envs: &[(&str, &Path)]) -> Output {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_llarva"));
+    command.args(args);
+    for (key, value) in envs {
+        command.env(key, value);
+    }
+    command.output().expect("the llarva binary runs")
+}
+
 /// Bytes as text, lossily.
 pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()

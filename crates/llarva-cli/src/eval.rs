@@ -189,9 +189,7 @@ fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
 /// Loads `--model` (and `--adapter`) and the prompt spec found for them, and warns once when
 /// the evaluation's robot or control mode is not among the ones the model was trained on.
 fn load_model_policy(args: &EvalArgs, config: &EnvConfig) -> anyhow::Result<ModelPolicy> {
-    let Some(model_dir) = &args.model else {
-        anyhow::bail!("--policy model needs --model DIR (no default model ships yet)");
-    };
+    let model_dir = &crate::models::resolve(args.model.as_deref())?;
     let spec = PromptSpec::find(model_dir, args.adapter.as_deref())?;
     if spec.steps == 0 {
         anyhow::bail!(

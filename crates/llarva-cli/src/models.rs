@@ -39,3 +39,33 @@ pub fn load(model_dir: &Path, adapter_dir: Option<&Path>) -> anyhow::Result<Llar
     }
     Ok(model)
 }
+
+/// The environment variable that names the default model folder.
+pub const MODEL_ENV: &str = "LLARVA_MODEL";
+
+/// Where the default model is looked for in a checkout of the repository.
+pub fn checkout_model_dir() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/llarva-tiny")
+}
+
+/// The model folder to use: `--model` when given, else `$LLARVA_MODEL`, else the repository's
+/// `models/llarva-tiny`.
+///
+/// # Errors
+/// When none of them names a model folder, saying where it looked.
+pub fn resolve(model: Option<&Path>) -> anyhow::Result<std::path::PathBuf> {
+    if let Some(dir) = model {
+        return Ok(dir.to_path_buf());
+    }
+    if let Some(dir) = std::env::var_os(MODEL_ENV) {
+        return Ok(dir.into());
+    }
+    let shipped = checkout_model_dir();
+    if shipped.join("config.json").is_file() {
+        return Ok(shipped);
+    }
+    bail!(
+        "no model given and no default model found (${MODEL_ENV} is not set and {} holds none); pass --model DIR, a folder with config.json, model.safetensors and tokenizer.json",
+        shipped.display()
+    )
+}

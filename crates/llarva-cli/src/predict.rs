@@ -40,7 +40,8 @@ pub struct PredictArgs {
     /// Do not ask for the visual trace.
     #[arg(long)]
     no_trace: bool,
-    /// The model folder (config.json, model.safetensors, tokenizer.json).
+    /// The model folder (config.json, model.safetensors, tokenizer.json); default:
+    /// `$LLARVA_MODEL`, else the repository's `models/llarva-tiny`.
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
     /// A LoRA adapter folder (PEFT layout) to apply on top of the model.
@@ -78,12 +79,7 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let Some(model_dir) = &args.model else {
-        anyhow::bail!(
-            "no default model is shipped yet: pass --model DIR (a folder with config.json, \
-             model.safetensors and tokenizer.json)"
-        );
-    };
+    let model_dir = &crate::models::resolve(args.model.as_deref())?;
     if !model_dir.is_dir() {
         anyhow::bail!("model folder {} does not exist", model_dir.display());
     }
