@@ -23,6 +23,17 @@ mod sim_args;
 mod spec;
 mod train;
 
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn backtraces_are_cut_from_messages() {
+        let text =
+            "sequence too long\n   0: candle_core::error::Error::bt\n             at x.rs:1\n";
+        assert_eq!(super::without_backtrace(text), "sequence too long");
+        assert_eq!(super::without_backtrace("a: b\nc"), "a: b\nc");
+    }
+}
+
 /// LLARVA: a vision-action instruction-tuned robot model, on a laptop.
 #[derive(Debug, Parser)]
 #[command(name = "llarva", version, about, long_about = None)]
@@ -80,6 +91,22 @@ fn init_logging(verbose: u8) {
         .init();
 }
 
+/// `text` up to the first line of a backtrace (`   0: ...`).
+fn without_backtrace(text: &str) -> String {
+    let mut kept = Vec::new();
+    for line in text.lines() {
+        let trimmed = line.trim_start();
+        let frame = trimmed
+            .split_once(": ")
+            .is_some_and(|(n, _)| !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()));
+        if frame && line.starts_with(' ') {
+            break;
+        }
+        kept.push(line);
+    }
+    kept.join("\n").trim_end().to_string()
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging(cli.verbose);
@@ -97,10 +124,11 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(err) => {
-            // One sentence per cause, no backtrace.
-            eprintln!("error: {err}");
+            // One sentence per cause, no backtrace (candle appends one to its errors when
+            // RUST_BACKTRACE is set).
+            eprintln!("error: {}", without_backtrace(&err.to_string()));
             for cause in err.chain().skip(1) {
-                eprintln!("  caused by: {cause}");
+                eprintln!("  caused by: {}", without_backtrace(&cause.to_string()));
             }
             ExitCode::from(2)
         }

@@ -227,11 +227,22 @@ fn examples(model: &Llarva, items: &[&Item]) -> anyhow::Result<Vec<TrainExample>
         .map(|item| {
             let image = crate::image_input::load_rgb(&item.image)
                 .with_context(|| format!("cannot read {}", item.image.display()))?;
-            model
+            let example = model
                 .example_from_image(image, &item.instruction, &item.response)
                 .with_context(|| {
                     format!("cannot make a training example of {}", item.image.display())
-                })
+                })?;
+            let config = model.config();
+            let positions = example.prompt.len() + example.answer.len() - 1
+                + config.vision_config.num_patches();
+            let context = config.text_config.max_position_embeddings;
+            if positions > context {
+                bail!(
+                    "the record of {} is {positions} positions long (prompt, image and answer), more than the model's context of {context}; ask for fewer trace points (llarva demos --trace-points), a shorter history, or fewer steps",
+                    item.image.display()
+                );
+            }
+            Ok(example)
         })
         .collect()
 }

@@ -1,0 +1,115 @@
+#!/usr/bin/env bash
+# Regenerates the demos and retrains the default model (llarva-tiny) from a seed: step 1
+# pre-training on a mix of robots, control modes and tasks, then the step-2 LoRA adapters,
+# then copies the result into models/llarva-tiny.
+#
+#   scripts/default_model.sh              # the full run (hours on 2 cores)
+#   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
+#
+# Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
+# seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
+# models/llarva-tiny; 0: leave the result in $WORK), LLARVA (the binary; built when unset).
+# Every step is skipped when its output exists, so an interrupted run continues where it
+# stopped (training steps resume from their checkpoints).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SCALE=${SCALE:-full}
+SEED=${SEED:-0}
+if (( SEED < 0 || SEED > 9 )); then echo "SEED must be 0 to 9" >&2; exit 2; fi
+WORK=${WORK:-target/default-model}
+SHIP=${SHIP:-1}
+# The release's K: traces of K to 2K - 1 points. 16 keeps h = 16, n = 16 records inside the
+# context and the answers short.
+TRACE_POINTS=${TRACE_POINTS:-16}
+
+case "$SCALE" in
+  full)
+    CONFIG=tiny; IMAGE=128
+    PRE_EPISODES=12        # per task, robot and control mode: 8 x 2 x 3 x 12 = 576 episodes
+    FT_EPISODES=100        # per task, the paper's RLBench setting
+    CHUNK_EPISODES=50      # per task for the h=16, n=16 adapter
+    PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=500
+    LIMIT=()
+    ;;
+  smoke)
+    CONFIG=micro; IMAGE=32
+    PRE_EPISODES=1; FT_EPISODES=2; CHUNK_EPISODES=1
+    PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=20
+    LIMIT=(--max-steps 30)
+    SHIP=0
+    ;;
+  *) echo "SCALE must be full or smoke, not $SCALE" >&2; exit 2 ;;
+esac
+
+if [[ -z "${LLARVA:-}" ]]; then
+  cargo build --release -p llarva-cli
+  LLARVA=target/release/llarva
+fi
+mkdir -p "$WORK"
+log() { printf '\n== %s (%s)\n' "$*" "$(date -u +%H:%M:%S)"; }
+timed() { local start=$SECONDS; "$@"; echo "   took $((SECONDS - start)) s"; }
+
+demos() { # OUT ARGS...
+  local out=$1; shift
+  if [[ -f "$out/annotations.json" ]]; then return; fi
+  rm -rf "$out"
+  timed "$LLARVA" demos --image-size "$IMAGE" --trace-points "$TRACE_POINTS" --out "$out" "$@"
+}
+
+train() { # COMMAND OUT ARGS...
+  local command=$1 out=$2; shift 2
+  if [[ -f "$out/training.json" ]]; then return; fi
+  local resume=()
+  if [[ -d "$out/checkpoints/last" ]]; then resume=(--resume); fi
+  timed "$LLARVA" "$command" --out "$out" --seed "$SEED" --batch-size "$BATCH" \
+    --checkpoint-every "$EVERY" "${LIMIT[@]}" "${resume[@]}" "$@"
+}
+
+# Step 1 data: every task, both robots, three control modes, h = 5, n = 1, with traces.
+log "pre-training demos"
+PRE_DATA=()
+for robot in franka sawyer; do
+  for control in "joint velocity" "delta joint position" "delta end-effector"; do
+    out="$WORK/data/pretrain/$robot-${control// /-}"
+    demos "$out" --task all --robot "$robot" --control "$control" \
+      --episodes "$PRE_EPISODES" --seed $((SEED * 10000))
+    PRE_DATA+=("$out/annotations.json")
+  done
+done
+
+# Step 2 data, on scenes the pre-training never saw.
+log "fine-tuning demos"
+demos "$WORK/data/rlbench" --task all --episodes "$FT_EPISODES" --seed $((100000 + SEED * 10000))
+demos "$WORK/data/chunks" --task pick_and_lift,stack_blocks,destack --control "delta joint position" \
+  --history 16 --steps 16 --episodes "$CHUNK_EPISODES" --seed $((200000 + SEED * 10000))
+
+log "step 1: pre-training"
+train pretrain "$WORK/base" --config "$CONFIG" --epochs "$PRE_EPOCHS" --data "${PRE_DATA[@]}"
+
+log "step 2: the eight-task adapter (Franka, joint velocity, h = 5, n = 1)"
+train fine-tune "$WORK/adapters/rlbench" --base "$WORK/base" --epochs "$FT_EPOCHS" \
+  --data "$WORK/data/rlbench/annotations.json"
+
+log "step 2: the chunked adapter (delta joint position, h = 16, n = 16)"
+train fine-tune "$WORK/adapters/chunks" --base "$WORK/base" --epochs "$FT_EPOCHS" \
+  --data "$WORK/data/chunks/annotations.json"
+
+if [[ "$SHIP" == 1 ]]; then
+  log "shipping into models/llarva-tiny"
+  dest=models/llarva-tiny
+  mkdir -p "$dest/adapters"
+  for f in config.json model.safetensors tokenizer.json normalization.json llarva_prompt.json \
+           loss_curve.png training.json; do
+    cp "$WORK/base/$f" "$dest/$f"
+  done
+  for a in rlbench chunks; do
+    mkdir -p "$dest/adapters/$a"
+    for f in adapter_config.json adapter_model.safetensors normalization.json \
+             llarva_prompt.json loss_curve.png training.json; do
+      cp "$WORK/adapters/$a/$f" "$dest/adapters/$a/$f"
+    done
+  done
+  du -sh "$dest"
+fi
+log "done: $WORK"
