@@ -244,6 +244,46 @@ fn model_shards_merge_with_their_counts() {
     assert_eq!(merged["runs"].as_array().unwrap().len(), 2);
     assert_eq!(merged["summary"][0]["predictions"], 4);
     assert_eq!(merged["summary"][0]["parse_failures"], 0);
+
+    // Parallel workers play the same episodes: the same outcomes, in the same order.
+    let outcomes = |report: &serde_json::Value| -> Vec<(u64, u64, bool, u64)> {
+        report["runs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                (
+                    r["seed_index"].as_u64().unwrap(),
+                    r["episode"].as_u64().unwrap(),
+                    r["success"].as_bool().unwrap(),
+                    r["steps"].as_u64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    let parallel = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "model",
+        "--model",
+        s(&model),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "2",
+        "--jobs",
+        "2",
+        "--json",
+    ]);
+    assert!(parallel.status.success(), "{}", text(&parallel.stderr));
+    let parallel: serde_json::Value = serde_json::from_slice(&parallel.stdout).unwrap();
+    assert_eq!(outcomes(&parallel), outcomes(&merged));
+    assert_eq!(parallel["summary"][0]["predictions"], 4);
 }
 
 #[test]

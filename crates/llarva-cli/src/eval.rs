@@ -76,6 +76,10 @@ pub struct EvalArgs {
     /// also caps N).
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
+    /// Episodes played at once, each worker with its own simulator (and its own copy of the
+    /// policy's state; model weights are shared). The report does not depend on it.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
     /// Run only shard i of n (`i/n`, from 0): every n-th episode, starting at the i-th.
     #[arg(long, value_name = "I/N")]
     shard: Option<String>,
@@ -355,12 +359,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let mut model_policy = if is_model {
+    if args.jobs == 0 {
+        anyhow::bail!("--jobs must be at least 1");
+    }
+    let model_policy = if is_model {
         Some(load_model_policy(&args, &config)?)
     } else {
         None
     };
-    let mut env = Env::new(config.clone()).context("building the simulator")?;
     // The grid of (task, seed, episode), in a fixed order that shards slice.
     let mut jobs = Vec::new();
     for &task in &tasks {
@@ -376,10 +382,86 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress(jobs.len() as u64, "eval", to_stdout);
+    let workers = args.jobs.min(jobs.len()).max(1);
+    let mut runs = Vec::with_capacity(jobs.len());
+    let mut policy_name = String::new();
+    if workers == 1 {
+        let (mut done, name) = play_jobs(&args, &config, model_policy, &jobs, &bar)?;
+        runs.append(&mut done);
+        policy_name = name;
+    } else {
+        // Worker w plays jobs w, w + workers, ...; the runs are put back in grid order.
+        let results: Vec<anyhow::Result<(Vec<Run>, String)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..workers)
+                .map(|w| {
+                    let mine: Vec<_> = jobs.iter().copied().skip(w).step_by(workers).collect();
+                    let policy = model_policy.as_ref().map(ModelPolicy::duplicate);
+                    let (args, config, bar) = (&args, &config, &bar);
+                    scope.spawn(move || play_jobs(args, config, policy, &mine, bar))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation worker panicked")))
+                })
+                .collect()
+        });
+        for result in results {
+            let (mut done, name) = result?;
+            runs.append(&mut done);
+            policy_name = name;
+        }
+        let order = |r: &Run| {
+            let task = Task::ALL
+                .iter()
+                .position(|t| *t == r.outcome.task)
+                .unwrap_or(usize::MAX);
+            (task, r.seed_index, r.episode)
+        };
+        runs.sort_by_key(order);
+    }
+    bar.finish_and_clear();
+    if policy_name.is_empty() {
+        policy_name = format!("{:?}", args.policy).to_lowercase();
+    }
+    let report = EvalReport {
+        policy: policy_name,
+        model: args.model.as_ref().map(|m| m.display().to_string()),
+        adapter: args.adapter.as_ref().map(|a| a.display().to_string()),
+        robot: config.robot.name().to_string(),
+        control: config.control.name().to_string(),
+        episodes: args.episodes,
+        seeds: args.seeds,
+        max_steps: args.max_steps,
+        shards: args.shard.into_iter().collect(),
+        summary: summarize(&runs),
+        runs,
+    };
+    if let Some(path) = &args.report {
+        write_markdown(&report, path)?;
+    }
+    if let Some(root) = &args.save_episodes {
+        eprintln!("episode media written under {}", root.display());
+    }
+    emit(&report, args.json)
+}
+
+/// Plays `jobs` in order with one simulator and one policy; returns the runs and the policy's
+/// name.
+fn play_jobs(
+    args: &EvalArgs,
+    config: &EnvConfig,
+    mut model_policy: Option<ModelPolicy>,
+    jobs: &[(Task, usize, usize)],
+    bar: &indicatif::ProgressBar,
+) -> anyhow::Result<(Vec<Run>, String)> {
+    let mut env = Env::new(config.clone()).context("building the simulator")?;
     let keep_media = args.save_episodes.is_some();
     let mut runs = Vec::with_capacity(jobs.len());
     let mut policy_name = String::new();
-    for (task, s, e) in jobs {
+    for &(task, s, e) in jobs {
         bar.set_message(format!("{task} seed {s} episode {e}"));
         let scene_seed = EVAL_SEED_BASE + 10_000 * s as u64 + e as u64;
         let failed = || format!("evaluating {task} (scene seed {scene_seed})");
@@ -439,30 +521,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         });
         bar.inc(1);
     }
-    bar.finish_and_clear();
-    if policy_name.is_empty() {
-        policy_name = format!("{:?}", args.policy).to_lowercase();
-    }
-    let report = EvalReport {
-        policy: policy_name,
-        model: args.model.as_ref().map(|m| m.display().to_string()),
-        adapter: args.adapter.as_ref().map(|a| a.display().to_string()),
-        robot: config.robot.name().to_string(),
-        control: config.control.name().to_string(),
-        episodes: args.episodes,
-        seeds: args.seeds,
-        max_steps: args.max_steps,
-        shards: args.shard.into_iter().collect(),
-        summary: summarize(&runs),
-        runs,
-    };
-    if let Some(path) = &args.report {
-        write_markdown(&report, path)?;
-    }
-    if let Some(root) = &args.save_episodes {
-        eprintln!("episode media written under {}", root.display());
-    }
-    emit(&report, args.json)
+    Ok((runs, policy_name))
 }
 
 /// Prints the table, or the JSON report to stdout or a file.

@@ -85,6 +85,12 @@ impl ModelPolicy {
         }
     }
 
+    /// A policy for another worker: the same model (weights shared, not copied) and prompt,
+    /// with a fresh episode state.
+    pub fn duplicate(&self) -> Self {
+        ModelPolicy::new(self.model.clone(), self.spec.clone())
+    }
+
     /// Records the measured joints of an observation the policy was not asked to act on (the
     /// steps inside a chunk), so that the next instruction's history holds every step, as the
     /// training records did. Calling it for an observation already seen does nothing.
