@@ -5,46 +5,14 @@
 
 mod common;
 
-use std::path::Path;
-use std::process::Output;
-
-use common::{arg as s, llarva, text};
-use llarva_model::{Config, Llarva, LoraConfig, Tokenizer};
-
-/// A tiny random model (width 32, 2 layers, ViT on 32x32) saved in `dir`.
-fn write_model(dir: &Path, seed: u64) -> Llarva {
-    let tokenizer = Tokenizer::grammar().unwrap();
-    let mut c = Config::llarva_tiny(tokenizer.vocab_size());
-    c.text_config.hidden_size = 32;
-    c.text_config.intermediate_size = 64;
-    c.text_config.num_hidden_layers = 2;
-    c.text_config.num_attention_heads = 4;
-    c.text_config.num_key_value_heads = Some(2);
-    c.text_config.max_position_embeddings = 2048;
-    c.vision_config.hidden_size = 32;
-    c.vision_config.intermediate_size = 64;
-    c.vision_config.num_hidden_layers = 1;
-    c.vision_config.num_attention_heads = 2;
-    c.vision_config.image_size = 32;
-    c.vision_config.patch_size = 16;
-    let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();
-    model.save(dir).unwrap();
-    model
-}
-
-fn assert_clear_error(run: &Output, needle: &str) {
-    assert_ne!(run.status.code(), Some(0));
-    let stderr = text(&run.stderr);
-    assert!(stderr.starts_with("error: "), "{stderr}");
-    assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
-    assert!(!stderr.contains("panicked"), "{stderr}");
-}
+use common::{arg as s, assert_clear_error, llarva, text, write_micro_model};
+use llarva_model::LoraConfig;
 
 #[test]
 fn a_model_policy_is_evaluated_with_media_and_a_markdown_table() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 1);
+    write_micro_model(&model, 32, 1);
     let json = dir.path().join("out.json");
     let markdown = dir.path().join("table.md");
     let media = dir.path().join("media");
@@ -122,7 +90,7 @@ fn a_model_policy_is_evaluated_with_media_and_a_markdown_table() {
 fn unusable_answers_are_counted_and_held_not_fatal() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 2);
+    write_micro_model(&model, 32, 2);
     // The model was trained (so says its prompt spec) on joint velocity only.
     std::fs::write(
         model.join("llarva_prompt.json"),
@@ -169,7 +137,7 @@ fn a_chunked_adapter_predicts_once_per_n_steps() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
     let adapter = dir.path().join("adapter");
-    write_model(&model, 4)
+    write_micro_model(&model, 32, 4)
         .with_new_adapter(LoraConfig::new(4, 8.0), 5)
         .unwrap()
         .save_adapter(&adapter)
@@ -211,7 +179,7 @@ fn a_chunked_adapter_predicts_once_per_n_steps() {
 fn model_shards_merge_with_their_counts() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 3);
+    write_micro_model(&model, 32, 3);
     let mut shards = Vec::new();
     for i in 0..2 {
         let shard = dir.path().join(format!("shard{i}.json"));

@@ -5,31 +5,9 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Output;
 
-use common::{arg as s, llarva, text};
-use llarva_model::{Config, Llarva, LoraConfig, Tokenizer};
-
-/// A tiny random model (width `width`, 2 layers, ViT on 32x32) saved in `dir`.
-fn write_model(dir: &Path, width: usize, seed: u64) -> Llarva {
-    let tokenizer = Tokenizer::grammar().unwrap();
-    let mut c = Config::llarva_tiny(tokenizer.vocab_size());
-    c.text_config.hidden_size = width;
-    c.text_config.intermediate_size = 2 * width;
-    c.text_config.num_hidden_layers = 2;
-    c.text_config.num_attention_heads = 4;
-    c.text_config.num_key_value_heads = Some(2);
-    c.text_config.max_position_embeddings = 2048;
-    c.vision_config.hidden_size = 32;
-    c.vision_config.intermediate_size = 64;
-    c.vision_config.num_hidden_layers = 1;
-    c.vision_config.num_attention_heads = 2;
-    c.vision_config.image_size = 32;
-    c.vision_config.patch_size = 16;
-    let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();
-    model.save(dir).unwrap();
-    model
-}
+use common::{arg as s, assert_clear_error, llarva, text, write_micro_model};
+use llarva_model::LoraConfig;
 
 fn sample_png(dir: &Path) -> PathBuf {
     let path = dir.join("frame.png");
@@ -44,7 +22,7 @@ fn sample_png(dir: &Path) -> PathBuf {
 fn predict_prints_a_parsed_answer_and_an_overlay() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 32, 1);
+    write_micro_model(&model, 32, 1);
     let image = sample_png(dir.path());
     let overlay = dir.path().join("overlay.png");
     let run = llarva(&[
@@ -95,20 +73,11 @@ fn predict_prints_a_parsed_answer_and_an_overlay() {
     assert!(out.contains("action 1: "), "{out}");
 }
 
-fn assert_clear_error(run: &Output, needle: &str) {
-    assert_ne!(run.status.code(), Some(0));
-    let stderr = text(&run.stderr);
-    eprint!("{stderr}");
-    assert!(stderr.starts_with("error: "), "{stderr}");
-    assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
-    assert!(!stderr.contains("panicked"), "{stderr}");
-}
-
 #[test]
 fn bad_inputs_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    write_model(&model, 32, 2);
+    write_micro_model(&model, 32, 2);
     let good = sample_png(dir.path());
     let predict = |image: &Path, extra: &[&str]| {
         let mut args = vec!["predict", s(image), "--task", "x", "--model", s(&model)];
@@ -151,7 +120,7 @@ fn bad_inputs_are_clear_errors() {
 
     // An adapter trained on a base of another width.
     let other = dir.path().join("other");
-    let other_model = write_model(&other, 48, 3);
+    let other_model = write_micro_model(&other, 48, 3);
     let adapter = dir.path().join("adapter");
     other_model
         .with_new_adapter(LoraConfig::new(4, 8.0), 4)

@@ -4,6 +4,30 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use llarva_model::{Config, Llarva, Tokenizer};
+
+/// A random `llarva-micro` model (decoder width `width`, 2 layers; a 1-layer ViT on 32x32)
+/// saved in `dir`.
+pub fn write_micro_model(dir: &Path, width: usize, seed: u64) -> Llarva {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut c = Config::llarva_micro(tokenizer.vocab_size());
+    c.text_config.hidden_size = width;
+    c.text_config.intermediate_size = 2 * width;
+    let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();
+    model.save(dir).unwrap();
+    model
+}
+
+/// Asserts that `run` failed with one clear error containing `needle`, and no panic.
+pub fn assert_clear_error(run: &Output, needle: &str) {
+    assert_ne!(run.status.code(), Some(0));
+    let stderr = text(&run.stderr);
+    eprint!("{stderr}");
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
 /// Runs `llarva` with `args` and waits for it.
 pub fn llarva(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_llarva"))

@@ -324,7 +324,8 @@ impl Config {
     }
 
     /// A very small model for tests and smoke runs, seconds to train: the decoder of
-    /// [`Config::llarva_tiny`] at width 32 with 2 layers and 4 query / 2 key-value heads, and
+    /// [`Config::llarva_tiny`] at width 32 with 2 layers and 4 query / 2 key-value heads (and
+    /// 2048 positions), and
     /// a 1-layer ViT of width 32 with patch 16 on 32x32 images (4 image tokens).
     ///
     /// ```
@@ -340,6 +341,7 @@ impl Config {
         c.text_config.num_hidden_layers = 2;
         c.text_config.num_attention_heads = 4;
         c.text_config.num_key_value_heads = Some(2);
+        c.text_config.max_position_embeddings = 2048;
         c.vision_config.hidden_size = 32;
         c.vision_config.intermediate_size = 64;
         c.vision_config.num_hidden_layers = 1;
