@@ -15,13 +15,13 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use image::RgbImage;
 use llarva_sim::{
-    Env, EnvConfig, EpisodeOutcome, ExpertPolicy, Observation, Policy, RandomPolicy, SimError, Task,
+    play_episode, Env, EnvConfig, EpisodeEvent, EpisodeOutcome, ExpertPolicy, Observation, Policy,
+    RandomPolicy, SimError, Task,
 };
 use serde::{Deserialize, Serialize};
 
@@ -249,7 +249,6 @@ fn play<P: Policy + ?Sized>(
     keep_media: bool,
     mut watch: impl FnMut(&mut P, &Observation),
 ) -> Result<Played, SimError> {
-    let started = Instant::now();
     let mut frames = Vec::new();
     let mut tcp_positions_m = Vec::new();
     let mut keep = |observation: &Observation| {
@@ -260,40 +259,18 @@ fn play<P: Policy + ?Sized>(
             tcp_positions_m.push(observation.tcp.translation.to_array());
         }
     };
-    let mut observation = env.reset(task, seed)?;
-    policy.reset(env)?;
-    keep(&observation);
-    let limit = max_steps.unwrap_or(usize::MAX);
-    let mut policy_time_s = 0.0;
-    let mut success = false;
-    'episode: while env.steps() < limit {
-        let t = Instant::now();
-        let chunk = policy.act(&observation)?;
-        policy_time_s += t.elapsed().as_secs_f64();
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk(policy.name().to_owned()));
-        }
-        for action in &chunk {
-            let outcome = env.step(action)?;
-            observation = outcome.observation;
-            keep(&observation);
-            success = outcome.success;
-            if outcome.done || env.steps() >= limit {
-                break 'episode;
+    let outcome = play_episode(policy, env, task, seed, max_steps, |policy, event| {
+        match event {
+            EpisodeEvent::Start(observation) => keep(observation),
+            EpisodeEvent::Step { after, .. } => {
+                keep(after);
+                watch(policy, after);
             }
-            watch(policy, &observation);
         }
-    }
+        Ok(())
+    })?;
     Ok(Played {
-        outcome: EpisodeOutcome {
-            task,
-            seed,
-            success,
-            steps: env.steps(),
-            wall_time_s: started.elapsed().as_secs_f64(),
-            policy_time_s,
-            render_time_s: env.render_seconds(),
-        },
+        outcome,
         frames,
         tcp_positions_m,
     })

@@ -59,7 +59,10 @@ pub use error::SimError;
 pub use glam;
 pub use llarva_trace::Camera;
 pub use math::{smoothstep, Pose};
-pub use policy::{evaluate, success_rate, EpisodeOutcome, ExpertPolicy, Policy, RandomPolicy};
+pub use policy::{
+    evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome, ExpertPolicy, Policy,
+    RandomPolicy,
+};
 pub use record::{frame_name, record_episode, Episode, StepRecord, EPISODE_FORMAT_VERSION};
 pub use render::{render, Frame, RenderSettings};
 pub use rng::SimRng;

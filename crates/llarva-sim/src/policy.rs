@@ -268,24 +268,68 @@ pub fn evaluate(
     let mut env = Env::new(config.clone())?;
     let mut outcomes = Vec::with_capacity(seeds.len());
     for &seed in seeds {
-        outcomes.push(run_episode(policy, &mut env, task, seed, |_, _, _| Ok(()))?);
+        outcomes.push(play_episode(policy, &mut env, task, seed, None, |_, _| {
+            Ok(())
+        })?);
     }
     Ok(outcomes)
 }
 
-/// Runs one episode, calling `visit(observation, action, outcome)` for each applied action.
-pub(crate) fn run_episode(
-    policy: &mut dyn Policy,
+/// What the visitor of [`play_episode`] is shown.
+#[derive(Debug, Clone, Copy)]
+pub enum EpisodeEvent<'a> {
+    /// The first observation, after the reset and before any action.
+    Start(&'a Observation),
+    /// One action was applied for one control step.
+    Step {
+        /// The observation the action was chosen on (for an action inside a chunk, the one
+        /// the policy was not asked about).
+        before: &'a Observation,
+        /// The action.
+        action: &'a Action,
+        /// The observation after it.
+        after: &'a Observation,
+        /// Whether the task's success condition holds after it.
+        success: bool,
+    },
+}
+
+/// Plays one episode of `task` from `seed`: reset, then ask `policy` and apply its chunk one
+/// action per control step, until success, the task's step limit, or `max_steps` steps (which
+/// can only lower the task's limit). `visit` sees the start and every step, with the policy,
+/// so that a policy can be told about the observations inside its chunks.
+///
+/// ```
+/// use llarva_sim::{play_episode, Env, EnvConfig, EpisodeEvent, ExpertPolicy, Task};
+/// let mut env = Env::new(EnvConfig::default())?;
+/// let mut steps = 0;
+/// let outcome = play_episode(&mut ExpertPolicy::new(), &mut env, Task::ReachTarget, 3, Some(5),
+///     |_, event| {
+///         if let EpisodeEvent::Step { .. } = event { steps += 1; }
+///         Ok(())
+///     })?;
+/// assert_eq!((outcome.steps, steps), (5, 5));
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+///
+/// # Errors
+/// What the policy, the environment or `visit` return.
+pub fn play_episode<P: Policy + ?Sized>(
+    policy: &mut P,
     env: &mut Env,
     task: Task,
     seed: u64,
-    mut visit: impl FnMut(&Observation, &Action, bool) -> Result<(), SimError>,
+    max_steps: Option<usize>,
+    mut visit: impl FnMut(&mut P, EpisodeEvent<'_>) -> Result<(), SimError>,
 ) -> Result<EpisodeOutcome, SimError> {
     let started = Instant::now();
     let mut observation = env.reset(task, seed)?;
     policy.reset(env)?;
+    visit(policy, EpisodeEvent::Start(&observation))?;
+    let limit = max_steps.unwrap_or(usize::MAX);
     let mut policy_time_s = 0.0;
-    let success = 'episode: loop {
+    let mut success = false;
+    'episode: while env.steps() < limit {
         let t = Instant::now();
         let chunk = policy.act(&observation)?;
         policy_time_s += t.elapsed().as_secs_f64();
@@ -294,13 +338,22 @@ pub(crate) fn run_episode(
         }
         for action in &chunk {
             let outcome = env.step(action)?;
-            visit(&observation, action, outcome.success)?;
+            success = outcome.success;
+            visit(
+                policy,
+                EpisodeEvent::Step {
+                    before: &observation,
+                    action,
+                    after: &outcome.observation,
+                    success,
+                },
+            )?;
             observation = outcome.observation;
-            if outcome.done {
-                break 'episode outcome.success;
+            if outcome.done || env.steps() >= limit {
+                break 'episode;
             }
         }
-    };
+    }
     Ok(EpisodeOutcome {
         task,
         seed,

@@ -23,7 +23,7 @@ use image::RgbImage;
 use llarva_trace::{Camera, Trace};
 use serde::{Deserialize, Serialize};
 
-use crate::policy::run_episode;
+use crate::policy::{play_episode, EpisodeEvent};
 use crate::{ControlMode, Env, EpisodeOutcome, Policy, RobotKind, SimError, Task};
 
 /// The version of `episode.json` this crate writes.
@@ -206,10 +206,12 @@ pub fn record_episode(
     let mut steps = Vec::new();
     let mut frames = Vec::new();
     let mut last = None;
-    let outcome = run_episode(policy, env, task, seed, |observation, action, _| {
-        steps.push(step_record(observation, Some(action.to_values())));
-        if let Some(frame) = &observation.frame {
-            frames.push(frame.rgb.clone());
+    let outcome = play_episode(policy, env, task, seed, None, |_, event| {
+        if let EpisodeEvent::Step { before, action, .. } = event {
+            steps.push(step_record(before, Some(action.to_values())));
+            if let Some(frame) = &before.frame {
+                frames.push(frame.rgb.clone());
+            }
         }
         Ok(())
     })?;
