@@ -30,6 +30,25 @@ impl RmsNorm {
         candle_nn::ops::rms_norm_slow(x, &self.weight, self.eps as f32)
     }
 
+    /// [`RmsNorm::forward`] as one fused op with its own backward pass
+    /// ([`crate::fused::rms_norm`]).
+    ///
+    /// # Errors
+    /// When the last dimension is not the weight's size.
+    pub fn forward_differentiable_fused(&self, x: &Tensor) -> Result<Tensor> {
+        crate::fused::rms_norm(x, &self.weight, self.eps as f32)
+    }
+
+    pub(crate) fn forward_path(&self, x: &Tensor, path: crate::llama::Path) -> Result<Tensor> {
+        use crate::fused::Kernels;
+        use crate::llama::Path;
+        match path {
+            Path::Inference => self.forward_fused(x),
+            Path::Train(Kernels::Fused) => self.forward_differentiable_fused(x),
+            Path::Train(Kernels::Reference) => self.forward(x),
+        }
+    }
+
     /// [`RmsNorm::forward`] with candle's fused kernel: faster, but gradients stop here.
     /// For inference only.
     ///

@@ -35,6 +35,7 @@
 mod checkpoint;
 mod config;
 mod error;
+pub mod fused;
 mod gguf;
 mod layers;
 mod llama;
@@ -51,6 +52,7 @@ mod vision;
 pub use checkpoint::{read_safetensors, write_atomic, AdapterConfig, PEFT_PREFIX};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
+pub use fused::Kernels;
 pub use gguf::read_gguf_llama;
 pub use layers::{Activation, LayerNorm, RmsNorm};
 pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};

@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::TextConfig;
+use crate::fused::Kernels;
 use crate::layers::RmsNorm;
 use crate::lora::{Linear, LoraConfig, Mode};
 
@@ -42,6 +43,15 @@ fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<LoraSource<'a>
         config: l.config,
         vb: l.vb.pp(name),
     })
+}
+
+/// How a forward pass computes norms, rotations and attention.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Path {
+    /// Differentiable, with the given kernels.
+    Train(Kernels),
+    /// candle's fused RMSNorm and RoPE (no backward) and the fused attention: generation.
+    Inference,
 }
 
 /// The key/value cache of one sequence (batch 1 or a batch of equal lengths).
@@ -100,9 +110,8 @@ impl Rotary {
         })
     }
 
-    /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`;
-    /// `fused` uses candle's kernel (no backward).
-    fn apply(&self, x: &Tensor, offset: usize, fused: bool) -> Result<Tensor> {
+    /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`.
+    fn apply(&self, x: &Tensor, offset: usize, path: Path) -> Result<Tensor> {
         let seq = x.dim(2)?;
         let max = self.cos.dim(0)?;
         if offset + seq > max {
@@ -113,10 +122,14 @@ impl Rotary {
         }
         let cos = self.cos.narrow(0, offset, seq)?;
         let sin = self.sin.narrow(0, offset, seq)?;
-        if fused {
-            candle_nn::rotary_emb::rope(&x.contiguous()?, &cos.contiguous()?, &sin.contiguous()?)
-        } else {
-            candle_nn::rotary_emb::rope_slow(x, &cos, &sin)
+        match path {
+            Path::Inference => candle_nn::rotary_emb::rope(
+                &x.contiguous()?,
+                &cos.contiguous()?,
+                &sin.contiguous()?,
+            ),
+            Path::Train(Kernels::Fused) => crate::fused::rope(x, &cos, &sin),
+            Path::Train(Kernels::Reference) => candle_nn::rotary_emb::rope_slow(x, &cos, &sin),
         }
     }
 }
@@ -158,8 +171,8 @@ impl Attention {
         })
     }
 
-    /// Attends over the cached positions and `x` (`batch x seq x hidden`); `fused` uses
-    /// candle's RoPE kernel, which has no backward pass (inference only).
+    /// Attends over the cached positions and `x` (`batch x seq x hidden`) with the fused
+    /// kernels (differentiable).
     ///
     /// # Errors
     /// On shape mismatches.
@@ -169,7 +182,17 @@ impl Attention {
         rotary: &Rotary,
         offset: usize,
         cache: Option<&mut Option<(Tensor, Tensor)>>,
-        fused: bool,
+    ) -> Result<Tensor> {
+        self.forward_path(x, rotary, offset, cache, Path::Train(Kernels::Fused))
+    }
+
+    pub(crate) fn forward_path(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        path: Path,
     ) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let shape = |y: Tensor, heads: usize| {
@@ -177,11 +200,11 @@ impl Attention {
                 .transpose(1, 2)?
                 .contiguous()
         };
-        let q = rotary.apply(&shape(self.q_proj.forward(x)?, self.heads)?, offset, fused)?;
+        let q = rotary.apply(&shape(self.q_proj.forward(x)?, self.heads)?, offset, path)?;
         let mut k = rotary.apply(
             &shape(self.k_proj.forward(x)?, self.kv_heads)?,
             offset,
-            fused,
+            path,
         )?;
         let mut v = shape(self.v_proj.forward(x)?, self.kv_heads)?;
         if let Some(slot) = cache {
@@ -191,20 +214,15 @@ impl Attention {
             }
             *slot = Some((k.clone(), v.clone()));
         }
-        // Grouped-query attention without copying keys: the `rep` query heads that share a
-        // key/value head are stacked as `rep * t` rows against that head (HF's repeat_kv order:
-        // query head j*rep + r uses key head j).
-        let rep = self.heads / self.kv_heads;
-        let q = q.reshape((b, self.kv_heads, rep * t, self.head_dim))?;
-        let k = k.contiguous()?;
-        let v = v.contiguous()?;
-        // One op for scale, causal mask and softmax, with its own backward pass.
-        let scores = q.matmul(&k.t()?)?;
+        // Grouped-query attention without copying keys (HF's repeat_kv order: query head
+        // j*rep + r uses key head j); scale, causal mask, softmax and product in one op.
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let probs = crate::softmax::scaled_softmax_rows(&scores, scale, Some(t))?;
-        let y = probs
-            .matmul(&v)?
-            .reshape((b, self.heads, t, self.head_dim))?;
+        let y = match path {
+            Path::Train(Kernels::Reference) => {
+                crate::fused::attention_reference(&q, &k, &v, scale, true)?
+            }
+            _ => crate::fused::attention(&q, &k, &v, scale, true)?,
+        };
         let y = y
             .transpose(1, 2)?
             .reshape((b, t, self.heads * self.head_dim))?;
@@ -293,21 +311,15 @@ impl DecoderLayer {
         rotary: &Rotary,
         offset: usize,
         cache: Option<&mut Option<(Tensor, Tensor)>>,
-        fused: bool,
+        path: Path,
     ) -> Result<Tensor> {
-        let norm = |n: &RmsNorm, x: &Tensor| {
-            if fused {
-                n.forward_fused(x)
-            } else {
-                n.forward(x)
-            }
-        };
-        let attended = self.self_attn.forward(
+        let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
+        let attended = self.self_attn.forward_path(
             &norm(&self.input_layernorm, x)?,
             rotary,
             offset,
             cache,
-            fused,
+            path,
         )?;
         let h = (x + attended)?;
         &h + self
@@ -341,6 +353,7 @@ pub struct Llama {
     lm_head: Linear,
     rotary: Rotary,
     cfg: TextConfig,
+    kernels: Kernels,
 }
 
 impl Llama {
@@ -396,6 +409,7 @@ impl Llama {
             lm_head,
             rotary: Rotary::new(cfg, vb.device())?,
             cfg: cfg.clone(),
+            kernels: Kernels::default(),
         })
     }
 
@@ -418,44 +432,51 @@ impl Llama {
 
     /// Runs the layers and the final norm over `x` (`batch x seq x hidden`), returning hidden
     /// states of the same shape. With a cache, `x` continues the cached positions and the cache
-    /// grows by `seq`. Differentiable throughout.
+    /// grows by `seq`. Differentiable throughout, with the kernels of [`Llama::kernels`]
+    /// (fused by default).
     ///
     /// # Errors
     /// On shape mismatches or past `max_position_embeddings`.
     pub fn forward_embeds(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        self.run(x, cache, false)
+        self.run(x, cache, Path::Train(self.kernels))
     }
 
-    /// [`Llama::forward_embeds`] with candle's fused RMSNorm, RoPE and softmax kernels: the
-    /// same values (to about 1e-5), faster, but gradients stop. For generation.
+    /// [`Llama::forward_embeds`] with candle's fused RMSNorm and RoPE kernels and the fused
+    /// attention: the same values (to about 1e-5), faster, but gradients stop. For generation.
     ///
     /// # Errors
     /// As [`Llama::forward_embeds`].
     pub fn forward_embeds_fused(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        self.run(x, cache, true)
+        self.run(x, cache, Path::Inference)
     }
 
-    fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, fused: bool) -> Result<Tensor> {
+    /// The kernels the differentiable forward pass uses.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// Switches the kernels of the differentiable forward pass ([`Llama::forward_embeds`]).
+    pub fn set_kernels(&mut self, kernels: Kernels) {
+        self.kernels = kernels;
+    }
+
+    fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, path: Path) -> Result<Tensor> {
         let mut x = x.clone();
         match cache {
             Some(cache) => {
                 let offset = cache.len();
                 cache.layers.resize(self.layers.len(), None);
                 for (layer, slot) in self.layers.iter().zip(cache.layers.iter_mut()) {
-                    x = layer.forward(&x, &self.rotary, offset, Some(slot), fused)?;
+                    x = layer.forward(&x, &self.rotary, offset, Some(slot), path)?;
                 }
             }
             None => {
                 for layer in &self.layers {
-                    x = layer.forward(&x, &self.rotary, 0, None, fused)?;
+                    x = layer.forward(&x, &self.rotary, 0, None, path)?;
                 }
             }
         }
-        if fused {
-            self.norm.forward_fused(&x)
-        } else {
-            self.norm.forward(&x)
-        }
+        self.norm.forward_path(&x, path)
     }
 
     /// The language-model head over hidden states of any leading shape.

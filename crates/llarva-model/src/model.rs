@@ -298,6 +298,7 @@ impl Llarva {
             &self.device,
         )?;
         model.stats = self.stats.clone();
+        model.set_kernels(self.kernels());
         Ok(model)
     }
 
@@ -314,6 +315,19 @@ impl Llarva {
     /// The device the weights live on.
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The kernels of the differentiable forward pass (training and [`Llarva::loss`]).
+    pub fn kernels(&self) -> crate::fused::Kernels {
+        self.language_model.kernels()
+    }
+
+    /// Switches the kernels of the vision encoder's attention and the decoder's differentiable
+    /// pass: [`Kernels::Fused`](crate::fused::Kernels::Fused) (the default) or the plain-op
+    /// reference.
+    pub fn set_kernels(&mut self, kernels: crate::fused::Kernels) {
+        self.vision.set_kernels(kernels);
+        self.language_model.set_kernels(kernels);
     }
 
     /// The decoder.
@@ -856,6 +870,7 @@ impl Llarva {
             &self.device,
         )?;
         model.stats = self.stats.clone();
+        model.set_kernels(self.kernels());
         Ok(model)
     }
 

@@ -10,6 +10,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::{Config, VisionConfig};
+use crate::fused::Kernels;
 use crate::layers::{Activation, LayerNorm};
 use crate::lora::{Linear, Mode};
 
@@ -49,7 +50,7 @@ impl EncoderLayer {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let hd = d / self.heads;
         let h = self.layer_norm1.forward(x)?;
@@ -61,9 +62,12 @@ impl EncoderLayer {
         let q = split(self.q_proj.forward(&h)?)?;
         let k = split(self.k_proj.forward(&h)?)?;
         let v = split(self.v_proj.forward(&h)?)?;
-        let probs =
-            crate::softmax::scaled_softmax(&q.matmul(&k.t()?)?, 1.0 / (hd as f64).sqrt(), false)?;
-        let y = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let y = match kernels {
+            Kernels::Fused => crate::fused::attention(&q, &k, &v, scale, false)?,
+            Kernels::Reference => crate::fused::attention_reference(&q, &k, &v, scale, false)?,
+        };
+        let y = y.transpose(1, 2)?.reshape((b, t, d))?;
         let x = (x + self.out_proj.forward(&y)?)?;
         let h = self.layer_norm2.forward(&x)?;
         let h = self
@@ -83,6 +87,7 @@ pub struct VisionTransformer {
     pre_layrnorm: LayerNorm,
     layers: Vec<EncoderLayer>,
     cfg: VisionConfig,
+    kernels: Kernels,
 }
 
 impl VisionTransformer {
@@ -124,7 +129,18 @@ impl VisionTransformer {
             pre_layrnorm,
             layers,
             cfg: cfg.clone(),
+            kernels: Kernels::default(),
         })
+    }
+
+    /// The attention kernels the encoder uses.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// Switches the attention kernels (fused by default).
+    pub fn set_kernels(&mut self, kernels: Kernels) {
+        self.kernels = kernels;
     }
 
     /// Patch features of `images` (`batch x 3 x size x size`, normalised): `batch x patches x
@@ -158,7 +174,7 @@ impl VisionTransformer {
             Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
         let mut x = self.pre_layrnorm.forward(&x)?;
         for layer in &self.layers {
-            x = layer.forward(&x)?;
+            x = layer.forward(&x, self.kernels)?;
         }
         x.narrow(1, 1, n * n)
     }

@@ -52,6 +52,14 @@ fn full_training_reaches_every_weight() {
 }
 
 #[test]
+fn full_training_reaches_every_weight_with_reference_kernels() {
+    let mut model = common::micro_model(1, true);
+    model.set_kernels(llarva_model::Kernels::Reference);
+    let examples = common::synthetic_examples(&model, 2);
+    assert_all_nonzero(&model, &model.loss(&examples).unwrap());
+}
+
+#[test]
 fn lora_training_reaches_every_adapter_and_the_projector() {
     let base = common::micro_model(2, false);
     assert!(base.trainable_vars().is_empty());

@@ -1,0 +1,494 @@
+//! Fused CPU kernels with their own backward passes: causal or full attention (scores, mask,
+//! numerically stable softmax and weighted sum in one op), RMSNorm and rotary position
+//! embeddings, as candle custom ops.
+//!
+//! candle's own fused `rms_norm`, `softmax_last_dim` and `rope` have no backward pass, so a
+//! decoder that trains had to be built from separate ops, which make many passes over every
+//! activation (see DESIGN.md). Each op here makes one pass forward and one or two backward, and
+//! keeps the plain-op version as its reference ([`Kernels::Reference`]): the tests check values
+//! and gradients of one against the other and against finite differences.
+//!
+//! The matrix products inside [`attention`] run on candle's own `gemm` (parallel over the
+//! machine's cores); the softmax, norms and rotations are plain loops over f32 slices.
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Which implementation of attention, RMSNorm and RoPE a model uses. Both are differentiable
+/// and give the same values to float rounding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Kernels {
+    /// The fused custom ops of this module (the default).
+    #[default]
+    Fused,
+    /// The same maths from separate candle ops (`rms_norm_slow`, `rope_slow`, scores plus an
+    /// additive mask through `ops::softmax`): the reference the fused path is tested against.
+    Reference,
+}
+
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op} supports f32 only");
+    };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op} needs a contiguous input"),
+    }
+}
+
+/// A tensor's f32 values as a vector (one copy).
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+// ---------------------------------------------------------------------------------------------
+// RMSNorm
+
+/// RMSNorm over the last dimension, `x / sqrt(mean(x^2) + eps) * weight`, as one op with a
+/// backward pass for `x` and `weight`.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let x = Tensor::new(&[[3f32, 4.0]], &Device::Cpu)?;
+/// let w = Tensor::new(&[1f32, 2.0], &Device::Cpu)?;
+/// let y = llarva_model::fused::rms_norm(&x, &w, 0.0)?.to_vec2::<f32>()?;
+/// let r = (12.5f32).sqrt();
+/// assert!((y[0][0] - 3.0 / r).abs() < 1e-6 && (y[0][1] - 8.0 / r).abs() < 1e-6);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+///
+/// # Errors
+/// When the inputs are not f32 or the last dimension is not the weight's size.
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f32) -> Result<Tensor> {
+    let n = x.dim(candle_core::D::Minus1)?;
+    if weight.dims1()? != n {
+        candle_core::bail!("rms_norm: weight of {} for rows of {n}", weight.dims1()?);
+    }
+    x.contiguous()?
+        .apply_op2(&weight.contiguous()?, RmsNormOp { eps })
+}
+
+#[derive(Debug, Clone, Copy)]
+struct RmsNormOp {
+    eps: f32,
+}
+
+fn inv_rms(row: &[f32], eps: f32) -> f32 {
+    let ss: f32 = row.iter().map(|v| v * v).sum();
+    1.0 / (ss / row.len() as f32 + eps).sqrt()
+}
+
+impl CustomOp2 for RmsNormOp {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let w = f32_slice(s2, l2, self.name())?;
+        let n = w.len().max(1);
+        let mut y = vec![0f32; x.len()];
+        for (xs, ys) in x.chunks_exact(n).zip(y.chunks_exact_mut(n)) {
+            let r = inv_rms(xs, self.eps);
+            for ((y, &x), &w) in ys.iter_mut().zip(xs).zip(w) {
+                *y = x * r * w;
+            }
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let n = w.dims1()?;
+        let packed =
+            x.apply_op3_no_bwd(w, &grad.contiguous()?, &RmsNormBackward { eps: self.eps })?;
+        let rows = x.elem_count() / n.max(1);
+        let dx = packed.narrow(0, 0, rows * n)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, rows * n, n)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// `(x, w, dy)` to `[dx (flattened), dw]` in one buffer.
+#[derive(Debug, Clone, Copy)]
+struct RmsNormBackward {
+    eps: f32,
+}
+
+impl CustomOp3 for RmsNormBackward {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let w = f32_slice(s2, l2, self.name())?;
+        let dy = f32_slice(s3, l3, self.name())?;
+        let n = w.len().max(1);
+        let mut out = vec![0f32; x.len() + n];
+        let (dx, dw) = out.split_at_mut(x.len());
+        for ((xs, gs), ds) in x
+            .chunks_exact(n)
+            .zip(dy.chunks_exact(n))
+            .zip(dx.chunks_exact_mut(n))
+        {
+            let r = inv_rms(xs, self.eps);
+            // d/dx of x r w: r (dy w) - x r^3 / n * sum(dy w x).
+            let dot: f32 = xs.iter().zip(gs).zip(w).map(|((x, g), w)| x * g * w).sum();
+            let c = r * r * r * dot / n as f32;
+            for (((d, &x), &g), (&w, dw)) in ds
+                .iter_mut()
+                .zip(xs)
+                .zip(gs)
+                .zip(w.iter().zip(dw.iter_mut()))
+            {
+                *d = r * g * w - c * x;
+                *dw += g * x * r;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(x.len() + n)))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// RoPE
+
+/// Rotary position embeddings in Llama's half-split layout, as candle's `rope_slow`:
+/// `x` is `batch x heads x seq x head_dim`, `cos` and `sin` are `seq x head_dim / 2`. One op
+/// with a backward pass for `x` (the tables are constants).
+///
+/// # Errors
+/// When the inputs are not f32 or the shapes do not fit.
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let (_, _, t, d) = x.dims4()?;
+    if d % 2 != 0 || cos.dims2()? != (t, d / 2) || sin.dims2()? != (t, d / 2) {
+        candle_core::bail!(
+            "rope: tables {:?} and {:?} for x {:?}",
+            cos.dims(),
+            sin.dims(),
+            x.dims()
+        );
+    }
+    x.contiguous()?.apply_op3(
+        &cos.contiguous()?,
+        &sin.contiguous()?,
+        RopeOp { inverse: false },
+    )
+}
+
+#[derive(Debug, Clone, Copy)]
+struct RopeOp {
+    /// Rotate by minus the angle (the backward pass).
+    inverse: bool,
+}
+
+impl CustomOp3 for RopeOp {
+    fn name(&self) -> &'static str {
+        "fused-rope"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let cos = f32_slice(s2, l2, self.name())?;
+        let sin = f32_slice(s3, l3, self.name())?;
+        let dims = l1.shape().dims();
+        let (t, d) = (dims[2], dims[3]);
+        let half = d / 2;
+        let sign = if self.inverse { -1f32 } else { 1.0 };
+        let mut y = vec![0f32; x.len()];
+        for (row, (xs, ys)) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)).enumerate() {
+            let pos = row % t;
+            let (c, s) = (
+                &cos[pos * half..(pos + 1) * half],
+                &sin[pos * half..(pos + 1) * half],
+            );
+            let (x1, x2) = xs.split_at(half);
+            let (y1, y2) = ys.split_at_mut(half);
+            for i in 0..half {
+                let si = sign * s[i];
+                y1[i] = x1[i] * c[i] - x2[i] * si;
+                y2[i] = x2[i] * c[i] + x1[i] * si;
+            }
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // The rotation's transpose is the rotation by minus the angle.
+        let dx = grad.contiguous()?.apply_op3_no_bwd(
+            cos,
+            sin,
+            &RopeOp {
+                inverse: !self.inverse,
+            },
+        )?;
+        Ok((Some(dx), None, None))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention
+
+/// `softmax(scale * q k^T + mask) v` as one op with its own backward pass, for grouped-query
+/// attention: `q` is `batch x heads x t x head_dim`, `k` and `v` are `batch x kv_heads x kv x
+/// head_dim` with `heads` a multiple of `kv_heads` (query head `j * rep + r` reads key head
+/// `j`, Hugging Face's `repeat_kv` order). With `causal`, the queries are the last `t` of the
+/// `kv` positions and query `i` sees keys `0..=kv - t + i`; otherwise every key. Returns
+/// `batch x heads x t x head_dim`.
+///
+/// The forward pass keeps the probabilities for the backward pass (`batch x heads x t x kv`
+/// floats per call), which computes `dv = p^T do`, `dp = do v^T`, `ds = scale p (dp -
+/// rowsum(dp p))`, `dq = ds k`, `dk = ds^T q`.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let dev = Device::Cpu;
+/// let q = Tensor::randn(0f32, 1.0, (1, 2, 3, 4), &dev)?;
+/// let k = Tensor::randn(0f32, 1.0, (1, 1, 3, 4), &dev)?;
+/// let v = Tensor::randn(0f32, 1.0, (1, 1, 3, 4), &dev)?;
+/// let y = llarva_model::fused::attention(&q, &k, &v, 0.5, true)?;
+/// assert_eq!(y.dims(), &[1, 2, 3, 4]);
+/// // The first query sees the first key only: its output is v's first row.
+/// let first = y.get(0)?.get(0)?.get(0)?.to_vec1::<f32>()?;
+/// assert_eq!(first, v.get(0)?.get(0)?.get(0)?.to_vec1::<f32>()?);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+///
+/// # Errors
+/// When the inputs are not f32, the shapes do not fit, or `t > kv` with `causal`.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
+    let (b, h, t, d) = q.dims4()?;
+    let (kb, kvh, kv, kd) = k.dims4()?;
+    if kb != b || kd != d || v.dims4()? != (b, kvh, kv, d) || kvh == 0 || h % kvh != 0 {
+        candle_core::bail!(
+            "attention: q {:?}, k {:?}, v {:?} do not fit",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
+    if causal && t > kv {
+        candle_core::bail!("causal attention with {t} queries over {kv} keys");
+    }
+    q.contiguous()?.apply_op3(
+        &k.contiguous()?,
+        &v.contiguous()?,
+        AttentionOp {
+            scale: scale as f32,
+            causal,
+            probs: Arc::new(Mutex::new(None)),
+        },
+    )
+}
+
+#[derive(Debug, Clone)]
+struct AttentionOp {
+    scale: f32,
+    causal: bool,
+    /// The probabilities of the forward pass, `(batch * kv_heads) x (rep * t) x kv`.
+    probs: Arc<Mutex<Option<Tensor>>>,
+}
+
+/// `softmax(scale * s)` per row of `kv` in place, rows cycling through `t` queries when
+/// causal.
+fn softmax_rows(s: &mut [f32], kv: usize, t: usize, causal: bool, scale: f32) {
+    for (row, ys) in s.chunks_exact_mut(kv).enumerate() {
+        let visible = if causal { kv - t + 1 + row % t } else { kv };
+        let (ys, masked) = ys.split_at_mut(visible);
+        masked.iter_mut().for_each(|y| *y = 0.0);
+        let max = ys.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0f32;
+        for y in ys.iter_mut() {
+            *y = ((*y - max) * scale).exp();
+            sum += *y;
+        }
+        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        ys.iter_mut().for_each(|y| *y *= inv);
+    }
+}
+
+impl CustomOp3 for AttentionOp {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (q, k, v) = (
+            f32_slice(s1, l1, self.name())?,
+            f32_slice(s2, l2, self.name())?,
+            f32_slice(s3, l3, self.name())?,
+        );
+        let qd = l1.shape().dims();
+        let kd = l2.shape().dims();
+        let (b, h, t, d) = (qd[0], qd[1], qd[2], qd[3]);
+        let (kvh, kv) = (kd[1], kd[2]);
+        let groups = b * kvh;
+        let rows = (h / kvh) * t;
+        let dev = candle_core::Device::Cpu;
+        // The `rep` query heads of a key head are consecutive: one (rep * t) x d block each.
+        let qt = Tensor::from_slice(q, (groups, rows, d), &dev)?;
+        let kt = Tensor::from_slice(k, (groups, kv, d), &dev)?;
+        let vt = Tensor::from_slice(v, (groups, kv, d), &dev)?;
+        let scores = qt.matmul(&kt.t()?)?;
+        let mut p = values(&scores)?;
+        drop(scores);
+        softmax_rows(&mut p, kv, t, self.causal, self.scale);
+        let p = Tensor::from_vec(p, (groups, rows, kv), &dev)?;
+        let y = values(&p.matmul(&vt)?)?;
+        if let Ok(mut slot) = self.probs.lock() {
+            *slot = Some(p);
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let p = self
+            .probs
+            .lock()
+            .ok()
+            .and_then(|mut slot| slot.take())
+            .ok_or_else(|| candle_core::Error::Msg("fused-attention: backward twice".into()))?;
+        let (groups, rows, kv) = p.dims3()?;
+        let d = q.dim(3)?;
+        let qg = q.detach().reshape((groups, rows, d))?;
+        let kg = k.detach().reshape((groups, kv, d))?;
+        let vg = v.detach().reshape((groups, kv, d))?;
+        let dout = grad.detach().contiguous()?.reshape((groups, rows, d))?;
+        let dv = p.t()?.matmul(&dout)?;
+        let dp = dout.matmul(&vg.t()?)?;
+        let ds = p.apply_op2_no_bwd(&dp, &SoftmaxBackward { scale: self.scale })?;
+        let dq = ds.matmul(&kg)?;
+        let dk = ds.t()?.matmul(&qg)?;
+        Ok((
+            Some(dq.reshape(q.shape())?),
+            Some(dk.reshape(k.shape())?),
+            Some(dv.reshape(v.shape())?),
+        ))
+    }
+}
+
+/// `scale * y * (dy - sum(dy * y))` per row, for `(y, dy)`.
+#[derive(Debug, Clone, Copy)]
+struct SoftmaxBackward {
+    scale: f32,
+}
+
+impl CustomOp2 for SoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "fused-softmax-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = f32_slice(s1, l1, self.name())?;
+        let dy = f32_slice(s2, l2, self.name())?;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: shape mismatch", self.name());
+        }
+        let kv = l1.shape().dims().last().copied().unwrap_or(1).max(1);
+        let mut dx = vec![0f32; y.len()];
+        for ((ys, gs), out) in y
+            .chunks_exact(kv)
+            .zip(dy.chunks_exact(kv))
+            .zip(dx.chunks_exact_mut(kv))
+        {
+            let dot: f32 = ys.iter().zip(gs).map(|(a, b)| a * b).sum();
+            for ((o, &y), &g) in out.iter_mut().zip(ys).zip(gs) {
+                *o = self.scale * y * (g - dot);
+            }
+        }
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// [`attention`] from separate candle ops (scores, additive mask, `ops::softmax`, product):
+/// the reference of the fused op, differentiable through candle's autograd.
+///
+/// # Errors
+/// As [`attention`].
+pub fn attention_reference(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+) -> Result<Tensor> {
+    let (b, h, t, d) = q.dims4()?;
+    let (_, kvh, kv, _) = k.dims4()?;
+    if kvh == 0 || h % kvh != 0 || (causal && t > kv) {
+        candle_core::bail!("attention_reference: q {:?}, k {:?}", q.dims(), k.dims());
+    }
+    let rep = h / kvh;
+    let q = q.reshape((b, kvh, rep * t, d))?;
+    let scores = (q.matmul(&k.t()?)? * scale)?;
+    let scores = if causal {
+        let mask: Vec<f32> = (0..rep * t)
+            .flat_map(|row| {
+                let visible = kv - t + 1 + row % t;
+                (0..kv).map(move |j| if j < visible { 0.0 } else { f32::NEG_INFINITY })
+            })
+            .collect();
+        let mask = Tensor::from_vec(mask, (rep * t, kv), q.device())?;
+        scores.broadcast_add(&mask)?
+    } else {
+        scores
+    };
+    let probs = candle_nn::ops::softmax(&scores, candle_core::D::Minus1)?;
+    probs.matmul(&v.contiguous()?)?.reshape((b, h, t, d))
+}

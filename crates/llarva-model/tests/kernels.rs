@@ -1,0 +1,221 @@
+//! Each fused kernel against its plain-op reference (values and gradients, within 1e-5
+//! relative) and against central finite differences, for odd sizes, causal masks with an
+//! offset, full attention and right padding; then the whole model, fused against reference.
+#![allow(clippy::unwrap_used)]
+mod common;
+
+use candle_core::{Device, Tensor, Var};
+use llarva_model::{fused, Kernels};
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    // Deterministic values without a global RNG: a SplitMix64 stream mapped to [-1, 1).
+    let mut rng = llarva_model::SplitMix64::new(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|_| (rng.next_f64() * 2.0 - 1.0) as f32)
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// max |a - b| / max |b|.
+fn rel(a: &Tensor, b: &Tensor) -> f32 {
+    let diff: f32 = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    diff / scale.max(1e-20)
+}
+
+/// A scalar loss `sum(f(inputs) * w)` with fixed random `w`.
+fn weighted(y: &Tensor, seed: u64) -> Tensor {
+    (y * randn(y.dims(), seed)).unwrap().sum_all().unwrap()
+}
+
+type Op = dyn Fn(&[Tensor]) -> Tensor;
+
+/// Checks values and gradients of `fused_op` against `reference_op`, and the fused gradients
+/// against central differences at a few coordinates of every input.
+fn check(name: &str, inputs: &[Tensor], grad_inputs: usize, fused_op: &Op, reference_op: &Op) {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
+    let tensors: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let yf = fused_op(&tensors);
+    let yr = reference_op(&tensors);
+    assert_eq!(yf.dims(), yr.dims(), "{name}");
+    let r = rel(&yf, &yr);
+    assert!(r < 1e-5, "{name}: values differ by {r:e} relative");
+    let gf = weighted(&yf, 99).backward().unwrap();
+    let gr = weighted(&yr, 99).backward().unwrap();
+    for (i, v) in vars.iter().enumerate().take(grad_inputs) {
+        let a = gf.get(v.as_tensor()).unwrap();
+        let b = gr.get(v.as_tensor()).unwrap();
+        let r = rel(a, b);
+        assert!(
+            r < 1e-5,
+            "{name}: gradient of input {i} differs by {r:e} relative"
+        );
+        // Central differences of the fused op at a few coordinates.
+        let base: Vec<f32> = inputs[i].flatten_all().unwrap().to_vec1().unwrap();
+        let analytic: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = analytic.iter().fold(0f32, |m, g| m.max(g.abs())).max(1e-3);
+        let h = 1e-2f32;
+        for j in (0..base.len()).step_by((base.len() / 5).max(1)) {
+            let eval = |delta: f32| -> f64 {
+                let mut x = base.clone();
+                x[j] += delta;
+                let mut args = inputs.to_vec();
+                args[i] = Tensor::from_vec(x, inputs[i].dims(), &Device::Cpu).unwrap();
+                f64::from(weighted(&fused_op(&args), 99).to_scalar::<f32>().unwrap())
+            };
+            let numeric = ((eval(h) - eval(-h)) / (2.0 * f64::from(h))) as f32;
+            assert!(
+                (numeric - analytic[j]).abs() <= 2e-2 * scale,
+                "{name}: input {i} coordinate {j}: numeric {numeric} vs analytic {}",
+                analytic[j]
+            );
+        }
+    }
+}
+
+#[test]
+fn rms_norm_matches_reference_and_finite_differences() {
+    for (rows, n) in [(7usize, 5usize), (3, 64), (2, 3)] {
+        let x = (randn(&[rows, n], 1) * 3.0).unwrap();
+        let w = (randn(&[n], 2) + 1.5).unwrap();
+        check(
+            &format!("rms_norm {rows}x{n}"),
+            &[x, w],
+            2,
+            &|a| fused::rms_norm(&a[0], &a[1], 1e-5).unwrap(),
+            &|a| candle_nn::ops::rms_norm_slow(&a[0], &a[1], 1e-5).unwrap(),
+        );
+    }
+    // Rank 3, as the decoder calls it.
+    let x = randn(&[2, 3, 6], 3);
+    let w = randn(&[6], 4);
+    check(
+        "rms_norm 2x3x6",
+        &[x, w],
+        2,
+        &|a| fused::rms_norm(&a[0], &a[1], 1e-5).unwrap(),
+        &|a| candle_nn::ops::rms_norm_slow(&a[0], &a[1], 1e-5).unwrap(),
+    );
+}
+
+#[test]
+fn rope_matches_reference_and_finite_differences() {
+    for (b, h, t, d) in [
+        (2usize, 3usize, 7usize, 6usize),
+        (1, 1, 1, 2),
+        (1, 2, 5, 10),
+    ] {
+        let x = randn(&[b, h, t, d], 5);
+        let angles = randn(&[t, d / 2], 6);
+        let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
+        check(
+            &format!("rope {b}x{h}x{t}x{d}"),
+            &[x, cos, sin],
+            1,
+            &|a| fused::rope(&a[0], &a[1], &a[2]).unwrap(),
+            &|a| candle_nn::rotary_emb::rope_slow(&a[0], &a[1], &a[2]).unwrap(),
+        );
+    }
+}
+
+#[test]
+fn attention_matches_reference_and_finite_differences() {
+    // (batch, heads, kv_heads, t, kv, head_dim, causal)
+    for (b, h, kvh, t, kv, d, causal) in [
+        (2usize, 4usize, 2usize, 7usize, 11usize, 5usize, true), // causal with an offset
+        (1, 3, 3, 7, 7, 5, true),                                // square causal
+        (2, 2, 1, 7, 11, 5, false),                              // full attention
+        (1, 6, 2, 1, 9, 4, true),                                // one query (decoding)
+    ] {
+        let q = (randn(&[b, h, t, d], 7) * 2.0).unwrap();
+        let k = (randn(&[b, kvh, kv, d], 8) * 2.0).unwrap();
+        let v = randn(&[b, kvh, kv, d], 9);
+        let scale = 1.0 / (d as f64).sqrt();
+        check(
+            &format!("attention b{b} h{h}/{kvh} t{t} kv{kv} d{d} causal {causal}"),
+            &[q, k, v],
+            3,
+            &move |a| fused::attention(&a[0], &a[1], &a[2], scale, causal).unwrap(),
+            &move |a| fused::attention_reference(&a[0], &a[1], &a[2], scale, causal).unwrap(),
+        );
+    }
+}
+
+/// Right padding after the real positions changes nothing before it under a causal mask, and
+/// the padded rows get no gradient from a loss on the real ones.
+#[test]
+fn causal_attention_ignores_right_padding() {
+    let (t, pad, d) = (6usize, 3usize, 5usize);
+    let q = randn(&[1, 2, t + pad, d], 10);
+    let k = randn(&[1, 1, t + pad, d], 11);
+    let v = Var::from_tensor(&randn(&[1, 1, t + pad, d], 12)).unwrap();
+    let full = fused::attention(&q, &k, v.as_tensor(), 0.4, true).unwrap();
+    let short = fused::attention(
+        &q.narrow(2, 0, t).unwrap(),
+        &k.narrow(2, 0, t).unwrap(),
+        &v.as_tensor().narrow(2, 0, t).unwrap(),
+        0.4,
+        true,
+    )
+    .unwrap();
+    assert!(rel(&full.narrow(2, 0, t).unwrap(), &short) < 1e-6);
+    let grads = weighted(&full.narrow(2, 0, t).unwrap(), 3)
+        .backward()
+        .unwrap();
+    let dv = grads.get(v.as_tensor()).unwrap();
+    let padded: f32 = dv
+        .narrow(2, t, pad)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert_eq!(padded, 0.0);
+}
+
+/// The whole model's loss and every gradient, fused kernels against the reference, on a
+/// padded batch.
+#[test]
+fn model_loss_and_gradients_fused_match_reference() {
+    let fused_model = common::micro_model(4, true);
+    let mut reference = fused_model.clone();
+    reference.set_kernels(Kernels::Reference);
+    assert_eq!(fused_model.kernels(), Kernels::Fused);
+    let mut examples = common::synthetic_examples(&fused_model, 3);
+    // Unequal lengths, so the batch is padded.
+    let keep = examples[1].answer.len() - 2;
+    examples[1].answer.truncate(keep);
+    let lf = fused_model.loss(&examples).unwrap();
+    let lr = reference.loss(&examples).unwrap();
+    assert!(rel(&lf, &lr) < 1e-5, "loss {lf} vs {lr}");
+    let gf = lf.backward().unwrap();
+    let gr = lr.backward().unwrap();
+    let vars = fused_model.named_trainable_vars();
+    let max_abs = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
+    // Some gradients are zero in exact arithmetic (a key bias shifts every score of a row
+    // alike), so the scale is at least a small fraction of the largest gradient anywhere.
+    let global = vars
+        .iter()
+        .map(|(_, v)| max_abs(gr.get(v.as_tensor()).unwrap()))
+        .fold(0f32, f32::max);
+    for (name, var) in &vars {
+        let a = gf.get(var.as_tensor()).unwrap();
+        let b = gr.get(var.as_tensor()).unwrap();
+        let diff = max_abs(&(a - b).unwrap());
+        let r = diff / max_abs(b).max(1e-3 * global);
+        assert!(r < 1e-4, "{name}: gradients differ by {r:e} relative");
+    }
+}
