@@ -32,6 +32,7 @@
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]
 
+pub mod bench;
 mod checkpoint;
 mod config;
 mod error;

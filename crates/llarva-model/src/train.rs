@@ -149,27 +149,42 @@ struct AdamW {
 }
 
 impl AdamW {
-    fn step(&mut self, grads: &GradStore, lr: f64, c: &TrainConfig) -> Result<()> {
+    /// One step over every variable with a gradient, the gradients multiplied by
+    /// `grad_scale` (clipping) on the fly; in place over the raw buffers
+    /// ([`crate::fused::adamw_step`]).
+    fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64, c: &TrainConfig) -> Result<()> {
         self.t += 1;
-        let bias1 = 1.0 - c.beta1.powi(self.t as i32);
-        let bias2 = 1.0 - c.beta2.powi(self.t as i32);
+        let hyper = crate::fused::AdamWStep {
+            lr,
+            beta1: c.beta1,
+            beta2: c.beta2,
+            eps: c.eps,
+            weight_decay: c.weight_decay,
+            t: self.t,
+            grad_scale,
+        };
         for (name, var) in &self.vars {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
+            let param = var.as_tensor();
             let m = match self.first.get(name) {
-                Some(m) => ((m * c.beta1)? + (g * (1.0 - c.beta1))?)?,
-                None => (g * (1.0 - c.beta1))?,
+                Some(m) => m.clone(),
+                None => {
+                    let m = param.zeros_like()?;
+                    self.first.insert(name.clone(), m.clone());
+                    m
+                }
             };
             let v = match self.second.get(name) {
-                Some(v) => ((v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?,
-                None => (g.sqr()? * (1.0 - c.beta2))?,
+                Some(v) => v.clone(),
+                None => {
+                    let v = param.zeros_like()?;
+                    self.second.insert(name.clone(), v.clone());
+                    v
+                }
             };
-            let update = ((&m / bias1)? / ((&v / bias2)?.sqrt()? + c.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
-            var.set(&(decayed - (update * lr)?)?)?;
-            self.first.insert(name.clone(), m);
-            self.second.insert(name.clone(), v);
+            crate::fused::adamw_step(param, &m, &v, g, &hyper)?;
         }
         Ok(())
     }
@@ -253,10 +268,10 @@ impl Trainer {
         model.mode().set_training(true);
         let result = self.accumulate(model, &batch);
         model.mode().set_training(false);
-        let (mut grads, loss) = result?;
-        let grad_norm = self.clip(&mut grads)?;
+        let (grads, loss) = result?;
+        let (grad_norm, grad_scale) = self.clip(&grads)?;
         let lr = self.config.schedule.at(self.step);
-        self.optimizer.step(&grads, lr, &self.config)?;
+        self.optimizer.step(&grads, lr, grad_scale, &self.config)?;
         let report = StepReport {
             step: self.step,
             loss,
@@ -331,9 +346,9 @@ impl Trainer {
         Ok((grads, loss_sum))
     }
 
-    /// Scales the gradients so their global norm is at most `max_grad_norm`; returns the norm
-    /// before clipping.
-    fn clip(&self, grads: &mut GradStore) -> Result<f32> {
+    /// The global gradient norm, and the factor that brings it to at most `max_grad_norm`
+    /// (applied by the optimizer as it reads the gradients).
+    fn clip(&self, grads: &GradStore) -> Result<(f32, f64)> {
         let mut total = 0f64;
         for (_, var) in &self.optimizer.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
@@ -341,17 +356,11 @@ impl Trainer {
             }
         }
         let norm = total.sqrt();
-        if let Some(max) = self.config.max_grad_norm {
-            if norm > max && norm.is_finite() {
-                let scale = max / norm;
-                for (_, var) in &self.optimizer.vars {
-                    if let Some(g) = grads.remove(var.as_tensor()) {
-                        grads.insert(var.as_tensor(), (g * scale)?);
-                    }
-                }
-            }
-        }
-        Ok(norm as f32)
+        let scale = match self.config.max_grad_norm {
+            Some(max) if norm > max && norm.is_finite() => max / norm,
+            _ => 1.0,
+        };
+        Ok((norm as f32, scale))
     }
 
     /// The examples of step `step` under the seeded per-epoch shuffle.
@@ -486,9 +495,9 @@ impl Trainer {
         trainer.optimizer.t = state.step;
         for (k, v) in read_safetensors(&dir.join(OPTIMIZER_FILE), device)? {
             if let Some(name) = k.strip_prefix("first.") {
-                trainer.optimizer.first.insert(name.to_string(), v);
+                trainer.optimizer.first.insert(name.to_string(), v.copy()?);
             } else if let Some(name) = k.strip_prefix("second.") {
-                trainer.optimizer.second.insert(name.to_string(), v);
+                trainer.optimizer.second.insert(name.to_string(), v.copy()?);
             }
         }
         Ok((model, trainer))

@@ -219,3 +219,41 @@ fn model_loss_and_gradients_fused_match_reference() {
         assert!(r < 1e-4, "{name}: gradients differ by {r:e} relative");
     }
 }
+
+/// The in-place AdamW step against the same update from separate tensor ops, over two steps
+/// with weight decay and a clipping factor.
+#[test]
+fn adamw_step_matches_plain_ops() {
+    let shape = [7usize, 5];
+    let p = randn(&shape, 20);
+    let (m, v) = (p.zeros_like().unwrap(), p.zeros_like().unwrap());
+    let mut reference = (p.copy().unwrap(), m.copy().unwrap(), v.copy().unwrap());
+    let (b1, b2, eps, wd, lr, scale) = (0.9f64, 0.99f64, 1e-8f64, 0.01f64, 0.05f64, 0.7f64);
+    for t in 1..=2usize {
+        let g = randn(&shape, 20 + t as u64);
+        let hyper = fused::AdamWStep {
+            lr,
+            beta1: b1,
+            beta2: b2,
+            eps,
+            weight_decay: wd,
+            t,
+            grad_scale: scale,
+        };
+        fused::adamw_step(&p, &m, &v, &g, &hyper).unwrap();
+        let (rp, rm, rv) = &reference;
+        let g = (g * scale).unwrap();
+        let nm = ((rm * b1).unwrap() + (&g * (1.0 - b1)).unwrap()).unwrap();
+        let nv = ((rv * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+        let bias1 = 1.0 - b1.powi(t as i32);
+        let bias2 = 1.0 - b2.powi(t as i32);
+        let update = ((&nm / bias1).unwrap()
+            / ((&nv / bias2).unwrap().sqrt().unwrap() + eps).unwrap())
+        .unwrap();
+        let np = ((rp * (1.0 - lr * wd)).unwrap() - (update * lr).unwrap()).unwrap();
+        reference = (np, nm, nv);
+    }
+    assert!(rel(&p, &reference.0) < 1e-6);
+    assert!(rel(&m, &reference.1) < 1e-6);
+    assert!(rel(&v, &reference.2) < 1e-6);
+}
