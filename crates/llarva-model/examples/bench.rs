@@ -11,7 +11,10 @@ fn main() -> llarva_model::Result<()> {
     let report = llarva_model::bench::run(&config, &mut |what| eprintln!("{what}"))?;
     print!("{}", report.table());
     if args.iter().any(|a| a == "--json") {
-        println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        );
     }
     Ok(())
 }

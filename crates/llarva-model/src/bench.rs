@@ -113,6 +113,9 @@ pub struct PredictFigure {
     /// The median over the answer's actions: the cost of one control step when a chunk of
     /// actions is executed open loop.
     pub per_control_step_ms: f64,
+    /// Mean time to list the allowed tokens (the constrained-decoding mask) per answer token,
+    /// in microseconds.
+    pub mask_us_per_token: f64,
 }
 
 /// The decoder's inference rates.
@@ -143,8 +146,11 @@ pub struct DecoderFigure {
 pub struct BenchReport {
     /// The settings.
     pub config: BenchConfig,
-    /// Threads candle uses (`RAYON_NUM_THREADS`, `CANDLE_NUM_THREADS` or the physical cores).
+    /// Threads of candle's matmuls (`RAYON_NUM_THREADS` or the physical cores).
     pub threads: usize,
+    /// `CANDLE_NUM_THREADS` as set for the run (threads of candle's elementwise ops; unset:
+    /// as many as `threads`).
+    pub candle_num_threads: Option<String>,
     /// Trainable parameters of the model (every weight).
     pub parameters: usize,
     /// The matmul peak.
@@ -378,6 +384,22 @@ pub fn predict(
     })?;
     let p95 = percentile(&mut times, 0.95);
     let p50 = median(&mut times);
+    // The mask alone: replay the answer's tokens through the allowed sets.
+    let ids = model.tokenizer().encode(&answer)?;
+    let mask_start = Instant::now();
+    let mut listed = 0usize;
+    for _ in 0..calls {
+        let mut prefix = llarva_prompt::ResponsePrefix::new(shape)?;
+        for id in &ids {
+            let allowed = model.allowed_tokens(&prefix);
+            listed += 1;
+            match allowed.iter().find(|(t, _)| t == id) {
+                Some((_, next)) => prefix = *next,
+                None => break,
+            }
+        }
+    }
+    let mask_us_per_token = mask_start.elapsed().as_secs_f64() * 1e6 / listed.max(1) as f64;
     Ok(PredictFigure {
         case: case.to_string(),
         prompt_positions,
@@ -387,6 +409,7 @@ pub fn predict(
         p50_ms: p50,
         p95_ms: p95,
         per_control_step_ms: p50 / steps as f64,
+        mask_us_per_token,
     })
 }
 
@@ -547,6 +570,7 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
     Ok(BenchReport {
         config: *config,
         threads: candle_core::utils::get_num_threads(),
+        candle_num_threads: std::env::var("CANDLE_NUM_THREADS").ok(),
         parameters,
         matmul,
         training: training_figures,
@@ -563,8 +587,10 @@ impl BenchReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "llarva-tiny, random weights, {} parameters, {} threads",
-            self.parameters, self.threads
+            "llarva-tiny, random weights, {} parameters, {} matmul threads, CANDLE_NUM_THREADS={}",
+            self.parameters,
+            self.threads,
+            self.candle_num_threads.as_deref().unwrap_or("unset")
         );
         let _ = writeln!(
             s,
@@ -593,19 +619,20 @@ impl BenchReport {
         let _ = writeln!(s, "\npredict (full path)");
         let _ = writeln!(
             s,
-            "  {:<28} {:>7} {:>7} {:>8} {:>8} {:>13}",
-            "case", "prompt", "answer", "p50 ms", "p95 ms", "ms/ctrl step"
+            "  {:<28} {:>7} {:>7} {:>8} {:>8} {:>13} {:>12}",
+            "case", "prompt", "answer", "p50 ms", "p95 ms", "ms/ctrl step", "mask us/tok"
         );
         for p in &self.predict {
             let _ = writeln!(
                 s,
-                "  {:<28} {:>7} {:>7} {:>8.1} {:>8.1} {:>13.2}",
+                "  {:<28} {:>7} {:>7} {:>8.1} {:>8.1} {:>13.2} {:>12.1}",
                 p.case,
                 p.prompt_positions,
                 p.answer_tokens,
                 p.p50_ms,
                 p.p95_ms,
-                p.per_control_step_ms
+                p.per_control_step_ms,
+                p.mask_us_per_token
             );
         }
         let d = &self.decoder;

@@ -307,8 +307,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -
         candle_core::bail!("causal attention with {t} queries over {kv} keys");
     }
     q.contiguous()?.apply_op3(
-        &k.contiguous()?,
-        &v.contiguous()?,
+        &row_contiguous(k)?,
+        &row_contiguous(v)?,
         AttentionOp {
             scale: scale as f32,
             causal,
@@ -343,6 +343,47 @@ fn softmax_rows(s: &mut [f32], kv: usize, t: usize, causal: bool, scale: f32) {
     }
 }
 
+/// Problems up to this many multiply-adds per (batch, key head) run as plain loops.
+const SMALL_ATTENTION: usize = 1 << 15;
+
+/// The `batch * kv_heads` blocks of `kv x head_dim` contiguous values of a key or value
+/// tensor: contiguous, or a view of the first positions of a longer buffer (a KV cache).
+fn blocks<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<Vec<&'a [f32]>> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op} supports f32 only");
+    };
+    let dims = layout.shape().dims();
+    let stride = layout.stride();
+    if dims.len() != 4 || stride[3] != 1 || (dims[2] > 1 && stride[2] != dims[3]) {
+        candle_core::bail!("{op}: keys and values need contiguous rows");
+    }
+    let (b, h, kv, d) = (dims[0], dims[1], dims[2], dims[3]);
+    let start = layout.start_offset();
+    let mut out = Vec::with_capacity(b * h);
+    for i in 0..b {
+        for j in 0..h {
+            let at = start + i * stride[0] + j * stride[1];
+            let block = data
+                .get(at..at + kv * d)
+                .ok_or_else(|| candle_core::Error::Msg(format!("{op}: bad layout")))?;
+            out.push(block);
+        }
+    }
+    Ok(out)
+}
+
+/// `t` as attention reads it: as is when its rows of the last dimension are contiguous (a
+/// KV-cache view), else a contiguous copy.
+fn row_contiguous(t: &Tensor) -> Result<Tensor> {
+    let stride = t.stride();
+    let dims = t.dims();
+    if t.rank() == 4 && stride[3] == 1 && (dims[2] <= 1 || stride[2] == dims[3]) {
+        Ok(t.clone())
+    } else {
+        t.contiguous()
+    }
+}
+
 impl CustomOp3 for AttentionOp {
     fn name(&self) -> &'static str {
         "fused-attention"
@@ -357,11 +398,8 @@ impl CustomOp3 for AttentionOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (q, k, v) = (
-            f32_slice(s1, l1, self.name())?,
-            f32_slice(s2, l2, self.name())?,
-            f32_slice(s3, l3, self.name())?,
-        );
+        let q = f32_slice(s1, l1, self.name())?;
+        let (kb, vb) = (blocks(s2, l2, self.name())?, blocks(s3, l3, self.name())?);
         let qd = l1.shape().dims();
         let kd = l2.shape().dims();
         let (b, h, t, d) = (qd[0], qd[1], qd[2], qd[3]);
@@ -369,16 +407,43 @@ impl CustomOp3 for AttentionOp {
         let groups = b * kvh;
         let rows = (h / kvh) * t;
         let dev = candle_core::Device::Cpu;
-        // The `rep` query heads of a key head are consecutive: one (rep * t) x d block each.
-        let qt = Tensor::from_slice(q, (groups, rows, d), &dev)?;
-        let kt = Tensor::from_slice(k, (groups, kv, d), &dev)?;
-        let vt = Tensor::from_slice(v, (groups, kv, d), &dev)?;
-        let scores = qt.matmul(&kt.t()?)?;
-        let mut p = values(&scores)?;
-        drop(scores);
-        softmax_rows(&mut p, kv, t, self.causal, self.scale);
-        let p = Tensor::from_vec(p, (groups, rows, kv), &dev)?;
-        let y = values(&p.matmul(&vt)?)?;
+        let (p, y) = if rows * kv * d <= SMALL_ATTENTION {
+            // Few queries (decoding): plain loops straight over the (cached) keys and values.
+            let mut p = vec![0f32; groups * rows * kv];
+            let mut y = vec![0f32; groups * rows * d];
+            for g in 0..groups {
+                let (ks, vs) = (kb[g], vb[g]);
+                let ps = &mut p[g * rows * kv..(g + 1) * rows * kv];
+                for (r, scores) in ps.chunks_exact_mut(kv).enumerate() {
+                    let qr = &q[(g * rows + r) * d..(g * rows + r + 1) * d];
+                    for (s, kr) in scores.iter_mut().zip(ks.chunks_exact(d)) {
+                        *s = qr.iter().zip(kr).map(|(a, b)| a * b).sum();
+                    }
+                }
+                softmax_rows(ps, kv, t, self.causal, self.scale);
+                let ys = &mut y[g * rows * d..(g + 1) * rows * d];
+                for (probs, yr) in ps.chunks_exact(kv).zip(ys.chunks_exact_mut(d)) {
+                    for (&pj, vr) in probs.iter().zip(vs.chunks_exact(d)) {
+                        if pj != 0.0 {
+                            yr.iter_mut().zip(vr).for_each(|(y, v)| *y += pj * v);
+                        }
+                    }
+                }
+            }
+            (Tensor::from_vec(p, (groups, rows, kv), &dev)?, y)
+        } else {
+            // The `rep` query heads of a key head are consecutive: one (rep * t) x d block each.
+            let qt = Tensor::from_slice(q, (groups, rows, d), &dev)?;
+            let kt = Tensor::from_vec(kb.concat(), (groups, kv, d), &dev)?;
+            let vt = Tensor::from_vec(vb.concat(), (groups, kv, d), &dev)?;
+            let scores = qt.matmul(&kt.t()?)?;
+            let mut p = values(&scores)?;
+            drop(scores);
+            softmax_rows(&mut p, kv, t, self.causal, self.scale);
+            let p = Tensor::from_vec(p, (groups, rows, kv), &dev)?;
+            let y = values(&p.matmul(&vt)?)?;
+            (p, y)
+        };
         if let Ok(mut slot) = self.probs.lock() {
             *slot = Some(p);
         }
@@ -402,8 +467,8 @@ impl CustomOp3 for AttentionOp {
         let (groups, rows, kv) = p.dims3()?;
         let d = q.dim(3)?;
         let qg = q.detach().reshape((groups, rows, d))?;
-        let kg = k.detach().reshape((groups, kv, d))?;
-        let vg = v.detach().reshape((groups, kv, d))?;
+        let kg = k.detach().contiguous()?.reshape((groups, kv, d))?;
+        let vg = v.detach().contiguous()?.reshape((groups, kv, d))?;
         let dout = grad.detach().contiguous()?.reshape((groups, rows, d))?;
         let dv = p.t()?.matmul(&dout)?;
         let dp = dout.matmul(&vg.t()?)?;

@@ -55,9 +55,31 @@ pub(crate) enum Path {
 }
 
 /// The key/value cache of one sequence (batch 1 or a batch of equal lengths).
-#[derive(Debug, Clone, Default)]
+///
+/// Each layer's keys and values live in preallocated buffers written in place: appending a
+/// token copies its keys and values and allocates nothing; a buffer doubles when full. Cloning
+/// copies the buffers, so clones are independent.
+#[derive(Debug, Default)]
 pub struct KvCache {
-    layers: Vec<Option<(Tensor, Tensor)>>,
+    layers: Vec<Option<LayerCache>>,
+}
+
+impl Clone for KvCache {
+    fn clone(&self) -> KvCache {
+        KvCache {
+            layers: self
+                .layers
+                .iter()
+                .map(|l| {
+                    l.as_ref().map(|l| LayerCache {
+                        k: l.k.copy().unwrap_or_else(|_| l.k.clone()),
+                        v: l.v.copy().unwrap_or_else(|_| l.v.clone()),
+                        len: l.len,
+                    })
+                })
+                .collect(),
+        }
+    }
 }
 
 impl KvCache {
@@ -71,14 +93,66 @@ impl KvCache {
         self.layers
             .first()
             .and_then(|l| l.as_ref())
-            .and_then(|(k, _)| k.dim(2).ok())
-            .unwrap_or(0)
+            .map_or(0, |l| l.len)
     }
 
     /// Whether nothing is cached.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Positions the buffers hold before they grow.
+    pub fn capacity(&self) -> usize {
+        self.layers
+            .first()
+            .and_then(|l| l.as_ref())
+            .map_or(0, |l| l.k.dim(2).unwrap_or(0))
+    }
+}
+
+/// One layer's buffers: `batch x kv_heads x capacity x head_dim`, the first `len` positions
+/// filled.
+#[derive(Debug)]
+pub(crate) struct LayerCache {
+    k: Tensor,
+    v: Tensor,
+    len: usize,
+}
+
+impl LayerCache {
+    /// Appends `k` and `v` (`batch x kv_heads x t x head_dim`, contiguous) and returns views of
+    /// every cached position.
+    fn append(slot: &mut Option<LayerCache>, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, h, t, d) = k.dims4()?;
+        let len = slot.as_ref().map_or(0, |c| c.len);
+        let needed = len + t;
+        let capacity = slot.as_ref().map_or(0, |c| c.k.dim(2).unwrap_or(0));
+        if needed > capacity {
+            let grown = needed.next_power_of_two().max(64);
+            let nk = Tensor::zeros((b, h, grown, d), k.dtype(), k.device())?;
+            let nv = Tensor::zeros((b, h, grown, d), v.dtype(), v.device())?;
+            if let Some(old) = slot.as_ref().filter(|c| c.len > 0) {
+                nk.slice_set(&old.k.narrow(2, 0, old.len)?.contiguous()?, 2, 0)?;
+                nv.slice_set(&old.v.narrow(2, 0, old.len)?.contiguous()?, 2, 0)?;
+            }
+            *slot = Some(LayerCache { k: nk, v: nv, len });
+        }
+        let Some(cache) = slot.as_mut() else {
+            candle_core::bail!("the KV cache was not allocated");
+        };
+        cache.k.slice_set(&k.contiguous()?, 2, len)?;
+        cache.v.slice_set(&v.contiguous()?, 2, len)?;
+        cache.len = needed;
+        Ok((cache.k.narrow(2, 0, needed)?, cache.v.narrow(2, 0, needed)?))
+    }
+}
+
+/// Where an attention layer keeps its keys and values.
+pub(crate) enum CacheSlot<'a> {
+    /// Whole tensors, concatenated per call ([`Attention::forward`]).
+    Pairs(&'a mut Option<(Tensor, Tensor)>),
+    /// Preallocated buffers ([`KvCache`]).
+    Buffers(&'a mut Option<LayerCache>),
 }
 
 /// The cos/sin tables of rotary position embeddings.
@@ -183,7 +257,13 @@ impl Attention {
         offset: usize,
         cache: Option<&mut Option<(Tensor, Tensor)>>,
     ) -> Result<Tensor> {
-        self.forward_path(x, rotary, offset, cache, Path::Train(Kernels::Fused))
+        self.forward_path(
+            x,
+            rotary,
+            offset,
+            cache.map(CacheSlot::Pairs),
+            Path::Train(Kernels::Fused),
+        )
     }
 
     pub(crate) fn forward_path(
@@ -191,7 +271,7 @@ impl Attention {
         x: &Tensor,
         rotary: &Rotary,
         offset: usize,
-        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        cache: Option<CacheSlot>,
         path: Path,
     ) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
@@ -207,12 +287,16 @@ impl Attention {
             path,
         )?;
         let mut v = shape(self.v_proj.forward(x)?, self.kv_heads)?;
-        if let Some(slot) = cache {
-            if let Some((ck, cv)) = slot.as_ref() {
-                k = Tensor::cat(&[ck, &k], 2)?;
-                v = Tensor::cat(&[cv, &v], 2)?;
+        match cache {
+            Some(CacheSlot::Pairs(slot)) => {
+                if let Some((ck, cv)) = slot.as_ref() {
+                    k = Tensor::cat(&[ck, &k], 2)?;
+                    v = Tensor::cat(&[cv, &v], 2)?;
+                }
+                *slot = Some((k.clone(), v.clone()));
             }
-            *slot = Some((k.clone(), v.clone()));
+            Some(CacheSlot::Buffers(slot)) => (k, v) = LayerCache::append(slot, &k, &v)?,
+            None => {}
         }
         // Grouped-query attention without copying keys (HF's repeat_kv order: query head
         // j*rep + r uses key head j); scale, causal mask, softmax and product in one op.
@@ -310,7 +394,7 @@ impl DecoderLayer {
         x: &Tensor,
         rotary: &Rotary,
         offset: usize,
-        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        cache: Option<CacheSlot>,
         path: Path,
     ) -> Result<Tensor> {
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
@@ -465,9 +549,15 @@ impl Llama {
         match cache {
             Some(cache) => {
                 let offset = cache.len();
-                cache.layers.resize(self.layers.len(), None);
+                cache.layers.resize_with(self.layers.len(), || None);
                 for (layer, slot) in self.layers.iter().zip(cache.layers.iter_mut()) {
-                    x = layer.forward(&x, &self.rotary, offset, Some(slot), path)?;
+                    x = layer.forward(
+                        &x,
+                        &self.rotary,
+                        offset,
+                        Some(CacheSlot::Buffers(slot)),
+                        path,
+                    )?;
                 }
             }
             None => {

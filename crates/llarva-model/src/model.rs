@@ -330,6 +330,11 @@ impl Llarva {
         self.language_model.set_kernels(kernels);
     }
 
+    /// The tokens constrained decoding allows after `prefix`, with the state after each.
+    pub(crate) fn allowed_tokens(&self, prefix: &ResponsePrefix) -> Vec<(u32, ResponsePrefix)> {
+        self.vocab.allowed(prefix)
+    }
+
     /// The decoder.
     pub fn language_model(&self) -> &Llama {
         &self.language_model

@@ -137,6 +137,8 @@ fn attention_matches_reference_and_finite_differences() {
         (1, 3, 3, 7, 7, 5, true),                                // square causal
         (2, 2, 1, 7, 11, 5, false),                              // full attention
         (1, 6, 2, 1, 9, 4, true),                                // one query (decoding)
+        (1, 2, 1, 40, 50, 20, true),                             // large enough for the matmul path
+        (2, 2, 2, 33, 33, 16, false),                            // the matmul path, full attention
     ] {
         let q = (randn(&[b, h, t, d], 7) * 2.0).unwrap();
         let k = (randn(&[b, kvh, kv, d], 8) * 2.0).unwrap();
@@ -149,6 +151,32 @@ fn attention_matches_reference_and_finite_differences() {
             &move |a| fused::attention(&a[0], &a[1], &a[2], scale, causal).unwrap(),
             &move |a| fused::attention_reference(&a[0], &a[1], &a[2], scale, causal).unwrap(),
         );
+    }
+}
+
+/// Keys and values read through views of longer buffers (as the KV cache hands them over)
+/// give what contiguous copies give, on the loop and on the matmul path.
+#[test]
+fn attention_reads_cache_views() {
+    for (t, kv, d) in [(1usize, 11usize, 5usize), (40, 50, 20)] {
+        let q = randn(&[1, 4, t, d], 13);
+        let kbuf = randn(&[1, 2, kv + 9, d], 14);
+        let vbuf = randn(&[1, 2, kv + 9, d], 15);
+        let (k, v) = (
+            kbuf.narrow(2, 0, kv).unwrap(),
+            vbuf.narrow(2, 0, kv).unwrap(),
+        );
+        assert!(!k.is_contiguous());
+        let viewed = fused::attention(&q, &k, &v, 0.3, true).unwrap();
+        let copied = fused::attention(
+            &q,
+            &k.contiguous().unwrap(),
+            &v.contiguous().unwrap(),
+            0.3,
+            true,
+        )
+        .unwrap();
+        assert!(rel(&viewed, &copied) < 1e-6, "t={t}");
     }
 }
 
@@ -256,4 +284,55 @@ fn adamw_step_matches_plain_ops() {
     assert!(rel(&p, &reference.0) < 1e-6);
     assert!(rel(&m, &reference.1) < 1e-6);
     assert!(rel(&v, &reference.2) < 1e-6);
+}
+
+/// The preallocated KV cache: decoding past its first capacity (it doubles) matches the
+/// uncached forward, and a clone continues independently of the original.
+#[test]
+fn kv_cache_grows_in_place_and_clones_are_independent() {
+    use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
+    let cfg = TextConfig {
+        vocab_size: 50,
+        hidden_size: 16,
+        intermediate_size: 32,
+        num_hidden_layers: 2,
+        num_attention_heads: 4,
+        num_key_value_heads: Some(2),
+        max_position_embeddings: 256,
+        ..TextConfig::default()
+    };
+    let store = ParamStore::random(7, false);
+    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    let ids: Vec<u32> = (0..90u32).map(|i| (i * 13 + 5) % 50).collect();
+    let all = Tensor::new(ids.as_slice(), &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let full = llama
+        .forward_embeds_fused(&llama.embed(&all).unwrap(), None)
+        .unwrap();
+    let mut cache = KvCache::new();
+    let prefill = all.narrow(1, 0, 10).unwrap();
+    llama
+        .forward_embeds_fused(&llama.embed(&prefill).unwrap(), Some(&mut cache))
+        .unwrap();
+    assert_eq!(cache.capacity(), 64);
+    let mut snapshot = None;
+    for pos in 10..90 {
+        let x = llama.embed(&all.narrow(1, pos, 1).unwrap()).unwrap();
+        let h = llama.forward_embeds_fused(&x, Some(&mut cache)).unwrap();
+        let want = full.narrow(1, pos, 1).unwrap();
+        assert!(rel(&h, &want) < 1e-4, "position {pos}: {}", rel(&h, &want));
+        if pos == 40 {
+            snapshot = Some(cache.clone());
+        }
+    }
+    assert_eq!(cache.len(), 90);
+    assert_eq!(cache.capacity(), 128);
+    // The clone taken at 41 positions continues from there, untouched by the original.
+    let mut snapshot = snapshot.unwrap();
+    assert_eq!(snapshot.len(), 41);
+    let x = llama.embed(&all.narrow(1, 41, 1).unwrap()).unwrap();
+    let h = llama.forward_embeds_fused(&x, Some(&mut snapshot)).unwrap();
+    assert!(rel(&h, &full.narrow(1, 41, 1).unwrap()) < 1e-4);
 }
