@@ -8,6 +8,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod data;
 mod dataset;
 mod demos;
@@ -41,6 +42,8 @@ enum Command {
     Demos(demos::DemosArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
+    /// Measure this machine on the default model: training, predict latency, decoding.
+    Bench(bench::BenchArgs),
     /// Work with evaluation reports.
     Report {
         #[command(subcommand)]
@@ -70,7 +73,19 @@ fn init_logging(verbose: u8) {
         .init();
 }
 
+/// candle 0.11 runs elementwise ops on its own spinning thread pool beside the rayon threads of
+/// its matmuls; with two cores or fewer they compete for the CPUs and training runs about 1.6x
+/// slower. There, elementwise ops stay on the calling thread (matmuls still use every core),
+/// unless `CANDLE_NUM_THREADS` is set. Runs before any other thread exists.
+fn tune_threads() {
+    let few = std::thread::available_parallelism().map_or(true, |n| n.get() <= 2);
+    if few && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> ExitCode {
+    tune_threads();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     let result = match cli.command {
@@ -78,6 +93,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict::run(args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => demos::run(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Bench(args) => bench::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {
             command: ReportCommand::Merge(args),
         } => eval::merge(args).map(|()| ExitCode::SUCCESS),
