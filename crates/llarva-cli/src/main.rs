@@ -73,11 +73,19 @@ fn init_logging(verbose: u8) {
         .init();
 }
 
-/// candle 0.11 runs elementwise ops on its own spinning thread pool beside the rayon threads of
-/// its matmuls; with two cores or fewer they compete for the CPUs and training runs about 1.6x
-/// slower. There, elementwise ops stay on the calling thread (matmuls still use every core),
-/// unless `CANDLE_NUM_THREADS` is set. Runs before any other thread exists.
+/// Thread settings for candle 0.11 on small machines, before any other thread exists; a
+/// variable the user set is kept.
+/// - `RAYON_NUM_THREADS`: without it candle asks `num_cpus` for the physical cores at every
+///   matmul, which reads `/proc/cpuinfo` each time (a third of a token's decoding time here).
+///   Set to the same count, once.
+/// - `CANDLE_NUM_THREADS=1` with two cores or fewer: candle runs elementwise ops on its own
+///   spinning thread pool beside the matmuls' rayon threads; when the machine is shared the
+///   two fight for the CPUs (training up to 2x slower). Matmuls still use every core.
 fn tune_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let threads = candle_core::utils::get_num_threads();
+        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    }
     let few = std::thread::available_parallelism().map_or(true, |n| n.get() <= 2);
     if few && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");

@@ -151,6 +151,9 @@ pub struct BenchReport {
     /// `CANDLE_NUM_THREADS` as set for the run (threads of candle's elementwise ops; unset:
     /// as many as `threads`).
     pub candle_num_threads: Option<String>,
+    /// `RAYON_NUM_THREADS` as set for the run (unset: candle reads the core count at every
+    /// matmul, which costs decoding about a third of its time on Linux).
+    pub rayon_num_threads: Option<String>,
     /// Trainable parameters of the model (every weight).
     pub parameters: usize,
     /// The matmul peak.
@@ -571,6 +574,7 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
         config: *config,
         threads: candle_core::utils::get_num_threads(),
         candle_num_threads: std::env::var("CANDLE_NUM_THREADS").ok(),
+        rayon_num_threads: std::env::var("RAYON_NUM_THREADS").ok(),
         parameters,
         matmul,
         training: training_figures,
@@ -587,9 +591,11 @@ impl BenchReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "llarva-tiny, random weights, {} parameters, {} matmul threads, CANDLE_NUM_THREADS={}",
+            "llarva-tiny, random weights, {} parameters, {} matmul threads \
+             (RAYON_NUM_THREADS={}, CANDLE_NUM_THREADS={})",
             self.parameters,
             self.threads,
+            self.rayon_num_threads.as_deref().unwrap_or("unset"),
             self.candle_num_threads.as_deref().unwrap_or("unset")
         );
         let _ = writeln!(
