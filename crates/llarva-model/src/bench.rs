@@ -311,41 +311,61 @@ fn training_flops(config: &Config, batch: &[TrainExample]) -> f64 {
     6.0 * macs
 }
 
-/// Training throughput of full steps with `kernels`.
+/// Training throughput of full steps with each of `kernels`, the steps of the kinds
+/// interleaved (one of each in turn) so that the machine's noise falls on all alike.
 ///
 /// # Errors
 /// Tensor errors.
-pub fn training(config: &BenchConfig, kernels: Kernels, peak: f64) -> Result<TrainingFigure> {
-    let mut model = model(config.seed, true, AnswerOrder::TraceFirst)?;
-    model.set_kernels(kernels);
-    let batch = training_batch(&model, config.train_positions, config.train_batch)?;
-    let train = TrainConfig {
-        schedule: LrSchedule {
-            peak: 1e-4,
-            warmup_steps: 1,
-            total_steps: 1000,
-            min_ratio: 0.1,
-        },
-        batch_size: batch.len(),
-        augment: None,
-        ..TrainConfig::default()
-    };
-    let mut trainer = Trainer::new(&model, train)?;
+pub fn training(
+    config: &BenchConfig,
+    kernels: &[Kernels],
+    peak: f64,
+) -> Result<Vec<TrainingFigure>> {
+    let mut runs = Vec::new();
+    for &k in kernels {
+        let mut model = model(config.seed, true, AnswerOrder::TraceFirst)?;
+        model.set_kernels(k);
+        let batch = training_batch(&model, config.train_positions, config.train_batch)?;
+        let train = TrainConfig {
+            schedule: LrSchedule {
+                peak: 1e-4,
+                warmup_steps: 1,
+                total_steps: 1000,
+                min_ratio: 0.1,
+            },
+            batch_size: batch.len(),
+            augment: None,
+            ..TrainConfig::default()
+        };
+        let mut trainer = Trainer::new(&model, train)?;
+        // One warm-up step.
+        trainer.step(&model, &batch)?;
+        runs.push((k, model, batch, trainer, Vec::new()));
+    }
     let steps = config.iterations(8);
-    let mut times = warm_time_ms(steps, || trainer.step(&model, &batch).map(|_| ()))?;
-    let step_ms = median(&mut times);
-    let flops = training_flops(model.config(), &batch);
-    Ok(TrainingFigure {
-        kernels,
-        positions: config.train_positions,
-        batch: batch.len(),
-        supervised: batch[0].answer.len(),
-        steps,
-        step_ms,
-        samples_per_s: batch.len() as f64 / (step_ms * 1e-3),
-        flops_per_step: flops,
-        share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
-    })
+    for _ in 0..steps {
+        for (_, model, batch, trainer, times) in runs.iter_mut() {
+            times.extend(time_ms(1, || trainer.step(model, batch).map(|_| ()))?);
+        }
+    }
+    Ok(runs
+        .into_iter()
+        .map(|(kernels, model, batch, _, mut times)| {
+            let step_ms = median(&mut times);
+            let flops = training_flops(model.config(), &batch);
+            TrainingFigure {
+                kernels,
+                positions: config.train_positions,
+                batch: batch.len(),
+                supervised: batch[0].answer.len(),
+                steps,
+                step_ms,
+                samples_per_s: batch.len() as f64 / (step_ms * 1e-3),
+                flops_per_step: flops,
+                share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
+            }
+        })
+        .collect())
 }
 
 /// Latency of the full predict path (preprocess, prompt, vision, prefill, constrained decode,
@@ -534,14 +554,11 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
         .iter()
         .map(|v| v.elem_count())
         .sum();
-    let mut training_figures = Vec::new();
-    for kernels in [Kernels::Fused, Kernels::Reference] {
-        progress(&format!(
-            "training, {kernels:?} kernels ({} positions, batch {})",
-            config.train_positions, config.train_batch
-        ));
-        training_figures.push(training(config, kernels, matmul.gflops)?);
-    }
+    progress(&format!(
+        "training, fused and reference kernels in turn ({} positions, batch {})",
+        config.train_positions, config.train_batch
+    ));
+    let training_figures = training(config, &[Kernels::Fused, Kernels::Reference], matmul.gflops)?;
     let training_speedup = training_figures[0].samples_per_s / training_figures[1].samples_per_s;
     let cases = [
         (
