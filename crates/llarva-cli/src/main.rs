@@ -79,8 +79,9 @@ fn init_logging(verbose: u8) {
 ///   matmul, which reads `/proc/cpuinfo` each time (a third of a token's decoding time here).
 ///   Set to the same count, once.
 /// - `CANDLE_NUM_THREADS=1` with two cores or fewer: candle runs elementwise ops on its own
-///   spinning thread pool beside the matmuls' rayon threads; when the machine is shared the
-///   two fight for the CPUs (training up to 2x slower). Matmuls still use every core.
+///   spinning thread pool beside the matmuls' rayon threads; when other work shares the
+///   machine the two fight for the CPUs (training measured up to 2x slower). On an idle
+///   machine this setting costs training about 5%. Matmuls still use every core.
 fn tune_threads() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let threads = candle_core::utils::get_num_threads();
