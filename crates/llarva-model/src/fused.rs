@@ -458,12 +458,15 @@ impl CustomOp3 for AttentionOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // Kept (not taken), so the graph can be differentiated more than once; freed with it.
         let p = self
             .probs
             .lock()
             .ok()
-            .and_then(|mut slot| slot.take())
-            .ok_or_else(|| candle_core::Error::Msg("fused-attention: backward twice".into()))?;
+            .and_then(|slot| slot.clone())
+            .ok_or_else(|| {
+                candle_core::Error::Msg("fused-attention: backward before forward".into())
+            })?;
         let (groups, rows, kv) = p.dims3()?;
         let d = q.dim(3)?;
         let qg = q.detach().reshape((groups, rows, d))?;
