@@ -8,6 +8,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod data;
 mod dataset;
 mod demos;
@@ -62,6 +63,8 @@ enum Command {
     FineTune(train::FineTuneArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
+    /// Measure this machine on the default model: training, predict latency, decoding.
+    Bench(bench::BenchArgs),
     /// Work with evaluation reports.
     Report {
         #[command(subcommand)]
@@ -107,7 +110,28 @@ fn without_backtrace(text: &str) -> String {
     kept.join("\n").trim_end().to_string()
 }
 
+/// Thread settings for candle 0.11 on small machines, before any other thread exists; a
+/// variable the user set is kept.
+/// - `RAYON_NUM_THREADS`: without it candle asks `num_cpus` for the physical cores at every
+///   matmul, which reads `/proc/cpuinfo` each time (a third of a token's decoding time here).
+///   Set to the same count, once.
+/// - `CANDLE_NUM_THREADS=1` with two cores or fewer: candle runs elementwise ops on its own
+///   spinning thread pool beside the matmuls' rayon threads; when other work shares the
+///   machine the two fight for the CPUs (training measured up to 2x slower). On an idle
+///   machine this setting costs training about 5%. Matmuls still use every core.
+fn tune_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let threads = candle_core::utils::get_num_threads();
+        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    }
+    let few = std::thread::available_parallelism().map_or(true, |n| n.get() <= 2);
+    if few && std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> ExitCode {
+    tune_threads();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     let result = match cli.command {
@@ -117,6 +141,7 @@ fn main() -> ExitCode {
         Command::Pretrain(args) => train::pretrain(args).map(|()| ExitCode::SUCCESS),
         Command::FineTune(args) => train::fine_tune(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Bench(args) => bench::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {
             command: ReportCommand::Merge(args),
         } => eval::merge(args).map(|()| ExitCode::SUCCESS),
