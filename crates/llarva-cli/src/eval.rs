@@ -90,7 +90,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "PATH")]
     report: Option<PathBuf>,
     /// Write per episode an animated GIF of the frames and a PNG of the traces, as
-    /// DIR/<task>/seed<s>_ep<e>.gif and DIR/<task>/seed<s>_ep<e>_trace.png.
+    /// DIR/TASK/seedS_epE.gif and DIR/TASK/seedS_epE_trace.png (S the seed, E the episode).
     #[arg(long, value_name = "DIR")]
     save_episodes: Option<PathBuf>,
 }
