@@ -28,15 +28,7 @@ pub enum Kernels {
     Reference,
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else {
-        candle_core::bail!("{op} supports f32 only");
-    };
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("{op} needs a contiguous input"),
-    }
-}
+use crate::softmax::{f32_slice, SoftmaxBackward};
 
 /// A tensor's f32 values as a vector (one copy).
 fn values(t: &Tensor) -> Result<Vec<f32>> {
@@ -483,45 +475,6 @@ impl CustomOp3 for AttentionOp {
             Some(dk.reshape(k.shape())?),
             Some(dv.reshape(v.shape())?),
         ))
-    }
-}
-
-/// `scale * y * (dy - sum(dy * y))` per row, for `(y, dy)`.
-#[derive(Debug, Clone, Copy)]
-struct SoftmaxBackward {
-    scale: f32,
-}
-
-impl CustomOp2 for SoftmaxBackward {
-    fn name(&self) -> &'static str {
-        "fused-softmax-backward"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let y = f32_slice(s1, l1, self.name())?;
-        let dy = f32_slice(s2, l2, self.name())?;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("{}: shape mismatch", self.name());
-        }
-        let kv = l1.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut dx = vec![0f32; y.len()];
-        for ((ys, gs), out) in y
-            .chunks_exact(kv)
-            .zip(dy.chunks_exact(kv))
-            .zip(dx.chunks_exact_mut(kv))
-        {
-            let dot: f32 = ys.iter().zip(gs).map(|(a, b)| a * b).sum();
-            for ((o, &y), &g) in out.iter_mut().zip(ys).zip(gs) {
-                *o = self.scale * y * (g - dot);
-            }
-        }
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
 

@@ -53,7 +53,11 @@ struct ScaledSoftmax {
     queries: Option<usize>,
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(crate) fn f32_slice<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op} supports f32 only");
     };
@@ -103,8 +107,8 @@ impl CustomOp1 for ScaledSoftmax {
 
 /// `scale * y * (dy - sum(dy * y))` per row, for `(y, dy)`.
 #[derive(Debug, Clone, Copy)]
-struct SoftmaxBackward {
-    scale: f32,
+pub(crate) struct SoftmaxBackward {
+    pub(crate) scale: f32,
 }
 
 impl CustomOp2 for SoftmaxBackward {

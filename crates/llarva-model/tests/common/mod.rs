@@ -8,19 +8,9 @@ use llarva_prompt::{ControlMode, Instruction, Point, Response};
 /// Width 32, 2 layers, 4 query / 2 key-value heads; a 1-layer ViT with patch 16 on 32x32
 /// (4 image tokens).
 pub fn micro_config(tokenizer: &Tokenizer) -> Config {
-    let mut c = Config::llarva_tiny(tokenizer.vocab_size());
-    c.text_config.hidden_size = 32;
-    c.text_config.intermediate_size = 64;
-    c.text_config.num_hidden_layers = 2;
-    c.text_config.num_attention_heads = 4;
-    c.text_config.num_key_value_heads = Some(2);
+    let mut c = Config::llarva_micro(tokenizer.vocab_size());
     c.text_config.max_position_embeddings = 512;
-    c.vision_config.hidden_size = 32;
-    c.vision_config.intermediate_size = 64;
     c.vision_config.num_hidden_layers = 2;
-    c.vision_config.num_attention_heads = 2;
-    c.vision_config.image_size = 32;
-    c.vision_config.patch_size = 16;
     c
 }
 
