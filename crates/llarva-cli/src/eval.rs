@@ -225,7 +225,9 @@ fn load_model_policy(args: &EvalArgs, config: &EnvConfig) -> anyhow::Result<Mode
         "model loaded from {}",
         model_dir.display()
     );
-    Ok(ModelPolicy::new(model, spec))
+    let mut policy = ModelPolicy::new(model, spec);
+    policy.keep_traces(args.save_episodes.is_some());
+    Ok(policy)
 }
 
 /// One played episode and, when asked for, what it looked like.

@@ -2,8 +2,9 @@
 //!
 //! Each call builds the instruction exactly as `llarva demos` built the training records
 //! ([`instruction_at`] with the model's [`PromptSpec`]: h previous joint states, n actions, the
-//! trace on or off), predicts greedily with the default generation settings, and returns all n
-//! actions of the chunk, which the evaluation loop executes in order before asking again.
+//! trace on or off), predicts greedily (a model that writes the actions first stops after them,
+//! unless the episode pictures need its trace), and returns all n actions of the chunk, which
+//! the evaluation loop executes in order before asking again.
 //!
 //! An answer that does not parse, or parses into the wrong shape (not n actions, or an action of
 //! the wrong length or with a non-finite value), does not stop the evaluation: it is counted as
@@ -77,7 +78,12 @@ impl ModelPolicy {
         ModelPolicy {
             model,
             spec,
-            generation: GenerationConfig::default(),
+            // A model that writes the actions first need not write the trace to act; a
+            // trace-first answer is unaffected.
+            generation: GenerationConfig {
+                stop_after_actions: true,
+                ..GenerationConfig::default()
+            },
             history: Vec::new(),
             scene_seed: 0,
             stats: ModelEpisodeStats::default(),
@@ -85,10 +91,18 @@ impl ModelPolicy {
         }
     }
 
-    /// A policy for another worker: the same model (weights shared, not copied) and prompt,
-    /// with a fresh episode state.
+    /// A policy for another worker: the same model (weights shared, not copied), prompt and
+    /// generation settings, with a fresh episode state.
     pub fn duplicate(&self) -> Self {
-        ModelPolicy::new(self.model.clone(), self.spec.clone())
+        let mut policy = ModelPolicy::new(self.model.clone(), self.spec.clone());
+        policy.generation = self.generation;
+        policy
+    }
+
+    /// Whether answers are written to the end, trace included, even by a model that writes
+    /// the actions first (the episode pictures draw the predicted trace). Off by default.
+    pub fn keep_traces(&mut self, keep: bool) {
+        self.generation.stop_after_actions = !keep;
     }
 
     /// Records the measured joints of an observation the policy was not asked to act on (the
