@@ -278,7 +278,7 @@ struct RunData {
     val_records: usize,
 }
 
-/// One line of `val_log.jsonl`.
+/// One line of `val_log.jsonl` (and the fields of a `train_log.jsonl` line that a curve needs).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 struct ValPoint {
     step: usize,
@@ -601,8 +601,8 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     };
     spec.write(out)?;
     let curve_path = out.join("loss_curve.png");
-    let train_curve = read_curve(&log)?;
-    let val_curve = read_val(&val_log)?;
+    let train_curve = read_points(&log, 1)?;
+    let val_curve = read_points(&val_log, 0)?;
     plot::loss_curve(
         &curve_path,
         &format!("llarva {command}: {}", out.display()),
@@ -691,26 +691,16 @@ fn append_json_line<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> 
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// The step losses of `train_log.jsonl`; a step logged twice (a run resumed from an earlier
-/// checkpoint) keeps its last value.
-fn read_curve(path: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let mut by_step = BTreeMap::new();
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        let report: llarva_model::StepReport = serde_json::from_str(line)
-            .with_context(|| format!("{} has a bad line: {line}", path.display()))?;
-        by_step.insert(report.step + 1, f64::from(report.loss));
-    }
-    Ok(by_step.into_iter().map(|(s, l)| (s as f64, l)).collect())
-}
-
-fn read_val(path: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
+/// The (step, loss) points of a JSON Lines log (`train_log.jsonl`, whose steps count from 0
+/// and are shifted by `step_offset` to count steps done, or `val_log.jsonl`); a step logged
+/// twice (a run resumed from an earlier checkpoint) keeps its last value.
+fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec<(f64, f64)>> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let mut by_step = BTreeMap::new();
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
         let point: ValPoint = serde_json::from_str(line)
             .with_context(|| format!("{} has a bad line: {line}", path.display()))?;
-        by_step.insert(point.step, f64::from(point.loss));
+        by_step.insert(point.step + step_offset, f64::from(point.loss));
     }
     Ok(by_step.into_iter().map(|(s, l)| (s as f64, l)).collect())
 }

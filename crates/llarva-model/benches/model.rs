@@ -3,7 +3,6 @@
 //! decoder against candle's stock llama at equal dimensions.
 #![allow(missing_docs, clippy::unwrap_used)]
 
-use std::collections::HashMap;
 use std::time::Duration;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
@@ -206,25 +205,7 @@ fn against_stock(c: &mut Criterion) {
     let store = ParamStore::random(1, false);
     let ours =
         llarva_model::Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
-    let tensors: HashMap<String, Tensor> = store.tensors().unwrap().into_iter().collect();
-    let scfg = stock::LlamaConfig {
-        hidden_size: cfg.hidden_size,
-        intermediate_size: cfg.intermediate_size,
-        vocab_size: cfg.vocab_size,
-        num_hidden_layers: cfg.num_hidden_layers,
-        num_attention_heads: cfg.num_attention_heads,
-        num_key_value_heads: cfg.num_key_value_heads,
-        rms_norm_eps: cfg.rms_norm_eps,
-        rope_theta: cfg.rope_theta as f32,
-        bos_token_id: None,
-        eos_token_id: None,
-        rope_scaling: None,
-        max_position_embeddings: cfg.max_position_embeddings,
-        tie_word_embeddings: Some(false),
-    }
-    .into_config(false);
-    let theirs =
-        stock::Llama::load(VarBuilder::from_tensors(tensors, DType::F32, &dev), &scfg).unwrap();
+    let (theirs, scfg) = llarva_model::bench::stock_llama(&cfg, &store).unwrap();
     let ids: Vec<u32> = (0..256u32)
         .map(|i| (i * 7) % cfg.vocab_size as u32)
         .collect();
@@ -258,8 +239,6 @@ fn against_stock(c: &mut Criterion) {
     });
     group.finish();
 }
-
-use candle_nn::VarBuilder;
 
 criterion_group!(benches, predict, training, against_stock);
 criterion_main!(benches);

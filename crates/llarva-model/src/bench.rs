@@ -436,7 +436,12 @@ pub fn predict(
     })
 }
 
-fn stock_llama(
+/// candle's stock `candle_transformers::models::llama` with the dimensions of `cfg` and the
+/// decoder weights of `store` (llava-hf names), the peer the decoder is measured against.
+///
+/// # Errors
+/// When a weight is missing or has the wrong shape.
+pub fn stock_llama(
     cfg: &crate::TextConfig,
     store: &ParamStore,
 ) -> Result<(stock::Llama, stock::Config)> {
