@@ -8,7 +8,9 @@
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
-# models/llarva-tiny; 0: leave the result in $WORK), LLARVA (the binary; built when unset).
+# models/llarva-tiny; 0: leave the result in $WORK), LLARVA (the binary; built when unset),
+# ADAPTERS (which step-2 adapters to train: "rlbench chunks"), ORDER (actions-first |
+# trace-first: which part of the answer the model writes first).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -22,6 +24,10 @@ SHIP=${SHIP:-1}
 # The release's K: traces of K to 2K - 1 points. 16 keeps h = 16, n = 16 records inside the
 # context and the answers short.
 TRACE_POINTS=${TRACE_POINTS:-16}
+# Actions first: the policy stops decoding after them (half the latency of a trace-first
+# answer); the trace still trains as an auxiliary target.
+ORDER=${ORDER:-actions-first}
+ADAPTERS=${ADAPTERS:-rlbench chunks}
 
 case "$SCALE" in
   full)
@@ -29,14 +35,18 @@ case "$SCALE" in
     PRE_EPISODES=12        # per task, robot and control mode: 8 x 2 x 3 x 12 = 576 episodes
     FT_EPISODES=100        # per task, the paper's RLBench setting
     CHUNK_EPISODES=50      # per task for the h=16, n=16 adapter
-    PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=500
-    LIMIT=()
+    # Sized for about an hour of pre-training and half an hour per adapter at about
+    # 5 samples/s: under one pass over the frames, so every batch is new data (consecutive
+    # frames of an episode are near duplicates) and no image augmentation is needed.
+    PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=250
+    PRE_LIMIT=(--max-steps 2000 --no-augment)
+    FT_LIMIT=(--max-steps 1000 --no-augment)
     ;;
   smoke)
     CONFIG=micro; IMAGE=32
     PRE_EPISODES=1; FT_EPISODES=2; CHUNK_EPISODES=1
     PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=20
-    LIMIT=(--max-steps 30)
+    PRE_LIMIT=(--max-steps 30); FT_LIMIT=(--max-steps 30)
     SHIP=0
     ;;
   *) echo "SCALE must be full or smoke, not $SCALE" >&2; exit 2 ;;
@@ -57,43 +67,54 @@ demos() { # OUT ARGS...
   timed "$LLARVA" demos --image-size "$IMAGE" --trace-points "$TRACE_POINTS" --out "$out" "$@"
 }
 
-train() { # COMMAND OUT ARGS...
+train() { # COMMAND OUT ARGS... (ARGS end with the step limits)
   local command=$1 out=$2; shift 2
   if [[ -f "$out/training.json" ]]; then return; fi
   local resume=()
   if [[ -d "$out/checkpoints/last" ]]; then resume=(--resume); fi
   timed "$LLARVA" "$command" --out "$out" --seed "$SEED" --batch-size "$BATCH" \
-    --checkpoint-every "$EVERY" "${LIMIT[@]}" "${resume[@]}" "$@"
+    --checkpoint-every "$EVERY" "${resume[@]}" "$@"
 }
 
 # Step 1 data: every task, both robots, three control modes, h = 5, n = 1, with traces.
 log "pre-training demos"
+# Each robot and control mode gets scenes of its own (seed blocks 1 000 apart).
 PRE_DATA=()
+block=0
 for robot in franka sawyer; do
   for control in "joint velocity" "delta joint position" "delta end-effector"; do
     out="$WORK/data/pretrain/$robot-${control// /-}"
     demos "$out" --task all --robot "$robot" --control "$control" \
-      --episodes "$PRE_EPISODES" --seed $((SEED * 10000))
+      --episodes "$PRE_EPISODES" --seed $((SEED * 10000 + block * 1000))
     PRE_DATA+=("$out/annotations.json")
+    block=$((block + 1))
   done
 done
 
 # Step 2 data, on scenes the pre-training never saw.
 log "fine-tuning demos"
-demos "$WORK/data/rlbench" --task all --episodes "$FT_EPISODES" --seed $((100000 + SEED * 10000))
-demos "$WORK/data/chunks" --task pick_and_lift,stack_blocks,destack --control "delta joint position" \
-  --history 16 --steps 16 --episodes "$CHUNK_EPISODES" --seed $((200000 + SEED * 10000))
+if [[ " $ADAPTERS " == *" rlbench "* ]]; then
+  demos "$WORK/data/rlbench" --task all --episodes "$FT_EPISODES" --seed $((100000 + SEED * 10000))
+fi
+if [[ " $ADAPTERS " == *" chunks "* ]]; then
+  demos "$WORK/data/chunks" --task pick_and_lift,stack_blocks,destack \
+    --control "delta joint position" --history 16 --steps 16 --episodes "$CHUNK_EPISODES" \
+    --seed $((200000 + SEED * 10000))
+fi
 
 log "step 1: pre-training"
-train pretrain "$WORK/base" --config "$CONFIG" --epochs "$PRE_EPOCHS" --data "${PRE_DATA[@]}"
+train pretrain "$WORK/base" --config "$CONFIG" --answer-order "$ORDER" --epochs "$PRE_EPOCHS" \
+  "${PRE_LIMIT[@]}" --data "${PRE_DATA[@]}"
 
-log "step 2: the eight-task adapter (Franka, joint velocity, h = 5, n = 1)"
-train fine-tune "$WORK/adapters/rlbench" --base "$WORK/base" --epochs "$FT_EPOCHS" \
-  --data "$WORK/data/rlbench/annotations.json"
-
-log "step 2: the chunked adapter (delta joint position, h = 16, n = 16)"
-train fine-tune "$WORK/adapters/chunks" --base "$WORK/base" --epochs "$FT_EPOCHS" \
-  --data "$WORK/data/chunks/annotations.json"
+for a in $ADAPTERS; do
+  case "$a" in
+    rlbench) log "step 2: the eight-task adapter (Franka, joint velocity, h = 5, n = 1)" ;;
+    chunks) log "step 2: the chunked adapter (delta joint position, h = 16, n = 16)" ;;
+    *) echo "unknown adapter $a (rlbench, chunks)" >&2; exit 2 ;;
+  esac
+  train fine-tune "$WORK/adapters/$a" --base "$WORK/base" --epochs "$FT_EPOCHS" \
+    "${FT_LIMIT[@]}" --data "$WORK/data/$a/annotations.json"
+done
 
 if [[ "$SHIP" == 1 ]]; then
   log "shipping into models/llarva-tiny"
@@ -103,7 +124,7 @@ if [[ "$SHIP" == 1 ]]; then
            loss_curve.png training.json; do
     cp "$WORK/base/$f" "$dest/$f"
   done
-  for a in rlbench chunks; do
+  for a in $ADAPTERS; do
     mkdir -p "$dest/adapters/$a"
     for f in adapter_config.json adapter_model.safetensors normalization.json \
              llarva_prompt.json loss_curve.png training.json; do

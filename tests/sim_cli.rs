@@ -91,6 +91,8 @@ fn eval_reports_success_and_shards_merge() {
         let run = llarva(&[
             "eval",
             "--sim",
+            "--policy",
+            "expert",
             "--task",
             "reach_target",
             "--episodes",

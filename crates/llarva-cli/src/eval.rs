@@ -44,7 +44,7 @@ pub enum PolicyKind {
     Expert,
     /// Uniformly random commands (a lower bound).
     Random,
-    /// A LLARVA model (`--model DIR`, optionally `--adapter DIR`), greedy decoding.
+    /// A LLARVA model (`--model DIR`, optionally `--adapter DIR|NAME`), greedy decoding.
     Model,
 }
 
@@ -56,15 +56,18 @@ pub struct EvalArgs {
     sim: bool,
     #[command(flatten)]
     scene: SceneArgs,
-    /// The policy.
-    #[arg(long, value_enum, default_value = "expert")]
+    /// The policy: the model (default: the shipped `models/llarva-tiny` with its default
+    /// adapter), or a scripted reference.
+    #[arg(long, value_enum, default_value = "model")]
     policy: PolicyKind,
     /// The model folder for `--policy model` (config.json, model.safetensors, tokenizer.json;
     /// llarva_prompt.json says how it was prompted).
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
-    /// A LoRA adapter folder (PEFT layout) to apply on top of `--model`.
-    #[arg(long, value_name = "DIR")]
+    /// A LoRA adapter (PEFT layout) to apply on top of `--model`: a folder, the name of one
+    /// under the model's `adapters/`, or `none`; default: the one the model's
+    /// `default_adapter` file names, if any.
+    #[arg(long, value_name = "DIR|NAME")]
     adapter: Option<PathBuf>,
     /// Episodes per task and seed.
     #[arg(long, default_value_t = 25)]
@@ -77,8 +80,9 @@ pub struct EvalArgs {
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
     /// Episodes played at once, each worker with its own simulator (and its own copy of the
-    /// policy's state; model weights are shared). The report does not depend on it.
-    #[arg(long, default_value_t = 1)]
+    /// policy's state; model weights are shared). The report does not depend on it. Default:
+    /// the machine's cores.
+    #[arg(long, default_value_t = default_jobs())]
     jobs: usize,
     /// Run only shard i of n (`i/n`, from 0): every n-th episode, starting at the i-th.
     #[arg(long, value_name = "I/N")]
@@ -93,6 +97,10 @@ pub struct EvalArgs {
     /// DIR/TASK/seedS_epE.gif and DIR/TASK/seedS_epE_trace.png (S the seed, E the episode).
     #[arg(long, value_name = "DIR")]
     save_episodes: Option<PathBuf>,
+}
+
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
 }
 
 /// One evaluated episode, placed in the grid of seeds and episodes.
@@ -192,16 +200,20 @@ fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
 
 /// Loads `--model` (and `--adapter`) and the prompt spec found for them, and warns once when
 /// the evaluation's robot or control mode is not among the ones the model was trained on.
-fn load_model_policy(args: &EvalArgs, config: &EnvConfig) -> anyhow::Result<ModelPolicy> {
+fn load_model_policy(
+    args: &EvalArgs,
+    config: &EnvConfig,
+) -> anyhow::Result<(ModelPolicy, PathBuf, Option<PathBuf>)> {
     let model_dir = &crate::models::resolve(args.model.as_deref())?;
-    let spec = PromptSpec::find(model_dir, args.adapter.as_deref())?;
+    let adapter = crate::models::resolve_adapter(model_dir, args.adapter.as_deref())?;
+    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
     if spec.steps == 0 {
         anyhow::bail!(
             "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
-            args.adapter.as_deref().unwrap_or(model_dir).display()
+            adapter.as_deref().unwrap_or(model_dir).display()
         );
     }
-    let model = crate::models::load(model_dir, args.adapter.as_deref())?;
+    let model = crate::models::load(model_dir, adapter.as_deref())?;
     let control = prompt_control(config.control).to_string();
     if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
         let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
@@ -222,12 +234,13 @@ fn load_model_policy(args: &EvalArgs, config: &EnvConfig) -> anyhow::Result<Mode
         history = spec.history,
         steps = spec.steps,
         trace = spec.trace,
+        adapter = ?adapter,
         "model loaded from {}",
         model_dir.display()
     );
     let mut policy = ModelPolicy::new(model, spec);
     policy.keep_traces(args.save_episodes.is_some());
-    Ok(policy)
+    Ok((policy, model_dir.clone(), adapter))
 }
 
 /// One played episode and, when asked for, what it looked like.
@@ -341,10 +354,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if args.jobs == 0 {
         anyhow::bail!("--jobs must be at least 1");
     }
-    let model_policy = if is_model {
-        Some(load_model_policy(&args, &config)?)
+    let (model_policy, model_dir, adapter_dir) = if is_model {
+        let (policy, model, adapter) = load_model_policy(&args, &config)?;
+        (Some(policy), Some(model), adapter)
     } else {
-        None
+        (None, None, None)
     };
     // The grid of (task, seed, episode), in a fixed order that shards slice.
     let mut jobs = Vec::new();
@@ -407,8 +421,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     let report = EvalReport {
         policy: policy_name,
-        model: args.model.as_ref().map(|m| m.display().to_string()),
-        adapter: args.adapter.as_ref().map(|a| a.display().to_string()),
+        model: model_dir.as_ref().map(|m| m.display().to_string()),
+        adapter: adapter_dir.as_ref().map(|a| a.display().to_string()),
         robot: config.robot.name().to_string(),
         control: config.control.name().to_string(),
         episodes: args.episodes,

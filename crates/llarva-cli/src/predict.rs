@@ -44,8 +44,10 @@ pub struct PredictArgs {
     /// `$LLARVA_MODEL`, else the repository's `models/llarva-tiny`.
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
-    /// A LoRA adapter folder (PEFT layout) to apply on top of the model.
-    #[arg(long, value_name = "DIR")]
+    /// A LoRA adapter (PEFT layout) to apply on top of the model: a folder, the name of one
+    /// under the model's `adapters/`, or `none`; default: the one the model's
+    /// `default_adapter` file names, if any.
+    #[arg(long, value_name = "DIR|NAME")]
     adapter: Option<PathBuf>,
     /// Draw the predicted trace on the image and save it as this PNG.
     #[arg(long, value_name = "PNG")]
@@ -83,7 +85,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     if !model_dir.is_dir() {
         anyhow::bail!("model folder {} does not exist", model_dir.display());
     }
-    let spec = PromptSpec::find(model_dir, args.adapter.as_deref())?;
+    let adapter = crate::models::resolve_adapter(model_dir, args.adapter.as_deref())?;
+    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
     let steps = args.steps.unwrap_or(spec.steps);
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
@@ -101,7 +104,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         .check()
         .context("the previous joint states (--history) are malformed")?;
     let image = load_rgb(&args.image)?;
-    let model = crate::models::load(model_dir, args.adapter.as_deref())?;
+    let model = crate::models::load(model_dir, adapter.as_deref())?;
     let response: Response = model
         .predict(&image, &instruction)
         .context("prediction failed")?;

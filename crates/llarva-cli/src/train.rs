@@ -91,6 +91,28 @@ pub struct PretrainArgs {
     /// for smoke tests), a preset name, or a `config.json` file.
     #[arg(long, default_value = "tiny")]
     config: String,
+    /// Which part of the answer the model writes first, overriding the config's: the trace
+    /// (plans before acting, the paper's order) or the actions (inference can stop after them).
+    #[arg(long, value_enum)]
+    answer_order: Option<OrderArg>,
+}
+
+/// The order of the answer's parts, as `--answer-order` spells it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OrderArg {
+    /// The trajectory, then the actions.
+    TraceFirst,
+    /// The actions, then the trajectory.
+    ActionsFirst,
+}
+
+impl From<OrderArg> for llarva_prompt::AnswerOrder {
+    fn from(order: OrderArg) -> Self {
+        match order {
+            OrderArg::TraceFirst => llarva_prompt::AnswerOrder::TraceFirst,
+            OrderArg::ActionsFirst => llarva_prompt::AnswerOrder::ActionsFirst,
+        }
+    }
 }
 
 /// Step 2: fine-tune a LoRA adapter on top of a pre-trained base.
@@ -308,7 +330,7 @@ struct Summary {
 
 /// How a fresh run builds its model.
 enum Start<'a> {
-    Pretrain(&'a str),
+    Pretrain(&'a str, Option<OrderArg>),
     FineTune { base: &'a Path, lora: LoraConfig },
 }
 
@@ -355,7 +377,15 @@ fn prepare_out(common: &CommonArgs) -> anyhow::Result<()> {
         .with_context(|| format!("cannot create the output folder {}", out.display()))
 }
 
-fn config_for(name: &str) -> anyhow::Result<Config> {
+fn config_for(name: &str, order: Option<OrderArg>) -> anyhow::Result<Config> {
+    let mut config = named_config(name)?;
+    if let Some(order) = order {
+        config.answer_format.order = order.into();
+    }
+    Ok(config)
+}
+
+fn named_config(name: &str) -> anyhow::Result<Config> {
     let preset = match name {
         "tiny" => "llarva-tiny",
         "micro" => "llarva-micro",
@@ -379,7 +409,7 @@ fn extend_stats(known: Option<&NormStats>, items: &[Item]) -> NormStats {
 
 fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let command = match start {
-        Start::Pretrain(_) => "pretrain",
+        Start::Pretrain(..) => "pretrain",
         Start::FineTune { .. } => "fine-tune",
     };
     if common.batch_size == 0 {
@@ -392,7 +422,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let fresh_config = match start {
-        Start::Pretrain(name) if !common.resume => Some(config_for(name)?),
+        Start::Pretrain(name, order) if !common.resume => Some(config_for(name, order)?),
         _ => None,
     };
     prepare_out(common)?;
@@ -440,10 +470,10 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         (model, trainer, Some(step))
     } else {
         let mut model = match &start {
-            Start::Pretrain(name) => {
+            Start::Pretrain(name, order) => {
                 let config = match fresh_config {
                     Some(config) => config,
-                    None => config_for(name)?,
+                    None => config_for(name, *order)?,
                 };
                 let tokenizer = Tokenizer::grammar()?;
                 Llarva::random(config, tokenizer, common.seed, true, &device)?
@@ -468,7 +498,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             .unwrap_or(common.epochs * steps_per_epoch)
             .max(1);
         let peak = common.lr.unwrap_or(match start {
-            Start::Pretrain(_) => 1e-3,
+            Start::Pretrain(..) => 1e-3,
             Start::FineTune { .. } => 5e-4,
         });
         let config = TrainConfig {
@@ -578,7 +608,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             .collect::<Vec<_>>(),
     );
     let base = match start {
-        Start::Pretrain(_) => {
+        Start::Pretrain(..) => {
             model
                 .save(out)
                 .with_context(|| format!("cannot save the model in {}", out.display()))?;
@@ -707,7 +737,10 @@ fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec<(f64, f64)
 
 /// Runs `llarva pretrain`.
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
-    run_training(&args.common, Start::Pretrain(&args.config))
+    run_training(
+        &args.common,
+        Start::Pretrain(&args.config, args.answer_order),
+    )
 }
 
 /// Runs `llarva fine-tune`.
