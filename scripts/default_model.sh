@@ -131,6 +131,8 @@ if [[ "$SHIP" == 1 ]]; then
       cp "$WORK/adapters/$a/$f" "$dest/adapters/$a/$f"
     done
   done
+  # predict and eval apply the eight-task adapter unless --adapter says otherwise.
+  if [[ " $ADAPTERS " == *" rlbench "* ]]; then echo rlbench > "$dest/default_adapter"; fi
   du -sh "$dest"
 fi
 log "done: $WORK"

@@ -44,8 +44,11 @@ pub fn load(model_dir: &Path, adapter_dir: Option<&Path>) -> anyhow::Result<Llar
 pub const MODEL_ENV: &str = "LLARVA_MODEL";
 
 /// Where the default model is looked for in a checkout of the repository.
-pub fn checkout_model_dir() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/llarva-tiny")
+pub fn checkout_model_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/llarva-tiny");
+    // `/repo/models/llarva-tiny` rather than `/repo/crates/llarva-cli/../../models/...` in
+    // messages and reports, where the folder exists.
+    std::fs::canonicalize(&dir).unwrap_or(dir)
 }
 
 /// The model folder to use: `--model` when given, else `$LLARVA_MODEL`, else the repository's
@@ -53,7 +56,7 @@ pub fn checkout_model_dir() -> std::path::PathBuf {
 ///
 /// # Errors
 /// When none of them names a model folder, saying where it looked.
-pub fn resolve(model: Option<&Path>) -> anyhow::Result<std::path::PathBuf> {
+pub fn resolve(model: Option<&Path>) -> anyhow::Result<PathBuf> {
     if let Some(dir) = model {
         return Ok(dir.to_path_buf());
     }

@@ -1,0 +1,130 @@
+//! The shipped default model, `models/llarva-tiny`: its files are complete and small enough to
+//! ship, and `llarva predict` and `llarva eval --sim` use it (with its default adapter) when
+//! no model is named.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use common::text;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn shipped() -> PathBuf {
+    repo().join("models/llarva-tiny")
+}
+
+/// `llarva` with no `$LLARVA_MODEL`, so the checkout's default model is the one used.
+fn llarva_default(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_llarva"))
+        .args(args)
+        .env_remove("LLARVA_MODEL")
+        .output()
+        .unwrap()
+}
+
+fn folder_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            let meta = e.metadata().unwrap();
+            if meta.is_dir() {
+                folder_bytes(&e.path())
+            } else {
+                meta.len()
+            }
+        })
+        .sum()
+}
+
+#[test]
+fn the_shipped_model_is_complete_and_under_50_mb() {
+    let dir = shipped();
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "normalization.json",
+        "llarva_prompt.json",
+        "README.md",
+        "default_adapter",
+    ] {
+        assert!(
+            dir.join(file).is_file(),
+            "models/llarva-tiny/{file} is missing"
+        );
+    }
+    let adapter = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
+    let adapter = dir.join("adapters").join(adapter.trim());
+    for file in [
+        "adapter_config.json",
+        "adapter_model.safetensors",
+        "llarva_prompt.json",
+    ] {
+        assert!(adapter.join(file).is_file(), "{}/{file}", adapter.display());
+    }
+    let bytes = folder_bytes(&dir);
+    assert!(bytes < 50 << 20, "models/llarva-tiny holds {bytes} bytes");
+    // The weights are the trained ones the card describes, not a random initialisation.
+    let training: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("training.json")).unwrap()).unwrap();
+    assert_eq!(training["command"], "pretrain");
+    assert!(training["steps"].as_u64().unwrap() >= 1000);
+}
+
+#[test]
+fn predict_and_eval_use_the_shipped_model_by_default() {
+    let sample = repo().join("samples/open_drawer.png");
+    let history = repo().join("samples/open_drawer_history.json");
+    let run = llarva_default(&[
+        "predict",
+        sample.to_str().unwrap(),
+        "--task",
+        "open the top drawer",
+        "--history-file",
+        history.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let response = llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
+    assert_eq!(response.actions.len(), 1);
+    assert_eq!(
+        response.actions[0].len(),
+        8,
+        "7 joint velocities and the gripper"
+    );
+    assert!(response.actions[0].iter().all(|v| v.is_finite()));
+
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("report.json");
+    let run = llarva_default(&[
+        "eval",
+        "--sim",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "3",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(report["policy"], "model");
+    let adapter = report["adapter"].as_str().unwrap();
+    assert!(adapter.ends_with("adapters/rlbench"), "{adapter}");
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0]["predictions"], 3);
+    assert_eq!(runs[0]["parse_failures"], 0);
+}
