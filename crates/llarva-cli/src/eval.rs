@@ -46,6 +46,8 @@ pub enum PolicyKind {
     Random,
     /// A LLARVA model (`--model DIR`, optionally `--adapter DIR|NAME`), greedy decoding.
     Model,
+    /// The image-only behaviour-cloning baseline (`--model DIR` from `llarva image-bc`).
+    ImageBc,
 }
 
 /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
@@ -194,7 +196,9 @@ fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
         PolicyKind::Random => Box::new(RandomPolicy::new(seed_index as u64, 0.5)),
-        PolicyKind::Expert | PolicyKind::Model => Box::new(ExpertPolicy::new()),
+        PolicyKind::Expert | PolicyKind::Model | PolicyKind::ImageBc => {
+            Box::new(ExpertPolicy::new())
+        }
     }
 }
 
@@ -204,6 +208,23 @@ fn load_model_policy(
     args: &EvalArgs,
     config: &EnvConfig,
 ) -> anyhow::Result<(ModelPolicy, PathBuf, Option<PathBuf>)> {
+    if args.policy == PolicyKind::ImageBc {
+        let Some(dir) = &args.model else {
+            anyhow::bail!("--policy image-bc needs --model DIR (a folder from `llarva image-bc`)");
+        };
+        if args.adapter.is_some() {
+            anyhow::bail!("--adapter is read only with --policy model");
+        }
+        let model = llarva_model::ImageBc::load(dir, false)
+            .with_context(|| format!("cannot load the image-BC model in {}", dir.display()))?;
+        if model.config().action_dim == 0 {
+            anyhow::bail!(
+                "{} regresses no action (it was trained with --trace-only): it cannot act",
+                dir.display()
+            );
+        }
+        return Ok((ModelPolicy::image_bc(model), dir.clone(), None));
+    }
     let model_dir = &crate::models::resolve(args.model.as_deref())?;
     let adapter = crate::models::resolve_adapter(model_dir, args.adapter.as_deref())?;
     let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
@@ -330,9 +351,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if args.max_steps == Some(0) {
         anyhow::bail!("--max-steps must be at least 1");
     }
-    let is_model = args.policy == PolicyKind::Model;
+    let is_model = matches!(args.policy, PolicyKind::Model | PolicyKind::ImageBc);
     if !is_model && (args.model.is_some() || args.adapter.is_some()) {
-        anyhow::bail!("--model and --adapter are read only with --policy model");
+        anyhow::bail!("--model and --adapter are read only with --policy model or image-bc");
     }
     let config = EnvConfig {
         robot: args.scene.robot()?,

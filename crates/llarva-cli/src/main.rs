@@ -13,6 +13,7 @@ mod data;
 mod dataset;
 mod demos;
 mod eval;
+mod image_bc;
 mod image_input;
 mod media;
 mod model_policy;
@@ -61,6 +62,9 @@ enum Command {
     Pretrain(train::PretrainArgs),
     /// Step 2: fine-tune a LoRA adapter on a pre-trained base for the downstream task(s).
     FineTune(train::FineTuneArgs),
+    /// Train a vision encoder with a regression head: vision pre-training (`--trace-only`, for
+    /// `pretrain --vision-init`) or the image-only behaviour-cloning baseline.
+    ImageBc(image_bc::ImageBcArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
     /// Measure this machine on the default model: training, predict latency, decoding.
@@ -140,6 +144,7 @@ fn main() -> ExitCode {
         Command::Demos(args) => demos::run(args).map(|()| ExitCode::SUCCESS),
         Command::Pretrain(args) => train::pretrain(args).map(|()| ExitCode::SUCCESS),
         Command::FineTune(args) => train::fine_tune(args).map(|()| ExitCode::SUCCESS),
+        Command::ImageBc(args) => image_bc::run(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => bench::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {

@@ -21,7 +21,7 @@
 use std::time::Instant;
 
 use image::RgbImage;
-use llarva_model::{GenerationConfig, Llarva, ModelError};
+use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError};
 use llarva_prompt::{Point, Response};
 use llarva_sim::{Action, ControlMode, Env, Observation, Policy, SimError};
 
@@ -41,9 +41,16 @@ pub struct ModelEpisodeStats {
     pub first_trace: Option<Vec<Point>>,
 }
 
-/// A [`Llarva`] model driving the simulated robot.
+/// What answers: a LLARVA model, or the image-only baseline.
+#[derive(Clone)]
+enum Predictor {
+    Llarva(Box<Llarva>),
+    ImageBc(Box<ImageBc>),
+}
+
+/// A [`Llarva`] model (or an [`ImageBc`] baseline) driving the simulated robot.
 pub struct ModelPolicy {
-    model: Llarva,
+    model: Predictor,
     spec: PromptSpec,
     generation: GenerationConfig,
     /// Measured joint positions, one per control step of this episode (`history[t]` at step t).
@@ -75,6 +82,22 @@ enum Unusable {
 impl ModelPolicy {
     /// A policy from a loaded model and the prompt it was trained with.
     pub fn new(model: Llarva, spec: PromptSpec) -> Self {
+        ModelPolicy::with(Predictor::Llarva(Box::new(model)), spec)
+    }
+
+    /// The image-only behaviour-cloning baseline as a policy: one action per call from the
+    /// frame and the current joint state.
+    pub fn image_bc(model: ImageBc) -> Self {
+        let spec = PromptSpec {
+            history: 1,
+            steps: 1,
+            trace: false,
+            ..PromptSpec::default()
+        };
+        ModelPolicy::with(Predictor::ImageBc(Box::new(model)), spec)
+    }
+
+    fn with(model: Predictor, spec: PromptSpec) -> Self {
         ModelPolicy {
             model,
             spec,
@@ -94,7 +117,7 @@ impl ModelPolicy {
     /// A policy for another worker: the same model (weights shared, not copied), prompt and
     /// generation settings, with a fresh episode state.
     pub fn duplicate(&self) -> Self {
-        let mut policy = ModelPolicy::new(self.model.clone(), self.spec.clone());
+        let mut policy = ModelPolicy::with(self.model.clone(), self.spec.clone());
         policy.generation = self.generation;
         policy
     }
@@ -178,9 +201,10 @@ impl ModelPolicy {
             &self.options(),
         );
         let started = Instant::now();
-        let predicted = self
-            .model
-            .predict_with(image, &instruction, &self.generation);
+        let predicted = match &self.model {
+            Predictor::Llarva(model) => model.predict_with(image, &instruction, &self.generation),
+            Predictor::ImageBc(model) => model.predict(image, &instruction),
+        };
         self.stats
             .call_ms
             .push(1e3 * started.elapsed().as_secs_f64());
@@ -228,7 +252,10 @@ pub fn hold_action(observation: &Observation) -> Action {
 
 impl Policy for ModelPolicy {
     fn name(&self) -> &str {
-        "model"
+        match self.model {
+            Predictor::Llarva(_) => "model",
+            Predictor::ImageBc(_) => "image-bc",
+        }
     }
 
     fn reset(&mut self, env: &Env) -> Result<(), SimError> {

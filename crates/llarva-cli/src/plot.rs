@@ -50,12 +50,12 @@ fn smoothed(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Draws `curves` against the optimizer step, loss on a log axis, into the PNG `path`
-/// (written atomically).
+/// Draws `curves` against the optimizer step, loss (named `y_desc`) on a log axis, into the PNG
+/// `path` (written atomically).
 ///
 /// # Errors
 /// When drawing or writing fails.
-pub fn loss_curve(path: &Path, title: &str, curves: &[Curve]) -> anyhow::Result<()> {
+pub fn loss_curve(path: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> anyhow::Result<()> {
     register_font();
     let (width, height) = (900u32, 540u32);
     let mut buffer = vec![255u8; (width * height * 3) as usize];
@@ -81,12 +81,12 @@ pub fn loss_curve(path: &Path, title: &str, curves: &[Curve]) -> anyhow::Result<
             let chart = builder(&root, title)
                 .build_cartesian_2d(0f64..x_max, (y_min..y_max).log_scale())
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
-            draw_curves(chart, curves)?;
+            draw_curves(chart, y_desc, curves)?;
         } else {
             let chart = builder(&root, title)
                 .build_cartesian_2d(0f64..x_max, y_min..y_max)
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
-            draw_curves(chart, curves)?;
+            draw_curves(chart, y_desc, curves)?;
         }
         root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
     }
@@ -118,7 +118,7 @@ fn builder<'a, 'b>(
 type Chart<'a, Y> =
     ChartContext<'a, BitMapBackend<'a>, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>;
 
-fn draw_curves<'a, Y>(mut chart: Chart<'a, Y>, curves: &[Curve]) -> anyhow::Result<()>
+fn draw_curves<'a, Y>(mut chart: Chart<'a, Y>, y_desc: &str, curves: &[Curve]) -> anyhow::Result<()>
 where
     Y: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
 {
@@ -126,7 +126,7 @@ where
         .configure_mesh()
         .x_desc("optimizer step")
         .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_desc("cross-entropy (nats per answer token)")
+        .y_desc(y_desc)
         .label_style((FONT, 15))
         .axis_desc_style((FONT, 16))
         .light_line_style(RGBColor(235, 235, 235))
@@ -193,6 +193,7 @@ mod tests {
         loss_curve(
             &path,
             "test",
+            "loss",
             &[
                 Curve {
                     name: "train",

@@ -95,6 +95,11 @@ pub struct PretrainArgs {
     /// (plans before acting, the paper's order) or the actions (inference can stop after them).
     #[arg(long, value_enum)]
     answer_order: Option<OrderArg>,
+    /// Start the vision tower from a pre-trained encoder: a folder written by
+    /// `llarva image-bc --trace-only` (or any model folder, or `.safetensors` file, with the
+    /// same `vision_config`'s `vision_tower.*` weights).
+    #[arg(long, value_name = "DIR|FILE")]
+    vision_init: Option<PathBuf>,
 }
 
 /// The order of the answer's parts, as `--answer-order` spells it.
@@ -133,15 +138,15 @@ pub struct FineTuneArgs {
 
 /// One training record, its image decoded when its batch comes.
 #[derive(Debug, Clone)]
-struct Item {
-    image: PathBuf,
-    episode: String,
-    instruction: Instruction,
-    response: Response,
+pub(crate) struct Item {
+    pub(crate) image: PathBuf,
+    pub(crate) episode: String,
+    pub(crate) instruction: Instruction,
+    pub(crate) response: Response,
 }
 
 /// Reads every dataset; the first bad record or missing image is an error naming it.
-fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
+pub(crate) fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
     let mut items = Vec::new();
     for path in paths {
         let records = read_dataset(path)
@@ -206,7 +211,7 @@ fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
 }
 
 /// Splits by episode: a seeded choice of whole episodes is held out.
-fn split(items: Vec<Item>, fraction: f64, seed: u64) -> (Vec<Item>, Vec<Item>) {
+pub(crate) fn split(items: Vec<Item>, fraction: f64, seed: u64) -> (Vec<Item>, Vec<Item>) {
     let mut episodes: Vec<String> = items.iter().map(|i| i.episode.clone()).collect();
     episodes.sort();
     episodes.dedup();
@@ -227,7 +232,7 @@ fn split(items: Vec<Item>, fraction: f64, seed: u64) -> (Vec<Item>, Vec<Item>) {
 }
 
 /// The records of step `step`: a seeded shuffle per epoch, in batches.
-fn batch_indices(len: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
+pub(crate) fn batch_indices(len: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
     let per_epoch = len.div_ceil(batch).max(1);
     let (epoch, index) = (step / per_epoch, step % per_epoch);
     let mut order: Vec<usize> = (0..len).collect();
@@ -294,17 +299,17 @@ fn validation_loss(
 
 /// What the data file of a checkpoint records, to refuse resuming on other data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct RunData {
-    datasets: Vec<PathBuf>,
-    train_records: usize,
-    val_records: usize,
+pub(crate) struct RunData {
+    pub(crate) datasets: Vec<PathBuf>,
+    pub(crate) train_records: usize,
+    pub(crate) val_records: usize,
 }
 
 /// One line of `val_log.jsonl` (and the fields of a `train_log.jsonl` line that a curve needs).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-struct ValPoint {
-    step: usize,
-    loss: f32,
+pub(crate) struct ValPoint {
+    pub(crate) step: usize,
+    pub(crate) loss: f32,
 }
 
 /// What a training run did (`OUT/training.json`, and `--json`).
@@ -330,12 +335,12 @@ struct Summary {
 
 /// How a fresh run builds its model.
 enum Start<'a> {
-    Pretrain(&'a str, Option<OrderArg>),
+    Pretrain(&'a str, Option<OrderArg>, Option<&'a Path>),
     FineTune { base: &'a Path, lora: LoraConfig },
 }
 
 /// Prepares `OUT`: refuses to clobber a previous run unless asked.
-fn prepare_out(common: &CommonArgs) -> anyhow::Result<()> {
+pub(crate) fn prepare_out(common: &CommonArgs) -> anyhow::Result<()> {
     let out = &common.out;
     if common.resume {
         if !out.join("checkpoints/last").is_dir() {
@@ -385,7 +390,7 @@ fn config_for(name: &str, order: Option<OrderArg>) -> anyhow::Result<Config> {
     Ok(config)
 }
 
-fn named_config(name: &str) -> anyhow::Result<Config> {
+pub(crate) fn named_config(name: &str) -> anyhow::Result<Config> {
     let preset = match name {
         "tiny" => "llarva-tiny",
         "micro" => "llarva-micro",
@@ -422,7 +427,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let fresh_config = match start {
-        Start::Pretrain(name, order) if !common.resume => Some(config_for(name, order)?),
+        Start::Pretrain(name, order, _) if !common.resume => Some(config_for(name, order)?),
         _ => None,
     };
     prepare_out(common)?;
@@ -470,13 +475,27 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         (model, trainer, Some(step))
     } else {
         let mut model = match &start {
-            Start::Pretrain(name, order) => {
+            Start::Pretrain(name, order, vision_init) => {
                 let config = match fresh_config {
                     Some(config) => config,
                     None => config_for(name, *order)?,
                 };
                 let tokenizer = Tokenizer::grammar()?;
-                Llarva::random(config, tokenizer, common.seed, true, &device)?
+                let model = Llarva::random(config, tokenizer, common.seed, true, &device)?;
+                if let Some(path) = vision_init {
+                    let file = if path.is_dir() {
+                        path.join("model.safetensors")
+                    } else {
+                        path.to_path_buf()
+                    };
+                    let tensors = llarva_model::read_safetensors(&file, &device)
+                        .with_context(|| format!("--vision-init {}", path.display()))?;
+                    let copied = model
+                        .init_vision_tower(&tensors)
+                        .with_context(|| format!("--vision-init {}", file.display()))?;
+                    tracing::info!(copied, from = %file.display(), "vision tower initialised");
+                }
+                model
             }
             Start::FineTune { base, lora } => {
                 let base_model = Llarva::load(base, &device)
@@ -630,26 +649,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         }
     };
     spec.write(out)?;
-    let curve_path = out.join("loss_curve.png");
-    let train_curve = read_points(&log, 1)?;
-    let val_curve = read_points(&val_log, 0)?;
-    plot::loss_curve(
-        &curve_path,
-        &format!("llarva {command}: {}", out.display()),
-        &[
-            Curve {
-                name: "train",
-                points: train_curve,
-                smooth: true,
-            },
-            Curve {
-                name: "validation",
-                points: val_curve,
-                smooth: false,
-            },
-        ],
-    )
-    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
+    let curve_path = draw_loss_curve(out, command, "cross-entropy (nats per answer token)")?;
     let summary = Summary {
         command,
         out: out.clone(),
@@ -710,7 +710,33 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn append_json_line<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+/// Draws `OUT/loss_curve.png` from `OUT/train_log.jsonl` and `OUT/val_log.jsonl`.
+pub(crate) fn draw_loss_curve(out: &Path, command: &str, y_desc: &str) -> anyhow::Result<PathBuf> {
+    let curve_path = out.join("loss_curve.png");
+    let train_curve = read_points(&out.join("train_log.jsonl"), 1)?;
+    let val_curve = read_points(&out.join("val_log.jsonl"), 0)?;
+    plot::loss_curve(
+        &curve_path,
+        &format!("llarva {command}: {}", out.display()),
+        y_desc,
+        &[
+            Curve {
+                name: "train",
+                points: train_curve,
+                smooth: true,
+            },
+            Curve {
+                name: "validation",
+                points: val_curve,
+                smooth: false,
+            },
+        ],
+    )
+    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
+    Ok(curve_path)
+}
+
+pub(crate) fn append_json_line<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
     use std::io::Write;
     let mut file = std::fs::OpenOptions::new()
         .create(true)
@@ -724,7 +750,7 @@ fn append_json_line<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> 
 /// The (step, loss) points of a JSON Lines log (`train_log.jsonl`, whose steps count from 0
 /// and are shifted by `step_offset` to count steps done, or `val_log.jsonl`); a step logged
 /// twice (a run resumed from an earlier checkpoint) keeps its last value.
-fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec<(f64, f64)>> {
+pub(crate) fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec<(f64, f64)>> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let mut by_step = BTreeMap::new();
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
@@ -739,7 +765,7 @@ fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec<(f64, f64)
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     run_training(
         &args.common,
-        Start::Pretrain(&args.config, args.answer_order),
+        Start::Pretrain(&args.config, args.answer_order, args.vision_init.as_deref()),
     )
 }
 

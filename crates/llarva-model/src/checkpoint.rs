@@ -52,7 +52,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-fn safetensors_bytes(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<Vec<u8>> {
+pub(crate) fn safetensors_bytes(
+    tensors: &BTreeMap<String, Tensor>,
+    path: &Path,
+) -> Result<Vec<u8>> {
     let contiguous: Vec<(String, Tensor)> = tensors
         .iter()
         .map(|(k, v)| Ok((k.clone(), v.contiguous()?)))
@@ -65,7 +68,7 @@ fn safetensors_bytes(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<
     })
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|source| ModelError::Json {
         path: path.to_path_buf(),
         source,

@@ -38,6 +38,7 @@ mod config;
 mod error;
 pub mod fused;
 mod gguf;
+mod image_bc;
 mod layers;
 mod llama;
 mod lora;
@@ -55,6 +56,7 @@ pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
 pub use fused::Kernels;
 pub use gguf::read_gguf_llama;
+pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
 pub use layers::{Activation, LayerNorm, RmsNorm};
 pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
 pub use lora::{Linear, LoraAdapter, LoraConfig, Mode};
@@ -68,5 +70,5 @@ pub use store::{ParamStore, SplitMix64};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };
-pub use train::{LrSchedule, StepReport, TrainConfig, Trainer};
+pub use train::{LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 pub use vision::{Projector, VisionTransformer};

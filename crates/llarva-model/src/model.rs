@@ -182,6 +182,9 @@ pub struct Llarva {
 /// The projector's weight names in a checkpoint.
 pub(crate) const PROJECTOR: &str = "multi_modal_projector";
 
+/// The vision encoder's weight names in a checkpoint (the prefix, dot included).
+pub(crate) const VISION_TOWER: &str = "vision_tower.";
+
 impl Llarva {
     /// Builds the model from a base store (`vision_tower.*`, `multi_modal_projector.*`,
     /// `language_model.*`) and an optional adapter, whose store then holds the projector.
@@ -382,6 +385,48 @@ impl Llarva {
             vars.extend(a.store.named_vars());
         }
         vars
+    }
+
+    /// Sets this model's vision tower from the `vision_tower.*` tensors of `tensors` (a
+    /// pre-trained encoder to start step 1 from, as [`crate::ImageBc`] trains one); the
+    /// other tensors are ignored. Returns how many weights were copied.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] when the model's vision weights are not trainable variables,
+    /// when `tensors` lacks one of them, or when a shape differs.
+    pub fn init_vision_tower(
+        &self,
+        tensors: &std::collections::BTreeMap<String, Tensor>,
+    ) -> Result<usize> {
+        let vars: Vec<(String, Var)> = self
+            .base
+            .named_vars()
+            .into_iter()
+            .filter(|(name, _)| name.starts_with(VISION_TOWER))
+            .collect();
+        if vars.is_empty() {
+            return Err(ModelError::Config(
+                "the model's vision tower is frozen; build it trainable to initialise it".into(),
+            ));
+        }
+        for (name, var) in &vars {
+            let Some(tensor) = tensors.get(name) else {
+                return Err(ModelError::Config(format!(
+                    "the vision weights lack {name} (they hold {} vision_tower tensors, the model needs {})",
+                    tensors.keys().filter(|k| k.starts_with(VISION_TOWER)).count(),
+                    vars.len()
+                )));
+            };
+            if tensor.dims() != var.dims() {
+                return Err(ModelError::Config(format!(
+                    "{name} is {:?} in the vision weights but {:?} in the model (another vision_config?)",
+                    tensor.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(&tensor.to_dtype(var.dtype())?)?;
+        }
+        Ok(vars.len())
     }
 
     /// Every base weight: a snapshot of the current values.

@@ -22,6 +22,81 @@ use crate::model::{Llarva, TrainExample};
 use crate::preprocess::Augment;
 use crate::store::SplitMix64;
 
+/// What a [`Trainer`] trains: named variables, a loss over a batch of examples, and a way to
+/// save the current weights. [`Llarva`] is one; [`crate::ImageBc`] (the vision pre-training
+/// and the image-only baseline) is another.
+pub trait Trainable {
+    /// One training example.
+    type Example: Clone;
+
+    /// The variables an optimizer should update, by name (the names key the saved moments).
+    fn named_trainable_vars(&self) -> Vec<(String, Var)>;
+
+    /// The mean loss over `batch`, differentiable with respect to the variables.
+    ///
+    /// # Errors
+    /// As the model's loss.
+    fn loss(&self, batch: &[Self::Example]) -> Result<Tensor>;
+
+    /// `example` with its image augmented (by default, unchanged).
+    ///
+    /// # Errors
+    /// When the augmented image cannot be preprocessed.
+    fn augment(
+        &self,
+        example: &Self::Example,
+        _augment: &Augment,
+        _rng: &mut SplitMix64,
+    ) -> Result<Self::Example> {
+        Ok(example.clone())
+    }
+
+    /// Switches dropout on for one step, seeded by `seed`, or off again (by default, nothing).
+    fn set_training(&self, _seed: u64, _training: bool) {}
+
+    /// Saves the weights to `dir` in the model's own format.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] naming the file.
+    fn save_to(&self, dir: &Path) -> Result<()>;
+}
+
+impl Trainable for Llarva {
+    type Example = TrainExample;
+
+    fn named_trainable_vars(&self) -> Vec<(String, Var)> {
+        Llarva::named_trainable_vars(self)
+    }
+
+    fn loss(&self, batch: &[TrainExample]) -> Result<Tensor> {
+        Llarva::loss(self, batch)
+    }
+
+    fn augment(
+        &self,
+        example: &TrainExample,
+        augment: &Augment,
+        rng: &mut SplitMix64,
+    ) -> Result<TrainExample> {
+        let mut out = example.clone();
+        if let Some(raw) = &example.source {
+            out.image = self.preprocess(&augment.apply(raw, rng))?;
+        }
+        Ok(out)
+    }
+
+    fn set_training(&self, seed: u64, training: bool) {
+        if training {
+            self.mode().reseed(seed);
+        }
+        self.mode().set_training(training);
+    }
+
+    fn save_to(&self, dir: &Path) -> Result<()> {
+        self.save(dir)
+    }
+}
+
 /// Linear warmup from 0 to `peak` over `warmup_steps`, then cosine decay to
 /// `peak * min_ratio` at `total_steps`.
 ///
@@ -213,7 +288,7 @@ impl Trainer {
     /// # Errors
     /// [`ModelError::Config`] when the model has nothing to train or the batch settings are
     /// inconsistent.
-    pub fn new(model: &Llarva, config: TrainConfig) -> Result<Trainer> {
+    pub fn new(model: &impl Trainable, config: TrainConfig) -> Result<Trainer> {
         let vars = model.named_trainable_vars();
         if vars.is_empty() {
             return Err(ModelError::Config(
@@ -257,17 +332,17 @@ impl Trainer {
     ///
     /// # Errors
     /// [`ModelError::Data`] for an empty batch; tensor errors.
-    pub fn step(&mut self, model: &Llarva, batch: &[TrainExample]) -> Result<StepReport> {
+    pub fn step<M: Trainable>(&mut self, model: &M, batch: &[M::Example]) -> Result<StepReport> {
         if batch.is_empty() {
             return Err(ModelError::Data("empty batch".into()));
         }
         let batch = self.augment(model, batch)?;
-        model
-            .mode()
-            .reseed(self.config.seed ^ (self.step as u64).wrapping_mul(0x9E37_79B9));
-        model.mode().set_training(true);
+        model.set_training(
+            self.config.seed ^ (self.step as u64).wrapping_mul(0x9E37_79B9),
+            true,
+        );
         let result = self.accumulate(model, &batch);
-        model.mode().set_training(false);
+        model.set_training(0, false);
         let (grads, loss) = result?;
         let (grad_norm, grad_scale) = self.clip(&grads)?;
         let lr = self.config.schedule.at(self.step);
@@ -294,25 +369,22 @@ impl Trainer {
         Ok(report)
     }
 
-    fn augment(&self, model: &Llarva, batch: &[TrainExample]) -> Result<Vec<TrainExample>> {
+    fn augment<M: Trainable>(&self, model: &M, batch: &[M::Example]) -> Result<Vec<M::Example>> {
         let Some(augment) = self.config.augment else {
             return Ok(batch.to_vec());
         };
         let mut rng = SplitMix64::new(self.config.seed ^ 0xA5A5 ^ ((self.step as u64) << 20));
         batch
             .iter()
-            .map(|example| match &example.source {
-                Some(raw) => {
-                    let mut out = example.clone();
-                    out.image = model.preprocess(&augment.apply(raw, &mut rng))?;
-                    Ok(out)
-                }
-                None => Ok(example.clone()),
-            })
+            .map(|example| model.augment(example, &augment, &mut rng))
             .collect()
     }
 
-    fn accumulate(&self, model: &Llarva, batch: &[TrainExample]) -> Result<(GradStore, f32)> {
+    fn accumulate<M: Trainable>(
+        &self,
+        model: &M,
+        batch: &[M::Example],
+    ) -> Result<(GradStore, f32)> {
         let micro = batch
             .len()
             .div_ceil(self.config.grad_accum.min(batch.len()));
@@ -386,10 +458,10 @@ impl Trainer {
     ///
     /// # Errors
     /// As [`Trainer::step`] and [`Trainer::save_checkpoint`].
-    pub fn fit(
+    pub fn fit<M: Trainable>(
         &mut self,
-        model: &Llarva,
-        examples: &[TrainExample],
+        model: &M,
+        examples: &[M::Example],
         epochs: usize,
     ) -> Result<Vec<f32>> {
         if examples.is_empty() {
@@ -398,7 +470,7 @@ impl Trainer {
         let total = epochs * examples.len().div_ceil(self.config.batch_size);
         let mut losses = Vec::new();
         while self.step < total {
-            let batch: Vec<TrainExample> = self
+            let batch: Vec<M::Example> = self
                 .batch_indices(examples.len(), self.step)
                 .into_iter()
                 .map(|i| examples[i].clone())
@@ -420,7 +492,7 @@ impl Trainer {
     ///
     /// # Errors
     /// [`ModelError::Io`] naming the file.
-    pub fn save_checkpoint(&self, model: &Llarva, dir: &Path) -> Result<()> {
+    pub fn save_checkpoint(&self, model: &impl Trainable, dir: &Path) -> Result<()> {
         let name = dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -429,7 +501,7 @@ impl Trainer {
         if staging.exists() {
             std::fs::remove_dir_all(&staging).map_err(|e| ModelError::io(&staging, e))?;
         }
-        model.save(&staging)?;
+        model.save_to(&staging)?;
         let mut moments = BTreeMap::new();
         for (k, v) in &self.optimizer.first {
             moments.insert(format!("first.{k}"), v.detach());
@@ -482,6 +554,20 @@ impl Trainer {
         } else {
             Llarva::load_trainable(dir, device)?
         };
+        let trainer = Trainer::resume_for(&model, dir, device)?;
+        Ok((model, trainer))
+    }
+
+    /// The trainer state saved in `dir` by [`Trainer::save_checkpoint`] (step, config, AdamW
+    /// moments), for `model` loaded from the same checkpoint by its own loader.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] or [`ModelError::Json`] naming the trainer's files.
+    pub fn resume_for(
+        model: &impl Trainable,
+        dir: &Path,
+        device: &candle_core::Device,
+    ) -> Result<Trainer> {
         let state_path = dir.join(STATE_FILE);
         let text =
             std::fs::read_to_string(&state_path).map_err(|e| ModelError::io(&state_path, e))?;
@@ -490,7 +576,7 @@ impl Trainer {
                 path: state_path.clone(),
                 source,
             })?;
-        let mut trainer = Trainer::new(&model, state.config)?;
+        let mut trainer = Trainer::new(model, state.config)?;
         trainer.step = state.step;
         trainer.optimizer.t = state.step;
         for (k, v) in read_safetensors(&dir.join(OPTIMIZER_FILE), device)? {
@@ -500,6 +586,6 @@ impl Trainer {
                 trainer.optimizer.second.insert(name.to_string(), v.copy()?);
             }
         }
-        Ok((model, trainer))
+        Ok(trainer)
     }
 }

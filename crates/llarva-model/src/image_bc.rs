@@ -1,0 +1,531 @@
+//! A vision transformer with a regression head: one camera image (and optionally the robot's
+//! current state) in, `K` points of the end-effector's visual trace and the next action out,
+//! trained with mean squared error.
+//!
+//! It has two uses:
+//! - **vision pre-training** (step 0 of the default model): trace points only, no state and no
+//!   action ([`ImageBcConfig::trace_only`]). The target depends only on where the gripper and
+//!   the objects are in the image, so the encoder must learn to find them; its
+//!   `vision_tower.*` weights then start step 1 ([`Llarva::init_vision_tower`]). This stands in
+//!   for the pre-trained CLIP encoder that LLaVA starts from and that a model trained from
+//!   scratch on a laptop does not have.
+//! - **the image-only behaviour-cloning baseline** (the paper's Image-BC row): the same network
+//!   with the current joint state as input and the action as output
+//!   ([`ImageBcConfig::baseline`]), with no language and no history.
+//!
+//! The encoder's weights use [`Llarva`]'s names (`vision_tower.vision_model.*`), the head's
+//! `head.*`. A saved model is a folder: `image_bc.json` (the configuration),
+//! `model.safetensors`, and `normalization.json` when it regresses actions or reads states.
+//!
+//! [`Llarva`]: crate::Llarva
+//! [`Llarva::init_vision_tower`]: crate::Llarva::init_vision_tower
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{Device, Module, Tensor, Var};
+use image::RgbImage;
+use llarva_prompt::{Instruction, Point, Response};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, write_json};
+use crate::config::{Config, VisionConfig};
+use crate::error::{ModelError, Result};
+use crate::lora::Mode;
+use crate::preprocess::Augment;
+use crate::stats::NormStats;
+use crate::store::{ParamStore, SplitMix64};
+use crate::train::Trainable;
+use crate::vision::VisionTransformer;
+
+/// The file that holds an [`ImageBc`]'s configuration.
+pub const IMAGE_BC_CONFIG: &str = "image_bc.json";
+
+/// The shape of an [`ImageBc`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageBcConfig {
+    /// The vision encoder (the same as the LLARVA model's it pre-trains for).
+    pub vision_config: VisionConfig,
+    /// Per-channel mean of the image normalisation.
+    pub image_mean: [f32; 3],
+    /// Per-channel standard deviation of the image normalisation.
+    pub image_std: [f32; 3],
+    /// Trace points regressed, evenly spaced in time from now to the end of the episode
+    /// (0: none).
+    pub trace_points: usize,
+    /// Action components regressed, in normalised units (0: none).
+    pub action_dim: usize,
+    /// Components of the current state read as input, in normalised units (0: none).
+    pub state_dim: usize,
+    /// Width each patch feature is reduced to; the reduced features of every patch, in
+    /// order, are the head's input, so where a feature sits in the image is kept.
+    pub reduce: usize,
+    /// Hidden width of the head's two-layer MLP.
+    pub hidden: usize,
+    /// Weight of the action error against the trace error.
+    pub action_weight: f64,
+}
+
+impl ImageBcConfig {
+    /// Vision pre-training for `model`'s encoder: `trace_points` trace points from the image
+    /// alone.
+    pub fn trace_only(model: &Config, trace_points: usize) -> ImageBcConfig {
+        ImageBcConfig {
+            vision_config: model.vision_config.clone(),
+            image_mean: model.image_mean,
+            image_std: model.image_std,
+            trace_points,
+            action_dim: 0,
+            state_dim: 0,
+            reduce: 16,
+            hidden: 256,
+            action_weight: 1.0,
+        }
+    }
+
+    /// The image-only behaviour-cloning baseline with `model`'s encoder: the image and the
+    /// current state in, `trace_points` trace points (an auxiliary target; 0 for none) and
+    /// the action out.
+    pub fn baseline(
+        model: &Config,
+        trace_points: usize,
+        action_dim: usize,
+        state_dim: usize,
+    ) -> ImageBcConfig {
+        ImageBcConfig {
+            action_dim,
+            state_dim,
+            ..ImageBcConfig::trace_only(model, trace_points)
+        }
+    }
+
+    /// Numbers the head writes: two per trace point, then the action.
+    pub fn outputs(&self) -> usize {
+        2 * self.trace_points + self.action_dim
+    }
+
+    /// Checks the sizes.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the field at fault.
+    pub fn validate(&self) -> Result<()> {
+        self.vision_config.validate()?;
+        if self.outputs() == 0 {
+            return Err(ModelError::Config(
+                "an image-BC model needs trace_points or action_dim above 0".into(),
+            ));
+        }
+        if self.reduce == 0 || self.hidden == 0 {
+            return Err(ModelError::Config(
+                "image-BC reduce and hidden must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One training example of an [`ImageBc`]: the preprocessed image, the state input and the
+/// regression target, all normalised.
+#[derive(Debug, Clone)]
+pub struct ImageBcExample {
+    /// The preprocessed image, `3 x size x size`.
+    pub image: Tensor,
+    /// The camera image before preprocessing, kept for augmentation.
+    pub source: Option<Arc<RgbImage>>,
+    /// The current state (`state_dim` values).
+    pub state: Vec<f32>,
+    /// The trace points (x, y in -1..1 of the image) then the action.
+    pub target: Vec<f32>,
+}
+
+/// The vision transformer with its regression head (see the [module](self) docs).
+///
+/// ```
+/// use llarva_model::{Config, ImageBc, ImageBcConfig};
+/// use llarva_prompt::{Instruction, Response};
+///
+/// let mut model_config = Config::llarva_micro(64);
+/// model_config.vision_config.image_size = 32;
+/// let model = ImageBc::random(ImageBcConfig::trace_only(&model_config, 4), 7, true)?;
+/// let image = image::RgbImage::new(48, 32);
+/// let example = model.example(image.clone(), &Instruction::example(), &Response::example())?;
+/// let loss = model.loss_of(&[example])?.to_scalar::<f32>()?;
+/// assert!(loss.is_finite());
+/// let answer = model.predict(&image, &Instruction::example())?;
+/// assert_eq!(answer.trace.map(|t| t.len()), Some(4));
+/// # Ok::<(), llarva_model::ModelError>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct ImageBc {
+    config: ImageBcConfig,
+    vision: VisionTransformer,
+    reduce: candle_nn::Linear,
+    fc1: candle_nn::Linear,
+    fc2: candle_nn::Linear,
+    store: ParamStore,
+    stats: Option<NormStats>,
+    device: Device,
+}
+
+impl ImageBc {
+    fn from_store(config: ImageBcConfig, store: ParamStore, device: &Device) -> Result<ImageBc> {
+        config.validate()?;
+        let vb = store.var_builder(device);
+        let vc = &config.vision_config;
+        let vision = VisionTransformer::new(
+            vc,
+            vc.num_hidden_layers,
+            vb.pp("vision_tower"),
+            &Mode::new(0),
+        )?;
+        let head = vb.pp("head");
+        let reduce = candle_nn::linear(vc.hidden_size, config.reduce, head.pp("reduce"))?;
+        let fc1 = candle_nn::linear(
+            vc.num_patches() * config.reduce + config.state_dim,
+            config.hidden,
+            head.pp("fc1"),
+        )?;
+        let fc2 = candle_nn::linear(config.hidden, config.outputs(), head.pp("fc2"))?;
+        Ok(ImageBc {
+            config,
+            vision,
+            reduce,
+            fc1,
+            fc2,
+            store,
+            stats: None,
+            device: device.clone(),
+        })
+    }
+
+    /// A randomly initialised model on the CPU, reproducible from `seed`; `trainable` makes
+    /// every weight a variable.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] for inconsistent sizes.
+    pub fn random(config: ImageBcConfig, seed: u64, trainable: bool) -> Result<ImageBc> {
+        ImageBc::from_store(config, ParamStore::random(seed, trainable), &Device::Cpu)
+    }
+
+    /// Loads a folder written by [`ImageBc::save`]; `trainable` makes the weights variables
+    /// (to resume training).
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] or [`ModelError::Json`] naming the file, [`ModelError::Candle`]
+    /// naming a missing weight.
+    pub fn load(dir: impl AsRef<Path>, trainable: bool) -> Result<ImageBc> {
+        let dir = dir.as_ref();
+        let config_path = dir.join(IMAGE_BC_CONFIG);
+        let text =
+            std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+        let config: ImageBcConfig =
+            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+                path: config_path.clone(),
+                source,
+            })?;
+        let device = Device::Cpu;
+        let tensors = read_safetensors(&dir.join("model.safetensors"), &device)?;
+        let mut model = ImageBc::from_store(
+            config,
+            ParamStore::from_tensors(tensors, trainable),
+            &device,
+        )?;
+        let stats_path = dir.join("normalization.json");
+        if stats_path.exists() {
+            model.stats = Some(NormStats::from_file(&stats_path)?);
+        }
+        Ok(model)
+    }
+
+    /// Saves `image_bc.json`, `model.safetensors` and, when set, `normalization.json` to `dir`.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] naming the file.
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        write_json(&dir.join(IMAGE_BC_CONFIG), &self.config)?;
+        if let Some(stats) = &self.stats {
+            write_json(&dir.join("normalization.json"), stats)?;
+        }
+        let path = dir.join("model.safetensors");
+        write_atomic(&path, &safetensors_bytes(&self.store.tensors()?, &path)?)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ImageBcConfig {
+        &self.config
+    }
+
+    /// The normalisation statistics of actions and states (needed when the model regresses
+    /// actions or reads states).
+    pub fn stats(&self) -> Option<&NormStats> {
+        self.stats.as_ref()
+    }
+
+    /// Sets the statistics.
+    pub fn set_stats(&mut self, stats: Option<NormStats>) {
+        self.stats = stats;
+    }
+
+    /// Every weight, current values (`vision_tower.*` and `head.*`).
+    ///
+    /// # Errors
+    /// Only on backend failure.
+    pub fn tensors(&self) -> Result<BTreeMap<String, Tensor>> {
+        Ok(self.store.tensors()?)
+    }
+
+    /// Preprocesses an image as the LLARVA model would.
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] for an empty image.
+    pub fn preprocess(&self, image: &RgbImage) -> Result<Tensor> {
+        crate::preprocess::preprocess(
+            image,
+            self.config.vision_config.image_size as u32,
+            self.config.image_mean,
+            self.config.image_std,
+            &self.device,
+        )
+    }
+
+    /// The head's outputs for `images` (`batch x 3 x size x size`) and `states`
+    /// (`batch x state_dim`, ignored when `state_dim` is 0): `batch x outputs`.
+    ///
+    /// # Errors
+    /// When the shapes do not fit.
+    pub fn forward(&self, images: &Tensor, states: &Tensor) -> Result<Tensor> {
+        let features = self.vision.forward(images)?;
+        let (b, patches, _) = features.dims3()?;
+        let reduced = self
+            .reduce
+            .forward(&features)?
+            .gelu_erf()?
+            .reshape((b, patches * self.config.reduce))?;
+        let input = if self.config.state_dim > 0 {
+            Tensor::cat(&[&reduced, states], 1)?
+        } else {
+            reduced
+        };
+        Ok(self.fc2.forward(&self.fc1.forward(&input)?.gelu_erf()?)?)
+    }
+
+    fn state_of(&self, instruction: &Instruction) -> Result<Vec<f32>> {
+        if self.config.state_dim == 0 {
+            return Ok(Vec::new());
+        }
+        let stats = self.needed_stats()?;
+        let normed = stats.normalize_instruction(instruction)?;
+        let state = normed.history.last().ok_or_else(|| {
+            ModelError::Data("the instruction has no state in its history".into())
+        })?;
+        if state.len() != self.config.state_dim {
+            return Err(ModelError::Data(format!(
+                "the state has {} values, the model reads {}",
+                state.len(),
+                self.config.state_dim
+            )));
+        }
+        Ok(state.iter().map(|v| *v as f32).collect())
+    }
+
+    fn needed_stats(&self) -> Result<&NormStats> {
+        self.stats.as_ref().ok_or_else(|| {
+            ModelError::Config(
+                "this image-BC model reads states or writes actions but has no normalisation statistics".into(),
+            )
+        })
+    }
+
+    /// One training example from a camera image and a record's instruction and answer.
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] when the answer has no trace (and the model regresses one), an
+    /// action or state of another size, or no action; [`ModelError::MissingStats`].
+    pub fn example(
+        &self,
+        image: RgbImage,
+        instruction: &Instruction,
+        response: &Response,
+    ) -> Result<ImageBcExample> {
+        let mut target = Vec::with_capacity(self.config.outputs());
+        if self.config.trace_points > 0 {
+            let trace = response
+                .trace
+                .as_deref()
+                .filter(|t| !t.is_empty())
+                .ok_or_else(|| {
+                    ModelError::Data(
+                        "the answer has no trace; make the demos with traces, or train with no trace points".into(),
+                    )
+                })?;
+            let (w, h) = image.dimensions();
+            for (x, y) in resample(trace, self.config.trace_points) {
+                target.push((x / f64::from(w.max(1)) * 2.0 - 1.0) as f32);
+                target.push((y / f64::from(h.max(1)) * 2.0 - 1.0) as f32);
+            }
+        }
+        if self.config.action_dim > 0 {
+            let stats = self.needed_stats()?;
+            let (_, normed) = stats.normalize(instruction, response)?;
+            let action = normed
+                .actions
+                .first()
+                .ok_or_else(|| ModelError::Data("the answer has no action".into()))?;
+            if action.len() != self.config.action_dim {
+                return Err(ModelError::Data(format!(
+                    "the action has {} values, the model writes {}",
+                    action.len(),
+                    self.config.action_dim
+                )));
+            }
+            target.extend(action.iter().map(|v| *v as f32));
+        }
+        Ok(ImageBcExample {
+            image: self.preprocess(&image)?,
+            state: self.state_of(instruction)?,
+            source: Some(Arc::new(image)),
+            target,
+        })
+    }
+
+    /// Mean squared error over `batch`: the trace part plus `action_weight` times the action
+    /// part, each averaged over its components.
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] for an empty batch.
+    pub fn loss_of(&self, batch: &[ImageBcExample]) -> Result<Tensor> {
+        if batch.is_empty() {
+            return Err(ModelError::Data("empty batch".into()));
+        }
+        let images: Vec<&Tensor> = batch.iter().map(|e| &e.image).collect();
+        let images = Tensor::stack(&images, 0)?;
+        let n = batch.len();
+        let states: Vec<f32> = batch.iter().flat_map(|e| e.state.iter().copied()).collect();
+        let states = Tensor::from_vec(states, (n, self.config.state_dim), &self.device)?;
+        let targets: Vec<f32> = batch
+            .iter()
+            .flat_map(|e| e.target.iter().copied())
+            .collect();
+        let targets = Tensor::from_vec(targets, (n, self.config.outputs()), &self.device)?;
+        let errors = (self.forward(&images, &states)? - targets)?.sqr()?;
+        let trace = 2 * self.config.trace_points;
+        let mut loss = None;
+        if trace > 0 {
+            loss = Some(errors.narrow(1, 0, trace)?.mean_all()?);
+        }
+        if self.config.action_dim > 0 {
+            let action = (errors
+                .narrow(1, trace, self.config.action_dim)?
+                .mean_all()?
+                * self.config.action_weight)?;
+            loss = Some(match loss {
+                Some(l) => (l + action)?,
+                None => action,
+            });
+        }
+        loss.ok_or_else(|| ModelError::Config("the model regresses nothing".into()))
+    }
+
+    /// The trace (`trace_points` points, in pixels of `image`) and the next action (in the
+    /// robot's units) for `image` and `instruction` (only its current state is read).
+    ///
+    /// # Errors
+    /// As [`ImageBc::example`].
+    pub fn predict(&self, image: &RgbImage, instruction: &Instruction) -> Result<Response> {
+        let pixels = self.preprocess(image)?.unsqueeze(0)?;
+        let state = self.state_of(instruction)?;
+        let states = Tensor::from_vec(state, (1, self.config.state_dim), &self.device)?;
+        let out: Vec<f32> = self.forward(&pixels, &states)?.squeeze(0)?.to_vec1()?;
+        let (w, h) = image.dimensions();
+        let trace = (self.config.trace_points > 0).then(|| {
+            out[..2 * self.config.trace_points]
+                .chunks(2)
+                .map(|p| Point {
+                    x: ((f64::from(p[0]) + 1.0) / 2.0 * f64::from(w)).round() as i32,
+                    y: ((f64::from(p[1]) + 1.0) / 2.0 * f64::from(h)).round() as i32,
+                })
+                .collect()
+        });
+        let mut response = Response {
+            trace,
+            actions: Vec::new(),
+        };
+        if self.config.action_dim > 0 {
+            let action = out[2 * self.config.trace_points..]
+                .iter()
+                .map(|v| f64::from(*v))
+                .collect();
+            response.actions.push(action);
+            response = self.needed_stats()?.denormalize(instruction, &response)?;
+        }
+        Ok(response)
+    }
+}
+
+/// `k` points evenly spaced in time along `trace` (linear between its points).
+fn resample(trace: &[Point], k: usize) -> Vec<(f64, f64)> {
+    let last = trace.len() - 1;
+    (0..k)
+        .map(|i| {
+            let f = if k == 1 {
+                0.0
+            } else {
+                i as f64 * last as f64 / (k - 1) as f64
+            };
+            let (a, frac) = (f.floor() as usize, f.fract());
+            let b = (a + 1).min(last);
+            let lerp = |p: i32, q: i32| f64::from(p) * (1.0 - frac) + f64::from(q) * frac;
+            (lerp(trace[a].x, trace[b].x), lerp(trace[a].y, trace[b].y))
+        })
+        .collect()
+}
+
+impl Trainable for ImageBc {
+    type Example = ImageBcExample;
+
+    fn named_trainable_vars(&self) -> Vec<(String, Var)> {
+        self.store.named_vars().into_iter().collect()
+    }
+
+    fn loss(&self, batch: &[ImageBcExample]) -> Result<Tensor> {
+        self.loss_of(batch)
+    }
+
+    fn augment(
+        &self,
+        example: &ImageBcExample,
+        augment: &Augment,
+        rng: &mut SplitMix64,
+    ) -> Result<ImageBcExample> {
+        let mut out = example.clone();
+        if let Some(raw) = &example.source {
+            out.image = self.preprocess(&augment.apply(raw, rng))?;
+        }
+        Ok(out)
+    }
+
+    fn save_to(&self, dir: &Path) -> Result<()> {
+        self.save(dir)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resampling_keeps_the_ends_and_interpolates() {
+        let trace = [
+            Point { x: 0, y: 0 },
+            Point { x: 10, y: 20 },
+            Point { x: 20, y: 20 },
+        ];
+        let points = resample(&trace, 5);
+        assert_eq!(points.first(), Some(&(0.0, 0.0)));
+        assert_eq!(points.last(), Some(&(20.0, 20.0)));
+        assert_eq!(points[1], (5.0, 10.0));
+        assert_eq!(resample(&trace[..1], 3), vec![(0.0, 0.0); 3]);
+    }
+}

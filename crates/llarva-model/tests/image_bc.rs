@@ -1,0 +1,191 @@
+//! The image-to-trace/action regressor: it learns where a marker is from the image alone, its
+//! checkpoint resumes the same run, a saved model predicts as before, and its encoder starts a
+//! LLARVA model's vision tower exactly.
+#![allow(clippy::unwrap_used)]
+mod common;
+
+use llarva_model::{
+    Config, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, Tokenizer, TrainConfig,
+    Trainable, Trainer,
+};
+use llarva_prompt::{Point, Response};
+
+fn micro() -> Config {
+    common::micro_config(&Tokenizer::grammar().unwrap())
+}
+
+/// A grey image with a white 8x8 square whose corner is at (x, y).
+fn marker(x: u32, y: u32) -> image::RgbImage {
+    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
+    for dy in 0..8 {
+        for dx in 0..8 {
+            img.put_pixel(x + dx, y + dy, image::Rgb([250, 250, 250]));
+        }
+    }
+    img
+}
+
+/// Records whose trace runs from the image centre to the marker: only the image tells where.
+fn marker_examples(model: &ImageBc) -> Vec<ImageBcExample> {
+    let instruction = common::short_instruction([0.0, 0.0], true);
+    let mut out = Vec::new();
+    for x in [0u32, 8, 16, 24] {
+        for y in [0u32, 12, 24] {
+            let response = Response {
+                trace: Some(vec![
+                    Point { x: 16, y: 16 },
+                    Point {
+                        x: x as i32 + 4,
+                        y: y as i32 + 4,
+                    },
+                ]),
+                actions: vec![vec![0.0, 0.0]],
+            };
+            out.push(
+                model
+                    .example(marker(x, y), &instruction, &response)
+                    .unwrap(),
+            );
+        }
+    }
+    out
+}
+
+fn train_config(steps: usize) -> TrainConfig {
+    TrainConfig {
+        schedule: LrSchedule {
+            peak: 3e-3,
+            warmup_steps: 5,
+            total_steps: steps,
+            min_ratio: 0.1,
+        },
+        batch_size: 6,
+        augment: None,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn it_learns_where_the_marker_is_from_the_image_alone() {
+    let model = ImageBc::random(ImageBcConfig::trace_only(&micro(), 2), 3, true).unwrap();
+    let examples = marker_examples(&model);
+    let first = model
+        .loss_of(&examples)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let mut trainer = Trainer::new(&model, train_config(200)).unwrap();
+    trainer.fit(&model, &examples, 100).unwrap();
+    let last = model
+        .loss_of(&examples)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    // The targets' variance is about 0.15 per number; a model blind to the image stays there.
+    assert!(
+        last < first / 10.0 && last < 0.02,
+        "loss went from {first} to {last}"
+    );
+    let instruction = common::short_instruction([0.0, 0.0], true);
+    let trace = model
+        .predict(&marker(24, 0), &instruction)
+        .unwrap()
+        .trace
+        .unwrap();
+    assert_eq!(trace.len(), 2);
+    assert!(
+        (trace[1].x - 28).abs() <= 4 && (trace[1].y - 4).abs() <= 4,
+        "{trace:?}"
+    );
+}
+
+#[test]
+fn a_checkpoint_resumes_the_same_run_and_a_saved_model_predicts_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let instruction = common::short_instruction([0.5, -0.5], true);
+    let mut config = ImageBcConfig::baseline(&micro(), 2, 2, 2);
+    config.hidden = 32;
+    let build = || {
+        let mut model = ImageBc::random(config.clone(), 9, true).unwrap();
+        let response = Response {
+            trace: None,
+            actions: vec![vec![1.0, -1.0]],
+        };
+        let other = Response {
+            trace: None,
+            actions: vec![vec![-1.0, 2.0]],
+        };
+        model.set_stats(Some(NormStats::from_samples([
+            (&instruction, &response),
+            (&instruction, &other),
+        ])));
+        model
+    };
+    let model = build();
+    let mut examples = marker_examples(&model);
+    examples.truncate(6);
+    let mut whole = Trainer::new(&model, train_config(6)).unwrap();
+    let a: Vec<f32> = (0..6)
+        .map(|_| whole.step(&model, &examples).unwrap().loss)
+        .collect();
+
+    let model = build();
+    let mut first = Trainer::new(&model, train_config(6)).unwrap();
+    for _ in 0..3 {
+        first.step(&model, &examples).unwrap();
+    }
+    let ckpt = dir.path().join("last");
+    first.save_checkpoint(&model, &ckpt).unwrap();
+    let resumed = ImageBc::load(&ckpt, true).unwrap();
+    let mut second = Trainer::resume_for(&resumed, &ckpt, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(second.steps(), 3);
+    let b: Vec<f32> = (0..3)
+        .map(|_| second.step(&resumed, &examples).unwrap().loss)
+        .collect();
+    for (x, y) in a[3..].iter().zip(&b) {
+        assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+    }
+
+    let image = marker(8, 12);
+    let before = resumed.predict(&image, &instruction).unwrap();
+    let saved = dir.path().join("saved");
+    resumed.save_to(&saved).unwrap();
+    let loaded = ImageBc::load(&saved, false).unwrap();
+    assert_eq!(loaded.predict(&image, &instruction).unwrap(), before);
+    assert_eq!(before.actions.len(), 1);
+    assert_eq!(before.actions[0].len(), 2);
+}
+
+#[test]
+fn its_encoder_starts_a_llarva_vision_tower_exactly() {
+    let bc = ImageBc::random(ImageBcConfig::trace_only(&micro(), 2), 5, true).unwrap();
+    let tensors = bc.tensors().unwrap();
+    let model = common::micro_model(6, true);
+    let copied = model.init_vision_tower(&tensors).unwrap();
+    let after = model.base_tensors().unwrap();
+    let vision: Vec<_> = after
+        .keys()
+        .filter(|k| k.starts_with("vision_tower."))
+        .collect();
+    assert_eq!(copied, vision.len());
+    for name in vision {
+        let (a, b) = (&after[name], &tensors[name]);
+        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+    }
+    // The other weights are the model's own.
+    assert!(!tensors.contains_key("multi_modal_projector.linear_1.weight"));
+
+    // A frozen model, and weights of another encoder, are refused with the reason.
+    let frozen = common::micro_model(6, false);
+    let err = frozen.init_vision_tower(&tensors).unwrap_err().to_string();
+    assert!(err.contains("frozen"), "{err}");
+    let mut wide = micro();
+    wide.vision_config.hidden_size = 64;
+    let other = ImageBc::random(ImageBcConfig::trace_only(&wide, 2), 5, true).unwrap();
+    let err = model
+        .init_vision_tower(&other.tensors().unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("vision_config"), "{err}");
+}

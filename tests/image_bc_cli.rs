@@ -1,0 +1,200 @@
+//! End-to-end: `llarva demos` → `llarva image-bc --trace-only` (vision pre-training) →
+//! `llarva pretrain --vision-init`; and `llarva image-bc` as a baseline, interrupted and
+//! resumed, then driving the simulated robot with `llarva eval --policy image-bc`.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+
+use common::{arg as s, assert_clear_error, llarva, text};
+
+fn ok(args: &[&str]) -> String {
+    let run = llarva(args);
+    assert!(
+        run.status.success(),
+        "llarva {}\n{}",
+        args.join(" "),
+        text(&run.stderr)
+    );
+    text(&run.stdout)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn losses(log: &Path) -> Vec<f64> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let demos = root.join("demos");
+    ok(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--image-size",
+        "32",
+        "--out",
+        s(&demos),
+    ]);
+    let data = demos.join("annotations.json");
+    let train = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "image-bc",
+            "--config",
+            "micro",
+            "--data",
+            s(&data),
+            "--out",
+            s(out),
+            "--max-steps",
+            "4",
+            "--batch-size",
+            "4",
+            "--checkpoint-every",
+            "2",
+            "--trace-points",
+            "4",
+            "--val-fraction",
+            "0.5",
+        ];
+        args.extend_from_slice(extra);
+        ok(&args)
+    };
+
+    // Vision pre-training: the trace from the image alone.
+    let vision = root.join("vision");
+    let out = train(&vision, &["--trace-only"]);
+    assert!(out.contains("image-bc: 4 steps"), "{out}");
+    for file in [
+        "image_bc.json",
+        "model.safetensors",
+        "loss_curve.png",
+        "training.json",
+    ] {
+        assert!(vision.join(file).is_file(), "{file} missing");
+    }
+    let summary = json(&vision.join("training.json"));
+    assert_eq!(summary["trace_only"], true);
+    assert!(summary["final_val_loss"].as_f64().unwrap().is_finite());
+    let config = json(&vision.join("image_bc.json"));
+    assert_eq!(
+        (
+            config["trace_points"].as_u64(),
+            config["action_dim"].as_u64()
+        ),
+        (Some(4), Some(0))
+    );
+
+    // Step 1 starts from that encoder.
+    let base = root.join("base");
+    ok(&[
+        "pretrain",
+        "--config",
+        "micro",
+        "--data",
+        s(&data),
+        "--out",
+        s(&base),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--vision-init",
+        s(&vision),
+    ]);
+    assert!(base.join("model.safetensors").is_file());
+    // An encoder of another shape is refused, naming the flag.
+    let run = llarva(&[
+        "pretrain",
+        "--config",
+        "tiny",
+        "--data",
+        s(&data),
+        "--out",
+        s(&root.join("wrong")),
+        "--max-steps",
+        "1",
+        "--vision-init",
+        s(&vision),
+    ]);
+    assert_clear_error(&run, "--vision-init");
+
+    // The baseline: image and state in, action out; a run stopped and resumed is the same run.
+    let whole = root.join("bc-whole");
+    train(&whole, &[]);
+    let bc = root.join("bc");
+    let out = train(&bc, &["--stop-after", "3"]);
+    assert!(out.contains("stopped at step 3 of 4"), "{out}");
+    train(&bc, &["--resume"]);
+    let (a, b) = (
+        losses(&whole.join("train_log.jsonl")),
+        losses(&bc.join("train_log.jsonl")),
+    );
+    assert_eq!(a.len(), 4);
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-4, "{a:?} vs {b:?}");
+    }
+    assert!(bc.join("normalization.json").is_file());
+
+    let report = root.join("report.json");
+    ok(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "image-bc",
+        "--model",
+        s(&bc),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "3",
+        "--json",
+        s(&report),
+    ]);
+    let report = json(&report);
+    assert_eq!(report["policy"], "image-bc");
+    let summary = &report["summary"][0];
+    assert_eq!(summary["predictions"], 3, "{summary}");
+    assert_eq!(summary["parse_failures"], 0, "{summary}");
+
+    // A trace-only model cannot act, and the baseline has no default model.
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "image-bc",
+        "--model",
+        s(&vision),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "2",
+    ]);
+    assert_clear_error(&run, "--trace-only");
+    let run = llarva(&["eval", "--sim", "--policy", "image-bc", "--episodes", "1"]);
+    assert_clear_error(&run, "--model");
+}
