@@ -10,7 +10,10 @@
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
 # models/llarva-tiny; 0: leave the result in $WORK), LLARVA (the binary; built when unset),
 # ADAPTERS (which step-2 adapters to train: "rlbench chunks"), ORDER (actions-first |
-# trace-first: which part of the answer the model writes first).
+# trace-first: which part of the answer the model writes first), VISION (1: pre-train the
+# vision encoder on trace points first, `llarva image-bc --trace-only`, and start step 1 from
+# it; default 0), BASELINE (1: also train the image-only behaviour-cloning baseline on the
+# RLBench-style set, into $WORK/baselines/image-bc; default 1).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -28,6 +31,8 @@ TRACE_POINTS=${TRACE_POINTS:-16}
 # answer); the trace still trains as an auxiliary target.
 ORDER=${ORDER:-actions-first}
 ADAPTERS=${ADAPTERS:-rlbench chunks}
+VISION=${VISION:-0}
+BASELINE=${BASELINE:-1}
 
 case "$SCALE" in
   full)
@@ -41,12 +46,16 @@ case "$SCALE" in
     PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=250
     PRE_LIMIT=(--max-steps 2000 --no-augment)
     FT_LIMIT=(--max-steps 1000 --no-augment)
+    # The image-to-action regressors (vision pre-training, the baseline) run at about
+    # 35 samples/s: 700 steps of 32 in about 11 minutes.
+    BC_BATCH=32; BC_LIMIT=(--max-steps 700 --trace-points 8)
     ;;
   smoke)
     CONFIG=micro; IMAGE=32
     PRE_EPISODES=1; FT_EPISODES=2; CHUNK_EPISODES=1
     PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=20
     PRE_LIMIT=(--max-steps 30); FT_LIMIT=(--max-steps 30)
+    BC_BATCH=8; BC_LIMIT=(--max-steps 10 --trace-points 4)
     SHIP=0
     ;;
   *) echo "SCALE must be full or smoke, not $SCALE" >&2; exit 2 ;;
@@ -72,7 +81,7 @@ train() { # COMMAND OUT ARGS... (ARGS end with the step limits)
   if [[ -f "$out/training.json" ]]; then return; fi
   local resume=()
   if [[ -d "$out/checkpoints/last" ]]; then resume=(--resume); fi
-  timed "$LLARVA" "$command" --out "$out" --seed "$SEED" --batch-size "$BATCH" \
+  timed "$LLARVA" "$command" --out "$out" --seed "$SEED" --batch-size "${TRAIN_BATCH:-$BATCH}" \
     --checkpoint-every "$EVERY" "${resume[@]}" "$@"
 }
 
@@ -102,9 +111,17 @@ if [[ " $ADAPTERS " == *" chunks "* ]]; then
     --seed $((200000 + SEED * 10000))
 fi
 
+INIT=()
+if [[ "$VISION" == 1 ]]; then
+  log "step 0: vision pre-training on trace points"
+  TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/vision" --config "$CONFIG" --trace-only \
+    "${BC_LIMIT[@]}" --data "${PRE_DATA[@]}"
+  INIT=(--vision-init "$WORK/vision")
+fi
+
 log "step 1: pre-training"
 train pretrain "$WORK/base" --config "$CONFIG" --answer-order "$ORDER" --epochs "$PRE_EPOCHS" \
-  "${PRE_LIMIT[@]}" --data "${PRE_DATA[@]}"
+  "${INIT[@]}" "${PRE_LIMIT[@]}" --data "${PRE_DATA[@]}"
 
 for a in $ADAPTERS; do
   case "$a" in
@@ -115,6 +132,12 @@ for a in $ADAPTERS; do
   train fine-tune "$WORK/adapters/$a" --base "$WORK/base" --epochs "$FT_EPOCHS" \
     "${FT_LIMIT[@]}" --data "$WORK/data/$a/annotations.json"
 done
+
+if [[ "$BASELINE" == 1 && " $ADAPTERS " == *" rlbench "* ]]; then
+  log "baseline: image-only behaviour cloning on the eight-task set"
+  TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/baselines/image-bc" --config "$CONFIG" \
+    "${BC_LIMIT[@]}" --data "$WORK/data/rlbench/annotations.json"
+fi
 
 if [[ "$SHIP" == 1 ]]; then
   log "shipping into models/llarva-tiny"

@@ -63,6 +63,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "projected features: variance across images {across_images:.3e}, overall {overall:.3e}; pixel variance across images {pix:.3e}"
     );
+    // The same for the encoder's own output, before the projector.
+    let store = llarva_model::ParamStore::from_tensors(model.base_tensors()?, false);
+    let config = model.config();
+    let vit = llarva_model::VisionTransformer::new(
+        &config.vision_config,
+        config.vision_layers_used(),
+        store.var_builder(&Device::Cpu).pp("vision_tower"),
+        &llarva_model::Mode::new(0),
+    )?;
+    let raw = vit.forward(&images)?;
+    let raw_across = raw.var_keepdim(0)?.mean_all()?.to_scalar::<f32>()?;
+    let raw_overall = raw
+        .flatten_all()?
+        .var_keepdim(0)?
+        .squeeze(0)?
+        .to_scalar::<f32>()?;
+    println!(
+        "encoder features: variance across images {raw_across:.3e}, overall {raw_overall:.3e}"
+    );
     println!(
         "{} examples: loss with own images {:.4}, with swapped images {:.4}",
         examples.len(),

@@ -138,7 +138,16 @@ pub struct ImageBcExample {
     pub target: Vec<f32>,
 }
 
-/// The vision transformer with its regression head (see the [module](self) docs).
+/// The vision transformer with its regression head: one camera image (and optionally the
+/// robot's current state) in, `K` trace points and the next action out.
+///
+/// Two uses: pre-training the vision encoder on trace points alone
+/// ([`ImageBcConfig::trace_only`]; [`crate::Llarva::init_vision_tower`] then starts a LLARVA
+/// model from its `vision_tower.*` weights, in place of the pre-trained CLIP a laptop-trained
+/// model does not have), and the paper's image-only behaviour-cloning baseline
+/// ([`ImageBcConfig::baseline`]: no language, no history). A saved model is a folder:
+/// `image_bc.json`, `model.safetensors`, and `normalization.json` when it regresses actions or
+/// reads states.
 ///
 /// ```
 /// use llarva_model::{Config, ImageBc, ImageBcConfig};

@@ -27,7 +27,9 @@
 //!    robot's units.
 //!
 //! Training chains [`Llarva::example`] (normalise, tokenise), [`Llarva::loss`] (masked
-//! cross-entropy on the answer) and [`Trainer`].
+//! cross-entropy on the answer) and [`Trainer`]. [`ImageBc`], the same vision encoder with a
+//! regression head, pre-trains the encoder on trace points ([`Llarva::init_vision_tower`]
+//! starts a model from it) and is the image-only behaviour-cloning baseline.
 //!
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]

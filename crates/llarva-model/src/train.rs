@@ -4,7 +4,9 @@
 //!
 //! What is trained is what the model holds as variables: every weight after
 //! [`Llarva::random`] with `trainable` (step 1, pre-training the tiny model), or the LoRA
-//! adapter and projector after [`Llarva::with_new_adapter`] (step 2, base frozen).
+//! adapter and projector after [`Llarva::with_new_adapter`] (step 2, base frozen). The
+//! [`Trainer`] works on anything [`Trainable`]: [`Llarva`], and [`crate::ImageBc`] (vision
+//! pre-training and the image-only baseline) with the same optimizer and checkpoints.
 //!
 //! Reproducibility: the shuffle of epoch e, the augmentation and dropout of step s are drawn
 //! from generators seeded by (seed, e) and (seed, s), and the optimizer's moments are saved with
