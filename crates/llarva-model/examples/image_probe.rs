@@ -3,10 +3,11 @@
 //! ignored), how much the projected image features vary across images, and the gradient norm
 //! of each module (is any part of the model cut off from the loss?).
 //!
-//! `cargo run --release -p llarva-model --example image_probe -- MODEL_DIR ANNOTATIONS.json [N]`
+//! `cargo run --release -p llarva-model --example image_probe -- MODEL_DIR ANNOTATIONS.json [N [VISION_DIR]]`
 //!
 //! `MODEL_DIR` is a base model folder (an adapter is not applied); the records are spread
-//! evenly over the file.
+//! evenly over the file. `VISION_DIR`, a `llarva image-bc --trace-only` folder, replaces the
+//! model's encoder before probing.
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -16,12 +17,21 @@ use llarva_model::{Llarva, TrainExample};
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 3 {
-        return Err("usage: image_probe MODEL_DIR ANNOTATIONS.json [N]".into());
+        return Err("usage: image_probe MODEL_DIR ANNOTATIONS.json [N [VISION_DIR]]".into());
     }
     let model_dir = Path::new(&args[1]);
     let data = Path::new(&args[2]);
     let n: usize = args.get(3).map_or(Ok(64), |s| s.parse())?;
     let model = Llarva::load_trainable(model_dir, &Device::Cpu)?;
+    // Optionally, another encoder (a `llarva image-bc --trace-only` folder) in place of the
+    // model's own, to see what it brings before step 1 changes it.
+    if let Some(vision) = args.get(4) {
+        let tensors = llarva_model::read_safetensors(
+            &Path::new(vision).join("model.safetensors"),
+            &Device::Cpu,
+        )?;
+        model.init_vision_tower(&tensors)?;
+    }
     let samples: Vec<_> = llarva_prompt::read_dataset(data)?
         .into_iter()
         .filter_map(Result::ok)
