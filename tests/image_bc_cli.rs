@@ -7,34 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{arg as s, assert_clear_error, llarva, text};
-
-fn ok(args: &[&str]) -> String {
-    let run = llarva(args);
-    assert!(
-        run.status.success(),
-        "llarva {}\n{}",
-        args.join(" "),
-        text(&run.stderr)
-    );
-    text(&run.stdout)
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn losses(log: &Path) -> Vec<f64> {
-    std::fs::read_to_string(log)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
-                .as_f64()
-                .unwrap()
-        })
-        .collect()
-}
+use common::{arg as s, assert_clear_error, json, llarva, losses, ok, text};
 
 #[test]
 fn vision_pretraining_starts_step_one_and_the_baseline_acts() {

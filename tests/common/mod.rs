@@ -55,3 +55,33 @@ pub fn text(bytes: &[u8]) -> String {
 pub fn arg(path: &Path) -> &str {
     path.to_str().unwrap()
 }
+
+/// Runs `llarva` with `args`, asserts that it succeeded, and returns its standard output.
+pub fn ok(args: &[&str]) -> String {
+    let run = llarva(args);
+    assert!(
+        run.status.success(),
+        "llarva {}\n{}",
+        args.join(" "),
+        text(&run.stderr)
+    );
+    text(&run.stdout)
+}
+
+/// Reads a JSON file.
+pub fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// The `loss` of every line of a JSON Lines training log.
+pub fn losses(log: &Path) -> Vec<f64> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
+}

@@ -10,7 +10,6 @@
 //! The run writes what `pretrain` writes: `OUT/checkpoints/last` every N steps (`--resume`),
 //! `train_log.jsonl`, `val_log.jsonl`, `loss_curve.png` and `training.json`.
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -18,11 +17,10 @@ use clap::Args;
 use llarva_model::{
     Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
 };
-use serde::Serialize;
 
 use crate::train::{
     append_json_line, batch_indices, draw_loss_curve, named_config, prepare_out, read_items, split,
-    CommonArgs, Item, RunData, ValPoint,
+    validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
 };
 
 /// Train an image-to-action regressor: vision pre-training or the image-only BC baseline.
@@ -45,27 +43,6 @@ pub struct ImageBcArgs {
     trace_only: bool,
 }
 
-/// What an `image-bc` run did (`OUT/training.json`, and `--json`).
-#[derive(Debug, Clone, Serialize)]
-struct Summary {
-    command: &'static str,
-    out: PathBuf,
-    datasets: Vec<PathBuf>,
-    trace_only: bool,
-    train_records: usize,
-    val_records: usize,
-    trainable_parameters: usize,
-    steps: usize,
-    batch_size: usize,
-    peak_lr: f64,
-    final_train_loss: Option<f32>,
-    final_val_loss: Option<f32>,
-    wall_time_s: f64,
-    samples_per_s: f64,
-    resumed_from_step: Option<usize>,
-    loss_curve: PathBuf,
-}
-
 fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
     items
         .iter()
@@ -79,28 +56,6 @@ fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExamp
                 })
         })
         .collect()
-}
-
-fn validation_loss(
-    model: &ImageBc,
-    val: &[Item],
-    limit: usize,
-    batch: usize,
-) -> anyhow::Result<Option<f32>> {
-    if val.is_empty() || limit == 0 {
-        return Ok(None);
-    }
-    let stride = (val.len() / limit).max(1);
-    let chosen: Vec<&Item> = val.iter().step_by(stride).take(limit).collect();
-    let (mut sum, mut count) = (0f64, 0usize);
-    for chunk in chosen.chunks(batch.max(1)) {
-        let loss = model
-            .loss_of(&examples(model, chunk)?)?
-            .to_scalar::<f32>()?;
-        sum += f64::from(loss) * chunk.len() as f64;
-        count += chunk.len();
-    }
-    Ok(Some((sum / count as f64) as f32))
 }
 
 /// The model of a fresh run, its sizes read off the first training record.
@@ -218,7 +173,9 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
         let done = trainer.steps();
         let stop = common.stop_after == Some(done - first_step) && done < total;
         if done % common.checkpoint_every == 0 || done == total || stop {
-            if let Some(loss) = validation_loss(&model, &val, common.val_records, batch_size)? {
+            if let Some(loss) =
+                validation_loss(&model, &val, common.val_records, batch_size, examples)?
+            {
                 append_json_line(&out.join("val_log.jsonl"), &ValPoint { step: done, loss })?;
                 last_val = Some(loss);
                 bar.println(format!("step {done}: validation loss {loss:.4}"));
@@ -250,8 +207,9 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     let summary = Summary {
         command: "image-bc",
         out: out.clone(),
+        base: None,
         datasets: common.data.clone(),
-        trace_only: model.config().action_dim == 0,
+        trace_only: Some(model.config().action_dim == 0),
         train_records: train.len(),
         val_records: val.len(),
         trainable_parameters: trainable,

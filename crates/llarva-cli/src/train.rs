@@ -19,7 +19,7 @@ use candle_core::Device;
 use clap::Args;
 use llarva_model::{
     Augment, Config, Llarva, LoraConfig, LrSchedule, NormStats, SplitMix64, Tokenizer, TrainConfig,
-    TrainExample, Trainer,
+    TrainExample, Trainable, Trainer,
 };
 use llarva_prompt::{read_dataset, Instruction, Response};
 use serde::{Deserialize, Serialize};
@@ -274,12 +274,13 @@ fn examples(model: &Llarva, items: &[&Item]) -> anyhow::Result<Vec<TrainExample>
         .collect()
 }
 
-/// Mean loss over the validation records, in batches.
-fn validation_loss(
-    model: &Llarva,
+/// Mean loss over the validation records, in batches, each made into examples by `make`.
+pub(crate) fn validation_loss<M: Trainable>(
+    model: &M,
     val: &[Item],
     limit: usize,
     batch: usize,
+    make: impl Fn(&M, &[&Item]) -> anyhow::Result<Vec<M::Example>>,
 ) -> anyhow::Result<Option<f32>> {
     if val.is_empty() || limit == 0 {
         return Ok(None);
@@ -289,8 +290,8 @@ fn validation_loss(
     let chosen: Vec<&Item> = val.iter().step_by(stride).take(limit).collect();
     let (mut sum, mut count) = (0f64, 0usize);
     for chunk in chosen.chunks(batch.max(1)) {
-        let batch = examples(model, chunk)?;
-        let loss = model.loss(&batch)?.to_scalar::<f32>()?;
+        let batch = make(model, chunk)?;
+        let loss = Trainable::loss(model, &batch)?.to_scalar::<f32>()?;
         sum += f64::from(loss) * chunk.len() as f64;
         count += chunk.len();
     }
@@ -314,23 +315,26 @@ pub(crate) struct ValPoint {
 
 /// What a training run did (`OUT/training.json`, and `--json`).
 #[derive(Debug, Clone, Serialize)]
-struct Summary {
-    command: &'static str,
-    out: PathBuf,
-    base: Option<PathBuf>,
-    datasets: Vec<PathBuf>,
-    train_records: usize,
-    val_records: usize,
-    trainable_parameters: usize,
-    steps: usize,
-    batch_size: usize,
-    peak_lr: f64,
-    final_train_loss: Option<f32>,
-    final_val_loss: Option<f32>,
-    wall_time_s: f64,
-    samples_per_s: f64,
-    resumed_from_step: Option<usize>,
-    loss_curve: PathBuf,
+pub(crate) struct Summary {
+    pub(crate) command: &'static str,
+    pub(crate) out: PathBuf,
+    pub(crate) base: Option<PathBuf>,
+    pub(crate) datasets: Vec<PathBuf>,
+    /// `image-bc` only: whether the run regressed the trace alone (vision pre-training).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) trace_only: Option<bool>,
+    pub(crate) train_records: usize,
+    pub(crate) val_records: usize,
+    pub(crate) trainable_parameters: usize,
+    pub(crate) steps: usize,
+    pub(crate) batch_size: usize,
+    pub(crate) peak_lr: f64,
+    pub(crate) final_train_loss: Option<f32>,
+    pub(crate) final_val_loss: Option<f32>,
+    pub(crate) wall_time_s: f64,
+    pub(crate) samples_per_s: f64,
+    pub(crate) resumed_from_step: Option<usize>,
+    pub(crate) loss_curve: PathBuf,
 }
 
 /// How a fresh run builds its model.
@@ -590,7 +594,9 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         let done = trainer.steps();
         bar.set_message(format!("loss {:.4} lr {:.2e}", report.loss, report.lr));
         if done % common.checkpoint_every == 0 || done == total {
-            if let Some(loss) = validation_loss(&model, &val, common.val_records, batch_size)? {
+            if let Some(loss) =
+                validation_loss(&model, &val, common.val_records, batch_size, examples)?
+            {
                 append_json_line(&val_log, &ValPoint { step: done, loss })?;
                 last_val = Some(loss);
                 bar.println(format!("step {done}: validation loss {loss:.4}"));
@@ -655,6 +661,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         out: out.clone(),
         base,
         datasets: common.data.clone(),
+        trace_only: None,
         train_records: train.len(),
         val_records: val.len(),
         trainable_parameters: trainable,
