@@ -7,7 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{arg as s, assert_clear_error, json, llarva, losses, ok, text};
+use common::{arg as s, assert_clear_error, json, llarva, losses, ok};
 
 #[test]
 fn vision_pretraining_starts_step_one_and_the_baseline_acts() {

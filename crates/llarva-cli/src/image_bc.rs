@@ -41,6 +41,11 @@ pub struct ImageBcArgs {
     /// action an output.
     #[arg(long)]
     trace_only: bool,
+    /// The head reads the mean of the patch features instead of every patch in its place, so
+    /// the encoder must write where things are into its features (as a decoder's attention
+    /// needs).
+    #[arg(long)]
+    pooled: bool,
 }
 
 fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
@@ -77,6 +82,10 @@ fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
             );
         }
         ImageBcConfig::baseline(&model_config, args.trace_points, action_dim, state_dim)
+    };
+    let config = ImageBcConfig {
+        pooled: args.pooled,
+        ..config
     };
     let mut model = ImageBc::random(config, args.common.seed, true)?;
     if !args.trace_only {

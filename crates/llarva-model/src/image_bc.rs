@@ -57,8 +57,15 @@ pub struct ImageBcConfig {
     pub action_dim: usize,
     /// Components of the current state read as input, in normalised units (0: none).
     pub state_dim: usize,
-    /// Width each patch feature is reduced to; the reduced features of every patch, in
-    /// order, are the head's input, so where a feature sits in the image is kept.
+    /// Whether the head reads the mean of the patch features instead of every patch in its
+    /// place. Pooled, where things are must be written into the features themselves (the
+    /// position embeddings let the encoder do so), which is what a decoder's attention, a
+    /// weighted mean over the patches, can read; in place, the head's own weights per patch
+    /// tell the positions apart.
+    #[serde(default)]
+    pub pooled: bool,
+    /// Width each patch feature is reduced to when the head reads the patches in place; the
+    /// reduced features of every patch, in order, are then its input.
     pub reduce: usize,
     /// Hidden width of the head's two-layer MLP.
     pub hidden: usize,
@@ -77,6 +84,7 @@ impl ImageBcConfig {
             trace_points,
             action_dim: 0,
             state_dim: 0,
+            pooled: false,
             reduce: 16,
             hidden: 256,
             action_weight: 1.0,
@@ -168,7 +176,7 @@ pub struct ImageBcExample {
 pub struct ImageBc {
     config: ImageBcConfig,
     vision: VisionTransformer,
-    reduce: candle_nn::Linear,
+    reduce: Option<candle_nn::Linear>,
     fc1: candle_nn::Linear,
     fc2: candle_nn::Linear,
     store: ParamStore,
@@ -188,12 +196,13 @@ impl ImageBc {
             &Mode::new(0),
         )?;
         let head = vb.pp("head");
-        let reduce = candle_nn::linear(vc.hidden_size, config.reduce, head.pp("reduce"))?;
-        let fc1 = candle_nn::linear(
-            vc.num_patches() * config.reduce + config.state_dim,
-            config.hidden,
-            head.pp("fc1"),
-        )?;
+        let (reduce, features) = if config.pooled {
+            (None, vc.hidden_size)
+        } else {
+            let reduce = candle_nn::linear(vc.hidden_size, config.reduce, head.pp("reduce"))?;
+            (Some(reduce), vc.num_patches() * config.reduce)
+        };
+        let fc1 = candle_nn::linear(features + config.state_dim, config.hidden, head.pp("fc1"))?;
         let fc2 = candle_nn::linear(config.hidden, config.outputs(), head.pp("fc2"))?;
         Ok(ImageBc {
             config,
@@ -307,11 +316,13 @@ impl ImageBc {
     pub fn forward(&self, images: &Tensor, states: &Tensor) -> Result<Tensor> {
         let features = self.vision.forward(images)?;
         let (b, patches, _) = features.dims3()?;
-        let reduced = self
-            .reduce
-            .forward(&features)?
-            .gelu_erf()?
-            .reshape((b, patches * self.config.reduce))?;
+        let reduced = match &self.reduce {
+            Some(reduce) => reduce
+                .forward(&features)?
+                .gelu_erf()?
+                .reshape((b, patches * self.config.reduce))?,
+            None => features.mean(1)?,
+        };
         let input = if self.config.state_dim > 0 {
             Tensor::cat(&[&reduced, states], 1)?
         } else {

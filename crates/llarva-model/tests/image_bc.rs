@@ -67,15 +67,30 @@ fn train_config(steps: usize) -> TrainConfig {
 
 #[test]
 fn it_learns_where_the_marker_is_from_the_image_alone() {
-    let model = ImageBc::random(ImageBcConfig::trace_only(&micro(), 2), 3, true).unwrap();
+    learns_the_marker(false);
+}
+
+#[test]
+fn pooled_it_learns_where_the_marker_is_from_the_features_alone() {
+    learns_the_marker(true);
+}
+
+fn learns_the_marker(pooled: bool) {
+    let config = ImageBcConfig {
+        pooled,
+        ..ImageBcConfig::trace_only(&micro(), 2)
+    };
+    let model = ImageBc::random(config, 3, true).unwrap();
     let examples = marker_examples(&model);
     let first = model
         .loss_of(&examples)
         .unwrap()
         .to_scalar::<f32>()
         .unwrap();
-    let mut trainer = Trainer::new(&model, train_config(200)).unwrap();
-    trainer.fit(&model, &examples, 100).unwrap();
+    // Through the mean of the features, the encoder has to learn to write the place itself.
+    let epochs = if pooled { 400 } else { 100 };
+    let mut trainer = Trainer::new(&model, train_config(2 * epochs)).unwrap();
+    trainer.fit(&model, &examples, epochs).unwrap();
     let last = model
         .loss_of(&examples)
         .unwrap()
