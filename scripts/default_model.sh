@@ -114,7 +114,9 @@ fi
 INIT=()
 if [[ "$VISION" == 1 ]]; then
   log "step 0: vision pre-training on trace points"
-  TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/vision" --config "$CONFIG" --trace-only \
+  # Pooled: the encoder must write where things are into its features, which the decoder's
+  # attention can read (docs/training.md, "Does the model look at the image?").
+  TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/vision" --config "$CONFIG" --trace-only --pooled \
     "${BC_LIMIT[@]}" --data "${PRE_DATA[@]}"
   INIT=(--vision-init "$WORK/vision")
 fi
