@@ -114,6 +114,20 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
     let bc = root.join("bc");
     let out = train(&bc, &["--stop-after", "3"]);
     assert!(out.contains("stopped at step 3 of 4"), "{out}");
+    // Resuming on another split of the data is refused.
+    let run = llarva(&[
+        "image-bc",
+        "--config",
+        "micro",
+        "--data",
+        s(&data),
+        "--out",
+        s(&bc),
+        "--resume",
+        "--val-fraction",
+        "0",
+    ]);
+    assert_clear_error(&run, "same data");
     train(&bc, &["--resume"]);
     let (a, b) = (
         losses(&whole.join("train_log.jsonl")),

@@ -15,7 +15,8 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use llarva_model::{
-    Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
+    Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainable,
+    Trainer,
 };
 
 use crate::train::{
@@ -118,6 +119,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     };
     let ckpt = out.join("checkpoints/last");
     let (model, mut trainer, resumed) = if common.resume {
+        run_data.check_resume(&ckpt)?;
         let model = ImageBc::load(&ckpt, true)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
         let trainer = Trainer::resume_for(&model, &ckpt, &candle_core::Device::Cpu)
@@ -153,9 +155,9 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     let total = trainer.config().schedule.total_steps;
     let (batch_size, seed) = (trainer.config().batch_size, trainer.config().seed);
     let trainable: usize = model
-        .tensors()?
-        .values()
-        .map(candle_core::Tensor::elem_count)
+        .named_trainable_vars()
+        .iter()
+        .map(|(_, v)| v.as_tensor().elem_count())
         .sum();
     let bar = crate::sim_args::progress(total as u64, "image-bc", common.json);
     bar.set_position(trainer.steps() as u64);
@@ -189,13 +191,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
                 last_val = Some(loss);
                 bar.println(format!("step {done}: validation loss {loss:.4}"));
             }
-            trainer
-                .save_checkpoint(&model, &ckpt)
-                .with_context(|| format!("cannot write the checkpoint {}", ckpt.display()))?;
-            llarva_model::write_atomic(
-                &ckpt.join("run_data.json"),
-                serde_json::to_string_pretty(&run_data)?.as_bytes(),
-            )?;
+            run_data.save_checkpoint(&trainer, &model, &ckpt)?;
         }
         if stop {
             bar.finish_and_clear();

@@ -306,6 +306,52 @@ pub(crate) struct RunData {
     pub(crate) val_records: usize,
 }
 
+impl RunData {
+    /// Refuses to resume the checkpoint `ckpt` on other data than it was trained on.
+    pub(crate) fn check_resume(&self, ckpt: &Path) -> anyhow::Result<()> {
+        let path = ckpt.join("run_data.json");
+        let saved: RunData = serde_json::from_str(
+            &std::fs::read_to_string(&path)
+                .with_context(|| format!("cannot read {}", path.display()))?,
+        )
+        .with_context(|| format!("{} is not valid", path.display()))?;
+        if (saved.train_records, saved.val_records) != (self.train_records, self.val_records) {
+            bail!(
+                "the checkpoint in {} was trained on {} + {} records ({}), but --data gives {} + {}; resume with the same data",
+                ckpt.display(),
+                saved.train_records,
+                saved.val_records,
+                saved
+                    .datasets
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                self.train_records,
+                self.val_records
+            );
+        }
+        Ok(())
+    }
+
+    /// Writes the checkpoint of `model` and `trainer` to `ckpt`, with this file beside it.
+    pub(crate) fn save_checkpoint(
+        &self,
+        trainer: &Trainer,
+        model: &impl Trainable,
+        ckpt: &Path,
+    ) -> anyhow::Result<()> {
+        trainer
+            .save_checkpoint(model, ckpt)
+            .with_context(|| format!("cannot write the checkpoint {}", ckpt.display()))?;
+        llarva_model::write_atomic(
+            &ckpt.join("run_data.json"),
+            serde_json::to_string_pretty(self)?.as_bytes(),
+        )?;
+        Ok(())
+    }
+}
+
 /// One line of `val_log.jsonl` (and the fields of a `train_log.jsonl` line that a curve needs).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub(crate) struct ValPoint {
@@ -450,29 +496,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let log = out.join("train_log.jsonl");
     let (model, mut trainer, resumed) = if common.resume {
-        let saved: RunData = serde_json::from_str(
-            &std::fs::read_to_string(ckpt.join("run_data.json"))
-                .with_context(|| format!("cannot read {}", ckpt.join("run_data.json").display()))?,
-        )
-        .with_context(|| format!("{} is not valid", ckpt.join("run_data.json").display()))?;
-        if (saved.train_records, saved.val_records)
-            != (run_data.train_records, run_data.val_records)
-        {
-            bail!(
-                "the checkpoint in {} was trained on {} + {} records ({}), but --data gives {} + {}; resume with the same data",
-                ckpt.display(),
-                saved.train_records,
-                saved.val_records,
-                saved
-                    .datasets
-                    .iter()
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", "),
-                run_data.train_records,
-                run_data.val_records
-            );
-        }
+        run_data.check_resume(&ckpt)?;
         let (model, trainer) = Trainer::resume(&ckpt, &device)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
         let step = trainer.steps();
@@ -563,16 +587,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let first_step = trainer.steps();
     let mut last_loss = None;
     let mut last_val = None;
-    let save = |trainer: &Trainer, model: &Llarva| -> anyhow::Result<()> {
-        trainer
-            .save_checkpoint(model, &ckpt)
-            .with_context(|| format!("cannot write the checkpoint {}", ckpt.display()))?;
-        llarva_model::write_atomic(
-            &ckpt.join("run_data.json"),
-            serde_json::to_string_pretty(&run_data)?.as_bytes(),
-        )?;
-        Ok(())
-    };
+    let save = |trainer: &Trainer, model: &Llarva| run_data.save_checkpoint(trainer, model, &ckpt);
     while trainer.steps() < total {
         let step = trainer.steps();
         let chosen: Vec<&Item> = batch_indices(train.len(), batch_size, seed, step)
