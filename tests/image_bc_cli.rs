@@ -22,10 +22,24 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
         "2",
         "--image-size",
         "32",
+        "--noise",
+        "0.2",
         "--out",
         s(&demos),
     ]);
     let data = demos.join("annotations.json");
+    let run = llarva(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--noise",
+        "-1",
+        "--out",
+        s(&root.join("bad-noise")),
+    ]);
+    assert_clear_error(&run, "--noise -1");
     let train = |out: &Path, extra: &[&str]| {
         let mut args = vec![
             "image-bc",
@@ -92,6 +106,68 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
         s(&vision),
     ]);
     assert!(base.join("model.safetensors").is_file());
+    // With --freeze-vision only the projector and the decoder learn: the encoder is saved as
+    // it came in, bit for bit.
+    let frozen = root.join("frozen");
+    ok(&[
+        "pretrain",
+        "--config",
+        "micro",
+        "--data",
+        s(&data),
+        "--out",
+        s(&frozen),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--vision-init",
+        s(&vision),
+        "--freeze-vision",
+    ]);
+    let cpu = candle_core::Device::Cpu;
+    let read = |dir: &Path| llarva_model::read_safetensors(&dir.join("model.safetensors"), &cpu);
+    let (init, after, moved) = (
+        read(&vision).unwrap(),
+        read(&frozen).unwrap(),
+        read(&base).unwrap(),
+    );
+    let bits = |t: &candle_core::Tensor| -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.into_iter().map(f32::to_bits).collect()
+    };
+    let vision_names: Vec<&String> = init
+        .keys()
+        .filter(|k| k.starts_with(llarva_model::VISION_TOWER))
+        .collect();
+    assert!(!vision_names.is_empty());
+    for name in &vision_names {
+        assert_eq!(bits(&init[*name]), bits(&after[*name]), "{name} moved");
+    }
+    assert!(
+        vision_names
+            .iter()
+            .any(|n| bits(&init[*n]) != bits(&moved[*n])),
+        "without --freeze-vision the encoder trains"
+    );
+    let summary = json(&frozen.join("training.json"));
+    let all = json(&base.join("training.json"));
+    assert!(
+        summary["trainable_parameters"].as_u64() < all["trainable_parameters"].as_u64(),
+        "{summary}"
+    );
+    // Freezing needs an encoder to keep.
+    let run = llarva(&[
+        "pretrain",
+        "--config",
+        "micro",
+        "--data",
+        s(&data),
+        "--out",
+        s(&root.join("freeze-nothing")),
+        "--freeze-vision",
+    ]);
+    assert_clear_error(&run, "--vision-init");
     // An encoder of another shape is refused, naming the flag.
     let run = llarva(&[
         "pretrain",

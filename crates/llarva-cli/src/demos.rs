@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use llarva_prompt::{write_dataset, AnswerOrder, Format, Layout};
-use llarva_sim::{record_episode, CameraSpec, Env, EnvConfig, ExpertPolicy};
+use llarva_sim::{record_episode_with, ActionNoise, CameraSpec, Env, EnvConfig, ExpertPolicy};
 use serde::Serialize;
 
 use crate::dataset::{episode_records, RecordCounts, RecordOptions};
@@ -49,6 +49,17 @@ pub struct DemosArgs {
     /// Side of the square camera image, pixels.
     #[arg(long, default_value_t = 128)]
     image_size: u32,
+    /// Execute the expert's arm commands with noise of this standard deviation per second
+    /// (rad/s for joints), correlated over about ten steps, and record its clean commands: the
+    /// demos then show how to get back on track (DART). 0 (the default) records the plain
+    /// expert.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "STD",
+        allow_negative_numbers = true
+    )]
+    noise: f64,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
@@ -77,6 +88,10 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
             args.image_size
         );
     }
+    if !(args.noise.is_finite() && args.noise >= 0.0) {
+        anyhow::bail!("--noise {} must be a number >= 0", args.noise);
+    }
+    let noise = (args.noise > 0.0).then(|| ActionNoise::new(args.noise));
     let config = EnvConfig {
         robot: args.scene.robot()?,
         control: args.scene.control()?,
@@ -108,8 +123,9 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         for e in 0..args.episodes {
             let seed = args.seed + e;
             bar.set_message(format!("{task} seed {seed}"));
-            let (episode, outcome) = record_episode(&mut env, &mut ExpertPolicy::new(), task, seed)
-                .with_context(|| format!("recording {task} with seed {seed}"))?;
+            let (episode, outcome) =
+                record_episode_with(&mut env, &mut ExpertPolicy::new(), task, seed, noise)
+                    .with_context(|| format!("recording {task} with seed {seed}"))?;
             bar.inc(1);
             if !outcome.success {
                 dropped += 1;

@@ -19,7 +19,7 @@ use candle_core::Device;
 use clap::Args;
 use llarva_model::{
     Augment, Config, Llarva, LoraConfig, LrSchedule, NormStats, SplitMix64, Tokenizer, TrainConfig,
-    TrainExample, Trainable, Trainer,
+    TrainExample, Trainable, Trainer, VISION_TOWER,
 };
 use llarva_prompt::{read_dataset, Instruction, Response};
 use serde::{Deserialize, Serialize};
@@ -100,6 +100,10 @@ pub struct PretrainArgs {
     /// same `vision_config`'s `vision_tower.*` weights).
     #[arg(long, value_name = "DIR|FILE")]
     vision_init: Option<PathBuf>,
+    /// Keep the `--vision-init` encoder fixed: only the projector and the decoder learn, as
+    /// LLaVA trains on top of its CLIP encoder.
+    #[arg(long, requires = "vision_init")]
+    freeze_vision: bool,
 }
 
 /// The order of the answer's parts, as `--answer-order` spells it.
@@ -385,7 +389,7 @@ pub(crate) struct Summary {
 
 /// How a fresh run builds its model.
 enum Start<'a> {
-    Pretrain(&'a str, Option<OrderArg>, Option<&'a Path>),
+    Pretrain(&'a str, Option<OrderArg>, Option<&'a Path>, bool),
     FineTune { base: &'a Path, lora: LoraConfig },
 }
 
@@ -477,7 +481,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let fresh_config = match start {
-        Start::Pretrain(name, order, _) if !common.resume => Some(config_for(name, order)?),
+        Start::Pretrain(name, order, ..) if !common.resume => Some(config_for(name, order)?),
         _ => None,
     };
     prepare_out(common)?;
@@ -503,7 +507,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         (model, trainer, Some(step))
     } else {
         let mut model = match &start {
-            Start::Pretrain(name, order, vision_init) => {
+            Start::Pretrain(name, order, vision_init, _) => {
                 let config = match fresh_config {
                     Some(config) => config,
                     None => config_for(name, *order)?,
@@ -559,6 +563,10 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             seed: common.seed,
             augment: (!common.no_augment).then(Augment::default),
             log: Some(log.clone()),
+            frozen: match start {
+                Start::Pretrain(.., true) => vec![VISION_TOWER.to_string()],
+                _ => Vec::new(),
+            },
             ..TrainConfig::default()
         };
         let trainer = Trainer::new(&model, config)?;
@@ -568,11 +576,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let batch_size = trainer.config().batch_size;
     let seed = trainer.config().seed;
     let peak_lr = trainer.config().schedule.peak;
-    let trainable: usize = model
-        .trainable_vars()
-        .iter()
-        .map(|v| v.as_tensor().elem_count())
-        .sum();
+    let trainable = trainer.parameter_count();
     tracing::info!(
         train = train.len(),
         val = val.len(),
@@ -787,7 +791,12 @@ pub(crate) fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     run_training(
         &args.common,
-        Start::Pretrain(&args.config, args.answer_order, args.vision_init.as_deref()),
+        Start::Pretrain(
+            &args.config,
+            args.answer_order,
+            args.vision_init.as_deref(),
+            args.freeze_vision,
+        ),
     )
 }
 

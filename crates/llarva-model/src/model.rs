@@ -183,7 +183,7 @@ pub struct Llarva {
 pub(crate) const PROJECTOR: &str = "multi_modal_projector";
 
 /// The vision encoder's weight names in a checkpoint (the prefix, dot included).
-pub(crate) const VISION_TOWER: &str = "vision_tower.";
+pub const VISION_TOWER: &str = "vision_tower.";
 
 impl Llarva {
     /// Builds the model from a base store (`vision_tower.*`, `multi_modal_projector.*`,

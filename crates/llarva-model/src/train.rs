@@ -166,6 +166,11 @@ pub struct TrainConfig {
     pub checkpoint_every: Option<usize>,
     /// Where checkpoints go: `<dir>/last` holds the latest.
     pub checkpoint_dir: Option<PathBuf>,
+    /// Name prefixes of variables the optimizer leaves as they are, such as
+    /// `"vision_tower."` to keep a pre-trained encoder fixed while the rest learns (LLaVA's
+    /// recipe with its CLIP encoder). Each prefix must match at least one variable.
+    #[serde(default)]
+    pub frozen: Vec<String>,
 }
 
 impl Default for TrainConfig {
@@ -189,6 +194,7 @@ impl Default for TrainConfig {
             log: None,
             checkpoint_every: None,
             checkpoint_dir: None,
+            frozen: Vec::new(),
         }
     }
 }
@@ -291,11 +297,28 @@ impl Trainer {
     /// [`ModelError::Config`] when the model has nothing to train or the batch settings are
     /// inconsistent.
     pub fn new(model: &impl Trainable, config: TrainConfig) -> Result<Trainer> {
-        let vars = model.named_trainable_vars();
+        let mut vars = model.named_trainable_vars();
         if vars.is_empty() {
             return Err(ModelError::Config(
                 "the model has no trainable variables: load it trainable or add an adapter".into(),
             ));
+        }
+        for prefix in &config.frozen {
+            if !vars
+                .iter()
+                .any(|(name, _)| name.starts_with(prefix.as_str()))
+            {
+                return Err(ModelError::Config(format!(
+                    "no trainable variable's name starts with the frozen prefix {prefix:?}"
+                )));
+            }
+        }
+        vars.retain(|(name, _)| !config.frozen.iter().any(|p| name.starts_with(p.as_str())));
+        if vars.is_empty() {
+            return Err(ModelError::Config(format!(
+                "the frozen prefixes {:?} leave nothing to train",
+                config.frozen
+            )));
         }
         if config.batch_size == 0 || config.grad_accum == 0 {
             return Err(ModelError::Config(
@@ -322,6 +345,15 @@ impl Trainer {
     /// Steps taken so far.
     pub fn steps(&self) -> usize {
         self.step
+    }
+
+    /// How many numbers the optimizer updates (the trainable variables less the frozen ones).
+    pub fn parameter_count(&self) -> usize {
+        self.optimizer
+            .vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().elem_count())
+            .sum()
     }
 
     /// The configuration.

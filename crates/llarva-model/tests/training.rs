@@ -170,3 +170,47 @@ fn resume_continues_the_same_loss_curve() {
     let rest = trainer.fit(&resumed, &examples_of(&resumed), 3).unwrap();
     assert_eq!(rest, full[2..].to_vec());
 }
+
+#[test]
+fn frozen_prefixes_keep_the_vision_tower_as_it_was() {
+    let model = common::micro_model(43, true);
+    let examples = common::synthetic_examples(&model, 8);
+    let before = model.base_tensors().unwrap();
+    let all = Trainer::new(&model, config(4, 3e-3))
+        .unwrap()
+        .parameter_count();
+    let mut train = config(4, 3e-3);
+    train.frozen = vec![llarva_model::VISION_TOWER.to_string()];
+    let mut trainer = Trainer::new(&model, train).unwrap();
+    let vision: usize = before
+        .iter()
+        .filter(|(name, _)| name.starts_with(llarva_model::VISION_TOWER))
+        .map(|(_, t)| t.elem_count())
+        .sum();
+    assert!(vision > 0);
+    assert_eq!(trainer.parameter_count(), all - vision);
+    trainer.fit(&model, &examples, 4).unwrap();
+    let after = model.base_tensors().unwrap();
+    let mut moved = 0;
+    for (name, t) in &before {
+        let a: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = after[name].flatten_all().unwrap().to_vec1().unwrap();
+        let same = a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits());
+        if name.starts_with(llarva_model::VISION_TOWER) {
+            assert!(same, "{name} changed although frozen");
+        } else if !same {
+            moved += 1;
+        }
+    }
+    assert!(moved > 10, "only {moved} unfrozen tensors changed");
+
+    // A prefix that names nothing is a typo, not a no-op; freezing everything leaves nothing.
+    let mut typo = config(4, 3e-3);
+    typo.frozen = vec!["vision_towr.".into()];
+    let err = Trainer::new(&model, typo).unwrap_err().to_string();
+    assert!(err.contains("vision_towr."), "{err}");
+    let mut everything = config(4, 3e-3);
+    everything.frozen = vec![String::new()];
+    let err = Trainer::new(&model, everything).unwrap_err().to_string();
+    assert!(err.contains("nothing to train"), "{err}");
+}

@@ -63,7 +63,10 @@ pub use policy::{
     evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome, ExpertPolicy, Policy,
     RandomPolicy,
 };
-pub use record::{frame_name, record_episode, Episode, StepRecord, EPISODE_FORMAT_VERSION};
+pub use record::{
+    frame_name, record_episode, record_episode_with, ActionNoise, Episode, StepRecord,
+    EPISODE_FORMAT_VERSION,
+};
 pub use render::{render, Frame, RenderSettings};
 pub use rng::SimRng;
 pub use robot::{Gripper, IkOptions, IkSolution, Joint, Robot, RobotKind};

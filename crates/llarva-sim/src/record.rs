@@ -16,6 +16,7 @@
 //! and n + 1 frames. An episode is written into a temporary sibling folder and renamed into
 //! place, so a reader never sees half an episode.
 
+use std::collections::VecDeque;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -24,7 +25,10 @@ use llarva_trace::{Camera, Trace};
 use serde::{Deserialize, Serialize};
 
 use crate::policy::{play_episode, EpisodeEvent};
-use crate::{ControlMode, Env, EpisodeOutcome, Policy, RobotKind, SimError, Task};
+use crate::{
+    Action, ControlMode, Env, EpisodeOutcome, Observation, Policy, RobotKind, SimError, SimRng,
+    Task,
+};
 
 /// The version of `episode.json` this crate writes.
 pub const EPISODE_FORMAT_VERSION: u32 = 1;
@@ -198,6 +202,161 @@ pub fn record_episode(
     task: Task,
     seed: u64,
 ) -> Result<(Episode, EpisodeOutcome), SimError> {
+    record_episode_with(env, policy, task, seed, None)
+}
+
+/// Random perturbations of the executed arm commands while recording, in the manner of DART
+/// (Laskey et al., 2017): the environment executes the policy's command plus noise, the
+/// episode records the policy's own command. An expert that corrects from the measured state
+/// (as [`crate::ExpertPolicy`] does) then labels states off its plan with the way back, which
+/// a cloned policy needs once its own errors take it there.
+///
+/// The noise is an AR(1) process per arm value, `e[t] = rho e[t-1] + sqrt(1 - rho^2) std w[t]`
+/// with standard normal `w`, so a perturbation lasts about `1 / (1 - rho)` steps. `std` is in
+/// the command's units per second (rad/s for joint commands) and is multiplied by the control
+/// period for position and delta modes. The gripper command is left alone.
+///
+/// End-effector deltas are the exception: the environment adds them to a commanded pose the
+/// expert does not observe, so a perturbation of the delta would stay in that pose for good.
+/// There the commanded pose is offset by `e * dt` (m and rad) instead, which the expert's
+/// labels do not correct: noise in that mode varies the states, not the lesson.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionNoise {
+    /// Standard deviation of the stationary noise, per second.
+    pub std: f64,
+    /// Correlation between consecutive steps, in [0, 1).
+    pub rho: f64,
+    /// Seed of the noise (combined with the scene seed, so episodes differ).
+    pub seed: u64,
+}
+
+impl ActionNoise {
+    /// Noise of standard deviation `std` per second, correlation 0.9 between steps.
+    pub fn new(std: f64) -> Self {
+        Self {
+            std,
+            rho: 0.9,
+            seed: 0,
+        }
+    }
+
+    fn check(&self) -> Result<(), SimError> {
+        if !(self.std.is_finite() && self.std >= 0.0) {
+            return Err(SimError::OutOfRange {
+                what: "the action noise's std",
+                range: "[0, inf)",
+                value: self.std,
+            });
+        }
+        if !(0.0..1.0).contains(&self.rho) {
+            return Err(SimError::OutOfRange {
+                what: "the action noise's rho",
+                range: "[0, 1)",
+                value: self.rho,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A policy whose commands are executed with noise; the clean commands wait in `clean` until
+/// the recorder takes them.
+struct Perturbed<'a> {
+    inner: &'a mut dyn Policy,
+    noise: ActionNoise,
+    rng: SimRng,
+    state: Vec<f64>,
+    dt: f64,
+    clean: VecDeque<Action>,
+}
+
+impl Perturbed<'_> {
+    fn normal(&mut self) -> f64 {
+        // Box-Muller; 1 - unit() lies in (0, 1], so the logarithm is finite.
+        let u = 1.0 - self.rng.unit();
+        let v = self.rng.unit();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+impl Policy for Perturbed<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        self.state.clear();
+        self.clean.clear();
+        if let Some(world) = env.world() {
+            self.dt = world.settings().control_dt_s;
+        }
+        self.inner.reset(env)
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        let chunk = self.inner.act(observation)?;
+        let mut executed = Vec::with_capacity(chunk.len());
+        let per_step = match observation.control {
+            ControlMode::JointVelocity => 1.0,
+            _ => self.dt,
+        };
+        let (rho, std) = (self.noise.rho, self.noise.std);
+        for action in chunk {
+            let previous = if self.state.len() == action.values.len() {
+                let previous = self.state.clone();
+                for k in 0..self.state.len() {
+                    let w = self.normal();
+                    self.state[k] = rho * self.state[k] + (1.0 - rho * rho).sqrt() * std * w;
+                }
+                previous
+            } else {
+                self.state = (0..action.values.len())
+                    .map(|_| std * self.normal())
+                    .collect();
+                vec![0.0; action.values.len()]
+            };
+            let mut noisy = action.clone();
+            for ((value, e), e0) in noisy.values.iter_mut().zip(&self.state).zip(&previous) {
+                *value += match action.mode {
+                    // The environment adds end-effector deltas to its own commanded pose,
+                    // which the expert does not see: the noise moves that pose by the
+                    // offset e (its change per step), so the offset stays bounded.
+                    ControlMode::DeltaEndEffector => (e - e0) * self.dt,
+                    _ => e * per_step,
+                };
+            }
+            self.clean.push_back(action);
+            executed.push(noisy);
+        }
+        Ok(executed)
+    }
+}
+
+/// [`record_episode`], optionally executing the policy's commands with [`ActionNoise`]; the
+/// episode holds the policy's clean commands and the states the noisy ones led to.
+///
+/// ```
+/// use llarva_sim::{record_episode_with, ActionNoise, CameraSpec, Env, EnvConfig, ExpertPolicy, Task};
+///
+/// let mut env = Env::new(EnvConfig { camera: CameraSpec::front().with_size(32, 32), ..EnvConfig::default() })?;
+/// let noise = ActionNoise::new(0.2);
+/// let (episode, outcome) =
+///     record_episode_with(&mut env, &mut ExpertPolicy::new(), Task::ReachTarget, 5, Some(noise))?;
+/// assert!(outcome.success, "the expert corrects what the noise does");
+/// assert_eq!(episode.frames.len(), outcome.steps + 1);
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+///
+/// # Errors
+/// As [`record_episode`], and [`SimError::OutOfRange`] for a negative or non-finite `std`
+/// or a `rho` outside [0, 1).
+pub fn record_episode_with(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+    noise: Option<ActionNoise>,
+) -> Result<(Episode, EpisodeOutcome), SimError> {
     if !env.config().render_images {
         return Err(SimError::EpisodeState(
             "recording needs an environment that renders images (render_images = true)",
@@ -206,15 +365,40 @@ pub fn record_episode(
     let mut steps = Vec::new();
     let mut frames = Vec::new();
     let mut last = None;
-    let outcome = play_episode(policy, env, task, seed, None, |_, event| {
+    let mut visit = |clean: Option<Action>, event: EpisodeEvent<'_>| {
         if let EpisodeEvent::Step { before, action, .. } = event {
-            steps.push(step_record(before, Some(action.to_values())));
+            let label = clean.as_ref().unwrap_or(action);
+            steps.push(step_record(before, Some(label.to_values())));
             if let Some(frame) = &before.frame {
                 frames.push(frame.rgb.clone());
             }
         }
-        Ok(())
-    })?;
+    };
+    let outcome = match noise {
+        None => play_episode(policy, env, task, seed, None, |_, event| {
+            visit(None, event);
+            Ok(())
+        })?,
+        Some(noise) => {
+            noise.check()?;
+            let mut perturbed = Perturbed {
+                inner: policy,
+                noise,
+                rng: SimRng::new(noise.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+                state: Vec::new(),
+                dt: 0.05,
+                clean: VecDeque::new(),
+            };
+            play_episode(&mut perturbed, env, task, seed, None, |p, event| {
+                let clean = match event {
+                    EpisodeEvent::Step { .. } => p.clean.pop_front(),
+                    EpisodeEvent::Start(_) => None,
+                };
+                visit(clean, event);
+                Ok(())
+            })?
+        }
+    };
     if let Ok(observation) = env.observe() {
         last = Some(observation);
     }

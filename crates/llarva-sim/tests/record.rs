@@ -2,7 +2,10 @@
 
 #![allow(clippy::unwrap_used)] // helpers outside #[test] functions unwrap too
 
-use llarva_sim::{record_episode, CameraSpec, Env, EnvConfig, Episode, ExpertPolicy, Task};
+use llarva_sim::{
+    record_episode, record_episode_with, ActionNoise, CameraSpec, ControlMode, Env, EnvConfig,
+    Episode, ExpertPolicy, SimError, Task,
+};
 
 #[test]
 fn an_episode_round_trips_through_disk() {
@@ -54,4 +57,102 @@ fn loading_a_broken_episode_names_the_file() {
     assert!(err.to_string().contains("episode.json"), "{err}");
     let missing = Episode::load(dir.path().join("nowhere")).unwrap_err();
     assert!(missing.to_string().contains("nowhere"), "{missing}");
+}
+
+#[test]
+fn noisy_execution_records_the_experts_clean_commands() {
+    for control in [ControlMode::JointVelocity, ControlMode::DeltaEndEffector] {
+        let mut env = Env::new(EnvConfig {
+            camera: CameraSpec::front().with_size(16, 16),
+            control,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        let task = Task::ReachTarget;
+        let (clean, _) = record_episode(&mut env, &mut ExpertPolicy::new(), task, 4).unwrap();
+        let same = record_episode_with(
+            &mut env,
+            &mut ExpertPolicy::new(),
+            task,
+            4,
+            Some(ActionNoise::new(0.0)),
+        )
+        .unwrap()
+        .0;
+        assert_eq!(same, clean, "zero noise changes nothing");
+
+        let (noisy, outcome) = record_episode_with(
+            &mut env,
+            &mut ExpertPolicy::new(),
+            task,
+            4,
+            Some(ActionNoise::new(0.3)),
+        )
+        .unwrap();
+        assert!(
+            outcome.success,
+            "{control:?}: the expert recovers from the noise"
+        );
+        // The first command is chosen before any noise acts, so it is the clean expert's.
+        assert_eq!(noisy.steps[0].action, clean.steps[0].action);
+        // The states drift off the clean run's...
+        let drift = noisy.steps[10]
+            .joint_positions
+            .iter()
+            .zip(&clean.steps[10].joint_positions)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(drift > 1e-3, "{control:?}: drift {drift}");
+        // ...and in joint modes the recorded commands are the expert's corrections from the
+        // drifted states; end-effector deltas go to a commanded pose the expert does not see,
+        // so there its labels are the plan's, as documented.
+        let labels_differ = noisy.steps[1..10]
+            .iter()
+            .zip(&clean.steps[1..10])
+            .any(|(n, c)| n.action != c.action);
+        assert_eq!(
+            labels_differ,
+            control == ControlMode::JointVelocity,
+            "{control:?}: labels"
+        );
+        // Another seed of the noise gives another episode.
+        let other = ActionNoise {
+            seed: 1,
+            ..ActionNoise::new(0.3)
+        };
+        let (again, _) =
+            record_episode_with(&mut env, &mut ExpertPolicy::new(), task, 4, Some(other)).unwrap();
+        assert_ne!(
+            again.steps[10].joint_positions,
+            noisy.steps[10].joint_positions
+        );
+    }
+}
+
+#[test]
+fn bad_action_noise_is_refused_by_name() {
+    let mut env = Env::new(EnvConfig {
+        camera: CameraSpec::front().with_size(16, 16),
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    for noise in [
+        ActionNoise::new(-0.1),
+        ActionNoise::new(f64::NAN),
+        ActionNoise {
+            rho: 1.0,
+            ..ActionNoise::new(0.1)
+        },
+    ] {
+        let err = record_episode_with(
+            &mut env,
+            &mut ExpertPolicy::new(),
+            Task::ReachTarget,
+            0,
+            Some(noise),
+        )
+        .unwrap_err();
+        assert!(matches!(err, SimError::OutOfRange { .. }), "{err}");
+        assert!(err.to_string().contains("action noise"), "{err}");
+    }
 }
