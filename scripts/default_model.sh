@@ -13,7 +13,9 @@
 # trace-first: which part of the answer the model writes first), VISION (1: pre-train the
 # vision encoder on trace points first, `llarva image-bc --trace-only`, and start step 1 from
 # it; default 0), BASELINE (1: also train the image-only behaviour-cloning baseline on the
-# RLBench-style set, into $WORK/baselines/image-bc; default 1).
+# RLBench-style set, into $WORK/baselines/image-bc; default 1), NOISE (the demos' `--noise`:
+# the expert's commands executed with correlated noise of this many rad/s, its clean commands
+# recorded; default 0).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -33,6 +35,7 @@ ORDER=${ORDER:-actions-first}
 ADAPTERS=${ADAPTERS:-rlbench chunks}
 VISION=${VISION:-0}
 BASELINE=${BASELINE:-1}
+NOISE=${NOISE:-0}
 
 case "$SCALE" in
   full)
@@ -73,7 +76,8 @@ demos() { # OUT ARGS...
   local out=$1; shift
   if [[ -f "$out/annotations.json" ]]; then return; fi
   rm -rf "$out"
-  timed "$LLARVA" demos --image-size "$IMAGE" --trace-points "$TRACE_POINTS" --out "$out" "$@"
+  timed "$LLARVA" demos --image-size "$IMAGE" --trace-points "$TRACE_POINTS" --noise "$NOISE" \
+    --out "$out" "$@"
 }
 
 train() { # COMMAND OUT ARGS... (ARGS end with the step limits)

@@ -89,42 +89,32 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
     );
 
     // Step 1 starts from that encoder.
+    let step_one = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "pretrain",
+            "--config",
+            "micro",
+            "--data",
+            s(&data),
+            "--out",
+            s(out),
+            "--max-steps",
+            "2",
+            "--batch-size",
+            "4",
+            "--vision-init",
+            s(&vision),
+        ];
+        args.extend_from_slice(extra);
+        ok(&args)
+    };
     let base = root.join("base");
-    ok(&[
-        "pretrain",
-        "--config",
-        "micro",
-        "--data",
-        s(&data),
-        "--out",
-        s(&base),
-        "--max-steps",
-        "2",
-        "--batch-size",
-        "4",
-        "--vision-init",
-        s(&vision),
-    ]);
+    step_one(&base, &[]);
     assert!(base.join("model.safetensors").is_file());
     // With --freeze-vision only the projector and the decoder learn: the encoder is saved as
     // it came in, bit for bit.
     let frozen = root.join("frozen");
-    ok(&[
-        "pretrain",
-        "--config",
-        "micro",
-        "--data",
-        s(&data),
-        "--out",
-        s(&frozen),
-        "--max-steps",
-        "2",
-        "--batch-size",
-        "4",
-        "--vision-init",
-        s(&vision),
-        "--freeze-vision",
-    ]);
+    step_one(&frozen, &["--freeze-vision"]);
     let cpu = candle_core::Device::Cpu;
     let read = |dir: &Path| llarva_model::read_safetensors(&dir.join("model.safetensors"), &cpu);
     let (init, after, moved) = (

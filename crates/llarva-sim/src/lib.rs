@@ -20,7 +20,8 @@
 //! - [`Env`]: a world, a scene, a camera and a [`ControlMode`], stepped by [`Action`]s at 20 Hz
 //!   with physics substeps.
 //! - [`ExpertPolicy`], [`RandomPolicy`], [`evaluate`]; [`record_episode`] and [`Episode`] for
-//!   datasets on disk.
+//!   datasets on disk; [`record_episode_with`] and [`ActionNoise`] for demos that show the way
+//!   back from off-path states.
 //!
 //! ```
 //! use llarva_sim::{evaluate, success_rate, ControlMode, EnvConfig, ExpertPolicy, RobotKind, Task};
