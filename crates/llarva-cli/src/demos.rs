@@ -60,6 +60,12 @@ pub struct DemosArgs {
         allow_negative_numbers = true
     )]
     noise: f64,
+    /// Record the expert that servoes to its keyframes from the measured gripper pose
+    /// (`ExpertPolicy::with_feedback`) instead of following its plan's clock: its commands
+    /// depend on the state and the scene only, which a policy can learn from an image and the
+    /// joints.
+    #[arg(long)]
+    feedback_expert: bool,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
@@ -123,9 +129,12 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         for e in 0..args.episodes {
             let seed = args.seed + e;
             bar.set_message(format!("{task} seed {seed}"));
-            let (episode, outcome) =
-                record_episode_with(&mut env, &mut ExpertPolicy::new(), task, seed, noise)
-                    .with_context(|| format!("recording {task} with seed {seed}"))?;
+            let mut expert = ExpertPolicy::new();
+            if args.feedback_expert {
+                expert = expert.with_feedback();
+            }
+            let (episode, outcome) = record_episode_with(&mut env, &mut expert, task, seed, noise)
+                .with_context(|| format!("recording {task} with seed {seed}"))?;
             bar.inc(1);
             if !outcome.success {
                 dropped += 1;

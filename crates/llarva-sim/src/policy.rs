@@ -54,6 +54,10 @@ pub struct ExpertPolicy {
     previous_joints: Vec<f64>,
     previous_pose: Pose,
     ik: IkOptions,
+    feedback: bool,
+    segment: usize,
+    segment_ticks: usize,
+    segment_start: Pose,
 }
 
 impl Default for ExpertPolicy {
@@ -76,7 +80,69 @@ impl ExpertPolicy {
             previous_joints: Vec::new(),
             previous_pose: Pose::IDENTITY,
             ik: IkOptions::default(),
+            feedback: false,
+            segment: 0,
+            segment_ticks: 0,
+            segment_start: Pose::IDENTITY,
         }
+    }
+
+    /// An expert that servoes to its keyframes from the measured gripper pose instead of
+    /// following its plan's clock: each command closes a quarter of what is left to the current
+    /// keyframe (at most 1.5 times the segment's planned mean speed, the plan's peak), and the
+    /// next keyframe starts once the gripper is within 1 cm and 0.05 rad of this one (holds
+    /// last their planned ticks; a segment gives up after three times its ticks).
+    ///
+    /// Its command is then a function of the state and the scene (and which keyframe is
+    /// current, which the scene shows), not of the time since the start: what a policy that
+    /// sees only the image and the joints can learn, also from states off the path.
+    ///
+    /// ```
+    /// use llarva_sim::{evaluate, EnvConfig, ExpertPolicy, Task};
+    /// let config = EnvConfig { render_images: false, ..EnvConfig::default() };
+    /// let outcomes = evaluate(&mut ExpertPolicy::new().with_feedback(), &config, Task::ReachTarget, &[0, 1])?;
+    /// assert!(outcomes.iter().all(|o| o.success));
+    /// # Ok::<(), llarva_sim::SimError>(())
+    /// ```
+    pub fn with_feedback(mut self) -> Self {
+        self.feedback = true;
+        self
+    }
+
+    /// The pose to command next and the gripper, servoing from `at` (feedback mode).
+    fn servo(&mut self, at: &Pose) -> (Pose, bool) {
+        let Some(kf) = self.keyframes.get(self.segment).copied() else {
+            let open = self.keyframes.last().is_none_or(|k| k.gripper_open);
+            let goal = self.keyframes.last().map_or(*at, |k| k.pose);
+            return (at.interpolate(&goal, SERVO_GAIN), open);
+        };
+        let ticks = kf.ticks.max(1) as f64;
+        let seg_d = (kf.pose.translation - self.segment_start.translation).length();
+        let seg_a = kf.pose.rotation.angle_between(self.segment_start.rotation);
+        let d = (kf.pose.translation - at.translation).length();
+        let a = kf.pose.rotation.angle_between(at.rotation);
+        let mut f = SERVO_GAIN;
+        if seg_d > 1e-6 && d > 1e-6 {
+            f = f.min(1.5 * seg_d / ticks / d);
+        }
+        if seg_a > 1e-6 && a > 1e-6 {
+            f = f.min(1.5 * seg_a / ticks / a);
+        }
+        let next = at.interpolate(&kf.pose, f.clamp(0.0, 1.0));
+        self.segment_ticks += 1;
+        let hold = seg_d < 1e-6 && seg_a < 1e-6;
+        let reached = d < SERVO_REACHED_M && a < SERVO_REACHED_RAD;
+        let done = if hold {
+            self.segment_ticks >= kf.ticks
+        } else {
+            reached || self.segment_ticks >= 3 * kf.ticks
+        };
+        if done {
+            self.segment += 1;
+            self.segment_ticks = 0;
+            self.segment_start = kf.pose;
+        }
+        (next, kf.gripper_open)
     }
 
     /// An expert that returns `n` actions per call (at least 1), as chunked policies do.
@@ -111,11 +177,16 @@ impl ExpertPolicy {
         &mut self,
         mode: ControlMode,
         seed: &[f64],
+        at: &Pose,
     ) -> Result<(Action, Vec<f64>), SimError> {
+        let (pose, open) = if self.feedback {
+            self.servo(at)
+        } else {
+            self.planned(self.tick)
+        };
         let robot = self.robot.as_ref().ok_or(SimError::EpisodeState(
             "the expert was not reset with an environment",
         ))?;
-        let (pose, open) = self.planned(self.tick);
         let local = self.base.inverse() * pose;
         let solution = robot.inverse_kinematics(&local, seed, &self.ik)?;
         let q = solution.joints;
@@ -163,6 +234,9 @@ impl Policy for ExpertPolicy {
         self.tick = 0;
         self.previous_joints = world.joint_targets().to_vec();
         self.previous_pose = self.start;
+        self.segment = 0;
+        self.segment_ticks = 0;
+        self.segment_start = self.start;
         Ok(())
     }
 
@@ -172,15 +246,29 @@ impl Policy for ExpertPolicy {
         // environment clamped (a blocked arm, a speed limit) does not leave a lasting offset;
         // within a chunk, from the joints the previous action asked for.
         self.previous_joints = seed.clone();
+        if self.feedback {
+            // End-effector deltas, too, start from where the gripper is.
+            self.previous_pose = observation.tcp;
+        }
+        let mut at = observation.tcp;
         let mut chunk = Vec::with_capacity(self.chunk);
         for _ in 0..self.chunk {
-            let (action, q) = self.next_action(observation.control, &seed)?;
+            let (action, q) = self.next_action(observation.control, &seed, &at)?;
             chunk.push(action);
             seed = q;
+            // Inside a chunk the expert cannot measure: it goes on from where it aimed.
+            at = self.previous_pose;
         }
         Ok(chunk)
     }
 }
+
+/// The share of what is left to the keyframe that a feedback expert's command closes.
+const SERVO_GAIN: f64 = 0.25;
+/// A feedback expert's keyframe counts as reached within this distance...
+const SERVO_REACHED_M: f64 = 0.01;
+/// ...and this angle.
+const SERVO_REACHED_RAD: f64 = 0.05;
 
 /// Uniformly random commands within a fraction of the speed limits, for baselines and fuzzing.
 #[derive(Debug, Clone)]
