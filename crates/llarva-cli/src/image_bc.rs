@@ -15,8 +15,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use llarva_model::{
-    Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainable,
-    Trainer,
+    Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
 };
 
 use crate::train::{
@@ -154,11 +153,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     };
     let total = trainer.config().schedule.total_steps;
     let (batch_size, seed) = (trainer.config().batch_size, trainer.config().seed);
-    let trainable: usize = model
-        .named_trainable_vars()
-        .iter()
-        .map(|(_, v)| v.as_tensor().elem_count())
-        .sum();
+    let trainable = trainer.parameter_count();
     let bar = crate::sim_args::progress(total as u64, "image-bc", common.json);
     bar.set_position(trainer.steps() as u64);
     let (started, first_step) = (Instant::now(), trainer.steps());

@@ -389,8 +389,16 @@ pub(crate) struct Summary {
 
 /// How a fresh run builds its model.
 enum Start<'a> {
-    Pretrain(&'a str, Option<OrderArg>, Option<&'a Path>, bool),
-    FineTune { base: &'a Path, lora: LoraConfig },
+    Pretrain {
+        config: &'a str,
+        order: Option<OrderArg>,
+        vision_init: Option<&'a Path>,
+        freeze_vision: bool,
+    },
+    FineTune {
+        base: &'a Path,
+        lora: LoraConfig,
+    },
 }
 
 /// Prepares `OUT`: refuses to clobber a previous run unless asked.
@@ -468,7 +476,7 @@ fn extend_stats(known: Option<&NormStats>, items: &[Item]) -> NormStats {
 
 fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let command = match start {
-        Start::Pretrain(..) => "pretrain",
+        Start::Pretrain { .. } => "pretrain",
         Start::FineTune { .. } => "fine-tune",
     };
     if common.batch_size == 0 {
@@ -481,7 +489,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let fresh_config = match start {
-        Start::Pretrain(name, order, ..) if !common.resume => Some(config_for(name, order)?),
+        Start::Pretrain { config, order, .. } if !common.resume => Some(config_for(config, order)?),
         _ => None,
     };
     prepare_out(common)?;
@@ -507,7 +515,12 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         (model, trainer, Some(step))
     } else {
         let mut model = match &start {
-            Start::Pretrain(name, order, vision_init, _) => {
+            Start::Pretrain {
+                config: name,
+                order,
+                vision_init,
+                ..
+            } => {
                 let config = match fresh_config {
                     Some(config) => config,
                     None => config_for(name, *order)?,
@@ -549,7 +562,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             .unwrap_or(common.epochs * steps_per_epoch)
             .max(1);
         let peak = common.lr.unwrap_or(match start {
-            Start::Pretrain(..) => 1e-3,
+            Start::Pretrain { .. } => 1e-3,
             Start::FineTune { .. } => 5e-4,
         });
         let config = TrainConfig {
@@ -564,7 +577,10 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             augment: (!common.no_augment).then(Augment::default),
             log: Some(log.clone()),
             frozen: match start {
-                Start::Pretrain(.., true) => vec![VISION_TOWER.to_string()],
+                Start::Pretrain {
+                    freeze_vision: true,
+                    ..
+                } => vec![VISION_TOWER.to_string()],
                 _ => Vec::new(),
             },
             ..TrainConfig::default()
@@ -652,7 +668,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             .collect::<Vec<_>>(),
     );
     let base = match start {
-        Start::Pretrain(..) => {
+        Start::Pretrain { .. } => {
             model
                 .save(out)
                 .with_context(|| format!("cannot save the model in {}", out.display()))?;
@@ -791,12 +807,12 @@ pub(crate) fn read_points(path: &Path, step_offset: usize) -> anyhow::Result<Vec
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     run_training(
         &args.common,
-        Start::Pretrain(
-            &args.config,
-            args.answer_order,
-            args.vision_init.as_deref(),
-            args.freeze_vision,
-        ),
+        Start::Pretrain {
+            config: &args.config,
+            order: args.answer_order,
+            vision_init: args.vision_init.as_deref(),
+            freeze_vision: args.freeze_vision,
+        },
     )
 }
 

@@ -270,15 +270,6 @@ struct Perturbed<'a> {
     clean: VecDeque<Action>,
 }
 
-impl Perturbed<'_> {
-    fn normal(&mut self) -> f64 {
-        // Box-Muller; 1 - unit() lies in (0, 1], so the logarithm is finite.
-        let u = 1.0 - self.rng.unit();
-        let v = self.rng.unit();
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
-}
-
 impl Policy for Perturbed<'_> {
     fn name(&self) -> &str {
         self.inner.name()
@@ -296,33 +287,31 @@ impl Policy for Perturbed<'_> {
     fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
         let chunk = self.inner.act(observation)?;
         let mut executed = Vec::with_capacity(chunk.len());
-        let per_step = match observation.control {
-            ControlMode::JointVelocity => 1.0,
-            _ => self.dt,
-        };
         let (rho, std) = (self.noise.rho, self.noise.std);
         for action in chunk {
-            let previous = if self.state.len() == action.values.len() {
-                let previous = self.state.clone();
-                for k in 0..self.state.len() {
-                    let w = self.normal();
-                    self.state[k] = rho * self.state[k] + (1.0 - rho * rho).sqrt() * std * w;
-                }
-                previous
-            } else {
-                self.state = (0..action.values.len())
-                    .map(|_| std * self.normal())
-                    .collect();
-                vec![0.0; action.values.len()]
-            };
+            // The first command of an episode draws from the stationary distribution.
+            let fresh = self.state.len() != action.values.len();
+            if fresh {
+                self.state = vec![0.0; action.values.len()];
+            }
+            let previous = self.state.clone();
+            for k in 0..self.state.len() {
+                let w = std * self.rng.normal();
+                self.state[k] = if fresh {
+                    w
+                } else {
+                    rho * self.state[k] + (1.0 - rho * rho).sqrt() * w
+                };
+            }
             let mut noisy = action.clone();
             for ((value, e), e0) in noisy.values.iter_mut().zip(&self.state).zip(&previous) {
                 *value += match action.mode {
+                    ControlMode::JointVelocity => *e,
                     // The environment adds end-effector deltas to its own commanded pose,
                     // which the expert does not see: the noise moves that pose by the
                     // offset e (its change per step), so the offset stays bounded.
                     ControlMode::DeltaEndEffector => (e - e0) * self.dt,
-                    _ => e * per_step,
+                    ControlMode::DeltaJointPosition | ControlMode::JointPosition => e * self.dt,
                 };
             }
             self.clean.push_back(action);

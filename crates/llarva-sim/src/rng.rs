@@ -44,6 +44,14 @@ impl SimRng {
         lo + (hi - lo) * self.unit()
     }
 
+    /// Standard normal (Box-Muller; `1 - unit()` lies in `(0, 1]`, so the logarithm is
+    /// finite).
+    pub fn normal(&mut self) -> f64 {
+        let u = 1.0 - self.unit();
+        let v = self.unit();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+
     /// Uniform integer in `0..n` (0 when `n` is 0).
     pub fn below(&mut self, n: usize) -> usize {
         if n == 0 {
