@@ -1,6 +1,6 @@
 //! Fused CPU kernels with their own backward passes: causal or full attention (scores, mask,
-//! numerically stable softmax and weighted sum in one op), RMSNorm and rotary position
-//! embeddings, as candle custom ops.
+//! numerically stable softmax and weighted sum in one op), RMSNorm, rotary position
+//! embeddings, the MLP activations and Llama's SwiGLU gate, as candle custom ops.
 //!
 //! candle's own fused `rms_norm`, `softmax_last_dim` and `rope` have no backward pass, so a
 //! decoder that trains had to be built from separate ops, which make many passes over every
@@ -12,7 +12,7 @@
 //! machine's cores); the softmax, norms and rotations are plain loops over f32 slices.
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use serde::{Deserialize, Serialize};
 
 /// Which implementation of attention, RMSNorm and RoPE a model uses. Both are differentiable
@@ -28,6 +28,7 @@ pub enum Kernels {
     Reference,
 }
 
+use crate::layers::Activation;
 use crate::softmax::{f32_slice, SoftmaxBackward};
 
 /// A tensor's f32 values as a vector (one copy).
@@ -512,6 +513,253 @@ pub fn attention_reference(
     };
     let probs = candle_nn::ops::softmax(&scores, candle_core::D::Minus1)?;
     probs.matmul(&v.contiguous()?)?.reshape((b, h, t, d))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Activations
+
+/// Inputs up to this many elements run on the calling thread; larger ones are split over the
+/// rayon pool (the one candle's matmuls use).
+const SMALL_ELEMENTWISE: usize = 1 << 15;
+
+/// Elements per task of a parallel elementwise loop.
+const ELEMENTWISE_CHUNK: usize = 1 << 14;
+
+/// `f(i, out)` over `out` in chunks, in parallel when large: `i` is the chunk's first index.
+fn for_chunks(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync) {
+    use rayon::prelude::*;
+    if out.len() <= SMALL_ELEMENTWISE {
+        f(0, out);
+    } else {
+        out.par_chunks_mut(ELEMENTWISE_CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| f(c * ELEMENTWISE_CHUNK, chunk));
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Value and derivative of `act` at `x`.
+fn activation_and_slope(act: Activation, x: f32) -> (f32, f32) {
+    match act {
+        Activation::Silu => {
+            let s = sigmoid(x);
+            (x * s, s * (1.0 + x * (1.0 - s)))
+        }
+        Activation::QuickGelu => {
+            let s = sigmoid(1.702 * x);
+            (x * s, s * (1.0 + 1.702 * x * (1.0 - s)))
+        }
+        Activation::Gelu => {
+            let cdf =
+                0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
+            let pdf = (-0.5 * x * x).exp()
+                * (0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2);
+            (x * cdf, cdf + x * pdf)
+        }
+    }
+}
+
+/// `act(x)` elementwise as one op with a backward pass: one pass over `x` forward, one over
+/// `x` and the gradient backward (candle's `silu`, `gelu_erf` and the sigmoid built from plain
+/// ops make several of each).
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use llarva_model::Activation;
+/// let x = Tensor::new(&[-1f32, 0.0, 2.0], &Device::Cpu)?;
+/// let fused = llarva_model::fused::activation(&x, Activation::Silu)?.to_vec1::<f32>()?;
+/// let plain = x.silu()?.to_vec1::<f32>()?;
+/// assert!(fused.iter().zip(&plain).all(|(a, b)| (a - b).abs() < 1e-6));
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+///
+/// # Errors
+/// When the input is not f32.
+pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(ActivationOp { act })
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ActivationOp {
+    act: Activation,
+}
+
+impl CustomOp1 for ActivationOp {
+    fn name(&self) -> &'static str {
+        "fused-activation"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, self.name())?;
+        let mut y = vec![0f32; x.len()];
+        for_chunks(&mut y, |at, ys| {
+            for (y, &x) in ys.iter_mut().zip(&x[at..]) {
+                *y = activation_and_slope(self.act, x).0;
+            }
+        });
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &ActivationBackward { act: self.act },
+        )?))
+    }
+}
+
+/// `(x, dy)` to `dx`.
+#[derive(Debug, Clone, Copy)]
+struct ActivationBackward {
+    act: Activation,
+}
+
+impl CustomOp2 for ActivationBackward {
+    fn name(&self) -> &'static str {
+        "fused-activation-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let dy = f32_slice(s2, l2, self.name())?;
+        if dy.len() != x.len() {
+            candle_core::bail!("{}: gradient of {} for {}", self.name(), dy.len(), x.len());
+        }
+        let mut dx = vec![0f32; x.len()];
+        for_chunks(&mut dx, |at, out| {
+            for ((d, &x), &g) in out.iter_mut().zip(&x[at..]).zip(&dy[at..]) {
+                *d = g * activation_and_slope(self.act, x).1;
+            }
+        });
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// Llama's gated MLP activation, `silu(gate) * up`, as one op with a backward pass for both
+/// inputs (three plain ops forward, about a dozen backward).
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let gate = Tensor::new(&[[-1f32, 0.5, 2.0]], &Device::Cpu)?;
+/// let up = Tensor::new(&[[3f32, -2.0, 0.25]], &Device::Cpu)?;
+/// let fused = llarva_model::fused::swiglu(&gate, &up)?.to_vec2::<f32>()?;
+/// let plain = (gate.silu()? * &up)?.to_vec2::<f32>()?;
+/// assert!(fused[0].iter().zip(&plain[0]).all(|(a, b)| (a - b).abs() < 1e-6));
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+///
+/// # Errors
+/// When the inputs are not f32 or their shapes differ.
+pub fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if gate.dims() != up.dims() {
+        candle_core::bail!(
+            "swiglu: gate {:?} and up {:?} differ",
+            gate.dims(),
+            up.dims()
+        );
+    }
+    gate.contiguous()?.apply_op2(&up.contiguous()?, SwigluOp)
+}
+
+#[derive(Debug, Clone, Copy)]
+struct SwigluOp;
+
+impl CustomOp2 for SwigluOp {
+    fn name(&self) -> &'static str {
+        "fused-swiglu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = f32_slice(s1, l1, self.name())?;
+        let u = f32_slice(s2, l2, self.name())?;
+        let mut y = vec![0f32; g.len()];
+        for_chunks(&mut y, |at, ys| {
+            for ((y, &g), &u) in ys.iter_mut().zip(&g[at..]).zip(&u[at..]) {
+                *y = g * sigmoid(g) * u;
+            }
+        });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        gate: &Tensor,
+        up: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let n = gate.elem_count();
+        let packed = gate.apply_op3_no_bwd(up, &grad.contiguous()?, &SwigluBackward)?;
+        let dgate = packed.narrow(0, 0, n)?.reshape(gate.shape())?;
+        let dup = packed.narrow(0, n, n)?.reshape(up.shape())?;
+        Ok((Some(dgate), Some(dup)))
+    }
+}
+
+/// `(gate, up, dy)` to `[dgate, dup]` (both flattened) in one buffer.
+#[derive(Debug, Clone, Copy)]
+struct SwigluBackward;
+
+impl CustomOp3 for SwigluBackward {
+    fn name(&self) -> &'static str {
+        "fused-swiglu-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = f32_slice(s1, l1, self.name())?;
+        let u = f32_slice(s2, l2, self.name())?;
+        let dy = f32_slice(s3, l3, self.name())?;
+        let n = g.len();
+        if u.len() != n || dy.len() != n {
+            candle_core::bail!(
+                "{}: inputs of {n}, {} and {}",
+                self.name(),
+                u.len(),
+                dy.len()
+            );
+        }
+        let mut out = vec![0f32; 2 * n];
+        let (dg, du) = out.split_at_mut(n);
+        for_chunks(dg, |at, chunk| {
+            for ((d, &g), (&u, &dy)) in chunk
+                .iter_mut()
+                .zip(&g[at..])
+                .zip(u[at..].iter().zip(&dy[at..]))
+            {
+                let s = sigmoid(g);
+                *d = dy * u * s * (1.0 + g * (1.0 - s));
+            }
+        });
+        for_chunks(du, |at, chunk| {
+            for ((d, &g), &dy) in chunk.iter_mut().zip(&g[at..]).zip(&dy[at..]) {
+                *d = dy * g * sigmoid(g);
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from(2 * n)))
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

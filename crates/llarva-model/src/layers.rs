@@ -106,11 +106,20 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// Applies the activation.
+    /// Applies the activation, as one fused op with its own backward pass
+    /// ([`crate::fused::activation`]).
     ///
     /// # Errors
     /// Only on backend failure.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        crate::fused::activation(x, *self)
+    }
+
+    /// [`Activation::forward`] from candle's plain ops: the reference of the fused op.
+    ///
+    /// # Errors
+    /// Only on backend failure.
+    pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Activation::Gelu => x.gelu_erf(),
             Activation::QuickGelu => x * sigmoid(&(x * 1.702)?)?,

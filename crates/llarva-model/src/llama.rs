@@ -341,13 +341,21 @@ impl Mlp {
         })
     }
 
-    /// Applies the MLP.
+    /// Applies the MLP, the gate fused ([`crate::fused::swiglu`]).
     ///
     /// # Errors
     /// On shape mismatches.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let gate = self.gate_proj.forward(x)?.silu()?;
-        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+        self.forward_path(x, Path::Inference)
+    }
+
+    fn forward_path(&self, x: &Tensor, path: Path) -> Result<Tensor> {
+        let (gate, up) = (self.gate_proj.forward(x)?, self.up_proj.forward(x)?);
+        let h = match path {
+            Path::Train(Kernels::Reference) => (gate.silu()? * up)?,
+            _ => crate::fused::swiglu(&gate, &up)?,
+        };
+        self.down_proj.forward(&h)
     }
 }
 
@@ -408,7 +416,7 @@ impl DecoderLayer {
         let h = (x + attended)?;
         &h + self
             .mlp
-            .forward(&norm(&self.post_attention_layernorm, &h)?)?
+            .forward_path(&norm(&self.post_attention_layernorm, &h)?, path)?
     }
 }
 

@@ -70,10 +70,12 @@ impl EncoderLayer {
         let y = y.transpose(1, 2)?.reshape((b, t, d))?;
         let x = (x + self.out_proj.forward(&y)?)?;
         let h = self.layer_norm2.forward(&x)?;
-        let h = self
-            .fc2
-            .forward(&self.act.forward(&self.fc1.forward(&h)?)?)?;
-        x + h
+        let h = self.fc1.forward(&h)?;
+        let h = match kernels {
+            Kernels::Fused => self.act.forward(&h)?,
+            Kernels::Reference => self.act.forward_reference(&h)?,
+        };
+        x + self.fc2.forward(&h)?
     }
 }
 

@@ -1,6 +1,7 @@
 //! Each fused kernel against its plain-op reference (values and gradients, within 1e-5
 //! relative) and against central finite differences, for odd sizes, causal masks with an
-//! offset, full attention and right padding; then the whole model, fused against reference.
+//! offset, full attention, right padding and inputs large enough to be split over threads;
+//! then the whole model, fused against reference.
 #![allow(clippy::unwrap_used)]
 mod common;
 
@@ -107,6 +108,41 @@ fn rms_norm_matches_reference_and_finite_differences() {
         &|a| fused::rms_norm(&a[0], &a[1], 1e-5).unwrap(),
         &|a| candle_nn::ops::rms_norm_slow(&a[0], &a[1], 1e-5).unwrap(),
     );
+}
+
+#[test]
+fn activations_match_reference_and_finite_differences() {
+    use llarva_model::Activation;
+    // Odd sizes, and one above the size from which the kernels split the work over threads.
+    for shape in [vec![7usize, 5], vec![2, 3, 6], vec![3, 20_001]] {
+        for act in [Activation::Silu, Activation::QuickGelu, Activation::Gelu] {
+            let x = (randn(&shape, 11) * 4.0).unwrap();
+            check(
+                &format!("{act:?} {shape:?}"),
+                &[x],
+                1,
+                &move |a| fused::activation(&a[0], act).unwrap(),
+                &move |a| act.forward_reference(&a[0]).unwrap(),
+            );
+        }
+    }
+}
+
+#[test]
+fn swiglu_matches_reference_and_finite_differences() {
+    for shape in [vec![7usize, 5], vec![2, 3, 6], vec![3, 20_001]] {
+        let gate = (randn(&shape, 12) * 4.0).unwrap();
+        let up = (randn(&shape, 13) * 2.0).unwrap();
+        check(
+            &format!("swiglu {shape:?}"),
+            &[gate, up],
+            2,
+            &|a| fused::swiglu(&a[0], &a[1]).unwrap(),
+            &|a| (a[0].silu().unwrap() * &a[1]).unwrap(),
+        );
+    }
+    let err = fused::swiglu(&randn(&[2, 3], 1), &randn(&[3, 2], 2)).unwrap_err();
+    assert!(err.to_string().contains("differ"), "{err}");
 }
 
 #[test]

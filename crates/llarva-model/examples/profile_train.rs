@@ -1,0 +1,16 @@
+//! Full training steps of `llarva bench` (fused kernels, 256 positions, batch 8) and nothing
+//! else, for a profiler: `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 perf record
+//! target/release/examples/profile_train`.
+#![allow(missing_docs)]
+
+fn main() -> llarva_model::Result<()> {
+    let config = llarva_model::bench::BenchConfig::default();
+    let figures = llarva_model::bench::training(&config, &[llarva_model::Kernels::Fused], 1.0)?;
+    for f in figures {
+        eprintln!(
+            "{:?}: {:.1} ms/step, {:.2} samples/s",
+            f.kernels, f.step_ms, f.samples_per_s
+        );
+    }
+    Ok(())
+}
