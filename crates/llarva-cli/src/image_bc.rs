@@ -46,6 +46,11 @@ pub struct ImageBcArgs {
     /// needs).
     #[arg(long)]
     pooled: bool,
+    /// The head also reads the task, as a bag of the training tasks' words (saved with the
+    /// model): a language-conditioned model, which knows which object the task names. Without
+    /// it the baseline is image-only, as the paper's Image-BC.
+    #[arg(long)]
+    task_words: bool,
 }
 
 fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
@@ -83,8 +88,14 @@ fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
         }
         ImageBcConfig::baseline(&model_config, args.trace_points, action_dim, state_dim)
     };
+    let task_words = if args.task_words {
+        ImageBcConfig::task_vocabulary(train.iter().map(|i| i.instruction.task.as_str()))
+    } else {
+        Vec::new()
+    };
     let config = ImageBcConfig {
         pooled: args.pooled,
+        task_words,
         ..config
     };
     let mut model = ImageBc::random(config, args.common.seed, true)?;

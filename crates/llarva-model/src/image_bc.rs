@@ -13,6 +13,12 @@
 //!   with the current joint state as input and the action as output
 //!   ([`ImageBcConfig::baseline`]), with no language and no history.
 //!
+//! Either can also read the task as a bag of words ([`ImageBcConfig::task_words`]). Without
+//! them the model cannot know which of a scene's objects the task names (every simulated task
+//! picks its target by colour among distractors), so that is the image-only baseline's ceiling
+//! by design; with them it is a language-conditioned baseline, and a step-0 target that is not
+//! ambiguous.
+//!
 //! The encoder's weights use [`Llarva`]'s names (`vision_tower.vision_model.*`), the head's
 //! `head.*`. A saved model is a folder: `image_bc.json` (the configuration),
 //! `model.safetensors`, and `normalization.json` when it regresses actions or reads states.
@@ -57,6 +63,14 @@ pub struct ImageBcConfig {
     pub action_dim: usize,
     /// Components of the current state read as input, in normalised units (0: none).
     pub state_dim: usize,
+    /// Words the head reads the task by, as a bag of words: one input per word, 1 when the
+    /// task names it (empty: the task is not read, as in the paper's image-only baseline).
+    /// With the words, the model knows which of the scene's objects the task is about. They
+    /// scale and shift every patch feature (FiLM, Perez et al. 2018: a colour word can then
+    /// light up the patches of its colour before the head reads them) and are inputs of the
+    /// head's MLP as well.
+    #[serde(default)]
+    pub task_words: Vec<String>,
     /// Whether the head reads the mean of the patch features instead of every patch in its
     /// place. Pooled, where things are must be written into the features themselves (the
     /// position embeddings let the encoder do so), which is what a decoder's attention, a
@@ -84,6 +98,7 @@ impl ImageBcConfig {
             trace_points,
             action_dim: 0,
             state_dim: 0,
+            task_words: Vec::new(),
             pooled: false,
             reduce: 16,
             hidden: 256,
@@ -112,6 +127,24 @@ impl ImageBcConfig {
         2 * self.trace_points + self.action_dim
     }
 
+    /// Numbers the head reads besides the image: the state, then the task's bag of words.
+    pub fn inputs(&self) -> usize {
+        self.state_dim + self.task_words.len()
+    }
+
+    /// The distinct words of `tasks`, sorted: the [`ImageBcConfig::task_words`] of a model
+    /// that reads them.
+    ///
+    /// ```
+    /// let words = llarva_model::ImageBcConfig::task_vocabulary(["reach the red target", "Reach the blue one"]);
+    /// assert_eq!(words, ["blue", "one", "reach", "red", "target", "the"]);
+    /// ```
+    pub fn task_vocabulary<'a>(tasks: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+        let words: std::collections::BTreeSet<String> =
+            tasks.into_iter().flat_map(task_words_of).collect();
+        words.into_iter().collect()
+    }
+
     /// Checks the sizes.
     ///
     /// # Errors
@@ -132,15 +165,23 @@ impl ImageBcConfig {
     }
 }
 
-/// One training example of an [`ImageBc`]: the preprocessed image, the state input and the
-/// regression target, all normalised.
+/// The lower-case words of a task text.
+fn task_words_of(task: &str) -> impl Iterator<Item = String> + '_ {
+    task.split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .map(str::to_lowercase)
+}
+
+/// One training example of an [`ImageBc`]: the preprocessed image, the inputs besides it and
+/// the regression target, all normalised.
 #[derive(Debug, Clone)]
 pub struct ImageBcExample {
     /// The preprocessed image, `3 x size x size`.
     pub image: Tensor,
     /// The camera image before preprocessing, kept for augmentation.
     pub source: Option<Arc<RgbImage>>,
-    /// The current state (`state_dim` values).
+    /// The inputs besides the image ([`ImageBcConfig::inputs`]): the current state
+    /// (`state_dim` values), then 0 or 1 for each of the task words.
     pub state: Vec<f32>,
     /// The trace points (x, y in -1..1 of the image) then the action.
     pub target: Vec<f32>,
@@ -177,6 +218,7 @@ pub struct ImageBc {
     config: ImageBcConfig,
     vision: VisionTransformer,
     reduce: Option<candle_nn::Linear>,
+    film: Option<candle_nn::Linear>,
     fc1: candle_nn::Linear,
     fc2: candle_nn::Linear,
     store: ParamStore,
@@ -202,12 +244,22 @@ impl ImageBc {
             let reduce = candle_nn::linear(vc.hidden_size, config.reduce, head.pp("reduce"))?;
             (Some(reduce), vc.num_patches() * config.reduce)
         };
-        let fc1 = candle_nn::linear(features + config.state_dim, config.hidden, head.pp("fc1"))?;
+        let film = if config.task_words.is_empty() {
+            None
+        } else {
+            Some(candle_nn::linear(
+                config.task_words.len(),
+                2 * vc.hidden_size,
+                head.pp("film"),
+            )?)
+        };
+        let fc1 = candle_nn::linear(features + config.inputs(), config.hidden, head.pp("fc1"))?;
         let fc2 = candle_nn::linear(config.hidden, config.outputs(), head.pp("fc2"))?;
         Ok(ImageBc {
             config,
             vision,
             reduce,
+            film,
             fc1,
             fc2,
             store,
@@ -308,14 +360,26 @@ impl ImageBc {
         )
     }
 
-    /// The head's outputs for `images` (`batch x 3 x size x size`) and `states`
-    /// (`batch x state_dim`, ignored when `state_dim` is 0): `batch x outputs`.
+    /// The head's outputs for `images` (`batch x 3 x size x size`) and the other inputs
+    /// `states` (`batch x inputs`: the state then the task's words; ignored when there are
+    /// none): `batch x outputs`.
     ///
     /// # Errors
     /// When the shapes do not fit.
     pub fn forward(&self, images: &Tensor, states: &Tensor) -> Result<Tensor> {
         let features = self.vision.forward(images)?;
-        let (b, patches, _) = features.dims3()?;
+        let (b, patches, d) = features.dims3()?;
+        let features = match &self.film {
+            Some(film) => {
+                let words =
+                    states.narrow(1, self.config.state_dim, self.config.task_words.len())?;
+                let gb = film.forward(&words)?;
+                let gamma = (gb.narrow(1, 0, d)? + 1.0)?.unsqueeze(1)?;
+                let beta = gb.narrow(1, d, d)?.unsqueeze(1)?;
+                features.broadcast_mul(&gamma)?.broadcast_add(&beta)?
+            }
+            None => features,
+        };
         let reduced = match &self.reduce {
             Some(reduce) => reduce
                 .forward(&features)?
@@ -323,7 +387,7 @@ impl ImageBc {
                 .reshape((b, patches * self.config.reduce))?,
             None => features.mean(1)?,
         };
-        let input = if self.config.state_dim > 0 {
+        let input = if self.config.inputs() > 0 {
             Tensor::cat(&[&reduced, states], 1)?
         } else {
             reduced
@@ -331,10 +395,27 @@ impl ImageBc {
         Ok(self.fc2.forward(&self.fc1.forward(&input)?.gelu_erf()?)?)
     }
 
+    /// The inputs besides the image: the normalised current state, then the task's words.
     fn state_of(&self, instruction: &Instruction) -> Result<Vec<f32>> {
-        if self.config.state_dim == 0 {
-            return Ok(Vec::new());
+        let mut inputs = Vec::with_capacity(self.config.inputs());
+        if self.config.state_dim > 0 {
+            inputs.extend(self.current_state(instruction)?);
         }
+        if !self.config.task_words.is_empty() {
+            let named: std::collections::BTreeSet<String> =
+                task_words_of(&instruction.task).collect();
+            inputs.extend(self.config.task_words.iter().map(|w| {
+                if named.contains(w) {
+                    1.0
+                } else {
+                    0.0
+                }
+            }));
+        }
+        Ok(inputs)
+    }
+
+    fn current_state(&self, instruction: &Instruction) -> Result<Vec<f32>> {
         let stats = self.needed_stats()?;
         let normed = stats.normalize_instruction(instruction)?;
         let state = normed.history.last().ok_or_else(|| {
@@ -423,7 +504,7 @@ impl ImageBc {
         let images = Tensor::stack(&images, 0)?;
         let n = batch.len();
         let states: Vec<f32> = batch.iter().flat_map(|e| e.state.iter().copied()).collect();
-        let states = Tensor::from_vec(states, (n, self.config.state_dim), &self.device)?;
+        let states = Tensor::from_vec(states, (n, self.config.inputs()), &self.device)?;
         let targets: Vec<f32> = batch
             .iter()
             .flat_map(|e| e.target.iter().copied())
@@ -449,14 +530,15 @@ impl ImageBc {
     }
 
     /// The trace (`trace_points` points, in pixels of `image`) and the next action (in the
-    /// robot's units) for `image` and `instruction` (only its current state is read).
+    /// robot's units) for `image` and `instruction` (only its current state is read, and its
+    /// task when the model reads task words).
     ///
     /// # Errors
     /// As [`ImageBc::example`].
     pub fn predict(&self, image: &RgbImage, instruction: &Instruction) -> Result<Response> {
         let pixels = self.preprocess(image)?.unsqueeze(0)?;
         let state = self.state_of(instruction)?;
-        let states = Tensor::from_vec(state, (1, self.config.state_dim), &self.device)?;
+        let states = Tensor::from_vec(state, (1, self.config.inputs()), &self.device)?;
         let out: Vec<f32> = self.forward(&pixels, &states)?.squeeze(0)?.to_vec1()?;
         let (w, h) = image.dimensions();
         let trace = (self.config.trace_points > 0).then(|| {

@@ -114,6 +114,66 @@ fn learns_the_marker(pooled: bool) {
     );
 }
 
+/// One image for every record; the trace ends where the task's colour says: only the task
+/// tells which.
+fn named_target_examples(model: &ImageBc) -> Vec<ImageBcExample> {
+    let mut out = Vec::new();
+    for (task, end) in [
+        ("reach the red target", Point { x: 4, y: 4 }),
+        ("reach the blue target", Point { x: 28, y: 28 }),
+    ] {
+        let mut instruction = common::short_instruction([0.0, 0.0], true);
+        instruction.task = task.into();
+        let response = Response {
+            trace: Some(vec![Point { x: 16, y: 16 }, end]),
+            actions: vec![vec![0.0, 0.0]],
+        };
+        for _ in 0..3 {
+            out.push(
+                model
+                    .example(marker(12, 12), &instruction, &response)
+                    .unwrap(),
+            );
+        }
+    }
+    out
+}
+
+#[test]
+fn with_task_words_it_learns_which_object_the_task_names() {
+    let words = ImageBcConfig::task_vocabulary(["reach the red target", "reach the blue target"]);
+    assert_eq!(words, ["blue", "reach", "red", "target", "the"]);
+    let mut losses = Vec::new();
+    for task_words in [Vec::new(), words] {
+        let config = ImageBcConfig {
+            task_words,
+            ..ImageBcConfig::trace_only(&micro(), 2)
+        };
+        let model = ImageBc::random(config, 3, true).unwrap();
+        let examples = named_target_examples(&model);
+        // The words enter after the state: 1 for each word the task names.
+        if model.config().inputs() > 0 {
+            assert_eq!(examples[0].state, [0.0, 1.0, 1.0, 1.0, 1.0]);
+            assert_eq!(examples[3].state, [1.0, 1.0, 0.0, 1.0, 1.0]);
+        } else {
+            assert!(examples[0].state.is_empty());
+        }
+        let mut trainer = Trainer::new(&model, train_config(200)).unwrap();
+        trainer.fit(&model, &examples, 100).unwrap();
+        losses.push(
+            model
+                .loss_of(&examples)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+        );
+    }
+    // Blind to the task, the best is the mean of the two ends: an error of 0.75^2 / 2 per
+    // number of the second point, about 0.14 over both points.
+    assert!(losses[0] > 0.1, "image only: {losses:?}");
+    assert!(losses[1] < 0.01, "with task words: {losses:?}");
+}
+
 #[test]
 fn a_checkpoint_resumes_the_same_run_and_a_saved_model_predicts_the_same() {
     let dir = tempfile::tempdir().unwrap();

@@ -157,3 +157,22 @@ fn a_broken_tokenizer_file_names_itself() {
     let err = Tokenizer::from_file(&path).unwrap_err().to_string();
     assert!(err.contains("tokenizer.json"), "{err}");
 }
+
+#[test]
+fn colour_and_task_words_are_single_tokens() {
+    // The model must tie a named colour to a place in the image: each colour is one token
+    // (one embedding), with or without its leading space, not a run of letters.
+    let tok = Tokenizer::grammar().unwrap();
+    for word in [
+        "red", "maroon", "lime", "navy", "yellow", "cyan", "magenta", "silver", "gray", "orange",
+        "olive", "purple", "teal", "azure", "violet", "rose", "black", "white", "sphere",
+        "platform", "handle",
+    ] {
+        assert_eq!(tok.encode(word).unwrap().len(), 1, "{word}");
+        assert_eq!(tok.encode(&format!(" {word}")).unwrap().len(), 1, " {word}");
+    }
+    let task = "touch the magenta ball with the gripper";
+    let ids = tok.encode(task).unwrap();
+    assert_eq!(tok.decode(&ids).unwrap(), task);
+    assert_eq!(ids.len(), 7, "{ids:?}");
+}

@@ -1,0 +1,91 @@
+//! How well does an image-BC model do open loop, on frames it did not see? For N records of a
+//! dataset (say, the expert's demos of the evaluation scenes): the error of its action against
+//! the record's in units of each component's spread over those records, and the pixel error
+//! of its trace's end point against the record's, next to what always answering the records'
+//! mean would score. Closed-loop failure with a small open-loop error points at drift; a large
+//! one at generalisation.
+//!
+//! `cargo run --release -p llarva-model --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
+use std::path::Path;
+
+use llarva_model::ImageBc;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    if args.len() < 3 {
+        return Err("usage: bc_probe MODEL_DIR ANNOTATIONS.json [N]".into());
+    }
+    let model = ImageBc::load(&args[1], false)?;
+    let data = Path::new(&args[2]);
+    let n: usize = args.get(3).map_or(Ok(200), |s| s.parse())?;
+    let root = data.parent().unwrap_or(Path::new("."));
+    let samples: Vec<_> = llarva_prompt::read_dataset(data)?
+        .into_iter()
+        .filter_map(Result::ok)
+        .collect();
+    let stride = (samples.len() / n).max(1);
+    let (mut predicted, mut labels, mut ends, mut label_ends) = (vec![], vec![], vec![], vec![]);
+    for s in samples.iter().step_by(stride).take(n) {
+        let (Some(image), Some(response)) = (&s.image, &s.response) else {
+            continue;
+        };
+        let image = image::open(root.join(image))?.to_rgb8();
+        let answer = model.predict(&image, &s.instruction)?;
+        if let (Some(a), Some(l)) = (answer.actions.first(), response.actions.first()) {
+            predicted.push(a.clone());
+            labels.push(l.clone());
+        }
+        if let (Some(t), Some(l)) = (
+            answer.trace.as_ref().and_then(|t| t.last()),
+            response.trace.as_ref().and_then(|t| t.last()),
+        ) {
+            ends.push((f64::from(t.x), f64::from(t.y)));
+            label_ends.push((f64::from(l.x), f64::from(l.y)));
+        }
+    }
+    let dims = labels.first().map_or(0, Vec::len);
+    println!("{} records, {dims} action components", labels.len());
+    let (mut model_total, mut varying) = (0.0, 0usize);
+    for d in 0..dims {
+        let col: Vec<f64> = labels.iter().map(|l| l[d]).collect();
+        let mean = col.iter().sum::<f64>() / col.len() as f64;
+        let std = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / col.len() as f64).sqrt();
+        let rmse = (predicted
+            .iter()
+            .zip(&labels)
+            .map(|(p, l)| (p[d] - l[d]).powi(2))
+            .sum::<f64>()
+            / labels.len() as f64)
+            .sqrt();
+        if std < 1e-9 {
+            println!("action[{d}]: constant in these records, model rmse {rmse:.4}");
+            continue;
+        }
+        model_total += rmse / std;
+        varying += 1;
+        println!(
+            "action[{d}]: label std {std:.4}, model rmse {rmse:.4} ({:.2} std)",
+            rmse / std
+        );
+    }
+    println!(
+        "action, mean over the varying components: model {:.2} std (the mean action scores 1.00)",
+        model_total / varying.max(1) as f64
+    );
+    if !ends.is_empty() {
+        let k = ends.len() as f64;
+        let mx = label_ends.iter().map(|e| e.0).sum::<f64>() / k;
+        let my = label_ends.iter().map(|e| e.1).sum::<f64>() / k;
+        let dist =
+            |a: (f64, f64), b: (f64, f64)| ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+        let model_err = ends
+            .iter()
+            .zip(&label_ends)
+            .map(|(a, b)| dist(*a, *b))
+            .sum::<f64>()
+            / k;
+        let mean_err = label_ends.iter().map(|b| dist((mx, my), *b)).sum::<f64>() / k;
+        println!("trace end point: model {model_err:.1} px, the mean end point {mean_err:.1} px");
+    }
+    Ok(())
+}
