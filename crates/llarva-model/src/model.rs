@@ -1,5 +1,8 @@
 //! The combined model: vision encoder -> projector -> image embeddings spliced into the prompt
 //! at the `<image>` token -> Llama decoder, with the training loss and constrained generation.
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 use image::RgbImage;
 use llarva_prompt::{AnswerShape, ImageSize, Instruction, Response, ResponsePrefix};
@@ -175,6 +178,9 @@ pub struct Llarva {
     adapter: Option<Adapter>,
     stats: Option<NormStats>,
     mode: Mode,
+    /// Whether training leaves the vision tower as it is ([`Trainable::set_frozen`]): its
+    /// output is then detached, so the backward pass stops at the projector.
+    vision_frozen: Arc<AtomicBool>,
     device: Device,
     vocab: ConstrainedVocab,
 }
@@ -241,6 +247,7 @@ impl Llarva {
             adapter,
             stats: None,
             mode,
+            vision_frozen: Arc::new(AtomicBool::new(false)),
             device: device.clone(),
             vocab,
         })
@@ -368,6 +375,13 @@ impl Llarva {
         &self.mode
     }
 
+    /// Detaches the vision tower's output from the graph (`true`), so a training step whose
+    /// optimizer skips the tower does not run its backward pass; the [`crate::Trainer`] sets
+    /// it from [`crate::TrainConfig::frozen`] before each step. Values are unchanged.
+    pub fn set_vision_frozen(&self, frozen: bool) {
+        self.vision_frozen.store(frozen, Ordering::Relaxed);
+    }
+
     /// The variables an optimizer should update: every weight of a trainable base, plus the
     /// adapter's.
     pub fn trainable_vars(&self) -> Vec<Var> {
@@ -457,7 +471,12 @@ impl Llarva {
     /// # Errors
     /// When the images have the wrong size.
     pub fn image_features(&self, images: &Tensor) -> Result<Tensor> {
-        Ok(self.projector.forward(&self.vision.forward(images)?)?)
+        let mut features = self.vision.forward(images)?;
+        if self.vision_frozen.load(Ordering::Relaxed) {
+            // No gradient flows into a tower the optimizer skips: its backward pass is saved.
+            features = features.detach();
+        }
+        Ok(self.projector.forward(&features)?)
     }
 
     /// The prompt ids for an instruction as the model reads it (already normalised): the

@@ -56,6 +56,11 @@ pub trait Trainable {
     /// Switches dropout on for one step, seeded by `seed`, or off again (by default, nothing).
     fn set_training(&self, _seed: u64, _training: bool) {}
 
+    /// Tells the model which name prefixes the optimizer skips (the trainer's
+    /// [`TrainConfig::frozen`], before every step), so that it can stop the backward pass
+    /// where nothing beyond needs a gradient (by default, nothing).
+    fn set_frozen(&self, _prefixes: &[String]) {}
+
     /// Saves the weights to `dir` in the model's own format.
     ///
     /// # Errors
@@ -92,6 +97,14 @@ impl Trainable for Llarva {
             self.mode().reseed(seed);
         }
         self.mode().set_training(training);
+    }
+
+    fn set_frozen(&self, prefixes: &[String]) {
+        self.set_vision_frozen(
+            prefixes
+                .iter()
+                .any(|p| crate::model::VISION_TOWER.starts_with(p.as_str())),
+        );
     }
 
     fn save_to(&self, dir: &Path) -> Result<()> {
@@ -371,6 +384,7 @@ impl Trainer {
             return Err(ModelError::Data("empty batch".into()));
         }
         let batch = self.augment(model, batch)?;
+        model.set_frozen(&self.config.frozen);
         model.set_training(
             self.config.seed ^ (self.step as u64).wrapping_mul(0x9E37_79B9),
             true,

@@ -204,6 +204,21 @@ fn frozen_prefixes_keep_the_vision_tower_as_it_was() {
     }
     assert!(moved > 10, "only {moved} unfrozen tensors changed");
 
+    // The trainer told the model: the backward pass stops before the tower, so its weights
+    // get no gradient at all (nothing computed for them), while the projector's still do.
+    let has_grad = |model: &llarva_model::Llarva, prefix: &str| {
+        let grads = model.loss(&examples[..2]).unwrap().backward().unwrap();
+        model
+            .named_trainable_vars()
+            .iter()
+            .filter(|(name, _)| name.starts_with(prefix))
+            .any(|(_, v)| grads.get(v.as_tensor()).is_some())
+    };
+    assert!(!has_grad(&model, llarva_model::VISION_TOWER));
+    assert!(has_grad(&model, "multi_modal_projector."));
+    model.set_vision_frozen(false);
+    assert!(has_grad(&model, llarva_model::VISION_TOWER));
+
     // A prefix that names nothing is a typo, not a no-op; freezing everything leaves nothing.
     let mut typo = config(4, 3e-3);
     typo.frozen = vec!["vision_towr.".into()];
