@@ -15,7 +15,9 @@
 # it; default 0), BASELINE (1: also train the image-only behaviour-cloning baseline on the
 # RLBench-style set, into $WORK/baselines/image-bc; default 1), NOISE (the demos' `--noise`:
 # the expert's commands executed with correlated noise of this many rad/s, its clean commands
-# recorded; default 0).
+# recorded; default 0), FREEZE (1, with VISION=1: step 1 keeps that encoder frozen,
+# `--freeze-vision`; default 0), TASK_WORDS (1, with VISION=1: step 0 reads the task's words,
+# so its trace target says which object; default 0).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -36,6 +38,8 @@ ADAPTERS=${ADAPTERS:-rlbench chunks}
 VISION=${VISION:-0}
 BASELINE=${BASELINE:-1}
 NOISE=${NOISE:-0}
+FREEZE=${FREEZE:-0}
+TASK_WORDS=${TASK_WORDS:-0}
 
 case "$SCALE" in
   full)
@@ -116,13 +120,19 @@ if [[ " $ADAPTERS " == *" chunks "* ]]; then
 fi
 
 INIT=()
+WORDS=()
+if [[ "$TASK_WORDS" == 1 ]]; then WORDS=(--task-words); fi
 if [[ "$VISION" == 1 ]]; then
   log "step 0: vision pre-training on trace points"
   # Pooled: the encoder must write where things are into its features, which the decoder's
   # attention can read (docs/training.md, "Does the model look at the image?").
   TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/vision" --config "$CONFIG" --trace-only --pooled \
-    "${BC_LIMIT[@]}" --data "${PRE_DATA[@]}"
+    "${WORDS[@]}" "${BC_LIMIT[@]}" --data "${PRE_DATA[@]}"
   INIT=(--vision-init "$WORK/vision")
+  if [[ "$FREEZE" == 1 ]]; then INIT+=(--freeze-vision); fi
+elif [[ "$FREEZE" == 1 || "$TASK_WORDS" == 1 ]]; then
+  echo "FREEZE and TASK_WORDS apply to step 0: set VISION=1 too" >&2
+  exit 2
 fi
 
 log "step 1: pre-training"
