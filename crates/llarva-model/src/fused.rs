@@ -537,27 +537,52 @@ fn for_chunks(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync) {
     }
 }
 
+/// [`for_chunks`] over two outputs of equal length at once, chunk by chunk.
+fn for_chunk_pairs(a: &mut [f32], b: &mut [f32], f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) {
+    use rayon::prelude::*;
+    if a.len() <= SMALL_ELEMENTWISE {
+        f(0, a, b);
+    } else {
+        a.par_chunks_mut(ELEMENTWISE_CHUNK)
+            .zip(b.par_chunks_mut(ELEMENTWISE_CHUNK))
+            .enumerate()
+            .for_each(|(c, (ca, cb))| f(c * ELEMENTWISE_CHUNK, ca, cb));
+    }
+}
+
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// Value and derivative of `act` at `x`.
-fn activation_and_slope(act: Activation, x: f32) -> (f32, f32) {
+/// The standard normal distribution function, `P(Z <= x)`.
+fn normal_cdf(x: f32) -> f32 {
+    0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// `act` at `x`.
+fn activate(act: Activation, x: f32) -> f32 {
+    match act {
+        Activation::Silu => x * sigmoid(x),
+        Activation::QuickGelu => x * sigmoid(1.702 * x),
+        Activation::Gelu => x * normal_cdf(x),
+    }
+}
+
+/// The derivative of `act` at `x`.
+fn slope(act: Activation, x: f32) -> f32 {
     match act {
         Activation::Silu => {
             let s = sigmoid(x);
-            (x * s, s * (1.0 + x * (1.0 - s)))
+            s * (1.0 + x * (1.0 - s))
         }
         Activation::QuickGelu => {
             let s = sigmoid(1.702 * x);
-            (x * s, s * (1.0 + 1.702 * x * (1.0 - s)))
+            s * (1.0 + 1.702 * x * (1.0 - s))
         }
         Activation::Gelu => {
-            let cdf =
-                0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
             let pdf = (-0.5 * x * x).exp()
                 * (0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2);
-            (x * cdf, cdf + x * pdf)
+            normal_cdf(x) + x * pdf
         }
     }
 }
@@ -597,7 +622,7 @@ impl CustomOp1 for ActivationOp {
         let mut y = vec![0f32; x.len()];
         for_chunks(&mut y, |at, ys| {
             for (y, &x) in ys.iter_mut().zip(&x[at..]) {
-                *y = activation_and_slope(self.act, x).0;
+                *y = activate(self.act, x);
             }
         });
         Ok((CpuStorage::F32(y), layout.shape().clone()))
@@ -637,7 +662,7 @@ impl CustomOp2 for ActivationBackward {
         let mut dx = vec![0f32; x.len()];
         for_chunks(&mut dx, |at, out| {
             for ((d, &x), &g) in out.iter_mut().zip(&x[at..]).zip(&dy[at..]) {
-                *d = g * activation_and_slope(self.act, x).1;
+                *d = g * slope(self.act, x);
             }
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
@@ -743,19 +768,16 @@ impl CustomOp3 for SwigluBackward {
         }
         let mut out = vec![0f32; 2 * n];
         let (dg, du) = out.split_at_mut(n);
-        for_chunks(dg, |at, chunk| {
-            for ((d, &g), (&u, &dy)) in chunk
+        // One sigmoid per element for both gradients.
+        for_chunk_pairs(dg, du, |at, dgs, dus| {
+            for ((dg, du), ((&g, &u), &dy)) in dgs
                 .iter_mut()
-                .zip(&g[at..])
-                .zip(u[at..].iter().zip(&dy[at..]))
+                .zip(dus.iter_mut())
+                .zip(g[at..].iter().zip(&u[at..]).zip(&dy[at..]))
             {
                 let s = sigmoid(g);
-                *d = dy * u * s * (1.0 + g * (1.0 - s));
-            }
-        });
-        for_chunks(du, |at, chunk| {
-            for ((d, &g), &dy) in chunk.iter_mut().zip(&g[at..]).zip(&dy[at..]) {
-                *d = dy * g * sigmoid(g);
+                *dg = dy * u * s * (1.0 + g * (1.0 - s));
+                *du = dy * g * s;
             }
         });
         Ok((CpuStorage::F32(out), Shape::from(2 * n)))
