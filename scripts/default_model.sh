@@ -17,7 +17,9 @@
 # the expert's commands executed with correlated noise of this many rad/s, its clean commands
 # recorded; default 0), FREEZE (1, with VISION=1: step 1 keeps that encoder frozen,
 # `--freeze-vision`; default 0), TASK_WORDS (1, with VISION=1: step 0 reads the task's words,
-# so its trace target says which object; default 0).
+# so its trace target says which object; default 0), GROUNDING (1, with VISION=1: step 0
+# learns where every named object is seen, `llarva image-bc --grounding` on the demos'
+# grounding.json, with attention readouts and the pointing loss; default 0).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -40,6 +42,7 @@ BASELINE=${BASELINE:-1}
 NOISE=${NOISE:-0}
 FREEZE=${FREEZE:-0}
 TASK_WORDS=${TASK_WORDS:-0}
+GROUNDING=${GROUNDING:-0}
 
 case "$SCALE" in
   full)
@@ -122,7 +125,15 @@ fi
 INIT=()
 WORDS=()
 if [[ "$TASK_WORDS" == 1 ]]; then WORDS=(--task-words); fi
-if [[ "$VISION" == 1 ]]; then
+if [[ "$VISION" == 1 && "$GROUNDING" == 1 ]]; then
+  log "step 0: vision pre-training on where each named object is"
+  # docs/training.md, "Grounding: where is the named object?"
+  TRAIN_BATCH=$BC_BATCH train image-bc "$WORK/vision" --config "$CONFIG" --grounding \
+    --attention-heads 4 --pointing-weight 1 "${BC_LIMIT[@]}" \
+    --data "${PRE_DATA[@]/annotations.json/grounding.json}"
+  INIT=(--vision-init "$WORK/vision")
+  if [[ "$FREEZE" == 1 ]]; then INIT+=(--freeze-vision); fi
+elif [[ "$VISION" == 1 ]]; then
   log "step 0: vision pre-training on trace points"
   # Pooled: the encoder must write where things are into its features, which the decoder's
   # attention can read (docs/training.md, "Does the model look at the image?").
@@ -130,8 +141,8 @@ if [[ "$VISION" == 1 ]]; then
     "${WORDS[@]}" "${BC_LIMIT[@]}" --data "${PRE_DATA[@]}"
   INIT=(--vision-init "$WORK/vision")
   if [[ "$FREEZE" == 1 ]]; then INIT+=(--freeze-vision); fi
-elif [[ "$FREEZE" == 1 || "$TASK_WORDS" == 1 ]]; then
-  echo "FREEZE and TASK_WORDS apply to step 0: set VISION=1 too" >&2
+elif [[ "$FREEZE" == 1 || "$TASK_WORDS" == 1 || "$GROUNDING" == 1 ]]; then
+  echo "FREEZE, TASK_WORDS and GROUNDING apply to step 0: set VISION=1 too" >&2
   exit 2
 fi
 

@@ -88,6 +88,63 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
         (Some(4), Some(0))
     );
 
+    // Grounding: demos label where each named object is seen; the encoder learns to find
+    // them by name, through attention readouts with a pointing loss.
+    let labels = json(&demos.join("grounding.json"));
+    let frames = labels.as_array().unwrap();
+    assert!(!frames.is_empty());
+    let first = &frames[0]["objects"].as_array().unwrap()[0];
+    assert!(
+        first["name"].as_str().unwrap().ends_with(" sphere"),
+        "{first}"
+    );
+    assert!(
+        (0.0..32.0).contains(&first["x"].as_f64().unwrap()),
+        "{first}"
+    );
+    let grounded = root.join("grounding");
+    let grounding = demos.join("grounding.json");
+    let out = ok(&[
+        "image-bc",
+        "--config",
+        "micro",
+        "--grounding",
+        "--data",
+        s(&grounding),
+        "--attention-heads",
+        "2",
+        "--pointing-weight",
+        "1",
+        "--out",
+        s(&grounded),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "4",
+    ]);
+    assert!(out.contains("image-bc: 2 steps"), "{out}");
+    let config = json(&grounded.join("image_bc.json"));
+    assert_eq!(config["trace_points"], 1);
+    assert_eq!(config["attention_heads"], 2);
+    let words: Vec<&str> = config["task_words"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    assert!(words.contains(&"sphere"), "{words:?}");
+    let run = llarva(&[
+        "image-bc",
+        "--config",
+        "micro",
+        "--grounding",
+        "--data",
+        s(&data),
+        "--out",
+        s(&root.join("not-grounding")),
+    ]);
+    assert_clear_error(&run, "annotations.json");
+
     // Step 1 starts from that encoder.
     let step_one = |out: &Path, extra: &[&str]| {
         let mut args = vec![

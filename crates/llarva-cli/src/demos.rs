@@ -5,16 +5,20 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use llarva_prompt::{write_dataset, AnswerOrder, Format, Layout};
-use llarva_sim::{record_episode_with, ActionNoise, CameraSpec, Env, EnvConfig, ExpertPolicy};
+use llarva_sim::{
+    frame_name, record_episode_with, ActionNoise, CameraSpec, Env, EnvConfig, ExpertPolicy,
+};
 use serde::Serialize;
 
-use crate::dataset::{episode_records, RecordCounts, RecordOptions};
+use crate::dataset::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
 use crate::sim_args::{progress, SceneArgs};
 
 /// Record expert demonstrations and write them as a LLaVA-format dataset.
 ///
 /// Writes `OUT/episodes/<task>/<seed>/` (frames and `episode.json`) for each successful
-/// episode, and `OUT/annotations.json`, the records. Failed demos are dropped.
+/// episode, `OUT/annotations.json`, the records, and `OUT/grounding.json`, where every named
+/// object is seen in each frame (the targets of `llarva image-bc --grounding`). Failed demos
+/// are dropped.
 #[derive(Debug, Args)]
 pub struct DemosArgs {
     #[command(flatten)]
@@ -75,6 +79,7 @@ pub struct DemosArgs {
 struct Summary {
     out: PathBuf,
     annotations: PathBuf,
+    grounding: PathBuf,
     episodes_kept: usize,
     episodes_dropped: usize,
     records: usize,
@@ -123,6 +128,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
     let mut env = Env::new(config)?;
     let bar = progress(tasks.len() as u64 * args.episodes, "demos", args.json);
     let mut records = Vec::new();
+    let mut grounding = Vec::new();
     let mut totals = RecordCounts::default();
     let (mut kept, mut dropped) = (0, 0);
     for &task in &tasks {
@@ -146,6 +152,16 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
             let (mut new, counts) =
                 episode_records(&episode, &folder, &format!("{task}_{seed}"), &options)?;
             records.append(&mut new);
+            grounding.extend(
+                episode
+                    .steps
+                    .iter()
+                    .enumerate()
+                    .map(|(i, step)| GroundingFrame {
+                        image: format!("{folder}/front_rgb/{}", frame_name(i)),
+                        objects: step.objects.clone(),
+                    }),
+            );
             totals.records += counts.records;
             totals.short_tail += counts.short_tail;
             totals.no_trace += counts.no_trace;
@@ -155,9 +171,12 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let annotations = args.out.join("annotations.json");
     write_dataset(&annotations, &records, Layout::Array)?;
+    let grounding_path = args.out.join("grounding.json");
+    crate::dataset::write_grounding(&grounding_path, &grounding)?;
     let summary = Summary {
         out: args.out.clone(),
         annotations,
+        grounding: grounding_path,
         episodes_kept: kept,
         episodes_dropped: dropped,
         records: totals.records,

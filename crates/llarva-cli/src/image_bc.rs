@@ -18,6 +18,8 @@ use llarva_model::{
     Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
 };
 
+use llarva_prompt::{ControlMode, Instruction, Point, Response};
+
 use crate::train::{
     append_json_line, batch_indices, draw_loss_curve, named_config, prepare_out, read_items, split,
     validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
@@ -46,11 +48,78 @@ pub struct ImageBcArgs {
     /// needs).
     #[arg(long)]
     pooled: bool,
+    /// The head reads the patches through this many attention readouts (a spatial soft-argmax
+    /// whose queries the task words make), as a decoder's attention does; 0 reads them in
+    /// place (or pooled).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    attention_heads: usize,
+    /// With `--attention-heads`: weight of the pointing loss that teaches the first readout to
+    /// attend to the patch where the trace ends (the named object, in grounding).
+    #[arg(long, default_value_t = 0.0, value_name = "WEIGHT")]
+    pointing_weight: f64,
     /// The head also reads the task, as a bag of the training tasks' words (saved with the
     /// model): a language-conditioned model, which knows which object the task names. Without
     /// it the baseline is image-only, as the paper's Image-BC.
     #[arg(long)]
     task_words: bool,
+    /// `--data` names `grounding.json` files of `llarva demos` instead of records: the model
+    /// learns where every named object is seen from its name ("purple sphere" to one point),
+    /// a vision pre-training whose target names each object, not only the one a task is about.
+    /// Implies `--trace-only --task-words` with one trace point.
+    #[arg(long)]
+    grounding: bool,
+    /// With `--grounding`: objects seen by fewer pixels than this are left out.
+    #[arg(long, default_value_t = 4, value_name = "PIXELS")]
+    min_pixels: u32,
+}
+
+/// The items of `grounding.json` files: one per frame and object seen by at least
+/// `min_pixels` pixels, whose task is the object's name and whose trace is the one point where
+/// it is seen (the rest of the instruction is not read by a trace-only model).
+fn grounding_items(paths: &[std::path::PathBuf], min_pixels: u32) -> anyhow::Result<Vec<Item>> {
+    let mut items = Vec::new();
+    for path in paths {
+        let root = path.parent().unwrap_or(std::path::Path::new("."));
+        for frame in crate::dataset::read_grounding(path)? {
+            let image = root.join(&frame.image);
+            if !image.is_file() {
+                bail!(
+                    "{}: the frame {} does not exist",
+                    path.display(),
+                    image.display()
+                );
+            }
+            let episode = std::path::Path::new(&frame.image)
+                .parent()
+                .and_then(std::path::Path::parent)
+                .map_or_else(|| frame.image.clone(), |p| p.display().to_string());
+            for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
+                items.push(Item {
+                    image: image.clone(),
+                    episode: format!("{}:{episode}", path.display()),
+                    instruction: Instruction {
+                        robot: String::new(),
+                        control: ControlMode::JointVelocity,
+                        task: object.name.clone(),
+                        history: Vec::new(),
+                        horizon: None,
+                        ask_trace: true,
+                    },
+                    response: Response {
+                        trace: Some(vec![Point {
+                            x: object.x.floor() as i32,
+                            y: object.y.floor() as i32,
+                        }]),
+                        actions: Vec::new(),
+                    },
+                });
+            }
+        }
+    }
+    if items.is_empty() {
+        bail!("the grounding files name no object seen by {min_pixels} pixels or more");
+    }
+    Ok(items)
 }
 
 fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
@@ -71,7 +140,9 @@ fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExamp
 /// The model of a fresh run, its sizes read off the first training record.
 fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
     let model_config = named_config(&args.config)?;
-    let config = if args.trace_only {
+    let config = if args.grounding {
+        ImageBcConfig::trace_only(&model_config, 1)
+    } else if args.trace_only {
         if args.trace_points == 0 {
             bail!("--trace-only needs --trace-points above 0");
         }
@@ -88,18 +159,20 @@ fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
         }
         ImageBcConfig::baseline(&model_config, args.trace_points, action_dim, state_dim)
     };
-    let task_words = if args.task_words {
+    let task_words = if args.task_words || args.grounding {
         ImageBcConfig::task_vocabulary(train.iter().map(|i| i.instruction.task.as_str()))
     } else {
         Vec::new()
     };
     let config = ImageBcConfig {
         pooled: args.pooled,
+        attention_heads: args.attention_heads,
+        pointing_weight: args.pointing_weight,
         task_words,
         ..config
     };
     let mut model = ImageBc::random(config, args.common.seed, true)?;
-    if !args.trace_only {
+    if !args.trace_only && !args.grounding {
         model.set_stats(Some(NormStats::from_samples(
             train.iter().map(|i| (&i.instruction, &i.response)),
         )));
@@ -118,7 +191,12 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     }
     prepare_out(common)?;
     let out = &common.out;
-    let (train, val) = split(read_items(&common.data)?, common.val_fraction, common.seed);
+    let items = if args.grounding {
+        grounding_items(&common.data, args.min_pixels)?
+    } else {
+        read_items(&common.data)?
+    };
+    let (train, val) = split(items, common.val_fraction, common.seed);
     if train.is_empty() {
         bail!("no training records are left after the validation split");
     }

@@ -5,10 +5,68 @@
 //! mean would score. Closed-loop failure with a small open-loop error points at drift; a large
 //! one at generalisation.
 //!
+//! Given a `grounding.json` of `llarva demos` instead, it asks a grounding model
+//! (`llarva image-bc --grounding`) where each named object of N frames is, and prints the mean
+//! pixel error, the share within 3 px, and what the mean position scores.
+//!
 //! `cargo run --release -p llarva-model --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
 use std::path::Path;
 
 use llarva_model::ImageBc;
+use llarva_prompt::Instruction;
+
+/// Pixel errors of a grounding model on the objects of `n` frames of a `grounding.json`.
+fn grounding(model: &ImageBc, data: &Path, n: usize) -> Result<(), Box<dyn std::error::Error>> {
+    let root = data.parent().unwrap_or(Path::new("."));
+    let frames: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(data)?)?;
+    let stride = (frames.len() / n.max(1)).max(1);
+    let (mut found, mut truth) = (Vec::new(), Vec::new());
+    for frame in frames.iter().step_by(stride).take(n) {
+        let image = frame["image"].as_str().ok_or("a frame without an image")?;
+        let image = image::open(root.join(image))?.to_rgb8();
+        for object in frame["objects"]
+            .as_array()
+            .ok_or("a frame without objects")?
+        {
+            if object["pixels"].as_u64().unwrap_or(0) < 4 {
+                continue;
+            }
+            let instruction = Instruction {
+                task: object["name"].as_str().unwrap_or_default().to_string(),
+                history: Vec::new(),
+                ..Instruction::example()
+            };
+            let answer = model.predict(&image, &instruction)?;
+            let Some(p) = answer.trace.as_ref().and_then(|t| t.first()) else {
+                return Err("the model writes no trace point: is it a grounding model?".into());
+            };
+            // Predicted points are pixel indices; a pixel's centre is at +0.5.
+            found.push((f64::from(p.x) + 0.5, f64::from(p.y) + 0.5));
+            let at = |k: &str| object[k].as_f64().unwrap_or(f64::NAN);
+            truth.push((at("x"), at("y")));
+        }
+    }
+    let k = truth.len().max(1) as f64;
+    let dist = |a: (f64, f64), b: (f64, f64)| ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    let errors: Vec<f64> = found
+        .iter()
+        .zip(&truth)
+        .map(|(a, b)| dist(*a, *b))
+        .collect();
+    let mean = (
+        truth.iter().map(|t| t.0).sum::<f64>() / k,
+        truth.iter().map(|t| t.1).sum::<f64>() / k,
+    );
+    let blind = truth.iter().map(|t| dist(mean, *t)).sum::<f64>() / k;
+    let within = errors.iter().filter(|e| **e <= 3.0).count() as f64 / k;
+    println!(
+        "{} objects: model {:.1} px, {:.0} % within 3 px; the mean position {blind:.1} px",
+        truth.len(),
+        errors.iter().sum::<f64>() / k,
+        100.0 * within
+    );
+    Ok(())
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
@@ -18,6 +76,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let model = ImageBc::load(&args[1], false)?;
     let data = Path::new(&args[2]);
     let n: usize = args.get(3).map_or(Ok(200), |s| s.parse())?;
+    if data.file_name().is_some_and(|f| f == "grounding.json") {
+        return grounding(&model, data, n);
+    }
     let root = data.parent().unwrap_or(Path::new("."));
     let samples: Vec<_> = llarva_prompt::read_dataset(data)?
         .into_iter()

@@ -30,6 +30,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{Device, Module, Tensor, Var};
+use candle_nn::VarBuilder;
 use image::RgbImage;
 use llarva_prompt::{Instruction, Point, Response};
 use serde::{Deserialize, Serialize};
@@ -78,6 +79,21 @@ pub struct ImageBcConfig {
     /// tell the positions apart.
     #[serde(default)]
     pub pooled: bool,
+    /// When above 0, the head reads the patches through this many attention readouts instead
+    /// (in place of `pooled` and the per-patch weights): each readout's query (learnt, plus one
+    /// made from the task words when the model reads them) scores every patch's key, and the
+    /// readout is the softmax-weighted mean of the patches' values (`reduce` wide) and of
+    /// their centres (x, y in -1..1), a spatial soft-argmax. Finding "the purple sphere" is then
+    /// one query matching the patches of its colour, the readout a decoder's attention makes.
+    #[serde(default)]
+    pub attention_heads: usize,
+    /// Weight of a pointing loss on the first attention readout (0: none): the cross-entropy
+    /// of its logits over the patches against the patch where the trace ends, which teaches
+    /// the query to find the named object directly rather than through the regression alone.
+    /// With it, the trace's end point is the centre that readout attends to plus the MLP's
+    /// offset.
+    #[serde(default)]
+    pub pointing_weight: f64,
     /// Width each patch feature is reduced to when the head reads the patches in place; the
     /// reduced features of every patch, in order, are then its input.
     pub reduce: usize,
@@ -100,6 +116,8 @@ impl ImageBcConfig {
             state_dim: 0,
             task_words: Vec::new(),
             pooled: false,
+            attention_heads: 0,
+            pointing_weight: 0.0,
             reduce: 16,
             hidden: 256,
             action_weight: 1.0,
@@ -154,6 +172,22 @@ impl ImageBcConfig {
         if self.outputs() == 0 {
             return Err(ModelError::Config(
                 "an image-BC model needs trace_points or action_dim above 0".into(),
+            ));
+        }
+        if !(self.pointing_weight.is_finite() && self.pointing_weight >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "image-BC pointing_weight {} must be a number >= 0",
+                self.pointing_weight
+            )));
+        }
+        if self.pointing_weight > 0.0 && (self.attention_heads == 0 || self.trace_points == 0) {
+            return Err(ModelError::Config(
+                "image-BC pointing_weight needs attention_heads and trace_points above 0".into(),
+            ));
+        }
+        if self.pooled && self.attention_heads > 0 {
+            return Err(ModelError::Config(
+                "an image-BC head reads the patches pooled or through attention, not both".into(),
             ));
         }
         if self.reduce == 0 || self.hidden == 0 {
@@ -219,6 +253,7 @@ pub struct ImageBc {
     vision: VisionTransformer,
     reduce: Option<candle_nn::Linear>,
     film: Option<candle_nn::Linear>,
+    attention: Option<Readout>,
     fc1: candle_nn::Linear,
     fc2: candle_nn::Linear,
     store: ParamStore,
@@ -238,7 +273,13 @@ impl ImageBc {
             &Mode::new(0),
         )?;
         let head = vb.pp("head");
-        let (reduce, features) = if config.pooled {
+        let mut attention = None;
+        let (reduce, features) = if config.attention_heads > 0 {
+            let readout = Readout::new(&config, head.pp("attention"), device)?;
+            let features = config.attention_heads * (config.reduce + 2);
+            attention = Some(readout);
+            (None, features)
+        } else if config.pooled {
             (None, vc.hidden_size)
         } else {
             let reduce = candle_nn::linear(vc.hidden_size, config.reduce, head.pp("reduce"))?;
@@ -260,6 +301,7 @@ impl ImageBc {
             vision,
             reduce,
             film,
+            attention,
             fc1,
             fc2,
             store,
@@ -367,32 +409,67 @@ impl ImageBc {
     /// # Errors
     /// When the shapes do not fit.
     pub fn forward(&self, images: &Tensor, states: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_with_logits(images, states)?.0)
+    }
+
+    /// [`ImageBc::forward`] and, with attention readouts, the first readout's logits over the
+    /// patches (`batch x patches`, row by row): where the model looks.
+    ///
+    /// # Errors
+    /// When the shapes do not fit.
+    pub fn forward_with_logits(
+        &self,
+        images: &Tensor,
+        states: &Tensor,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let features = self.vision.forward(images)?;
         let (b, patches, d) = features.dims3()?;
-        let features = match &self.film {
-            Some(film) => {
-                let words =
-                    states.narrow(1, self.config.state_dim, self.config.task_words.len())?;
-                let gb = film.forward(&words)?;
+        let words = (!self.config.task_words.is_empty())
+            .then(|| states.narrow(1, self.config.state_dim, self.config.task_words.len()))
+            .transpose()?;
+        let features = match (&self.film, &words) {
+            (Some(film), Some(words)) => {
+                let gb = film.forward(words)?;
                 let gamma = (gb.narrow(1, 0, d)? + 1.0)?.unsqueeze(1)?;
                 let beta = gb.narrow(1, d, d)?.unsqueeze(1)?;
                 features.broadcast_mul(&gamma)?.broadcast_add(&beta)?
             }
-            None => features,
+            _ => features,
         };
-        let reduced = match &self.reduce {
-            Some(reduce) => reduce
+        let (mut logits, mut pointed) = (None, None);
+        let reduced = match (&self.attention, &self.reduce) {
+            (Some(readout), _) => {
+                let (read, scores, at) = readout.forward(&features, words.as_ref())?;
+                logits = Some(scores);
+                pointed = Some(at);
+                read
+            }
+            (None, Some(reduce)) => reduce
                 .forward(&features)?
                 .gelu_erf()?
                 .reshape((b, patches * self.config.reduce))?,
-            None => features.mean(1)?,
+            (None, None) => features.mean(1)?,
         };
         let input = if self.config.inputs() > 0 {
             Tensor::cat(&[&reduced, states], 1)?
         } else {
             reduced
         };
-        Ok(self.fc2.forward(&self.fc1.forward(&input)?.gelu_erf()?)?)
+        let mut out = self.fc2.forward(&self.fc1.forward(&input)?.gelu_erf()?)?;
+        if let (Some(at), true) = (pointed, self.config.pointing_weight > 0.0) {
+            // The trace's end point is where the first readout looks plus the MLP's offset.
+            let end = 2 * self.config.trace_points - 2;
+            let rest = self.config.outputs() - end - 2;
+            let mut parts = vec![out.narrow(1, end, 2)?.add(&at)?];
+            if end > 0 {
+                parts.insert(0, out.narrow(1, 0, end)?);
+            }
+            if rest > 0 {
+                parts.push(out.narrow(1, end + 2, rest)?);
+            }
+            out = Tensor::cat(&parts, 1)?;
+        }
+        Ok((out, logits))
     }
 
     /// The inputs besides the image: the normalised current state, then the task's words.
@@ -510,11 +587,31 @@ impl ImageBc {
             .flat_map(|e| e.target.iter().copied())
             .collect();
         let targets = Tensor::from_vec(targets, (n, self.config.outputs()), &self.device)?;
-        let errors = (self.forward(&images, &states)? - targets)?.sqr()?;
+        let (out, logits) = self.forward_with_logits(&images, &states)?;
+        let errors = (out - targets)?.sqr()?;
         let trace = 2 * self.config.trace_points;
         let mut loss = None;
         if trace > 0 {
             loss = Some(errors.narrow(1, 0, trace)?.mean_all()?);
+        }
+        if let (Some(logits), true) = (logits, trace > 0 && self.config.pointing_weight > 0.0) {
+            let side = self.config.vision_config.patches_per_side();
+            let cell = |v: f32| {
+                ((v + 1.0) / 2.0 * side as f32)
+                    .floor()
+                    .clamp(0.0, side as f32 - 1.0) as u32
+            };
+            let patches: Vec<u32> = batch
+                .iter()
+                .map(|e| cell(e.target[trace - 2]) + side as u32 * cell(e.target[trace - 1]))
+                .collect();
+            let patches = Tensor::from_vec(patches, n, &self.device)?;
+            let pointing =
+                (candle_nn::loss::cross_entropy(&logits, &patches)? * self.config.pointing_weight)?;
+            loss = Some(match loss {
+                Some(l) => (l + pointing)?,
+                None => pointing,
+            });
         }
         if self.config.action_dim > 0 {
             let action = (errors
@@ -563,6 +660,105 @@ impl ImageBc {
             response = self.needed_stats()?.denormalize(instruction, &response)?;
         }
         Ok(response)
+    }
+}
+
+/// Width of each attention readout's queries and keys.
+const READOUT_KEY_DIM: usize = 32;
+
+/// The attention readouts of [`ImageBcConfig::attention_heads`].
+#[derive(Debug, Clone)]
+struct Readout {
+    heads: usize,
+    values: usize,
+    key: candle_nn::Linear,
+    value: candle_nn::Linear,
+    /// The learnt part of the queries, `heads * READOUT_KEY_DIM`.
+    query: Tensor,
+    /// The task words' part, when the model reads them.
+    query_words: Option<candle_nn::Linear>,
+    /// Patch centres, `patches x 2`, x then y in -1..1.
+    centres: Tensor,
+}
+
+impl Readout {
+    fn new(config: &ImageBcConfig, vb: VarBuilder, device: &Device) -> Result<Readout> {
+        let vc = &config.vision_config;
+        let (heads, values) = (config.attention_heads, config.reduce);
+        let width = heads * READOUT_KEY_DIM;
+        let key = candle_nn::linear(vc.hidden_size, width, vb.pp("key"))?;
+        let value = candle_nn::linear(vc.hidden_size, heads * values, vb.pp("value"))?;
+        // Zero queries start every readout at the plain mean over the patches.
+        let query = vb.get_with_hints(width, "query", candle_nn::Init::Const(0.0))?;
+        let query_words = if config.task_words.is_empty() {
+            None
+        } else {
+            Some(candle_nn::linear_no_bias(
+                config.task_words.len(),
+                width,
+                vb.pp("query_words"),
+            )?)
+        };
+        let side = vc.patches_per_side();
+        let centres: Vec<f32> = (0..side * side)
+            .flat_map(|p| {
+                let centre = |i: usize| ((i as f32 + 0.5) / side as f32) * 2.0 - 1.0;
+                [centre(p % side), centre(p / side)]
+            })
+            .collect();
+        Ok(Readout {
+            heads,
+            values,
+            key,
+            value,
+            query,
+            query_words,
+            centres: Tensor::from_vec(centres, (side * side, 2), device)?,
+        })
+    }
+
+    /// `features` (`batch x patches x d`) read out as `batch x heads * (values + 2)`, and the
+    /// first readout's logits over the patches (`batch x patches`) and the centre it attends to
+    /// (`batch x 2`).
+    fn forward(
+        &self,
+        features: &Tensor,
+        words: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (b, patches, _) = features.dims3()?;
+        let h = self.heads;
+        let split = |t: Tensor, width: usize| -> Result<Tensor> {
+            Ok(t.reshape((b, patches, h, width))?
+                .transpose(1, 2)?
+                .contiguous()?)
+        };
+        let keys = split(self.key.forward(features)?, READOUT_KEY_DIM)?;
+        let values = split(self.value.forward(features)?, self.values)?;
+        let width = h * READOUT_KEY_DIM;
+        let query = match (&self.query_words, words) {
+            (Some(linear), Some(words)) => linear.forward(words)?.broadcast_add(&self.query)?,
+            _ => self
+                .query
+                .unsqueeze(0)?
+                .broadcast_as((b, width))?
+                .contiguous()?,
+        };
+        let query = query.reshape((b, h, READOUT_KEY_DIM, 1))?;
+        // b x h x patches x 1 is laid out as b x h x 1 x patches.
+        let scale = 1.0 / (READOUT_KEY_DIM as f64).sqrt();
+        let scores = keys.matmul(&query)?.reshape((b, h, 1, patches))?;
+        let weights = crate::softmax::scaled_softmax(&scores, scale, false)?;
+        let first = (scores.narrow(1, 0, 1)?.reshape((b, patches))? * scale)?;
+        let read = weights.matmul(&values)?;
+        let centres = self
+            .centres
+            .unsqueeze(0)?
+            .unsqueeze(0)?
+            .broadcast_as((b, h, patches, 2))?;
+        let at = weights.matmul(&centres.contiguous()?)?;
+        let first_at = at.narrow(1, 0, 1)?.reshape((b, 2))?;
+        let read = Tensor::cat(&[&read, &at], 3)?.reshape((b, h * (self.values + 2)))?;
+        Ok((read, first, first_at))
     }
 }
 

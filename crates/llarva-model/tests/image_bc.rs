@@ -264,3 +264,145 @@ fn its_encoder_starts_a_llarva_vision_tower_exactly() {
         .to_string();
     assert!(err.contains("vision_config"), "{err}");
 }
+
+/// A grey image with a red and a blue 8x8 square, corners at `red` and `blue`.
+fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
+    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
+    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
+        for dy in 0..8 {
+            for dx in 0..8 {
+                img.put_pixel(x + dx, y + dy, image::Rgb(colour));
+            }
+        }
+    }
+    img
+}
+
+#[test]
+fn attention_readouts_find_the_square_the_task_names_and_every_weight_learns() {
+    let words = ImageBcConfig::task_vocabulary(["the red square", "the blue square"]);
+    let config = ImageBcConfig {
+        task_words: words,
+        attention_heads: 2,
+        ..ImageBcConfig::trace_only(&micro(), 1)
+    };
+    let model = ImageBc::random(config, 4, true).unwrap();
+    let spots = [(0u32, 0u32), (24, 0), (0, 24), (24, 24), (12, 12), (12, 0)];
+    let mut examples = Vec::new();
+    for (i, &red) in spots.iter().enumerate() {
+        for &blue in spots.iter().skip(i + 1) {
+            for (task, (x, y)) in [("the red square", red), ("the blue square", blue)] {
+                let mut instruction = common::short_instruction([0.0, 0.0], true);
+                instruction.task = task.into();
+                let response = Response {
+                    trace: Some(vec![Point {
+                        x: x as i32 + 4,
+                        y: y as i32 + 4,
+                    }]),
+                    actions: Vec::new(),
+                };
+                let image = two_squares(red, blue);
+                examples.push(model.example(image, &instruction, &response).unwrap());
+            }
+        }
+    }
+    // Every weight, the readouts' and the encoder's, gets a gradient.
+    let grads = model.loss_of(&examples).unwrap().backward().unwrap();
+    for (name, var) in model.named_trainable_vars() {
+        let g = grads.get(var.as_tensor());
+        let norm = g.map_or(0.0, |g| {
+            g.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        });
+        assert!(norm > 0.0, "{name} gets no gradient");
+    }
+    let before = model
+        .loss_of(&examples)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let mut trainer = Trainer::new(&model, train_config(300)).unwrap();
+    trainer.fit(&model, &examples, 60).unwrap();
+    let after = model
+        .loss_of(&examples)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    // The squares' centres spread over -0.75..0.75: a blind answer scores about 0.2.
+    assert!(after < 0.02 && after < before / 10.0, "{before} -> {after}");
+}
+
+#[test]
+fn attention_readout_and_pointing_gradients_match_finite_differences() {
+    let words = ImageBcConfig::task_vocabulary(["the red square", "the blue square"]);
+    let config = ImageBcConfig {
+        task_words: words,
+        attention_heads: 2,
+        pointing_weight: 1.0,
+        ..ImageBcConfig::trace_only(&micro(), 1)
+    };
+    let model = ImageBc::random(config, 4, true).unwrap();
+    let mut examples = Vec::new();
+    for (task, (x, y), red, blue) in [
+        ("the red square", (4, 4), (0, 0), (24, 24)),
+        ("the blue square", (28, 4), (12, 12), (24, 0)),
+    ] {
+        let mut instruction = common::short_instruction([0.0, 0.0], true);
+        instruction.task = task.into();
+        let response = Response {
+            trace: Some(vec![Point { x, y }]),
+            actions: Vec::new(),
+        };
+        let image = two_squares(red, blue);
+        examples.push(model.example(image, &instruction, &response).unwrap());
+    }
+    let loss = |m: &ImageBc| f64::from(m.loss_of(&examples).unwrap().to_scalar::<f32>().unwrap());
+    let grads = model.loss_of(&examples).unwrap().backward().unwrap();
+    let mut checked = 0;
+    for (name, var) in model.named_trainable_vars() {
+        if !name.starts_with("head.") {
+            continue;
+        }
+        let g: Vec<f32> = grads
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let values: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        // The component with the largest gradient, nudged both ways.
+        let i = (0..g.len())
+            .max_by(|a, b| g[*a].abs().total_cmp(&g[*b].abs()))
+            .unwrap();
+        if g[i].abs() < 1e-3 {
+            continue;
+        }
+        let set = |v: f32| {
+            let mut w = values.clone();
+            w[i] = v;
+            let t = candle_core::Tensor::from_vec(
+                w,
+                var.as_tensor().shape(),
+                &candle_core::Device::Cpu,
+            );
+            var.set(&t.unwrap()).unwrap();
+        };
+        let eps = 1e-2f32;
+        set(values[i] + eps);
+        let up = loss(&model);
+        set(values[i] - eps);
+        let down = loss(&model);
+        set(values[i]);
+        let fd = (up - down) / (2.0 * f64::from(eps));
+        let rel = (fd - f64::from(g[i])).abs() / fd.abs().max(1e-3);
+        assert!(rel < 1e-2, "{name}[{i}]: autograd {} against {fd}", g[i]);
+        checked += 1;
+    }
+    // The keys, values, both query parts, the FiLM and the MLP.
+    assert!(checked >= 10, "{checked} weights checked");
+}

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::{
     render, Action, ControlMode, Frame, IkOptions, PhysicsSettings, Pose, RenderSettings,
-    RobotKind, Scene, SimError, Task, World,
+    RobotKind, Scene, SimError, Task, VisibleObject, World,
 };
 
 /// Where a camera is and what it sees: a look-at (metres, world frame), a vertical field of view
@@ -138,6 +138,9 @@ pub struct Observation {
     pub robot: RobotKind,
     /// How actions are read.
     pub control: ControlMode,
+    /// The named objects the frame shows and where ([`Frame::visible_objects`]); empty when
+    /// rendering is off.
+    pub objects: Vec<VisibleObject>,
 }
 
 /// What [`Env::step`] returns.
@@ -274,6 +277,9 @@ impl Env {
             .config
             .render_images
             .then(|| render(world, &self.camera, &self.config.render));
+        let objects = frame
+            .as_ref()
+            .map_or_else(Vec::new, |f| f.visible_objects(world));
         let observation = Observation {
             step: self.steps,
             frame,
@@ -290,6 +296,7 @@ impl Env {
             task: scene.task,
             robot: self.config.robot,
             control: self.config.control,
+            objects,
         };
         if self.config.render_images {
             self.render_s += started.elapsed().as_secs_f64();

@@ -68,7 +68,7 @@ pub use record::{
     frame_name, record_episode, record_episode_with, ActionNoise, Episode, StepRecord,
     EPISODE_FORMAT_VERSION,
 };
-pub use render::{render, Frame, RenderSettings};
+pub use render::{render, Frame, RenderSettings, VisibleObject};
 pub use rng::SimRng;
 pub use robot::{Gripper, IkOptions, IkSolution, Joint, Robot, RobotKind};
 pub use tasks::{down, Keyframe, Scene, Task, PALETTE};

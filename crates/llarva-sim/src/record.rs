@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::policy::{play_episode, EpisodeEvent};
 use crate::{
     Action, ControlMode, Env, EpisodeOutcome, Observation, Policy, RobotKind, SimError, SimRng,
-    Task,
+    Task, VisibleObject,
 };
 
 /// The version of `episode.json` this crate writes.
@@ -50,6 +50,10 @@ pub struct StepRecord {
     pub tcp_orientation_xyzw: [f64; 4],
     /// The action applied after this frame (arm values then gripper); `None` on the last step.
     pub action: Option<Vec<f64>>,
+    /// The named objects the frame shows, each at the centre of its visible pixels (absent in
+    /// episodes written before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub objects: Vec<VisibleObject>,
 }
 
 /// A recorded episode.
@@ -426,5 +430,6 @@ fn step_record(observation: &crate::Observation, action: Option<Vec<f64>>) -> St
         tcp_position_m: observation.tcp.translation.to_array(),
         tcp_orientation_xyzw: [q.x, q.y, q.z, q.w],
         action,
+        objects: observation.objects.clone(),
     }
 }

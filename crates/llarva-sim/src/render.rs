@@ -80,6 +80,47 @@ impl Frame {
         })
     }
 
+    /// The named objects of `world` this frame shows, each at the centre of its visible
+    /// pixels, in the world's object order; objects with no visible pixel or no name are left
+    /// out. These are the labels of a grounding target ("where is the purple sphere?"): unlike
+    /// a projected centre, a hidden object is absent and a half-hidden one is where it is seen.
+    ///
+    /// ```
+    /// use llarva_sim::{CameraSpec, Env, EnvConfig, Task};
+    /// let mut env = Env::new(EnvConfig { camera: CameraSpec::front().with_size(64, 64), ..EnvConfig::default() })?;
+    /// let observation = env.reset(Task::ReachTarget, 3)?;
+    /// let frame = observation.frame.as_ref().unwrap();
+    /// let seen = frame.visible_objects(env.world().unwrap());
+    /// assert!(seen.iter().filter(|o| o.name.ends_with(" sphere")).count() >= 2);
+    /// # Ok::<(), llarva_sim::SimError>(())
+    /// ```
+    pub fn visible_objects(&self, world: &World) -> Vec<VisibleObject> {
+        let objects = world.objects();
+        // Sums of x, y and the pixel count per object index.
+        let mut sums = vec![(0f64, 0f64, 0u32); objects.len()];
+        let width = self.width().max(1) as usize;
+        for (i, &id) in self.segmentation.iter().enumerate() {
+            if let Some(k) = id.checked_sub(crate::SEGMENT_FIRST_OBJECT) {
+                if let Some(sum) = sums.get_mut(usize::from(k)) {
+                    sum.0 += (i % width) as f64 + 0.5;
+                    sum.1 += (i / width) as f64 + 0.5;
+                    sum.2 += 1;
+                }
+            }
+        }
+        objects
+            .iter()
+            .zip(sums)
+            .filter(|(object, (_, _, n))| *n > 0 && !object.name.is_empty())
+            .map(|(object, (x, y, n))| VisibleObject {
+                name: object.name.clone(),
+                x: x / f64::from(n),
+                y: y / f64::from(n),
+                pixels: n,
+            })
+            .collect()
+    }
+
     /// The segmentation as a false-colour image for viewing (a fixed colour per id).
     pub fn segmentation_image(&self) -> RgbImage {
         RgbImage::from_fn(self.width(), self.height(), |x, y| {
@@ -96,6 +137,19 @@ impl Frame {
             ])
         })
     }
+}
+
+/// An object seen in a [`Frame`]: its name and the centre of its visible pixels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VisibleObject {
+    /// The object's name in the scene ("purple sphere", "top drawer").
+    pub name: String,
+    /// Column of the centre of its visible pixels (0 at the left edge of the image).
+    pub x: f64,
+    /// Row of the centre of its visible pixels (0 at the top edge).
+    pub y: f64,
+    /// How many pixels show it.
+    pub pixels: u32,
 }
 
 /// Renders `world` through `camera`: one ray through each pixel's centre.

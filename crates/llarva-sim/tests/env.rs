@@ -216,3 +216,44 @@ mod fuzz {
         }
     }
 }
+
+#[test]
+fn visible_objects_are_named_and_seen_where_their_centres_project() {
+    let mut env = Env::new(EnvConfig {
+        camera: CameraSpec::front().with_size(128, 128),
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    for seed in 0..5 {
+        let observation = env.reset(Task::ReachTarget, seed).unwrap();
+        let world = env.world().unwrap();
+        let spheres: Vec<_> = observation
+            .objects
+            .iter()
+            .filter(|o| o.name.ends_with(" sphere"))
+            .collect();
+        assert!(spheres.len() >= 2, "seed {seed}: {:?}", observation.objects);
+        // The task names one of them.
+        assert!(spheres.iter().any(|o| observation
+            .description
+            .contains(o.name.trim_end_matches(" sphere"))));
+        for seen in spheres {
+            let object = world
+                .objects()
+                .iter()
+                .position(|o| o.name == seen.name)
+                .unwrap();
+            let centre = world
+                .object_pose(llarva_sim::ObjectHandle(object))
+                .unwrap()
+                .translation;
+            let p = env.camera().project(centre.to_array()).unwrap();
+            let off = ((p.x - seen.x).powi(2) + (p.y - seen.y).powi(2)).sqrt();
+            // A whole sphere's pixels centre on its projection (a ball projects to a near
+            // circle); an occluded one may be off.
+            if seen.pixels > 30 {
+                assert!(off < 1.5, "seed {seed}: {} seen {off:.2} px off", seen.name);
+            }
+        }
+    }
+}
