@@ -7,7 +7,8 @@
 //!
 //! Given a `grounding.json` of `llarva demos` instead, it asks a grounding model
 //! (`llarva image-bc --grounding`) where each named object of N frames is, and prints the mean
-//! pixel error, the share within 3 px, and what the mean position scores.
+//! pixel error, its median, the shares within 3 and 8 px (a sphere is about 8 px wide at
+//! 128 px), and what the mean position scores.
 //!
 //! `cargo run --release -p llarva-model --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
 use std::path::Path;
@@ -58,12 +59,16 @@ fn grounding(model: &ImageBc, data: &Path, n: usize) -> Result<(), Box<dyn std::
         truth.iter().map(|t| t.1).sum::<f64>() / k,
     );
     let blind = truth.iter().map(|t| dist(mean, *t)).sum::<f64>() / k;
-    let within = errors.iter().filter(|e| **e <= 3.0).count() as f64 / k;
+    let within = |px: f64| 100.0 * errors.iter().filter(|e| **e <= px).count() as f64 / k;
+    let mut sorted = errors.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
     println!(
-        "{} objects: model {:.1} px, {:.0} % within 3 px; the mean position {blind:.1} px",
+        "{} objects: model mean {:.1} px, median {median:.1} px, {:.0} % within 3 px, {:.0} % within 8 px; the mean position {blind:.1} px",
         truth.len(),
         errors.iter().sum::<f64>() / k,
-        100.0 * within
+        within(3.0),
+        within(8.0)
     );
     Ok(())
 }

@@ -7,25 +7,7 @@ use candle_core::Tensor;
 use llarva_model::{LoraConfig, TrainConfig, Trainer};
 
 fn assert_all_nonzero(model: &llarva_model::Llarva, loss: &Tensor) {
-    let grads = loss.backward().unwrap();
-    let vars = model.named_trainable_vars();
-    assert!(!vars.is_empty());
-    let mut missing = Vec::new();
-    for (name, var) in &vars {
-        let nonzero = grads.get(var.as_tensor()).is_some_and(|g| {
-            g.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        });
-        if !nonzero {
-            missing.push(name.clone());
-        }
-    }
-    assert!(missing.is_empty(), "no gradient reaches {missing:?}");
+    common::assert_every_var_learns(&model.named_trainable_vars(), loss);
 }
 
 #[test]

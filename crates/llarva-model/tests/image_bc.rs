@@ -307,19 +307,10 @@ fn attention_readouts_find_the_square_the_task_names_and_every_weight_learns() {
         }
     }
     // Every weight, the readouts' and the encoder's, gets a gradient.
-    let grads = model.loss_of(&examples).unwrap().backward().unwrap();
-    for (name, var) in model.named_trainable_vars() {
-        let g = grads.get(var.as_tensor());
-        let norm = g.map_or(0.0, |g| {
-            g.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        });
-        assert!(norm > 0.0, "{name} gets no gradient");
-    }
+    common::assert_every_var_learns(
+        &model.named_trainable_vars(),
+        &model.loss_of(&examples).unwrap(),
+    );
     let before = model
         .loss_of(&examples)
         .unwrap()

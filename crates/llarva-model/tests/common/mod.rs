@@ -67,3 +67,26 @@ pub fn synthetic_examples(model: &Llarva, count: usize) -> Vec<TrainExample> {
         })
         .collect()
 }
+
+/// Asserts that every one of `vars` gets a non-zero gradient from `loss`, naming those that
+/// do not (candle's fused ops stop gradients silently).
+pub fn assert_every_var_learns(vars: &[(String, candle_core::Var)], loss: &candle_core::Tensor) {
+    let grads = loss.backward().unwrap();
+    assert!(!vars.is_empty());
+    let missing: Vec<&String> = vars
+        .iter()
+        .filter(|(_, var)| {
+            !grads.get(var.as_tensor()).is_some_and(|g| {
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            })
+        })
+        .map(|(name, _)| name)
+        .collect();
+    assert!(missing.is_empty(), "no gradient reaches {missing:?}");
+}
