@@ -94,8 +94,9 @@ pub struct ImageBcConfig {
     /// offset.
     #[serde(default)]
     pub pointing_weight: f64,
-    /// Width each patch feature is reduced to when the head reads the patches in place; the
-    /// reduced features of every patch, in order, are then its input.
+    /// Width each patch feature is reduced to when the head reads the patches in place (the
+    /// reduced features of every patch, in order, are then its input), and the width of each
+    /// attention readout's values.
     pub reduce: usize,
     /// Hidden width of the head's two-layer MLP.
     pub hidden: usize,
