@@ -21,8 +21,8 @@ use llarva_model::{
 use llarva_prompt::{ControlMode, Instruction, Point, Response};
 
 use crate::train::{
-    append_json_line, batch_indices, draw_loss_curve, named_config, prepare_out, read_items, split,
-    validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
+    append_json_line, batch_indices, draw_loss_curve, episode_key, named_config, prepare_out,
+    read_items, split, validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
 };
 
 /// Train an image-to-action regressor: vision pre-training or the image-only BC baseline.
@@ -89,14 +89,11 @@ fn grounding_items(paths: &[std::path::PathBuf], min_pixels: u32) -> anyhow::Res
                     image.display()
                 );
             }
-            let episode = std::path::Path::new(&frame.image)
-                .parent()
-                .and_then(std::path::Path::parent)
-                .map_or_else(|| frame.image.clone(), |p| p.display().to_string());
+            let episode = episode_key(path, &frame.image);
             for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
                 items.push(Item {
                     image: image.clone(),
-                    episode: format!("{}:{episode}", path.display()),
+                    episode: episode.clone(),
                     instruction: Instruction {
                         robot: String::new(),
                         control: ControlMode::JointVelocity,

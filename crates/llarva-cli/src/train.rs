@@ -149,6 +149,16 @@ pub(crate) struct Item {
     pub(crate) response: Response,
 }
 
+/// The key that groups a dataset's records by episode for the validation split: records of one
+/// episode share their image's grandparent folder (`episodes/<task>/<seed>/front_rgb/<frame>.png`).
+pub(crate) fn episode_key(dataset: &Path, image: &str) -> String {
+    Path::new(image)
+        .parent()
+        .and_then(Path::parent)
+        .map(|p| format!("{}:{}", dataset.display(), p.display()))
+        .unwrap_or_else(|| format!("{}:{image}", dataset.display()))
+}
+
 /// Reads every dataset; the first bad record or missing image is an error naming it.
 pub(crate) fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
     let mut items = Vec::new();
@@ -180,13 +190,7 @@ pub(crate) fn read_items(paths: &[PathBuf]) -> anyhow::Result<Vec<Item>> {
                             image.display()
                         );
                     }
-                    // Records of one episode share their image's grandparent folder
-                    // (`episodes/<task>/<seed>/front_rgb/<frame>.png`).
-                    let episode = Path::new(&relative)
-                        .parent()
-                        .and_then(Path::parent)
-                        .map(|p| format!("{}:{}", path.display(), p.display()))
-                        .unwrap_or_else(|| format!("{}:{relative}", path.display()));
+                    let episode = episode_key(path, &relative);
                     items.push(Item {
                         image,
                         episode,

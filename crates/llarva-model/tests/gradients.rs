@@ -128,14 +128,6 @@ fn scaled_softmax_matches_plain_ops_forward_and_backward() {
             g2.get(x.as_tensor()).unwrap(),
         );
         assert!(diff(g1, g2) < 1e-5, "t={t} kv={kv}: {}", diff(g1, g2));
-        assert!(
-            g1.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        );
+        assert!(common::abs_sum(g1) > 0.0);
     }
 }

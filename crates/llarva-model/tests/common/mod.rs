@@ -68,6 +68,16 @@ pub fn synthetic_examples(model: &Llarva, count: usize) -> Vec<TrainExample> {
         .collect()
 }
 
+/// The sum of `t`'s absolute values.
+pub fn abs_sum(t: &candle_core::Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 /// Asserts that every one of `vars` gets a non-zero gradient from `loss`, naming those that
 /// do not (candle's fused ops stop gradients silently).
 pub fn assert_every_var_learns(vars: &[(String, candle_core::Var)], loss: &candle_core::Tensor) {
@@ -75,17 +85,7 @@ pub fn assert_every_var_learns(vars: &[(String, candle_core::Var)], loss: &candl
     assert!(!vars.is_empty());
     let missing: Vec<&String> = vars
         .iter()
-        .filter(|(_, var)| {
-            !grads.get(var.as_tensor()).is_some_and(|g| {
-                g.abs()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-                    > 0.0
-            })
-        })
+        .filter(|(_, var)| !grads.get(var.as_tensor()).is_some_and(|g| abs_sum(g) > 0.0))
         .map(|(name, _)| name)
         .collect();
     assert!(missing.is_empty(), "no gradient reaches {missing:?}");
