@@ -5,7 +5,7 @@
 
 fn main() -> llarva_model::Result<()> {
     let config = llarva_model::bench::BenchConfig::default();
-    let figures = llarva_model::bench::training(&config, &[llarva_model::Kernels::Fused], 1.0)?;
+    let figures = llarva_model::bench::training(&config, &[llarva_model::Kernels::default()], 1.0)?;
     for f in figures {
         eprintln!(
             "{:?}: {:.1} ms/step, {:.2} samples/s",

@@ -158,10 +158,14 @@ pub struct BenchReport {
     pub parameters: usize,
     /// The matmul peak.
     pub matmul: MatmulPeak,
-    /// Training with the fused kernels, then the reference ones.
+    /// Training with the whole-layer op, the per-op fused kernels, then the reference ones.
     pub training: Vec<TrainingFigure>,
-    /// Training throughput, fused over reference.
+    /// Training throughput, the whole-layer op over the reference kernels.
     pub training_speedup: f64,
+    /// Trainable parameters of the decoder alone (embeddings and head included).
+    pub decoder_parameters: usize,
+    /// The decoder alone (the issue's 3.2M-parameter config), whole-layer op and reference.
+    pub decoder_training: Vec<TrainingFigure>,
     /// Predict latency cases.
     pub predict: Vec<PredictFigure>,
     /// Prefill, decode, and the stock llama comparison.
@@ -326,18 +330,7 @@ pub fn training(
         let mut model = model(config.seed, true, AnswerOrder::TraceFirst)?;
         model.set_kernels(k);
         let batch = training_batch(&model, config.train_positions, config.train_batch)?;
-        let train = TrainConfig {
-            schedule: LrSchedule {
-                peak: 1e-4,
-                warmup_steps: 1,
-                total_steps: 1000,
-                min_ratio: 0.1,
-            },
-            batch_size: batch.len(),
-            augment: None,
-            ..TrainConfig::default()
-        };
-        let mut trainer = Trainer::new(&model, train)?;
+        let mut trainer = Trainer::new(&model, train_config(batch.len()))?;
         // One warm-up step.
         trainer.step(&model, &batch)?;
         runs.push((k, model, batch, trainer, Vec::new()));
@@ -366,6 +359,156 @@ pub fn training(
             }
         })
         .collect())
+}
+
+/// The decoder of llarva-tiny alone, set up as the prototype that DESIGN.md measured (and
+/// issue 7 quotes): sequences whose first 64 positions are fixed image embeddings (no vision
+/// tower), the rest text, the loss on the last [`DECODER_SUPERVISED`] positions.
+struct DecoderOnly {
+    llama: Llama,
+    store: ParamStore,
+    image: Tensor,
+}
+
+/// Supervised positions per sequence of the decoder-only figure.
+pub const DECODER_SUPERVISED: usize = 60;
+
+/// Image-embedding positions per sequence of the decoder-only figure.
+const DECODER_IMAGE_POSITIONS: usize = 64;
+
+impl crate::train::Trainable for DecoderOnly {
+    type Example = Vec<u32>;
+
+    fn named_trainable_vars(&self) -> Vec<(String, candle_core::Var)> {
+        self.store.named_vars().into_iter().collect()
+    }
+
+    fn loss(&self, batch: &[Vec<u32>]) -> Result<Tensor> {
+        let b = batch.len();
+        let text_len = batch.first().map_or(0, Vec::len);
+        let flat: Vec<u32> = batch.iter().flatten().copied().collect();
+        let ids = Tensor::from_vec(flat, (b, text_len), &Device::Cpu)?;
+        let text = self.llama.embed(&ids)?;
+        let image = self.image.unsqueeze(0)?.repeat((b, 1, 1))?;
+        let x = Tensor::cat(&[&image, &text], 1)?;
+        let states = self.llama.forward_embeds(&x, None)?;
+        let positions = x.dim(1)?;
+        // The state at position p predicts the token at p + 1.
+        let first = positions - 1 - DECODER_SUPERVISED;
+        let states = states.narrow(1, first, DECODER_SUPERVISED)?;
+        let logits = self.llama.logits(&states)?.flatten_to(1)?;
+        let targets = ids
+            .narrow(1, text_len - DECODER_SUPERVISED, DECODER_SUPERVISED)?
+            .flatten_all()?;
+        Ok(candle_nn::loss::cross_entropy(&logits, &targets)?)
+    }
+
+    fn save_to(&self, dir: &std::path::Path) -> Result<()> {
+        Err(crate::ModelError::Config(format!(
+            "the bench's decoder is not saved (asked for {})",
+            dir.display()
+        )))
+    }
+}
+
+/// Training throughput of llarva-tiny's decoder alone (the issue's 3.2M-parameter config:
+/// width 256, 4 layers, no vision tower) with each of `kernels`, steps interleaved.
+///
+/// # Errors
+/// Tensor errors.
+pub fn decoder_training(
+    config: &BenchConfig,
+    kernels: &[Kernels],
+    peak: f64,
+) -> Result<Vec<TrainingFigure>> {
+    let tokenizer = Tokenizer::grammar()?;
+    let cfg = Config::llarva_tiny(tokenizer.vocab_size()).text_config;
+    let text_len = config
+        .train_positions
+        .checked_sub(DECODER_IMAGE_POSITIONS)
+        .filter(|&n| n > DECODER_SUPERVISED)
+        .ok_or_else(|| {
+            crate::ModelError::Config(format!(
+                "{} positions cannot hold {DECODER_IMAGE_POSITIONS} image and \
+                 {DECODER_SUPERVISED} supervised positions",
+                config.train_positions
+            ))
+        })?;
+    let vocab = cfg.vocab_size as u64;
+    let mut rng = crate::store::SplitMix64::new(config.seed);
+    let batch: Vec<Vec<u32>> = (0..config.train_batch)
+        .map(|_| {
+            (0..text_len)
+                .map(|_| (rng.next_u64() % vocab) as u32)
+                .collect()
+        })
+        .collect();
+    let mut runs = Vec::new();
+    for &k in kernels {
+        let store = ParamStore::random(config.seed, true);
+        let mut llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+        llama.set_kernels(k);
+        let image = Tensor::randn(
+            0f32,
+            0.02,
+            (DECODER_IMAGE_POSITIONS, cfg.hidden_size),
+            &Device::Cpu,
+        )?;
+        let model = DecoderOnly {
+            llama,
+            store,
+            image,
+        };
+        let mut trainer = Trainer::new(&model, train_config(batch.len()))?;
+        trainer.step(&model, &batch)?;
+        runs.push((k, model, trainer, Vec::new()));
+    }
+    let steps = config.iterations(8);
+    for _ in 0..steps {
+        for (_, model, trainer, times) in runs.iter_mut() {
+            times.extend(time_ms(1, || trainer.step(model, &batch).map(|_| ()))?);
+        }
+    }
+    let (d, hd) = (cfg.hidden_size, cfg.head_dim());
+    let per_position = d * cfg.num_attention_heads * hd * 2
+        + 2 * d * cfg.kv_heads() * hd
+        + 3 * d * cfg.intermediate_size;
+    let macs = batch.len()
+        * (config.train_positions * per_position * cfg.num_hidden_layers
+            + DECODER_SUPERVISED * d * cfg.vocab_size);
+    let flops = 6.0 * macs as f64;
+    Ok(runs
+        .into_iter()
+        .map(|(kernels, _, _, mut times)| {
+            let step_ms = median(&mut times);
+            TrainingFigure {
+                kernels,
+                positions: config.train_positions,
+                batch: batch.len(),
+                supervised: DECODER_SUPERVISED,
+                steps,
+                step_ms,
+                samples_per_s: batch.len() as f64 / (step_ms * 1e-3),
+                flops_per_step: flops,
+                share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
+            }
+        })
+        .collect())
+}
+
+/// The trainer settings of every timed step (AdamW, no augmentation).
+fn train_config(batch_size: usize) -> TrainConfig {
+    TrainConfig {
+        schedule: LrSchedule {
+            peak: 1e-4,
+            warmup_steps: 1,
+            total_steps: 1000,
+            min_ratio: 0.1,
+        },
+        batch_size,
+        augment: None,
+        ..TrainConfig::default()
+    }
 }
 
 /// Latency of the full predict path (preprocess, prompt, vision, prefill, constrained decode,
@@ -560,11 +703,24 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
         .map(|v| v.elem_count())
         .sum();
     progress(&format!(
-        "training, fused and reference kernels in turn ({} positions, batch {})",
+        "training, layer, fused and reference kernels in turn ({} positions, batch {})",
         config.train_positions, config.train_batch
     ));
-    let training_figures = training(config, &[Kernels::Fused, Kernels::Reference], matmul.gflops)?;
-    let training_speedup = training_figures[0].samples_per_s / training_figures[1].samples_per_s;
+    let training_figures = training(
+        config,
+        &[Kernels::Layer, Kernels::Fused, Kernels::Reference],
+        matmul.gflops,
+    )?;
+    let training_speedup = training_figures[0].samples_per_s / training_figures[2].samples_per_s;
+    progress("training the decoder alone, layer and reference kernels in turn");
+    let decoder_training =
+        decoder_training(config, &[Kernels::Layer, Kernels::Reference], matmul.gflops)?;
+    let decoder_parameters = {
+        let cfg = Config::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
+        let store = ParamStore::random(config.seed, true);
+        Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+        store.vars().iter().map(|v| v.elem_count()).sum()
+    };
     let cases = [
         (
             "h5_n1_trace16_trace_first",
@@ -601,6 +757,8 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
         matmul,
         training: training_figures,
         training_speedup,
+        decoder_parameters,
+        decoder_training,
         predict: predict_figures,
         decoder,
     })
@@ -632,18 +790,22 @@ impl BenchReport {
             "kernels", "positions", "batch", "step ms", "samples/s", "share of peak"
         );
         for t in &self.training {
-            let _ = writeln!(
-                s,
-                "  {:<10} {:>9} {:>6} {:>10.1} {:>10.2} {:>13.1}%",
-                format!("{:?}", t.kernels).to_lowercase(),
-                t.positions,
-                t.batch,
-                t.step_ms,
-                t.samples_per_s,
-                100.0 * t.share_of_peak
-            );
+            training_row(&mut s, t);
         }
-        let _ = writeln!(s, "  fused / reference: {:.2}x", self.training_speedup);
+        let _ = writeln!(s, "  layer / reference: {:.2}x", self.training_speedup);
+        let _ = writeln!(
+            s,
+            "\ndecoder alone ({} parameters: no vision tower, 64 image embeddings, loss on {})",
+            self.decoder_parameters, DECODER_SUPERVISED
+        );
+        let _ = writeln!(
+            s,
+            "  {:<10} {:>9} {:>6} {:>10} {:>10} {:>14}",
+            "kernels", "positions", "batch", "step ms", "samples/s", "share of peak"
+        );
+        for t in &self.decoder_training {
+            training_row(&mut s, t);
+        }
         let _ = writeln!(s, "\npredict (full path)");
         let _ = writeln!(
             s,
@@ -682,4 +844,19 @@ impl BenchReport {
         );
         s
     }
+}
+
+/// One row of a training table.
+fn training_row(s: &mut String, t: &TrainingFigure) {
+    use std::fmt::Write;
+    let _ = writeln!(
+        s,
+        "  {:<10} {:>9} {:>6} {:>10.1} {:>10.2} {:>13.1}%",
+        format!("{:?}", t.kernels).to_lowercase(),
+        t.positions,
+        t.batch,
+        t.step_ms,
+        t.samples_per_s,
+        100.0 * t.share_of_peak
+    );
 }

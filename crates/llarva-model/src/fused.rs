@@ -20,8 +20,13 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Kernels {
-    /// The fused custom ops of this module (the default).
+    /// Each decoder layer as one op with a hand-written backward pass (the default): norms,
+    /// projections, rotations, attention, MLP and residuals in plain loops around strided
+    /// matrix products, every gradient in one pass. Layers with LoRA adapters or biases, the vision
+    /// tower and every cached (generation) pass use the ops of [`Kernels::Fused`].
     #[default]
+    Layer,
+    /// The fused custom ops of this module, one per norm, rotation, attention and activation.
     Fused,
     /// The same maths from separate candle ops (`rms_norm_slow`, `rope_slow`, scores plus an
     /// additive mask through `ops::softmax`): the reference the fused path is tested against.

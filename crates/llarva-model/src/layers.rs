@@ -22,6 +22,16 @@ impl RmsNorm {
         Ok(RmsNorm { weight, eps })
     }
 
+    /// The scale, `dim`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The epsilon added to the mean square.
+    pub fn eps(&self) -> f64 {
+        self.eps
+    }
+
     /// Normalises over the last dimension.
     ///
     /// # Errors
@@ -44,7 +54,7 @@ impl RmsNorm {
         use crate::llama::Path;
         match path {
             Path::Inference => self.forward_fused(x),
-            Path::Train(Kernels::Fused) => self.forward_differentiable_fused(x),
+            Path::Train(Kernels::Fused | Kernels::Layer) => self.forward_differentiable_fused(x),
             Path::Train(Kernels::Reference) => self.forward(x),
         }
     }

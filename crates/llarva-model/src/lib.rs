@@ -39,6 +39,7 @@ mod checkpoint;
 mod config;
 mod error;
 pub mod fused;
+mod fused_layer;
 mod gguf;
 mod image_bc;
 mod layers;

@@ -184,6 +184,15 @@ impl Rotary {
         })
     }
 
+    /// The tables of positions `0..seq`, `seq x head_dim / 2` each.
+    fn tables(&self, seq: usize) -> Result<(Tensor, Tensor)> {
+        let max = self.cos.dim(0)?;
+        if seq > max {
+            candle_core::bail!("sequence of {seq} positions exceeds max_position_embeddings {max}");
+        }
+        Ok((self.cos.narrow(0, 0, seq)?, self.sin.narrow(0, 0, seq)?))
+    }
+
     /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`.
     fn apply(&self, x: &Tensor, offset: usize, path: Path) -> Result<Tensor> {
         let seq = x.dim(2)?;
@@ -202,7 +211,7 @@ impl Rotary {
                 &cos.contiguous()?,
                 &sin.contiguous()?,
             ),
-            Path::Train(Kernels::Fused) => crate::fused::rope(x, &cos, &sin),
+            Path::Train(Kernels::Fused | Kernels::Layer) => crate::fused::rope(x, &cos, &sin),
             Path::Train(Kernels::Reference) => candle_nn::rotary_emb::rope_slow(x, &cos, &sin),
         }
     }
@@ -397,6 +406,37 @@ impl DecoderLayer {
         })
     }
 
+    /// The layer's weights packed for [`crate::fused_layer::decoder_layer`], when it can run
+    /// as one op: no Linear carries an adapter or a bias.
+    fn packed(&self) -> Result<Option<Tensor>> {
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        let linears = [
+            &a.q_proj,
+            &a.k_proj,
+            &a.v_proj,
+            &a.o_proj,
+            &m.gate_proj,
+            &m.up_proj,
+            &m.down_proj,
+        ];
+        if linears
+            .iter()
+            .any(|l| l.lora().is_some() || l.bias().is_some())
+        {
+            return Ok(None);
+        }
+        let mut parts = vec![self.input_layernorm.weight().clone()];
+        for l in &linears[..4] {
+            parts.push(l.weight().flatten_all()?);
+        }
+        parts.push(self.post_attention_layernorm.weight().clone());
+        for l in &linears[4..] {
+            parts.push(l.weight().flatten_all()?);
+        }
+        Ok(Some(Tensor::cat(&parts, 0)?))
+    }
+
     fn forward(
         &self,
         x: &Tensor,
@@ -405,6 +445,22 @@ impl DecoderLayer {
         cache: Option<CacheSlot>,
         path: Path,
     ) -> Result<Tensor> {
+        if path == Path::Train(Kernels::Layer) && cache.is_none() && offset == 0 {
+            if let Some(packed) = self.packed()? {
+                let a = &self.self_attn;
+                let t = x.dim(1)?;
+                let dims = crate::fused_layer::LayerDims {
+                    d: x.dim(2)?,
+                    heads: a.heads,
+                    kv_heads: a.kv_heads,
+                    head_dim: a.head_dim,
+                    ffn: self.mlp.gate_proj.weight().dim(0)?,
+                    eps: self.input_layernorm.eps() as f32,
+                };
+                let (cos, sin) = rotary.tables(t)?;
+                return crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin);
+            }
+        }
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
         let attended = self.self_attn.forward_path(
             &norm(&self.input_layernorm, x)?,

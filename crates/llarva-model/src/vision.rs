@@ -64,7 +64,7 @@ impl EncoderLayer {
         let v = split(self.v_proj.forward(&h)?)?;
         let scale = 1.0 / (hd as f64).sqrt();
         let y = match kernels {
-            Kernels::Fused => crate::fused::attention(&q, &k, &v, scale, false)?,
+            Kernels::Fused | Kernels::Layer => crate::fused::attention(&q, &k, &v, scale, false)?,
             Kernels::Reference => crate::fused::attention_reference(&q, &k, &v, scale, false)?,
         };
         let y = y.transpose(1, 2)?.reshape((b, t, d))?;
@@ -72,7 +72,7 @@ impl EncoderLayer {
         let h = self.layer_norm2.forward(&x)?;
         let h = self.fc1.forward(&h)?;
         let h = match kernels {
-            Kernels::Fused => self.act.forward(&h)?,
+            Kernels::Fused | Kernels::Layer => self.act.forward(&h)?,
             Kernels::Reference => self.act.forward_reference(&h)?,
         };
         x + self.fc2.forward(&h)?

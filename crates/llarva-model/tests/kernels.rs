@@ -250,24 +250,21 @@ fn causal_attention_ignores_right_padding() {
     assert_eq!(padded, 0.0);
 }
 
-/// The whole model's loss and every gradient, fused kernels against the reference, on a
-/// padded batch.
+/// The whole model's loss and every gradient, the whole-layer op and the per-op fused
+/// kernels each against the reference, on a padded batch.
 #[test]
 fn model_loss_and_gradients_fused_match_reference() {
-    let fused_model = common::micro_model(4, true);
-    let mut reference = fused_model.clone();
+    let model = common::micro_model(4, true);
+    assert_eq!(model.kernels(), Kernels::Layer);
+    let mut reference = model.clone();
     reference.set_kernels(Kernels::Reference);
-    assert_eq!(fused_model.kernels(), Kernels::Fused);
-    let mut examples = common::synthetic_examples(&fused_model, 3);
+    let mut examples = common::synthetic_examples(&model, 3);
     // Unequal lengths, so the batch is padded.
     let keep = examples[1].answer.len() - 2;
     examples[1].answer.truncate(keep);
-    let lf = fused_model.loss(&examples).unwrap();
     let lr = reference.loss(&examples).unwrap();
-    assert!(rel(&lf, &lr) < 1e-5, "loss {lf} vs {lr}");
-    let gf = lf.backward().unwrap();
     let gr = lr.backward().unwrap();
-    let vars = fused_model.named_trainable_vars();
+    let vars = model.named_trainable_vars();
     let max_abs = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
     // Some gradients are zero in exact arithmetic (a key bias shifts every score of a row
     // alike), so the scale is at least a small fraction of the largest gradient anywhere.
@@ -275,12 +272,124 @@ fn model_loss_and_gradients_fused_match_reference() {
         .iter()
         .map(|(_, v)| max_abs(gr.get(v.as_tensor()).unwrap()))
         .fold(0f32, f32::max);
-    for (name, var) in &vars {
-        let a = gf.get(var.as_tensor()).unwrap();
+    for kernels in [Kernels::Layer, Kernels::Fused] {
+        let mut fused_model = model.clone();
+        fused_model.set_kernels(kernels);
+        let lf = fused_model.loss(&examples).unwrap();
+        assert!(rel(&lf, &lr) < 1e-5, "{kernels:?}: loss {lf} vs {lr}");
+        let gf = lf.backward().unwrap();
+        for (name, var) in &vars {
+            let a = gf.get(var.as_tensor()).unwrap();
+            let b = gr.get(var.as_tensor()).unwrap();
+            let diff = max_abs(&(a - b).unwrap());
+            let r = diff / max_abs(b).max(1e-3 * global);
+            assert!(
+                r < 1e-4,
+                "{kernels:?} {name}: gradients differ by {r:e} relative"
+            );
+        }
+    }
+}
+
+/// A Llama of odd sizes (width 24, three query heads of 8 over one key head, MLP 40, and
+/// 7 positions, then 150: three causal query blocks of the op, the last one partial), the
+/// whole-layer op against the plain-op reference: hidden states, the input's
+/// gradient and every weight's, then central differences of the op's loss in the input and
+/// in a few weights.
+#[test]
+fn decoder_layer_op_matches_reference_and_finite_differences() {
+    use llarva_model::TextConfig;
+    let cfg = TextConfig {
+        vocab_size: 30,
+        hidden_size: 24,
+        intermediate_size: 40,
+        num_hidden_layers: 2,
+        num_attention_heads: 3,
+        num_key_value_heads: Some(1),
+        max_position_embeddings: 160,
+        ..TextConfig::default()
+    };
+    for positions in [7, 150] {
+        check_layer_op(&cfg, positions);
+    }
+}
+
+fn check_layer_op(cfg: &llarva_model::TextConfig, positions: usize) {
+    use llarva_model::{Llama, Mode, ParamStore};
+    let store = ParamStore::random(7, true);
+    let llama = Llama::new(cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    assert_eq!(llama.kernels(), Kernels::Layer);
+    let mut reference = llama.clone();
+    reference.set_kernels(Kernels::Reference);
+    let x0 = randn(&[2, positions, 24], 31);
+    let x = Var::from_tensor(&x0).unwrap();
+    let yl = llama.forward_embeds(x.as_tensor(), None).unwrap();
+    let yr = reference.forward_embeds(x.as_tensor(), None).unwrap();
+    let r = rel(&yl, &yr);
+    assert!(r < 1e-5, "hidden states differ by {r:e} relative");
+    let gl = weighted(&yl, 5).backward().unwrap();
+    let gr = weighted(&yr, 5).backward().unwrap();
+    let mut checked = vec![("input".to_string(), x.clone())];
+    for (name, var) in store.named_vars() {
+        if name.contains("layers.") {
+            checked.push((name, var));
+        }
+    }
+    assert_eq!(checked.len(), 1 + 2 * 9, "input and nine weights per layer");
+    for (name, var) in &checked {
+        let a = gl.get(var.as_tensor()).unwrap();
         let b = gr.get(var.as_tensor()).unwrap();
-        let diff = max_abs(&(a - b).unwrap());
-        let r = diff / max_abs(b).max(1e-3 * global);
-        assert!(r < 1e-4, "{name}: gradients differ by {r:e} relative");
+        let r = rel(a, b);
+        assert!(r < 1e-5, "{name}: gradients differ by {r:e} relative");
+    }
+    // Central differences through the op, in the input and in three weights of layer 1, on
+    // the short sequence (over 150 positions the f32 loss is too coarse for them; the
+    // reference above covers the long one).
+    if positions > 16 {
+        return;
+    }
+    let loss = |llama: &Llama, x: &Tensor| -> f64 {
+        f64::from(
+            weighted(&llama.forward_embeds(x, None).unwrap(), 5)
+                .to_scalar::<f32>()
+                .unwrap(),
+        )
+    };
+    let h = 1e-2f32;
+    for (name, var) in &checked {
+        if !(name == "input"
+            || name.ends_with("layers.1.self_attn.k_proj.weight")
+            || name.ends_with("layers.1.mlp.up_proj.weight")
+            || name.ends_with("layers.1.input_layernorm.weight"))
+        {
+            continue;
+        }
+        let analytic: Vec<f32> = gl
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let base = var.as_tensor().copy().unwrap();
+        let values: Vec<f32> = base.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = analytic.iter().fold(0f32, |m, g| m.max(g.abs())).max(1e-3);
+        for j in (0..values.len()).step_by((values.len() / 6).max(1)) {
+            let eval = |delta: f32| -> f64 {
+                let mut v = values.clone();
+                v[j] += delta;
+                var.set(&Tensor::from_vec(v, base.dims(), &Device::Cpu).unwrap())
+                    .unwrap();
+                loss(&llama, x.as_tensor())
+            };
+            let numeric = ((eval(h) - eval(-h)) / (2.0 * f64::from(h))) as f32;
+            var.set(&base).unwrap();
+            assert!(
+                (numeric - analytic[j]).abs() <= 2e-2 * scale,
+                "{name} coordinate {j}: numeric {numeric} vs analytic {}",
+                analytic[j]
+            );
+        }
     }
 }
 

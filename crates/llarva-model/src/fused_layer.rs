@@ -1,0 +1,894 @@
+//! A whole Llama decoder layer as one candle op with a hand-written backward pass.
+//!
+//! The per-op fused kernels of [`crate::fused`] removed the passes of a softmax built from
+//! separate ops, but a training step still spent about half its time outside the matmuls:
+//! candle's autograd gives every node a fresh gradient tensor and adds into it, every
+//! elementwise op and every transposed copy allocates, and each of them is a pass over memory.
+//! This op computes the layer (RMSNorm, the q/k/v projections, rotary embeddings, causal
+//! grouped-query attention, the output projection and residual, RMSNorm, the SwiGLU MLP and
+//! residual) in plain loops around `gemm` calls that read strided operands in place, keeps
+//! the activations its backward pass needs, and computes the gradients of the input and of
+//! every weight in one pass, accumulating straight into their buffers.
+//!
+//! The weights enter as one packed vector (`Tensor::cat` of the flattened weights: candle's
+//! autograd splits the packed gradient back onto each weight), so the op is an ordinary
+//! two-input custom op and every gradient reaches `backward()` as with any other op.
+//! [`crate::Kernels::Layer`] selects it; layers with LoRA adapters or biases use the per-op
+//! kernels. The tests compare values and gradients with the plain-op reference.
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use crate::softmax::f32_slice;
+
+/// The dimensions of one decoder layer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LayerDims {
+    /// Model width.
+    pub d: usize,
+    /// Query heads.
+    pub heads: usize,
+    /// Key/value heads (a divisor of `heads`).
+    pub kv_heads: usize,
+    /// Width of one head.
+    pub head_dim: usize,
+    /// MLP width.
+    pub ffn: usize,
+    /// RMSNorm epsilon.
+    pub eps: f32,
+}
+
+impl LayerDims {
+    fn qw(&self) -> usize {
+        self.heads * self.head_dim
+    }
+
+    fn kvw(&self) -> usize {
+        self.kv_heads * self.head_dim
+    }
+
+    /// Sizes of the packed weights, in order: input norm, q, k, v, o, post-attention norm,
+    /// gate, up, down (each Linear `out x in`, row-major).
+    pub fn sizes(&self) -> [usize; 9] {
+        let (d, qw, kvw, f) = (self.d, self.qw(), self.kvw(), self.ffn);
+        [d, qw * d, kvw * d, kvw * d, d * qw, d, f * d, f * d, d * f]
+    }
+
+    fn packed_len(&self) -> usize {
+        self.sizes().iter().sum()
+    }
+
+    /// Where `q` (then `k`, `v`) and where `gate` (then `up`) start in the packed weights.
+    fn offsets(&self) -> (usize, usize) {
+        let s = self.sizes();
+        (s[0], s[..6].iter().sum())
+    }
+}
+
+/// The layer's norms and the weights not fused with a neighbour, as slices of the packed
+/// vector (q, k, v and gate, up are read together through [`LayerDims::offsets`]).
+struct Weights<'a> {
+    ln1: &'a [f32],
+    wo: &'a [f32],
+    ln2: &'a [f32],
+    wd: &'a [f32],
+}
+
+impl<'a> Weights<'a> {
+    fn split(packed: &'a [f32], dims: &LayerDims) -> Result<Weights<'a>> {
+        if packed.len() != dims.packed_len() {
+            candle_core::bail!(
+                "decoder layer: {} packed weights for a layer of {}",
+                packed.len(),
+                dims.packed_len()
+            );
+        }
+        let sizes = dims.sizes();
+        let mut starts = [0usize; 9];
+        for i in 1..9 {
+            starts[i] = starts[i - 1] + sizes[i - 1];
+        }
+        let part = |i: usize| &packed[starts[i]..starts[i] + sizes[i]];
+        Ok(Weights {
+            ln1: part(0),
+            wo: part(4),
+            ln2: part(5),
+            wd: part(8),
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Strided matrix products on `gemm`
+
+/// A strided view of a matrix: element `(i, j)` is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// A row-major `rows x cols` matrix.
+    fn rows(data: &'a [f32], rows: usize, cols: usize) -> Mat<'a> {
+        Mat {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// A `rows x cols` block of a row-major matrix of row stride `rs`, from `data`'s start.
+    fn block(data: &'a [f32], rows: usize, cols: usize, rs: usize) -> Mat<'a> {
+        Mat {
+            data,
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        }
+    }
+
+    /// The transpose (no copy).
+    fn t(self) -> Mat<'a> {
+        Mat {
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+            ..self
+        }
+    }
+
+    fn fits(&self) -> bool {
+        self.rows == 0
+            || self.cols == 0
+            || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `dst = a b` (or `dst += a b` with `accumulate`), `dst` row-major with row stride `dst_rs`.
+///
+/// The crate's only `unsafe`: `gemm` takes raw pointers and strides, which lets every product
+/// read transposed and strided operands in place; the shapes are checked against the slices
+/// first, and a mismatch panics (a bug of this module, never of the input).
+#[allow(unsafe_code)]
+fn matmul(
+    dst: &mut [f32],
+    dst_rs: usize,
+    a: Mat,
+    b: Mat,
+    accumulate: bool,
+    parallelism: Parallelism,
+) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert!(
+        b.rows == k
+            && a.fits()
+            && b.fits()
+            && (m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst.len()),
+        "decoder layer: matmul of {}x{} by {}x{} does not fit",
+        a.rows,
+        a.cols,
+        b.rows,
+        b.cols
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for row in dst.chunks_mut(dst_rs).take(m) {
+                row[..n].iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
+        return;
+    }
+    // SAFETY: the assertion above keeps every element gemm reads (`a`, `b`) or writes (`dst`:
+    // `m` rows of `n` at stride `dst_rs`) inside its slice; `dst` is borrowed mutably, so it
+    // aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+fn threads() -> Parallelism {
+    match candle_core::utils::get_num_threads() {
+        0 | 1 => Parallelism::None,
+        n => Parallelism::Rayon(n),
+    }
+}
+
+/// Rows per task of the row-parallel loops.
+const ROW_CHUNK: usize = 64;
+
+// ---------------------------------------------------------------------------------------------
+// Pieces
+
+/// RMSNorm of each row of `x` (width `d`): returns `x * s * w` and `s = 1 / rms`.
+fn rms_forward(x: &[f32], w: &[f32], d: usize, eps: f32) -> (Vec<f32>, Vec<f32>) {
+    let rows = x.len() / d;
+    let mut y = vec![0f32; x.len()];
+    let mut s = vec![0f32; rows];
+    y.par_chunks_mut(d * ROW_CHUNK)
+        .zip(s.par_chunks_mut(ROW_CHUNK))
+        .zip(x.par_chunks(d * ROW_CHUNK))
+        .for_each(|((ys, ss), xs)| {
+            for ((yr, sr), xr) in ys.chunks_exact_mut(d).zip(ss).zip(xs.chunks_exact(d)) {
+                let ms = xr.iter().map(|v| v * v).sum::<f32>() / d as f32;
+                *sr = 1.0 / (ms + eps).sqrt();
+                for ((y, &x), &w) in yr.iter_mut().zip(xr).zip(w) {
+                    *y = x * *sr * w;
+                }
+            }
+        });
+    (y, s)
+}
+
+/// The backward pass of [`rms_forward`]: adds the input gradient to `dx` and returns the
+/// weight's gradient.
+fn rms_backward(x: &[f32], s: &[f32], w: &[f32], dy: &[f32], dx: &mut [f32], d: usize) -> Vec<f32> {
+    let partial: Vec<Vec<f32>> = dx
+        .par_chunks_mut(d * ROW_CHUNK)
+        .zip(x.par_chunks(d * ROW_CHUNK))
+        .zip(dy.par_chunks(d * ROW_CHUNK))
+        .zip(s.par_chunks(ROW_CHUNK))
+        .map(|(((dxs, xs), dys), ss)| {
+            let mut dw = vec![0f32; d];
+            for (((dxr, xr), dyr), &sr) in dxs
+                .chunks_exact_mut(d)
+                .zip(xs.chunks_exact(d))
+                .zip(dys.chunks_exact(d))
+                .zip(ss)
+            {
+                let mut dot = 0f32;
+                for i in 0..d {
+                    dw[i] += dyr[i] * xr[i] * sr;
+                    dot += dyr[i] * w[i] * xr[i];
+                }
+                let k = sr * sr * sr * dot / d as f32;
+                for i in 0..d {
+                    dxr[i] += sr * dyr[i] * w[i] - k * xr[i];
+                }
+            }
+            dw
+        })
+        .collect();
+    let mut dw = vec![0f32; d];
+    for p in partial {
+        dw.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+    }
+    dw
+}
+
+/// Rotates the first `heads` heads (width `hd`) of every row (stride `stride`) in place, row
+/// `n` at position `n % t` of the tables (`t x hd / 2`); `inverse` rotates by minus the angle.
+#[allow(clippy::too_many_arguments)]
+fn rope_in_place(
+    x: &mut [f32],
+    stride: usize,
+    heads: usize,
+    hd: usize,
+    t: usize,
+    cos: &[f32],
+    sin: &[f32],
+    inverse: bool,
+) {
+    let half = hd / 2;
+    let sign = if inverse { -1f32 } else { 1.0 };
+    x.par_chunks_mut(stride * ROW_CHUNK)
+        .enumerate()
+        .for_each(|(chunk, rows)| {
+            for (r, row) in rows.chunks_exact_mut(stride).enumerate() {
+                let pos = (chunk * ROW_CHUNK + r) % t;
+                let c = &cos[pos * half..(pos + 1) * half];
+                let s = &sin[pos * half..(pos + 1) * half];
+                for head in row[..heads * hd].chunks_exact_mut(hd) {
+                    let (x1, x2) = head.split_at_mut(half);
+                    for i in 0..half {
+                        let (a, b, si) = (x1[i], x2[i], sign * s[i]);
+                        x1[i] = a * c[i] - b * si;
+                        x2[i] = b * c[i] + a * si;
+                    }
+                }
+            }
+        });
+}
+
+/// `e^x` to about 2e-7 relative for `x` in `[-87, 88]` (clamped outside), in branch-free
+/// arithmetic the compiler vectorises: `2^(x log2 e)` split into an integer power (the
+/// exponent bits) and a polynomial of the fraction.
+fn fast_exp(x: f32) -> f32 {
+    let y = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+    // Round to nearest through the float format's 23 fraction bits.
+    let n = (y + 12_582_912.0) - 12_582_912.0;
+    let f = y - n;
+    // 2^f on [-0.5, 0.5]: the Taylor series of e^(f ln 2) to degree 6.
+    let p = 1.0
+        + f * (std::f32::consts::LN_2
+            + f * (0.240_226_5
+                + f * (0.055_504_11
+                    + f * (0.009_618_129 + f * (0.001_333_355 + f * 0.000_154_035)))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + fast_exp(-x))
+}
+
+/// Lanes of the reductions below: independent partial results, so that they vectorise.
+const LANES: usize = 16;
+
+fn max_of(xs: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    tail.iter()
+        .chain(&acc)
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v))
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..LANES {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    tail + acc.iter().sum::<f32>()
+}
+
+/// `softmax(scale * row)` over the first `visible` values of `row` in place.
+fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
+    let ys = &mut row[..visible];
+    let max = max_of(ys);
+    let mut acc = [0f32; LANES];
+    let mut chunks = ys.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for (a, y) in acc.iter_mut().zip(c.iter_mut()) {
+            *y = fast_exp((*y - max) * scale);
+            *a += *y;
+        }
+    }
+    let mut sum: f32 = acc.iter().sum();
+    for y in chunks.into_remainder() {
+        *y = fast_exp((*y - max) * scale);
+        sum += *y;
+    }
+    let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+    ys.iter_mut().for_each(|y| *y *= inv);
+}
+
+/// Copies per-head blocks (`batch x heads x t x hd`) into columns `col..col + heads * hd` of
+/// rows of stride `stride` (`batch * t` rows).
+fn heads_to_rows(
+    blocks: &[f32],
+    out: &mut [f32],
+    stride: usize,
+    col: usize,
+    heads: usize,
+    t: usize,
+    hd: usize,
+) {
+    out.par_chunks_mut(stride * t)
+        .zip(blocks.par_chunks(heads * t * hd))
+        .for_each(|(rows, bl)| {
+            for h in 0..heads {
+                for i in 0..t {
+                    let src = &bl[(h * t + i) * hd..(h * t + i + 1) * hd];
+                    let at = i * stride + col + h * hd;
+                    rows[at..at + hd].copy_from_slice(src);
+                }
+            }
+        });
+}
+
+/// Query rows per block of the causal attention: block `i` reads keys `0..(i + 1) * QB` only,
+/// so the products skip most of the masked half.
+const QB: usize = 64;
+
+/// The query blocks of `t` positions: `(first row, rows, visible keys)`.
+fn query_blocks(t: usize) -> impl Iterator<Item = (usize, usize, usize)> {
+    (0..t.div_ceil(QB)).map(move |i| {
+        let r0 = i * QB;
+        let rows = QB.min(t - r0);
+        (r0, rows, r0 + rows)
+    })
+}
+
+/// One head's forward attention: `p` (`t x t`) gets the causal probabilities, `y` (`t x hd`)
+/// the output.
+fn head_forward(p: &mut [f32], y: &mut [f32], q: Mat, k: Mat, v: Mat, scale: f32) {
+    let (t, hd) = (q.rows, q.cols);
+    for (r0, rows, keys) in query_blocks(t) {
+        let qb = Mat::block(&q.data[r0 * q.rs..], rows, hd, q.rs);
+        let kb = Mat::block(k.data, keys, hd, k.rs);
+        matmul(&mut p[r0 * t..], t, qb, kb.t(), false, Parallelism::None);
+        for (i, row) in p[r0 * t..(r0 + rows) * t].chunks_exact_mut(t).enumerate() {
+            let visible = r0 + i + 1;
+            softmax_prefix(row, visible, scale);
+            row[visible..].iter_mut().for_each(|v| *v = 0.0);
+        }
+        let pb = Mat::block(&p[r0 * t..], rows, keys, t);
+        let vb = Mat::block(v.data, keys, hd, v.rs);
+        matmul(&mut y[r0 * hd..], hd, pb, vb, false, Parallelism::None);
+    }
+}
+
+/// One head's backward attention. `dy` is the output's gradient; `dq` (`t x hd`) is written,
+/// `dk` and `dv` (`t x hd`) are accumulated into (`accumulate`) or written. `ds` is scratch of
+/// `t x t`.
+#[allow(clippy::too_many_arguments)]
+fn head_backward(
+    p: &[f32],
+    dy: Mat,
+    q: Mat,
+    k: Mat,
+    v: Mat,
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    ds: &mut [f32],
+    accumulate: bool,
+    scale: f32,
+) {
+    let (t, hd) = (q.rows, q.cols);
+    if !accumulate {
+        dk.iter_mut().for_each(|x| *x = 0.0);
+        dv.iter_mut().for_each(|x| *x = 0.0);
+    }
+    for (r0, rows, keys) in query_blocks(t) {
+        let pb = Mat::block(&p[r0 * t..], rows, keys, t);
+        let dyb = Mat::block(&dy.data[r0 * dy.rs..], rows, hd, dy.rs);
+        let qb = Mat::block(&q.data[r0 * q.rs..], rows, hd, q.rs);
+        let kb = Mat::block(k.data, keys, hd, k.rs);
+        let vb = Mat::block(v.data, keys, hd, v.rs);
+        // dv[..keys] += p_b^T dy_b; ds_b = p_b (dy_b v^T - rowsum(.. p_b)) scale.
+        matmul(dv, hd, pb.t(), dyb, true, Parallelism::None);
+        matmul(ds, keys, dyb, vb.t(), false, Parallelism::None);
+        for (i, drow) in ds[..rows * keys].chunks_exact_mut(keys).enumerate() {
+            let prow = &p[(r0 + i) * t..(r0 + i) * t + keys];
+            let dp = dot(drow, prow);
+            for (d, &pv) in drow.iter_mut().zip(prow) {
+                *d = scale * pv * (*d - dp);
+            }
+        }
+        let dsb = Mat::rows(&ds[..rows * keys], rows, keys);
+        matmul(&mut dq[r0 * hd..], hd, dsb, kb, false, Parallelism::None);
+        matmul(dk, hd, dsb.t(), qb, true, Parallelism::None);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The layer
+
+/// What the forward pass keeps for the backward pass.
+#[derive(Debug)]
+struct Saved {
+    /// Normed input, `n x d`.
+    a: Vec<f32>,
+    /// 1 / rms of the input rows.
+    s1: Vec<f32>,
+    /// Rotated queries, rotated keys and values side by side, `n x (qw + 2 kvw)`.
+    qkv: Vec<f32>,
+    /// Attention probabilities, `batch x heads x t x t`.
+    p: Vec<f32>,
+    /// Attention output before `o_proj`, `n x qw`.
+    y: Vec<f32>,
+    /// The residual stream after attention, `n x d`, its 1 / rms and its normed version.
+    h: Vec<f32>,
+    s2: Vec<f32>,
+    c: Vec<f32>,
+    /// Gate and up projections side by side, `n x 2 ffn`, and `silu(gate) * up`, `n x ffn`.
+    gu: Vec<f32>,
+    m: Vec<f32>,
+}
+
+/// The layer's forward pass over `batch` sequences of `t` positions (`x`: `batch * t x d`).
+fn forward(
+    x: &[f32],
+    packed: &[f32],
+    dims: &LayerDims,
+    t: usize,
+    cos: &[f32],
+    sin: &[f32],
+) -> Result<(Vec<f32>, Saved)> {
+    let w = Weights::split(packed, dims)?;
+    let LayerDims {
+        d,
+        heads,
+        kv_heads,
+        head_dim: hd,
+        ffn: f,
+        eps,
+    } = *dims;
+    let (qw, kvw) = (dims.qw(), dims.kvw());
+    let w3 = qw + 2 * kvw;
+    let n = x.len() / d;
+    let batch = n / t;
+    let rep = heads / kv_heads;
+    let par = threads();
+    let scale = 1.0 / (hd as f32).sqrt();
+    // q, k and v (and gate and up) are consecutive in the packed weights: one product each.
+    let (s_q, s_gu) = dims.offsets();
+    let wqkv = &packed[s_q..s_q + w3 * d];
+    let wgu = &packed[s_gu..s_gu + 2 * f * d];
+
+    let (a, s1) = rms_forward(x, w.ln1, d, eps);
+    let mut qkv = vec![0f32; n * w3];
+    matmul(
+        &mut qkv,
+        w3,
+        Mat::rows(&a, n, d),
+        Mat::rows(wqkv, w3, d).t(),
+        false,
+        par,
+    );
+    rope_in_place(&mut qkv, w3, heads + kv_heads, hd, t, cos, sin, false);
+
+    // One task per (sequence, query head).
+    let mut p = vec![0f32; batch * heads * t * t];
+    let mut y_heads = vec![0f32; batch * heads * t * hd];
+    p.par_chunks_mut(t * t)
+        .zip(y_heads.par_chunks_mut(t * hd))
+        .enumerate()
+        .for_each(|(task, (ps, ys))| {
+            let (bi, h) = (task / heads, task % heads);
+            let j = h / rep;
+            let rows = &qkv[bi * t * w3..];
+            let qb = Mat::block(&rows[h * hd..], t, hd, w3);
+            let kb = Mat::block(&rows[qw + j * hd..], t, hd, w3);
+            let vb = Mat::block(&rows[qw + kvw + j * hd..], t, hd, w3);
+            head_forward(ps, ys, qb, kb, vb, scale);
+        });
+    let mut y = vec![0f32; n * qw];
+    heads_to_rows(&y_heads, &mut y, qw, 0, heads, t, hd);
+    drop(y_heads);
+
+    let mut h = x.to_vec();
+    matmul(
+        &mut h,
+        d,
+        Mat::rows(&y, n, qw),
+        Mat::rows(w.wo, d, qw).t(),
+        true,
+        par,
+    );
+    let (c, s2) = rms_forward(&h, w.ln2, d, eps);
+    let mut gu = vec![0f32; n * 2 * f];
+    matmul(
+        &mut gu,
+        2 * f,
+        Mat::rows(&c, n, d),
+        Mat::rows(wgu, 2 * f, d).t(),
+        false,
+        par,
+    );
+    let mut m = vec![0f32; n * f];
+    m.par_chunks_mut(f * ROW_CHUNK)
+        .zip(gu.par_chunks(2 * f * ROW_CHUNK))
+        .for_each(|(ms, gus)| {
+            for (mr, gur) in ms.chunks_exact_mut(f).zip(gus.chunks_exact(2 * f)) {
+                let (g, u) = gur.split_at(f);
+                for ((m, &g), &u) in mr.iter_mut().zip(g).zip(u) {
+                    *m = g * sigmoid(g) * u;
+                }
+            }
+        });
+    let mut out = h.clone();
+    matmul(
+        &mut out,
+        d,
+        Mat::rows(&m, n, f),
+        Mat::rows(w.wd, d, f).t(),
+        true,
+        par,
+    );
+    let saved = Saved {
+        a,
+        s1,
+        qkv,
+        p,
+        y,
+        h,
+        s2,
+        c,
+        gu,
+        m,
+    };
+    Ok((out, saved))
+}
+
+/// The backward pass: the input's gradient and the packed weights' gradient.
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    x: &[f32],
+    packed: &[f32],
+    dims: &LayerDims,
+    t: usize,
+    cos: &[f32],
+    sin: &[f32],
+    sv: &Saved,
+    dout: &[f32],
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let w = Weights::split(packed, dims)?;
+    let LayerDims {
+        d,
+        heads,
+        kv_heads,
+        head_dim: hd,
+        ffn: f,
+        ..
+    } = *dims;
+    let (qw, kvw) = (dims.qw(), dims.kvw());
+    let w3 = qw + 2 * kvw;
+    let n = x.len() / d;
+    let batch = n / t;
+    let rep = heads / kv_heads;
+    let par = threads();
+    let scale = 1.0 / (hd as f32).sqrt();
+    let (s_q, s_gu) = dims.offsets();
+    let wqkv = &packed[s_q..s_q + w3 * d];
+    let wgu = &packed[s_gu..s_gu + 2 * f * d];
+    let mut dpacked = vec![0f32; dims.packed_len()];
+    let doutm = Mat::rows(dout, n, d);
+
+    // MLP: out = h + down(silu(g) * u).
+    let s_d = s_gu + 2 * f * d;
+    matmul(
+        &mut dpacked[s_d..],
+        f,
+        doutm.t(),
+        Mat::rows(&sv.m, n, f),
+        false,
+        par,
+    );
+    let mut dm = vec![0f32; n * f];
+    matmul(&mut dm, f, doutm, Mat::rows(w.wd, d, f), false, par);
+    let mut dgu = vec![0f32; n * 2 * f];
+    dgu.par_chunks_mut(2 * f * ROW_CHUNK)
+        .zip(dm.par_chunks(f * ROW_CHUNK))
+        .zip(sv.gu.par_chunks(2 * f * ROW_CHUNK))
+        .for_each(|((dgus, dms), gus)| {
+            for ((dgur, dmr), gur) in dgus
+                .chunks_exact_mut(2 * f)
+                .zip(dms.chunks_exact(f))
+                .zip(gus.chunks_exact(2 * f))
+            {
+                let (dg, du) = dgur.split_at_mut(f);
+                let (g, u) = gur.split_at(f);
+                for i in 0..f {
+                    let sg = sigmoid(g[i]);
+                    du[i] = dmr[i] * g[i] * sg;
+                    dg[i] = dmr[i] * u[i] * sg * (1.0 + g[i] * (1.0 - sg));
+                }
+            }
+        });
+    drop(dm);
+    let dgum = Mat::rows(&dgu, n, 2 * f);
+    matmul(
+        &mut dpacked[s_gu..],
+        d,
+        dgum.t(),
+        Mat::rows(&sv.c, n, d),
+        false,
+        par,
+    );
+    let mut dc = vec![0f32; n * d];
+    matmul(&mut dc, d, dgum, Mat::rows(wgu, 2 * f, d), false, par);
+    drop(dgu);
+    let mut dh = dout.to_vec();
+    let g2 = rms_backward(&sv.h, &sv.s2, w.ln2, &dc, &mut dh, d);
+    drop(dc);
+
+    // Attention: h = x + o(attention(rope(q), rope(k), v)).
+    let dhm = Mat::rows(&dh, n, d);
+    let s_o = s_q + w3 * d;
+    matmul(
+        &mut dpacked[s_o..],
+        qw,
+        dhm.t(),
+        Mat::rows(&sv.y, n, qw),
+        false,
+        par,
+    );
+    let mut dy = vec![0f32; n * qw];
+    matmul(&mut dy, qw, dhm, Mat::rows(w.wo, d, qw), false, par);
+    // One task per (sequence, key head) and its `rep` query heads: dq blocks for those heads,
+    // dk and dv blocks accumulated over them.
+    let mut dq_heads = vec![0f32; batch * heads * t * hd];
+    let mut dk_heads = vec![0f32; batch * kv_heads * t * hd];
+    let mut dv_heads = vec![0f32; batch * kv_heads * t * hd];
+    dq_heads
+        .par_chunks_mut(rep * t * hd)
+        .zip(dk_heads.par_chunks_mut(t * hd))
+        .zip(dv_heads.par_chunks_mut(t * hd))
+        .enumerate()
+        .for_each(|(task, ((dqs, dks), dvs))| {
+            let (bi, j) = (task / kv_heads, task % kv_heads);
+            let rows = &sv.qkv[bi * t * w3..];
+            let kb = Mat::block(&rows[qw + j * hd..], t, hd, w3);
+            let vb = Mat::block(&rows[qw + kvw + j * hd..], t, hd, w3);
+            let mut ds = vec![0f32; QB.min(t) * t];
+            for r in 0..rep {
+                let h = j * rep + r;
+                let ps = &sv.p[(bi * heads + h) * t * t..(bi * heads + h + 1) * t * t];
+                let dyb = Mat::block(&dy[bi * t * qw + h * hd..], t, hd, qw);
+                let qb = Mat::block(&rows[h * hd..], t, hd, w3);
+                head_backward(
+                    ps,
+                    dyb,
+                    qb,
+                    kb,
+                    vb,
+                    &mut dqs[r * t * hd..(r + 1) * t * hd],
+                    dks,
+                    dvs,
+                    &mut ds,
+                    r > 0,
+                    scale,
+                );
+            }
+        });
+    drop(dy);
+    let mut dqkv = vec![0f32; n * w3];
+    heads_to_rows(&dq_heads, &mut dqkv, w3, 0, heads, t, hd);
+    heads_to_rows(&dk_heads, &mut dqkv, w3, qw, kv_heads, t, hd);
+    heads_to_rows(&dv_heads, &mut dqkv, w3, qw + kvw, kv_heads, t, hd);
+    drop((dq_heads, dk_heads, dv_heads));
+    rope_in_place(&mut dqkv, w3, heads + kv_heads, hd, t, cos, sin, true);
+    let dqkvm = Mat::rows(&dqkv, n, w3);
+    matmul(
+        &mut dpacked[s_q..],
+        d,
+        dqkvm.t(),
+        Mat::rows(&sv.a, n, d),
+        false,
+        par,
+    );
+    let mut da = vec![0f32; n * d];
+    matmul(&mut da, d, dqkvm, Mat::rows(wqkv, w3, d), false, par);
+    drop(dqkv);
+    let mut dx = dh;
+    let g1 = rms_backward(x, &sv.s1, w.ln1, &da, &mut dx, d);
+    dpacked[..d].copy_from_slice(&g1);
+    dpacked[s_gu - d..s_gu].copy_from_slice(&g2);
+    Ok((dx, dpacked))
+}
+
+/// One decoder layer over `x` (`batch x t x d`, positions `0..t`) with its weights packed in
+/// the order of [`LayerDims::sizes`]; `cos` and `sin` are the rotary tables of those positions
+/// (`t x head_dim / 2`). Differentiable in `x` and in `packed`.
+pub(crate) fn decoder_layer(
+    x: &Tensor,
+    packed: &Tensor,
+    dims: LayerDims,
+    cos: &Tensor,
+    sin: &Tensor,
+) -> Result<Tensor> {
+    let (_, t, d) = x.dims3()?;
+    if d != dims.d
+        || dims.kv_heads == 0
+        || dims.heads % dims.kv_heads != 0
+        || dims.head_dim % 2 != 0
+    {
+        candle_core::bail!("decoder layer: {dims:?} for input {:?}", x.dims());
+    }
+    let half = dims.head_dim / 2;
+    if cos.dims2()? != (t, half) || sin.dims2()? != (t, half) {
+        candle_core::bail!(
+            "decoder layer: rotary tables {:?} for {t} positions",
+            cos.dims()
+        );
+    }
+    let op = LayerOp {
+        dims,
+        t,
+        cos: cos.flatten_all()?.to_vec1()?,
+        sin: sin.flatten_all()?.to_vec1()?,
+        saved: Arc::new(Mutex::new(None)),
+    };
+    x.contiguous()?.apply_op2(&packed.contiguous()?, op)
+}
+
+struct LayerOp {
+    dims: LayerDims,
+    t: usize,
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+    /// The activations of the forward pass, kept (not taken) so that the graph can be
+    /// differentiated more than once; freed with it.
+    saved: Arc<Mutex<Option<Arc<Saved>>>>,
+}
+
+fn tensor_values(t: &Tensor) -> Result<Vec<f32>> {
+    t.detach().flatten_all()?.to_vec1::<f32>()
+}
+
+impl CustomOp2 for LayerOp {
+    fn name(&self) -> &'static str {
+        "fused-decoder-layer"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let packed = f32_slice(s2, l2, self.name())?;
+        let (out, saved) = forward(x, packed, &self.dims, self.t, &self.cos, &self.sin)?;
+        if let Ok(mut slot) = self.saved.lock() {
+            *slot = Some(Arc::new(saved));
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        packed: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let saved = self
+            .saved
+            .lock()
+            .ok()
+            .and_then(|slot| slot.clone())
+            .ok_or_else(|| {
+                candle_core::Error::Msg("fused-decoder-layer: backward before forward".into())
+            })?;
+        let xs = tensor_values(x)?;
+        let ps = tensor_values(packed)?;
+        let dout = tensor_values(grad)?;
+        let (dx, dpacked) = backward(
+            &xs, &ps, &self.dims, self.t, &self.cos, &self.sin, &saved, &dout,
+        )?;
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            Some(Tensor::from_vec(dpacked, packed.shape(), packed.device())?),
+        ))
+    }
+}
