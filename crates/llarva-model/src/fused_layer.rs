@@ -237,18 +237,23 @@ fn rms_forward(x: &[f32], w: &[f32], d: usize, eps: f32) -> (Vec<f32>, Vec<f32>)
     let rows = x.len() / d;
     let mut y = vec![0f32; x.len()];
     let mut s = vec![0f32; rows];
-    y.par_chunks_mut(d * ROW_CHUNK)
-        .zip(s.par_chunks_mut(ROW_CHUNK))
-        .zip(x.par_chunks(d * ROW_CHUNK))
-        .for_each(|((ys, ss), xs)| {
-            for ((yr, sr), xr) in ys.chunks_exact_mut(d).zip(ss).zip(xs.chunks_exact(d)) {
-                let ms = xr.iter().map(|v| v * v).sum::<f32>() / d as f32;
-                *sr = 1.0 / (ms + eps).sqrt();
-                for ((y, &x), &w) in yr.iter_mut().zip(xr).zip(w) {
-                    *y = x * *sr * w;
-                }
+    let body = |((ys, ss), xs): ((&mut [f32], &mut [f32]), &[f32])| {
+        for ((yr, sr), xr) in ys.chunks_exact_mut(d).zip(ss).zip(xs.chunks_exact(d)) {
+            *sr = 1.0 / (dot(xr, xr) / d as f32 + eps).sqrt();
+            for ((y, &x), &w) in yr.iter_mut().zip(xr).zip(w) {
+                *y = x * *sr * w;
             }
-        });
+        }
+    };
+    if rows <= ROW_CHUNK {
+        // A few rows (a decoding step): handing them to the pool costs more than they do.
+        body(((&mut y, &mut s), x));
+    } else {
+        y.par_chunks_mut(d * ROW_CHUNK)
+            .zip(s.par_chunks_mut(ROW_CHUNK))
+            .zip(x.par_chunks(d * ROW_CHUNK))
+            .for_each(body);
+    }
     (y, s)
 }
 
@@ -303,23 +308,28 @@ fn rope_in_place(
 ) {
     let half = hd / 2;
     let sign = if inverse { -1f32 } else { 1.0 };
-    x.par_chunks_mut(stride * ROW_CHUNK)
-        .enumerate()
-        .for_each(|(chunk, rows)| {
-            for (r, row) in rows.chunks_exact_mut(stride).enumerate() {
-                let pos = (chunk * ROW_CHUNK + r) % t;
-                let c = &cos[pos * half..(pos + 1) * half];
-                let s = &sin[pos * half..(pos + 1) * half];
-                for head in row[..heads * hd].chunks_exact_mut(hd) {
-                    let (x1, x2) = head.split_at_mut(half);
-                    for i in 0..half {
-                        let (a, b, si) = (x1[i], x2[i], sign * s[i]);
-                        x1[i] = a * c[i] - b * si;
-                        x2[i] = b * c[i] + a * si;
-                    }
+    let body = |(chunk, rows): (usize, &mut [f32])| {
+        for (r, row) in rows.chunks_exact_mut(stride).enumerate() {
+            let pos = (chunk * ROW_CHUNK + r) % t;
+            let c = &cos[pos * half..(pos + 1) * half];
+            let s = &sin[pos * half..(pos + 1) * half];
+            for head in row[..heads * hd].chunks_exact_mut(hd) {
+                let (x1, x2) = head.split_at_mut(half);
+                for i in 0..half {
+                    let (a, b, si) = (x1[i], x2[i], sign * s[i]);
+                    x1[i] = a * c[i] - b * si;
+                    x2[i] = b * c[i] + a * si;
                 }
             }
-        });
+        }
+    };
+    if x.len() <= stride * ROW_CHUNK {
+        body((0, x));
+    } else {
+        x.par_chunks_mut(stride * ROW_CHUNK)
+            .enumerate()
+            .for_each(body);
+    }
 }
 
 /// `e^x` to about 2e-7 relative for `x` in `[-87, 88]` (clamped outside), in branch-free
@@ -806,20 +816,7 @@ pub(crate) fn decoder_layer(
     sin: &Tensor,
 ) -> Result<Tensor> {
     let (_, t, d) = x.dims3()?;
-    if d != dims.d
-        || dims.kv_heads == 0
-        || dims.heads % dims.kv_heads != 0
-        || dims.head_dim % 2 != 0
-    {
-        candle_core::bail!("decoder layer: {dims:?} for input {:?}", x.dims());
-    }
-    let half = dims.head_dim / 2;
-    if cos.dims2()? != (t, half) || sin.dims2()? != (t, half) {
-        candle_core::bail!(
-            "decoder layer: rotary tables {:?} for {t} positions",
-            cos.dims()
-        );
-    }
+    check(&dims, t, d, cos, sin)?;
     let op = LayerOp {
         dims,
         t,
@@ -828,6 +825,198 @@ pub(crate) fn decoder_layer(
         saved: Arc::new(Mutex::new(None)),
     };
     x.contiguous()?.apply_op2(&packed.contiguous()?, op)
+}
+
+/// [`decoder_layer`] without a backward pass, for a prompt's first pass through a KV cache:
+/// the output and the layer's rotated keys and values (`batch x kv_heads x t x head_dim`
+/// each).
+pub(crate) fn prefill(
+    x: &Tensor,
+    packed: &Tensor,
+    dims: LayerDims,
+    cos: &Tensor,
+    sin: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (b, t, d) = x.dims3()?;
+    check(&dims, t, d, cos, sin)?;
+    let xs = tensor_values(x)?;
+    let ps = tensor_values(packed)?;
+    let cos = cos.flatten_all()?.to_vec1::<f32>()?;
+    let sin = sin.flatten_all()?.to_vec1::<f32>()?;
+    let (out, saved) = forward(&xs, &ps, &dims, t, &cos, &sin)?;
+    let (qw, kvw, hd) = (dims.qw(), dims.kvw(), dims.head_dim);
+    let w3 = qw + 2 * kvw;
+    let mut k = vec![0f32; b * kvw * t];
+    let mut v = vec![0f32; b * kvw * t];
+    for (row, src) in saved.qkv.chunks_exact(w3).enumerate() {
+        let (bi, pos) = (row / t, row % t);
+        for j in 0..dims.kv_heads {
+            let at = ((bi * dims.kv_heads + j) * t + pos) * hd;
+            k[at..at + hd].copy_from_slice(&src[qw + j * hd..qw + (j + 1) * hd]);
+            v[at..at + hd].copy_from_slice(&src[qw + kvw + j * hd..qw + kvw + (j + 1) * hd]);
+        }
+    }
+    let dev = x.device();
+    let shape = (b, dims.kv_heads, t, hd);
+    Ok((
+        Tensor::from_vec(out, x.shape(), dev)?,
+        Tensor::from_vec(k, shape, dev)?,
+        Tensor::from_vec(v, shape, dev)?,
+    ))
+}
+
+fn check(dims: &LayerDims, t: usize, d: usize, cos: &Tensor, sin: &Tensor) -> Result<()> {
+    if d != dims.d
+        || dims.kv_heads == 0
+        || dims.heads % dims.kv_heads != 0
+        || dims.head_dim % 2 != 0
+    {
+        candle_core::bail!("decoder layer: {dims:?} for rows of {d}");
+    }
+    let half = dims.head_dim / 2;
+    if cos.dims2()? != (t, half) || sin.dims2()? != (t, half) {
+        candle_core::bail!(
+            "decoder layer: rotary tables {:?} for {t} positions",
+            cos.dims()
+        );
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// One decoding step
+
+/// A decoder layer's weights, read in place during a decoding step (input norm, q, k, v, o,
+/// post-attention norm, gate, up, down).
+pub(crate) type LayerTensors<'a> = [&'a Tensor; 9];
+
+/// The slices of `tensors` (each contiguous f32 on the CPU) while their read guards live.
+fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> Result<R>) -> Result<R> {
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(guards.len());
+    for (guard, layout) in &guards {
+        match &**guard {
+            candle_core::Storage::Cpu(storage) => {
+                slices.push(f32_slice(storage, layout, "decode")?)
+            }
+            _ => candle_core::bail!("the decoding step runs on the CPU only"),
+        }
+    }
+    f(&slices)
+}
+
+/// `y = W x` for a row-major `W` (`y.len() x x.len()`); rows split over the thread pool when
+/// there are enough of them to pay for the hand-off.
+fn matvec(y: &mut [f32], w: &[f32], x: &[f32]) {
+    let n = x.len();
+    let rows = |(c, ys): (usize, &mut [f32])| {
+        for (i, y) in ys.iter_mut().enumerate() {
+            let row = c * MATVEC_ROWS + i;
+            *y = dot(&w[row * n..(row + 1) * n], x);
+        }
+    };
+    if y.len() * n < 1 << 17 {
+        rows((0, y));
+    } else {
+        y.par_chunks_mut(MATVEC_ROWS).enumerate().for_each(rows);
+    }
+}
+
+/// Rows per task of a parallel [`matvec`].
+const MATVEC_ROWS: usize = 64;
+
+/// The first half of a layer's step for one new token `x` (`d` values) at position `pos`
+/// of the tables: the residual input, the rotated query, and the rotated key and value
+/// (`kv_heads x head_dim` each) to append to the cache.
+pub(crate) fn decode_qkv(
+    x: &[f32],
+    weights: &LayerTensors,
+    dims: &LayerDims,
+    cos: &[f32],
+    sin: &[f32],
+) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+    let (qw, kvw, hd) = (dims.qw(), dims.kvw(), dims.head_dim);
+    with_slices(&weights[..4], |w| {
+        let (a, _) = rms_forward(x, w[0], dims.d, dims.eps);
+        let mut q = vec![0f32; qw];
+        let mut k = vec![0f32; kvw];
+        let mut v = vec![0f32; kvw];
+        matvec(&mut q, w[1], &a);
+        matvec(&mut k, w[2], &a);
+        matvec(&mut v, w[3], &a);
+        rope_in_place(&mut q, qw, dims.heads, hd, 1, cos, sin, false);
+        rope_in_place(&mut k, kvw, dims.kv_heads, hd, 1, cos, sin, false);
+        Ok((q, k, v))
+    })
+}
+
+/// The second half of a layer's step: attention of `q` over the cached keys and values
+/// (`1 x kv_heads x len x head_dim` views, the new token's included), then the output
+/// projection, the MLP and both residuals. Returns the layer's output (`d` values).
+pub(crate) fn decode_rest(
+    x: &[f32],
+    q: &[f32],
+    weights: &LayerTensors,
+    dims: &LayerDims,
+    keys: &Tensor,
+    values: &Tensor,
+) -> Result<Vec<f32>> {
+    let (d, hd, f) = (dims.d, dims.head_dim, dims.ffn);
+    let rep = dims.heads / dims.kv_heads;
+    let (_, kvh, len, _) = keys.dims4()?;
+    let (ks, kl) = keys.storage_and_layout();
+    let (vs, vl) = values.storage_and_layout();
+    let (
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(kd)),
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(vd)),
+    ) = (&*ks, &*vs)
+    else {
+        candle_core::bail!("the decoding step reads an f32 CPU cache only");
+    };
+    let (kst, vst) = (kl.stride(), vl.stride());
+    if kvh != dims.kv_heads || kst[3] != 1 || vst[3] != 1 || kst[2] != hd || vst[2] != hd {
+        candle_core::bail!("decoding step: a cache of {:?} for {dims:?}", keys.dims());
+    }
+    let scale = 1.0 / (hd as f32).sqrt();
+    let mut y = vec![0f32; dims.qw()];
+    y.chunks_mut(hd)
+        .enumerate()
+        .try_for_each(|(h, yh)| -> Result<()> {
+            let j = h / rep;
+            let k0 = kl.start_offset() + j * kst[1];
+            let v0 = vl.start_offset() + j * vst[1];
+            let kb = kd.get(k0..k0 + len * hd).ok_or_else(|| {
+                candle_core::Error::Msg("decoding step: cache out of bounds".into())
+            })?;
+            let vb = vd.get(v0..v0 + len * hd).ok_or_else(|| {
+                candle_core::Error::Msg("decoding step: cache out of bounds".into())
+            })?;
+            let qh = &q[h * hd..(h + 1) * hd];
+            let mut p: Vec<f32> = kb.chunks_exact(hd).map(|kr| dot(qh, kr)).collect();
+            softmax_prefix(&mut p, len, scale);
+            for (&pj, vr) in p.iter().zip(vb.chunks_exact(hd)) {
+                yh.iter_mut().zip(vr).for_each(|(a, b)| *a += pj * b);
+            }
+            Ok(())
+        })?;
+    drop((ks, vs));
+    with_slices(&weights[4..], |w| {
+        let mut h = vec![0f32; d];
+        matvec(&mut h, w[0], &y);
+        h.iter_mut().zip(x).for_each(|(h, x)| *h += x);
+        let (c, _) = rms_forward(&h, w[1], d, dims.eps);
+        let mut g = vec![0f32; f];
+        let mut u = vec![0f32; f];
+        matvec(&mut g, w[2], &c);
+        matvec(&mut u, w[3], &c);
+        g.iter_mut()
+            .zip(&u)
+            .for_each(|(g, u)| *g = *g * sigmoid(*g) * u);
+        let mut out = vec![0f32; d];
+        matvec(&mut out, w[4], &g);
+        out.iter_mut().zip(&h).for_each(|(o, h)| *o += h);
+        Ok(out)
+    })
 }
 
 struct LayerOp {

@@ -184,6 +184,14 @@ impl Rotary {
         })
     }
 
+    /// The tables' rows of position `pos`, `head_dim / 2` values each.
+    fn at(&self, pos: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        if pos >= self.cos.dim(0)? {
+            candle_core::bail!("position {pos} exceeds max_position_embeddings");
+        }
+        Ok((self.cos.get(pos)?.to_vec1()?, self.sin.get(pos)?.to_vec1()?))
+    }
+
     /// The tables of positions `0..seq`, `seq x head_dim / 2` each.
     fn tables(&self, seq: usize) -> Result<(Tensor, Tensor)> {
         let max = self.cos.dim(0)?;
@@ -437,6 +445,75 @@ impl DecoderLayer {
         Ok(Some(Tensor::cat(&parts, 0)?))
     }
 
+    /// Whether the layer can run as one op: no Linear carries an adapter or a bias.
+    fn packed_ready(&self) -> bool {
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        [
+            &a.q_proj,
+            &a.k_proj,
+            &a.v_proj,
+            &a.o_proj,
+            &m.gate_proj,
+            &m.up_proj,
+            &m.down_proj,
+        ]
+        .iter()
+        .all(|l| l.lora().is_none() && l.bias().is_none() && l.weight().is_contiguous())
+    }
+
+    fn dims(&self) -> Result<crate::fused_layer::LayerDims> {
+        let a = &self.self_attn;
+        Ok(crate::fused_layer::LayerDims {
+            d: a.q_proj.weight().dim(1)?,
+            heads: a.heads,
+            kv_heads: a.kv_heads,
+            head_dim: a.head_dim,
+            ffn: self.mlp.gate_proj.weight().dim(0)?,
+            eps: self.input_layernorm.eps() as f32,
+        })
+    }
+
+    /// One new token (`1 x 1 x d`) through the layer with the weights read in place
+    /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), its key and value appended to
+    /// the cache.
+    fn decode_step(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        cache: Option<CacheSlot>,
+    ) -> Result<Tensor> {
+        let Some(CacheSlot::Buffers(slot)) = cache else {
+            candle_core::bail!("a decoding step needs the preallocated cache");
+        };
+        let dims = self.dims()?;
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        let weights = [
+            self.input_layernorm.weight(),
+            a.q_proj.weight(),
+            a.k_proj.weight(),
+            a.v_proj.weight(),
+            a.o_proj.weight(),
+            self.post_attention_layernorm.weight(),
+            m.gate_proj.weight(),
+            m.up_proj.weight(),
+            m.down_proj.weight(),
+        ];
+        let (cos, sin) = rotary.at(offset)?;
+        let xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let (q, k, v) = crate::fused_layer::decode_qkv(&xs, &weights, &dims, &cos, &sin)?;
+        let shape = (1, dims.kv_heads, 1, dims.head_dim);
+        let (keys, values) = LayerCache::append(
+            slot,
+            &Tensor::from_vec(k, shape, x.device())?,
+            &Tensor::from_vec(v, shape, x.device())?,
+        )?;
+        let out = crate::fused_layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values)?;
+        Tensor::from_vec(out, x.shape(), x.device())
+    }
+
     fn forward(
         &self,
         x: &Tensor,
@@ -445,7 +522,22 @@ impl DecoderLayer {
         cache: Option<CacheSlot>,
         path: Path,
     ) -> Result<Tensor> {
-        if path == Path::Train(Kernels::Layer) && cache.is_none() && offset == 0 {
+        // The whole-layer op: for training passes without a cache, and for a prompt's first
+        // pass through a cache (the prefill; later tokens take the per-op path).
+        let whole = match (&cache, path) {
+            (None, Path::Train(Kernels::Layer)) => offset == 0,
+            (Some(CacheSlot::Buffers(slot)), Path::Inference) => {
+                offset == 0 && slot.as_ref().is_none_or(|c| c.len == 0)
+            }
+            _ => false,
+        };
+        if let (Some(CacheSlot::Buffers(slot)), Path::Inference) = (&cache, path) {
+            let cached = slot.as_ref().map_or(0, |c| c.len);
+            if cached > 0 && x.dims3()?.0 == 1 && x.dims3()?.1 == 1 && self.packed_ready() {
+                return self.decode_step(x, rotary, offset, cache);
+            }
+        }
+        if whole {
             if let Some(packed) = self.packed()? {
                 let a = &self.self_attn;
                 let t = x.dim(1)?;
@@ -458,7 +550,15 @@ impl DecoderLayer {
                     eps: self.input_layernorm.eps() as f32,
                 };
                 let (cos, sin) = rotary.tables(t)?;
-                return crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin);
+                return match cache {
+                    Some(CacheSlot::Buffers(slot)) => {
+                        let (out, k, v) =
+                            crate::fused_layer::prefill(x, &packed, dims, &cos, &sin)?;
+                        LayerCache::append(slot, &k, &v)?;
+                        Ok(out)
+                    }
+                    _ => crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin),
+                };
             }
         }
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
