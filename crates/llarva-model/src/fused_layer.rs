@@ -67,16 +67,45 @@ impl LayerDims {
     }
 }
 
-/// The layer's norms and the weights not fused with a neighbour, as slices of the packed
-/// vector (q, k, v and gate, up are read together through [`LayerDims::offsets`]).
+/// The layer's weights as nine slices (input norm, q, k, v, o, post-attention norm, gate, up,
+/// down; each Linear `out x in`, row-major): parts of the packed vector, or the weight
+/// tensors' own storage.
 struct Weights<'a> {
     ln1: &'a [f32],
+    wq: &'a [f32],
+    wk: &'a [f32],
+    wv: &'a [f32],
     wo: &'a [f32],
     ln2: &'a [f32],
+    wg: &'a [f32],
+    wu: &'a [f32],
     wd: &'a [f32],
 }
 
 impl<'a> Weights<'a> {
+    /// The nine slices of `parts`, checked against the layer's sizes.
+    fn new(parts: &[&'a [f32]], dims: &LayerDims) -> Result<Weights<'a>> {
+        let sizes = dims.sizes();
+        if parts.len() != 9 || parts.iter().zip(sizes).any(|(p, n)| p.len() != n) {
+            candle_core::bail!(
+                "decoder layer: weights of {:?} for a layer of {sizes:?}",
+                parts.iter().map(|p| p.len()).collect::<Vec<_>>()
+            );
+        }
+        Ok(Weights {
+            ln1: parts[0],
+            wq: parts[1],
+            wk: parts[2],
+            wv: parts[3],
+            wo: parts[4],
+            ln2: parts[5],
+            wg: parts[6],
+            wu: parts[7],
+            wd: parts[8],
+        })
+    }
+
+    /// The slices of the packed vector.
     fn split(packed: &'a [f32], dims: &LayerDims) -> Result<Weights<'a>> {
         if packed.len() != dims.packed_len() {
             candle_core::bail!(
@@ -85,18 +114,14 @@ impl<'a> Weights<'a> {
                 dims.packed_len()
             );
         }
-        let sizes = dims.sizes();
-        let mut starts = [0usize; 9];
-        for i in 1..9 {
-            starts[i] = starts[i - 1] + sizes[i - 1];
+        let mut parts = Vec::with_capacity(9);
+        let mut rest = packed;
+        for n in dims.sizes() {
+            let (head, tail) = rest.split_at(n);
+            parts.push(head);
+            rest = tail;
         }
-        let part = |i: usize| &packed[starts[i]..starts[i] + sizes[i]];
-        Ok(Weights {
-            ln1: part(0),
-            wo: part(4),
-            ln2: part(5),
-            wd: part(8),
-        })
+        Weights::new(&parts, dims)
     }
 }
 
@@ -536,13 +561,12 @@ struct Saved {
 /// The layer's forward pass over `batch` sequences of `t` positions (`x`: `batch * t x d`).
 fn forward(
     x: &[f32],
-    packed: &[f32],
+    w: &Weights,
     dims: &LayerDims,
     t: usize,
     cos: &[f32],
     sin: &[f32],
 ) -> Result<(Vec<f32>, Saved)> {
-    let w = Weights::split(packed, dims)?;
     let LayerDims {
         d,
         heads,
@@ -554,25 +578,31 @@ fn forward(
     let (qw, kvw) = (dims.qw(), dims.kvw());
     let w3 = qw + 2 * kvw;
     let n = x.len() / d;
+    if n % t != 0 || x.len() % d != 0 {
+        candle_core::bail!(
+            "decoder layer: {} values for rows of {d} in sequences of {t}",
+            x.len()
+        );
+    }
     let batch = n / t;
     let rep = heads / kv_heads;
     let par = threads();
     let scale = 1.0 / (hd as f32).sqrt();
-    // q, k and v (and gate and up) are consecutive in the packed weights: one product each.
-    let (s_q, s_gu) = dims.offsets();
-    let wqkv = &packed[s_q..s_q + w3 * d];
-    let wgu = &packed[s_gu..s_gu + 2 * f * d];
 
     let (a, s1) = rms_forward(x, w.ln1, d, eps);
+    // q, k and v side by side in one buffer (rows of `w3`), gate and up likewise.
     let mut qkv = vec![0f32; n * w3];
-    matmul(
-        &mut qkv,
-        w3,
-        Mat::rows(&a, n, d),
-        Mat::rows(wqkv, w3, d).t(),
-        false,
-        par,
-    );
+    let am = Mat::rows(&a, n, d);
+    for (col, wm, rows) in [(0, w.wq, qw), (qw, w.wk, kvw), (qw + kvw, w.wv, kvw)] {
+        matmul(
+            &mut qkv[col..],
+            w3,
+            am,
+            Mat::rows(wm, rows, d).t(),
+            false,
+            par,
+        );
+    }
     rope_in_place(&mut qkv, w3, heads + kv_heads, hd, t, cos, sin, false);
 
     // One task per (sequence, query head).
@@ -605,14 +635,17 @@ fn forward(
     );
     let (c, s2) = rms_forward(&h, w.ln2, d, eps);
     let mut gu = vec![0f32; n * 2 * f];
-    matmul(
-        &mut gu,
-        2 * f,
-        Mat::rows(&c, n, d),
-        Mat::rows(wgu, 2 * f, d).t(),
-        false,
-        par,
-    );
+    let cm = Mat::rows(&c, n, d);
+    for (col, wm) in [(0, w.wg), (f, w.wu)] {
+        matmul(
+            &mut gu[col..],
+            2 * f,
+            cm,
+            Mat::rows(wm, f, d).t(),
+            false,
+            par,
+        );
+    }
     let mut m = vec![0f32; n * f];
     m.par_chunks_mut(f * ROW_CHUNK)
         .zip(gu.par_chunks(2 * f * ROW_CHUNK))
@@ -827,12 +860,12 @@ pub(crate) fn decoder_layer(
     x.contiguous()?.apply_op2(&packed.contiguous()?, op)
 }
 
-/// [`decoder_layer`] without a backward pass, for a prompt's first pass through a KV cache:
-/// the output and the layer's rotated keys and values (`batch x kv_heads x t x head_dim`
-/// each).
+/// [`decoder_layer`] without a backward pass, for a prompt's first pass through a KV cache,
+/// its weights read in place: the output and the layer's rotated keys and values (`batch x
+/// kv_heads x t x head_dim` each).
 pub(crate) fn prefill(
     x: &Tensor,
-    packed: &Tensor,
+    weights: &LayerTensors,
     dims: LayerDims,
     cos: &Tensor,
     sin: &Tensor,
@@ -840,10 +873,11 @@ pub(crate) fn prefill(
     let (b, t, d) = x.dims3()?;
     check(&dims, t, d, cos, sin)?;
     let xs = tensor_values(x)?;
-    let ps = tensor_values(packed)?;
     let cos = cos.flatten_all()?.to_vec1::<f32>()?;
     let sin = sin.flatten_all()?.to_vec1::<f32>()?;
-    let (out, saved) = forward(&xs, &ps, &dims, t, &cos, &sin)?;
+    let (out, saved) = with_slices(weights, |parts| {
+        forward(&xs, &Weights::new(parts, &dims)?, &dims, t, &cos, &sin)
+    })?;
     let (qw, kvw, hd) = (dims.qw(), dims.kvw(), dims.head_dim);
     let w3 = qw + 2 * kvw;
     let mut k = vec![0f32; b * kvw * t];
@@ -1047,7 +1081,8 @@ impl CustomOp2 for LayerOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, self.name())?;
         let packed = f32_slice(s2, l2, self.name())?;
-        let (out, saved) = forward(x, packed, &self.dims, self.t, &self.cos, &self.sin)?;
+        let w = Weights::split(packed, &self.dims)?;
+        let (out, saved) = forward(x, &w, &self.dims, self.t, &self.cos, &self.sin)?;
         if let Ok(mut slot) = self.saved.lock() {
             *slot = Some(Arc::new(saved));
         }

@@ -417,35 +417,19 @@ impl DecoderLayer {
     /// The layer's weights packed for [`crate::fused_layer::decoder_layer`], when it can run
     /// as one op: no Linear carries an adapter or a bias.
     fn packed(&self) -> Result<Option<Tensor>> {
-        let a = &self.self_attn;
-        let m = &self.mlp;
-        let linears = [
-            &a.q_proj,
-            &a.k_proj,
-            &a.v_proj,
-            &a.o_proj,
-            &m.gate_proj,
-            &m.up_proj,
-            &m.down_proj,
-        ];
-        if linears
-            .iter()
-            .any(|l| l.lora().is_some() || l.bias().is_some())
-        {
+        if !self.packed_ready() {
             return Ok(None);
         }
-        let mut parts = vec![self.input_layernorm.weight().clone()];
-        for l in &linears[..4] {
-            parts.push(l.weight().flatten_all()?);
-        }
-        parts.push(self.post_attention_layernorm.weight().clone());
-        for l in &linears[4..] {
-            parts.push(l.weight().flatten_all()?);
-        }
+        let parts = self
+            .weight_tensors()
+            .iter()
+            .map(|w| w.flatten_all())
+            .collect::<Result<Vec<_>>>()?;
         Ok(Some(Tensor::cat(&parts, 0)?))
     }
 
-    /// Whether the layer can run as one op: no Linear carries an adapter or a bias.
+    /// Whether the layer can run as one op: no Linear carries an adapter or a bias, and every
+    /// weight is contiguous.
     fn packed_ready(&self) -> bool {
         let a = &self.self_attn;
         let m = &self.mlp;
@@ -474,6 +458,36 @@ impl DecoderLayer {
         })
     }
 
+    /// The nine weights the whole-layer op reads, in its order.
+    fn weight_tensors(&self) -> crate::fused_layer::LayerTensors<'_> {
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        [
+            self.input_layernorm.weight(),
+            a.q_proj.weight(),
+            a.k_proj.weight(),
+            a.v_proj.weight(),
+            a.o_proj.weight(),
+            self.post_attention_layernorm.weight(),
+            m.gate_proj.weight(),
+            m.up_proj.weight(),
+            m.down_proj.weight(),
+        ]
+    }
+
+    /// A prompt (`batch x t x d`, positions from 0) through the layer as one op, its keys and
+    /// values written to the empty cache.
+    fn prefill(&self, x: &Tensor, rotary: &Rotary, cache: Option<CacheSlot>) -> Result<Tensor> {
+        let Some(CacheSlot::Buffers(slot)) = cache else {
+            candle_core::bail!("a prefill needs the preallocated cache");
+        };
+        let (cos, sin) = rotary.tables(x.dim(1)?)?;
+        let (out, k, v) =
+            crate::fused_layer::prefill(x, &self.weight_tensors(), self.dims()?, &cos, &sin)?;
+        LayerCache::append(slot, &k, &v)?;
+        Ok(out)
+    }
+
     /// One new token (`1 x 1 x d`) through the layer with the weights read in place
     /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), its key and value appended to
     /// the cache.
@@ -488,19 +502,7 @@ impl DecoderLayer {
             candle_core::bail!("a decoding step needs the preallocated cache");
         };
         let dims = self.dims()?;
-        let a = &self.self_attn;
-        let m = &self.mlp;
-        let weights = [
-            self.input_layernorm.weight(),
-            a.q_proj.weight(),
-            a.k_proj.weight(),
-            a.v_proj.weight(),
-            a.o_proj.weight(),
-            self.post_attention_layernorm.weight(),
-            m.gate_proj.weight(),
-            m.up_proj.weight(),
-            m.down_proj.weight(),
-        ];
+        let weights = self.weight_tensors();
         let (cos, sin) = rotary.at(offset)?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let (q, k, v) = crate::fused_layer::decode_qkv(&xs, &weights, &dims, &cos, &sin)?;
@@ -524,17 +526,17 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         // The whole-layer op: for training passes without a cache, and for a prompt's first
         // pass through a cache (the prefill; later tokens take the per-op path).
-        let whole = match (&cache, path) {
-            (None, Path::Train(Kernels::Layer)) => offset == 0,
-            (Some(CacheSlot::Buffers(slot)), Path::Inference) => {
-                offset == 0 && slot.as_ref().is_none_or(|c| c.len == 0)
-            }
-            _ => false,
-        };
+        let whole = cache.is_none() && offset == 0 && path == Path::Train(Kernels::Layer);
         if let (Some(CacheSlot::Buffers(slot)), Path::Inference) = (&cache, path) {
             let cached = slot.as_ref().map_or(0, |c| c.len);
-            if cached > 0 && x.dims3()?.0 == 1 && x.dims3()?.1 == 1 && self.packed_ready() {
-                return self.decode_step(x, rotary, offset, cache);
+            let (b, t, _) = x.dims3()?;
+            if self.packed_ready() {
+                if cached > 0 && b == 1 && t == 1 {
+                    return self.decode_step(x, rotary, offset, cache);
+                }
+                if cached == 0 && offset == 0 {
+                    return self.prefill(x, rotary, cache);
+                }
             }
         }
         if whole {
@@ -550,15 +552,7 @@ impl DecoderLayer {
                     eps: self.input_layernorm.eps() as f32,
                 };
                 let (cos, sin) = rotary.tables(t)?;
-                return match cache {
-                    Some(CacheSlot::Buffers(slot)) => {
-                        let (out, k, v) =
-                            crate::fused_layer::prefill(x, &packed, dims, &cos, &sin)?;
-                        LayerCache::append(slot, &k, &v)?;
-                        Ok(out)
-                    }
-                    _ => crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin),
-                };
+                return crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin);
             }
         }
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
