@@ -50,7 +50,8 @@ fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<LoraSource<'a>
 pub(crate) enum Path {
     /// Differentiable, with the given kernels.
     Train(Kernels),
-    /// candle's fused RMSNorm and RoPE (no backward) and the fused attention: generation.
+    /// The fastest kernels for generation: the whole-layer op where the layer allows, else
+    /// candle's fused RMSNorm and RoPE (no backward) and the fused attention.
     Inference,
 }
 
@@ -526,7 +527,9 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         // The whole-layer op: for training passes without a cache, and for a prompt's first
         // pass through a cache (the prefill; later tokens take the per-op path).
-        let whole = cache.is_none() && offset == 0 && path == Path::Train(Kernels::Layer);
+        let whole = cache.is_none()
+            && offset == 0
+            && matches!(path, Path::Train(Kernels::Layer) | Path::Inference);
         if let (Some(CacheSlot::Buffers(slot)), Path::Inference) = (&cache, path) {
             let cached = slot.as_ref().map_or(0, |c| c.len);
             let (b, t, _) = x.dims3()?;
@@ -683,8 +686,11 @@ impl Llama {
         self.run(x, cache, Path::Train(self.kernels))
     }
 
-    /// [`Llama::forward_embeds`] with candle's fused RMSNorm and RoPE kernels and the fused
-    /// attention: the same values (to about 1e-5), faster, but gradients stop. For generation.
+    /// [`Llama::forward_embeds`] on the fastest path whatever [`Llama::kernels`] says: the
+    /// whole-layer op for layers without adapters or biases (the prompt's prefill, and one
+    /// token at a time after it, reading the weights and the cache in place), else candle's
+    /// fused RMSNorm and RoPE kernels and the fused attention, where gradients stop. The same
+    /// values to about 1e-5. For generation.
     ///
     /// # Errors
     /// As [`Llama::forward_embeds`].
