@@ -93,6 +93,34 @@ pub struct TrainingFigure {
     pub share_of_peak: f64,
 }
 
+impl TrainingFigure {
+    /// The figure of step times `times` (ms) of `batch` sequences with `supervised` answer
+    /// positions each and `flops` per step, against a matmul peak of `peak` GFLOP/s.
+    fn from_times(
+        kernels: Kernels,
+        config: &BenchConfig,
+        batch: usize,
+        supervised: usize,
+        mut times: Vec<f64>,
+        flops: f64,
+        peak: f64,
+    ) -> TrainingFigure {
+        let steps = times.len();
+        let step_ms = median(&mut times);
+        TrainingFigure {
+            kernels,
+            positions: config.train_positions,
+            batch,
+            supervised,
+            steps,
+            step_ms,
+            samples_per_s: batch as f64 / (step_ms * 1e-3),
+            flops_per_step: flops,
+            share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
+        }
+    }
+}
+
 /// Latency of one predict case.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PredictFigure {
@@ -343,20 +371,17 @@ pub fn training(
     }
     Ok(runs
         .into_iter()
-        .map(|(kernels, model, batch, _, mut times)| {
-            let step_ms = median(&mut times);
+        .map(|(kernels, model, batch, _, times)| {
             let flops = training_flops(model.config(), &batch);
-            TrainingFigure {
+            TrainingFigure::from_times(
                 kernels,
-                positions: config.train_positions,
-                batch: batch.len(),
-                supervised: batch[0].answer.len(),
-                steps,
-                step_ms,
-                samples_per_s: batch.len() as f64 / (step_ms * 1e-3),
-                flops_per_step: flops,
-                share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
-            }
+                config,
+                batch.len(),
+                batch[0].answer.len(),
+                times,
+                flops,
+                peak,
+            )
         })
         .collect())
 }
@@ -479,19 +504,16 @@ pub fn decoder_training(
     let flops = 6.0 * macs as f64;
     Ok(runs
         .into_iter()
-        .map(|(kernels, _, _, mut times)| {
-            let step_ms = median(&mut times);
-            TrainingFigure {
+        .map(|(kernels, _, _, times)| {
+            TrainingFigure::from_times(
                 kernels,
-                positions: config.train_positions,
-                batch: batch.len(),
-                supervised: DECODER_SUPERVISED,
-                steps,
-                step_ms,
-                samples_per_s: batch.len() as f64 / (step_ms * 1e-3),
-                flops_per_step: flops,
-                share_of_peak: flops / (step_ms * 1e-3) / (peak * 1e9),
-            }
+                config,
+                batch.len(),
+                DECODER_SUPERVISED,
+                times,
+                flops,
+                peak,
+            )
         })
         .collect())
 }
