@@ -36,6 +36,30 @@ pub enum Kernels {
 use crate::layers::Activation;
 use crate::softmax::{f32_slice, SoftmaxBackward};
 
+/// What an op's forward pass keeps for its backward pass. Kept, not taken, so that a graph can
+/// be differentiated more than once; freed with the graph.
+#[derive(Debug)]
+pub(crate) struct Kept<T>(Mutex<Option<Arc<T>>>);
+
+impl<T> Kept<T> {
+    pub(crate) fn new() -> Kept<T> {
+        Kept(Mutex::new(None))
+    }
+
+    pub(crate) fn keep(&self, value: T) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(Arc::new(value));
+    }
+
+    /// The kept value, or an error naming `op` when its forward pass has not run.
+    pub(crate) fn get(&self, op: &str) -> Result<Arc<T>> {
+        self.0
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{op}: backward before forward")))
+    }
+}
+
 /// A tensor's f32 values as a vector (one copy).
 fn values(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
@@ -310,7 +334,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -
         AttentionOp {
             scale: scale as f32,
             causal,
-            probs: Arc::new(Mutex::new(None)),
+            probs: Arc::new(Kept::new()),
         },
     )
 }
@@ -320,7 +344,7 @@ struct AttentionOp {
     scale: f32,
     causal: bool,
     /// The probabilities of the forward pass, `(batch * kv_heads) x (rep * t) x kv`.
-    probs: Arc<Mutex<Option<Tensor>>>,
+    probs: Arc<Kept<Tensor>>,
 }
 
 /// `softmax(scale * s)` per row of `kv` in place, rows cycling through `t` queries when
@@ -442,9 +466,7 @@ impl CustomOp3 for AttentionOp {
             let y = values(&p.matmul(&vt)?)?;
             (p, y)
         };
-        if let Ok(mut slot) = self.probs.lock() {
-            *slot = Some(p);
-        }
+        self.probs.keep(p);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -456,15 +478,7 @@ impl CustomOp3 for AttentionOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        // Kept (not taken), so the graph can be differentiated more than once; freed with it.
-        let p = self
-            .probs
-            .lock()
-            .ok()
-            .and_then(|slot| slot.clone())
-            .ok_or_else(|| {
-                candle_core::Error::Msg("fused-attention: backward before forward".into())
-            })?;
+        let p = self.probs.get(self.name())?;
         let (groups, rows, kv) = p.dims3()?;
         let d = q.dim(3)?;
         let qg = q.detach().reshape((groups, rows, d))?;

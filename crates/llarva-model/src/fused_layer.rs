@@ -15,12 +15,11 @@
 //! two-input custom op and every gradient reaches `backward()` as with any other op.
 //! [`crate::Kernels::Layer`] selects it; layers with LoRA adapters or biases use the per-op
 //! kernels. The tests compare values and gradients with the plain-op reference.
-use std::sync::{Arc, Mutex};
-
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use crate::fused::Kept;
 use crate::softmax::f32_slice;
 
 /// The dimensions of one decoder layer.
@@ -855,7 +854,7 @@ pub(crate) fn decoder_layer(
         t,
         cos: cos.flatten_all()?.to_vec1()?,
         sin: sin.flatten_all()?.to_vec1()?,
-        saved: Arc::new(Mutex::new(None)),
+        saved: Kept::new(),
     };
     x.contiguous()?.apply_op2(&packed.contiguous()?, op)
 }
@@ -1058,9 +1057,8 @@ struct LayerOp {
     t: usize,
     cos: Vec<f32>,
     sin: Vec<f32>,
-    /// The activations of the forward pass, kept (not taken) so that the graph can be
-    /// differentiated more than once; freed with it.
-    saved: Arc<Mutex<Option<Arc<Saved>>>>,
+    /// The activations of the forward pass.
+    saved: Kept<Saved>,
 }
 
 fn tensor_values(t: &Tensor) -> Result<Vec<f32>> {
@@ -1083,9 +1081,7 @@ impl CustomOp2 for LayerOp {
         let packed = f32_slice(s2, l2, self.name())?;
         let w = Weights::split(packed, &self.dims)?;
         let (out, saved) = forward(x, &w, &self.dims, self.t, &self.cos, &self.sin)?;
-        if let Ok(mut slot) = self.saved.lock() {
-            *slot = Some(Arc::new(saved));
-        }
+        self.saved.keep(saved);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -1096,14 +1092,7 @@ impl CustomOp2 for LayerOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let saved = self
-            .saved
-            .lock()
-            .ok()
-            .and_then(|slot| slot.clone())
-            .ok_or_else(|| {
-                candle_core::Error::Msg("fused-decoder-layer: backward before forward".into())
-            })?;
+        let saved = self.saved.get(self.name())?;
         let xs = tensor_values(x)?;
         let ps = tensor_values(packed)?;
         let dout = tensor_values(grad)?;
