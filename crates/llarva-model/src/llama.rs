@@ -187,24 +187,12 @@ impl Rotary {
 
     /// The tables' rows of position `pos`, `head_dim / 2` values each.
     fn at(&self, pos: usize) -> Result<(Vec<f32>, Vec<f32>)> {
-        if pos >= self.cos.dim(0)? {
-            candle_core::bail!("position {pos} exceeds max_position_embeddings");
-        }
-        Ok((self.cos.get(pos)?.to_vec1()?, self.sin.get(pos)?.to_vec1()?))
+        let (cos, sin) = self.tables(pos, 1)?;
+        Ok((cos.flatten_all()?.to_vec1()?, sin.flatten_all()?.to_vec1()?))
     }
 
-    /// The tables of positions `0..seq`, `seq x head_dim / 2` each.
-    fn tables(&self, seq: usize) -> Result<(Tensor, Tensor)> {
-        let max = self.cos.dim(0)?;
-        if seq > max {
-            candle_core::bail!("sequence of {seq} positions exceeds max_position_embeddings {max}");
-        }
-        Ok((self.cos.narrow(0, 0, seq)?, self.sin.narrow(0, 0, seq)?))
-    }
-
-    /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`.
-    fn apply(&self, x: &Tensor, offset: usize, path: Path) -> Result<Tensor> {
-        let seq = x.dim(2)?;
+    /// The tables of positions `offset..offset + seq`, `seq x head_dim / 2` each.
+    fn tables(&self, offset: usize, seq: usize) -> Result<(Tensor, Tensor)> {
         let max = self.cos.dim(0)?;
         if offset + seq > max {
             candle_core::bail!(
@@ -212,8 +200,15 @@ impl Rotary {
                 offset + seq
             );
         }
-        let cos = self.cos.narrow(0, offset, seq)?;
-        let sin = self.sin.narrow(0, offset, seq)?;
+        Ok((
+            self.cos.narrow(0, offset, seq)?,
+            self.sin.narrow(0, offset, seq)?,
+        ))
+    }
+
+    /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`.
+    fn apply(&self, x: &Tensor, offset: usize, path: Path) -> Result<Tensor> {
+        let (cos, sin) = self.tables(offset, x.dim(2)?)?;
         match path {
             Path::Inference => candle_nn::rotary_emb::rope(
                 &x.contiguous()?,
@@ -415,18 +410,15 @@ impl DecoderLayer {
         })
     }
 
-    /// The layer's weights packed for [`crate::fused_layer::decoder_layer`], when it can run
-    /// as one op: no Linear carries an adapter or a bias.
-    fn packed(&self) -> Result<Option<Tensor>> {
-        if !self.packed_ready() {
-            return Ok(None);
-        }
+    /// The layer's weights packed for [`crate::fused_layer::decoder_layer`] (for a layer that
+    /// [`DecoderLayer::packed_ready`] accepts).
+    fn packed(&self) -> Result<Tensor> {
         let parts = self
             .weight_tensors()
             .iter()
             .map(|w| w.flatten_all())
             .collect::<Result<Vec<_>>>()?;
-        Ok(Some(Tensor::cat(&parts, 0)?))
+        Tensor::cat(&parts, 0)
     }
 
     /// Whether the layer can run as one op: no Linear carries an adapter or a bias, and every
@@ -478,11 +470,13 @@ impl DecoderLayer {
 
     /// A prompt (`batch x t x d`, positions from 0) through the layer as one op, its keys and
     /// values written to the empty cache.
-    fn prefill(&self, x: &Tensor, rotary: &Rotary, cache: Option<CacheSlot>) -> Result<Tensor> {
-        let Some(CacheSlot::Buffers(slot)) = cache else {
-            candle_core::bail!("a prefill needs the preallocated cache");
-        };
-        let (cos, sin) = rotary.tables(x.dim(1)?)?;
+    fn prefill(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        slot: &mut Option<LayerCache>,
+    ) -> Result<Tensor> {
+        let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
         let (out, k, v) =
             crate::fused_layer::prefill(x, &self.weight_tensors(), self.dims()?, &cos, &sin)?;
         LayerCache::append(slot, &k, &v)?;
@@ -497,11 +491,8 @@ impl DecoderLayer {
         x: &Tensor,
         rotary: &Rotary,
         offset: usize,
-        cache: Option<CacheSlot>,
+        slot: &mut Option<LayerCache>,
     ) -> Result<Tensor> {
-        let Some(CacheSlot::Buffers(slot)) = cache else {
-            candle_core::bail!("a decoding step needs the preallocated cache");
-        };
         let dims = self.dims()?;
         let weights = self.weight_tensors();
         let (cos, sin) = rotary.at(offset)?;
@@ -525,39 +516,39 @@ impl DecoderLayer {
         cache: Option<CacheSlot>,
         path: Path,
     ) -> Result<Tensor> {
-        // The whole-layer op: for training passes without a cache, and for a prompt's first
-        // pass through a cache (the prefill; later tokens take the per-op path).
-        let whole = cache.is_none()
-            && offset == 0
-            && matches!(path, Path::Train(Kernels::Layer) | Path::Inference);
-        if let (Some(CacheSlot::Buffers(slot)), Path::Inference) = (&cache, path) {
-            let cached = slot.as_ref().map_or(0, |c| c.len);
-            let (b, t, _) = x.dims3()?;
-            if self.packed_ready() {
+        // The whole-layer op, where the layer allows it: training passes and uncached
+        // generation forwards from position 0, a prompt's prefill into an empty cache, and
+        // single-token decoding steps after it. Everything else takes the per-op kernels.
+        let whole = self.packed_ready();
+        match (cache, path) {
+            (Some(CacheSlot::Buffers(slot)), Path::Inference) if whole => {
+                let cached = slot.as_ref().map_or(0, |c| c.len);
+                let (b, t, _) = x.dims3()?;
                 if cached > 0 && b == 1 && t == 1 {
-                    return self.decode_step(x, rotary, offset, cache);
-                }
-                if cached == 0 && offset == 0 {
-                    return self.prefill(x, rotary, cache);
+                    self.decode_step(x, rotary, offset, slot)
+                } else if cached == 0 && offset == 0 {
+                    self.prefill(x, rotary, slot)
+                } else {
+                    self.forward_ops(x, rotary, offset, Some(CacheSlot::Buffers(slot)), path)
                 }
             }
-        }
-        if whole {
-            if let Some(packed) = self.packed()? {
-                let a = &self.self_attn;
-                let t = x.dim(1)?;
-                let dims = crate::fused_layer::LayerDims {
-                    d: x.dim(2)?,
-                    heads: a.heads,
-                    kv_heads: a.kv_heads,
-                    head_dim: a.head_dim,
-                    ffn: self.mlp.gate_proj.weight().dim(0)?,
-                    eps: self.input_layernorm.eps() as f32,
-                };
-                let (cos, sin) = rotary.tables(t)?;
-                return crate::fused_layer::decoder_layer(x, &packed, dims, &cos, &sin);
+            (None, Path::Train(Kernels::Layer) | Path::Inference) if whole && offset == 0 => {
+                let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
+                crate::fused_layer::decoder_layer(x, &self.packed()?, self.dims()?, &cos, &sin)
             }
+            (cache, path) => self.forward_ops(x, rotary, offset, cache, path),
         }
+    }
+
+    /// The layer from one op per norm, rotation, attention and activation.
+    fn forward_ops(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        cache: Option<CacheSlot>,
+        path: Path,
+    ) -> Result<Tensor> {
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
         let attended = self.self_attn.forward_path(
             &norm(&self.input_layernorm, x)?,
