@@ -19,7 +19,9 @@
 # `--freeze-vision`; default 0), TASK_WORDS (1, with VISION=1: step 0 reads the task's words,
 # so its trace target says which object; default 0), GROUNDING (1, with VISION=1: step 0
 # learns where every named object is seen, `llarva image-bc --grounding` on the demos'
-# grounding.json, with attention readouts and the pointing loss; default 0).
+# grounding.json, with attention readouts and the pointing loss; default 0), POINTING (the
+# weight of the decoder's pointing loss in step 1, `--pointing-weight`: the first answer state
+# learns the patch where the trace ends; kept by the step-2 adapters; default 0).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -43,6 +45,7 @@ NOISE=${NOISE:-0}
 FREEZE=${FREEZE:-0}
 TASK_WORDS=${TASK_WORDS:-0}
 GROUNDING=${GROUNDING:-0}
+POINTING=${POINTING:-0}
 
 case "$SCALE" in
   full)
@@ -148,7 +151,7 @@ fi
 
 log "step 1: pre-training"
 train pretrain "$WORK/base" --config "$CONFIG" --answer-order "$ORDER" --epochs "$PRE_EPOCHS" \
-  "${INIT[@]}" "${PRE_LIMIT[@]}" --data "${PRE_DATA[@]}"
+  --pointing-weight "$POINTING" "${INIT[@]}" "${PRE_LIMIT[@]}" --data "${PRE_DATA[@]}"
 
 for a in $ADAPTERS; do
   case "$a" in

@@ -287,3 +287,115 @@ fn training_input_errors_are_clear() {
         "checkpoint",
     );
 }
+
+#[test]
+fn pretrain_with_the_pointing_loss_and_grounding_questions() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let demos = root.join("demos");
+    ok(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--image-size",
+        "64",
+        "--out",
+        s(&demos),
+    ]);
+    let data = demos.join("annotations.json");
+    let base = root.join("base");
+    let pretrain = |out: &Path, weight: &str| {
+        llarva(&[
+            "pretrain",
+            "--data",
+            s(&data),
+            "--out",
+            s(out),
+            "--config",
+            "micro",
+            "--max-steps",
+            "3",
+            "--batch-size",
+            "4",
+            "--pointing-weight",
+            weight,
+        ])
+    };
+    let run = pretrain(&base, "1");
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let config = json(&base.join("config.json"));
+    assert_eq!(config["pointing_weight"].as_f64(), Some(1.0));
+    let tensors =
+        llarva_model::read_safetensors(&base.join("model.safetensors"), &candle_core::Device::Cpu)
+            .unwrap();
+    for name in ["pointing_head.query.weight", "pointing_head.key.weight"] {
+        assert!(tensors.contains_key(name), "{name} is not saved");
+    }
+    // Step 2 keeps the loss (the head frozen with the base) and trains as usual.
+    let adapter = root.join("adapter");
+    let out = ok(&[
+        "fine-tune",
+        "--base",
+        s(&base),
+        "--data",
+        s(&data),
+        "--out",
+        s(&adapter),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--lora-r",
+        "2",
+    ]);
+    assert!(out.contains("fine-tune: 2 steps"), "{out}");
+    // Co-trained on grounding questions about the demos' frames (64 px, so that the spheres
+    // are seen by enough pixels): half the steps.
+    let grounded = root.join("grounded");
+    let out = ok(&[
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&grounded),
+        "--config",
+        "micro",
+        "--max-steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--pointing-weight",
+        "1",
+        "--grounding",
+        s(&demos.join("grounding.json")),
+    ]);
+    assert!(out.contains("pretrain: 4 steps"), "{out}");
+    let summary = json(&grounded.join("training.json"));
+    assert!(
+        summary["grounding_records"].as_u64().unwrap() > 0,
+        "{summary}"
+    );
+    let run = llarva(&[
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&root.join("share")),
+        "--config",
+        "micro",
+        "--grounding",
+        s(&demos.join("grounding.json")),
+        "--grounding-share",
+        "1",
+    ]);
+    assert!(!run.status.success());
+    assert!(text(&run.stderr).contains("--grounding-share 1"));
+    // A weight that is not a number >= 0 is refused by name.
+    let run = pretrain(&root.join("bad"), "-1");
+    assert!(!run.status.success());
+    let stderr = text(&run.stderr);
+    assert!(stderr.contains("--pointing-weight -1"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

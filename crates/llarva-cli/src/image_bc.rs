@@ -18,11 +18,11 @@ use llarva_model::{
     Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
 };
 
-use llarva_prompt::{ControlMode, Instruction, Point, Response};
+use llarva_prompt::{ControlMode, Instruction, Response};
 
 use crate::train::{
-    append_json_line, batch_indices, draw_loss_curve, episode_key, named_config, prepare_out,
-    read_items, split, validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
+    append_json_line, batch_indices, draw_loss_curve, named_config, prepare_out, read_items, split,
+    validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
 };
 
 /// Train an image-to-action regressor: vision pre-training or the image-only BC baseline.
@@ -77,46 +77,25 @@ pub struct ImageBcArgs {
 /// `min_pixels` pixels, whose task is the object's name and whose trace is the one point where
 /// it is seen (the rest of the instruction is not read by a trace-only model).
 fn grounding_items(paths: &[std::path::PathBuf], min_pixels: u32) -> anyhow::Result<Vec<Item>> {
-    let mut items = Vec::new();
-    for path in paths {
-        let root = path.parent().unwrap_or(std::path::Path::new("."));
-        for frame in crate::dataset::read_grounding(path)? {
-            let image = root.join(&frame.image);
-            if !image.is_file() {
-                bail!(
-                    "{}: the frame {} does not exist",
-                    path.display(),
-                    image.display()
-                );
-            }
-            let episode = episode_key(path, &frame.image);
-            for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
-                items.push(Item {
-                    image: image.clone(),
-                    episode: episode.clone(),
-                    instruction: Instruction {
-                        robot: String::new(),
-                        control: ControlMode::JointVelocity,
-                        task: object.name.clone(),
-                        history: Vec::new(),
-                        horizon: None,
-                        ask_trace: true,
-                    },
-                    response: Response {
-                        trace: Some(vec![Point {
-                            x: object.x.floor() as i32,
-                            y: object.y.floor() as i32,
-                        }]),
-                        actions: Vec::new(),
-                    },
-                });
-            }
-        }
-    }
-    if items.is_empty() {
-        bail!("the grounding files name no object seen by {min_pixels} pixels or more");
-    }
-    Ok(items)
+    Ok(crate::dataset::read_grounding_items(paths, min_pixels)?
+        .into_iter()
+        .map(|g| Item {
+            image: g.image,
+            episode: g.episode,
+            instruction: Instruction {
+                robot: String::new(),
+                control: ControlMode::JointVelocity,
+                task: g.object,
+                history: Vec::new(),
+                horizon: None,
+                ask_trace: true,
+            },
+            response: Response {
+                trace: Some(vec![g.at]),
+                actions: Vec::new(),
+            },
+        })
+        .collect())
 }
 
 fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
@@ -201,6 +180,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
         datasets: common.data.clone(),
         train_records: train.len(),
         val_records: val.len(),
+        grounding_records: 0,
     };
     let ckpt = out.join("checkpoints/last");
     let (model, mut trainer, resumed) = if common.resume {
@@ -226,7 +206,9 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
             },
             batch_size: common.batch_size,
             seed: common.seed,
-            // A shift would move the image under its trace target: colour jitter only.
+            // Colour jitter only. Shifts would move the trace targets with the image
+            // (`ImageBc` does), but on grounding they did no better at 600 steps
+            // (docs/training.md).
             augment: (!common.no_augment).then_some(Augment {
                 max_shift_px: 0,
                 ..Augment::default()
@@ -297,6 +279,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
         datasets: common.data.clone(),
         trace_only: Some(model.config().action_dim == 0),
         train_records: train.len(),
+        grounding_records: None,
         val_records: val.len(),
         trainable_parameters: trainable,
         steps: trainer.steps(),

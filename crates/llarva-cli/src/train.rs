@@ -21,7 +21,9 @@ use llarva_model::{
     Augment, Config, Llarva, LoraConfig, LrSchedule, NormStats, SplitMix64, Tokenizer, TrainConfig,
     TrainExample, Trainable, Trainer, VISION_TOWER,
 };
-use llarva_prompt::{read_dataset, Instruction, Response};
+use llarva_prompt::{read_dataset, Grounding, Instruction, Response};
+
+use crate::dataset::{read_grounding_items, GroundingItem};
 use serde::{Deserialize, Serialize};
 
 use crate::plot::{self, Curve};
@@ -64,7 +66,7 @@ pub struct CommonArgs {
     /// Validation records used at each evaluation (the first ones of the held-out episodes).
     #[arg(long, default_value_t = 64)]
     pub val_records: usize,
-    /// Train without image augmentation.
+    /// Train without image augmentation (by default, brightness and contrast jitter).
     #[arg(long)]
     pub no_augment: bool,
     /// Stop after this many steps of this invocation, leaving a checkpoint to `--resume` from
@@ -104,6 +106,21 @@ pub struct PretrainArgs {
     /// LLaVA trains on top of its CLIP encoder.
     #[arg(long, requires = "vision_init")]
     freeze_vision: bool,
+    /// Weight of the decoder's pointing loss, overriding the config's: the first answer
+    /// state scores the image tokens and learns the patch where the record's trace ends (the
+    /// object the task names). Without it a decoder trained from scratch does not learn which
+    /// object a colour word names (docs/training.md).
+    #[arg(long, value_name = "WEIGHT", allow_negative_numbers = true)]
+    pointing_weight: Option<f64>,
+    /// Co-train on grounding questions ("where is the purple sphere in the image?", answered
+    /// with its point) made from these `grounding.json` files of `llarva demos`: every named
+    /// object seen by 4 pixels or more in each frame. Frames of held-out episodes are left out.
+    #[arg(long, value_name = "FILE", num_args = 1..)]
+    grounding: Vec<PathBuf>,
+    /// With `--grounding`: the share of steps whose batch is grounding questions (the others
+    /// are records).
+    #[arg(long, default_value_t = 0.5, value_name = "SHARE")]
+    grounding_share: f64,
 }
 
 /// The order of the answer's parts, as `--answer-order` spells it.
@@ -306,12 +323,58 @@ pub(crate) fn validation_loss<M: Trainable>(
     Ok(Some((sum / count as f64) as f32))
 }
 
+/// Mixed into the seed of the grounding batches' shuffle.
+const GROUNDING_SEED: u64 = 0x6772_6f75_6e64;
+
+/// How many of the steps before `step` were grounding steps, with `share` of them spread
+/// evenly.
+fn grounding_steps(step: usize, share: f64) -> usize {
+    (step as f64 * share).floor() as usize
+}
+
+/// `Some(k)` when step `step` is the `k`-th grounding step (the share of them spread evenly),
+/// `None` when it trains on records.
+fn grounding_step(step: usize, share: f64) -> Option<usize> {
+    let k = grounding_steps(step, share);
+    (share > 0.0 && grounding_steps(step + 1, share) > k).then_some(k)
+}
+
+/// The folder of the episode a frame belongs to (`.../<task>/<seed>` above `front_rgb/`).
+fn episode_dir(image: &Path) -> Option<&Path> {
+    image.parent()?.parent()
+}
+
+/// Training examples of grounding questions.
+fn grounding_examples(
+    model: &Llarva,
+    items: &[&GroundingItem],
+) -> anyhow::Result<Vec<TrainExample>> {
+    items
+        .iter()
+        .map(|item| {
+            let image = crate::image_input::load_rgb(&item.image)
+                .with_context(|| format!("cannot read {}", item.image.display()))?;
+            model
+                .grounding_example(image, &Grounding::new(item.object.clone()), item.at)
+                .with_context(|| {
+                    format!(
+                        "cannot make a grounding example of {}",
+                        item.image.display()
+                    )
+                })
+        })
+        .collect()
+}
+
 /// What the data file of a checkpoint records, to refuse resuming on other data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub(crate) struct RunData {
     pub(crate) datasets: Vec<PathBuf>,
     pub(crate) train_records: usize,
     pub(crate) val_records: usize,
+    /// Grounding questions co-trained on (`pretrain --grounding`).
+    #[serde(default)]
+    pub(crate) grounding_records: usize,
 }
 
 impl RunData {
@@ -323,7 +386,12 @@ impl RunData {
                 .with_context(|| format!("cannot read {}", path.display()))?,
         )
         .with_context(|| format!("{} is not valid", path.display()))?;
-        if (saved.train_records, saved.val_records) != (self.train_records, self.val_records) {
+        if (
+            saved.train_records,
+            saved.val_records,
+            saved.grounding_records,
+        ) != (self.train_records, self.val_records, self.grounding_records)
+        {
             bail!(
                 "the checkpoint in {} was trained on {} + {} records ({}), but --data gives {} + {}; resume with the same data",
                 ckpt.display(),
@@ -378,6 +446,9 @@ pub(crate) struct Summary {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub(crate) trace_only: Option<bool>,
     pub(crate) train_records: usize,
+    /// Grounding questions co-trained on (`pretrain --grounding`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) grounding_records: Option<usize>,
     pub(crate) val_records: usize,
     pub(crate) trainable_parameters: usize,
     pub(crate) steps: usize,
@@ -398,6 +469,9 @@ enum Start<'a> {
         order: Option<OrderArg>,
         vision_init: Option<&'a Path>,
         freeze_vision: bool,
+        pointing_weight: Option<f64>,
+        grounding: &'a [PathBuf],
+        grounding_share: f64,
     },
     FineTune {
         base: &'a Path,
@@ -493,7 +567,21 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let fresh_config = match start {
-        Start::Pretrain { config, order, .. } if !common.resume => Some(config_for(config, order)?),
+        Start::Pretrain {
+            config,
+            order,
+            pointing_weight,
+            ..
+        } if !common.resume => {
+            let mut config = config_for(config, order)?;
+            if let Some(weight) = pointing_weight {
+                config.pointing_weight = weight;
+                config
+                    .validate()
+                    .with_context(|| format!("--pointing-weight {weight}"))?;
+            }
+            Some(config)
+        }
         _ => None,
     };
     prepare_out(common)?;
@@ -503,10 +591,34 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     if train.is_empty() {
         bail!("no training records are left after the validation split");
     }
+    let (grounding, share) = match start {
+        Start::Pretrain {
+            grounding: files,
+            grounding_share: share,
+            ..
+        } if !files.is_empty() => {
+            if !(share > 0.0 && share < 1.0) {
+                bail!("--grounding-share {share} must be between 0 and 1 (exclusive)");
+            }
+            // The questions about frames of held-out episodes stay out of training.
+            let held_out: std::collections::BTreeSet<&Path> =
+                val.iter().filter_map(|i| episode_dir(&i.image)).collect();
+            let items: Vec<GroundingItem> = read_grounding_items(files, 4)?
+                .into_iter()
+                .filter(|g| episode_dir(&g.image).is_none_or(|d| !held_out.contains(d)))
+                .collect();
+            if items.is_empty() {
+                bail!("every grounding question is about a held-out episode");
+            }
+            (items, share)
+        }
+        _ => (Vec::new(), 0.0),
+    };
     let run_data = RunData {
         datasets: common.data.clone(),
         train_records: train.len(),
         val_records: val.len(),
+        grounding_records: grounding.len(),
     };
     let ckpt = out.join("checkpoints/last");
     let device = Device::Cpu;
@@ -578,6 +690,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
             },
             batch_size: common.batch_size,
             seed: common.seed,
+            // `Llarva` examples take colour jitter only (their trace is tokens by now).
             augment: (!common.no_augment).then(Augment::default),
             log: Some(log.clone()),
             frozen: match start {
@@ -614,11 +727,28 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
     let save = |trainer: &Trainer, model: &Llarva| run_data.save_checkpoint(trainer, model, &ckpt);
     while trainer.steps() < total {
         let step = trainer.steps();
-        let chosen: Vec<&Item> = batch_indices(train.len(), batch_size, seed, step)
-            .into_iter()
-            .map(|i| &train[i])
-            .collect();
-        let batch = examples(&model, &chosen)?;
+        let batch = match grounding_step(step, share) {
+            Some(index) => {
+                let chosen: Vec<&GroundingItem> =
+                    batch_indices(grounding.len(), batch_size, seed ^ GROUNDING_SEED, index)
+                        .into_iter()
+                        .map(|i| &grounding[i])
+                        .collect();
+                grounding_examples(&model, &chosen)?
+            }
+            None => {
+                let chosen: Vec<&Item> = batch_indices(
+                    train.len(),
+                    batch_size,
+                    seed,
+                    step - grounding_steps(step, share),
+                )
+                .into_iter()
+                .map(|i| &train[i])
+                .collect();
+                examples(&model, &chosen)?
+            }
+        };
         let report = trainer
             .step(&model, &batch)
             .with_context(|| format!("training step {step}"))?;
@@ -702,6 +832,7 @@ fn run_training(common: &CommonArgs, start: Start) -> anyhow::Result<()> {
         datasets: common.data.clone(),
         trace_only: None,
         train_records: train.len(),
+        grounding_records: (!grounding.is_empty()).then_some(grounding.len()),
         val_records: val.len(),
         trainable_parameters: trainable,
         steps: trainer.steps(),
@@ -816,6 +947,9 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
             order: args.answer_order,
             vision_init: args.vision_init.as_deref(),
             freeze_vision: args.freeze_vision,
+            pointing_weight: args.pointing_weight,
+            grounding: &args.grounding,
+            grounding_share: args.grounding_share,
         },
     )
 }
@@ -868,6 +1002,26 @@ mod tests {
             (2, 0),
             "one episode cannot be split"
         );
+    }
+
+    #[test]
+    fn grounding_steps_are_spread_evenly_and_numbered() {
+        let steps: Vec<Option<usize>> = (0..8).map(|s| grounding_step(s, 0.5)).collect();
+        assert_eq!(
+            steps,
+            [None, Some(0), None, Some(1), None, Some(2), None, Some(3)]
+        );
+        let quarter: Vec<usize> = (0..12)
+            .filter(|s| grounding_step(*s, 0.25).is_some())
+            .collect();
+        assert_eq!(quarter, [3, 7, 11]);
+        // Record steps are numbered without gaps between the grounding ones.
+        let records: Vec<usize> = (0..12)
+            .filter(|s| grounding_step(*s, 0.25).is_none())
+            .map(|s| s - grounding_steps(s, 0.25))
+            .collect();
+        assert_eq!(records, (0..9).collect::<Vec<_>>());
+        assert!((0..10).all(|s| grounding_step(s, 0.0).is_none()));
     }
 
     #[test]

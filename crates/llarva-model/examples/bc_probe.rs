@@ -8,7 +8,8 @@
 //! Given a `grounding.json` of `llarva demos` instead, it asks a grounding model
 //! (`llarva image-bc --grounding`) where each named object of N frames is, and prints the mean
 //! pixel error, its median, the shares within 3 and 8 px (a sphere is about 8 px wide at
-//! 128 px), and what the mean position scores.
+//! 128 px) and beyond 16 px (a patch: another object, or the wrong patch), and what the mean
+//! position scores.
 //!
 //! `cargo run --release -p llarva-model --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
 use std::path::Path;
@@ -64,11 +65,12 @@ fn grounding(model: &ImageBc, data: &Path, n: usize) -> Result<(), Box<dyn std::
     sorted.sort_by(f64::total_cmp);
     let median = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
     println!(
-        "{} objects: model mean {:.1} px, median {median:.1} px, {:.0} % within 3 px, {:.0} % within 8 px; the mean position {blind:.1} px",
+        "{} objects: model mean {:.1} px, median {median:.1} px, {:.0} % within 3 px, {:.0} % within 8 px, {:.0} % beyond 16 px (another object or patch); the mean position {blind:.1} px",
         truth.len(),
         errors.iter().sum::<f64>() / k,
         within(3.0),
-        within(8.0)
+        within(8.0),
+        100.0 - within(16.0)
     );
     Ok(())
 }

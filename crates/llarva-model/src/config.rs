@@ -121,6 +121,15 @@ pub struct VisionConfig {
     pub hidden_act: Activation,
     /// LayerNorm epsilon.
     pub layer_norm_eps: f64,
+    /// Output channels of a convolutional stem before the patch embedding (a llarva-rs
+    /// extension; empty, the default: CLIP's linear patch embedding). Each entry is a 3x3
+    /// convolution of stride 2 followed by the MLP activation (Xiao et al., 2021, "Early
+    /// convolutions help transformers see better"), so `k` entries halve the image `k` times
+    /// and the patch embedding then reads `patch_size / 2^k`-pixel patches of the last
+    /// entry's channels. Overlapping, nonlinear filters at full resolution see a small object
+    /// and where it sits in its patch better than one linear map of the patch does.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stem_channels: Vec<usize>,
 }
 
 impl Default for VisionConfig {
@@ -134,6 +143,7 @@ impl Default for VisionConfig {
             patch_size: 14,
             hidden_act: Activation::QuickGelu,
             layer_norm_eps: 1e-5,
+            stem_channels: Vec::new(),
         }
     }
 }
@@ -147,6 +157,13 @@ impl VisionConfig {
     /// Image tokens the encoder yields (the class token dropped).
     pub fn num_patches(&self) -> usize {
         self.patches_per_side() * self.patches_per_side()
+    }
+
+    /// How many times the convolutional stem halves the image (`2^k`; 1 without a stem).
+    pub fn stem_stride(&self) -> usize {
+        1usize
+            .checked_shl(self.stem_channels.len() as u32)
+            .unwrap_or(0)
     }
 
     /// Checks the dimensions fit together.
@@ -167,6 +184,15 @@ impl VisionConfig {
             ))
         } else if self.num_hidden_layers == 0 {
             Some("vision_config.num_hidden_layers must be positive".to_string())
+        } else if self.stem_channels.contains(&0) {
+            Some("vision_config.stem_channels must all be positive".to_string())
+        } else if self.stem_stride() == 0 || self.patch_size % self.stem_stride() != 0 {
+            Some(format!(
+                "vision_config.patch_size {} is not a multiple of the stem's stride 2^{} (one \
+                 halving per stem_channels entry)",
+                self.patch_size,
+                self.stem_channels.len()
+            ))
         } else {
             None
         };
@@ -268,6 +294,19 @@ pub struct Config {
     /// The action dimension used when the checkpoint has no normalisation statistics.
     #[serde(default = "default_action_dim")]
     pub default_action_dim: usize,
+    /// Weight of the decoder's pointing loss (a llarva-rs extension; 0, the default: none).
+    /// Above 0 the model has a small pointing head (`pointing_head.*`, query and key maps of
+    /// the decoder's last states) and examples that say where their answer points
+    /// ([`crate::TrainExample::pointing`]) add the cross-entropy of the answer state's scores
+    /// over the image tokens against that patch: the direct signal that makes a model trained
+    /// from scratch bind a colour word to the patches of that colour, which next-token
+    /// prediction alone does not teach it (docs/training.md).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pointing_weight: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 fn default_template() -> PromptTemplate {
@@ -307,6 +346,7 @@ impl Config {
                 patch_size: 16,
                 hidden_act: Activation::Gelu,
                 layer_norm_eps: 1e-5,
+                stem_channels: Vec::new(),
             },
             image_token_index: crate::tokenizer::IMAGE_ID,
             projector_hidden_act: Activation::Gelu,
@@ -320,6 +360,7 @@ impl Config {
                 order: llarva_prompt::AnswerOrder::TraceFirst,
             },
             default_action_dim: 8,
+            pointing_weight: 0.0,
         }
     }
 
@@ -364,6 +405,7 @@ impl Config {
             prompt_template: PromptTemplate::VicunaV1,
             answer_format: llarva_prompt::Format::default(),
             default_action_dim: 8,
+            pointing_weight: 0.0,
         }
     }
 
@@ -406,6 +448,12 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         self.text_config.validate()?;
         self.vision_config.validate()?;
+        if !(self.pointing_weight.is_finite() && self.pointing_weight >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "pointing_weight {} must be a number >= 0",
+                self.pointing_weight
+            )));
+        }
         let layers = self.vision_config.num_hidden_layers as i64;
         if self.vision_feature_layer == 0 || self.vision_feature_layer.abs() > layers {
             return Err(ModelError::Config(format!(

@@ -800,7 +800,18 @@ impl Trainable for ImageBc {
     ) -> Result<ImageBcExample> {
         let mut out = example.clone();
         if let Some(raw) = &example.source {
-            out.image = self.preprocess(&augment.apply(raw, rng))?;
+            let (image, (dx, dy)) = augment.apply_with_shift(raw, rng);
+            out.image = self.preprocess(&image)?;
+            // The trace points (x, y in -1..1) move with the image; the action does not.
+            let (w, h) = raw.dimensions();
+            let (sx, sy) = (
+                2.0 * dx as f32 / w.max(1) as f32,
+                2.0 * dy as f32 / h.max(1) as f32,
+            );
+            for point in out.target[..2 * self.config.trace_points].chunks_exact_mut(2) {
+                point[0] += sx;
+                point[1] += sy;
+            }
         }
         Ok(out)
     }

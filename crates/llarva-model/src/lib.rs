@@ -64,7 +64,8 @@ pub use layers::{Activation, LayerNorm, RmsNorm};
 pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
 pub use lora::{Linear, LoraAdapter, LoraConfig, Mode};
 pub use model::{
-    load_image, Adapter, Generation, GenerationConfig, Llarva, Sampling, TrainExample, VISION_TOWER,
+    load_image, Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample,
+    VISION_TOWER,
 };
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use softmax::scaled_softmax;

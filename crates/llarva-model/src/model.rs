@@ -5,7 +5,9 @@ use std::sync::Arc;
 
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 use image::RgbImage;
-use llarva_prompt::{AnswerShape, ImageSize, Instruction, Response, ResponsePrefix};
+use llarva_prompt::{
+    AnswerShape, Grounding, ImageSize, Instruction, Point, Response, ResponsePrefix,
+};
 
 use crate::config::Config;
 use crate::error::{ModelError, Result};
@@ -38,7 +40,33 @@ pub struct TrainExample {
     pub answer: Vec<u32>,
     /// The camera image before preprocessing, kept for augmentation (`None`: never augmented).
     pub source: Option<std::sync::Arc<RgbImage>>,
+    /// Where the answer points, for the decoder's pointing loss ([`Config::pointing_weight`];
+    /// `None`: no pointing target).
+    pub pointing: Option<Pointing>,
 }
+
+/// Where an example's answer points: the target of the decoder's pointing loss
+/// ([`Config::pointing_weight`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pointing {
+    /// The answer token (index into [`TrainExample::answer`]) whose predicting state points:
+    /// the state one position before it (for token 0, the prompt's last), which must know
+    /// where the answer goes.
+    pub answer_token: usize,
+    /// The image token the answer is about (patch index, row-major).
+    pub patch: u32,
+}
+
+/// The pointing head: query and key maps of the decoder's last states, whose scaled dot
+/// products score the image tokens for one answer state.
+#[derive(Debug, Clone)]
+struct PointingHead {
+    query: Tensor,
+    key: Tensor,
+}
+
+/// Width of the pointing head's queries and keys.
+const POINTING_WIDTH: usize = 64;
 
 /// How to choose each token.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -183,6 +211,7 @@ pub struct Llarva {
     vision_frozen: Arc<AtomicBool>,
     device: Device,
     vocab: ConstrainedVocab,
+    pointing_head: Option<PointingHead>,
 }
 
 /// The projector's weight names in a checkpoint.
@@ -237,6 +266,20 @@ impl Llarva {
             mode.clone(),
         )?;
         let vocab = ConstrainedVocab::new(&tokenizer);
+        let pointing_head = if config.pointing_weight > 0.0 {
+            let d = config.text_config.hidden_size;
+            let init = candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 1.0 / (d as f64).sqrt(),
+            };
+            let head = vb.pp("pointing_head");
+            Some(PointingHead {
+                query: head.get_with_hints((POINTING_WIDTH, d), "query.weight", init)?,
+                key: head.get_with_hints((POINTING_WIDTH, d), "key.weight", init)?,
+            })
+        } else {
+            None
+        };
         Ok(Llarva {
             config,
             tokenizer,
@@ -250,6 +293,7 @@ impl Llarva {
             vision_frozen: Arc::new(AtomicBool::new(false)),
             device: device.clone(),
             vocab,
+            pointing_head,
         })
     }
 
@@ -485,11 +529,109 @@ impl Llarva {
     /// # Errors
     /// [`ModelError::Tokenizer`].
     pub fn prompt_ids(&self, instruction: &Instruction) -> Result<Vec<u32>> {
-        let text = instruction.to_text(&self.config.answer_format);
-        let prompt = self.config.prompt_template.prompt(IMAGE_TOKEN, &text);
+        self.question_ids(&instruction.to_text(&self.config.answer_format))
+    }
+
+    /// The prompt ids for any question text: beginning of sequence, then the template around
+    /// the text with one image token.
+    fn question_ids(&self, text: &str) -> Result<Vec<u32>> {
+        let prompt = self.config.prompt_template.prompt(IMAGE_TOKEN, text);
         let mut ids: Vec<u32> = self.config.text_config.bos_token_id.into_iter().collect();
         ids.extend(self.tokenizer.encode(&prompt)?);
         Ok(ids)
+    }
+
+    /// A training example of a grounding question ([`Grounding`]): where in `image` the named
+    /// object is, answered with the point `at` (pixels of `image`). Co-trained with the robot
+    /// records, it teaches the decoder to find what a task names in its image tokens, with a
+    /// short sequence and a dense target.
+    ///
+    /// ```
+    /// use llarva_model::{Config, Llarva, Tokenizer};
+    /// use llarva_prompt::{Grounding, Point};
+    /// let tokenizer = Tokenizer::grammar()?;
+    /// let model = Llarva::random(Config::llarva_micro(tokenizer.vocab_size()), tokenizer, 0, true, &candle_core::Device::Cpu)?;
+    /// let image = image::RgbImage::new(32, 32);
+    /// let example = model.grounding_example(image, &Grounding::new("red sphere"), Point { x: 3, y: 20 })?;
+    /// assert_eq!(model.tokenizer().decode(&example.answer)?, "[3, 20]</s>");
+    /// # Ok::<(), llarva_model::ModelError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// [`ModelError::Tokenizer`]; backend failures of the preprocessing.
+    pub fn grounding_example(
+        &self,
+        image: RgbImage,
+        question: &Grounding,
+        at: Point,
+    ) -> Result<TrainExample> {
+        let prompt = self.question_ids(&question.to_text())?;
+        let mut answer = self.tokenizer.encode(&Grounding::answer_text(at))?;
+        answer.extend(self.config.text_config.eos_token_id);
+        // The state after `[` writes x: it is the one that must know where the object is.
+        let pointing = Pointing {
+            answer_token: self.tokenizer.encode("[")?.len(),
+            patch: self.patch_of(at, image.dimensions()),
+        };
+        Ok(TrainExample {
+            image: self.preprocess(&image)?,
+            prompt,
+            answer,
+            source: Some(std::sync::Arc::new(image)),
+            pointing: Some(pointing),
+        })
+    }
+
+    /// The image token (row-major patch index) that shows pixel `at` of an image of `size`.
+    fn patch_of(&self, at: Point, (width, height): (u32, u32)) -> u32 {
+        let side = self.config.vision_config.patches_per_side();
+        let cell = |v: i32, extent: u32| {
+            let v = (f64::from(v.max(0)) + 0.5) / f64::from(extent.max(1)) * side as f64;
+            (v as usize).min(side - 1)
+        };
+        (cell(at.y, height) * side + cell(at.x, width)) as u32
+    }
+
+    /// Answers a grounding question: the most likely x among the integer tokens inside the
+    /// image's width after `[`, then the most likely y inside its height after `x, ` (two
+    /// forward passes). What a model co-trained on [`Llarva::grounding_example`]s has learnt
+    /// to find.
+    ///
+    /// # Errors
+    /// [`ModelError::Generation`] when the tokenizer has no integer tokens for the image's
+    /// size; backend failures.
+    pub fn point_at(&self, image: &RgbImage, question: &Grounding) -> Result<Point> {
+        let pixels = self.preprocess(image)?;
+        let (width, height) = image.dimensions();
+        let mut ids = self.question_ids(&question.to_text())?;
+        ids.extend(self.tokenizer.encode("[")?);
+        let x = self.likeliest_integer(&pixels, &ids, width)?;
+        ids.extend(self.tokenizer.encode(&format!("{x}, "))?);
+        let y = self.likeliest_integer(&pixels, &ids, height)?;
+        Ok(Point { x, y })
+    }
+
+    /// The integer token below `bound` (canonical digits, one token) the model ranks first
+    /// after `ids`.
+    fn likeliest_integer(&self, image: &Tensor, ids: &[u32], bound: u32) -> Result<i32> {
+        let logits = self.logits(image, ids)?;
+        let last = logits.get(logits.dim(0)? - 1)?.to_vec1::<f32>()?;
+        let canonical = |s: &str| s == "0" || !s.starts_with('0');
+        self.tokenizer
+            .surfaces()
+            .iter()
+            .zip(&last)
+            .filter_map(|(surface, score)| {
+                let value = surface.parse::<u32>().ok()?;
+                (canonical(surface) && value < bound).then_some((value, *score))
+            })
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(value, _)| value as i32)
+            .ok_or_else(|| {
+                ModelError::Generation(format!(
+                    "the tokenizer has no integer tokens below {bound} to point with"
+                ))
+            })
     }
 
     /// The decoder's input for `ids` with `features` (`patches x hidden`) in place of the one
@@ -560,6 +702,7 @@ impl Llarva {
             prompt,
             answer,
             source: None,
+            pointing: None,
         })
     }
 
@@ -574,6 +717,14 @@ impl Llarva {
         response: &Response,
     ) -> Result<TrainExample> {
         let mut example = self.example(self.preprocess(&image)?, instruction, response)?;
+        // Before it writes anything, the answer's first state should know where the episode
+        // ends: the trace's last point.
+        if let Some(end) = response.trace.as_ref().and_then(|t| t.last()) {
+            example.pointing = Some(Pointing {
+                answer_token: 0,
+                patch: self.patch_of(*end, image.dimensions()),
+            });
+        }
         example.source = Some(std::sync::Arc::new(image));
         Ok(example)
     }
@@ -667,7 +818,68 @@ impl Llarva {
             .language_model
             .logits(&states.index_select(&positions, 0)?)?;
         let targets = Tensor::new(targets, &self.device)?;
-        Ok(candle_nn::loss::cross_entropy(&logits, &targets)?)
+        let loss = candle_nn::loss::cross_entropy(&logits, &targets)?;
+        match &self.pointing_head {
+            Some(head) => match self.pointing_loss(head, batch, &states, max_len, patches)? {
+                Some(pointing) => Ok((loss + (pointing * self.config.pointing_weight)?)?),
+                None => Ok(loss),
+            },
+            None => Ok(loss),
+        }
+    }
+
+    /// The pointing loss of the examples in `batch` that have a target: each one's answer
+    /// state scores its image tokens through the pointing head, and the cross-entropy of
+    /// those scores against the target patch. `None` when no example points.
+    fn pointing_loss(
+        &self,
+        head: &PointingHead,
+        batch: &[TrainExample],
+        states: &Tensor,
+        max_len: usize,
+        patches: usize,
+    ) -> Result<Option<Tensor>> {
+        let image_id = self.config.image_token_index;
+        let (mut answer_at, mut image_at, mut targets) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, example) in batch.iter().enumerate() {
+            let Some(pointing) = example.pointing else {
+                continue;
+            };
+            if pointing.answer_token >= example.answer.len() || pointing.patch as usize >= patches {
+                return Err(ModelError::Data(format!(
+                    "example {i} points from answer token {} at patch {}, outside its {} answer tokens and {patches} patches",
+                    pointing.answer_token,
+                    pointing.patch,
+                    example.answer.len()
+                )));
+            }
+            let image = example.prompt.iter().position(|t| *t == image_id).ok_or(
+                ModelError::ImageToken {
+                    token: image_id,
+                    found: 0,
+                },
+            )?;
+            let first = i * max_len + example.prompt.len() - 1 + patches;
+            answer_at.push((first + pointing.answer_token - 1) as u32);
+            image_at.extend((0..patches).map(|p| (i * max_len + image + p) as u32));
+            targets.push(pointing.patch);
+        }
+        if targets.is_empty() {
+            return Ok(None);
+        }
+        let n = targets.len();
+        let answer = states.index_select(&Tensor::new(answer_at, &self.device)?, 0)?;
+        let image = states.index_select(&Tensor::new(image_at, &self.device)?, 0)?;
+        let query = answer
+            .matmul(&head.query.t()?)?
+            .reshape((n, 1, POINTING_WIDTH))?;
+        let keys = image
+            .matmul(&head.key.t()?)?
+            .reshape((n, patches, POINTING_WIDTH))?;
+        let scores = (query.matmul(&keys.transpose(1, 2)?)? / (POINTING_WIDTH as f64).sqrt())?
+            .reshape((n, patches))?;
+        let targets = Tensor::new(targets, &self.device)?;
+        Ok(Some(candle_nn::loss::cross_entropy(&scores, &targets)?))
     }
 
     /// Logits at every position of the sequence `ids` with `image` (`3 x size x size`) at the

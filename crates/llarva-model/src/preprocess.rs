@@ -116,6 +116,26 @@ impl Augment {
     /// assert_eq!(out.dimensions(), (16, 16));
     /// ```
     pub fn apply(&self, image: &RgbImage, rng: &mut SplitMix64) -> RgbImage {
+        self.apply_with_shift(image, rng).0
+    }
+
+    /// [`Augment::apply`], also returning the shift `(dx, dy)` in pixels: what was at `(x, y)`
+    /// is now at `(x + dx, y + dy)` (edges repeat), so labels in image coordinates, such as a
+    /// trace, can move with the image.
+    ///
+    /// ```
+    /// use llarva_model::{Augment, SplitMix64};
+    /// let mut image = image::RgbImage::new(16, 16);
+    /// image.put_pixel(8, 8, image::Rgb([255, 255, 255]));
+    /// let shift_only = Augment { max_shift_px: 3, jitter: 0.0 };
+    /// let (out, (dx, dy)) = shift_only.apply_with_shift(&image, &mut SplitMix64::new(5));
+    /// assert_eq!(out.get_pixel((8 + dx) as u32, (8 + dy) as u32).0, [255, 255, 255]);
+    /// ```
+    pub fn apply_with_shift(
+        &self,
+        image: &RgbImage,
+        rng: &mut SplitMix64,
+    ) -> (RgbImage, (i64, i64)) {
         let (w, h) = image.dimensions();
         let shift = i64::from(self.max_shift_px);
         let mut draw = |span: i64| {
@@ -132,7 +152,7 @@ impl Augment {
             let sum: f64 = image.pixels().flat_map(|p| p.0).map(f64::from).sum();
             (sum / (3.0 * f64::from(w.max(1)) * f64::from(h.max(1)))) as f32
         };
-        RgbImage::from_fn(w, h, |x, y| {
+        let out = RgbImage::from_fn(w, h, |x, y| {
             let sx = (i64::from(x) - dx).clamp(0, i64::from(w) - 1) as u32;
             let sy = (i64::from(y) - dy).clamp(0, i64::from(h) - 1) as u32;
             let p = image.get_pixel(sx, sy).0;
@@ -140,6 +160,7 @@ impl Augment {
                 let v = (f32::from(v) - mean) * contrast + mean;
                 (v * brightness).round().clamp(0.0, 255.0) as u8
             }))
-        })
+        });
+        (out, (dx, dy))
     }
 }

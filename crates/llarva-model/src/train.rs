@@ -79,6 +79,8 @@ impl Trainable for Llarva {
         Llarva::loss(self, batch)
     }
 
+    /// Colour jitter only: the answer's trace is tokens by now (and the pointing target a
+    /// patch), so a shift would move the image under them; `max_shift_px` is not used.
     fn augment(
         &self,
         example: &TrainExample,
@@ -87,7 +89,11 @@ impl Trainable for Llarva {
     ) -> Result<TrainExample> {
         let mut out = example.clone();
         if let Some(raw) = &example.source {
-            out.image = self.preprocess(&augment.apply(raw, rng))?;
+            let jitter = Augment {
+                max_shift_px: 0,
+                ..*augment
+            };
+            out.image = self.preprocess(&jitter.apply(raw, rng))?;
         }
         Ok(out)
     }

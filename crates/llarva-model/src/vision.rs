@@ -79,10 +79,40 @@ impl EncoderLayer {
     }
 }
 
+/// One 3x3 convolution of stride 2 (padding 1) and its activation: a stage of the optional
+/// convolutional stem ([`VisionConfig::stem_channels`]).
+#[derive(Debug, Clone)]
+struct StemConv {
+    weight: Tensor,
+    bias: Tensor,
+    act: Activation,
+}
+
+impl StemConv {
+    fn new(c_in: usize, c_out: usize, act: Activation, vb: VarBuilder) -> Result<StemConv> {
+        // He initialisation for a convolution followed by a rectifier-like activation.
+        let stdev = (2.0 / (c_in * 9) as f64).sqrt();
+        let weight = vb.get_with_hints(
+            (c_out, c_in, 3, 3),
+            "weight",
+            candle_nn::Init::Randn { mean: 0.0, stdev },
+        )?;
+        let bias = vb.get_with_hints(c_out, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(StemConv { weight, bias, act })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.conv2d(&self.weight, 1, 2, 1, 1)?;
+        let y = y.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)?;
+        self.act.forward(&y)
+    }
+}
+
 /// A CLIP-style vision transformer that returns patch features (class token dropped) from the
 /// configured layer.
 #[derive(Debug, Clone)]
 pub struct VisionTransformer {
+    stem: Vec<StemConv>,
     patch_embedding: Tensor,
     class_embedding: Tensor,
     position_embedding: Tensor,
@@ -106,14 +136,26 @@ impl VisionTransformer {
     ) -> Result<VisionTransformer> {
         let vm = vb.pp("vision_model");
         let emb = vm.pp("embeddings");
-        let (d, p) = (cfg.hidden_size, cfg.patch_size);
+        let d = cfg.hidden_size;
+        let p = cfg.patch_size / cfg.stem_stride().max(1);
         let randn = candle_nn::Init::Randn {
             mean: 0.0,
             stdev: 0.02,
         };
+        let mut c = 3;
+        let mut stem = Vec::with_capacity(cfg.stem_channels.len());
+        for (i, &c_out) in cfg.stem_channels.iter().enumerate() {
+            stem.push(StemConv::new(
+                c,
+                c_out,
+                cfg.hidden_act,
+                emb.pp("stem").pp(i),
+            )?);
+            c = c_out;
+        }
         let patch_embedding =
             emb.pp("patch_embedding")
-                .get_with_hints((d, 3, p, p), "weight", randn)?;
+                .get_with_hints((d, c, p, p), "weight", randn)?;
         let class_embedding = emb.get_with_hints(d, "class_embedding", randn)?;
         let position_embedding = emb.pp("position_embedding").get_with_hints(
             (cfg.num_patches() + 1, d),
@@ -125,6 +167,7 @@ impl VisionTransformer {
             .map(|i| EncoderLayer::new(cfg, vm.pp("encoder").pp("layers").pp(i), mode))
             .collect::<Result<Vec<_>>>()?;
         Ok(VisionTransformer {
+            stem,
             patch_embedding,
             class_embedding,
             position_embedding,
@@ -152,23 +195,24 @@ impl VisionTransformer {
     /// When the images are not `3 x image_size x image_size`.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
-        let (s, p, d) = (
-            self.cfg.image_size,
-            self.cfg.patch_size,
-            self.cfg.hidden_size,
-        );
+        let (s, d) = (self.cfg.image_size, self.cfg.hidden_size);
         if c != 3 || h != s || w != s {
             candle_core::bail!("the vision encoder expects 3x{s}x{s} images, got {c}x{h}x{w}");
         }
-        let n = s / p;
-        // Patchify: b,3,n,p,n,p -> b,n,n,3,p,p -> b,n*n,3*p*p; the conv is then one matmul.
-        let patches = images
-            .reshape((b, 3, n, p, n, p))?
+        let n = s / self.cfg.patch_size;
+        let mut maps = images.clone();
+        for conv in &self.stem {
+            maps = conv.forward(&maps)?;
+        }
+        let (c, p) = (maps.dim(1)?, maps.dim(2)? / n);
+        // Patchify: b,c,n,p,n,p -> b,n,n,c,p,p -> b,n*n,c*p*p; the conv is then one matmul.
+        let patches = maps
+            .reshape((b, c, n, p, n, p))?
             .permute((0, 2, 4, 1, 3, 5))?
-            .reshape((b, n * n, 3 * p * p))?;
-        let kernel = self.patch_embedding.reshape((d, 3 * p * p))?;
+            .reshape((b, n * n, c * p * p))?;
+        let kernel = self.patch_embedding.reshape((d, c * p * p))?;
         let x = patches
-            .reshape((b * n * n, 3 * p * p))?
+            .reshape((b * n * n, c * p * p))?
             .matmul(&kernel.t()?)?
             .reshape((b, n * n, d))?;
         let cls = self.class_embedding.reshape((1, 1, d))?.repeat((b, 1, 1))?;

@@ -42,6 +42,30 @@ fn full_training_reaches_every_weight_with_reference_kernels() {
 }
 
 #[test]
+fn a_convolutional_stem_learns_with_the_rest() {
+    let tokenizer = llarva_model::Tokenizer::grammar().unwrap();
+    let mut config = common::micro_config(&tokenizer);
+    // Two halvings: 32 px to 8 px maps, then 4x4 patches of 6 channels (2x2 image tokens).
+    config.vision_config.stem_channels = vec![4, 6];
+    config.validate().unwrap();
+    let model = llarva_model::Llarva::random(config, tokenizer, 3, true, &candle_core::Device::Cpu)
+        .unwrap();
+    let names: Vec<String> = model
+        .named_trainable_vars()
+        .into_iter()
+        .map(|v| v.0)
+        .collect();
+    for part in [
+        "vision_tower.vision_model.embeddings.stem.0.weight",
+        "vision_tower.vision_model.embeddings.stem.1.bias",
+    ] {
+        assert!(names.iter().any(|n| n == part), "{part} is not trainable");
+    }
+    let examples = common::synthetic_examples(&model, 2);
+    assert_all_nonzero(&model, &model.loss(&examples).unwrap());
+}
+
+#[test]
 fn lora_training_reaches_every_adapter_and_the_projector() {
     let base = common::micro_model(2, false);
     assert!(base.trainable_vars().is_empty());

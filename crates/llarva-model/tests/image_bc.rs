@@ -175,6 +175,44 @@ fn with_task_words_it_learns_which_object_the_task_names() {
 }
 
 #[test]
+fn an_augmented_example_moves_its_trace_with_the_image() {
+    let model = ImageBc::random(ImageBcConfig::trace_only(&micro(), 2), 1, true).unwrap();
+    let example = &marker_examples(&model)[4]; // marker corner at (8, 12), trace end (12, 16)
+    let shift = llarva_model::Augment {
+        max_shift_px: 4,
+        jitter: 0.0,
+    };
+    let mut moved = 0;
+    for seed in 0..8 {
+        let mut rng = llarva_model::SplitMix64::new(seed);
+        let (_, (dx, dy)) = shift.apply_with_shift(example.source.as_ref().unwrap(), &mut rng);
+        let mut rng = llarva_model::SplitMix64::new(seed);
+        let out = model.augment(example, &shift, &mut rng).unwrap();
+        // Same draw: the end point (pixel 12, 16 of 32) moved by the shift, in -1..1 units.
+        let end = |e: &ImageBcExample| (e.target[2], e.target[3]);
+        let (x, y) = end(&out);
+        let (x0, y0) = end(example);
+        assert!(
+            (x - x0 - dx as f32 / 16.0).abs() < 1e-6,
+            "seed {seed}: {x} vs {x0} + {dx}"
+        );
+        assert!(
+            (y - y0 - dy as f32 / 16.0).abs() < 1e-6,
+            "seed {seed}: {y} vs {y0} + {dy}"
+        );
+        // And the marker is where the moved trace says: its pixel (14, 18) is white.
+        let image = shift.apply(
+            example.source.as_ref().unwrap(),
+            &mut llarva_model::SplitMix64::new(seed),
+        );
+        let at = image.get_pixel((14 + dx) as u32, (18 + dy) as u32).0;
+        assert_eq!(at, [250, 250, 250], "seed {seed}");
+        moved += usize::from(dx != 0 || dy != 0);
+    }
+    assert!(moved > 4, "the shifts should mostly move the image");
+}
+
+#[test]
 fn a_checkpoint_resumes_the_same_run_and_a_saved_model_predicts_the_same() {
     let dir = tempfile::tempdir().unwrap();
     let instruction = common::short_instruction([0.5, -0.5], true);

@@ -173,6 +173,7 @@ fn vision_features_match_candle_clip() {
         patch_size: 14,
         hidden_act: Activation::QuickGelu,
         layer_norm_eps: 1e-5,
+        stem_channels: Vec::new(),
     };
     let store = ParamStore::random(12, false);
     VisionTransformer::new(

@@ -229,3 +229,96 @@ fn frozen_prefixes_keep_the_vision_tower_as_it_was() {
     let err = Trainer::new(&model, everything).unwrap_err().to_string();
     assert!(err.contains("nothing to train"), "{err}");
 }
+
+/// A grey 32x32 image with a red and a blue 8x8 square, corners at `red` and `blue`.
+fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
+    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
+    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
+        for dy in 0..8 {
+            for dx in 0..8 {
+                img.put_pixel(x + dx, y + dy, image::Rgb(colour));
+            }
+        }
+    }
+    img
+}
+
+/// Mean L1 pixel error of `model.point_at` over `cases`.
+fn pointing_error(
+    model: &llarva_model::Llarva,
+    cases: &[(
+        image::RgbImage,
+        llarva_prompt::Grounding,
+        llarva_prompt::Point,
+    )],
+) -> f64 {
+    cases
+        .iter()
+        .map(|(image, q, at)| {
+            let p = model.point_at(image, q).unwrap();
+            f64::from((p.x - at.x).abs() + (p.y - at.y).abs())
+        })
+        .sum::<f64>()
+        / cases.len() as f64
+}
+
+#[test]
+fn with_the_pointing_loss_grounding_questions_teach_the_decoder_to_find_the_named_square() {
+    use llarva_prompt::{Grounding, Point};
+    let tokenizer = llarva_model::Tokenizer::grammar().unwrap();
+    let mut model_config = llarva_model::Config::llarva_micro(tokenizer.vocab_size());
+    model_config.pointing_weight = 1.0;
+    let model =
+        llarva_model::Llarva::random(model_config, tokenizer, 8, true, &candle_core::Device::Cpu)
+            .unwrap();
+    let spots = [(0u32, 0u32), (24, 0), (0, 24), (24, 24)];
+    let mut cases = Vec::new();
+    for &red in &spots {
+        for &blue in spots.iter().filter(|s| **s != red) {
+            for (name, (x, y)) in [("red square", red), ("blue square", blue)] {
+                let at = Point {
+                    x: x as i32 + 4,
+                    y: y as i32 + 4,
+                };
+                cases.push((two_squares(red, blue), Grounding::new(name), at));
+            }
+        }
+    }
+    let examples: Vec<_> = cases
+        .iter()
+        .map(|(image, q, at)| model.grounding_example(image.clone(), q, *at).unwrap())
+        .collect();
+    // The answer is the point, one token per coordinate; the state after `[` points at the
+    // square's patch (2x2 patches of 16 px).
+    let answer = model.tokenizer().decode(&examples[0].answer).unwrap();
+    assert_eq!(answer, format!("[{}, {}]</s>", cases[0].2.x, cases[0].2.y));
+    let pointing = examples[0].pointing.unwrap();
+    assert_eq!(pointing.answer_token, 1);
+    let (x, y) = (cases[0].2.x as u32 / 16, cases[0].2.y as u32 / 16);
+    assert_eq!(pointing.patch, y * 2 + x);
+
+    let before = pointing_error(&model, &cases);
+    // Without the pointing loss this stays at chance for thousands of steps
+    // (`examples/binding_probe`); with it, a few hundred suffice.
+    let train = TrainConfig {
+        schedule: LrSchedule {
+            peak: 3e-3,
+            warmup_steps: 20,
+            total_steps: 600,
+            min_ratio: 0.1,
+        },
+        batch_size: 8,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(&model, train).unwrap();
+    let losses = trainer.fit(&model, &examples, 200).unwrap();
+    let after = pointing_error(&model, &cases);
+    eprintln!(
+        "grounding with the pointing loss: mean L1 error {before:.1} px before, {after:.1} px after; loss {:.3} -> {:.3}",
+        losses[0],
+        losses[losses.len() - 1]
+    );
+    // Both squares are in every image: only the name says which one is meant (chance between
+    // the two is 24 px).
+    assert!(after < 2.0, "{before} -> {after}");
+}

@@ -9,6 +9,8 @@ pub enum Grammar {
     Instruction,
     /// The answer (the assistant turn).
     Response,
+    /// A grounding question ([`crate::Grounding`]).
+    Grounding,
 }
 
 impl std::fmt::Display for Grammar {
@@ -16,6 +18,7 @@ impl std::fmt::Display for Grammar {
         f.write_str(match self {
             Grammar::Instruction => "instruction",
             Grammar::Response => "answer",
+            Grammar::Grounding => "grounding question",
         })
     }
 }

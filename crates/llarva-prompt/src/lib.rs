@@ -41,6 +41,10 @@
 //! # Ok::<(), llarva_prompt::PromptError>(())
 //! ```
 //!
+//! [`Grounding`] is an auxiliary question outside the release's grammar, "where is the purple
+//! sphere in the image?", answered with one point, for co-training a model to find what a task
+//! names.
+//!
 //! # Features
 //! - `json` (default): [`read_dataset`], [`parse_dataset`] and [`write_dataset`], with
 //!   `serde_json`. Without it the crate depends on nom, serde and thiserror only.
@@ -49,6 +53,7 @@
 mod error;
 mod format;
 mod grammar;
+mod grounding;
 mod instruction;
 mod prefix;
 mod record;
@@ -56,6 +61,7 @@ mod response;
 
 pub use error::{Grammar, PromptError, Result};
 pub use format::{AnswerOrder, Format};
+pub use grounding::Grounding;
 pub use instruction::{ControlMode, Instruction};
 pub use prefix::{AnswerShape, CharSet, ResponsePrefix};
 #[cfg(feature = "json")]

@@ -2,8 +2,8 @@
 //! canonical answers of a shape.
 
 use llarva_prompt::{
-    AnswerOrder, AnswerShape, ControlMode, Format, ImageSize, Instruction, Point, Response,
-    ResponsePrefix,
+    AnswerOrder, AnswerShape, ControlMode, Format, Grounding, ImageSize, Instruction, Point,
+    Response, ResponsePrefix,
 };
 use proptest::prelude::*;
 
@@ -197,6 +197,26 @@ proptest! {
     fn parsers_never_panic(text in "\\PC{0,200}") {
         let _ = Instruction::parse(&text);
         let _ = Response::parse(&text);
+        let _ = Grounding::parse(&text);
+        let _ = Grounding::parse_answer(&text);
+    }
+
+    #[test]
+    fn grounding_questions_and_answers_round_trip(
+        object in "\\PC{1,40}",
+        x in -5i32..2000,
+        y in -5i32..2000,
+    ) {
+        let question = Grounding::new(object);
+        let text = question.to_text();
+        prop_assert_eq!(&Grounding::parse(&text).unwrap(), &question);
+        prop_assert_eq!(Grounding::parse(&format!("<image>\n{text}")).unwrap(), question);
+        let at = Point { x, y };
+        let answer = Grounding::answer_text(at);
+        prop_assert_eq!(Grounding::parse_answer(&answer).unwrap(), at);
+        // Without its last character neither parses.
+        prop_assert!(Grounding::parse(&text[..text.len() - 1]).is_err());
+        prop_assert!(Grounding::parse_answer(&answer[..answer.len() - 1]).is_err());
     }
 
     #[test]
