@@ -6,7 +6,8 @@
 //! one at generalisation.
 //!
 //! Given a `grounding.json` of `llarva demos` instead, it asks a grounding model
-//! (`llarva image-bc --grounding`) where each named object of N frames is, and prints the mean
+//! (`llarva image-bc --grounding`, or a LLARVA model co-trained on grounding questions with
+//! `llarva pretrain --grounding`) where each named object of N frames is, and prints the mean
 //! pixel error, its median, the shares within 3 and 8 px (a sphere is about 8 px wide at
 //! 128 px) and beyond 16 px (a patch: another object, or the wrong patch), and what the mean
 //! position scores.
@@ -17,8 +18,43 @@ use std::path::Path;
 use llarva_model::ImageBc;
 use llarva_prompt::Instruction;
 
+/// Where a grounding model puts a named object: an `ImageBc` trained with `--grounding`, or a
+/// LLARVA model co-trained on grounding questions (`llarva pretrain --grounding`).
+enum Locator {
+    ImageBc(ImageBc),
+    Llarva(llarva_model::Llarva),
+}
+
+impl Locator {
+    /// The point (pixel indices) the model gives for `name` in `image`.
+    fn locate(
+        &self,
+        image: &image::RgbImage,
+        name: &str,
+    ) -> Result<(i32, i32), Box<dyn std::error::Error>> {
+        match self {
+            Locator::ImageBc(model) => {
+                let instruction = Instruction {
+                    task: name.to_string(),
+                    history: Vec::new(),
+                    ..Instruction::example()
+                };
+                let answer = model.predict(image, &instruction)?;
+                let Some(p) = answer.trace.as_ref().and_then(|t| t.first()) else {
+                    return Err("the model writes no trace point: is it a grounding model?".into());
+                };
+                Ok((p.x, p.y))
+            }
+            Locator::Llarva(model) => {
+                let p = model.point_at(image, &llarva_prompt::Grounding::new(name))?;
+                Ok((p.x, p.y))
+            }
+        }
+    }
+}
+
 /// Pixel errors of a grounding model on the objects of `n` frames of a `grounding.json`.
-fn grounding(model: &ImageBc, data: &Path, n: usize) -> Result<(), Box<dyn std::error::Error>> {
+fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::error::Error>> {
     let root = data.parent().unwrap_or(Path::new("."));
     let frames: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(data)?)?;
     let stride = (frames.len() / n.max(1)).max(1);
@@ -33,17 +69,9 @@ fn grounding(model: &ImageBc, data: &Path, n: usize) -> Result<(), Box<dyn std::
             if object["pixels"].as_u64().unwrap_or(0) < 4 {
                 continue;
             }
-            let instruction = Instruction {
-                task: object["name"].as_str().unwrap_or_default().to_string(),
-                history: Vec::new(),
-                ..Instruction::example()
-            };
-            let answer = model.predict(&image, &instruction)?;
-            let Some(p) = answer.trace.as_ref().and_then(|t| t.first()) else {
-                return Err("the model writes no trace point: is it a grounding model?".into());
-            };
+            let (x, y) = model.locate(&image, object["name"].as_str().unwrap_or_default())?;
             // Predicted points are pixel indices; a pixel's centre is at +0.5.
-            found.push((f64::from(p.x) + 0.5, f64::from(p.y) + 0.5));
+            found.push((f64::from(x) + 0.5, f64::from(y) + 0.5));
             let at = |k: &str| object[k].as_f64().unwrap_or(f64::NAN);
             truth.push((at("x"), at("y")));
         }
@@ -80,12 +108,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if args.len() < 3 {
         return Err("usage: bc_probe MODEL_DIR ANNOTATIONS.json [N]".into());
     }
-    let model = ImageBc::load(&args[1], false)?;
     let data = Path::new(&args[2]);
     let n: usize = args.get(3).map_or(Ok(200), |s| s.parse())?;
     if data.file_name().is_some_and(|f| f == "grounding.json") {
-        return grounding(&model, data, n);
+        let locator = if Path::new(&args[1]).join("image_bc.json").is_file() {
+            Locator::ImageBc(ImageBc::load(&args[1], false)?)
+        } else {
+            Locator::Llarva(llarva_model::Llarva::load(
+                &args[1],
+                &candle_core::Device::Cpu,
+            )?)
+        };
+        return grounding(&locator, data, n);
     }
+    let model = ImageBc::load(&args[1], false)?;
     let root = data.parent().unwrap_or(Path::new("."));
     let samples: Vec<_> = llarva_prompt::read_dataset(data)?
         .into_iter()
