@@ -21,8 +21,8 @@ use llarva_prompt::Instruction;
 /// Where a grounding model puts a named object: an `ImageBc` trained with `--grounding`, or a
 /// LLARVA model co-trained on grounding questions (`llarva pretrain --grounding`).
 enum Locator {
-    ImageBc(ImageBc),
-    Llarva(llarva_model::Llarva),
+    ImageBc(Box<ImageBc>),
+    Llarva(Box<llarva_model::Llarva>),
 }
 
 impl Locator {
@@ -112,12 +112,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n: usize = args.get(3).map_or(Ok(200), |s| s.parse())?;
     if data.file_name().is_some_and(|f| f == "grounding.json") {
         let locator = if Path::new(&args[1]).join("image_bc.json").is_file() {
-            Locator::ImageBc(ImageBc::load(&args[1], false)?)
+            Locator::ImageBc(Box::new(ImageBc::load(&args[1], false)?))
         } else {
-            Locator::Llarva(llarva_model::Llarva::load(
+            Locator::Llarva(Box::new(llarva_model::Llarva::load(
                 &args[1],
                 &candle_core::Device::Cpu,
-            )?)
+            )?))
         };
         return grounding(&locator, data, n);
     }

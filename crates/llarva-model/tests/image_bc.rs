@@ -303,19 +303,6 @@ fn its_encoder_starts_a_llarva_vision_tower_exactly() {
     assert!(err.contains("vision_config"), "{err}");
 }
 
-/// A grey image with a red and a blue 8x8 square, corners at `red` and `blue`.
-fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
-    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
-    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
-        for dy in 0..8 {
-            for dx in 0..8 {
-                img.put_pixel(x + dx, y + dy, image::Rgb(colour));
-            }
-        }
-    }
-    img
-}
-
 #[test]
 fn attention_readouts_find_the_square_the_task_names_and_every_weight_learns() {
     let words = ImageBcConfig::task_vocabulary(["the red square", "the blue square"]);
@@ -339,7 +326,7 @@ fn attention_readouts_find_the_square_the_task_names_and_every_weight_learns() {
                     }]),
                     actions: Vec::new(),
                 };
-                let image = two_squares(red, blue);
+                let image = common::two_squares(red, blue);
                 examples.push(model.example(image, &instruction, &response).unwrap());
             }
         }
@@ -386,7 +373,7 @@ fn attention_readout_and_pointing_gradients_match_finite_differences() {
             trace: Some(vec![Point { x, y }]),
             actions: Vec::new(),
         };
-        let image = two_squares(red, blue);
+        let image = common::two_squares(red, blue);
         examples.push(model.example(image, &instruction, &response).unwrap());
     }
     let loss = |m: &ImageBc| f64::from(m.loss_of(&examples).unwrap().to_scalar::<f32>().unwrap());

@@ -230,19 +230,6 @@ fn frozen_prefixes_keep_the_vision_tower_as_it_was() {
     assert!(err.contains("nothing to train"), "{err}");
 }
 
-/// A grey 32x32 image with a red and a blue 8x8 square, corners at `red` and `blue`.
-fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
-    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
-    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
-        for dy in 0..8 {
-            for dx in 0..8 {
-                img.put_pixel(x + dx, y + dy, image::Rgb(colour));
-            }
-        }
-    }
-    img
-}
-
 /// Mean L1 pixel error of `model.point_at` over `cases`.
 fn pointing_error(
     model: &llarva_model::Llarva,
@@ -280,7 +267,7 @@ fn with_the_pointing_loss_grounding_questions_teach_the_decoder_to_find_the_name
                     x: x as i32 + 4,
                     y: y as i32 + 4,
                 };
-                cases.push((two_squares(red, blue), Grounding::new(name), at));
+                cases.push((common::two_squares(red, blue), Grounding::new(name), at));
             }
         }
     }

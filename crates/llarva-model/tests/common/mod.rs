@@ -90,3 +90,16 @@ pub fn assert_every_var_learns(vars: &[(String, candle_core::Var)], loss: &candl
         .collect();
     assert!(missing.is_empty(), "no gradient reaches {missing:?}");
 }
+
+/// A grey image with a red and a blue 8x8 square, corners at `red` and `blue`.
+pub fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
+    let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
+    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
+        for dy in 0..8 {
+            for dx in 0..8 {
+                img.put_pixel(x + dx, y + dy, image::Rgb(colour));
+            }
+        }
+    }
+    img
+}
