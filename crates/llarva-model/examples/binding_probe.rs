@@ -6,17 +6,17 @@
 //! [`Llarva::point_at`] and the loss after each block of steps.
 //!
 //! `cargo run --release -p llarva-model --example binding_probe -- [STEPS] [WIDTH] [LAYERS]
-//! [POINTING_WEIGHT]` (defaults 1200, 32, 2, 0: llarva-micro's decoder).
+//! [POINTING_WEIGHT]` (defaults 1200, 32, 2, 0: llarva-micro's decoder). With `ONLY_RED=1`
+//! in the environment the images hold the red square alone and only it is asked about: the
+//! answer then needs the image but no word (the control that the decoder can read the image).
 use llarva_model::{Llarva, LrSchedule, TrainConfig, Trainer};
 use llarva_prompt::{Grounding, Point};
 
-fn two_squares(red: (u32, u32), blue: (u32, u32)) -> image::RgbImage {
+/// A grey image with a red 8x8 square at `red` and, unless `only_red`, a blue one at `blue`.
+fn two_squares(red: (u32, u32), blue: (u32, u32), only_red: bool) -> image::RgbImage {
     let mut img = image::RgbImage::from_pixel(32, 32, image::Rgb([90, 90, 90]));
-    let only_red = std::env::var("ONLY_RED").is_ok();
-    for ((x, y), colour) in [(red, [230, 30, 30]), (blue, [30, 30, 230])] {
-        if only_red && colour[2] == 230 {
-            continue;
-        }
+    let squares = [(red, [230, 30, 30]), (blue, [30, 30, 230])];
+    for ((x, y), colour) in squares.into_iter().take(if only_red { 1 } else { 2 }) {
         for dy in 0..8 {
             for dx in 0..8 {
                 img.put_pixel(x + dx, y + dy, image::Rgb(colour));
@@ -37,6 +37,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let width = arg(2, 32.0)? as usize;
     let layers = arg(3, 2.0)? as usize;
     let pointing = arg(4, 0.0)?;
+    let only_red = std::env::var_os("ONLY_RED").is_some();
     let tokenizer = llarva_model::Tokenizer::grammar()?;
     let mut config = llarva_model::Config::llarva_micro(tokenizer.vocab_size());
     config.text_config.hidden_size = width;
@@ -50,14 +51,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for &red in &spots {
         for &blue in spots.iter().filter(|s| **s != red) {
             for (name, (x, y)) in [("red square", red), ("blue square", blue)] {
-                if std::env::var("ONLY_RED").is_ok() && name == "blue square" {
+                if only_red && name == "blue square" {
                     continue;
                 }
                 let at = Point {
                     x: x as i32 + 4,
                     y: y as i32 + 4,
                 };
-                cases.push((two_squares(red, blue), Grounding::new(name), at));
+                cases.push((two_squares(red, blue, only_red), Grounding::new(name), at));
             }
         }
     }
