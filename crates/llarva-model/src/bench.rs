@@ -138,6 +138,14 @@ pub struct PredictFigure {
     pub p50_ms: f64,
     /// 95th percentile (nearest rank), in ms.
     pub p95_ms: f64,
+    /// Passes through the decoder per call, the prefill included (jump-forward decoding
+    /// skips the tokens the grammar forces).
+    #[serde(default)]
+    pub forwards: usize,
+    /// Median latency with one decoder pass per answer token (jump-forward decoding off),
+    /// timed in turn with [`PredictFigure::p50_ms`], in ms.
+    #[serde(default)]
+    pub p50_ms_every_token: f64,
     /// The median over the answer's actions: the cost of one control step when a chunk of
     /// actions is executed open loop.
     pub per_control_step_ms: f64,
@@ -563,13 +571,26 @@ pub fn predict(
     let prompt_positions =
         model.prompt_ids(&instruction)?.len() - 1 + model.config().vision_config.num_patches();
     let calls = config.iterations(30);
-    let mut times = warm_time_ms(calls, || {
+    let mut every_token = model.clone();
+    every_token.set_jump_forward(false);
+    let call = |model: &Llarva| -> Result<usize> {
         let pixels = model.preprocess(&image)?;
         let prompt = model.prompt_ids(&instruction)?;
-        model.score_answer(&pixels, &prompt, shape, &answer)?;
+        let (_, generation) = model.score(&pixels, &prompt, shape, &answer)?;
         Response::parse(&answer)?;
-        Ok(())
-    })?;
+        Ok(generation.forwards)
+    };
+    let forwards = call(&model)?;
+    call(&every_token)?;
+    // In turn, so that both see the same machine.
+    let (mut times, mut reference) = (Vec::with_capacity(calls), Vec::with_capacity(calls));
+    for _ in 0..calls {
+        for (model, out) in [(&model, &mut times), (&every_token, &mut reference)] {
+            let start = Instant::now();
+            call(model)?;
+            out.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+    }
     let p95 = percentile(&mut times, 0.95);
     let p50 = median(&mut times);
     // The mask alone: replay the answer's tokens through the allowed sets.
@@ -596,6 +617,8 @@ pub fn predict(
         calls,
         p50_ms: p50,
         p95_ms: p95,
+        forwards,
+        p50_ms_every_token: median(&mut reference),
         per_control_step_ms: p50 / steps as f64,
         mask_us_per_token,
     })
@@ -831,20 +854,30 @@ impl BenchReport {
         let _ = writeln!(s, "\npredict (full path)");
         let _ = writeln!(
             s,
-            "  {:<28} {:>7} {:>7} {:>8} {:>8} {:>13} {:>12}",
-            "case", "prompt", "answer", "p50 ms", "p95 ms", "ms/ctrl step", "mask us/tok"
+            "  {:<28} {:>7} {:>7} {:>9} {:>8} {:>8} {:>13} {:>12} {:>19}",
+            "case",
+            "prompt",
+            "answer",
+            "forwards",
+            "p50 ms",
+            "p95 ms",
+            "ms/ctrl step",
+            "mask us/tok",
+            "p50, every token"
         );
         for p in &self.predict {
             let _ = writeln!(
                 s,
-                "  {:<28} {:>7} {:>7} {:>8.1} {:>8.1} {:>13.2} {:>12.1}",
+                "  {:<28} {:>7} {:>7} {:>9} {:>8.1} {:>8.1} {:>13.2} {:>12.1} {:>19.1}",
                 p.case,
                 p.prompt_positions,
                 p.answer_tokens,
+                p.forwards,
                 p.p50_ms,
                 p.p95_ms,
                 p.per_control_step_ms,
-                p.mask_us_per_token
+                p.mask_us_per_token,
+                p.p50_ms_every_token
             );
         }
         let d = &self.decoder;

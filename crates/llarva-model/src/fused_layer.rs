@@ -938,54 +938,61 @@ fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> Result<R>) -
     f(&slices)
 }
 
-/// `y = W x` for a row-major `W` (`y.len() x x.len()`); rows split over the thread pool when
-/// there are enough of them to pay for the hand-off.
-fn matvec(y: &mut [f32], w: &[f32], x: &[f32]) {
-    let n = x.len();
-    let rows = |(c, ys): (usize, &mut [f32])| {
-        for (i, y) in ys.iter_mut().enumerate() {
-            let row = c * MATVEC_ROWS + i;
-            *y = dot(&w[row * n..(row + 1) * n], x);
+/// `y = x Wᵀ` for the `t` rows of `x` (`t x n`) and a row-major `W` (`m x n`): returns the
+/// `t x m` product. Each weight row is read once for all `t` rows.
+fn matvecs(w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
+    let n = x.len() / t.max(1);
+    let m = w.len().checked_div(n).unwrap_or(0);
+    let mut y = vec![0f32; t * m];
+    // Serial: on two cores, handing rows to the pool costs more than the rows (measured).
+    for (row, wr) in w.chunks_exact(n.max(1)).enumerate() {
+        for (i, xr) in x.chunks_exact(n.max(1)).enumerate() {
+            y[i * m + row] = dot(wr, xr);
         }
-    };
-    if y.len() * n < 1 << 17 {
-        rows((0, y));
-    } else {
-        y.par_chunks_mut(MATVEC_ROWS).enumerate().for_each(rows);
     }
+    y
 }
 
-/// Rows per task of a parallel [`matvec`].
-const MATVEC_ROWS: usize = 64;
+/// The most new tokens a decoding step takes ([`decode_qkv`], [`decode_rest`]); longer
+/// chunks are products that `gemm` does better.
+pub(crate) const DECODE_MAX_TOKENS: usize = 8;
 
-/// The first half of a layer's step for one new token `x` (`d` values) at position `pos`
-/// of the tables: the residual input, the rotated query, and the rotated key and value
-/// (`kv_heads x head_dim` each) to append to the cache.
+/// The first half of a layer's decoding step for `t` new tokens `x` (`t x d` values) at
+/// positions `offset..offset + t`, whose rotary tables (`t x head_dim / 2`) are `cos` and
+/// `sin`: the rotated queries (`t x heads x head_dim`), and the rotated keys and values
+/// (`t x kv_heads x head_dim` each) to append to the cache.
 pub(crate) fn decode_qkv(
     x: &[f32],
+    t: usize,
     weights: &LayerTensors,
     dims: &LayerDims,
     cos: &[f32],
     sin: &[f32],
 ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
     let (qw, kvw, hd) = (dims.qw(), dims.kvw(), dims.head_dim);
+    if t == 0 || x.len() != t * dims.d || cos.len() != t * hd / 2 || sin.len() != cos.len() {
+        candle_core::bail!(
+            "decoding step: {} values and tables of {} for {t} tokens of {dims:?}",
+            x.len(),
+            cos.len()
+        );
+    }
     with_slices(&weights[..4], |w| {
         let (a, _) = rms_forward(x, w[0], dims.d, dims.eps);
-        let mut q = vec![0f32; qw];
-        let mut k = vec![0f32; kvw];
-        let mut v = vec![0f32; kvw];
-        matvec(&mut q, w[1], &a);
-        matvec(&mut k, w[2], &a);
-        matvec(&mut v, w[3], &a);
-        rope_in_place(&mut q, qw, dims.heads, hd, 1, cos, sin, false);
-        rope_in_place(&mut k, kvw, dims.kv_heads, hd, 1, cos, sin, false);
+        let mut q = matvecs(w[1], &a, t);
+        let mut k = matvecs(w[2], &a, t);
+        let v = matvecs(w[3], &a, t);
+        rope_in_place(&mut q, qw, dims.heads, hd, t, cos, sin, false);
+        rope_in_place(&mut k, kvw, dims.kv_heads, hd, t, cos, sin, false);
         Ok((q, k, v))
     })
 }
 
-/// The second half of a layer's step: attention of `q` over the cached keys and values
-/// (`1 x kv_heads x len x head_dim` views, the new token's included), then the output
-/// projection, the MLP and both residuals. Returns the layer's output (`d` values).
+/// The second half of a layer's decoding step: attention of the `t` new tokens' queries `q`
+/// over the cached keys and values (`1 x kv_heads x len x head_dim` views whose last `t`
+/// positions are the new tokens'; each token sees the cache and the new tokens up to itself),
+/// then the output projection, the MLP and both residuals. Returns the layer's output
+/// (`t x d` values).
 pub(crate) fn decode_rest(
     x: &[f32],
     q: &[f32],
@@ -994,8 +1001,9 @@ pub(crate) fn decode_rest(
     keys: &Tensor,
     values: &Tensor,
 ) -> Result<Vec<f32>> {
-    let (d, hd, f) = (dims.d, dims.head_dim, dims.ffn);
-    let rep = dims.heads / dims.kv_heads;
+    let (d, hd) = (dims.d, dims.head_dim);
+    let (qw, rep) = (dims.qw(), dims.heads / dims.kv_heads);
+    let t = x.len() / d;
     let (_, kvh, len, _) = keys.dims4()?;
     let (ks, kl) = keys.storage_and_layout();
     let (vs, vl) = values.storage_and_layout();
@@ -1007,46 +1015,57 @@ pub(crate) fn decode_rest(
         candle_core::bail!("the decoding step reads an f32 CPU cache only");
     };
     let (kst, vst) = (kl.stride(), vl.stride());
-    if kvh != dims.kv_heads || kst[3] != 1 || vst[3] != 1 || kst[2] != hd || vst[2] != hd {
-        candle_core::bail!("decoding step: a cache of {:?} for {dims:?}", keys.dims());
+    if kvh != dims.kv_heads
+        || kst[3] != 1
+        || vst[3] != 1
+        || kst[2] != hd
+        || vst[2] != hd
+        || t == 0
+        || x.len() != t * d
+        || q.len() != t * qw
+        || len < t
+    {
+        candle_core::bail!(
+            "decoding step: a cache of {:?} for {t} tokens of {dims:?}",
+            keys.dims()
+        );
     }
     let scale = 1.0 / (hd as f32).sqrt();
-    let mut y = vec![0f32; dims.qw()];
-    y.chunks_mut(hd)
-        .enumerate()
-        .try_for_each(|(h, yh)| -> Result<()> {
+    let mut y = vec![0f32; t * qw];
+    let mut p = vec![0f32; len];
+    for (i, (yi, qi)) in y.chunks_exact_mut(qw).zip(q.chunks_exact(qw)).enumerate() {
+        let visible = len - t + i + 1;
+        for (h, yh) in yi.chunks_exact_mut(hd).enumerate() {
             let j = h / rep;
             let k0 = kl.start_offset() + j * kst[1];
             let v0 = vl.start_offset() + j * vst[1];
-            let kb = kd.get(k0..k0 + len * hd).ok_or_else(|| {
-                candle_core::Error::Msg("decoding step: cache out of bounds".into())
-            })?;
-            let vb = vd.get(v0..v0 + len * hd).ok_or_else(|| {
-                candle_core::Error::Msg("decoding step: cache out of bounds".into())
-            })?;
-            let qh = &q[h * hd..(h + 1) * hd];
-            let mut p: Vec<f32> = kb.chunks_exact(hd).map(|kr| dot(qh, kr)).collect();
-            softmax_prefix(&mut p, len, scale);
+            let (Some(kb), Some(vb)) =
+                (kd.get(k0..k0 + visible * hd), vd.get(v0..v0 + visible * hd))
+            else {
+                candle_core::bail!("decoding step: cache out of bounds");
+            };
+            let qh = &qi[h * hd..(h + 1) * hd];
+            let p = &mut p[..visible];
+            p.iter_mut()
+                .zip(kb.chunks_exact(hd))
+                .for_each(|(s, kr)| *s = dot(qh, kr));
+            softmax_prefix(p, visible, scale);
             for (&pj, vr) in p.iter().zip(vb.chunks_exact(hd)) {
                 yh.iter_mut().zip(vr).for_each(|(a, b)| *a += pj * b);
             }
-            Ok(())
-        })?;
+        }
+    }
     drop((ks, vs));
     with_slices(&weights[4..], |w| {
-        let mut h = vec![0f32; d];
-        matvec(&mut h, w[0], &y);
+        let mut h = matvecs(w[0], &y, t);
         h.iter_mut().zip(x).for_each(|(h, x)| *h += x);
         let (c, _) = rms_forward(&h, w[1], d, dims.eps);
-        let mut g = vec![0f32; f];
-        let mut u = vec![0f32; f];
-        matvec(&mut g, w[2], &c);
-        matvec(&mut u, w[3], &c);
+        let mut g = matvecs(w[2], &c, t);
+        let u = matvecs(w[3], &c, t);
         g.iter_mut()
             .zip(&u)
             .for_each(|(g, u)| *g = *g * sigmoid(*g) * u);
-        let mut out = vec![0f32; d];
-        matvec(&mut out, w[4], &g);
+        let mut out = matvecs(w[4], &g, t);
         out.iter_mut().zip(&h).for_each(|(o, h)| *o += h);
         Ok(out)
     })

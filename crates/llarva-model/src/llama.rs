@@ -185,9 +185,10 @@ impl Rotary {
         })
     }
 
-    /// The tables' rows of position `pos`, `head_dim / 2` values each.
-    fn at(&self, pos: usize) -> Result<(Vec<f32>, Vec<f32>)> {
-        let (cos, sin) = self.tables(pos, 1)?;
+    /// The tables' rows of positions `offset..offset + seq` as values, `seq x head_dim / 2`
+    /// each.
+    fn values(&self, offset: usize, seq: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (cos, sin) = self.tables(offset, seq)?;
         Ok((cos.flatten_all()?.to_vec1()?, sin.flatten_all()?.to_vec1()?))
     }
 
@@ -483,9 +484,10 @@ impl DecoderLayer {
         Ok(out)
     }
 
-    /// One new token (`1 x 1 x d`) through the layer with the weights read in place
-    /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), its key and value appended to
-    /// the cache.
+    /// A few new tokens (`1 x t x d`, `t` at most [`crate::fused_layer::DECODE_MAX_TOKENS`])
+    /// through the layer with the weights read in place, once for all `t`
+    /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), their keys and values appended
+    /// to the cache.
     fn decode_step(
         &self,
         x: &Tensor,
@@ -495,15 +497,16 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         let dims = self.dims()?;
         let weights = self.weight_tensors();
-        let (cos, sin) = rotary.at(offset)?;
+        let t = x.dim(1)?;
+        let (cos, sin) = rotary.values(offset, t)?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
-        let (q, k, v) = crate::fused_layer::decode_qkv(&xs, &weights, &dims, &cos, &sin)?;
-        let shape = (1, dims.kv_heads, 1, dims.head_dim);
-        let (keys, values) = LayerCache::append(
-            slot,
-            &Tensor::from_vec(k, shape, x.device())?,
-            &Tensor::from_vec(v, shape, x.device())?,
-        )?;
+        let (q, k, v) = crate::fused_layer::decode_qkv(&xs, t, &weights, &dims, &cos, &sin)?;
+        // Token-major rows to the cache's `1 x kv_heads x t x head_dim`.
+        let heads_first = |values: Vec<f32>| {
+            Tensor::from_vec(values, (1, t, dims.kv_heads, dims.head_dim), x.device())?
+                .transpose(1, 2)
+        };
+        let (keys, values) = LayerCache::append(slot, &heads_first(k)?, &heads_first(v)?)?;
         let out = crate::fused_layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values)?;
         Tensor::from_vec(out, x.shape(), x.device())
     }
@@ -518,13 +521,13 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         // The whole-layer op, where the layer allows it: training passes and uncached
         // generation forwards from position 0, a prompt's prefill into an empty cache, and
-        // single-token decoding steps after it. Everything else takes the per-op kernels.
+        // decoding steps of a few tokens after it. Everything else takes the per-op kernels.
         let whole = self.packed_ready();
         match (cache, path) {
             (Some(CacheSlot::Buffers(slot)), Path::Inference) if whole => {
                 let cached = slot.as_ref().map_or(0, |c| c.len);
                 let (b, t, _) = x.dims3()?;
-                if cached > 0 && b == 1 && t == 1 {
+                if cached > 0 && b == 1 && t <= crate::fused_layer::DECODE_MAX_TOKENS {
                     self.decode_step(x, rotary, offset, slot)
                 } else if cached == 0 && offset == 0 {
                     self.prefill(x, rotary, slot)

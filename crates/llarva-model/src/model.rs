@@ -117,6 +117,9 @@ pub struct Generation {
     pub tokens: Vec<u32>,
     /// Tokens in the prompt (image embeddings included).
     pub prompt_positions: usize,
+    /// Passes through the decoder, the prompt's prefill included: one per answer token
+    /// without jump-forward decoding ([`Llarva::set_jump_forward`]), one per choice with it.
+    pub forwards: usize,
 }
 
 /// Tokens grouped by their first character, for fast masking.
@@ -212,6 +215,8 @@ pub struct Llarva {
     device: Device,
     vocab: ConstrainedVocab,
     pointing_head: Option<PointingHead>,
+    /// Whether decoding appends grammar-forced text without logits ([`Llarva::set_jump_forward`]).
+    jump_forward: bool,
 }
 
 /// The projector's weight names in a checkpoint.
@@ -294,6 +299,7 @@ impl Llarva {
             device: device.clone(),
             vocab,
             pointing_head,
+            jump_forward: true,
         })
     }
 
@@ -382,6 +388,19 @@ impl Llarva {
     pub fn set_kernels(&mut self, kernels: crate::fused::Kernels) {
         self.vision.set_kernels(kernels);
         self.language_model.set_kernels(kernels);
+    }
+
+    /// Whether decoding appends the text the grammar forces without asking the model (on by
+    /// default; see [`Llarva::generate`]).
+    pub fn jump_forward(&self) -> bool {
+        self.jump_forward
+    }
+
+    /// Switches jump-forward decoding. Off, every answer token costs one forward, the
+    /// reference path that `llarva bench` compares with; the answer text is the same
+    /// wherever the model writes forced text as the tokenizer segments it.
+    pub fn set_jump_forward(&mut self, on: bool) {
+        self.jump_forward = on;
     }
 
     /// The tokens constrained decoding allows after `prefix`, with the state after each.
@@ -894,9 +913,10 @@ impl Llarva {
         Ok(self.language_model.logits(&states.get(0)?)?)
     }
 
-    /// Writes an answer of `shape` after `prompt`, one token at a time with a KV cache, every
-    /// token masked to those that keep the text a valid prefix; stops when the answer is
-    /// complete.
+    /// Writes an answer of `shape` after `prompt` with a KV cache, every token masked to those
+    /// that keep the text a valid prefix; stops when the answer is complete. A token that the
+    /// grammar forces (a label, a separator) costs no forward of its own: it goes through the
+    /// decoder with the next chosen token.
     ///
     /// # Errors
     /// [`ModelError::Generation`] when no token fits (a tokenizer without single-character
@@ -916,14 +936,16 @@ impl Llarva {
             shape,
             generation.max_new_tokens,
             generation.stop_after_actions,
-            |scores, candidates, _| Ok(choose(scores, candidates, sampling, &mut rng)),
+            |scores, candidates, _| {
+                Ok(scores.map_or(0, |s| choose(s, candidates, sampling, &mut rng)))
+            },
         )
     }
 
     /// The log-probability of `answer` after `prompt` under constrained decoding (the model's
     /// distribution renormalised over the allowed tokens at each step), computed along the same
-    /// path as [`Llarva::generate`]: prefill, then one cached step per token. Ranks candidate
-    /// answers, and measures decoding cost for an answer of known length.
+    /// path as [`Llarva::generate`]: the prefill, then cached steps that skip forced tokens.
+    /// Ranks candidate answers, and measures decoding cost for an answer of known length.
     ///
     /// # Errors
     /// [`ModelError::Generation`] when `answer` is not a complete answer of `shape` in this
@@ -935,6 +957,17 @@ impl Llarva {
         shape: AnswerShape,
         answer: &str,
     ) -> Result<f64> {
+        Ok(self.score(image, prompt, shape, answer)?.0)
+    }
+
+    /// [`Llarva::score_answer`] with the decoding it went through.
+    pub(crate) fn score(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        answer: &str,
+    ) -> Result<(f64, Generation)> {
         let ids = self.tokenizer.encode(answer)?;
         let mut log_prob = 0f64;
         let generation = self.decode_loop(
@@ -953,35 +986,25 @@ impl Llarva {
                             "token {want:?} at step {step} of {answer:?} is not allowed there"
                         ))
                     })?;
+                // A forced token has probability 1 under the renormalised distribution.
+                let Some(scores) = scores else {
+                    return Ok(pick);
+                };
+                let logit = |id: u32| {
+                    scores
+                        .get(id as usize)
+                        .copied()
+                        .unwrap_or(f32::NEG_INFINITY)
+                };
                 let max = candidates
                     .iter()
-                    .map(|(id, _)| {
-                        scores
-                            .get(*id as usize)
-                            .copied()
-                            .unwrap_or(f32::NEG_INFINITY)
-                    })
+                    .map(|(id, _)| logit(*id))
                     .fold(f32::NEG_INFINITY, f32::max);
                 let total: f64 = candidates
                     .iter()
-                    .map(|(id, _)| {
-                        f64::from(
-                            scores
-                                .get(*id as usize)
-                                .copied()
-                                .unwrap_or(f32::NEG_INFINITY)
-                                - max,
-                        )
-                        .exp()
-                    })
+                    .map(|(id, _)| f64::from(logit(*id) - max).exp())
                     .sum();
-                let chosen = f64::from(
-                    scores
-                        .get(candidates[pick].0 as usize)
-                        .copied()
-                        .unwrap_or(f32::NEG_INFINITY)
-                        - max,
-                );
+                let chosen = f64::from(logit(candidates[pick].0) - max);
                 log_prob += chosen - total.ln();
                 Ok(pick)
             },
@@ -993,9 +1016,16 @@ impl Llarva {
                 ids.len()
             )));
         }
-        Ok(log_prob)
+        Ok((log_prob, generation))
     }
 
+    /// The decoding loop behind [`Llarva::generate`] and [`Llarva::score_answer`]. `pick`
+    /// chooses among the allowed tokens from the logits of the position before; it gets no
+    /// logits where the grammar leaves no choice. Text the grammar forces (a label, a
+    /// separator, closing brackets: [`ResponsePrefix::forced`]) goes in as the tokenizer
+    /// segments it, without logits, and the tokens since the last choice go through the
+    /// decoder together when the next choice needs logits; the prompt's prefill takes the
+    /// answer's forced opening with it (jump-forward decoding, as in SGLang).
     fn decode_loop(
         &self,
         image: &Tensor,
@@ -1003,65 +1033,118 @@ impl Llarva {
         shape: AnswerShape,
         max_new_tokens: usize,
         stop_after_actions: bool,
-        mut pick: impl FnMut(&[f32], &[(u32, ResponsePrefix)], usize) -> Result<usize>,
+        mut pick: impl FnMut(Option<&[f32]>, &[(u32, ResponsePrefix)], usize) -> Result<usize>,
     ) -> Result<Generation> {
         let mut prefix = ResponsePrefix::new(shape)?;
         let features = self.image_features(&image.unsqueeze(0)?)?;
-        let x = self
-            .embed_sequence(prompt, &features.get(0)?)?
-            .unsqueeze(0)?;
-        let prompt_positions = x.dim(1)?;
+        let prompt_embeds = self.embed_sequence(prompt, &features.get(0)?)?;
+        let prompt_positions = prompt_embeds.dim(0)?;
         let mut cache = KvCache::new();
-        let states = self
-            .language_model
-            .forward_embeds_fused(&x, Some(&mut cache))?;
-        let mut logits = self
-            .language_model
-            .logits(&states.i((0, prompt_positions - 1))?)?;
-        let mut tokens = Vec::new();
+        // What the decoder has not seen yet: the prompt until the first choice, then the
+        // tokens chosen or forced since the last choice.
+        let mut unseen_prompt = Some(prompt_embeds);
+        let mut unseen: Vec<u32> = Vec::new();
+        let mut tokens: Vec<u32> = Vec::new();
         let mut text = String::new();
-        while !prefix.is_complete() {
-            if tokens.len() >= max_new_tokens {
-                return Err(ModelError::Generation(format!(
-                    "the answer was not complete after {max_new_tokens} tokens: {text:?}"
-                )));
+        let mut first_tokens = std::collections::HashMap::new();
+        let mut forwards = 0;
+        'answer: while !prefix.is_complete() {
+            let forced = prefix.forced();
+            let run = match forced.is_empty() || !self.jump_forward {
+                true => None,
+                false => self
+                    .tokenizer
+                    .forced_tokens(
+                        tokens.last().copied(),
+                        &forced,
+                        &continuations(prefix, &forced),
+                        &mut first_tokens,
+                    )?
+                    .filter(|run| !run.is_empty()),
+            };
+            let steps: Vec<Option<u32>> = match run {
+                Some(run) => run.into_iter().map(Some).collect(),
+                None => vec![None],
+            };
+            for step in steps {
+                if tokens.len() >= max_new_tokens {
+                    return Err(ModelError::Generation(format!(
+                        "the answer was not complete after {max_new_tokens} tokens: {text:?}"
+                    )));
+                }
+                if prompt_positions + tokens.len()
+                    >= self.config.text_config.max_position_embeddings
+                {
+                    return Err(ModelError::Generation(format!(
+                        "the context of {} positions is full before the answer is complete: \
+                         {text:?}",
+                        self.config.text_config.max_position_embeddings
+                    )));
+                }
+                let candidates = match step {
+                    Some(token) => {
+                        let surface = &self.tokenizer.surfaces()[token as usize];
+                        let mut next = prefix;
+                        let body = match prefix.consumed() {
+                            0 => surface.strip_prefix(' ').unwrap_or(surface),
+                            _ => surface,
+                        };
+                        if next.push_str(body).is_err() {
+                            return Err(ModelError::Generation(format!(
+                                "the forced text {forced:?} does not follow {text:?} as \
+                                 tokenised ({surface:?})"
+                            )));
+                        }
+                        vec![(token, next)]
+                    }
+                    None => self.vocab.allowed(&prefix),
+                };
+                if candidates.is_empty() {
+                    return Err(ModelError::Generation(format!(
+                        "no token of the vocabulary can follow {text:?}"
+                    )));
+                }
+                let index = if candidates.len() == 1 && self.jump_forward {
+                    pick(None, &candidates, tokens.len())?
+                } else {
+                    let mut parts = Vec::with_capacity(2);
+                    parts.extend(unseen_prompt.take());
+                    if !unseen.is_empty() {
+                        parts.push(self.embed_ids(&unseen)?);
+                        unseen.clear();
+                    }
+                    let x = Tensor::cat(&parts, 0)?.unsqueeze(0)?;
+                    let last = x.dim(1)? - 1;
+                    let states = self
+                        .language_model
+                        .forward_embeds_fused(&x, Some(&mut cache))?;
+                    forwards += 1;
+                    let scores: Vec<f32> = self
+                        .language_model
+                        .logits(&states.i((0, last))?)?
+                        .to_vec1()?;
+                    pick(Some(&scores), &candidates, tokens.len())?
+                };
+                let (token, next) = candidates[index.min(candidates.len() - 1)];
+                prefix = next;
+                tokens.push(token);
+                unseen.push(token);
+                let surface = &self.tokenizer.surfaces()[token as usize];
+                text.push_str(if text.is_empty() {
+                    surface.strip_prefix(' ').unwrap_or(surface)
+                } else {
+                    surface
+                });
+                if prefix.is_complete() || (stop_after_actions && actions_done(&prefix, &text)) {
+                    break 'answer;
+                }
             }
-            if prompt_positions + tokens.len() >= self.config.text_config.max_position_embeddings {
-                return Err(ModelError::Generation(format!(
-                    "the context of {} positions is full before the answer is complete: {text:?}",
-                    self.config.text_config.max_position_embeddings
-                )));
-            }
-            let candidates = self.vocab.allowed(&prefix);
-            if candidates.is_empty() {
-                return Err(ModelError::Generation(format!(
-                    "no token of the vocabulary can follow {text:?}"
-                )));
-            }
-            let scores: Vec<f32> = logits.to_vec1()?;
-            let index = pick(&scores, &candidates, tokens.len())?;
-            let (token, next) = candidates[index.min(candidates.len() - 1)];
-            prefix = next;
-            tokens.push(token);
-            let surface = &self.tokenizer.surfaces()[token as usize];
-            text.push_str(if text.is_empty() {
-                surface.strip_prefix(' ').unwrap_or(surface)
-            } else {
-                surface
-            });
-            if prefix.is_complete() || (stop_after_actions && actions_done(&prefix, &text)) {
-                break;
-            }
-            let x = self.embed_ids(&[token])?.unsqueeze(0)?;
-            let states = self
-                .language_model
-                .forward_embeds_fused(&x, Some(&mut cache))?;
-            logits = self.language_model.logits(&states.i((0, 0))?)?;
         }
         Ok(Generation {
             text,
             tokens,
             prompt_positions,
+            forwards,
         })
     }
 
@@ -1169,6 +1252,23 @@ impl Llarva {
     }
 }
 
+/// What may follow `forced` after `prefix`, up to the next choice: each allowed character
+/// with the text the grammar then forces (none once the answer is complete).
+fn continuations(prefix: ResponsePrefix, forced: &str) -> Vec<String> {
+    let mut end = prefix;
+    if end.push_str(forced).is_err() {
+        return Vec::new();
+    }
+    end.allowed()
+        .iter()
+        .map(|c| {
+            let mut next = end;
+            next.push(c);
+            format!("{c}{}", next.forced())
+        })
+        .collect()
+}
+
 /// Whether an actions-first answer has just closed its actions (only the trace label may
 /// follow).
 fn actions_done(prefix: &ResponsePrefix, text: &str) -> bool {
@@ -1250,5 +1350,112 @@ fn choose(
             }
             kept.last().map_or(0, |k| k.0)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Jump-forward decoding through the KV cache writes the answer that uncached forwards
+    /// write, and scores it with the same log-probability.
+    #[test]
+    fn skipping_forced_tokens_matches_one_forward_per_token() -> Result<()> {
+        let tokenizer = Tokenizer::grammar()?;
+        let config = Config::llarva_micro(tokenizer.vocab_size());
+        let model = Llarva::random(config, tokenizer, 3, false, &Device::Cpu)?;
+        let image = RgbImage::from_fn(32, 32, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 8) as u8, 90])
+        });
+        let pixels = model.preprocess(&image)?;
+        for order in [
+            llarva_prompt::AnswerOrder::TraceFirst,
+            llarva_prompt::AnswerOrder::ActionsFirst,
+        ] {
+            let instruction = Instruction::example();
+            let size = ImageSize {
+                width: 32,
+                height: 32,
+            };
+            let mut shape = model.answer_shape(&instruction, size)?;
+            shape.format.order = order;
+            let prompt = model.prompt_ids(&instruction)?;
+            let generation =
+                model.generate(&pixels, &prompt, shape, &GenerationConfig::default())?;
+
+            // One uncached forward per choice, forced text appended as tokenised: greedy, or
+            // along `want`; returns the tokens, their log-probability renormalised over the
+            // allowed tokens, and the count of forced tokens.
+            let reference = |want: Option<&[u32]>| -> Result<(Vec<u32>, f64, usize)> {
+                let mut prefix = ResponsePrefix::new(shape)?;
+                let (mut ids, mut tokens, mut log_prob) = (prompt.clone(), vec![], 0f64);
+                let mut forced = 0;
+                while !prefix.is_complete() {
+                    // The forced text as the tokenizer segments it, no logits needed.
+                    let text = prefix.forced();
+                    let run = match text.is_empty() {
+                        true => None,
+                        false => model
+                            .tokenizer()
+                            .forced_tokens(
+                                tokens.last().copied(),
+                                &text,
+                                &continuations(prefix, &text),
+                                &mut std::collections::HashMap::new(),
+                            )?
+                            .filter(|run| !run.is_empty()),
+                    };
+                    if let Some(run) = run {
+                        for token in run {
+                            let surface = &model.tokenizer().surfaces()[token as usize];
+                            assert!(prefix.push_str(surface).is_ok(), "{surface:?}");
+                            ids.push(token);
+                            tokens.push(token);
+                            forced += 1;
+                        }
+                        continue;
+                    }
+                    let logits = model.logits(&pixels, &ids)?;
+                    let last: Vec<f32> = logits.i(logits.dim(0)? - 1)?.to_vec1()?;
+                    let candidates = model.allowed_tokens(&prefix);
+                    let logit = |i: usize| f64::from(last[candidates[i].0 as usize]);
+                    let index = match want {
+                        Some(want) => candidates
+                            .iter()
+                            .position(|c| Some(&c.0) == want.get(tokens.len()))
+                            .ok_or_else(|| {
+                                ModelError::Generation(format!(
+                                    "{:?} is not allowed after {:?}",
+                                    want.get(tokens.len())
+                                        .map(|&w| model.tokenizer().surfaces()[w as usize].clone()),
+                                    model.tokenizer().decode(&tokens)
+                                ))
+                            })?,
+                        None => (0..candidates.len())
+                            .max_by(|&a, &b| logit(a).total_cmp(&logit(b)))
+                            .unwrap_or(0),
+                    };
+                    let max = logit(index).max(logit(0));
+                    let total: f64 = (0..candidates.len()).map(|i| (logit(i) - max).exp()).sum();
+                    log_prob += logit(index) - max - total.ln();
+                    let (token, next) = candidates[index];
+                    ids.push(token);
+                    tokens.push(token);
+                    prefix = next;
+                }
+                Ok((tokens, log_prob, forced))
+            };
+            let (greedy, _, forced) = reference(None)?;
+            assert!(forced > 5, "{order:?}: only {forced} forced tokens");
+            assert_eq!(generation.tokens, greedy, "{order:?}");
+            let ids = model.tokenizer().encode(&generation.text)?;
+            let (_, log_prob, _) = reference(Some(&ids))?;
+            let scored = model.score_answer(&pixels, &prompt, shape, &generation.text)?;
+            assert!(
+                (scored - log_prob).abs() < 1e-3 * (1.0 + log_prob.abs()),
+                "{order:?}: {scored} against {log_prob}"
+            );
+        }
+        Ok(())
     }
 }

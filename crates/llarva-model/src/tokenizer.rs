@@ -9,6 +9,7 @@
 //! single ASCII character. So a pixel coordinate is one token, an action value with three
 //! decimals two (`-0.` `785`), with four decimals three, instead of the seven digit tokens of
 //! the Llama tokenizer. A non-ASCII character becomes `<unk>`.
+use std::collections::HashMap;
 use std::path::Path;
 
 use serde_json::json;
@@ -332,6 +333,56 @@ impl Tokenizer {
         Tokenizer { inner, surfaces }
     }
 
+    /// The tokens of `forced`, a text the answer's grammar forces after the token `last`
+    /// (`None` at the start of the answer), as this tokenizer segments the answer there.
+    /// `None` when the segmentation would change `last` (it ended inside a piece of the
+    /// forced text). The last forced token is left out when a piece could run past it: when
+    /// one of `continuations` (what may follow the forced text, up to the next choice)
+    /// would not start a new token after it. `first_tokens` memoises the probes.
+    ///
+    /// # Errors
+    /// [`ModelError::Tokenizer`] when encoding fails.
+    pub(crate) fn forced_tokens(
+        &self,
+        last: Option<u32>,
+        forced: &str,
+        continuations: &[String],
+        first_tokens: &mut HashMap<String, Option<u32>>,
+    ) -> Result<Option<Vec<u32>>> {
+        let mut run = match last {
+            None => self.encode(forced)?,
+            Some(last) => {
+                let ids = self.encode(&format!("{}{forced}", self.surface(last)))?;
+                match ids.split_first() {
+                    Some((&first, rest)) if first == last => rest.to_vec(),
+                    _ => return Ok(None),
+                }
+            }
+        };
+        if let Some(&end) = run.last() {
+            for next in continuations {
+                let probe = format!("{}{next}", self.surface(end));
+                let first = match first_tokens.get(&probe) {
+                    Some(first) => *first,
+                    None => {
+                        let first = self.encode(&probe)?.first().copied();
+                        first_tokens.insert(probe, first);
+                        first
+                    }
+                };
+                if first != Some(end) {
+                    run.pop();
+                    break;
+                }
+            }
+        }
+        Ok(Some(run))
+    }
+
+    fn surface(&self, id: u32) -> &str {
+        self.surfaces.get(id as usize).map_or("", String::as_str)
+    }
+
     /// The `tokenizer.json` text.
     ///
     /// # Errors
@@ -398,4 +449,38 @@ fn token_surface(inner: &tokenizers::Tokenizer, id: u32) -> String {
         return raw.replace('\u{2581}', " ");
     }
     inner.decode(&[id], false).unwrap_or(raw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Forced text is segmented as in the whole answer: a seam that would change the token
+    /// before is refused, and a last token that a continuation would extend is left out.
+    #[test]
+    fn forced_text_is_segmented_as_in_the_whole_answer() -> Result<()> {
+        let t = Tokenizer::grammar()?;
+        let id = |s: &str| {
+            t.token_to_id(s)
+                .ok_or_else(|| ModelError::Tokenizer(s.into()))
+        };
+        let memo = &mut HashMap::new();
+        let digits: Vec<String> = ["-", "0.", "1."].iter().map(|s| s.to_string()).collect();
+        let opening = "The next action step: [[";
+        let run = t.forced_tokens(None, opening, &digits, memo)?;
+        assert_eq!(run, Some(t.encode(opening)?));
+        let run = t.forced_tokens(Some(id("785")?), ", ", &digits, memo)?;
+        assert_eq!(run, Some(vec![id(", ")?]));
+        let whole = t.encode("-0.785]]")?;
+        let run = t.forced_tokens(Some(id("785")?), "]]", &[], memo)?;
+        assert_eq!(run, Some(whole[2..].to_vec()));
+        // "7" then "85": the seam would re-segment "785".
+        assert_eq!(t.forced_tokens(Some(id("7")?), "85", &[], memo)?, None);
+        // "]" with "]" or ", [" to follow: "]]" and "], [" are single pieces.
+        let ends = ["]".to_string(), ", [".to_string()];
+        let run = t.forced_tokens(Some(id("15")?), "]", &ends, memo)?;
+        assert_eq!(run, Some(vec![]));
+        assert!(memo.contains_key("]]"));
+        Ok(())
+    }
 }

@@ -481,3 +481,51 @@ fn kv_cache_grows_in_place_and_clones_are_independent() {
     let h = llama.forward_embeds_fused(&x, Some(&mut snapshot)).unwrap();
     assert!(rel(&h, &full.narrow(1, 41, 1).unwrap()) < 1e-4);
 }
+
+/// Decoding steps of several tokens at once (the whole-layer op up to its limit, the per-op
+/// path past it) match the uncached forward, each new token seeing the ones before it.
+#[test]
+fn multi_token_decoding_steps_match_the_uncached_forward() {
+    use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
+    let cfg = TextConfig {
+        vocab_size: 50,
+        hidden_size: 24,
+        intermediate_size: 40,
+        num_hidden_layers: 2,
+        num_attention_heads: 6,
+        num_key_value_heads: Some(2),
+        max_position_embeddings: 256,
+        ..TextConfig::default()
+    };
+    let store = ParamStore::random(11, false);
+    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    let ids: Vec<u32> = (0..80u32).map(|i| (i * 7 + 3) % 50).collect();
+    let all = Tensor::new(ids.as_slice(), &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let full = llama
+        .forward_embeds_fused(&llama.embed(&all).unwrap(), None)
+        .unwrap();
+    let mut cache = KvCache::new();
+    llama
+        .forward_embeds_fused(
+            &llama.embed(&all.narrow(1, 0, 5).unwrap()).unwrap(),
+            Some(&mut cache),
+        )
+        .unwrap();
+    let mut pos = 5;
+    // Chunks of 1 to 9 tokens; 9 is past the decoding step's limit of 8.
+    for chunk in [1, 2, 3, 8, 9, 5, 1, 2, 7, 4, 6] {
+        let x = llama.embed(&all.narrow(1, pos, chunk).unwrap()).unwrap();
+        let h = llama.forward_embeds_fused(&x, Some(&mut cache)).unwrap();
+        let want = full.narrow(1, pos, chunk).unwrap();
+        assert!(
+            rel(&h, &want) < 1e-5,
+            "{chunk} tokens from position {pos}: {}",
+            rel(&h, &want)
+        );
+        pos += chunk;
+    }
+    assert_eq!(cache.len(), pos);
+}

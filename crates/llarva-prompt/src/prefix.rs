@@ -452,6 +452,37 @@ impl ResponsePrefix {
             .collect()
     }
 
+    /// The text every valid continuation starts with: the characters the grammar forces
+    /// before the next choice (a label, a separator, closing brackets), empty where the next
+    /// character is free or the answer is complete. A decoder can append it without asking
+    /// the model (jump-forward decoding).
+    ///
+    /// ```
+    /// use llarva_prompt::{AnswerOrder, AnswerShape, Format, ResponsePrefix};
+    /// let format = Format { decimals: 1, order: AnswerOrder::ActionsFirst };
+    /// let mut prefix = ResponsePrefix::new(AnswerShape::new(1, 2).with_format(format)).unwrap();
+    /// assert_eq!(prefix.forced(), "The next action step: [");
+    /// prefix.push_str("The next action step: [0.5").unwrap();
+    /// // One decimal at most: the first value is complete, and a second one follows.
+    /// assert_eq!(prefix.forced(), ", ");
+    /// prefix.push_str(", -1.").unwrap();
+    /// assert_eq!(prefix.forced(), "");
+    /// prefix.push('0');
+    /// assert_eq!(prefix.forced(), "]");
+    /// ```
+    pub fn forced(&self) -> String {
+        let mut probe = *self;
+        let mut text = String::new();
+        loop {
+            let allowed = probe.allowed();
+            let mut chars = allowed.iter();
+            match (chars.next(), chars.next()) {
+                (Some(c), None) if probe.push(c) => text.push(c),
+                _ => return text,
+            }
+        }
+    }
+
     fn current_part(&self) -> Part {
         let parts = self.shape.parts();
         parts[usize::from(self.part).min(parts.len() - 1)]

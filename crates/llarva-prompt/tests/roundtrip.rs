@@ -157,6 +157,20 @@ proptest! {
     }
 
     #[test]
+    fn forced_text_is_what_every_valid_answer_writes_next((shape, response) in shaped_response()) {
+        let text = response.to_text(&shape.format);
+        let mut prefix = ResponsePrefix::new(shape).unwrap();
+        for (i, c) in text.char_indices() {
+            let forced = prefix.forced();
+            prop_assert!(text[i..].starts_with(&forced), "{:?} forced at {} in {}", forced, i, text);
+            // Forced means one choice: where more than one character may follow, none is forced.
+            prop_assert_eq!(forced.is_empty(), prefix.allowed().len() != 1);
+            prop_assert!(prefix.push(c));
+        }
+        prop_assert_eq!(prefix.forced(), "");
+    }
+
+    #[test]
     fn corruptions_are_rejected_or_still_valid(
         (shape, response) in shaped_response(),
         position in any::<prop::sample::Index>(),
