@@ -435,27 +435,8 @@ fn adamw_step_matches_plain_ops() {
 /// uncached forward, and a clone continues independently of the original.
 #[test]
 fn kv_cache_grows_in_place_and_clones_are_independent() {
-    use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
-    let cfg = TextConfig {
-        vocab_size: 50,
-        hidden_size: 16,
-        intermediate_size: 32,
-        num_hidden_layers: 2,
-        num_attention_heads: 4,
-        num_key_value_heads: Some(2),
-        max_position_embeddings: 256,
-        ..TextConfig::default()
-    };
-    let store = ParamStore::random(7, false);
-    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
-    let ids: Vec<u32> = (0..90u32).map(|i| (i * 13 + 5) % 50).collect();
-    let all = Tensor::new(ids.as_slice(), &Device::Cpu)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let full = llama
-        .forward_embeds_fused(&llama.embed(&all).unwrap(), None)
-        .unwrap();
+    use llarva_model::KvCache;
+    let (llama, all, full) = cached_decoding_case(16, 4, 7, 90);
     let mut cache = KvCache::new();
     let prefill = all.narrow(1, 0, 10).unwrap();
     llama
@@ -486,27 +467,8 @@ fn kv_cache_grows_in_place_and_clones_are_independent() {
 /// path past it) match the uncached forward, each new token seeing the ones before it.
 #[test]
 fn multi_token_decoding_steps_match_the_uncached_forward() {
-    use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
-    let cfg = TextConfig {
-        vocab_size: 50,
-        hidden_size: 24,
-        intermediate_size: 40,
-        num_hidden_layers: 2,
-        num_attention_heads: 6,
-        num_key_value_heads: Some(2),
-        max_position_embeddings: 256,
-        ..TextConfig::default()
-    };
-    let store = ParamStore::random(11, false);
-    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
-    let ids: Vec<u32> = (0..80u32).map(|i| (i * 7 + 3) % 50).collect();
-    let all = Tensor::new(ids.as_slice(), &Device::Cpu)
-        .unwrap()
-        .unsqueeze(0)
-        .unwrap();
-    let full = llama
-        .forward_embeds_fused(&llama.embed(&all).unwrap(), None)
-        .unwrap();
+    use llarva_model::KvCache;
+    let (llama, all, full) = cached_decoding_case(24, 6, 11, 80);
     let mut cache = KvCache::new();
     llama
         .forward_embeds_fused(
@@ -528,4 +490,36 @@ fn multi_token_decoding_steps_match_the_uncached_forward() {
         pos += chunk;
     }
     assert_eq!(cache.len(), pos);
+}
+
+/// A random 2-layer Llama of width `width` (`heads` query heads over 2 key-value heads), a
+/// sequence of `len` ids (`1 x len`), and its uncached forward, for the KV-cache tests.
+fn cached_decoding_case(
+    width: usize,
+    heads: usize,
+    seed: u64,
+    len: u32,
+) -> (llarva_model::Llama, Tensor, Tensor) {
+    use llarva_model::{Llama, Mode, ParamStore, TextConfig};
+    let cfg = TextConfig {
+        vocab_size: 50,
+        hidden_size: width,
+        intermediate_size: width + 16,
+        num_hidden_layers: 2,
+        num_attention_heads: heads,
+        num_key_value_heads: Some(2),
+        max_position_embeddings: 256,
+        ..TextConfig::default()
+    };
+    let store = ParamStore::random(seed, false);
+    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    let ids: Vec<u32> = (0..len).map(|i| (i * 13 + 5) % 50).collect();
+    let all = Tensor::new(ids.as_slice(), &Device::Cpu)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let full = llama
+        .forward_embeds_fused(&llama.embed(&all).unwrap(), None)
+        .unwrap();
+    (llama, all, full)
 }
