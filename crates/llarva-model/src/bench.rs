@@ -157,6 +157,10 @@ pub struct PredictFigure {
 /// The decoder's inference rates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DecoderFigure {
+    /// Median time of the vision tower and projector on one 128x128 image (preprocessing
+    /// included), the part of a predict call before the prefill, in ms.
+    #[serde(default)]
+    pub vision_ms: f64,
     /// Positions of the prefill (the predict prompt with its image embeddings).
     pub prefill_positions: usize,
     /// Median prefill time, in ms.
@@ -675,6 +679,12 @@ pub fn decoder(config: &BenchConfig) -> Result<DecoderFigure> {
     let positions = x.dim(1)?;
     let llm = model.language_model();
     let n = config.iterations(20);
+    let mut vision = warm_time_ms(n, || {
+        let pixels = model.preprocess(&image)?;
+        model.image_features(&pixels.unsqueeze(0)?)?;
+        Ok(())
+    })?;
+    let vision_ms = median(&mut vision);
     let mut prefill = warm_time_ms(n, || {
         let mut cache = KvCache::new();
         llm.forward_embeds_fused(&x, Some(&mut cache))?;
@@ -723,6 +733,7 @@ pub fn decoder(config: &BenchConfig) -> Result<DecoderFigure> {
     let ours_forward_ms = median(&mut mine);
     let stock_forward_ms = median(&mut stock_times);
     Ok(DecoderFigure {
+        vision_ms,
         prefill_positions: positions,
         prefill_ms,
         prefill_tokens_per_s: positions as f64 / (prefill_ms * 1e-3),
@@ -881,7 +892,12 @@ impl BenchReport {
             );
         }
         let d = &self.decoder;
-        let _ = writeln!(s, "\ndecoder (inference)");
+        let _ = writeln!(s, "\nthe pieces of a predict call (inference)");
+        let _ = writeln!(
+            s,
+            "  vision tower and projector, one image: {:.1} ms",
+            d.vision_ms
+        );
         let _ = writeln!(
             s,
             "  prefill {} positions: {:.1} ms, {:.0} tokens/s",
