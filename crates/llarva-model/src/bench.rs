@@ -158,7 +158,8 @@ pub struct PredictFigure {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DecoderFigure {
     /// Median time of the vision tower and projector on one 128x128 image (preprocessing
-    /// included), the part of a predict call before the prefill, in ms.
+    /// included) as prediction runs them, the part of a predict call before the prefill, in
+    /// ms.
     #[serde(default)]
     pub vision_ms: f64,
     /// Positions of the prefill (the predict prompt with its image embeddings).
@@ -681,7 +682,7 @@ pub fn decoder(config: &BenchConfig) -> Result<DecoderFigure> {
     let n = config.iterations(20);
     let mut vision = warm_time_ms(n, || {
         let pixels = model.preprocess(&image)?;
-        model.image_features(&pixels.unsqueeze(0)?)?;
+        model.image_features_inference(&pixels.unsqueeze(0)?)?;
         Ok(())
     })?;
     let vision_ms = median(&mut vision);

@@ -579,7 +579,7 @@ fn normal_cdf(x: f32) -> f32 {
 }
 
 /// `act` at `x`.
-fn activate(act: Activation, x: f32) -> f32 {
+pub(crate) fn activate(act: Activation, x: f32) -> f32 {
     match act {
         Activation::Silu => x * sigmoid(x),
         Activation::QuickGelu => x * sigmoid(1.702 * x),

@@ -542,6 +542,14 @@ impl Llarva {
         Ok(self.projector.forward(&features)?)
     }
 
+    /// [`Llarva::image_features`] without a backward pass: the vision encoder's layers each
+    /// run as one function over their weights in place (what prediction uses).
+    pub(crate) fn image_features_inference(&self, images: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .projector
+            .forward(&self.vision.forward_inference(images)?)?)
+    }
+
     /// The prompt ids for an instruction as the model reads it (already normalised): the
     /// beginning-of-sequence token, then the template with one image token.
     ///
@@ -1036,7 +1044,7 @@ impl Llarva {
         mut pick: impl FnMut(Option<&[f32]>, &[(u32, ResponsePrefix)], usize) -> Result<usize>,
     ) -> Result<Generation> {
         let mut prefix = ResponsePrefix::new(shape)?;
-        let features = self.image_features(&image.unsqueeze(0)?)?;
+        let features = self.image_features_inference(&image.unsqueeze(0)?)?;
         let prompt_embeds = self.embed_sequence(prompt, &features.get(0)?)?;
         let prompt_positions = prompt_embeds.dim(0)?;
         let mut cache = KvCache::new();
@@ -1356,6 +1364,26 @@ fn choose(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vision encoder's inference path matches its per-op forward, over a batch of two,
+    /// with 3 heads and 10 positions.
+    #[test]
+    fn vision_inference_path_matches_the_per_op_forward() -> Result<()> {
+        let tokenizer = Tokenizer::grammar()?;
+        let mut config = Config::llarva_micro(tokenizer.vocab_size());
+        let v = &mut config.vision_config;
+        (v.hidden_size, v.intermediate_size, v.num_hidden_layers) = (48, 80, 2);
+        (v.num_attention_heads, v.image_size) = (3, 48);
+        let model = Llarva::random(config, tokenizer, 5, false, &Device::Cpu)?;
+        let images = Tensor::randn(0f32, 1.0, (2, 3, 48, 48), &Device::Cpu)?;
+        let want = model.vision.forward(&images)?;
+        let got = model.vision.forward_inference(&images)?;
+        assert_eq!(got.dims(), want.dims());
+        let err = (&got - &want)?.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt();
+        let norm = want.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt();
+        assert!(err <= 1e-5 * norm, "{err} against {norm}");
+        Ok(())
+    }
 
     /// Jump-forward decoding through the KV cache writes the answer that uncached forwards
     /// write, and scores it with the same log-probability.

@@ -77,6 +77,63 @@ impl EncoderLayer {
         };
         x + self.fc2.forward(&h)?
     }
+
+    /// [`EncoderLayer::forward`] without a backward pass, as one function over the weights in
+    /// place ([`crate::fused_layer::encoder_layer_inference`]); layers with adapters or
+    /// without biases take the per-op path.
+    fn forward_inference(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        let linears = [
+            &self.q_proj,
+            &self.k_proj,
+            &self.v_proj,
+            &self.out_proj,
+            &self.fc1,
+            &self.fc2,
+        ];
+        let plain = linears
+            .iter()
+            .all(|l| l.lora().is_none() && l.bias().is_some() && l.weight().is_contiguous());
+        let (Some(bq), Some(bk), Some(bv), Some(bo), Some(b1), Some(b2), true) = (
+            self.q_proj.bias(),
+            self.k_proj.bias(),
+            self.v_proj.bias(),
+            self.out_proj.bias(),
+            self.fc1.bias(),
+            self.fc2.bias(),
+            plain && kernels != Kernels::Reference,
+        ) else {
+            return self.forward(x, kernels);
+        };
+        let (b, t, d) = x.dims3()?;
+        let dims = crate::fused_layer::EncoderDims {
+            d,
+            heads: self.heads,
+            ffn: self.fc1.weight().dim(0)?,
+            eps: self.layer_norm1.eps() as f32,
+            act: self.act,
+        };
+        let weights = [
+            self.layer_norm1.weight(),
+            self.layer_norm1.bias(),
+            self.q_proj.weight(),
+            bq,
+            self.k_proj.weight(),
+            bk,
+            self.v_proj.weight(),
+            bv,
+            self.out_proj.weight(),
+            bo,
+            self.layer_norm2.weight(),
+            self.layer_norm2.bias(),
+            self.fc1.weight(),
+            b1,
+            self.fc2.weight(),
+            b2,
+        ];
+        let xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let out = crate::fused_layer::encoder_layer_inference(&xs, t, &weights, &dims)?;
+        Tensor::from_vec(out, (b, t, d), x.device())
+    }
 }
 
 /// One 3x3 convolution of stride 2 (padding 1) and its activation: a stage of the optional
@@ -194,6 +251,19 @@ impl VisionTransformer {
     /// # Errors
     /// When the images are not `3 x image_size x image_size`.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        self.run(images, false)
+    }
+
+    /// [`VisionTransformer::forward`] for inference: the encoder layers run without a
+    /// backward pass, each as one function over its weights.
+    ///
+    /// # Errors
+    /// As [`VisionTransformer::forward`].
+    pub fn forward_inference(&self, images: &Tensor) -> Result<Tensor> {
+        self.run(images, true)
+    }
+
+    fn run(&self, images: &Tensor, inference: bool) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
         let (s, d) = (self.cfg.image_size, self.cfg.hidden_size);
         if c != 3 || h != s || w != s {
@@ -220,7 +290,10 @@ impl VisionTransformer {
             Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
         let mut x = self.pre_layrnorm.forward(&x)?;
         for layer in &self.layers {
-            x = layer.forward(&x, self.kernels)?;
+            x = match inference {
+                true => layer.forward_inference(&x, self.kernels)?,
+                false => layer.forward(&x, self.kernels)?,
+            };
         }
         x.narrow(1, 1, n * n)
     }
