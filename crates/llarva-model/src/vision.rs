@@ -90,18 +90,11 @@ impl EncoderLayer {
             &self.fc1,
             &self.fc2,
         ];
+        let biases: Option<Vec<&Tensor>> = linears.iter().map(|l| l.bias()).collect();
         let plain = linears
             .iter()
-            .all(|l| l.lora().is_none() && l.bias().is_some() && l.weight().is_contiguous());
-        let (Some(bq), Some(bk), Some(bv), Some(bo), Some(b1), Some(b2), true) = (
-            self.q_proj.bias(),
-            self.k_proj.bias(),
-            self.v_proj.bias(),
-            self.out_proj.bias(),
-            self.fc1.bias(),
-            self.fc2.bias(),
-            plain && kernels != Kernels::Reference,
-        ) else {
+            .all(|l| l.lora().is_none() && l.weight().is_contiguous());
+        let (Some(bias), true) = (biases, plain && kernels != Kernels::Reference) else {
             return self.forward(x, kernels);
         };
         let (b, t, d) = x.dims3()?;
@@ -116,19 +109,19 @@ impl EncoderLayer {
             self.layer_norm1.weight(),
             self.layer_norm1.bias(),
             self.q_proj.weight(),
-            bq,
+            bias[0],
             self.k_proj.weight(),
-            bk,
+            bias[1],
             self.v_proj.weight(),
-            bv,
+            bias[2],
             self.out_proj.weight(),
-            bo,
+            bias[3],
             self.layer_norm2.weight(),
             self.layer_norm2.bias(),
             self.fc1.weight(),
-            b1,
+            bias[4],
             self.fc2.weight(),
-            b2,
+            bias[5],
         ];
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let out = crate::fused_layer::encoder_layer_inference(&xs, t, &weights, &dims)?;
