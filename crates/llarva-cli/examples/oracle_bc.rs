@@ -20,7 +20,10 @@
 //!
 //! With `ORACLE_CLOCK=1` the input also has the episode's step (the planned expert's clock).
 //! With `ORACLE_FEEDBACK=1` the demos come from the expert without a clock
-//! ([`ExpertPolicy::with_feedback`]).
+//! ([`ExpertPolicy::with_feedback`]). With `ORACLE_DAGGER=R`, R rounds of DAgger follow: the
+//! learner drives the training scenes (the expert instead with probability 0.5^round), the
+//! expert labels every state visited, and training goes on `STEPS` more over all of it. Each
+//! round prints its success per task. The results are in `docs/results.md`.
 //!
 //! `NOISE` (rad/s, default 0) records the demos with the expert's commands perturbed by
 //! correlated noise while its clean commands are the targets (DART), as `llarva demos --noise`.
