@@ -218,6 +218,22 @@ struct Learnt<'a> {
     scene: Vec<f32>,
 }
 
+impl<'a> Learnt<'a> {
+    /// The learnt policy on `task`, with an empty history.
+    fn new(model: (&'a Mlp, &'a Norm, &'a Norm), oracle: Oracle, task: Task) -> Self {
+        let (mlp, inputs, targets) = model;
+        Self {
+            mlp,
+            inputs,
+            targets,
+            oracle,
+            task,
+            history: Vec::new(),
+            scene: Vec::new(),
+        }
+    }
+}
+
 impl Policy for Learnt<'_> {
     fn reset(&mut self, env: &Env) -> Result<(), SimError> {
         self.history.clear();
@@ -280,15 +296,7 @@ fn collect(
             let mut coin = SimRng::new(seed + 5 + 1000 * round);
             let mut obs = env.reset(task, seed).unwrap();
             labeller.reset(env).unwrap();
-            let mut policy = learner.map(|(mlp, inputs, targets)| Learnt {
-                mlp,
-                inputs,
-                targets,
-                oracle,
-                task,
-                history: Vec::new(),
-                scene: Vec::new(),
-            });
+            let mut policy = learner.map(|model| Learnt::new(model, oracle, task));
             if let Some(p) = policy.as_mut() {
                 p.reset(env).unwrap();
             }
@@ -368,15 +376,7 @@ fn evaluate_all(env: &mut Env, oracle: Oracle, model: (&Mlp, &Norm, &Norm), epis
     let mut total = 0.0;
     let mut line = String::new();
     for task in Task::ALL {
-        let mut policy = Learnt {
-            mlp: model.0,
-            inputs: model.1,
-            targets: model.2,
-            oracle,
-            task,
-            history: Vec::new(),
-            scene: Vec::new(),
-        };
+        let mut policy = Learnt::new(model, oracle, task);
         let mut wins = 0;
         for e in 0..episodes {
             let outcome =
