@@ -15,6 +15,14 @@
 //! two-input custom op and every gradient reaches `backward()` as with any other op.
 //! [`crate::Kernels::Layer`] selects it; layers with LoRA adapters or biases use the per-op
 //! kernels. The tests compare values and gradients with the plain-op reference.
+//!
+//! Two things keep the loops between the products cheap. They are compiled once per
+//! instruction set and picked at run time (`pulp`), since a default build targets baseline
+//! x86-64 and its SSE2 loops are a quarter as wide as AVX-512's. And the large buffers of a
+//! pass are reused from one pass to the next on a thread, unzeroed ([`take`], [`give`]): a
+//! training step's buffers recur with the same sizes, and zeroing fresh ones cost a tenth of
+//! the step. In unoptimised builds a reused buffer is filled with NaN, so that the tests
+//! catch a value read before it was written.
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -254,20 +262,86 @@ fn threads() -> Parallelism {
 const ROW_CHUNK: usize = 64;
 
 // ---------------------------------------------------------------------------------------------
+// Spare buffers
+
+thread_local! {
+    /// Buffers of the layer's passes that have served and wait to serve again on this thread.
+    static SPARE: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Buffers smaller than this many values are allocated afresh: zeroing them costs little.
+const SPARE_MIN: usize = 1 << 12;
+
+/// The most values the spare buffers of one thread hold (256 MiB, more than a training step
+/// of llarva-tiny at 256 positions and batch 8 leaves); beyond it the smallest go.
+const SPARE_MAX: usize = 1 << 26;
+
+/// A buffer of `n` values whose contents are unspecified: a spare buffer's old values (or
+/// zeros), so the caller writes every value before it reads any. A training step's large
+/// buffers recur with the same sizes at every step; reusing them saves zeroing fresh memory
+/// (calloc's memset, or the kernel's page faults), about a tenth of a step.
+fn take(n: usize) -> Vec<f32> {
+    if n < SPARE_MIN {
+        return vec![0f32; n];
+    }
+    let spare = SPARE
+        .try_with(|spare| {
+            let mut spare = spare.borrow_mut();
+            // The smallest that holds `n`, if it is no more than twice as large.
+            let best = spare
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| v.capacity() >= n && v.capacity() <= 2 * n)
+                .min_by_key(|(_, v)| v.capacity())
+                .map(|(i, _)| i);
+            best.map(|i| spare.swap_remove(i))
+        })
+        .ok()
+        .flatten();
+    match spare {
+        Some(mut v) => {
+            v.truncate(n);
+            v.resize(n, 0.0);
+            // Tests run unoptimised: there a reused buffer holds NaN, so that a value read
+            // before it was written shows in the results.
+            if cfg!(debug_assertions) {
+                v.fill(f32::NAN);
+            }
+            v
+        }
+        None => vec![0f32; n],
+    }
+}
+
+/// Hands `v` back for a later [`take`] on this thread.
+fn give(v: Vec<f32>) {
+    if v.capacity() < SPARE_MIN {
+        return;
+    }
+    // At a thread's exit the pool may be gone already: then `v` is simply freed.
+    let _ = SPARE.try_with(|spare| {
+        let mut spare = spare.borrow_mut();
+        spare.push(v);
+        let mut total: usize = spare.iter().map(Vec::capacity).sum();
+        while total > SPARE_MAX {
+            let Some((i, _)) = spare.iter().enumerate().min_by_key(|(_, v)| v.capacity()) else {
+                break;
+            };
+            total -= spare.swap_remove(i).capacity();
+        }
+    });
+}
+
+// ---------------------------------------------------------------------------------------------
 // Pieces
 
 /// RMSNorm of each row of `x` (width `d`): returns `x * s * w` and `s = 1 / rms`.
 fn rms_forward(x: &[f32], w: &[f32], d: usize, eps: f32) -> (Vec<f32>, Vec<f32>) {
     let rows = x.len() / d;
-    let mut y = vec![0f32; x.len()];
-    let mut s = vec![0f32; rows];
-    let body = |((ys, ss), xs): ((&mut [f32], &mut [f32]), &[f32])| {
-        for ((yr, sr), xr) in ys.chunks_exact_mut(d).zip(ss).zip(xs.chunks_exact(d)) {
-            *sr = 1.0 / (dot(xr, xr) / d as f32 + eps).sqrt();
-            for ((y, &x), &w) in yr.iter_mut().zip(xr).zip(w) {
-                *y = x * *sr * w;
-            }
-        }
+    let mut y = take(x.len());
+    let mut s = take(rows);
+    let body = |((y, s), x): ((&mut [f32], &mut [f32]), &[f32])| {
+        simd(RmsRows { y, s, x, w, eps });
     };
     if rows <= ROW_CHUNK {
         // A few rows (a decoding step): handing them to the pool costs more than they do.
@@ -289,26 +363,7 @@ fn rms_backward(x: &[f32], s: &[f32], w: &[f32], dy: &[f32], dx: &mut [f32], d: 
         .zip(x.par_chunks(d * ROW_CHUNK))
         .zip(dy.par_chunks(d * ROW_CHUNK))
         .zip(s.par_chunks(ROW_CHUNK))
-        .map(|(((dxs, xs), dys), ss)| {
-            let mut dw = vec![0f32; d];
-            for (((dxr, xr), dyr), &sr) in dxs
-                .chunks_exact_mut(d)
-                .zip(xs.chunks_exact(d))
-                .zip(dys.chunks_exact(d))
-                .zip(ss)
-            {
-                let mut dot = 0f32;
-                for i in 0..d {
-                    dw[i] += dyr[i] * xr[i] * sr;
-                    dot += dyr[i] * w[i] * xr[i];
-                }
-                let k = sr * sr * sr * dot / d as f32;
-                for i in 0..d {
-                    dxr[i] += sr * dyr[i] * w[i] - k * xr[i];
-                }
-            }
-            dw
-        })
+        .map(|(((dx, x), dy), s)| simd(RmsBackRows { dx, x, dy, s, w }))
         .collect();
     let mut dw = vec![0f32; d];
     for p in partial {
@@ -333,19 +388,17 @@ fn rope_in_place(
     let half = hd / 2;
     let sign = if inverse { -1f32 } else { 1.0 };
     let body = |(chunk, rows): (usize, &mut [f32])| {
-        for (r, row) in rows.chunks_exact_mut(stride).enumerate() {
-            let pos = (chunk * ROW_CHUNK + r) % t;
-            let c = &cos[pos * half..(pos + 1) * half];
-            let s = &sin[pos * half..(pos + 1) * half];
-            for head in row[..heads * hd].chunks_exact_mut(hd) {
-                let (x1, x2) = head.split_at_mut(half);
-                for i in 0..half {
-                    let (a, b, si) = (x1[i], x2[i], sign * s[i]);
-                    x1[i] = a * c[i] - b * si;
-                    x2[i] = b * c[i] + a * si;
-                }
-            }
-        }
+        simd(RopeRows {
+            rows,
+            stride,
+            width: heads * hd,
+            half,
+            first: chunk * ROW_CHUNK,
+            t,
+            cos,
+            sin,
+            sign,
+        });
     };
     if x.len() <= stride * ROW_CHUNK {
         body((0, x));
@@ -359,10 +412,14 @@ fn rope_in_place(
 /// `e^x` to about 2e-7 relative for `x` in `[-87, 88]` (clamped outside), in branch-free
 /// arithmetic the compiler vectorises: `2^(x log2 e)` split into an integer power (the
 /// exponent bits) and a polynomial of the fraction.
+#[inline(always)]
 fn fast_exp(x: f32) -> f32 {
     let y = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
-    // Round to nearest through the float format's 23 fraction bits.
-    let n = (y + 12_582_912.0) - 12_582_912.0;
+    // Round to nearest through the float format's 23 fraction bits: the low bits of `m` then
+    // hold `n + 2^22`, which gives the exponent bits without a float-to-int conversion (whose
+    // saturating semantics keep the loop from vectorising).
+    let m = y + 12_582_912.0;
+    let n = m - 12_582_912.0;
     let f = y - n;
     // 2^f on [-0.5, 0.5]: the Taylor series of e^(f ln 2) to degree 6.
     let p = 1.0
@@ -370,9 +427,10 @@ fn fast_exp(x: f32) -> f32 {
             + f * (0.240_226_5
                 + f * (0.055_504_11
                     + f * (0.009_618_129 + f * (0.001_333_355 + f * 0.000_154_035)))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    p * f32::from_bits(m.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23)
 }
 
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + fast_exp(-x))
 }
@@ -380,6 +438,7 @@ fn sigmoid(x: f32) -> f32 {
 /// Lanes of the reductions below: independent partial results, so that they vectorise.
 const LANES: usize = 16;
 
+#[inline(always)]
 fn max_of(xs: &[f32]) -> f32 {
     let mut acc = [f32::NEG_INFINITY; LANES];
     let chunks = xs.chunks_exact(LANES);
@@ -394,6 +453,7 @@ fn max_of(xs: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, |m, &v| m.max(v))
 }
 
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
@@ -412,6 +472,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `softmax(scale * row)` over the first `visible` values of `row` in place.
+#[inline(always)]
 fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
     let ys = &mut row[..visible];
     let max = max_of(ys);
@@ -430,6 +491,258 @@ fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
     }
     let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
     ys.iter_mut().for_each(|y| *y *= inv);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Loops compiled for this CPU
+
+/// Runs `op` compiled for the best instruction set of this CPU (AVX-512, AVX2, or the build's
+/// baseline), picked at run time: a default build targets baseline x86-64, whose SSE2 loops are
+/// a quarter as wide as AVX-512's. Each kernel below is a `pulp::WithSimd` whose `with_simd`,
+/// and every helper it calls, is `#[inline(always)]`, so that the whole loop is compiled into
+/// each copy (a closure would not be: it stays a function of its own, compiled for the
+/// baseline). None of them uses fused multiply-adds, so every copy computes the same values.
+#[inline(always)]
+fn simd<Op: pulp::WithSimd>(op: Op) -> Op::Output {
+    pulp::Arch::new().dispatch(op)
+}
+
+/// [`simd`] with vectors of at most 256 bits (AVX2), for the decoding step's kernels: their
+/// dot products over a few hundred values are bound by latency and memory, and measured
+/// faster with AVX2 than with AVX-512.
+#[inline(always)]
+fn simd256<Op: pulp::WithSimd>(op: Op) -> Op::Output {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v3) = pulp::x86::V3::try_new() {
+        return pulp::Simd::vectorize(v3, op);
+    }
+    simd(op)
+}
+
+/// RMSNorm of rows: `y = x * s * w` with `s = 1 / rms(x)`, rows of `w.len()`.
+struct RmsRows<'a> {
+    y: &'a mut [f32],
+    s: &'a mut [f32],
+    x: &'a [f32],
+    w: &'a [f32],
+    eps: f32,
+}
+
+impl pulp::WithSimd for RmsRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let RmsRows { y, s, x, w, eps } = self;
+        let d = w.len();
+        for ((yr, sr), xr) in y.chunks_exact_mut(d).zip(s).zip(x.chunks_exact(d)) {
+            *sr = 1.0 / (dot(xr, xr) / d as f32 + eps).sqrt();
+            for ((y, &x), &w) in yr.iter_mut().zip(xr).zip(w) {
+                *y = x * *sr * w;
+            }
+        }
+    }
+}
+
+/// The backward pass of [`RmsRows`]: adds the input gradient to `dx` and returns these rows'
+/// share of the weight's gradient.
+struct RmsBackRows<'a> {
+    dx: &'a mut [f32],
+    x: &'a [f32],
+    dy: &'a [f32],
+    s: &'a [f32],
+    w: &'a [f32],
+}
+
+impl pulp::WithSimd for RmsBackRows<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<f32> {
+        let RmsBackRows { dx, x, dy, s, w } = self;
+        let d = w.len();
+        let mut dw = vec![0f32; d];
+        let mut wdy = vec![0f32; d];
+        for (((dxr, xr), dyr), &sr) in dx
+            .chunks_exact_mut(d)
+            .zip(x.chunks_exact(d))
+            .zip(dy.chunks_exact(d))
+            .zip(s)
+        {
+            for i in 0..d {
+                dw[i] += dyr[i] * xr[i] * sr;
+                wdy[i] = dyr[i] * w[i];
+            }
+            let k = sr * sr * sr * dot(&wdy, xr) / d as f32;
+            for i in 0..d {
+                dxr[i] += sr * wdy[i] - k * xr[i];
+            }
+        }
+        dw
+    }
+}
+
+/// Rotary embedding of rows (stride `stride`) in place: the first `width` values of each, in
+/// heads of `2 half`; row `r` at position `(first + r) % t` of the tables (`t x half`), the
+/// angle multiplied by `sign`.
+struct RopeRows<'a> {
+    rows: &'a mut [f32],
+    stride: usize,
+    width: usize,
+    half: usize,
+    first: usize,
+    t: usize,
+    cos: &'a [f32],
+    sin: &'a [f32],
+    sign: f32,
+}
+
+impl pulp::WithSimd for RopeRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let RopeRows {
+            rows,
+            stride,
+            width,
+            half,
+            first,
+            t,
+            cos,
+            sin,
+            sign,
+        } = self;
+        for (r, row) in rows.chunks_exact_mut(stride).enumerate() {
+            let pos = (first + r) % t;
+            let c = &cos[pos * half..(pos + 1) * half];
+            let s = &sin[pos * half..(pos + 1) * half];
+            for head in row[..width].chunks_exact_mut(2 * half) {
+                let (x1, x2) = head.split_at_mut(half);
+                for i in 0..half {
+                    let (a, b, si) = (x1[i], x2[i], sign * s[i]);
+                    x1[i] = a * c[i] - b * si;
+                    x2[i] = b * c[i] + a * si;
+                }
+            }
+        }
+    }
+}
+
+/// Softmax of score rows (stride `stride`) in place, scaled by `scale`: row `i` over its first
+/// `visible + i` values (`causal`) or `visible`, the rest of the row zeroed.
+struct SoftmaxRows<'a> {
+    rows: &'a mut [f32],
+    stride: usize,
+    visible: usize,
+    causal: bool,
+    scale: f32,
+}
+
+impl pulp::WithSimd for SoftmaxRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let SoftmaxRows {
+            rows,
+            stride,
+            visible,
+            causal,
+            scale,
+        } = self;
+        for (i, row) in rows.chunks_exact_mut(stride).enumerate() {
+            let visible = if causal { visible + i } else { visible };
+            softmax_prefix(row, visible, scale);
+            row[visible..].iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+}
+
+/// The backward pass of a softmax: each row of `ds` (`keys` wide) holds the probabilities'
+/// gradient and becomes the scores' gradient, `scale * p * (ds - ds . p)`, with the
+/// probabilities `p` in rows of stride `stride`.
+struct SoftmaxBackRows<'a> {
+    ds: &'a mut [f32],
+    p: &'a [f32],
+    keys: usize,
+    stride: usize,
+    scale: f32,
+}
+
+impl pulp::WithSimd for SoftmaxBackRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let SoftmaxBackRows {
+            ds,
+            p,
+            keys,
+            stride,
+            scale,
+        } = self;
+        for (drow, prow) in ds.chunks_exact_mut(keys).zip(p.chunks(stride)) {
+            let prow = &prow[..keys];
+            let dp = dot(drow, prow);
+            for (d, &pv) in drow.iter_mut().zip(prow) {
+                *d = scale * pv * (*d - dp);
+            }
+        }
+    }
+}
+
+/// SwiGLU of rows: `m = silu(g) * u` for rows of `gu` holding `g` then `u` (`f` each).
+struct SwigluRows<'a> {
+    m: &'a mut [f32],
+    gu: &'a [f32],
+    f: usize,
+}
+
+impl pulp::WithSimd for SwigluRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let SwigluRows { m, gu, f } = self;
+        for (mr, gur) in m.chunks_exact_mut(f).zip(gu.chunks_exact(2 * f)) {
+            let (g, u) = gur.split_at(f);
+            for ((m, &g), &u) in mr.iter_mut().zip(g).zip(u) {
+                *m = g * sigmoid(g) * u;
+            }
+        }
+    }
+}
+
+/// The backward pass of [`SwigluRows`]: the gradients of `g` and `u` (rows of `dgu`) from the
+/// output's gradient `dm`.
+struct SwigluBackRows<'a> {
+    dgu: &'a mut [f32],
+    dm: &'a [f32],
+    gu: &'a [f32],
+    f: usize,
+}
+
+impl pulp::WithSimd for SwigluBackRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let SwigluBackRows { dgu, dm, gu, f } = self;
+        for ((dgur, dmr), gur) in dgu
+            .chunks_exact_mut(2 * f)
+            .zip(dm.chunks_exact(f))
+            .zip(gu.chunks_exact(2 * f))
+        {
+            let (dg, du) = dgur.split_at_mut(f);
+            let (g, u) = gur.split_at(f);
+            for i in 0..f {
+                let sg = sigmoid(g[i]);
+                du[i] = dmr[i] * g[i] * sg;
+                dg[i] = dmr[i] * u[i] * sg * (1.0 + g[i] * (1.0 - sg));
+            }
+        }
+    }
 }
 
 /// Copies per-head blocks (`batch x heads x t x hd`) into columns `col..col + heads * hd` of
@@ -477,11 +790,13 @@ fn head_forward(p: &mut [f32], y: &mut [f32], q: Mat, k: Mat, v: Mat, scale: f32
         let qb = Mat::block(&q.data[r0 * q.rs..], rows, hd, q.rs);
         let kb = Mat::block(k.data, keys, hd, k.rs);
         matmul(&mut p[r0 * t..], t, qb, kb.t(), false, Parallelism::None);
-        for (i, row) in p[r0 * t..(r0 + rows) * t].chunks_exact_mut(t).enumerate() {
-            let visible = r0 + i + 1;
-            softmax_prefix(row, visible, scale);
-            row[visible..].iter_mut().for_each(|v| *v = 0.0);
-        }
+        simd(SoftmaxRows {
+            rows: &mut p[r0 * t..(r0 + rows) * t],
+            stride: t,
+            visible: r0 + 1,
+            causal: true,
+            scale,
+        });
         let pb = Mat::block(&p[r0 * t..], rows, keys, t);
         let vb = Mat::block(v.data, keys, hd, v.rs);
         matmul(&mut y[r0 * hd..], hd, pb, vb, false, Parallelism::None);
@@ -519,13 +834,13 @@ fn head_backward(
         // dv[..keys] += p_b^T dy_b; ds_b = p_b (dy_b v^T - rowsum(.. p_b)) scale.
         matmul(dv, hd, pb.t(), dyb, true, Parallelism::None);
         matmul(ds, keys, dyb, vb.t(), false, Parallelism::None);
-        for (i, drow) in ds[..rows * keys].chunks_exact_mut(keys).enumerate() {
-            let prow = &p[(r0 + i) * t..(r0 + i) * t + keys];
-            let dp = dot(drow, prow);
-            for (d, &pv) in drow.iter_mut().zip(prow) {
-                *d = scale * pv * (*d - dp);
-            }
-        }
+        simd(SoftmaxBackRows {
+            ds: &mut ds[..rows * keys],
+            p: &p[r0 * t..],
+            keys,
+            stride: t,
+            scale,
+        });
         let dsb = Mat::rows(&ds[..rows * keys], rows, keys);
         matmul(&mut dq[r0 * hd..], hd, dsb, kb, false, Parallelism::None);
         matmul(dk, hd, dsb.t(), qb, true, Parallelism::None);
@@ -535,7 +850,8 @@ fn head_backward(
 // ---------------------------------------------------------------------------------------------
 // The layer
 
-/// What the forward pass keeps for the backward pass.
+/// What the forward pass keeps for the backward pass (its buffers go back to [`give`] when
+/// dropped).
 #[derive(Debug)]
 struct Saved {
     /// Normed input, `n x d`.
@@ -555,6 +871,25 @@ struct Saved {
     /// Gate and up projections side by side, `n x 2 ffn`, and `silu(gate) * up`, `n x ffn`.
     gu: Vec<f32>,
     m: Vec<f32>,
+}
+
+impl Drop for Saved {
+    fn drop(&mut self) {
+        for v in [
+            &mut self.a,
+            &mut self.s1,
+            &mut self.qkv,
+            &mut self.p,
+            &mut self.y,
+            &mut self.h,
+            &mut self.s2,
+            &mut self.c,
+            &mut self.gu,
+            &mut self.m,
+        ] {
+            give(std::mem::take(v));
+        }
+    }
 }
 
 /// The layer's forward pass over `batch` sequences of `t` positions (`x`: `batch * t x d`).
@@ -590,7 +925,7 @@ fn forward(
 
     let (a, s1) = rms_forward(x, w.ln1, d, eps);
     // q, k and v side by side in one buffer (rows of `w3`), gate and up likewise.
-    let mut qkv = vec![0f32; n * w3];
+    let mut qkv = take(n * w3);
     let am = Mat::rows(&a, n, d);
     for (col, wm, rows) in [(0, w.wq, qw), (qw, w.wk, kvw), (qw + kvw, w.wv, kvw)] {
         matmul(
@@ -605,8 +940,8 @@ fn forward(
     rope_in_place(&mut qkv, w3, heads + kv_heads, hd, t, cos, sin, false);
 
     // One task per (sequence, query head).
-    let mut p = vec![0f32; batch * heads * t * t];
-    let mut y_heads = vec![0f32; batch * heads * t * hd];
+    let mut p = take(batch * heads * t * t);
+    let mut y_heads = take(batch * heads * t * hd);
     p.par_chunks_mut(t * t)
         .zip(y_heads.par_chunks_mut(t * hd))
         .enumerate()
@@ -619,11 +954,12 @@ fn forward(
             let vb = Mat::block(&rows[qw + kvw + j * hd..], t, hd, w3);
             head_forward(ps, ys, qb, kb, vb, scale);
         });
-    let mut y = vec![0f32; n * qw];
+    let mut y = take(n * qw);
     heads_to_rows(&y_heads, &mut y, qw, 0, heads, t, hd);
-    drop(y_heads);
+    give(y_heads);
 
-    let mut h = x.to_vec();
+    let mut h = take(n * d);
+    h.copy_from_slice(x);
     matmul(
         &mut h,
         d,
@@ -633,7 +969,7 @@ fn forward(
         par,
     );
     let (c, s2) = rms_forward(&h, w.ln2, d, eps);
-    let mut gu = vec![0f32; n * 2 * f];
+    let mut gu = take(n * 2 * f);
     let cm = Mat::rows(&c, n, d);
     for (col, wm) in [(0, w.wg), (f, w.wu)] {
         matmul(
@@ -645,17 +981,10 @@ fn forward(
             par,
         );
     }
-    let mut m = vec![0f32; n * f];
+    let mut m = take(n * f);
     m.par_chunks_mut(f * ROW_CHUNK)
         .zip(gu.par_chunks(2 * f * ROW_CHUNK))
-        .for_each(|(ms, gus)| {
-            for (mr, gur) in ms.chunks_exact_mut(f).zip(gus.chunks_exact(2 * f)) {
-                let (g, u) = gur.split_at(f);
-                for ((m, &g), &u) in mr.iter_mut().zip(g).zip(u) {
-                    *m = g * sigmoid(g) * u;
-                }
-            }
-        });
+        .for_each(|(m, gu)| simd(SwigluRows { m, gu, f }));
     let mut out = h.clone();
     matmul(
         &mut out,
@@ -724,28 +1053,14 @@ fn backward(
         false,
         par,
     );
-    let mut dm = vec![0f32; n * f];
+    let mut dm = take(n * f);
     matmul(&mut dm, f, doutm, Mat::rows(w.wd, d, f), false, par);
-    let mut dgu = vec![0f32; n * 2 * f];
+    let mut dgu = take(n * 2 * f);
     dgu.par_chunks_mut(2 * f * ROW_CHUNK)
         .zip(dm.par_chunks(f * ROW_CHUNK))
         .zip(sv.gu.par_chunks(2 * f * ROW_CHUNK))
-        .for_each(|((dgus, dms), gus)| {
-            for ((dgur, dmr), gur) in dgus
-                .chunks_exact_mut(2 * f)
-                .zip(dms.chunks_exact(f))
-                .zip(gus.chunks_exact(2 * f))
-            {
-                let (dg, du) = dgur.split_at_mut(f);
-                let (g, u) = gur.split_at(f);
-                for i in 0..f {
-                    let sg = sigmoid(g[i]);
-                    du[i] = dmr[i] * g[i] * sg;
-                    dg[i] = dmr[i] * u[i] * sg * (1.0 + g[i] * (1.0 - sg));
-                }
-            }
-        });
-    drop(dm);
+        .for_each(|((dgu, dm), gu)| simd(SwigluBackRows { dgu, dm, gu, f }));
+    give(dm);
     let dgum = Mat::rows(&dgu, n, 2 * f);
     matmul(
         &mut dpacked[s_gu..],
@@ -755,12 +1070,12 @@ fn backward(
         false,
         par,
     );
-    let mut dc = vec![0f32; n * d];
+    let mut dc = take(n * d);
     matmul(&mut dc, d, dgum, Mat::rows(wgu, 2 * f, d), false, par);
-    drop(dgu);
+    give(dgu);
     let mut dh = dout.to_vec();
     let g2 = rms_backward(&sv.h, &sv.s2, w.ln2, &dc, &mut dh, d);
-    drop(dc);
+    give(dc);
 
     // Attention: h = x + o(attention(rope(q), rope(k), v)).
     let dhm = Mat::rows(&dh, n, d);
@@ -773,13 +1088,13 @@ fn backward(
         false,
         par,
     );
-    let mut dy = vec![0f32; n * qw];
+    let mut dy = take(n * qw);
     matmul(&mut dy, qw, dhm, Mat::rows(w.wo, d, qw), false, par);
     // One task per (sequence, key head) and its `rep` query heads: dq blocks for those heads,
     // dk and dv blocks accumulated over them.
-    let mut dq_heads = vec![0f32; batch * heads * t * hd];
-    let mut dk_heads = vec![0f32; batch * kv_heads * t * hd];
-    let mut dv_heads = vec![0f32; batch * kv_heads * t * hd];
+    let mut dq_heads = take(batch * heads * t * hd);
+    let mut dk_heads = take(batch * kv_heads * t * hd);
+    let mut dv_heads = take(batch * kv_heads * t * hd);
     dq_heads
         .par_chunks_mut(rep * t * hd)
         .zip(dk_heads.par_chunks_mut(t * hd))
@@ -811,12 +1126,14 @@ fn backward(
                 );
             }
         });
-    drop(dy);
-    let mut dqkv = vec![0f32; n * w3];
+    give(dy);
+    let mut dqkv = take(n * w3);
     heads_to_rows(&dq_heads, &mut dqkv, w3, 0, heads, t, hd);
     heads_to_rows(&dk_heads, &mut dqkv, w3, qw, kv_heads, t, hd);
     heads_to_rows(&dv_heads, &mut dqkv, w3, qw + kvw, kv_heads, t, hd);
-    drop((dq_heads, dk_heads, dv_heads));
+    give(dq_heads);
+    give(dk_heads);
+    give(dv_heads);
     rope_in_place(&mut dqkv, w3, heads + kv_heads, hd, t, cos, sin, true);
     let dqkvm = Mat::rows(&dqkv, n, w3);
     matmul(
@@ -827,11 +1144,12 @@ fn backward(
         false,
         par,
     );
-    let mut da = vec![0f32; n * d];
+    let mut da = take(n * d);
     matmul(&mut da, d, dqkvm, Mat::rows(wqkv, w3, d), false, par);
-    drop(dqkv);
+    give(dqkv);
     let mut dx = dh;
     let g1 = rms_backward(x, &sv.s1, w.ln1, &da, &mut dx, d);
+    give(da);
     dpacked[..d].copy_from_slice(&g1);
     dpacked[s_gu - d..s_gu].copy_from_slice(&g2);
     Ok((dx, dpacked))
@@ -945,12 +1263,66 @@ fn matvecs(w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
     let m = w.len().checked_div(n).unwrap_or(0);
     let mut y = vec![0f32; t * m];
     // Serial: on two cores, handing rows to the pool costs more than the rows (measured).
-    for (row, wr) in w.chunks_exact(n.max(1)).enumerate() {
-        for (i, xr) in x.chunks_exact(n.max(1)).enumerate() {
-            y[i * m + row] = dot(wr, xr);
+    simd256(Matvecs { w, x, y: &mut y, n });
+    y
+}
+
+/// `y = x Wᵀ` for rows of `n` ([`matvecs`]).
+struct Matvecs<'a> {
+    w: &'a [f32],
+    x: &'a [f32],
+    y: &'a mut [f32],
+    n: usize,
+}
+
+impl pulp::WithSimd for Matvecs<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Matvecs { w, x, y, n } = self;
+        let m = w.len() / n.max(1);
+        for (row, wr) in w.chunks_exact(n.max(1)).enumerate() {
+            for (i, xr) in x.chunks_exact(n.max(1)).enumerate() {
+                y[i * m + row] = dot(wr, xr);
+            }
         }
     }
-    y
+}
+
+/// One query's attention over `visible` cached keys and values (rows of `q.len()`): `y`
+/// gets the weighted sum of the values, `p` is scratch of `visible`.
+struct Attend<'a> {
+    q: &'a [f32],
+    keys: &'a [f32],
+    values: &'a [f32],
+    p: &'a mut [f32],
+    y: &'a mut [f32],
+    scale: f32,
+}
+
+impl pulp::WithSimd for Attend<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Attend {
+            q,
+            keys,
+            values,
+            p,
+            y,
+            scale,
+        } = self;
+        let hd = q.len();
+        p.iter_mut()
+            .zip(keys.chunks_exact(hd))
+            .for_each(|(s, kr)| *s = dot(q, kr));
+        softmax_prefix(p, p.len(), scale);
+        for (&pj, vr) in p.iter().zip(values.chunks_exact(hd)) {
+            y.iter_mut().zip(vr).for_each(|(a, b)| *a += pj * b);
+        }
+    }
 }
 
 /// The most new tokens a decoding step takes ([`decode_qkv`], [`decode_rest`]); longer
@@ -1044,15 +1416,14 @@ pub(crate) fn decode_rest(
             else {
                 candle_core::bail!("decoding step: cache out of bounds");
             };
-            let qh = &qi[h * hd..(h + 1) * hd];
-            let p = &mut p[..visible];
-            p.iter_mut()
-                .zip(kb.chunks_exact(hd))
-                .for_each(|(s, kr)| *s = dot(qh, kr));
-            softmax_prefix(p, visible, scale);
-            for (&pj, vr) in p.iter().zip(vb.chunks_exact(hd)) {
-                yh.iter_mut().zip(vr).for_each(|(a, b)| *a += pj * b);
-            }
+            simd256(Attend {
+                q: &qi[h * hd..(h + 1) * hd],
+                keys: kb,
+                values: vb,
+                p: &mut p[..visible],
+                y: yh,
+                scale,
+            });
         }
     }
     drop((ks, vs));
@@ -1253,8 +1624,13 @@ pub(crate) fn encoder_layer_inference(
                 let kb = Mat::block(&k[col..], t, hd, d);
                 let vb = Mat::block(&v[col..], t, hd, d);
                 matmul(&mut p, t, qb, kb.t(), false, Parallelism::None);
-                p.chunks_exact_mut(t)
-                    .for_each(|row| softmax_prefix(row, t, scale));
+                simd(SoftmaxRows {
+                    rows: &mut p,
+                    stride: t,
+                    visible: t,
+                    causal: false,
+                    scale,
+                });
                 matmul(
                     &mut y[col..],
                     d,

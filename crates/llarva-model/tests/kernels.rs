@@ -309,19 +309,21 @@ fn decoder_layer_op_matches_reference_and_finite_differences() {
         max_position_embeddings: 160,
         ..TextConfig::default()
     };
-    for positions in [7, 150] {
-        check_layer_op(&cfg, positions);
+    // The op reuses its large buffers from one pass to the next on a thread, unzeroed: the
+    // third pass gets the first one's, and must not read what they held.
+    for (positions, seed) in [(150, 31), (7, 32), (150, 33)] {
+        check_layer_op(&cfg, positions, seed);
     }
 }
 
-fn check_layer_op(cfg: &llarva_model::TextConfig, positions: usize) {
+fn check_layer_op(cfg: &llarva_model::TextConfig, positions: usize, seed: u64) {
     use llarva_model::{Llama, Mode, ParamStore};
     let store = ParamStore::random(7, true);
     let llama = Llama::new(cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
     assert_eq!(llama.kernels(), Kernels::Layer);
     let mut reference = llama.clone();
     reference.set_kernels(Kernels::Reference);
-    let x0 = randn(&[2, positions, 24], 31);
+    let x0 = randn(&[2, positions, 24], seed);
     let x = Var::from_tensor(&x0).unwrap();
     let yl = llama.forward_embeds(x.as_tensor(), None).unwrap();
     let yr = reference.forward_embeds(x.as_tensor(), None).unwrap();
