@@ -87,6 +87,10 @@ struct Weights<'a> {
     wg: &'a [f32],
     wu: &'a [f32],
     wd: &'a [f32],
+    /// q, k and v side by side (`(qw + 2 kvw) x d`), and gate and up (`2 ffn x d`), when they
+    /// lie so in memory (the packed vector): one product each instead of three and two.
+    wqkv: Option<&'a [f32]>,
+    wgu: Option<&'a [f32]>,
 }
 
 impl<'a> Weights<'a> {
@@ -109,6 +113,8 @@ impl<'a> Weights<'a> {
             wg: parts[6],
             wu: parts[7],
             wd: parts[8],
+            wqkv: None,
+            wgu: None,
         })
     }
 
@@ -128,7 +134,13 @@ impl<'a> Weights<'a> {
             parts.push(head);
             rest = tail;
         }
-        Weights::new(&parts, dims)
+        let (s_q, s_gu) = dims.offsets();
+        let (w3, f) = (dims.qw() + 2 * dims.kvw(), dims.ffn);
+        Ok(Weights {
+            wqkv: Some(&packed[s_q..s_q + w3 * dims.d]),
+            wgu: Some(&packed[s_gu..s_gu + 2 * f * dims.d]),
+            ..Weights::new(&parts, dims)?
+        })
     }
 }
 
@@ -927,15 +939,14 @@ fn forward(
     // q, k and v side by side in one buffer (rows of `w3`), gate and up likewise.
     let mut qkv = take(n * w3);
     let am = Mat::rows(&a, n, d);
-    for (col, wm, rows) in [(0, w.wq, qw), (qw, w.wk, kvw), (qw + kvw, w.wv, kvw)] {
-        matmul(
-            &mut qkv[col..],
-            w3,
-            am,
-            Mat::rows(wm, rows, d).t(),
-            false,
-            par,
-        );
+    match w.wqkv {
+        Some(wqkv) => matmul(&mut qkv, w3, am, Mat::rows(wqkv, w3, d).t(), false, par),
+        None => {
+            for (col, wm, rows) in [(0, w.wq, qw), (qw, w.wk, kvw), (qw + kvw, w.wv, kvw)] {
+                let wm = Mat::rows(wm, rows, d).t();
+                matmul(&mut qkv[col..], w3, am, wm, false, par);
+            }
+        }
     }
     rope_in_place(&mut qkv, w3, heads + kv_heads, hd, t, cos, sin, false);
 
@@ -971,15 +982,14 @@ fn forward(
     let (c, s2) = rms_forward(&h, w.ln2, d, eps);
     let mut gu = take(n * 2 * f);
     let cm = Mat::rows(&c, n, d);
-    for (col, wm) in [(0, w.wg), (f, w.wu)] {
-        matmul(
-            &mut gu[col..],
-            2 * f,
-            cm,
-            Mat::rows(wm, f, d).t(),
-            false,
-            par,
-        );
+    match w.wgu {
+        Some(wgu) => matmul(&mut gu, 2 * f, cm, Mat::rows(wgu, 2 * f, d).t(), false, par),
+        None => {
+            for (col, wm) in [(0, w.wg), (f, w.wu)] {
+                let wm = Mat::rows(wm, f, d).t();
+                matmul(&mut gu[col..], 2 * f, cm, wm, false, par);
+            }
+        }
     }
     let mut m = take(n * f);
     m.par_chunks_mut(f * ROW_CHUNK)
@@ -1265,6 +1275,21 @@ fn matvecs(w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
     // Serial: on two cores, handing rows to the pool costs more than the rows (measured).
     simd256(Matvecs { w, x, y: &mut y, n });
     y
+}
+
+/// `x Wᵀ` for the rows of `x` (`t x in`) and a weight tensor `W` (`out x in`) read in place:
+/// the `t x out` product, by [`matvecs`] (a decoding step's language-model head: `gemm` would
+/// pack the whole weight for one row).
+pub(crate) fn linear_rows_in_place(weight: &Tensor, x: &[f32], t: usize) -> Result<Vec<f32>> {
+    let (_, n) = weight.dims2()?;
+    if t == 0 || x.len() != t * n {
+        candle_core::bail!(
+            "decoding step: {} values in {t} rows for a weight of {:?}",
+            x.len(),
+            weight.dims()
+        );
+    }
+    with_slices(&[weight], |w| Ok(matvecs(w[0], x, t)))
 }
 
 /// `y = x Wᵀ` for rows of `n` ([`matvecs`]).

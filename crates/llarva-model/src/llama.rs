@@ -735,6 +735,21 @@ impl Llama {
         self.lm_head.forward(hidden)
     }
 
+    /// The language-model head's scores for one hidden state (`d` values, any shape), without
+    /// a backward pass: what a decoding step needs. A head without adapter or bias is read
+    /// in place, one pass over its weight.
+    ///
+    /// # Errors
+    /// When `hidden` does not hold `d` values.
+    pub(crate) fn step_logits(&self, hidden: &Tensor) -> Result<Vec<f32>> {
+        let head = &self.lm_head;
+        if head.lora().is_some() || head.bias().is_some() || !head.weight().device().is_cpu() {
+            return self.logits(&hidden.flatten_all()?)?.to_vec1();
+        }
+        let x: Vec<f32> = hidden.detach().flatten_all()?.to_vec1()?;
+        crate::fused_layer::linear_rows_in_place(head.weight(), &x, 1)
+    }
+
     /// Every Linear of the decoder with its module path (`model.layers.0.self_attn.q_proj`,
     /// ..., `lm_head`).
     pub fn linears(&self) -> Vec<(String, &Linear)> {

@@ -1127,10 +1127,7 @@ impl Llarva {
                         .language_model
                         .forward_embeds_fused(&x, Some(&mut cache))?;
                     forwards += 1;
-                    let scores: Vec<f32> = self
-                        .language_model
-                        .logits(&states.i((0, last))?)?
-                        .to_vec1()?;
+                    let scores = self.language_model.step_logits(&states.i((0, last))?)?;
                     pick(Some(&scores), &candidates, tokens.len())?
                 };
                 let (token, next) = candidates[index.min(candidates.len() - 1)];
