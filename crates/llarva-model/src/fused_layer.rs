@@ -1289,7 +1289,171 @@ pub(crate) fn linear_rows_in_place(weight: &Tensor, x: &[f32], t: usize) -> Resu
             weight.dims()
         );
     }
-    with_slices(&[weight], |w| Ok(matvecs(w[0], x, t)))
+    with_slices(&[weight], |w| Ok(shared_matvecs(weight, w[0], x, t)))
+}
+
+// ---------------------------------------------------------------------------------------------
+// A second core for the decoding step
+
+/// [`matvecs`] with the weight's rows split between this thread and a helper thread, when
+/// the machine has a second core for it: `weight` is the tensor whose values `w` are (the
+/// helper reads it itself). A decoding step is bound by how fast one core reads the weights
+/// (about 13 MB a token for llarva-tiny); two cores read faster. The thread pool's hand-off
+/// costs more than a product of a few hundred rows takes, so the helper spins for the next
+/// product instead of sleeping, for a while ([`HELPER_SPIN`]) after its last one.
+fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
+    let n = x.len() / t.max(1);
+    let m = w.len() / n.max(1);
+    let Some(helper) = Helper::get().filter(|_| m >= 2 * HELPER_MIN_ROWS) else {
+        return matvecs(w, x, t);
+    };
+    // One caller at a time; the others compute alone.
+    let Ok(_turn) = helper.turn.try_lock() else {
+        return matvecs(w, x, t);
+    };
+    let split = m / 2;
+    helper.post(Job {
+        weight: weight.clone(),
+        rows: split..m,
+        x: x.to_vec(),
+        t,
+    });
+    let mut y = vec![0f32; t * m];
+    let own = matvecs(&w[..split * n], x, t);
+    let theirs = helper.wait();
+    for i in 0..t {
+        y[i * m..i * m + split].copy_from_slice(&own[i * split..(i + 1) * split]);
+        if let Some(rows) = theirs.as_deref() {
+            let k = m - split;
+            y[i * m + split..(i + 1) * m].copy_from_slice(&rows[i * k..(i + 1) * k]);
+        }
+    }
+    if theirs.is_none() {
+        // The helper could not read the weight: compute its rows here.
+        let rest = matvecs(&w[split * n..], x, t);
+        let k = m - split;
+        for i in 0..t {
+            y[i * m + split..(i + 1) * m].copy_from_slice(&rest[i * k..(i + 1) * k]);
+        }
+    }
+    y
+}
+
+/// Products of fewer rows than twice this are not split.
+const HELPER_MIN_ROWS: usize = 64;
+
+/// How long the helper spins for the next product before it sleeps. On this project's 2-core
+/// machine the bench's actions-first predict call measured 33-38 ms (p50) with 2 ms, 38-39
+/// with 0.5 ms and 33-36 with 10 ms, against 45-51 without the helper: a sleeping core wakes
+/// slowly there.
+const HELPER_SPIN: std::time::Duration = std::time::Duration::from_millis(2);
+
+/// Rows `rows` of `x Wᵀ` for the helper.
+struct Job {
+    weight: Tensor,
+    rows: std::ops::Range<usize>,
+    x: Vec<f32>,
+    t: usize,
+}
+
+/// The helper thread's mailbox.
+struct Helper {
+    /// Held by the caller whose product the helper shares.
+    turn: std::sync::Mutex<()>,
+    job: std::sync::Mutex<Option<Job>>,
+    result: std::sync::Mutex<Option<Option<Vec<f32>>>>,
+    posted: std::sync::atomic::AtomicBool,
+    finished: std::sync::atomic::AtomicBool,
+    sleeping: std::sync::atomic::AtomicBool,
+    thread: std::sync::OnceLock<std::thread::Thread>,
+}
+
+impl Helper {
+    /// The helper, started at the first call; none on a machine of one core or with one
+    /// matmul thread asked for (`RAYON_NUM_THREADS=1`).
+    fn get() -> Option<&'static Helper> {
+        static HELPER: std::sync::OnceLock<Option<&'static Helper>> = std::sync::OnceLock::new();
+        *HELPER.get_or_init(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            if cores < 2 || candle_core::utils::get_num_threads() < 2 {
+                return None;
+            }
+            let helper: &'static Helper = Box::leak(Box::new(Helper {
+                turn: std::sync::Mutex::new(()),
+                job: std::sync::Mutex::new(None),
+                result: std::sync::Mutex::new(None),
+                posted: std::sync::atomic::AtomicBool::new(false),
+                finished: std::sync::atomic::AtomicBool::new(false),
+                sleeping: std::sync::atomic::AtomicBool::new(false),
+                thread: std::sync::OnceLock::new(),
+            }));
+            let handle = std::thread::Builder::new()
+                .name("llarva-decode-helper".into())
+                .spawn(move || helper.run())
+                .ok()?;
+            let _ = helper.thread.set(handle.thread().clone());
+            Some(helper)
+        })
+    }
+
+    fn post(&self, job: Job) {
+        use std::sync::atomic::Ordering::SeqCst;
+        *self.job.lock().unwrap_or_else(|e| e.into_inner()) = Some(job);
+        self.posted.store(true, SeqCst);
+        if self.sleeping.load(SeqCst) {
+            if let Some(thread) = self.thread.get() {
+                thread.unpark();
+            }
+        }
+    }
+
+    /// The posted job's rows (`None` when the helper could not read the weight).
+    fn wait(&self) -> Option<Vec<f32>> {
+        use std::sync::atomic::Ordering::SeqCst;
+        while !self.finished.load(SeqCst) {
+            std::hint::spin_loop();
+        }
+        self.finished.store(false, SeqCst);
+        self.result
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .flatten()
+    }
+
+    fn run(&self) {
+        use std::sync::atomic::Ordering::SeqCst;
+        loop {
+            let mut idle = std::time::Instant::now();
+            while !self.posted.load(SeqCst) {
+                std::hint::spin_loop();
+                if idle.elapsed() > HELPER_SPIN {
+                    self.sleeping.store(true, SeqCst);
+                    if !self.posted.load(SeqCst) {
+                        std::thread::park();
+                    }
+                    self.sleeping.store(false, SeqCst);
+                    idle = std::time::Instant::now();
+                }
+            }
+            self.posted.store(false, SeqCst);
+            let job = self.job.lock().unwrap_or_else(|e| e.into_inner()).take();
+            let rows = job.and_then(|job| {
+                let n = job.x.len() / job.t.max(1);
+                with_slices(&[&job.weight], |w| {
+                    let part = w[0]
+                        .get(job.rows.start * n..job.rows.end * n)
+                        .ok_or_else(|| {
+                            candle_core::Error::Msg("helper: rows out of range".into())
+                        })?;
+                    Ok(matvecs(part, &job.x, job.t))
+                })
+                .ok()
+            });
+            *self.result.lock().unwrap_or_else(|e| e.into_inner()) = Some(rows);
+            self.finished.store(true, SeqCst);
+        }
+    }
 }
 
 /// `y = x Wᵀ` for rows of `n` ([`matvecs`]).
@@ -1376,9 +1540,9 @@ pub(crate) fn decode_qkv(
     }
     with_slices(&weights[..4], |w| {
         let (a, _) = rms_forward(x, w[0], dims.d, dims.eps);
-        let mut q = matvecs(w[1], &a, t);
-        let mut k = matvecs(w[2], &a, t);
-        let v = matvecs(w[3], &a, t);
+        let mut q = shared_matvecs(weights[1], w[1], &a, t);
+        let mut k = shared_matvecs(weights[2], w[2], &a, t);
+        let v = shared_matvecs(weights[3], w[3], &a, t);
         rope_in_place(&mut q, qw, dims.heads, hd, t, cos, sin, false);
         rope_in_place(&mut k, kvw, dims.kv_heads, hd, t, cos, sin, false);
         Ok((q, k, v))
@@ -1453,15 +1617,15 @@ pub(crate) fn decode_rest(
     }
     drop((ks, vs));
     with_slices(&weights[4..], |w| {
-        let mut h = matvecs(w[0], &y, t);
+        let mut h = shared_matvecs(weights[4], w[0], &y, t);
         h.iter_mut().zip(x).for_each(|(h, x)| *h += x);
         let (c, _) = rms_forward(&h, w[1], d, dims.eps);
-        let mut g = matvecs(w[2], &c, t);
-        let u = matvecs(w[3], &c, t);
+        let mut g = shared_matvecs(weights[6], w[2], &c, t);
+        let u = shared_matvecs(weights[7], w[3], &c, t);
         g.iter_mut()
             .zip(&u)
             .for_each(|(g, u)| *g = *g * sigmoid(*g) * u);
-        let mut out = matvecs(w[4], &g, t);
+        let mut out = shared_matvecs(weights[8], w[4], &g, t);
         out.iter_mut().zip(&h).for_each(|(o, h)| *o += h);
         Ok(out)
     })
@@ -1676,4 +1840,34 @@ pub(crate) fn encoder_layer_inference(
         linear_rows(&mut out, &f, w[14], w[15], true);
         Ok(out)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rows a helper thread computes are the rows the serial product computes, bit for bit,
+    /// for one and several tokens, callers taking turns from several threads.
+    #[test]
+    fn shared_products_equal_serial_ones() {
+        let (m, n) = (300, 40);
+        let values: Vec<f32> = (0..m * n).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
+        let weight = Tensor::from_vec(values.clone(), (m, n), &candle_core::Device::Cpu).unwrap();
+        std::thread::scope(|scope| {
+            for caller in 0..3 {
+                let (weight, values) = (&weight, &values);
+                scope.spawn(move || {
+                    for t in [1, 3, 8] {
+                        let x: Vec<f32> = (0..t * n)
+                            .map(|i| ((i * 13 + caller) % 29) as f32 / 7.0 - 2.0)
+                            .collect();
+                        for _ in 0..20 {
+                            let shared = shared_matvecs(weight, values, &x, t);
+                            assert_eq!(shared, matvecs(values, &x, t), "{t} tokens");
+                        }
+                    }
+                });
+            }
+        });
+    }
 }
