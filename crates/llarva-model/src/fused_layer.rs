@@ -1226,6 +1226,64 @@ pub(crate) fn prefill(
     ))
 }
 
+/// The first half of [`prefill`] for a model's last layer, when only the last position's
+/// output is wanted (a prompt before its first generated token): every position's rotated
+/// keys and values (`1 x kv_heads x t x head_dim` each) for the cache, and the last
+/// position's rotated query (`heads x head_dim` values) for [`decode_rest`]. Nothing else of
+/// the other positions is used after the last layer, and that layer is a quarter of a
+/// 4-layer model's prefill.
+pub(crate) fn prefill_keys(
+    x: &Tensor,
+    weights: &LayerTensors,
+    dims: LayerDims,
+    cos: &Tensor,
+    sin: &Tensor,
+) -> Result<(Vec<f32>, Tensor, Tensor)> {
+    let (b, t, d) = x.dims3()?;
+    check(&dims, t, d, cos, sin)?;
+    if b != 1 || t == 0 {
+        candle_core::bail!("prefill of the last layer: {b} sequences of {t}, not one");
+    }
+    let xs = tensor_values(x)?;
+    let cos = cos.flatten_all()?.to_vec1::<f32>()?;
+    let sin = sin.flatten_all()?.to_vec1::<f32>()?;
+    let (qw, kvw, hd, kvh) = (dims.qw(), dims.kvw(), dims.head_dim, dims.kv_heads);
+    let half = hd / 2;
+    let (q, kv) = with_slices(weights, |w| {
+        let (a, s) = rms_forward(&xs, w[0], d, dims.eps);
+        give(s);
+        // Keys then values in each row, rotated keys.
+        let mut kv = take(t * 2 * kvw);
+        let am = Mat::rows(&a, t, d);
+        for (col, wm) in [(0, w[2]), (kvw, w[3])] {
+            let wm = Mat::rows(wm, kvw, d).t();
+            matmul(&mut kv[col..], 2 * kvw, am, wm, false, threads());
+        }
+        rope_in_place(&mut kv, 2 * kvw, kvh, hd, t, &cos, &sin, false);
+        let mut q = shared_matvecs(weights[1], w[1], &a[(t - 1) * d..], 1);
+        let at = (t - 1) * half;
+        rope_in_place(&mut q, qw, dims.heads, hd, 1, &cos[at..], &sin[at..], false);
+        give(a);
+        Ok((q, kv))
+    })?;
+    let mut k = vec![0f32; kvw * t];
+    let mut v = vec![0f32; kvw * t];
+    for (pos, row) in kv.chunks_exact(2 * kvw).enumerate() {
+        for j in 0..kvh {
+            let at = (j * t + pos) * hd;
+            k[at..at + hd].copy_from_slice(&row[j * hd..(j + 1) * hd]);
+            v[at..at + hd].copy_from_slice(&row[kvw + j * hd..kvw + (j + 1) * hd]);
+        }
+    }
+    give(kv);
+    let shape = (1, kvh, t, hd);
+    Ok((
+        q,
+        Tensor::from_vec(k, shape, x.device())?,
+        Tensor::from_vec(v, shape, x.device())?,
+    ))
+}
+
 fn check(dims: &LayerDims, t: usize, d: usize, cos: &Tensor, sin: &Tensor) -> Result<()> {
     if d != dims.d
         || dims.kv_heads == 0
@@ -1851,7 +1909,9 @@ mod tests {
     #[test]
     fn shared_products_equal_serial_ones() {
         let (m, n) = (300, 40);
-        let values: Vec<f32> = (0..m * n).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
+        let values: Vec<f32> = (0..m * n)
+            .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+            .collect();
         let weight = Tensor::from_vec(values.clone(), (m, n), &candle_core::Device::Cpu).unwrap();
         std::thread::scope(|scope| {
             for caller in 0..3 {

@@ -484,6 +484,45 @@ impl DecoderLayer {
         Ok(out)
     }
 
+    /// A prompt's last position through the layer (`1 x 1 x d`), the keys and values of every
+    /// position written to the empty cache ([`crate::fused_layer::prefill_keys`], then the
+    /// decoding step's second half for the last position).
+    fn prefill_last(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        slot: &mut Option<LayerCache>,
+    ) -> Result<Tensor> {
+        let (_, t, d) = x.dims3()?;
+        let (cos, sin) = rotary.tables(0, t)?;
+        let (dims, weights) = (self.dims()?, self.weight_tensors());
+        let (q, k, v) = crate::fused_layer::prefill_keys(x, &weights, dims, &cos, &sin)?;
+        let (keys, values) = LayerCache::append(slot, &k, &v)?;
+        let last = x.narrow(1, t - 1, 1)?.flatten_all()?.to_vec1::<f32>()?;
+        let out = crate::fused_layer::decode_rest(&last, &q, &weights, &dims, &keys, &values)?;
+        Tensor::from_vec(out, (1, 1, d), x.device())
+    }
+
+    /// [`DecoderLayer::forward`] with the cache, for inference, returning the last position's
+    /// output only (`batch x 1 x d`); a prompt's prefill into an empty cache computes no more
+    /// than that and the cache.
+    fn forward_last(
+        &self,
+        x: &Tensor,
+        rotary: &Rotary,
+        offset: usize,
+        slot: &mut Option<LayerCache>,
+    ) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let cached = slot.as_ref().map_or(0, |c| c.len);
+        if self.packed_ready() && cached == 0 && offset == 0 && b == 1 && t > 1 {
+            return self.prefill_last(x, rotary, slot);
+        }
+        let cache = Some(CacheSlot::Buffers(slot));
+        self.forward(x, rotary, offset, cache, Path::Inference)?
+            .narrow(1, t.saturating_sub(1), 1)
+    }
+
     /// A few new tokens (`1 x t x d`, `t` at most [`crate::fused_layer::DECODE_MAX_TOKENS`])
     /// through the layer with the weights read in place, once for all `t`
     /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), their keys and values appended
@@ -692,7 +731,58 @@ impl Llama {
         self.run(x, cache, Path::Inference)
     }
 
-    /// The kernels the differentiable forward pass uses.
+    /// [`Llama::forward_embeds_fused`] through a cache, returning the final-normed hidden
+    /// state of the last position only (`batch x 1 x d`): what the next token's scores need.
+    /// For a prompt's prefill into an empty cache the last layer then computes only the keys
+    /// and values of the other positions (with the whole-layer kernels, one sequence).
+    ///
+    /// ```
+    /// use candle_core::{Device, IndexOp, Tensor};
+    /// use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
+    ///
+    /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
+    ///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
+    ///     max_position_embeddings: 64, ..TextConfig::default() };
+    /// let llama = Llama::new(&cfg, ParamStore::random(0, false).var_builder(&Device::Cpu),
+    ///     None, Mode::default())?;
+    /// let x = llama.embed(&Tensor::new(&[[1u32, 5, 7, 9]], &Device::Cpu)?)?;
+    /// let all = llama.forward_embeds_fused(&x, Some(&mut KvCache::new()))?;
+    /// let mut cache = KvCache::new();
+    /// let last = llama.forward_embeds_last(&x, &mut cache)?;
+    /// assert_eq!((last.dims(), cache.len()), (&[1, 1, 32][..], 4));
+    /// let diff = (last.i((0, 0))? - all.i((0, 3))?)?.abs()?.max(0)?.to_scalar::<f32>()?;
+    /// assert!(diff < 1e-4);
+    /// # Ok::<(), candle_core::Error>(())
+    /// ```
+    ///
+    /// # Errors
+    /// As [`Llama::forward_embeds`].
+    pub fn forward_embeds_last(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let offset = cache.len();
+        cache.layers.resize_with(self.layers.len(), || None);
+        let mut x = x.clone();
+        let last = self.layers.len().saturating_sub(1);
+        for (i, (layer, slot)) in self.layers.iter().zip(cache.layers.iter_mut()).enumerate() {
+            x = if i == last {
+                layer.forward_last(&x, &self.rotary, offset, slot)?
+            } else {
+                layer.forward(
+                    &x,
+                    &self.rotary,
+                    offset,
+                    Some(CacheSlot::Buffers(slot)),
+                    Path::Inference,
+                )?
+            };
+        }
+        if self.layers.is_empty() {
+            let t = x.dim(1)?;
+            x = x.narrow(1, t.saturating_sub(1), 1)?;
+        }
+        self.norm.forward_path(&x, Path::Inference)
+    }
+
+    /// The kernels the differentiable forward pass uses.    /// The kernels the differentiable forward pass uses.
     pub fn kernels(&self) -> Kernels {
         self.kernels
     }

@@ -3,7 +3,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use candle_core::{DType, Device, IndexOp, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use image::RgbImage;
 use llarva_prompt::{
     AnswerShape, Grounding, ImageSize, Instruction, Point, Response, ResponsePrefix,
@@ -1122,12 +1122,9 @@ impl Llarva {
                         unseen.clear();
                     }
                     let x = Tensor::cat(&parts, 0)?.unsqueeze(0)?;
-                    let last = x.dim(1)? - 1;
-                    let states = self
-                        .language_model
-                        .forward_embeds_fused(&x, Some(&mut cache))?;
+                    let state = self.language_model.forward_embeds_last(&x, &mut cache)?;
                     forwards += 1;
-                    let scores = self.language_model.step_logits(&states.i((0, last))?)?;
+                    let scores = self.language_model.step_logits(&state)?;
                     pick(Some(&scores), &candidates, tokens.len())?
                 };
                 let (token, next) = candidates[index.min(candidates.len() - 1)];
@@ -1361,6 +1358,7 @@ fn choose(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::IndexOp;
 
     /// The vision encoder's inference path matches its per-op forward, over a batch of two,
     /// with 3 heads and 10 positions.

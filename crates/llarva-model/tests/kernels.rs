@@ -494,6 +494,34 @@ fn multi_token_decoding_steps_match_the_uncached_forward() {
     assert_eq!(cache.len(), pos);
 }
 
+/// A prompt's prefill that returns its last position only (the last layer computes no more
+/// than that and the keys and values) matches the uncached forward there, and decoding on from
+/// its cache matches it at every later position.
+#[test]
+fn prefill_of_the_last_position_matches_the_uncached_forward() {
+    use llarva_model::KvCache;
+    let (llama, all, full) = cached_decoding_case(24, 6, 12, 60);
+    for prompt in [1, 2, 40] {
+        let mut cache = KvCache::new();
+        let x = llama.embed(&all.narrow(1, 0, prompt).unwrap()).unwrap();
+        let last = llama.forward_embeds_last(&x, &mut cache).unwrap();
+        assert_eq!(last.dims(), &[1, 1, 24]);
+        assert_eq!(cache.len(), prompt);
+        let want = full.narrow(1, prompt - 1, 1).unwrap();
+        assert!(rel(&last, &want) < 1e-5, "{prompt}: {}", rel(&last, &want));
+        for pos in prompt..prompt + 6 {
+            let x = llama.embed(&all.narrow(1, pos, 1).unwrap()).unwrap();
+            let h = llama.forward_embeds_last(&x, &mut cache).unwrap();
+            let want = full.narrow(1, pos, 1).unwrap();
+            assert!(
+                rel(&h, &want) < 1e-5,
+                "{prompt}, then {pos}: {}",
+                rel(&h, &want)
+            );
+        }
+    }
+}
+
 /// A random 2-layer Llama of width `width` (`heads` query heads over 2 key-value heads), a
 /// sequence of `len` ids (`1 x len`), and its uncached forward, for the KV-cache tests.
 fn cached_decoding_case(
