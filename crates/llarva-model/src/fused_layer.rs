@@ -1358,7 +1358,9 @@ pub(crate) fn linear_rows_in_place(weight: &Tensor, x: &[f32], t: usize) -> Resu
 /// helper reads it itself). A decoding step is bound by how fast one core reads the weights
 /// (about 13 MB a token for llarva-tiny); two cores read faster. The thread pool's hand-off
 /// costs more than a product of a few hundred rows takes, so the helper spins for the next
-/// product instead of sleeping, for a while ([`HELPER_SPIN`]) after its last one.
+/// product instead of sleeping, for a while ([`HELPER_SPIN`]) after its last one. When the
+/// helper has not started on its rows by the time this thread has done its own (it is
+/// asleep, or the machine is busy and it is not running), this thread takes them back.
 fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
     let n = x.len() / t.max(1);
     let m = w.len() / n.max(1);
@@ -1378,7 +1380,7 @@ fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
     });
     let mut y = vec![0f32; t * m];
     let own = matvecs(&w[..split * n], x, t);
-    let theirs = helper.wait();
+    let theirs = helper.finish();
     for i in 0..t {
         y[i * m..i * m + split].copy_from_slice(&own[i * split..(i + 1) * split]);
         if let Some(rows) = theirs.as_deref() {
@@ -1387,7 +1389,7 @@ fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
         }
     }
     if theirs.is_none() {
-        // The helper could not read the weight: compute its rows here.
+        // Taken back, or the helper could not read the weight: its rows are computed here.
         let rest = matvecs(&w[split * n..], x, t);
         let k = m - split;
         for i in 0..t {
@@ -1465,11 +1467,28 @@ impl Helper {
         }
     }
 
-    /// The posted job's rows (`None` when the helper could not read the weight).
-    fn wait(&self) -> Option<Vec<f32>> {
+    /// The posted job's rows from the helper, or `None` when the job was still waiting (it is
+    /// taken back: the caller computes those rows) or the helper could not read the weight.
+    fn finish(&self) -> Option<Vec<f32>> {
         use std::sync::atomic::Ordering::SeqCst;
+        if self
+            .job
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .is_some()
+        {
+            return None;
+        }
+        // The helper has the job: spin a little, then let other threads run.
+        let mut spins = 0u32;
         while !self.finished.load(SeqCst) {
-            std::hint::spin_loop();
+            if spins < 1 << 14 {
+                spins += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
         }
         self.finished.store(false, SeqCst);
         self.result
@@ -1483,9 +1502,11 @@ impl Helper {
         use std::sync::atomic::Ordering::SeqCst;
         loop {
             let mut idle = std::time::Instant::now();
+            let mut spins = 0u32;
             while !self.posted.load(SeqCst) {
                 std::hint::spin_loop();
-                if idle.elapsed() > HELPER_SPIN {
+                spins = spins.wrapping_add(1);
+                if spins % 64 == 0 && idle.elapsed() > HELPER_SPIN {
                     self.sleeping.store(true, SeqCst);
                     if !self.posted.load(SeqCst) {
                         std::thread::park();
@@ -1495,8 +1516,11 @@ impl Helper {
                 }
             }
             self.posted.store(false, SeqCst);
-            let job = self.job.lock().unwrap_or_else(|e| e.into_inner()).take();
-            let rows = job.and_then(|job| {
+            // None when the caller took the job back.
+            let Some(job) = self.job.lock().unwrap_or_else(|e| e.into_inner()).take() else {
+                continue;
+            };
+            let rows = {
                 let n = job.x.len() / job.t.max(1);
                 with_slices(&[&job.weight], |w| {
                     let part = w[0]
@@ -1507,7 +1531,7 @@ impl Helper {
                     Ok(matvecs(part, &job.x, job.t))
                 })
                 .ok()
-            });
+            };
             *self.result.lock().unwrap_or_else(|e| e.into_inner()) = Some(rows);
             self.finished.store(true, SeqCst);
         }
