@@ -1362,6 +1362,12 @@ pub(crate) fn linear_rows_in_place(weight: &Tensor, x: &[f32], t: usize) -> Resu
 /// helper has not started on its rows by the time this thread has done its own (it is
 /// asleep, or the machine is busy and it is not running), this thread takes them back.
 fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
+    split_matvecs(weight, w, x, t, true)
+}
+
+/// [`shared_matvecs`]; without `take_back` the caller waits for the helper to do its rows
+/// (the tests, so that they check those rows).
+fn split_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize, take_back: bool) -> Vec<f32> {
     let n = x.len() / t.max(1);
     let m = w.len() / n.max(1);
     let Some(helper) = Helper::get().filter(|_| m >= 2 * HELPER_MIN_ROWS) else {
@@ -1380,7 +1386,7 @@ fn shared_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize) -> Vec<f32> {
     });
     let mut y = vec![0f32; t * m];
     let own = matvecs(&w[..split * n], x, t);
-    let theirs = helper.finish();
+    let theirs = helper.finish(take_back);
     for i in 0..t {
         y[i * m..i * m + split].copy_from_slice(&own[i * split..(i + 1) * split]);
         if let Some(rows) = theirs.as_deref() {
@@ -1467,16 +1473,18 @@ impl Helper {
         }
     }
 
-    /// The posted job's rows from the helper, or `None` when the job was still waiting (it is
-    /// taken back: the caller computes those rows) or the helper could not read the weight.
-    fn finish(&self) -> Option<Vec<f32>> {
+    /// The posted job's rows from the helper, or `None` when the job was still waiting and
+    /// `take_back` is set (the caller then computes those rows) or the helper could not read
+    /// the weight.
+    fn finish(&self, take_back: bool) -> Option<Vec<f32>> {
         use std::sync::atomic::Ordering::SeqCst;
-        if self
-            .job
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .take()
-            .is_some()
+        if take_back
+            && self
+                .job
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .take()
+                .is_some()
         {
             return None;
         }
@@ -1929,7 +1937,8 @@ mod tests {
     use super::*;
 
     /// The rows a helper thread computes are the rows the serial product computes, bit for bit,
-    /// for one and several tokens, callers taking turns from several threads.
+    /// for one and several tokens, callers taking turns from several threads, the helper's rows
+    /// waited for or taken back.
     #[test]
     fn shared_products_equal_serial_ones() {
         let (m, n) = (300, 40);
@@ -1945,8 +1954,8 @@ mod tests {
                         let x: Vec<f32> = (0..t * n)
                             .map(|i| ((i * 13 + caller) % 29) as f32 / 7.0 - 2.0)
                             .collect();
-                        for _ in 0..20 {
-                            let shared = shared_matvecs(weight, values, &x, t);
+                        for i in 0..20 {
+                            let shared = split_matvecs(weight, values, &x, t, i % 2 == 0);
                             assert_eq!(shared, matvecs(values, &x, t), "{t} tokens");
                         }
                     }
