@@ -1205,24 +1205,38 @@ pub(crate) fn prefill(
     let (out, saved) = with_slices(weights, |parts| {
         forward(&xs, &Weights::new(parts, &dims)?, &dims, t, &cos, &sin)
     })?;
-    let (qw, kvw, hd) = (dims.qw(), dims.kvw(), dims.head_dim);
-    let w3 = qw + 2 * kvw;
-    let mut k = vec![0f32; b * kvw * t];
-    let mut v = vec![0f32; b * kvw * t];
-    for (row, src) in saved.qkv.chunks_exact(w3).enumerate() {
+    let (qw, kvw) = (dims.qw(), dims.kvw());
+    let (k, v) = heads_first(&saved.qkv, qw + 2 * kvw, qw, &dims, b, t, x.device())?;
+    Ok((Tensor::from_vec(out, x.shape(), x.device())?, k, v))
+}
+
+/// The keys and values of `batch * t` rows (stride `stride`; keys from column `col`, values
+/// right after them) as the cache's `batch x kv_heads x t x head_dim` tensors.
+fn heads_first(
+    rows: &[f32],
+    stride: usize,
+    col: usize,
+    dims: &LayerDims,
+    batch: usize,
+    t: usize,
+    device: &candle_core::Device,
+) -> Result<(Tensor, Tensor)> {
+    let (kvw, kvh, hd) = (dims.kvw(), dims.kv_heads, dims.head_dim);
+    let mut k = vec![0f32; batch * kvw * t];
+    let mut v = vec![0f32; batch * kvw * t];
+    for (row, src) in rows.chunks_exact(stride).enumerate() {
         let (bi, pos) = (row / t, row % t);
-        for j in 0..dims.kv_heads {
-            let at = ((bi * dims.kv_heads + j) * t + pos) * hd;
-            k[at..at + hd].copy_from_slice(&src[qw + j * hd..qw + (j + 1) * hd]);
-            v[at..at + hd].copy_from_slice(&src[qw + kvw + j * hd..qw + kvw + (j + 1) * hd]);
+        for j in 0..kvh {
+            let at = ((bi * kvh + j) * t + pos) * hd;
+            let (ks, vs) = (col + j * hd, col + kvw + j * hd);
+            k[at..at + hd].copy_from_slice(&src[ks..ks + hd]);
+            v[at..at + hd].copy_from_slice(&src[vs..vs + hd]);
         }
     }
-    let dev = x.device();
-    let shape = (b, dims.kv_heads, t, hd);
+    let shape = (batch, kvh, t, hd);
     Ok((
-        Tensor::from_vec(out, x.shape(), dev)?,
-        Tensor::from_vec(k, shape, dev)?,
-        Tensor::from_vec(v, shape, dev)?,
+        Tensor::from_vec(k, shape, device)?,
+        Tensor::from_vec(v, shape, device)?,
     ))
 }
 
@@ -1266,22 +1280,9 @@ pub(crate) fn prefill_keys(
         give(a);
         Ok((q, kv))
     })?;
-    let mut k = vec![0f32; kvw * t];
-    let mut v = vec![0f32; kvw * t];
-    for (pos, row) in kv.chunks_exact(2 * kvw).enumerate() {
-        for j in 0..kvh {
-            let at = (j * t + pos) * hd;
-            k[at..at + hd].copy_from_slice(&row[j * hd..(j + 1) * hd]);
-            v[at..at + hd].copy_from_slice(&row[kvw + j * hd..kvw + (j + 1) * hd]);
-        }
-    }
+    let (k, v) = heads_first(&kv, 2 * kvw, 0, &dims, 1, t, x.device())?;
     give(kv);
-    let shape = (1, kvh, t, hd);
-    Ok((
-        q,
-        Tensor::from_vec(k, shape, x.device())?,
-        Tensor::from_vec(v, shape, x.device())?,
-    ))
+    Ok((q, k, v))
 }
 
 fn check(dims: &LayerDims, t: usize, d: usize, cos: &Tensor, sin: &Tensor) -> Result<()> {
@@ -1384,23 +1385,15 @@ fn split_matvecs(weight: &Tensor, w: &[f32], x: &[f32], t: usize, take_back: boo
         x: x.to_vec(),
         t,
     });
-    let mut y = vec![0f32; t * m];
     let own = matvecs(&w[..split * n], x, t);
-    let theirs = helper.finish(take_back);
-    for i in 0..t {
-        y[i * m..i * m + split].copy_from_slice(&own[i * split..(i + 1) * split]);
-        if let Some(rows) = theirs.as_deref() {
-            let k = m - split;
-            y[i * m + split..(i + 1) * m].copy_from_slice(&rows[i * k..(i + 1) * k]);
-        }
-    }
-    if theirs.is_none() {
-        // Taken back, or the helper could not read the weight: its rows are computed here.
-        let rest = matvecs(&w[split * n..], x, t);
-        let k = m - split;
-        for i in 0..t {
-            y[i * m + split..(i + 1) * m].copy_from_slice(&rest[i * k..(i + 1) * k]);
-        }
+    // Taken back, or the helper could not read the weight: its rows are computed here.
+    let theirs = helper
+        .finish(take_back)
+        .unwrap_or_else(|| matvecs(&w[split * n..], x, t));
+    let (k, mut y) = (m - split, vec![0f32; t * m]);
+    for (i, row) in y.chunks_exact_mut(m).enumerate() {
+        row[..split].copy_from_slice(&own[i * split..(i + 1) * split]);
+        row[split..].copy_from_slice(&theirs[i * k..(i + 1) * k]);
     }
     y
 }
@@ -1427,7 +1420,8 @@ struct Helper {
     /// Held by the caller whose product the helper shares.
     turn: std::sync::Mutex<()>,
     job: std::sync::Mutex<Option<Job>>,
-    result: std::sync::Mutex<Option<Option<Vec<f32>>>>,
+    /// The last job's rows (`None` when the helper could not read the weight).
+    result: std::sync::Mutex<Option<Vec<f32>>>,
     posted: std::sync::atomic::AtomicBool,
     finished: std::sync::atomic::AtomicBool,
     sleeping: std::sync::atomic::AtomicBool,
@@ -1499,11 +1493,7 @@ impl Helper {
             }
         }
         self.finished.store(false, SeqCst);
-        self.result
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .take()
-            .flatten()
+        self.result.lock().unwrap_or_else(|e| e.into_inner()).take()
     }
 
     fn run(&self) {
@@ -1540,7 +1530,7 @@ impl Helper {
                 })
                 .ok()
             };
-            *self.result.lock().unwrap_or_else(|e| e.into_inner()) = Some(rows);
+            *self.result.lock().unwrap_or_else(|e| e.into_inner()) = rows;
             self.finished.store(true, SeqCst);
         }
     }
