@@ -11,7 +11,7 @@ use std::process::{Command, Output};
 use common::text;
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 fn shipped() -> PathBuf {

@@ -3,7 +3,7 @@
 //!
 //! `cargo bench -p llarva-prompt --bench grammar`. Criterion prints throughput in bytes/s;
 //! compare with `python3 ../shared/bench/release_parser.py
-//! crates/llarva-prompt/tests/data/rlbench_finetune.json`, the release's answer parser, on the
+//! llarva-prompt/tests/data/rlbench_finetune.json`, the release's answer parser, on the
 //! same machine.
 #![allow(missing_docs, clippy::unwrap_used)]
 

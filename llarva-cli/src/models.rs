@@ -45,8 +45,8 @@ pub const MODEL_ENV: &str = "LLARVA_MODEL";
 
 /// Where the default model is looked for in a checkout of the repository.
 pub fn checkout_model_dir() -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/llarva-tiny");
-    // `/repo/models/llarva-tiny` rather than `/repo/crates/llarva-cli/../../models/...` in
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny");
+    // `/repo/models/llarva-tiny` rather than `/repo/llarva-cli/../models/...` in
     // messages and reports, where the folder exists.
     std::fs::canonicalize(&dir).unwrap_or(dir)
 }
