@@ -45,6 +45,10 @@
 //! sphere in the image?", answered with one point, for co-training a model to find what a task
 //! names.
 //!
+//! `cargo run -p llarva-prompt --example parse_instruction [-- TEXT]` parses a release-format
+//! instruction (or `TEXT`), prints its fields and canonical text, and checks an answer
+//! against it.
+//!
 //! # Features
 //! - `json` (default): [`read_dataset`], [`parse_dataset`] and [`write_dataset`], with
 //!   `serde_json`. Without it the crate depends on nom, serde and thiserror only.
