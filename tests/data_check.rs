@@ -129,3 +129,19 @@ fn image_root_checks_that_images_exist() {
     assert!(text.starts_with("0 ok, 2 failed\n"), "{text}");
     assert!(text.contains("cannot read image"), "{text}");
 }
+
+#[test]
+fn an_empty_file_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    for (name, bytes) in [
+        ("empty.json", &b""[..]),
+        ("bom.json", &b"\xef\xbb\xbf\n"[..]),
+    ] {
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap_or_else(|e| panic!("{e}"));
+        let output = llarva(&["data", "check", path.to_str().unwrap_or_default()]);
+        assert_eq!(output.status.code(), Some(2), "{name}: {}", stdout(&output));
+        let err = common::text(&output.stderr);
+        assert!(err.contains(name) && err.contains("empty"), "{name}: {err}");
+    }
+}

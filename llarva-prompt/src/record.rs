@@ -249,7 +249,8 @@ mod json {
     ///
     /// # Errors
     /// [`PromptError::Json`] when an array file is not valid JSON as a whole (JSON Lines files
-    /// report bad lines as record errors instead).
+    /// report bad lines as record errors instead), and when the text is empty (white space or
+    /// a byte-order mark only).
     pub fn parse_dataset(text: &str) -> Result<Vec<Result<Sample>>> {
         parse_dataset_at(text, Path::new("<memory>"))
     }
@@ -270,6 +271,14 @@ mod json {
 
     fn parse_dataset_at(text: &str, path: &Path) -> Result<Vec<Result<Sample>>> {
         let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+        if text.trim().is_empty() {
+            // An empty file is a mistake (a failed download, a truncated copy), not a data
+            // set of no records: say so rather than report "0 ok".
+            return Err(PromptError::Json {
+                path: path.to_path_buf(),
+                message: "the file is empty: no records, not even `[]`".into(),
+            });
+        }
         if text.trim_start().starts_with('[') {
             let elements: Vec<&RawValue> =
                 serde_json::from_str(text).map_err(|e| PromptError::Json {
@@ -433,6 +442,20 @@ mod json {
                 &Response::example(),
                 &Format::default(),
             )
+        }
+
+        #[test]
+        fn empty_text_is_an_error_not_an_empty_dataset() {
+            for text in ["", "  \n\t", "\u{feff}", "\u{feff}\n\n"] {
+                match parse_dataset(text) {
+                    Err(PromptError::Json { message, .. }) => {
+                        assert!(message.contains("empty"), "{message}")
+                    }
+                    other => panic!("{text:?}: {other:?}"),
+                }
+            }
+            // An explicit empty array is a data set of no records.
+            assert!(parse_dataset("[]").is_ok_and(|samples| samples.is_empty()));
         }
 
         #[test]
