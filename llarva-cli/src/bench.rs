@@ -1,10 +1,9 @@
 //! `llarva bench`: measures this machine on the default model and prints a table, or a JSON
-//! report with `--json`.
+//! report with `--json`. The measurements are llarva-model's `bench` module, built with this
+//! crate's `bench` feature; without it the command says how to build it.
 use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::Args;
-use llarva_model::bench::{self, BenchConfig};
 
 /// Arguments of `llarva bench`.
 #[derive(Debug, Args)]
@@ -24,8 +23,29 @@ pub struct BenchArgs {
     pub batch: usize,
 }
 
+/// How to build the binary with `llarva bench`.
+#[cfg(not(feature = "bench"))]
+const BUILD_WITH_BENCH: &str = "cargo run --release -p llarva-cli --features bench -- bench";
+
+/// Says how to build a binary that benchmarks (this one was built without the `bench`
+/// feature).
+///
+/// # Errors
+/// Always.
+#[cfg(not(feature = "bench"))]
+pub fn run(_args: BenchArgs) -> anyhow::Result<()> {
+    anyhow::bail!("this llarva was built without the bench feature; run `{BUILD_WITH_BENCH}`")
+}
+
 /// Runs the benchmark.
+///
+/// # Errors
+/// When a measurement fails or the JSON report cannot be written.
+#[cfg(feature = "bench")]
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use llarva_model::bench::{self, BenchConfig};
+
     let config = BenchConfig {
         quick: args.quick,
         train_positions: args.positions,

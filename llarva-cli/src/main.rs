@@ -67,7 +67,8 @@ enum Command {
     ImageBc(image_bc::ImageBcArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
-    /// Measure this machine on the default model: training, predict latency, decoding.
+    /// Measure this machine on the default model: training, predict latency, decoding (needs
+    /// a binary built with `--features bench`).
     Bench(bench::BenchArgs),
     /// Work with evaluation reports.
     Report {

@@ -8,8 +8,10 @@ use std::time::Duration;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_transformers::models::llama as stock;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use llarva_model::internals::{KvCache, Llama};
 use llarva_model::{
-    Config, KvCache, Llarva, LrSchedule, Mode, ParamStore, Tokenizer, TrainConfig, Trainer,
+    Config, DecodeThreads, Llarva, LrSchedule, Mode, ParamStore, TextConfig, Tokenizer,
+    TrainConfig, Trainer,
 };
 use llarva_prompt::{AnswerShape, ImageSize, Instruction, Point, Response};
 
@@ -42,8 +44,34 @@ fn sample() -> (Instruction, Response) {
     (instruction, response)
 }
 
+/// candle's stock llama with the dimensions of `cfg` and the decoder weights of `store`.
+fn stock_llama(cfg: &TextConfig, store: &ParamStore) -> (stock::Llama, stock::Config) {
+    let tensors: std::collections::HashMap<String, Tensor> =
+        store.tensors().unwrap().into_iter().collect();
+    let scfg = stock::LlamaConfig {
+        hidden_size: cfg.hidden_size,
+        intermediate_size: cfg.intermediate_size,
+        vocab_size: cfg.vocab_size,
+        num_hidden_layers: cfg.num_hidden_layers,
+        num_attention_heads: cfg.num_attention_heads,
+        num_key_value_heads: cfg.num_key_value_heads,
+        rms_norm_eps: cfg.rms_norm_eps,
+        rope_theta: cfg.rope_theta as f32,
+        bos_token_id: None,
+        eos_token_id: None,
+        rope_scaling: None,
+        max_position_embeddings: cfg.max_position_embeddings,
+        tie_word_embeddings: Some(false),
+    }
+    .into_config(false);
+    let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+    (stock::Llama::load(vb, &scfg).unwrap(), scfg)
+}
+
 fn predict(c: &mut Criterion) {
-    let model = tiny(false);
+    let mut model = tiny(false);
+    // As `llarva predict` decodes.
+    model.set_decode_threads(DecodeThreads::for_machine());
     let (instruction, response) = sample();
     let image = image::RgbImage::from_pixel(128, 128, image::Rgb([120, 90, 60]));
     let pixels = model.preprocess(&image).unwrap();
@@ -203,9 +231,8 @@ fn against_stock(c: &mut Criterion) {
     let cfg = Config::llarva_tiny(tokenizer.vocab_size()).text_config;
     let dev = Device::Cpu;
     let store = ParamStore::random(1, false);
-    let ours =
-        llarva_model::Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
-    let (theirs, scfg) = llarva_model::bench::stock_llama(&cfg, &store).unwrap();
+    let ours = Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
+    let (theirs, scfg) = stock_llama(&cfg, &store);
     let ids: Vec<u32> = (0..256u32)
         .map(|i| (i * 7) % cfg.vocab_size as u32)
         .collect();

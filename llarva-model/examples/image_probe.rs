@@ -76,7 +76,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // The same for the encoder's own output, before the projector.
     let store = llarva_model::ParamStore::from_tensors(model.base_tensors()?, false);
     let config = model.config();
-    let vit = llarva_model::VisionTransformer::new(
+    let vit = llarva_model::internals::VisionTransformer::new(
         &config.vision_config,
         config.vision_layers_used(),
         store.var_builder(&Device::Cpu).pp("vision_tower"),

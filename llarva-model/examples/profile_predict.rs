@@ -1,7 +1,8 @@
 //! Phases of one predict call of the bench's actions-first case, timed.
 #![allow(missing_docs, clippy::unwrap_used)]
 use candle_core::{Device, IndexOp, Tensor};
-use llarva_model::{Config, KvCache, Llarva, Tokenizer};
+use llarva_model::internals::KvCache;
+use llarva_model::{Config, Llarva, Tokenizer};
 use std::time::Instant;
 
 fn main() {

@@ -26,7 +26,7 @@ pub const PEFT_PREFIX: &str = "base_model.model.";
 /// ```
 /// let dir = tempfile::tempdir()?;
 /// let path = dir.path().join("a.txt");
-/// llarva_model::write_atomic(&path, b"hello")?;
+/// llarva_model::internals::write_atomic(&path, b"hello")?;
 /// assert_eq!(std::fs::read(&path)?, b"hello");
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```

@@ -41,7 +41,7 @@ impl RmsNorm {
     }
 
     /// [`RmsNorm::forward`] as one fused op with its own backward pass
-    /// ([`crate::fused::rms_norm`]).
+    /// ([`crate::internals::fused::rms_norm`]).
     ///
     /// # Errors
     /// When the last dimension is not the weight's size.
@@ -132,7 +132,7 @@ pub enum Activation {
 
 impl Activation {
     /// Applies the activation, as one fused op with its own backward pass
-    /// ([`crate::fused::activation`]).
+    /// ([`crate::internals::fused::activation`]).
     ///
     /// # Errors
     /// Only on backend failure.

@@ -1,8 +1,9 @@
 //! The LLARVA vision-action model (Niu et al., CoRL 2024, "Vision-Action Instruction Tuning
 //! Enhances Robot Learning") on candle.
 //!
-//! A LLaVA-style model: a vision encoder ([`VisionTransformer`], CLIP layout), the
-//! `mlp2x_gelu` [`Projector`], and a Llama decoder ([`Llama`]) written from differentiable ops
+//! A LLaVA-style model: a vision encoder ([`VisionTransformer`](internals::VisionTransformer),
+//! CLIP layout), the `mlp2x_gelu` [`Projector`](internals::Projector), and a Llama decoder
+//! ([`Llama`](internals::Llama)) written from differentiable ops
 //! so that it trains, with LoRA adapters on its Linears. It reads one camera image and a
 //! structured [`llarva_prompt::Instruction`], and answers with the end-effector's 2-D visual
 //! trace and the next actions. Generation is constrained by
@@ -21,7 +22,8 @@
 //! 3. [`Llarva::prompt_ids`]: the template around the instruction, tokenised, one image token.
 //! 4. [`Llarva::image_features`] and [`Llarva::embed_sequence`]: ViT, projector, image
 //!    embeddings spliced in at the image token.
-//! 5. [`Llarva::generate`]: prefill with a [`KvCache`], then one token at a time, masked by
+//! 5. [`Llarva::generate`]: prefill with a [`KvCache`](internals::KvCache), then one token at a
+//!    time (on one thread, or two: [`DecodeThreads`]), masked by
 //!    [`llarva_prompt::ResponsePrefix`], until the answer is complete.
 //! 6. [`llarva_prompt::Response::parse`] and [`NormStats::denormalize`]: back to pixels and the
 //!    robot's units.
@@ -31,17 +33,26 @@
 //! regression head, pre-trains the encoder on trace points ([`Llarva::init_vision_tower`]
 //! starts a model from it) and is the image-only behaviour-cloning baseline.
 //!
+//! The crate root re-exports what a user calls: the model, its configuration, loading and
+//! adapters, generation, training and the image behaviour-cloning baseline, the statistics,
+//! the tokenizer and the error type. The layers, kernels and file helpers under them are in
+//! [`internals`], for the crate's tests, benchmarks and research probes. With the `bench`
+//! feature, `bench` measures this machine (it needs `candle-transformers`, a reference the
+//! library does not otherwise build).
+//!
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]
 
+#[cfg(feature = "bench")]
 pub mod bench;
 mod checkpoint;
 mod config;
 mod error;
-pub mod fused;
+mod fused;
 mod fused_layer;
 mod gguf;
 mod image_bc;
+pub mod internals;
 mod layers;
 mod llama;
 mod lora;
@@ -54,25 +65,27 @@ mod tokenizer;
 mod train;
 mod vision;
 
-pub use checkpoint::{read_safetensors, write_atomic, AdapterConfig, PEFT_PREFIX};
+pub use checkpoint::{read_safetensors, AdapterConfig};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
 pub use fused::Kernels;
-pub use gguf::read_gguf_llama;
+pub use fused_layer::DecodeThreads;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
-pub use layers::{Activation, LayerNorm, RmsNorm};
-pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
-pub use lora::{Linear, LoraAdapter, LoraConfig, Mode};
+pub use layers::Activation;
+pub use lora::{LoraConfig, Mode};
 pub use model::{
     load_image, Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample,
     VISION_TOWER,
 };
-pub use preprocess::{expand_to_square, preprocess, Augment};
-pub use softmax::scaled_softmax;
+pub use preprocess::Augment;
 pub use stats::{Moments, NormStats, RobotStats};
 pub use store::{ParamStore, SplitMix64};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };
 pub use train::{LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
-pub use vision::{Projector, VisionTransformer};
+
+// Kept at the root until the `llarva` binary names it `internals::write_atomic` (its data,
+// eval, plot, spec, train and image-bc commands call it); not part of the library's surface.
+#[doc(hidden)]
+pub use checkpoint::write_atomic;

@@ -151,7 +151,8 @@ pub struct LoraAdapter {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::{LoraConfig, Linear, Mode, ParamStore};
+/// use llarva_model::internals::Linear;
+/// use llarva_model::{LoraConfig, Mode, ParamStore};
 ///
 /// let base = ParamStore::random(1, false);
 /// let lora = ParamStore::random(2, true);

@@ -11,7 +11,7 @@ use crate::store::SplitMix64;
 ///
 /// ```
 /// use image::RgbImage;
-/// let square = llarva_model::expand_to_square(&RgbImage::new(4, 2), [0.5, 0.5, 0.5]);
+/// let square = llarva_model::internals::expand_to_square(&RgbImage::new(4, 2), [0.5, 0.5, 0.5]);
 /// assert_eq!(square.dimensions(), (4, 4));
 /// assert_eq!(square.get_pixel(0, 0).0, [128, 128, 128]);
 /// assert_eq!(square.get_pixel(0, 1).0, [0, 0, 0]);
@@ -36,7 +36,7 @@ pub fn expand_to_square(image: &RgbImage, mean: [f32; 3]) -> RgbImage {
 /// ```
 /// use candle_core::Device;
 /// let image = image::RgbImage::from_pixel(20, 10, image::Rgb([255, 0, 0]));
-/// let t = llarva_model::preprocess(&image, 8, [0.5; 3], [0.5; 3], &Device::Cpu)?;
+/// let t = llarva_model::internals::preprocess(&image, 8, [0.5; 3], [0.5; 3], &Device::Cpu)?;
 /// assert_eq!(t.dims(), &[3, 8, 8]);
 /// let red = t.get(0)?.get(4)?.get(4)?.to_scalar::<f32>()?;
 /// assert!((red - 1.0).abs() < 1e-6);

@@ -3,7 +3,8 @@
 //!
 //! Built from separate ops (scale, add mask, max, subtract, exp, sum, divide) the softmax makes
 //! some 20 passes over each attention score tensor in the forward and backward passes, which
-//! dominates a training step of a small model (see DESIGN.md). This op makes one pass forward
+//! dominates a training step of a small model (65-70% of a step of a 3.2M-parameter decoder at
+//! 256 positions, measured on 2 cores, where the matmuls took a fifth). This op makes one pass forward
 //! and one backward: `dx = scale * y * (dy - sum(dy * y))`. Masked positions have `y = 0`, so
 //! their gradient is zero.
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
@@ -14,7 +15,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 /// ```
 /// use candle_core::{Device, Tensor};
 /// let x = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &Device::Cpu)?;
-/// let y = llarva_model::scaled_softmax(&x, 1.0, true)?;
+/// let y = llarva_model::internals::scaled_softmax(&x, 1.0, true)?;
 /// assert_eq!(y.to_vec2::<f32>()?[0], vec![1.0, 0.0]); // row 0 sees key 0 only
 /// # Ok::<(), candle_core::Error>(())
 /// ```

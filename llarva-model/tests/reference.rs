@@ -6,7 +6,8 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::VarBuilder;
 use candle_transformers::models::llama as stock;
-use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
+use llarva_model::internals::{KvCache, Llama};
+use llarva_model::{Mode, ParamStore, TextConfig};
 
 fn text_config() -> TextConfig {
     TextConfig {
@@ -162,7 +163,8 @@ fn cached_and_uncached_forward_agree() {
 #[test]
 fn vision_features_match_candle_clip() {
     use candle_transformers::models::clip::{text_model::Activation as ClipAct, vision_model};
-    use llarva_model::{Activation, VisionConfig, VisionTransformer};
+    use llarva_model::internals::VisionTransformer;
+    use llarva_model::{Activation, VisionConfig};
     let dev = Device::Cpu;
     let cfg = VisionConfig {
         hidden_size: 32,

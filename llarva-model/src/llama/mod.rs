@@ -10,8 +10,14 @@ use candle_nn::VarBuilder;
 
 use crate::config::TextConfig;
 use crate::fused::Kernels;
+use crate::fused_layer::{DecodeHelper, DecodeThreads};
 use crate::layers::RmsNorm;
 use crate::lora::{Linear, LoraConfig, Mode};
+
+mod cache;
+
+pub use cache::KvCache;
+use cache::{CacheSlot, LayerCache};
 
 /// Where LoRA adapters come from: the config and a builder at the same path as the base.
 #[derive(Clone)]
@@ -53,107 +59,6 @@ pub(crate) enum Path {
     /// The fastest kernels for generation: the whole-layer op where the layer allows, else
     /// candle's fused RMSNorm and RoPE (no backward) and the fused attention.
     Inference,
-}
-
-/// The key/value cache of one sequence (batch 1 or a batch of equal lengths).
-///
-/// Each layer's keys and values live in preallocated buffers written in place: appending a
-/// token copies its keys and values and allocates nothing; a buffer doubles when full. Cloning
-/// copies the buffers, so clones are independent.
-#[derive(Debug, Default)]
-pub struct KvCache {
-    layers: Vec<Option<LayerCache>>,
-}
-
-impl Clone for KvCache {
-    fn clone(&self) -> KvCache {
-        KvCache {
-            layers: self
-                .layers
-                .iter()
-                .map(|l| {
-                    l.as_ref().map(|l| LayerCache {
-                        k: l.k.copy().unwrap_or_else(|_| l.k.clone()),
-                        v: l.v.copy().unwrap_or_else(|_| l.v.clone()),
-                        len: l.len,
-                    })
-                })
-                .collect(),
-        }
-    }
-}
-
-impl KvCache {
-    /// An empty cache.
-    pub fn new() -> KvCache {
-        KvCache::default()
-    }
-
-    /// Positions cached so far.
-    pub fn len(&self) -> usize {
-        self.layers
-            .first()
-            .and_then(|l| l.as_ref())
-            .map_or(0, |l| l.len)
-    }
-
-    /// Whether nothing is cached.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Positions the buffers hold before they grow.
-    pub fn capacity(&self) -> usize {
-        self.layers
-            .first()
-            .and_then(|l| l.as_ref())
-            .map_or(0, |l| l.k.dim(2).unwrap_or(0))
-    }
-}
-
-/// One layer's buffers: `batch x kv_heads x capacity x head_dim`, the first `len` positions
-/// filled.
-#[derive(Debug)]
-pub(crate) struct LayerCache {
-    k: Tensor,
-    v: Tensor,
-    len: usize,
-}
-
-impl LayerCache {
-    /// Appends `k` and `v` (`batch x kv_heads x t x head_dim`, contiguous) and returns views of
-    /// every cached position.
-    fn append(slot: &mut Option<LayerCache>, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (b, h, t, d) = k.dims4()?;
-        let len = slot.as_ref().map_or(0, |c| c.len);
-        let needed = len + t;
-        let capacity = slot.as_ref().map_or(0, |c| c.k.dim(2).unwrap_or(0));
-        if needed > capacity {
-            let grown = needed.next_power_of_two().max(64);
-            let nk = Tensor::zeros((b, h, grown, d), k.dtype(), k.device())?;
-            let nv = Tensor::zeros((b, h, grown, d), v.dtype(), v.device())?;
-            if let Some(old) = slot.as_ref().filter(|c| c.len > 0) {
-                nk.slice_set(&old.k.narrow(2, 0, old.len)?.contiguous()?, 2, 0)?;
-                nv.slice_set(&old.v.narrow(2, 0, old.len)?.contiguous()?, 2, 0)?;
-            }
-            *slot = Some(LayerCache { k: nk, v: nv, len });
-        }
-        let Some(cache) = slot.as_mut() else {
-            candle_core::bail!("the KV cache was not allocated");
-        };
-        cache.k.slice_set(&k.contiguous()?, 2, len)?;
-        cache.v.slice_set(&v.contiguous()?, 2, len)?;
-        cache.len = needed;
-        Ok((cache.k.narrow(2, 0, needed)?, cache.v.narrow(2, 0, needed)?))
-    }
-}
-
-/// Where an attention layer keeps its keys and values.
-pub(crate) enum CacheSlot<'a> {
-    /// Whole tensors, concatenated per call ([`Attention::forward`]).
-    Pairs(&'a mut Option<(Tensor, Tensor)>),
-    /// Preallocated buffers ([`KvCache`]).
-    Buffers(&'a mut Option<LayerCache>),
 }
 
 /// The cos/sin tables of rotary position embeddings.
@@ -355,7 +260,7 @@ impl Mlp {
         })
     }
 
-    /// Applies the MLP, the gate fused ([`crate::fused::swiglu`]).
+    /// Applies the MLP, the gate fused ([`crate::internals::fused::swiglu`]).
     ///
     /// # Errors
     /// On shape mismatches.
@@ -492,14 +397,16 @@ impl DecoderLayer {
         x: &Tensor,
         rotary: &Rotary,
         slot: &mut Option<LayerCache>,
+        helper: Option<&DecodeHelper>,
     ) -> Result<Tensor> {
         let (_, t, d) = x.dims3()?;
         let (cos, sin) = rotary.tables(0, t)?;
         let (dims, weights) = (self.dims()?, self.weight_tensors());
-        let (q, k, v) = crate::fused_layer::prefill_keys(x, &weights, dims, &cos, &sin)?;
+        let (q, k, v) = crate::fused_layer::prefill_keys(x, &weights, dims, &cos, &sin, helper)?;
         let (keys, values) = LayerCache::append(slot, &k, &v)?;
         let last = x.narrow(1, t - 1, 1)?.flatten_all()?.to_vec1::<f32>()?;
-        let out = crate::fused_layer::decode_rest(&last, &q, &weights, &dims, &keys, &values)?;
+        let out =
+            crate::fused_layer::decode_rest(&last, &q, &weights, &dims, &keys, &values, helper)?;
         Tensor::from_vec(out, (1, 1, d), x.device())
     }
 
@@ -512,14 +419,15 @@ impl DecoderLayer {
         rotary: &Rotary,
         offset: usize,
         slot: &mut Option<LayerCache>,
+        helper: Option<&DecodeHelper>,
     ) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let cached = slot.as_ref().map_or(0, |c| c.len);
         if self.packed_ready() && cached == 0 && offset == 0 && b == 1 && t > 1 {
-            return self.prefill_last(x, rotary, slot);
+            return self.prefill_last(x, rotary, slot, helper);
         }
         let cache = Some(CacheSlot::Buffers(slot));
-        self.forward(x, rotary, offset, cache, Path::Inference)?
+        self.forward(x, rotary, offset, cache, Path::Inference, helper)?
             .narrow(1, t.saturating_sub(1), 1)
     }
 
@@ -533,23 +441,28 @@ impl DecoderLayer {
         rotary: &Rotary,
         offset: usize,
         slot: &mut Option<LayerCache>,
+        helper: Option<&DecodeHelper>,
     ) -> Result<Tensor> {
         let dims = self.dims()?;
         let weights = self.weight_tensors();
         let t = x.dim(1)?;
         let (cos, sin) = rotary.values(offset, t)?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
-        let (q, k, v) = crate::fused_layer::decode_qkv(&xs, t, &weights, &dims, &cos, &sin)?;
+        let (q, k, v) =
+            crate::fused_layer::decode_qkv(&xs, t, &weights, &dims, &cos, &sin, helper)?;
         // Token-major rows to the cache's `1 x kv_heads x t x head_dim`.
         let heads_first = |values: Vec<f32>| {
             Tensor::from_vec(values, (1, t, dims.kv_heads, dims.head_dim), x.device())?
                 .transpose(1, 2)
         };
         let (keys, values) = LayerCache::append(slot, &heads_first(k)?, &heads_first(v)?)?;
-        let out = crate::fused_layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values)?;
+        let out =
+            crate::fused_layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values, helper)?;
         Tensor::from_vec(out, x.shape(), x.device())
     }
 
+    /// The layer over `x`; `helper` shares the decoding step's products
+    /// ([`DecodeThreads::Two`]).
     fn forward(
         &self,
         x: &Tensor,
@@ -557,6 +470,7 @@ impl DecoderLayer {
         offset: usize,
         cache: Option<CacheSlot>,
         path: Path,
+        helper: Option<&DecodeHelper>,
     ) -> Result<Tensor> {
         // The whole-layer op, where the layer allows it: training passes and uncached
         // generation forwards from position 0, a prompt's prefill into an empty cache, and
@@ -567,7 +481,7 @@ impl DecoderLayer {
                 let cached = slot.as_ref().map_or(0, |c| c.len);
                 let (b, t, _) = x.dims3()?;
                 if cached > 0 && b == 1 && t <= crate::fused_layer::DECODE_MAX_TOKENS {
-                    self.decode_step(x, rotary, offset, slot)
+                    self.decode_step(x, rotary, offset, slot, helper)
                 } else if cached == 0 && offset == 0 {
                     self.prefill(x, rotary, slot)
                 } else {
@@ -610,7 +524,8 @@ impl DecoderLayer {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::{Llama, Mode, ParamStore, TextConfig};
+/// use llarva_model::internals::Llama;
+/// use llarva_model::{Mode, ParamStore, TextConfig};
 ///
 /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
 ///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
@@ -632,6 +547,8 @@ pub struct Llama {
     rotary: Rotary,
     cfg: TextConfig,
     kernels: Kernels,
+    /// The decoding step's helper thread ([`DecodeThreads::Two`]), shared by clones.
+    decode_helper: Option<std::sync::Arc<DecodeHelper>>,
 }
 
 impl Llama {
@@ -688,6 +605,7 @@ impl Llama {
             rotary: Rotary::new(cfg, vb.device())?,
             cfg: cfg.clone(),
             kernels: Kernels::default(),
+            decode_helper: None,
         })
     }
 
@@ -738,7 +656,8 @@ impl Llama {
     ///
     /// ```
     /// use candle_core::{Device, IndexOp, Tensor};
-    /// use llarva_model::{KvCache, Llama, Mode, ParamStore, TextConfig};
+    /// use llarva_model::internals::{KvCache, Llama};
+    /// use llarva_model::{Mode, ParamStore, TextConfig};
     ///
     /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
     ///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
@@ -762,9 +681,10 @@ impl Llama {
         cache.layers.resize_with(self.layers.len(), || None);
         let mut x = x.clone();
         let last = self.layers.len().saturating_sub(1);
+        let helper = self.decode_helper.as_deref();
         for (i, (layer, slot)) in self.layers.iter().zip(cache.layers.iter_mut()).enumerate() {
             x = if i == last {
-                layer.forward_last(&x, &self.rotary, offset, slot)?
+                layer.forward_last(&x, &self.rotary, offset, slot, helper)?
             } else {
                 layer.forward(
                     &x,
@@ -772,6 +692,7 @@ impl Llama {
                     offset,
                     Some(CacheSlot::Buffers(slot)),
                     Path::Inference,
+                    helper,
                 )?
             };
         }
@@ -782,7 +703,7 @@ impl Llama {
         self.norm.forward_path(&x, Path::Inference)
     }
 
-    /// The kernels the differentiable forward pass uses.    /// The kernels the differentiable forward pass uses.
+    /// The kernels the differentiable forward pass uses.
     pub fn kernels(&self) -> Kernels {
         self.kernels
     }
@@ -790,6 +711,38 @@ impl Llama {
     /// Switches the kernels of the differentiable forward pass ([`Llama::forward_embeds`]).
     pub fn set_kernels(&mut self, kernels: Kernels) {
         self.kernels = kernels;
+    }
+
+    /// How many threads the decoding step's matrix-vector products use (the default
+    /// [`DecodeThreads::One`]).
+    pub fn decode_threads(&self) -> DecodeThreads {
+        match self.decode_helper {
+            Some(_) => DecodeThreads::Two,
+            None => DecodeThreads::One,
+        }
+    }
+
+    /// Sets how many threads the decoding step's matrix-vector products use (see
+    /// [`DecodeThreads`]): [`DecodeThreads::Two`] starts a helper thread owned by this decoder
+    /// and shared with its clones, unless one runs already; [`DecodeThreads::One`] lets go of
+    /// it (the thread stops once no clone holds it). The outputs are the same either way. When
+    /// the operating system refuses the thread, decoding stays on one thread and a warning is
+    /// logged; [`Llama::decode_threads`] says which is in effect.
+    pub fn set_decode_threads(&mut self, threads: DecodeThreads) {
+        match threads {
+            DecodeThreads::One => self.decode_helper = None,
+            DecodeThreads::Two if self.decode_helper.is_some() => {}
+            DecodeThreads::Two => match DecodeHelper::start() {
+                Ok(helper) => self.decode_helper = Some(std::sync::Arc::new(helper)),
+                Err(e) => tracing::warn!("decoding stays on one thread: no helper thread: {e}"),
+            },
+        }
+    }
+
+    /// Shares `other`'s decoding helper (or its lack of one): a model rebuilt from another
+    /// keeps its setting without a second thread.
+    pub(crate) fn share_decode_threads(&mut self, other: &Llama) {
+        self.decode_helper = other.decode_helper.clone();
     }
 
     fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, path: Path) -> Result<Tensor> {
@@ -805,12 +758,13 @@ impl Llama {
                         offset,
                         Some(CacheSlot::Buffers(slot)),
                         path,
+                        self.decode_helper.as_deref(),
                     )?;
                 }
             }
             None => {
                 for layer in &self.layers {
-                    x = layer.forward(&x, &self.rotary, 0, None, path)?;
+                    x = layer.forward(&x, &self.rotary, 0, None, path, None)?;
                 }
             }
         }
@@ -837,7 +791,12 @@ impl Llama {
             return self.logits(&hidden.flatten_all()?)?.to_vec1();
         }
         let x: Vec<f32> = hidden.detach().flatten_all()?.to_vec1()?;
-        crate::fused_layer::linear_rows_in_place(head.weight(), &x, 1)
+        crate::fused_layer::linear_rows_in_place(
+            head.weight(),
+            &x,
+            1,
+            self.decode_helper.as_deref(),
+        )
     }
 
     /// Every Linear of the decoder with its module path (`model.layers.0.self_attn.q_proj`,

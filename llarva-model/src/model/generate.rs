@@ -1,0 +1,553 @@
+//! Constrained decoding: every token masked to those that keep the answer a valid prefix of
+//! its grammar ([`llarva_prompt::ResponsePrefix`]), the tokens the grammar forces appended
+//! without a forward of their own (jump-forward decoding), greedy or nucleus sampling
+//! ([`Sampling`]), and the scoring of a given answer along the same path. Building the prompt is
+//! the `prompt` module's; parsing the answer is llarva-prompt's.
+use candle_core::Tensor;
+use llarva_prompt::{AnswerShape, ResponsePrefix};
+
+use super::Llarva;
+use crate::error::{ModelError, Result};
+use crate::llama::KvCache;
+use crate::store::SplitMix64;
+use crate::tokenizer::Tokenizer;
+
+/// How to choose each token.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampling {
+    /// The most likely allowed token.
+    Greedy,
+    /// Sampling from the smallest set of allowed tokens whose probability reaches `top_p`,
+    /// after dividing logits by `temperature`.
+    TopP {
+        /// Softmax temperature (positive).
+        temperature: f64,
+        /// Nucleus mass in `(0, 1]`.
+        top_p: f64,
+    },
+}
+
+/// Generation settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GenerationConfig {
+    /// How tokens are chosen.
+    pub sampling: Sampling,
+    /// Seed of the sampler.
+    pub seed: u64,
+    /// The most tokens to generate before giving up.
+    pub max_new_tokens: usize,
+    /// With an actions-first answer, stop once the actions are written (the answer then has
+    /// no trace): the trace trains as an auxiliary target but costs no inference time.
+    pub stop_after_actions: bool,
+}
+
+impl Default for GenerationConfig {
+    fn default() -> Self {
+        GenerationConfig {
+            sampling: Sampling::Greedy,
+            seed: 0,
+            max_new_tokens: 2048,
+            stop_after_actions: false,
+        }
+    }
+}
+
+/// What generation produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    /// The answer text.
+    pub text: String,
+    /// The answer's token ids.
+    pub tokens: Vec<u32>,
+    /// Tokens in the prompt (image embeddings included).
+    pub prompt_positions: usize,
+    /// Passes through the decoder, the prompt's prefill included: one per answer token
+    /// without jump-forward decoding ([`Llarva::set_jump_forward`]), one per choice with it.
+    pub forwards: usize,
+}
+
+/// Tokens grouped by their first character, for fast masking.
+#[derive(Debug, Clone)]
+pub(super) struct ConstrainedVocab {
+    by_first: Vec<Vec<(u32, String)>>,
+}
+
+impl ConstrainedVocab {
+    pub(super) fn new(tokenizer: &Tokenizer) -> ConstrainedVocab {
+        let mut by_first = vec![Vec::new(); 128];
+        for (id, surface) in tokenizer.surfaces().iter().enumerate() {
+            // Special tokens never belong to an answer.
+            if surface.is_empty()
+                || (surface.starts_with('<') && surface.len() > 1 && surface.ends_with('>'))
+            {
+                continue;
+            }
+            if let Some(first) = surface.chars().next().filter(char::is_ascii) {
+                by_first[first as usize].push((id as u32, surface.clone()));
+            }
+        }
+        ConstrainedVocab { by_first }
+    }
+
+    /// Every token that keeps `prefix` a valid prefix, with the state after it. At the start
+    /// of the answer a token may also bring one leading space (SentencePiece's `▁The` after
+    /// `ASSISTANT:`), which is not part of the answer.
+    fn allowed(&self, prefix: &ResponsePrefix) -> Vec<(u32, ResponsePrefix)> {
+        let mut out = Vec::new();
+        for c in prefix.allowed().iter() {
+            for (id, surface) in &self.by_first[c as usize] {
+                let mut next = *prefix;
+                if next.push_str(surface).is_ok() {
+                    out.push((*id, next));
+                }
+            }
+        }
+        if prefix.consumed() == 0 {
+            for (id, surface) in &self.by_first[usize::from(b' ')] {
+                let rest = &surface[1..];
+                let mut next = *prefix;
+                if !rest.is_empty() && next.push_str(rest).is_ok() {
+                    out.push((*id, next));
+                }
+            }
+        }
+        out
+    }
+}
+
+impl Llarva {
+    /// The tokens constrained decoding allows after `prefix`, with the state after each (the
+    /// tests' and the bench's view of the mask).
+    #[cfg(any(test, feature = "bench"))]
+    pub(crate) fn allowed_tokens(&self, prefix: &ResponsePrefix) -> Vec<(u32, ResponsePrefix)> {
+        self.vocab.allowed(prefix)
+    }
+
+    /// Writes an answer of `shape` after `prompt` with a KV cache, every token masked to those
+    /// that keep the text a valid prefix; stops when the answer is complete. A token that the
+    /// grammar forces (a label, a separator) costs no forward of its own: it goes through the
+    /// decoder with the next chosen token.
+    ///
+    /// # Errors
+    /// [`ModelError::Generation`] when no token fits (a tokenizer without single-character
+    /// tokens) or the answer is not complete after `max_new_tokens`.
+    pub fn generate(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        generation: &GenerationConfig,
+    ) -> Result<Generation> {
+        let mut rng = SplitMix64::new(generation.seed);
+        let sampling = generation.sampling;
+        self.decode_loop(
+            image,
+            prompt,
+            shape,
+            generation.max_new_tokens,
+            generation.stop_after_actions,
+            |scores, candidates, _| {
+                Ok(scores.map_or(0, |s| choose(s, candidates, sampling, &mut rng)))
+            },
+        )
+    }
+
+    /// The log-probability of `answer` after `prompt` under constrained decoding (the model's
+    /// distribution renormalised over the allowed tokens at each step), computed along the same
+    /// path as [`Llarva::generate`]: the prefill, then cached steps that skip forced tokens.
+    /// Ranks candidate answers, and measures decoding cost for an answer of known length.
+    ///
+    /// # Errors
+    /// [`ModelError::Generation`] when `answer` is not a complete answer of `shape` in this
+    /// tokenizer's greedy segmentation.
+    pub fn score_answer(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        answer: &str,
+    ) -> Result<f64> {
+        Ok(self.score(image, prompt, shape, answer)?.0)
+    }
+
+    /// [`Llarva::score_answer`] with the decoding it went through.
+    pub(crate) fn score(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        answer: &str,
+    ) -> Result<(f64, Generation)> {
+        let ids = self.tokenizer.encode(answer)?;
+        let mut log_prob = 0f64;
+        let generation = self.decode_loop(
+            image,
+            prompt,
+            shape,
+            ids.len(),
+            false,
+            |scores, candidates, step| {
+                let want = ids.get(step).copied();
+                let pick = candidates
+                    .iter()
+                    .position(|(id, _)| Some(*id) == want)
+                    .ok_or_else(|| {
+                        ModelError::Generation(format!(
+                            "token {want:?} at step {step} of {answer:?} is not allowed there"
+                        ))
+                    })?;
+                // A forced token has probability 1 under the renormalised distribution.
+                let Some(scores) = scores else {
+                    return Ok(pick);
+                };
+                let logit = |id: u32| {
+                    scores
+                        .get(id as usize)
+                        .copied()
+                        .unwrap_or(f32::NEG_INFINITY)
+                };
+                let max = candidates
+                    .iter()
+                    .map(|(id, _)| logit(*id))
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let total: f64 = candidates
+                    .iter()
+                    .map(|(id, _)| f64::from(logit(*id) - max).exp())
+                    .sum();
+                let chosen = f64::from(logit(candidates[pick].0) - max);
+                log_prob += chosen - total.ln();
+                Ok(pick)
+            },
+        )?;
+        if generation.tokens != ids {
+            return Err(ModelError::Generation(format!(
+                "{answer:?} is complete after {} of its {} tokens",
+                generation.tokens.len(),
+                ids.len()
+            )));
+        }
+        Ok((log_prob, generation))
+    }
+
+    /// The decoding loop behind [`Llarva::generate`] and [`Llarva::score_answer`]. `pick`
+    /// chooses among the allowed tokens from the logits of the position before; it gets no
+    /// logits where the grammar leaves no choice. Text the grammar forces (a label, a
+    /// separator, closing brackets: [`ResponsePrefix::forced`]) goes in as the tokenizer
+    /// segments it, without logits, and the tokens since the last choice go through the
+    /// decoder together when the next choice needs logits; the prompt's prefill takes the
+    /// answer's forced opening with it (jump-forward decoding, as in SGLang).
+    fn decode_loop(
+        &self,
+        image: &Tensor,
+        prompt: &[u32],
+        shape: AnswerShape,
+        max_new_tokens: usize,
+        stop_after_actions: bool,
+        mut pick: impl FnMut(Option<&[f32]>, &[(u32, ResponsePrefix)], usize) -> Result<usize>,
+    ) -> Result<Generation> {
+        let mut prefix = ResponsePrefix::new(shape)?;
+        let features = self.image_features_inference(&image.unsqueeze(0)?)?;
+        let prompt_embeds = self.embed_sequence(prompt, &features.get(0)?)?;
+        let prompt_positions = prompt_embeds.dim(0)?;
+        let mut cache = KvCache::new();
+        // What the decoder has not seen yet: the prompt until the first choice, then the
+        // tokens chosen or forced since the last choice.
+        let mut unseen_prompt = Some(prompt_embeds);
+        let mut unseen: Vec<u32> = Vec::new();
+        let mut tokens: Vec<u32> = Vec::new();
+        let mut text = String::new();
+        let mut first_tokens = std::collections::HashMap::new();
+        let mut forwards = 0;
+        'answer: while !prefix.is_complete() {
+            let forced = prefix.forced();
+            let run = match forced.is_empty() || !self.jump_forward {
+                true => None,
+                false => self
+                    .tokenizer
+                    .forced_tokens(
+                        tokens.last().copied(),
+                        &forced,
+                        &continuations(prefix, &forced),
+                        &mut first_tokens,
+                    )?
+                    .filter(|run| !run.is_empty()),
+            };
+            let steps: Vec<Option<u32>> = match run {
+                Some(run) => run.into_iter().map(Some).collect(),
+                None => vec![None],
+            };
+            for step in steps {
+                if tokens.len() >= max_new_tokens {
+                    return Err(ModelError::Generation(format!(
+                        "the answer was not complete after {max_new_tokens} tokens: {text:?}"
+                    )));
+                }
+                if prompt_positions + tokens.len()
+                    >= self.config.text_config.max_position_embeddings
+                {
+                    return Err(ModelError::Generation(format!(
+                        "the context of {} positions is full before the answer is complete: \
+                         {text:?}",
+                        self.config.text_config.max_position_embeddings
+                    )));
+                }
+                let candidates = match step {
+                    Some(token) => {
+                        let surface = &self.tokenizer.surfaces()[token as usize];
+                        let mut next = prefix;
+                        let body = match prefix.consumed() {
+                            0 => surface.strip_prefix(' ').unwrap_or(surface),
+                            _ => surface,
+                        };
+                        if next.push_str(body).is_err() {
+                            return Err(ModelError::Generation(format!(
+                                "the forced text {forced:?} does not follow {text:?} as \
+                                 tokenised ({surface:?})"
+                            )));
+                        }
+                        vec![(token, next)]
+                    }
+                    None => self.vocab.allowed(&prefix),
+                };
+                if candidates.is_empty() {
+                    return Err(ModelError::Generation(format!(
+                        "no token of the vocabulary can follow {text:?}"
+                    )));
+                }
+                let index = if candidates.len() == 1 && self.jump_forward {
+                    pick(None, &candidates, tokens.len())?
+                } else {
+                    let mut parts = Vec::with_capacity(2);
+                    parts.extend(unseen_prompt.take());
+                    if !unseen.is_empty() {
+                        parts.push(self.embed_ids(&unseen)?);
+                        unseen.clear();
+                    }
+                    let x = Tensor::cat(&parts, 0)?.unsqueeze(0)?;
+                    let state = self.language_model.forward_embeds_last(&x, &mut cache)?;
+                    forwards += 1;
+                    let scores = self.language_model.step_logits(&state)?;
+                    pick(Some(&scores), &candidates, tokens.len())?
+                };
+                let (token, next) = candidates[index.min(candidates.len() - 1)];
+                prefix = next;
+                tokens.push(token);
+                unseen.push(token);
+                let surface = &self.tokenizer.surfaces()[token as usize];
+                text.push_str(if text.is_empty() {
+                    surface.strip_prefix(' ').unwrap_or(surface)
+                } else {
+                    surface
+                });
+                if prefix.is_complete() || (stop_after_actions && actions_done(&prefix, &text)) {
+                    break 'answer;
+                }
+            }
+        }
+        Ok(Generation {
+            text,
+            tokens,
+            prompt_positions,
+            forwards,
+        })
+    }
+}
+
+/// What may follow `forced` after `prefix`, up to the next choice: each allowed character
+/// with the text the grammar then forces (none once the answer is complete).
+fn continuations(prefix: ResponsePrefix, forced: &str) -> Vec<String> {
+    let mut end = prefix;
+    if end.push_str(forced).is_err() {
+        return Vec::new();
+    }
+    end.allowed()
+        .iter()
+        .map(|c| {
+            let mut next = end;
+            next.push(c);
+            format!("{c}{}", next.forced())
+        })
+        .collect()
+}
+
+/// Whether an actions-first answer has just closed its actions (only the trace label may
+/// follow).
+fn actions_done(prefix: &ResponsePrefix, text: &str) -> bool {
+    let shape = prefix.shape();
+    shape.trace
+        && shape.format.order == llarva_prompt::AnswerOrder::ActionsFirst
+        && text.ends_with(']')
+        && text.starts_with("The next action step")
+        && !text.contains("The trajectory")
+        && {
+            let mut probe = *prefix;
+            probe.push_str(". The trajectory: [").is_ok()
+        }
+}
+
+/// Picks an index into `candidates` from `scores` (logits by token id).
+fn choose(
+    scores: &[f32],
+    candidates: &[(u32, ResponsePrefix)],
+    sampling: Sampling,
+    rng: &mut SplitMix64,
+) -> usize {
+    let logit = |i: usize| {
+        scores
+            .get(candidates[i].0 as usize)
+            .copied()
+            .unwrap_or(f32::NEG_INFINITY)
+    };
+    let greedy = || {
+        (0..candidates.len())
+            .max_by(|&a, &b| logit(a).total_cmp(&logit(b)))
+            .unwrap_or(0)
+    };
+    match sampling {
+        Sampling::Greedy => greedy(),
+        Sampling::TopP { temperature, top_p } => {
+            if temperature <= 0.0 || !temperature.is_finite() {
+                return greedy();
+            }
+            let max = (0..candidates.len())
+                .map(logit)
+                .fold(f32::NEG_INFINITY, f32::max);
+            let mut probs: Vec<(usize, f64)> = (0..candidates.len())
+                .map(|i| (i, (f64::from(logit(i) - max) / temperature).exp()))
+                .collect();
+            let total: f64 = probs.iter().map(|p| p.1).sum();
+            if !(total > 0.0 && total.is_finite()) {
+                return greedy();
+            }
+            probs.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let mut kept = Vec::new();
+            let mut mass = 0.0;
+            for (i, p) in probs {
+                kept.push((i, p / total));
+                mass += p / total;
+                if mass >= top_p.clamp(0.0, 1.0) {
+                    break;
+                }
+            }
+            let mut draw = rng.next_f64() * mass;
+            for (i, p) in &kept {
+                if draw < *p {
+                    return *i;
+                }
+                draw -= p;
+            }
+            kept.last().map_or(0, |k| k.0)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Config, Tokenizer};
+    use candle_core::{Device, IndexOp};
+    use image::RgbImage;
+    use llarva_prompt::{ImageSize, Instruction};
+
+    /// Jump-forward decoding through the KV cache writes the answer that uncached forwards
+    /// write, and scores it with the same log-probability.
+    #[test]
+    fn skipping_forced_tokens_matches_one_forward_per_token() -> Result<()> {
+        let tokenizer = Tokenizer::grammar()?;
+        let config = Config::llarva_micro(tokenizer.vocab_size());
+        let model = Llarva::random(config, tokenizer, 3, false, &Device::Cpu)?;
+        let image = RgbImage::from_fn(32, 32, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 8) as u8, 90])
+        });
+        let pixels = model.preprocess(&image)?;
+        for order in [
+            llarva_prompt::AnswerOrder::TraceFirst,
+            llarva_prompt::AnswerOrder::ActionsFirst,
+        ] {
+            let instruction = Instruction::example();
+            let size = ImageSize {
+                width: 32,
+                height: 32,
+            };
+            let mut shape = model.answer_shape(&instruction, size)?;
+            shape.format.order = order;
+            let prompt = model.prompt_ids(&instruction)?;
+            let generation =
+                model.generate(&pixels, &prompt, shape, &GenerationConfig::default())?;
+
+            // One uncached forward per choice, forced text appended as tokenised: greedy, or
+            // along `want`; returns the tokens, their log-probability renormalised over the
+            // allowed tokens, and the count of forced tokens.
+            let reference = |want: Option<&[u32]>| -> Result<(Vec<u32>, f64, usize)> {
+                let mut prefix = ResponsePrefix::new(shape)?;
+                let (mut ids, mut tokens, mut log_prob) = (prompt.clone(), vec![], 0f64);
+                let mut forced = 0;
+                while !prefix.is_complete() {
+                    // The forced text as the tokenizer segments it, no logits needed.
+                    let text = prefix.forced();
+                    let run = match text.is_empty() {
+                        true => None,
+                        false => model
+                            .tokenizer()
+                            .forced_tokens(
+                                tokens.last().copied(),
+                                &text,
+                                &continuations(prefix, &text),
+                                &mut std::collections::HashMap::new(),
+                            )?
+                            .filter(|run| !run.is_empty()),
+                    };
+                    if let Some(run) = run {
+                        for token in run {
+                            let surface = &model.tokenizer().surfaces()[token as usize];
+                            assert!(prefix.push_str(surface).is_ok(), "{surface:?}");
+                            ids.push(token);
+                            tokens.push(token);
+                            forced += 1;
+                        }
+                        continue;
+                    }
+                    let logits = model.logits(&pixels, &ids)?;
+                    let last: Vec<f32> = logits.i(logits.dim(0)? - 1)?.to_vec1()?;
+                    let candidates = model.allowed_tokens(&prefix);
+                    let logit = |i: usize| f64::from(last[candidates[i].0 as usize]);
+                    let index = match want {
+                        Some(want) => candidates
+                            .iter()
+                            .position(|c| Some(&c.0) == want.get(tokens.len()))
+                            .ok_or_else(|| {
+                                ModelError::Generation(format!(
+                                    "{:?} is not allowed after {:?}",
+                                    want.get(tokens.len())
+                                        .map(|&w| model.tokenizer().surfaces()[w as usize].clone()),
+                                    model.tokenizer().decode(&tokens)
+                                ))
+                            })?,
+                        None => (0..candidates.len())
+                            .max_by(|&a, &b| logit(a).total_cmp(&logit(b)))
+                            .unwrap_or(0),
+                    };
+                    let max = logit(index).max(logit(0));
+                    let total: f64 = (0..candidates.len()).map(|i| (logit(i) - max).exp()).sum();
+                    log_prob += logit(index) - max - total.ln();
+                    let (token, next) = candidates[index];
+                    ids.push(token);
+                    tokens.push(token);
+                    prefix = next;
+                }
+                Ok((tokens, log_prob, forced))
+            };
+            let (greedy, _, forced) = reference(None)?;
+            assert!(forced > 5, "{order:?}: only {forced} forced tokens");
+            assert_eq!(generation.tokens, greedy, "{order:?}");
+            let ids = model.tokenizer().encode(&generation.text)?;
+            let (_, log_prob, _) = reference(Some(&ids))?;
+            let scored = model.score_answer(&pixels, &prompt, shape, &generation.text)?;
+            assert!(
+                (scored - log_prob).abs() < 1e-3 * (1.0 + log_prob.abs()),
+                "{order:?}: {scored} against {log_prob}"
+            );
+        }
+        Ok(())
+    }
+}
