@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 mod common;
 
-use llarva_model::{GenerationConfig, ModelError, NormStats, Sampling};
+use llarva_model::{DecodeThreads, GenerationConfig, ModelError, NormStats, Sampling};
 use llarva_prompt::{AnswerOrder, AnswerShape, Format, ImageSize, Response, ResponsePrefix};
 
 #[test]
@@ -216,4 +216,44 @@ fn the_model_can_be_shared_across_threads() {
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     assert!(answers.iter().all(|a| a.actions[0].len() == 8));
+}
+
+/// Decoding on two threads (the helper computing half the rows of each product: at
+/// llarva-tiny's width every projection and the head are split) writes the answer that one
+/// thread writes, token for token; clones share the helper, and each lets go of it alone.
+#[test]
+fn two_decoding_threads_write_the_answer_of_one() {
+    let tokenizer = llarva_model::Tokenizer::grammar().unwrap();
+    let config = llarva_model::Config::llarva_tiny(tokenizer.vocab_size());
+    let mut model =
+        llarva_model::Llarva::random(config, tokenizer, 7, false, &candle_core::Device::Cpu)
+            .unwrap();
+    assert_eq!(model.decode_threads(), DecodeThreads::One);
+    let image = common::colour_image(0, 64);
+    let mut instruction = llarva_prompt::Instruction::example();
+    instruction.ask_trace = false;
+    let pixels = model.preprocess(&image).unwrap();
+    let prompt = model.prompt_ids(&instruction).unwrap();
+    let size = ImageSize {
+        width: 64,
+        height: 64,
+    };
+    let shape = model.answer_shape(&instruction, size).unwrap();
+    let generate = |model: &llarva_model::Llarva| {
+        model
+            .generate(&pixels, &prompt, shape, &GenerationConfig::default())
+            .unwrap()
+    };
+    let one = generate(&model);
+    model.set_decode_threads(DecodeThreads::Two);
+    assert_eq!(model.decode_threads(), DecodeThreads::Two);
+    let clone = model.clone();
+    for _ in 0..3 {
+        assert_eq!(generate(&clone), one);
+    }
+    model.set_decode_threads(DecodeThreads::One);
+    assert_eq!(model.decode_threads(), DecodeThreads::One);
+    assert_eq!(clone.decode_threads(), DecodeThreads::Two);
+    assert_eq!(generate(&clone), one);
+    assert_eq!(generate(&model), one);
 }
