@@ -255,20 +255,23 @@ impl Llarva {
         )
     }
 
-    /// The same model with the PEFT adapter in `dir` (replacing any it had), base frozen.
+    /// The same model with the PEFT adapter in `dir` (replacing any it had), base frozen; it
+    /// decodes on the threads this one does ([`Llarva::decode_threads`]).
     ///
     /// # Errors
     /// As [`Llarva::load`].
     pub fn with_adapter_from(&self, dir: impl AsRef<Path>) -> Result<Llarva> {
         let adapter = read_adapter(dir.as_ref(), self.device())?;
-        Llarva::from_parts(
+        let mut model = Llarva::from_parts(
             self.config().clone(),
             self.tokenizer().clone(),
             ParamStore::from_tensors(self.base_tensors()?, false),
             Some(adapter),
             self.stats().cloned(),
             self.device(),
-        )
+        )?;
+        model.share_decode_threads(self);
+        Ok(model)
     }
 }
 

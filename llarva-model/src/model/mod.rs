@@ -234,9 +234,7 @@ impl Llarva {
         )?;
         model.stats = self.stats.clone();
         model.set_kernels(self.kernels());
-        model
-            .language_model
-            .share_decode_threads(&self.language_model);
+        model.share_decode_threads(self);
         Ok(model)
     }
 
@@ -304,6 +302,13 @@ impl Llarva {
     /// ```
     pub fn set_decode_threads(&mut self, threads: DecodeThreads) {
         self.language_model.set_decode_threads(threads);
+    }
+
+    /// Shares `other`'s decoding helper (or its lack of one): a model rebuilt from another
+    /// (an adapter added, applied or merged) decodes as it did, without a second thread.
+    pub(crate) fn share_decode_threads(&mut self, other: &Llarva) {
+        self.language_model
+            .share_decode_threads(&other.language_model);
     }
 
     /// The decoder.
@@ -449,9 +454,7 @@ impl Llarva {
         )?;
         model.stats = self.stats.clone();
         model.set_kernels(self.kernels());
-        model
-            .language_model
-            .share_decode_threads(&self.language_model);
+        model.share_decode_threads(self);
         Ok(model)
     }
 
