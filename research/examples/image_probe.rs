@@ -3,7 +3,7 @@
 //! ignored), how much the projected image features vary across images, and the gradient norm
 //! of each module (is any part of the model cut off from the loss?).
 //!
-//! `cargo run --release -p llarva-model --example image_probe -- MODEL_DIR ANNOTATIONS.json [N [VISION_DIR]]`
+//! `cargo run --release -p llarva-research --example image_probe -- MODEL_DIR ANNOTATIONS.json [N [VISION_DIR]]`
 //!
 //! `MODEL_DIR` is a base model folder (an adapter is not applied); the records are spread
 //! evenly over the file. `VISION_DIR`, a `llarva image-bc --trace-only` folder, replaces the

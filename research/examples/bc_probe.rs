@@ -12,7 +12,7 @@
 //! 128 px) and beyond 16 px (a patch: another object, or the wrong patch), and what the mean
 //! position scores.
 //!
-//! `cargo run --release -p llarva-model --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
+//! `cargo run --release -p llarva-research --example bc_probe -- MODEL_DIR ANNOTATIONS.json [N]`
 use std::path::Path;
 
 use llarva_model::ImageBc;

@@ -5,7 +5,7 @@
 //! chance between the two (24 px of L1 error). Prints the mean L1 error of
 //! [`Llarva::point_at`] and the loss after each block of steps.
 //!
-//! `cargo run --release -p llarva-model --example binding_probe -- [STEPS] [WIDTH] [LAYERS]
+//! `cargo run --release -p llarva-research --example binding_probe -- [STEPS] [WIDTH] [LAYERS]
 //! [POINTING_WEIGHT]` (defaults 1200, 32, 2, 0: llarva-micro's decoder). With `ONLY_RED=1`
 //! in the environment the images hold the red square alone and only it is asked about: the
 //! answer then needs the image but no word (the control that the decoder can read the image).

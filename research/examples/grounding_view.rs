@@ -3,7 +3,7 @@
 //! object's labelled centre (yellow square) and the model's point (green cross). The objects'
 //! names are printed in panel order.
 //!
-//! `cargo run --release -p llarva-model --example grounding_view -- MODEL_DIR grounding.json FRAME OUT.png`
+//! `cargo run --release -p llarva-research --example grounding_view -- MODEL_DIR grounding.json FRAME OUT.png`
 use std::path::Path;
 
 use candle_core::{Device, Tensor};

@@ -14,7 +14,7 @@
 //!   of the task's objects tells.
 //!
 //! ```sh
-//! cargo run --release -p llarva-cli --example oracle_bc -- ORACLE DEMOS_PER_TASK STEPS \
+//! cargo run --release -p llarva-research --example oracle_bc -- ORACLE DEMOS_PER_TASK STEPS \
 //!     EVAL_EPISODES [NOISE]
 //! ```
 //!
