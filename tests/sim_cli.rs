@@ -130,6 +130,37 @@ fn eval_reports_success_and_shards_merge() {
 }
 
 #[test]
+fn first_seed_moves_the_evaluation_scenes() {
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "random",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "2",
+        "--first-seed",
+        "5",
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["first_seed"], 5);
+    let seeds: Vec<u64> = report["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [5, 6, 10_005, 10_006]);
+}
+
+#[test]
 fn bad_arguments_are_one_clear_error() {
     let run = llarva(&[
         "eval",

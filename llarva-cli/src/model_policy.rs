@@ -14,7 +14,8 @@
 //! with no command, and it leaves the next step's observation, and so the next question, as
 //! close as possible to the one that failed. Any other model error (a tensor error, missing
 //! normalization statistics for this robot) would fail at every step, so it ends the
-//! evaluation; [`ModelPolicy::take_fatal`] gives it back with its cause.
+//! evaluation: `act` returns it as [`SimError::Policy`], the model's error its source, and the
+//! evaluation returns it with the episode it stopped.
 //!
 //! This module holds no model or physics code: it only composes them.
 
@@ -23,7 +24,7 @@ use std::time::Instant;
 use image::RgbImage;
 use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError};
 use llarva_prompt::{Point, Response};
-use llarva_sim::{Action, ControlMode, Env, Observation, Policy, SimError};
+use llarva_sim::{Action, BoxError, ControlMode, Env, Observation, Policy, PolicyCounts, SimError};
 
 use crate::dataset::{instruction_at, RecordOptions};
 use crate::spec::PromptSpec;
@@ -57,7 +58,6 @@ pub struct ModelPolicy {
     history: Vec<Vec<f64>>,
     scene_seed: u64,
     stats: ModelEpisodeStats,
-    fatal: Option<anyhow::Error>,
 }
 
 impl std::fmt::Debug for ModelPolicy {
@@ -76,7 +76,7 @@ enum Unusable {
     /// Counted as a parse failure; the episode goes on with a hold action.
     Parse(String),
     /// Ends the evaluation.
-    Fatal(anyhow::Error),
+    Fatal(BoxError),
 }
 
 impl ModelPolicy {
@@ -110,7 +110,6 @@ impl ModelPolicy {
             history: Vec::new(),
             scene_seed: 0,
             stats: ModelEpisodeStats::default(),
-            fatal: None,
         }
     }
 
@@ -128,29 +127,9 @@ impl ModelPolicy {
         self.generation.stop_after_actions = !keep;
     }
 
-    /// Records the measured joints of an observation the policy was not asked to act on (the
-    /// steps inside a chunk), so that the next instruction's history holds every step, as the
-    /// training records did. Calling it for an observation already seen does nothing.
-    pub fn observe(&mut self, observation: &Observation) {
-        // Steps never observed (a loop that only shows the chunk boundaries) are filled with
-        // the nearest later state: the best guess without a library change.
-        while self.history.len() < observation.step {
-            self.history.push(observation.joint_positions.clone());
-        }
-        if self.history.len() == observation.step {
-            self.history.push(observation.joint_positions.clone());
-        }
-    }
-
     /// What the current episode did so far.
     pub fn stats(&self) -> &ModelEpisodeStats {
         &self.stats
-    }
-
-    /// The error that stopped the policy, if one did (its `act` then returned an error whose
-    /// text only points here).
-    pub fn take_fatal(&mut self) -> Option<anyhow::Error> {
-        self.fatal.take()
     }
 
     fn options(&self) -> RecordOptions {
@@ -187,9 +166,9 @@ impl ModelPolicy {
 
     fn predict(&mut self, observation: &Observation) -> Result<Vec<Action>, Unusable> {
         let frame = observation.frame.as_ref().ok_or_else(|| {
-            Unusable::Fatal(anyhow::anyhow!(
-                "the model policy needs camera frames, but the environment renders none"
-            ))
+            Unusable::Fatal(
+                "the model policy needs camera frames, but the environment renders none".into(),
+            )
         })?;
         let image: &RgbImage = &frame.rgb;
         let instruction = instruction_at(
@@ -216,7 +195,9 @@ impl ModelPolicy {
             }
             Err(err) => {
                 return Err(Unusable::Fatal(
-                    anyhow::Error::new(err).context("the model could not predict"),
+                    anyhow::Error::new(err)
+                        .context("the model could not predict")
+                        .into(),
                 ))
             }
         };
@@ -279,10 +260,31 @@ impl Policy for ModelPolicy {
                 );
                 Ok(vec![hold_action(observation)])
             }
-            Err(Unusable::Fatal(err)) => {
-                self.fatal = Some(err);
-                Err(SimError::EpisodeState("the model policy failed"))
-            }
+            Err(Unusable::Fatal(source)) => Err(SimError::Policy {
+                policy: self.name().to_owned(),
+                source,
+            }),
+        }
+    }
+
+    /// Records the measured joints of an observation the policy was not asked to act on (the
+    /// steps inside a chunk), so that the next instruction's history holds every step, as the
+    /// training records did. Calling it for an observation already seen does nothing.
+    fn observe(&mut self, observation: &Observation) {
+        // Steps never observed (a loop that only shows the chunk boundaries) are filled with
+        // the nearest later state.
+        while self.history.len() < observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+        if self.history.len() == observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+    }
+
+    fn counts(&self) -> PolicyCounts {
+        PolicyCounts {
+            predictions: self.stats.predictions,
+            parse_failures: self.stats.parse_failures,
         }
     }
 }

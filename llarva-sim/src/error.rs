@@ -2,7 +2,13 @@
 
 use std::path::PathBuf;
 
-/// Everything that can go wrong in the simulator; each message names the value at fault.
+use crate::Task;
+
+/// An error from outside this crate (a model, a file writer), kept whole with its causes.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Everything that can go wrong in the simulator and its evaluations; each message names the
+/// value at fault.
 ///
 /// ```
 /// use llarva_sim::{Robot, SimError};
@@ -74,6 +80,63 @@ pub enum SimError {
         /// The handle's index.
         index: usize,
     },
+    /// A policy failed for a reason of its own (a model that could not predict); the policy's
+    /// error is the source, with its causes.
+    #[error("policy `{policy}` failed")]
+    Policy {
+        /// The policy's name.
+        policy: String,
+        /// What went wrong inside it.
+        #[source]
+        source: BoxError,
+    },
+    /// The caller's per-episode callback of an evaluation failed (writing media, say).
+    #[error("{what} failed")]
+    Callback {
+        /// What the callback was doing.
+        what: String,
+        /// Its error.
+        #[source]
+        source: BoxError,
+    },
+    /// One episode of an evaluation grid failed; the source says why.
+    #[error("evaluating {task} (scene seed {scene_seed})")]
+    Episode {
+        /// The task.
+        task: Task,
+        /// The episode's scene seed.
+        scene_seed: u64,
+        /// What failed.
+        #[source]
+        source: Box<SimError>,
+    },
+    /// A shard is not `i/n` with `0 <= i < n`.
+    #[error("shard `{0}` must be i/n with 0 <= i < n, e.g. 0/4")]
+    BadShard(String),
+    /// Evaluation reports that do not come from the same evaluation were merged.
+    #[error(
+        "report {index} (from 0) comes from another evaluation: its {field} differs from the \
+         first report's"
+    )]
+    ReportMismatch {
+        /// Which report, from 0, in the order given.
+        index: usize,
+        /// The first setting that differs (policy, model, robot, ...).
+        field: &'static str,
+    },
+    /// The same episode appears twice among merged reports.
+    #[error("episode {episode} of seed {seed_index} of {task} appears in two reports: were shards given twice?")]
+    DuplicateEpisode {
+        /// The task.
+        task: Task,
+        /// The seed index.
+        seed_index: usize,
+        /// The episode of that seed.
+        episode: usize,
+    },
+    /// [`crate::merge`] was given no reports.
+    #[error("no reports to merge")]
+    NoReports,
     /// A policy returned an empty chunk of actions.
     #[error("policy `{0}` returned no actions")]
     EmptyChunk(String),

@@ -19,9 +19,15 @@
 //! - [`Task`] and [`Scene`]: scenes from seeds, instructions, success conditions, keyframes.
 //! - [`Env`]: a world, a scene, a camera and a [`ControlMode`], stepped by [`Action`]s at 20 Hz
 //!   with physics substeps.
-//! - [`ExpertPolicy`], [`RandomPolicy`], [`evaluate`]; [`record_episode`] and [`Episode`] for
-//!   datasets on disk; [`record_episode_with`] and [`ActionNoise`] for demos that show the way
-//!   back from off-path states.
+//! - [`ExpertPolicy`], [`RandomPolicy`]; [`record_episode`] and [`Episode`] for datasets on
+//!   disk; [`record_episode_with`] and [`ActionNoise`] for demos that show the way back from
+//!   off-path states.
+//! - Evaluation: [`play_episode`] (the one episode loop) and [`evaluate`] over a list of seeds;
+//!   [`EvalGrid`] (tasks x seeds x episodes, scene seeds from [`EVAL_SEED_BASE`], [`Shard`]s)
+//!   played by [`evaluate_grid`] on worker threads into an [`EvalReport`] with plain-text and
+//!   Markdown tables; [`merge`] joins the reports of shards. The `evaluate` example
+//!   (`cargo run -p llarva-sim --example evaluate`) scores the expert and the random policy
+//!   on two tasks.
 //!
 //! ```
 //! use llarva_sim::{evaluate, success_rate, ControlMode, EnvConfig, ExpertPolicy, RobotKind, Task};
@@ -45,6 +51,7 @@
 mod control;
 mod env;
 mod error;
+mod eval;
 mod math;
 mod policy;
 mod record;
@@ -56,14 +63,16 @@ mod world;
 
 pub use control::{Action, ControlMode};
 pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
-pub use error::SimError;
+pub use error::{BoxError, SimError};
+pub use eval::{
+    evaluate, evaluate_grid, evaluate_grid_with, merge, play_episode, success_rate, summarize,
+    EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob, EvalOptions, EvalReport, PlayedEpisode, Run,
+    Shard, TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
+};
 pub use glam;
 pub use llarva_trace::Camera;
 pub use math::{smoothstep, Pose};
-pub use policy::{
-    evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome, ExpertPolicy, Policy,
-    RandomPolicy,
-};
+pub use policy::{ExpertPolicy, Policy, PolicyCounts, RandomPolicy};
 pub use record::{
     frame_name, record_episode, record_episode_with, ActionNoise, Episode, StepRecord,
     EPISODE_FORMAT_VERSION,

@@ -1,15 +1,13 @@
-//! Policies and the evaluation loop: the [`Policy`] trait, the scripted [`ExpertPolicy`], a
-//! seeded [`RandomPolicy`], and [`evaluate`], which scores a policy by success rate.
-
-use std::time::Instant;
+//! Policies: the [`Policy`] trait, the scripted [`ExpertPolicy`] and a seeded [`RandomPolicy`].
+//! The loop that plays them ([`crate::play_episode`]) and the evaluation grid are in `eval`.
 
 use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
 use crate::math::rotation_error;
 use crate::{
-    smoothstep, Action, ControlMode, Env, EnvConfig, IkOptions, Keyframe, Observation, Pose, Robot,
-    SimError, SimRng, Task,
+    smoothstep, Action, ControlMode, Env, IkOptions, Keyframe, Observation, Pose, Robot, SimError,
+    SimRng,
 };
 
 /// Something that acts: it sees an observation and returns a chunk of one or more actions,
@@ -27,7 +25,53 @@ pub trait Policy {
     }
 
     /// The next actions, in the environment's control mode.
+    ///
+    /// A failure of the policy's own (a model that cannot predict) is
+    /// [`SimError::Policy`], with the policy's error as its source.
     fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError>;
+
+    /// Shown every observation after an action, those inside a chunk included (which
+    /// [`Policy::act`] is not asked about), so that a chunked policy's history holds every
+    /// step. [`crate::play_episode`] calls it; the default ignores it.
+    fn observe(&mut self, _observation: &Observation) {}
+
+    /// What the policy counted since its last [`Policy::reset`], for evaluation reports; zero
+    /// for policies that make no predictions.
+    fn counts(&self) -> PolicyCounts {
+        PolicyCounts::default()
+    }
+}
+
+/// What a learned policy counts in one episode.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PolicyCounts {
+    /// Calls to the model.
+    pub predictions: usize,
+    /// Answers that did not parse or had the wrong shape (each replaced by some fallback).
+    pub parse_failures: usize,
+}
+
+/// A boxed policy is a policy, so that a caller can pick one at run time.
+impl<P: Policy + ?Sized> Policy for Box<P> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        (**self).reset(env)
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        (**self).act(observation)
+    }
+
+    fn observe(&mut self, observation: &Observation) {
+        (**self).observe(observation);
+    }
+
+    fn counts(&self) -> PolicyCounts {
+        (**self).counts()
+    }
 }
 
 /// The scripted expert: follows the scene's keyframes, interpolated with smoothstep in position
@@ -324,140 +368,5 @@ impl Policy for RandomPolicy {
         }
         let open = if self.gripper_open { 1.0 } else { 0.0 };
         Ok(vec![Action::new(observation.control, values, open)])
-    }
-}
-
-/// One evaluated episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeOutcome {
-    /// The task.
-    pub task: Task,
-    /// The scene seed.
-    pub seed: u64,
-    /// Whether the success condition held before the step limit.
-    pub success: bool,
-    /// Control steps taken.
-    pub steps: usize,
-    /// Wall time of the whole episode, seconds.
-    pub wall_time_s: f64,
-    /// Time spent inside the policy, seconds.
-    pub policy_time_s: f64,
-    /// Time spent rendering observations, seconds.
-    pub render_time_s: f64,
-}
-
-/// Runs `policy` on `task` once per seed, each in a fresh scene, until success or the step limit.
-pub fn evaluate(
-    policy: &mut dyn Policy,
-    config: &EnvConfig,
-    task: Task,
-    seeds: &[u64],
-) -> Result<Vec<EpisodeOutcome>, SimError> {
-    let mut env = Env::new(config.clone())?;
-    let mut outcomes = Vec::with_capacity(seeds.len());
-    for &seed in seeds {
-        outcomes.push(play_episode(policy, &mut env, task, seed, None, |_, _| {
-            Ok(())
-        })?);
-    }
-    Ok(outcomes)
-}
-
-/// What the visitor of [`play_episode`] is shown.
-#[derive(Debug, Clone, Copy)]
-pub enum EpisodeEvent<'a> {
-    /// The first observation, after the reset and before any action.
-    Start(&'a Observation),
-    /// One action was applied for one control step.
-    Step {
-        /// The observation the action was chosen on (for an action inside a chunk, the one
-        /// the policy was not asked about).
-        before: &'a Observation,
-        /// The action.
-        action: &'a Action,
-        /// The observation after it.
-        after: &'a Observation,
-        /// Whether the task's success condition holds after it.
-        success: bool,
-    },
-}
-
-/// Plays one episode of `task` from `seed`: reset, then ask `policy` and apply its chunk one
-/// action per control step, until success, the task's step limit, or `max_steps` steps (which
-/// can only lower the task's limit). `visit` sees the start and every step, with the policy,
-/// so that a policy can be told about the observations inside its chunks.
-///
-/// ```
-/// use llarva_sim::{play_episode, Env, EnvConfig, EpisodeEvent, ExpertPolicy, Task};
-/// let mut env = Env::new(EnvConfig::default())?;
-/// let mut steps = 0;
-/// let outcome = play_episode(&mut ExpertPolicy::new(), &mut env, Task::ReachTarget, 3, Some(5),
-///     |_, event| {
-///         if let EpisodeEvent::Step { .. } = event { steps += 1; }
-///         Ok(())
-///     })?;
-/// assert_eq!((outcome.steps, steps), (5, 5));
-/// # Ok::<(), llarva_sim::SimError>(())
-/// ```
-///
-/// # Errors
-/// What the policy, the environment or `visit` return.
-pub fn play_episode<P: Policy + ?Sized>(
-    policy: &mut P,
-    env: &mut Env,
-    task: Task,
-    seed: u64,
-    max_steps: Option<usize>,
-    mut visit: impl FnMut(&mut P, EpisodeEvent<'_>) -> Result<(), SimError>,
-) -> Result<EpisodeOutcome, SimError> {
-    let started = Instant::now();
-    let mut observation = env.reset(task, seed)?;
-    policy.reset(env)?;
-    visit(policy, EpisodeEvent::Start(&observation))?;
-    let limit = max_steps.unwrap_or(usize::MAX);
-    let mut policy_time_s = 0.0;
-    let mut success = false;
-    'episode: while env.steps() < limit {
-        let t = Instant::now();
-        let chunk = policy.act(&observation)?;
-        policy_time_s += t.elapsed().as_secs_f64();
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk(policy.name().to_owned()));
-        }
-        for action in &chunk {
-            let outcome = env.step(action)?;
-            success = outcome.success;
-            visit(
-                policy,
-                EpisodeEvent::Step {
-                    before: &observation,
-                    action,
-                    after: &outcome.observation,
-                    success,
-                },
-            )?;
-            observation = outcome.observation;
-            if outcome.done || env.steps() >= limit {
-                break 'episode;
-            }
-        }
-    }
-    Ok(EpisodeOutcome {
-        task,
-        seed,
-        success,
-        steps: env.steps(),
-        wall_time_s: started.elapsed().as_secs_f64(),
-        policy_time_s,
-        render_time_s: env.render_seconds(),
-    })
-}
-
-/// The fraction of successful episodes, 0 for none.
-pub fn success_rate(outcomes: &[EpisodeOutcome]) -> f64 {
-    if outcomes.is_empty() {
-        0.0
-    } else {
-        outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len() as f64
     }
 }

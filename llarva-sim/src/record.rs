@@ -24,7 +24,7 @@ use image::RgbImage;
 use llarva_trace::{Camera, Trace};
 use serde::{Deserialize, Serialize};
 
-use crate::policy::{play_episode, EpisodeEvent};
+use crate::{play_episode, EpisodeEvent};
 use crate::{
     Action, ControlMode, Env, EpisodeOutcome, Observation, Policy, RobotKind, SimError, SimRng,
     Task, VisibleObject,

@@ -4,6 +4,11 @@
 //!
 //! Every task builds its scene into a fresh [`World`] from a seed with [`Scene::build`]; the same
 //! seed gives the same scene. Success conditions are documented on each [`Task`] variant.
+//!
+//! This file holds what the tasks share: the [`Task`] table (names, step limits), the
+//! [`Scene`] that dispatches to the task's own module, the expert's keyframe planner, the
+//! palette and the placement helpers. Each task's module (`reach_target`, `pick_and_lift`, ...)
+//! holds its scene, its keyframes, its phrasings and its success test, and nothing else.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -14,6 +19,24 @@ use crate::world::{
     BodyKind, ObjectBuilder, ObjectHandle, ObjectJointHandle, Rgb, Shape, SliderSpec,
 };
 use crate::{Pose, SimError, SimRng, World, TABLE_TOP_Z_M};
+
+mod destack;
+mod open_drawer;
+mod pick_and_lift;
+mod push_buttons;
+mod put_in_drawer;
+mod reach_target;
+mod slide_block;
+mod stack_blocks;
+
+use destack::Destack;
+use open_drawer::OpenDrawer;
+use pick_and_lift::PickAndLift;
+use push_buttons::PushButtons;
+use put_in_drawer::PutInDrawer;
+use reach_target::ReachTarget;
+use slide_block::SlideBlock;
+use stack_blocks::StackBlocks;
 
 /// The 20 colours tasks draw from, with the names the instructions use.
 pub const PALETTE: [(&str, Rgb); 20] = [
@@ -242,38 +265,65 @@ fn at_z(p: Pose, z: f64) -> Pose {
     Pose::new(DVec3::new(p.translation.x, p.translation.y, z), p.rotation)
 }
 
-/// Per-task handles and targets.
+/// What a task's module does once its scene is built: follow the episode and judge it.
+trait TaskScene {
+    /// Records what happened this tick (button presses).
+    fn update(&mut self, _world: &World) -> Result<(), SimError> {
+        Ok(())
+    }
+
+    /// Whether the task is done, by the condition documented on its [`Task`] variant.
+    fn success(&self, world: &World) -> Result<bool, SimError>;
+
+    /// Buttons pressed so far, in order (push_buttons only).
+    fn pressed(&self) -> &[usize] {
+        &[]
+    }
+}
+
+/// Per-task handles and targets, each defined in its task's module.
 #[derive(Debug, Clone)]
 enum SceneKind {
-    Reach {
-        target: ObjectHandle,
-    },
-    PickAndLift {
-        block: ObjectHandle,
-        goal: DVec3,
-    },
-    Buttons {
-        sliders: Vec<ObjectJointHandle>,
-        order: Vec<usize>,
-    },
-    Slide {
-        block: ObjectHandle,
-        target_xy: DVec3,
-    },
-    Stack {
-        blocks: [ObjectHandle; 2],
-        platform: DVec3,
-    },
-    Destack {
-        stack: [ObjectHandle; 3],
-    },
-    Drawer {
-        drawers: Vec<ObjectHandle>,
-        sliders: Vec<ObjectJointHandle>,
-        target: usize,
-        item: Option<ObjectHandle>,
-    },
+    ReachTarget(ReachTarget),
+    PickAndLift(PickAndLift),
+    PushButtons(PushButtons),
+    SlideBlock(SlideBlock),
+    StackBlocks(StackBlocks),
+    Destack(Destack),
+    OpenDrawer(OpenDrawer),
+    PutInDrawer(PutInDrawer),
 }
+
+impl SceneKind {
+    fn task(&self) -> &dyn TaskScene {
+        match self {
+            SceneKind::ReachTarget(s) => s,
+            SceneKind::PickAndLift(s) => s,
+            SceneKind::PushButtons(s) => s,
+            SceneKind::SlideBlock(s) => s,
+            SceneKind::StackBlocks(s) => s,
+            SceneKind::Destack(s) => s,
+            SceneKind::OpenDrawer(s) => s,
+            SceneKind::PutInDrawer(s) => s,
+        }
+    }
+
+    fn task_mut(&mut self) -> &mut dyn TaskScene {
+        match self {
+            SceneKind::ReachTarget(s) => s,
+            SceneKind::PickAndLift(s) => s,
+            SceneKind::PushButtons(s) => s,
+            SceneKind::SlideBlock(s) => s,
+            SceneKind::StackBlocks(s) => s,
+            SceneKind::Destack(s) => s,
+            SceneKind::OpenDrawer(s) => s,
+            SceneKind::PutInDrawer(s) => s,
+        }
+    }
+}
+
+/// What a task's builder returns: its state, the variation and the phrasings.
+type Built = (SceneKind, usize, Vec<String>);
 
 /// A task's scene in a world: what to say, what counts as success, and the expert's keyframes.
 #[derive(Debug, Clone)]
@@ -290,8 +340,6 @@ pub struct Scene {
     pub step_limit: usize,
     kind: SceneKind,
     keyframes: Vec<Keyframe>,
-    /// Buttons in the order they were first pressed.
-    pressed: Vec<usize>,
 }
 
 const T: f64 = TABLE_TOP_Z_M;
@@ -329,6 +377,11 @@ fn cube(name: &str, c: Rgb, at: DVec3, yaw: f64) -> ObjectBuilder {
         .pose(Pose::new(at, DQuat::from_rotation_z(yaw)))
 }
 
+/// A point's projection on the table plane (z = 0).
+fn flat(v: DVec3) -> DVec3 {
+    DVec3::new(v.x, v.y, 0.0)
+}
+
 impl Scene {
     /// Builds `task`'s scene from `seed` into `world` (which should hold only the table and
     /// robot) and plans the expert's keyframes.
@@ -347,14 +400,14 @@ impl Scene {
         let start = world.tcp_pose();
         let mut plan = Plan::new(start);
         let (kind, variation, descriptions) = match task {
-            Task::ReachTarget => build_reach(world, &mut rng, &mut plan)?,
-            Task::PickAndLift => build_pick_and_lift(world, &mut rng, &mut plan)?,
-            Task::PushButtons => build_buttons(world, &mut rng, &mut plan)?,
-            Task::SlideBlock => build_slide(world, &mut rng, &mut plan)?,
-            Task::StackBlocks => build_stack(world, &mut rng, &mut plan)?,
-            Task::Destack => build_destack(world, &mut rng, &mut plan)?,
-            Task::OpenDrawer => build_drawers(world, &mut rng, &mut plan, false)?,
-            Task::PutInDrawer => build_drawers(world, &mut rng, &mut plan, true)?,
+            Task::ReachTarget => reach_target::build(world, &mut rng, &mut plan)?,
+            Task::PickAndLift => pick_and_lift::build(world, &mut rng, &mut plan)?,
+            Task::PushButtons => push_buttons::build(world, &mut rng, &mut plan)?,
+            Task::SlideBlock => slide_block::build(world, &mut rng, &mut plan)?,
+            Task::StackBlocks => stack_blocks::build(world, &mut rng, &mut plan)?,
+            Task::Destack => destack::build(world, &mut rng, &mut plan)?,
+            Task::OpenDrawer => open_drawer::build(world, &mut rng, &mut plan)?,
+            Task::PutInDrawer => put_in_drawer::build(world, &mut rng, &mut plan)?,
         };
         Ok(Scene {
             task,
@@ -364,7 +417,6 @@ impl Scene {
             step_limit: task.step_limit(),
             kind,
             keyframes: plan.frames,
-            pressed: Vec::new(),
         })
     }
 
@@ -380,678 +432,18 @@ impl Scene {
 
     /// Buttons pressed so far, in order (push_buttons only).
     pub fn pressed(&self) -> &[usize] {
-        &self.pressed
+        self.kind.task().pressed()
     }
 
     /// Records what happened this tick (button presses); [`crate::Env`] calls it every step.
     pub fn update(&mut self, world: &World) -> Result<(), SimError> {
-        if let SceneKind::Buttons { sliders, .. } = &self.kind {
-            for (i, s) in sliders.iter().enumerate() {
-                if world.slider_position(*s)? < -0.006 && !self.pressed.contains(&i) {
-                    self.pressed.push(i);
-                }
-            }
-        }
-        Ok(())
+        self.kind.task_mut().update(world)
     }
 
     /// Whether the task is done, by the condition documented on its [`Task`] variant.
     pub fn success(&self, world: &World) -> Result<bool, SimError> {
-        let flat = |v: DVec3| DVec3::new(v.x, v.y, 0.0);
-        Ok(match &self.kind {
-            SceneKind::Reach { target } => {
-                let p = world.object_pose(*target)?.translation;
-                (world.tcp_pose().translation - p).length() < 0.04
-            }
-            SceneKind::PickAndLift { block, goal } => {
-                let p = world.object_pose(*block)?.translation;
-                world.grasped() == Some(*block) && (p - *goal).length() < 0.05
-            }
-            SceneKind::Buttons { order, .. } => {
-                self.pressed.len() >= order.len() && self.pressed[..order.len()] == order[..]
-            }
-            SceneKind::Slide { block, target_xy } => {
-                let p = world.object_pose(*block)?.translation;
-                (flat(p) - *target_xy).length() < 0.04
-            }
-            SceneKind::Stack { blocks, platform } => {
-                let mut zs = Vec::with_capacity(2);
-                for b in blocks {
-                    let p = world.object_pose(*b)?.translation;
-                    if (flat(p) - flat(*platform)).length() > 0.035 || world.grasped() == Some(*b) {
-                        return Ok(false);
-                    }
-                    zs.push(p.z - platform.z);
-                }
-                zs.sort_by(f64::total_cmp);
-                (zs[0] - CUBE_HALF).abs() < 0.012 && (zs[1] - 3.0 * CUBE_HALF).abs() < 0.015
-            }
-            SceneKind::Destack { stack } => {
-                let top = world.object_pose(stack[2])?.translation;
-                let mid = world.object_pose(stack[1])?.translation;
-                let bottom = world.object_pose(stack[0])?.translation;
-                world.grasped().is_none()
-                    && (top.z - (T + CUBE_HALF)).abs() < 0.01
-                    && (flat(top) - flat(bottom)).length() >= 0.1
-                    && (flat(mid) - flat(bottom)).length() < 0.02
-                    && (mid.z - (T + 3.0 * CUBE_HALF)).abs() < 0.01
-            }
-            SceneKind::Drawer {
-                drawers,
-                sliders,
-                target,
-                item,
-            } => match item {
-                None => world.slider_position(sliders[*target])? >= 0.12,
-                Some(item) => {
-                    let drawer = world.object_pose(drawers[*target])?;
-                    let p = drawer
-                        .inverse()
-                        .transform_point(world.object_pose(*item)?.translation);
-                    world.grasped().is_none()
-                        && p.x.abs() < DRAWER_DEPTH / 2.0
-                        && p.y.abs() < DRAWER_WIDTH / 2.0
-                        && p.z > -DRAWER_HEIGHT / 2.0
-                        && p.z < DRAWER_HEIGHT / 2.0 + 0.01
-                }
-            },
-        })
+        self.kind.task().success(world)
     }
-}
-
-fn build_reach(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 3);
-    let spots = scatter(rng, 3, 0.15, [0.3, 0.6], [-0.3, 0.3]);
-    let mut target = None;
-    for (k, (&c, spot)) in colours.iter().zip(&spots).enumerate() {
-        let z = T + rng.uniform(0.1, 0.45);
-        let h = world.insert_object(
-            ObjectBuilder::marker_ball(0.025)
-                .name(format!("{} sphere", colour_name(c)))
-                .colour(colour(c))
-                .pose(Pose::from_translation(DVec3::new(spot.x, spot.y, z))),
-        )?;
-        if k == 0 {
-            target = Some((h, DVec3::new(spot.x, spot.y, z)));
-        }
-    }
-    let (target, p) = target.ok_or(SimError::EpisodeState("no reach target"))?;
-    plan.move_to(Pose::new(p, down(0.0)), true).hold(10, true);
-    let name = colour_name(colours[0]);
-    Ok((
-        SceneKind::Reach { target },
-        colours[0],
-        vec![
-            format!("reach the {name} target"),
-            format!("touch the {name} ball with the gripper"),
-            format!("reach the {name} sphere"),
-        ],
-    ))
-}
-
-fn build_pick_and_lift(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 3);
-    let spots = scatter(rng, 3, 0.12, [0.35, 0.6], [-0.25, 0.25]);
-    let mut block = None;
-    for (k, (&c, spot)) in colours.iter().zip(&spots).enumerate() {
-        let yaw = rng.uniform(-0.6, 0.6);
-        let at = DVec3::new(spot.x, spot.y, T + CUBE_HALF);
-        let h = world.insert_object(cube(
-            &format!("{} block", colour_name(c)),
-            colour(c),
-            at,
-            yaw,
-        ))?;
-        if k == 0 {
-            block = Some((h, at, yaw));
-        }
-    }
-    let (block, at, yaw) = block.ok_or(SimError::EpisodeState("no block"))?;
-    let goal = DVec3::new(
-        at.x + rng.uniform(-0.05, 0.05),
-        at.y + rng.uniform(-0.05, 0.05),
-        T + rng.uniform(0.2, 0.3),
-    );
-    world.insert_object(
-        ObjectBuilder::marker_ball(0.02)
-            .name("lift target")
-            .colour([250, 250, 250])
-            .pose(Pose::from_translation(goal)),
-    )?;
-    plan.pick(Pose::new(at, down(yaw)), at.z + 0.05)
-        .move_at(Pose::new(goal, down(yaw)), false, 0.8)
-        .hold(10, false);
-    let name = colour_name(colours[0]);
-    Ok((
-        SceneKind::PickAndLift { block, goal },
-        colours[0],
-        vec![
-            format!("pick up the {name} block and lift it up to the target"),
-            format!("grasp the {name} block and lift it to the white sphere"),
-            format!("lift the {name} cube up to the target"),
-        ],
-    ))
-}
-
-fn build_buttons(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 3);
-    let spots = scatter(rng, 3, 0.14, [0.35, 0.6], [-0.25, 0.25]);
-    let count = 1 + rng.below(3);
-    let order = rng.distinct(3, count);
-    let mut sliders = Vec::new();
-    let mut caps = Vec::new();
-    for (&c, spot) in colours.iter().zip(&spots) {
-        let base = world.insert_object(
-            ObjectBuilder::new(BodyKind::Fixed)
-                .part(
-                    Shape::Cylinder {
-                        half_height_m: 0.01,
-                        radius_m: 0.04,
-                    },
-                    Pose::IDENTITY,
-                )
-                .colour([50, 50, 56])
-                .name("button base")
-                .pose(Pose::from_translation(DVec3::new(spot.x, spot.y, T + 0.01))),
-        )?;
-        let cap_z = T + 0.02 + 0.008;
-        let cap = world.insert_object(
-            ObjectBuilder::new(BodyKind::Dynamic)
-                .part(
-                    Shape::Cylinder {
-                        half_height_m: 0.008,
-                        radius_m: 0.026,
-                    },
-                    Pose::IDENTITY,
-                )
-                .colour(colour(c))
-                .graspable(false)
-                .name(format!("{} button", colour_name(c)))
-                .pose(Pose::from_translation(DVec3::new(spot.x, spot.y, cap_z))),
-        )?;
-        let slider = world.insert_slider(
-            base,
-            cap,
-            SliderSpec {
-                axis: DVec3::Z,
-                limits_m: [-0.012, 0.0],
-                spring_n_m: 150.0,
-                damping_n_s_m: 2.0,
-            },
-        )?;
-        sliders.push(slider);
-        caps.push(DVec3::new(spot.x, spot.y, cap_z + 0.008));
-    }
-    // Closed fingers reach 9 mm past the TCP: put the tips 10 mm into the cap.
-    let tip = world.robot().gripper.finger_base_z_m
-        + 2.0 * world.robot().gripper.finger_half_extents_m[2]
-        - world.robot().gripper.tcp_z_m;
-    plan.hold(4, false);
-    for &i in &order {
-        let top = caps[i];
-        let press = Pose::new(top + DVec3::new(0.0, 0.0, tip - 0.011), down(0.0));
-        plan.move_to(above(press, 0.08), false)
-            .move_at(press, false, 0.4)
-            .hold(3, false)
-            .move_at(above(press, 0.08), false, 0.6);
-    }
-    let names: Vec<&str> = order.iter().map(|&i| colour_name(colours[i])).collect();
-    let first = format!(
-        "push the {} button{}",
-        names[0],
-        names[1..]
-            .iter()
-            .map(|n| format!(", then push the {n} button"))
-            .collect::<String>()
-    );
-    let second = format!("press the buttons in this order: {}", names.join(", "));
-    let third = format!("push the {} buttons in order", names.join(" then "));
-    Ok((
-        SceneKind::Buttons {
-            sliders,
-            order: order.clone(),
-        },
-        count,
-        vec![first, second, third],
-    ))
-}
-
-fn build_slide(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 5);
-    let block_at = DVec3::new(rng.uniform(0.4, 0.5), rng.uniform(-0.1, 0.1), T + 0.03);
-    // Four squares around the block, one per quadrant, 0.15 to 0.2 m away.
-    let start_angle = rng.uniform(0.0, FRAC_PI_2);
-    let mut squares = Vec::new();
-    for k in 0..4 {
-        let angle = start_angle + k as f64 * FRAC_PI_2 + rng.uniform(-0.3, 0.3);
-        let r = rng.uniform(0.15, 0.2);
-        squares.push(DVec3::new(
-            block_at.x + r * angle.cos(),
-            block_at.y + r * angle.sin(),
-            0.0,
-        ));
-    }
-    // The target is the square the robot can push towards most comfortably: drawn among those
-    // not beyond the reachable band.
-    let reachable: Vec<usize> = (0..4)
-        .filter(|&k| squares[k].x > 0.3 && squares[k].x < 0.65)
-        .collect();
-    let target = reachable
-        .get(rng.below(reachable.len()))
-        .copied()
-        .unwrap_or(0);
-    for (k, sq) in squares.iter().enumerate() {
-        let c = colours[1 + k];
-        world.insert_object(
-            ObjectBuilder::new(BodyKind::Marker)
-                .part(
-                    Shape::Cuboid {
-                        half_extents_m: DVec3::new(0.05, 0.05, 0.0015),
-                    },
-                    Pose::IDENTITY,
-                )
-                .colour(colour(c))
-                .name(format!("{} square", colour_name(c)))
-                .pose(Pose::from_translation(DVec3::new(sq.x, sq.y, T + 0.0015))),
-        )?;
-    }
-    let block_yaw = rng.uniform(-0.4, 0.4);
-    let block = world.insert_object(
-        ObjectBuilder::cuboid(DVec3::splat(0.03))
-            .name("block")
-            .colour(colour(colours[0]))
-            .density(300.0)
-            .friction(0.5)
-            .pose(Pose::new(block_at, DQuat::from_rotation_z(block_yaw))),
-    )?;
-    let goal = squares[target];
-    // Two straight pushes along the block's own axes, each through its centre with the closed
-    // fingers side by side: a push across a face does not turn the block the way a push on an
-    // edge does.
-    let axes = [
-        DVec3::new(block_yaw.cos(), block_yaw.sin(), 0.0),
-        DVec3::new(-block_yaw.sin(), block_yaw.cos(), 0.0),
-    ];
-    let mut at = DVec3::new(block_at.x, block_at.y, 0.0);
-    let z = T + 0.016;
-    let reach = 0.03 + world.robot().gripper.finger_half_extents_m[0];
-    for axis in axes {
-        let along = (goal - at).dot(axis);
-        if along.abs() < 0.01 {
-            continue;
-        }
-        let u = axis * along.signum();
-        let rot = down(u.y.atan2(u.x) + FRAC_PI_2);
-        let rot = closest_yaw(rot);
-        let behind = at - u * (reach + 0.025);
-        let end = at + u * along.abs() - u * reach;
-        plan.move_to(
-            Pose::new(DVec3::new(behind.x, behind.y, z + 0.08), rot),
-            false,
-        )
-        .move_at(
-            Pose::new(DVec3::new(behind.x, behind.y, z), rot),
-            false,
-            0.6,
-        )
-        .move_at(Pose::new(DVec3::new(end.x, end.y, z), rot), false, 0.25)
-        .move_at(
-            Pose::new(
-                DVec3::new(end.x - u.x * 0.02, end.y - u.y * 0.02, z + 0.08),
-                rot,
-            ),
-            false,
-            0.6,
-        );
-        at += u * along.abs();
-    }
-    plan.hold(5, false);
-    let name = colour_name(colours[1 + target]);
-    Ok((
-        SceneKind::Slide {
-            block,
-            target_xy: goal,
-        },
-        colours[1 + target],
-        vec![
-            format!("slide the block to the {name} target"),
-            format!("push the block until it is sitting on top of the {name} target"),
-            format!("slide the block onto the {name} square"),
-        ],
-    ))
-}
-
-fn build_stack(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 2);
-    let spots = scatter(rng, 5, 0.12, [0.35, 0.62], [-0.28, 0.28]);
-    let platform = DVec3::new(spots[0].x, spots[0].y, T + 0.004);
-    world.insert_object(
-        ObjectBuilder::new(BodyKind::Fixed)
-            .part(
-                Shape::Cuboid {
-                    half_extents_m: DVec3::new(0.05, 0.05, 0.004),
-                },
-                Pose::IDENTITY,
-            )
-            .colour([30, 140, 60])
-            .name("platform")
-            .pose(Pose::from_translation(platform)),
-    )?;
-    let top = platform.z + 0.004;
-    let mut blocks = Vec::new();
-    for (k, spot) in spots[1..].iter().enumerate() {
-        let c = colours[k / 2];
-        let yaw = rng.uniform(-0.6, 0.6);
-        let at = DVec3::new(spot.x, spot.y, T + CUBE_HALF);
-        let h = world.insert_object(cube(
-            &format!("{} block", colour_name(c)),
-            colour(c),
-            at,
-            yaw,
-        ))?;
-        blocks.push((h, at, yaw));
-    }
-    for (level, &(_, at, yaw)) in blocks[..2].iter().enumerate() {
-        let place_z = top + CUBE_HALF + 2.0 * CUBE_HALF * level as f64 + 0.004;
-        plan.pick(Pose::new(at, down(yaw)), T + 0.2).place(
-            Pose::new(DVec3::new(platform.x, platform.y, place_z), down(0.0)),
-            T + 0.25,
-        );
-    }
-    plan.hold(10, true);
-    let name = colour_name(colours[0]);
-    Ok((
-        SceneKind::Stack {
-            blocks: [blocks[0].0, blocks[1].0],
-            platform: DVec3::new(platform.x, platform.y, top),
-        },
-        colours[0],
-        vec![
-            format!("stack 2 {name} blocks on the green platform"),
-            format!("place 2 of the {name} cubes on top of each other on the platform"),
-            format!("build a tower of 2 {name} blocks on the platform"),
-        ],
-    ))
-}
-
-fn build_destack(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let colours = rng.distinct(PALETTE.len(), 3);
-    let spots = scatter(rng, 2, 0.16, [0.38, 0.6], [-0.22, 0.22]);
-    let base = spots[0];
-    let yaw = rng.uniform(-0.5, 0.5);
-    let mut stack = Vec::new();
-    for (level, &c) in colours.iter().enumerate() {
-        let at = DVec3::new(
-            base.x,
-            base.y,
-            T + CUBE_HALF + 2.0 * CUBE_HALF * level as f64,
-        );
-        stack.push(world.insert_object(cube(
-            &format!("{} block", colour_name(c)),
-            colour(c),
-            at,
-            yaw,
-        ))?);
-    }
-    let top = DVec3::new(base.x, base.y, T + 5.0 * CUBE_HALF);
-    let place = DVec3::new(spots[1].x, spots[1].y, T + CUBE_HALF + 0.004);
-    plan.pick(Pose::new(top, down(yaw)), T + 0.25)
-        .place(Pose::new(place, down(yaw)), T + 0.25)
-        .hold(8, true);
-    Ok((
-        SceneKind::Destack {
-            stack: [stack[0], stack[1], stack[2]],
-        },
-        colours[2],
-        vec![
-            format!(
-                "take the {} block off the stack and put it on the table",
-                colour_name(colours[2])
-            ),
-            String::from("take the top block off the stack and put it on the table"),
-            String::from("remove the top cube from the tower and leave it on the table"),
-        ],
-    ))
-}
-
-const DRAWER_DEPTH: f64 = 0.22;
-const DRAWER_WIDTH: f64 = 0.26;
-const DRAWER_HEIGHT: f64 = 0.075;
-const DRAWER_NAMES: [&str; 3] = ["bottom", "middle", "top"];
-/// How far a knob's centre stands out of its drawer's front, metres.
-const KNOB_OUT: f64 = 0.06;
-/// Sideways step between the knobs of neighbouring drawers, metres.
-const KNOB_STEP: f64 = 0.1;
-
-fn build_drawers(
-    world: &mut World,
-    rng: &mut SimRng,
-    plan: &mut Plan,
-    with_item: bool,
-) -> Result<(SceneKind, usize, Vec<String>), SimError> {
-    let target = rng.below(3);
-    // Turned 35 to 55 degrees to one side, so that the front camera sees the drawer fronts.
-    let side = if rng.below(2) == 0 { -1.0 } else { 1.0 };
-    let yaw = side * rng.uniform(0.6, 0.95);
-    let centre = DVec3::new(rng.uniform(0.62, 0.68), rng.uniform(-0.12, 0.12), T);
-    // The chest's frame: x points out of the drawers' fronts, towards the robot.
-    let facing = DQuat::from_rotation_z(PI + yaw);
-    let chest_pose = Pose::new(centre, facing);
-    let (d, w, h) = (DRAWER_DEPTH, DRAWER_WIDTH, DRAWER_HEIGHT);
-    let wall = 0.01;
-    let slot = h + 0.01;
-    let height = 3.0 * slot + wall;
-    let chest_colour = [120, 128, 148];
-    let mut chest = ObjectBuilder::new(BodyKind::Fixed)
-        .name("chest")
-        .pose(chest_pose);
-    let cuboid = |x: f64, y: f64, z: f64| Shape::Cuboid {
-        half_extents_m: DVec3::new(x, y, z),
-    };
-    let at = |x: f64, y: f64, z: f64| Pose::from_translation(DVec3::new(x, y, z));
-    chest = chest
-        .coloured_part(
-            cuboid(d / 2.0 + wall, w / 2.0 + 2.0 * wall, wall / 2.0),
-            at(-wall, 0.0, height + wall / 2.0),
-            chest_colour,
-        )
-        .coloured_part(
-            cuboid(wall / 2.0, w / 2.0 + 2.0 * wall, height / 2.0 + wall / 2.0),
-            at(-d / 2.0 - 1.5 * wall, 0.0, height / 2.0 + wall / 2.0),
-            chest_colour,
-        );
-    for side in [-1.0, 1.0] {
-        chest = chest.coloured_part(
-            cuboid(d / 2.0 + wall, wall / 2.0, height / 2.0 + wall / 2.0),
-            at(
-                -wall,
-                side * (w / 2.0 + 1.5 * wall),
-                height / 2.0 + wall / 2.0,
-            ),
-            chest_colour,
-        );
-    }
-    for k in 0..4 {
-        chest = chest.coloured_part(
-            cuboid(d / 2.0 + wall, w / 2.0 + wall, wall / 2.0),
-            at(-wall, 0.0, k as f64 * slot + wall / 2.0),
-            chest_colour,
-        );
-    }
-    let chest = world.insert_object(chest)?;
-    let mut drawers = Vec::new();
-    let mut sliders = Vec::new();
-    let mut handles = Vec::new();
-    let front_colour = [200, 204, 214];
-    let handle_colour = [60, 60, 66];
-    for (k, drawer_name) in DRAWER_NAMES.iter().enumerate() {
-        let knob_y = (k as f64 - 1.0) * KNOB_STEP;
-        let local = DVec3::new(0.0, 0.0, wall + k as f64 * slot + h / 2.0 + 0.004);
-        let pose = chest_pose * Pose::from_translation(local);
-        let tray = ObjectBuilder::new(BodyKind::Dynamic)
-            .name(format!("{drawer_name} drawer"))
-            .density(300.0)
-            .coloured_part(
-                cuboid(d / 2.0, w / 2.0, 0.004),
-                at(0.0, 0.0, -h / 2.0 + 0.004),
-                front_colour,
-            )
-            .coloured_part(
-                cuboid(0.006, w / 2.0, h / 2.0),
-                at(d / 2.0 - 0.006, 0.0, 0.0),
-                front_colour,
-            )
-            .coloured_part(
-                cuboid(0.004, w / 2.0, h / 2.0 - 0.01),
-                at(-d / 2.0 + 0.004, 0.0, -0.01),
-                front_colour,
-            )
-            .coloured_part(
-                cuboid(d / 2.0, 0.004, h / 2.0 - 0.01),
-                at(0.0, w / 2.0 - 0.004, -0.01),
-                front_colour,
-            )
-            .coloured_part(
-                cuboid(d / 2.0, 0.004, h / 2.0 - 0.01),
-                at(0.0, -w / 2.0 + 0.004, -0.01),
-                front_colour,
-            )
-            // A knob on a stem; knobs step sideways from drawer to drawer so that the hand can
-            // come down onto one without meeting the one above.
-            .coloured_part(
-                cuboid(0.009, 0.009, 0.012),
-                at(d / 2.0 + KNOB_OUT, knob_y, 0.0),
-                handle_colour,
-            )
-            .coloured_part(
-                cuboid(KNOB_OUT / 2.0, 0.004, 0.004),
-                at(d / 2.0 + KNOB_OUT / 2.0, knob_y, 0.0),
-                handle_colour,
-            )
-            .pose(pose);
-        let drawer = world.insert_object(tray)?;
-        let slider = world.insert_slider(
-            chest,
-            drawer,
-            SliderSpec {
-                axis: DVec3::X,
-                limits_m: [0.0, 0.2],
-                spring_n_m: 0.0,
-                damping_n_s_m: 4.0,
-            },
-        )?;
-        drawers.push(drawer);
-        sliders.push(slider);
-        handles.push(pose * Pose::from_translation(DVec3::new(d / 2.0 + KNOB_OUT, knob_y, 0.0)));
-    }
-    // From above, closing across the knob along the chest's width.
-    let out = chest_pose.transform_vector(DVec3::X);
-    let rot = down(yaw);
-    let handle = handles[target].translation;
-    let grasp = Pose::new(handle, rot);
-    let pull = 0.18;
-    let pulled = Pose::new(handle + out * pull, rot);
-    plan.move_to(above(grasp, 0.1), true)
-        .move_at(grasp, true, 0.5)
-        .hold(6, false)
-        .move_at(pulled, false, 0.35)
-        .hold(3, true)
-        .move_at(above(pulled, 0.1), true, 0.6);
-    let mut item = None;
-    if with_item {
-        // The block sits on the table beside the chest, on the side the drawers do not open to.
-        let side = if out.y > 0.0 { -1.0 } else { 1.0 };
-        let spot = DVec3::new(
-            rng.uniform(0.36, 0.46),
-            centre.y + side * rng.uniform(0.25, 0.31),
-            T + CUBE_HALF,
-        );
-        let c = rng.below(PALETTE.len());
-        let block_yaw = rng.uniform(-0.5, 0.5);
-        item = Some(world.insert_object(cube(
-            &format!("{} block", colour_name(c)),
-            colour(c),
-            spot,
-            block_yaw,
-        ))?);
-        // Into the tray's part that is out of the chest, just above its floor.
-        let drawer_pose = Pose::new(
-            handles[target].translation
-                - out * (d / 2.0 + KNOB_OUT)
-                - chest_pose.transform_vector(DVec3::Y) * ((target as f64 - 1.0) * KNOB_STEP)
-                + out * pull,
-            chest_pose.rotation,
-        );
-        let drop = drawer_pose.transform_point(DVec3::new(
-            d / 2.0 - 0.07,
-            0.0,
-            -h / 2.0 + 0.008 + CUBE_HALF + 0.01,
-        ));
-        // Transit above the chest (and above an open top drawer).
-        let safe_z = T + height + 0.1;
-        plan.move_to(at_z(pulled, safe_z), true)
-            .move_to(
-                Pose::new(DVec3::new(spot.x, spot.y, safe_z), down(block_yaw)),
-                true,
-            )
-            .pick(Pose::new(spot, down(block_yaw)), safe_z)
-            .move_to(
-                Pose::new(DVec3::new(drop.x, drop.y, safe_z), down(yaw)),
-                false,
-            )
-            .place(Pose::new(drop, down(yaw)), safe_z)
-            .hold(8, true);
-    } else {
-        plan.hold(8, true);
-    }
-    let name = DRAWER_NAMES[target];
-    let descriptions = if with_item {
-        vec![
-            format!("put the item in the {name} drawer"),
-            format!("open the {name} drawer and place the block inside it"),
-            format!("put the block away in the {name} drawer"),
-        ]
-    } else {
-        vec![
-            format!("open the {name} drawer"),
-            format!("grip the {name} handle and pull the {name} drawer open"),
-            format!("slide the {name} drawer open"),
-        ]
-    };
-    Ok((
-        SceneKind::Drawer {
-            drawers,
-            sliders,
-            target,
-            item,
-        },
-        target,
-        descriptions,
-    ))
 }
 
 #[cfg(test)]
