@@ -17,14 +17,12 @@ use llarva_sim::{
     PlayedEpisode, Policy, RandomPolicy, Shard, SimError, EVAL_SEED_BASE,
 };
 
-use crate::dataset::prompt_control;
 use crate::media::{
     executed_trace, media_paths, predicted_trace, save_gif, save_trace_png, GIF_FPS, GIF_SCALE,
     TRACE_SCALE,
 };
-use crate::model_policy::{ModelEpisodeStats, ModelPolicy};
+use crate::model_policy::{load_model_policy, ModelEpisodeStats};
 use crate::sim_args::{progress, SceneArgs};
-use crate::spec::PromptSpec;
 
 /// Which policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -99,7 +97,7 @@ fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
 
-/// A scripted policy; the model policy is built once by [`load_model_policy`].
+/// A scripted policy; the model policy is built once by [`load_model_policy`] and duplicated.
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
         PolicyKind::Random => Box::new(RandomPolicy::new(seed_index as u64, 0.5)),
@@ -107,68 +105,6 @@ fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
             Box::new(ExpertPolicy::new())
         }
     }
-}
-
-/// Loads `--model` (and `--adapter`) and the prompt spec found for them, and warns once when
-/// the evaluation's robot or control mode is not among the ones the model was trained on.
-fn load_model_policy(
-    args: &EvalArgs,
-    config: &EnvConfig,
-) -> anyhow::Result<(ModelPolicy, PathBuf, Option<PathBuf>)> {
-    if args.policy == PolicyKind::ImageBc {
-        let Some(dir) = &args.model else {
-            anyhow::bail!("--policy image-bc needs --model DIR (a folder from `llarva image-bc`)");
-        };
-        if args.adapter.is_some() {
-            anyhow::bail!("--adapter is read only with --policy model");
-        }
-        let model = llarva_model::ImageBc::load(dir, false)
-            .with_context(|| format!("cannot load the image-BC model in {}", dir.display()))?;
-        if model.config().action_dim == 0 {
-            anyhow::bail!(
-                "{} regresses no action (it was trained with --trace-only): it cannot act",
-                dir.display()
-            );
-        }
-        return Ok((ModelPolicy::image_bc(model), dir.clone(), None));
-    }
-    let model_dir = &crate::models::resolve(args.model.as_deref())?;
-    let adapter = crate::models::resolve_adapter(model_dir, args.adapter.as_deref())?;
-    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
-    if spec.steps == 0 {
-        anyhow::bail!(
-            "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
-            adapter.as_deref().unwrap_or(model_dir).display()
-        );
-    }
-    let model = crate::models::load(model_dir, adapter.as_deref())?;
-    let control = prompt_control(config.control).to_string();
-    if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
-        let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
-        tracing::warn!(
-            "the model was trained on {} control, not {control:?}: expect poor actions",
-            known.join(", ")
-        );
-    }
-    let robot = config.robot.name();
-    if !spec.robots.is_empty() && !spec.robots.contains_key(robot) {
-        let known: Vec<&str> = spec.robots.keys().map(String::as_str).collect();
-        tracing::warn!(
-            "the model was trained on the {} robot(s), not the {robot}: expect poor actions",
-            known.join(", ")
-        );
-    }
-    tracing::info!(
-        history = spec.history,
-        steps = spec.steps,
-        trace = spec.trace,
-        adapter = ?adapter,
-        "model loaded from {}",
-        model_dir.display()
-    );
-    let mut policy = ModelPolicy::new(model, spec);
-    policy.keep_traces(args.save_episodes.is_some());
-    Ok((policy, model_dir.clone(), adapter))
 }
 
 /// Writes the GIF and the trace PNG of one played episode.
@@ -292,7 +228,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress(episodes as u64, "eval", to_stdout);
     let mut report = if is_model {
-        let (policy, model_dir, adapter_dir) = load_model_policy(&args, &config)?;
+        let (policy, model_dir, adapter_dir) = load_model_policy(
+            args.policy == PolicyKind::ImageBc,
+            args.model.as_deref(),
+            args.adapter.as_deref(),
+            args.save_episodes.is_some(),
+            &config,
+        )?;
         let mut report = evaluate_grid_with(
             &grid,
             &config,

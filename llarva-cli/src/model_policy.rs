@@ -17,16 +17,21 @@
 //! evaluation: `act` returns it as [`SimError::Policy`], the model's error its source, and the
 //! evaluation returns it with the episode it stopped.
 //!
-//! This module holds no model or physics code: it only composes them.
+//! [`load_model_policy`] builds the policy from the folders `llarva eval` is given. This module
+//! holds no model or physics code: it only composes them.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use anyhow::Context;
 use image::RgbImage;
 use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError};
 use llarva_prompt::{Point, Response};
-use llarva_sim::{Action, BoxError, ControlMode, Env, Observation, Policy, PolicyCounts, SimError};
+use llarva_sim::{
+    Action, BoxError, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts, SimError,
+};
 
-use crate::dataset::{instruction_at, RecordOptions};
+use crate::dataset::{instruction_at, prompt_control, RecordOptions};
 use crate::spec::PromptSpec;
 
 /// What one episode of a [`ModelPolicy`] did, for the report and the media.
@@ -287,6 +292,73 @@ impl Policy for ModelPolicy {
             parse_failures: self.stats.parse_failures,
         }
     }
+}
+
+/// Loads the model for `llarva eval --policy model|image-bc` (`model` and `adapter` as given
+/// with `--model` and `--adapter`) and the prompt spec found for them, and warns once when the
+/// evaluation's robot or control mode is not among the ones the model was trained on. Returns
+/// the policy, the model folder and the adapter folder.
+pub fn load_model_policy(
+    image_bc: bool,
+    model: Option<&Path>,
+    adapter: Option<&Path>,
+    keep_traces: bool,
+    config: &EnvConfig,
+) -> anyhow::Result<(ModelPolicy, PathBuf, Option<PathBuf>)> {
+    if image_bc {
+        let Some(dir) = model else {
+            anyhow::bail!("--policy image-bc needs --model DIR (a folder from `llarva image-bc`)");
+        };
+        if adapter.is_some() {
+            anyhow::bail!("--adapter is read only with --policy model");
+        }
+        let model = llarva_model::ImageBc::load(dir, false)
+            .with_context(|| format!("cannot load the image-BC model in {}", dir.display()))?;
+        if model.config().action_dim == 0 {
+            anyhow::bail!(
+                "{} regresses no action (it was trained with --trace-only): it cannot act",
+                dir.display()
+            );
+        }
+        return Ok((ModelPolicy::image_bc(model), dir.to_path_buf(), None));
+    }
+    let model_dir = &crate::models::resolve(model)?;
+    let adapter = crate::models::resolve_adapter(model_dir, adapter)?;
+    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
+    if spec.steps == 0 {
+        anyhow::bail!(
+            "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
+            adapter.as_deref().unwrap_or(model_dir).display()
+        );
+    }
+    let model = crate::models::load(model_dir, adapter.as_deref())?;
+    let control = prompt_control(config.control).to_string();
+    if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
+        let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on {} control, not {control:?}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    let robot = config.robot.name();
+    if !spec.robots.is_empty() && !spec.robots.contains_key(robot) {
+        let known: Vec<&str> = spec.robots.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on the {} robot(s), not the {robot}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    tracing::info!(
+        history = spec.history,
+        steps = spec.steps,
+        trace = spec.trace,
+        adapter = ?adapter,
+        "model loaded from {}",
+        model_dir.display()
+    );
+    let mut policy = ModelPolicy::new(model, spec);
+    policy.keep_traces(keep_traces);
+    Ok((policy, model_dir.clone(), adapter))
 }
 
 #[cfg(test)]

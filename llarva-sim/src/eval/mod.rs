@@ -268,72 +268,88 @@ mod tests {
         }
     }
 
+    /// Tool-centre-point positions, one per observation.
+    type Path = Vec<[f64; 3]>;
+
+    /// The tool-centre-point path of each episode of `grid`, played by the grid with policies
+    /// from `make`, in grid order, and the runs.
+    fn grid_paths<P: Policy>(
+        grid: &EvalGrid,
+        make: impl Fn(usize) -> P + Sync,
+        workers: usize,
+    ) -> Result<(Vec<Run>, Vec<Path>), SimError> {
+        let options = EvalOptions {
+            max_steps: Some(30),
+            workers,
+            keep_media: true,
+        };
+        let paths = std::sync::Mutex::new(Vec::new());
+        let report = evaluate_grid_with(grid, &config(), make, &options, |played, _, _| {
+            paths
+                .lock()
+                .map_err(|_| SimError::EpisodeState("poisoned"))?
+                .push((played.job, played.tcp_positions_m.clone()));
+            Ok(())
+        })?;
+        let mut paths = paths
+            .into_inner()
+            .map_err(|_| SimError::EpisodeState("poisoned"))?;
+        let order: Vec<EvalJob> = grid.jobs().collect();
+        paths.sort_by_key(|(job, _)| order.iter().position(|j| j == job));
+        Ok((report.runs, paths.into_iter().map(|(_, p)| p).collect()))
+    }
+
     #[test]
     fn the_grid_plays_what_play_episode_plays_on_the_same_seeds() -> Result<(), SimError> {
         let grid = EvalGrid {
             episodes: 2,
             seeds: 2,
             first_seed: 77,
+            shard: Some(Shard::new(1, 3)?),
             ..EvalGrid::new(vec![Task::ReachTarget, Task::PickAndLift])
         };
-        let options = EvalOptions {
-            max_steps: Some(30),
-            workers: 3,
-            keep_media: false,
-        };
-        let report = evaluate_grid(
-            &grid,
-            &config(),
-            |s| RandomPolicy::new(s as u64, 0.5),
-            &options,
-        )?;
-        assert_eq!(report.runs.len(), 8);
-        assert_eq!(report.first_seed, 77);
         let mut env = Env::new(config())?;
-        for (run, job) in report.runs.iter().zip(grid.jobs()) {
-            assert_eq!((run.seed_index, run.episode), (job.seed_index, job.episode));
-            let mut policy = RandomPolicy::new(job.seed_index as u64, 0.5);
-            let alone = play_episode(
-                &mut policy,
-                &mut env,
-                job.task,
-                job.scene_seed,
-                Some(30),
-                |_, _| Ok(()),
-            )?;
-            assert_eq!(run.outcome.task, alone.task);
-            assert_eq!(run.outcome.seed, alone.seed);
-            assert_eq!(
-                run.outcome.seed,
-                77 + 10_000 * job.seed_index as u64 + job.episode as u64
-            );
-            assert_eq!(run.outcome.steps, alone.steps, "{job:?}");
-            assert_eq!(run.outcome.success, alone.success, "{job:?}");
-            // The random policy's path depends on the scene and its seed: the final TCP
-            // differs from one job to the next, so a wrong seed would show.
+        // The expert's path depends on the scene (a wrong scene seed shows), the random
+        // policy's on its seed index (a wrong seed index shows).
+        for random in [false, true] {
+            let make = |s: usize| -> Box<dyn Policy> {
+                if random {
+                    Box::new(RandomPolicy::new(s as u64, 0.5))
+                } else {
+                    Box::new(ExpertPolicy::new())
+                }
+            };
+            let (runs, paths) = grid_paths(&grid, make, 3)?;
+            assert_eq!(runs.len(), 3);
+            for ((run, path), job) in runs.iter().zip(&paths).zip(grid.jobs()) {
+                assert_eq!((run.seed_index, run.episode), (job.seed_index, job.episode));
+                let seed = 77 + 10_000 * job.seed_index as u64 + job.episode as u64;
+                assert_eq!(run.outcome.seed, seed);
+                let mut alone_path = Vec::new();
+                let alone = play_episode(
+                    &mut make(job.seed_index),
+                    &mut env,
+                    job.task,
+                    seed,
+                    Some(30),
+                    |_, event| {
+                        let observation = match event {
+                            EpisodeEvent::Start(o) => o,
+                            EpisodeEvent::Step { after, .. } => after,
+                        };
+                        alone_path.push(observation.tcp.translation.to_array());
+                        Ok(())
+                    },
+                )?;
+                assert_eq!(run.outcome.task, alone.task);
+                assert_eq!(run.outcome.steps, alone.steps, "{job:?}");
+                assert_eq!(run.outcome.success, alone.success, "{job:?}");
+                assert_eq!(*path, alone_path, "{job:?} random {random}");
+            }
+            // One worker or three: the same episodes.
+            let (_, one) = grid_paths(&grid, make, 1)?;
+            assert_eq!(one, paths);
         }
-        // One worker or three: the same runs.
-        let one = evaluate_grid(
-            &grid,
-            &config(),
-            |s| RandomPolicy::new(s as u64, 0.5),
-            &EvalOptions {
-                workers: 1,
-                ..options
-            },
-        )?;
-        let key = |r: &Run| {
-            (
-                r.outcome.task,
-                r.outcome.seed,
-                r.outcome.steps,
-                r.outcome.success,
-            )
-        };
-        assert_eq!(
-            one.runs.iter().map(key).collect::<Vec<_>>(),
-            report.runs.iter().map(key).collect::<Vec<_>>()
-        );
         Ok(())
     }
 
@@ -400,5 +416,48 @@ mod tests {
         };
         assert!(evaluate_grid(&grid, &config(), |_| ExpertPolicy::new(), &bad).is_err());
         Ok(())
+    }
+
+    /// A policy whose model always fails.
+    struct Broken;
+
+    impl Policy for Broken {
+        fn name(&self) -> &str {
+            "broken"
+        }
+
+        fn act(&mut self, _observation: &Observation) -> Result<Vec<crate::Action>, SimError> {
+            let cause = std::io::Error::other("weights file truncated");
+            Err(SimError::Policy {
+                policy: self.name().to_owned(),
+                source: Box::new(cause),
+            })
+        }
+    }
+
+    #[test]
+    fn a_policy_error_comes_back_with_its_cause_chain() {
+        let grid = EvalGrid {
+            episodes: 1,
+            seeds: 1,
+            ..EvalGrid::new(vec![Task::PickAndLift])
+        };
+        let err = evaluate_grid(&grid, &config(), |_| Broken, &EvalOptions::default())
+            .err()
+            .unwrap_or_else(|| panic!("a broken policy evaluated"));
+        let chain: Vec<String> =
+            std::iter::successors(Some(&err as &(dyn std::error::Error + 'static)), |e| {
+                e.source()
+            })
+            .map(ToString::to_string)
+            .collect();
+        assert_eq!(
+            chain,
+            [
+                format!("evaluating pick_and_lift (scene seed {EVAL_SEED_BASE})"),
+                "policy `broken` failed".to_string(),
+                "weights file truncated".to_string(),
+            ]
+        );
     }
 }
