@@ -217,9 +217,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         first_seed: args.first_seed,
         shard,
     };
-    let episodes = grid
-        .len()
-        .context("the grid of --task x --seeds x --episodes")?;
+    let episodes = grid.len().with_context(|| {
+        format!(
+            "{} task(s) x --seeds {} x --episodes {} is not a grid to play",
+            grid.tasks.len(),
+            grid.seeds,
+            grid.episodes
+        )
+    })?;
     let options = EvalOptions {
         max_steps: args.max_steps,
         workers: args.jobs,

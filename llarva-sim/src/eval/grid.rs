@@ -34,6 +34,7 @@ pub const MAX_GRID_EPISODES: usize = 100_000_000;
 /// # Ok::<(), llarva_sim::SimError>(())
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub struct Shard {
     index: usize,
     count: usize,
@@ -75,6 +76,20 @@ impl std::str::FromStr for Shard {
         let i: usize = i.trim().parse().map_err(|_| bad())?;
         let n: usize = n.trim().parse().map_err(|_| bad())?;
         Shard::new(i, n).map_err(|_| bad())
+    }
+}
+
+impl TryFrom<String> for Shard {
+    type Error = SimError;
+
+    fn try_from(text: String) -> Result<Self, SimError> {
+        text.parse()
+    }
+}
+
+impl From<Shard> for String {
+    fn from(shard: Shard) -> String {
+        shard.to_string()
     }
 }
 
@@ -341,6 +356,12 @@ mod tests {
         assert!("2/2".parse::<Shard>().is_err());
         assert!("a/2".parse::<Shard>().is_err());
         assert!("1".parse::<Shard>().is_err());
+        // Serialized as text, and checked when read back.
+        assert_eq!(
+            serde_json::to_string(&Shard { index: 1, count: 3 }).ok(),
+            Some("\"1/3\"".into())
+        );
+        assert!(serde_json::from_str::<Shard>("\"0/0\"").is_err());
         assert_eq!(
             "1/2".parse::<Shard>().map(|s| s.to_string()).ok(),
             Some("1/2".into())
