@@ -14,18 +14,24 @@
 //! with no command, and it leaves the next step's observation, and so the next question, as
 //! close as possible to the one that failed. Any other model error (a tensor error, missing
 //! normalization statistics for this robot) would fail at every step, so it ends the
-//! evaluation; [`ModelPolicy::take_fatal`] gives it back with its cause.
+//! evaluation: `act` returns it as [`SimError::Policy`], the model's error its source, and the
+//! evaluation returns it with the episode it stopped.
 //!
-//! This module holds no model or physics code: it only composes them.
+//! [`load_model_policy`] builds the policy from the folders `llarva eval` is given. This module
+//! holds no model or physics code: it only composes them.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use anyhow::Context;
 use image::RgbImage;
 use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError};
 use llarva_prompt::{Point, Response};
-use llarva_sim::{Action, ControlMode, Env, Observation, Policy, SimError};
+use llarva_sim::{
+    Action, BoxError, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts, SimError,
+};
 
-use crate::dataset::{instruction_at, RecordOptions};
+use crate::dataset::{instruction_at, prompt_control, RecordOptions};
 use crate::spec::PromptSpec;
 
 /// What one episode of a [`ModelPolicy`] did, for the report and the media.
@@ -57,7 +63,6 @@ pub struct ModelPolicy {
     history: Vec<Vec<f64>>,
     scene_seed: u64,
     stats: ModelEpisodeStats,
-    fatal: Option<anyhow::Error>,
 }
 
 impl std::fmt::Debug for ModelPolicy {
@@ -76,7 +81,7 @@ enum Unusable {
     /// Counted as a parse failure; the episode goes on with a hold action.
     Parse(String),
     /// Ends the evaluation.
-    Fatal(anyhow::Error),
+    Fatal(BoxError),
 }
 
 impl ModelPolicy {
@@ -110,7 +115,6 @@ impl ModelPolicy {
             history: Vec::new(),
             scene_seed: 0,
             stats: ModelEpisodeStats::default(),
-            fatal: None,
         }
     }
 
@@ -128,29 +132,9 @@ impl ModelPolicy {
         self.generation.stop_after_actions = !keep;
     }
 
-    /// Records the measured joints of an observation the policy was not asked to act on (the
-    /// steps inside a chunk), so that the next instruction's history holds every step, as the
-    /// training records did. Calling it for an observation already seen does nothing.
-    pub fn observe(&mut self, observation: &Observation) {
-        // Steps never observed (a loop that only shows the chunk boundaries) are filled with
-        // the nearest later state: the best guess without a library change.
-        while self.history.len() < observation.step {
-            self.history.push(observation.joint_positions.clone());
-        }
-        if self.history.len() == observation.step {
-            self.history.push(observation.joint_positions.clone());
-        }
-    }
-
     /// What the current episode did so far.
     pub fn stats(&self) -> &ModelEpisodeStats {
         &self.stats
-    }
-
-    /// The error that stopped the policy, if one did (its `act` then returned an error whose
-    /// text only points here).
-    pub fn take_fatal(&mut self) -> Option<anyhow::Error> {
-        self.fatal.take()
     }
 
     fn options(&self) -> RecordOptions {
@@ -187,9 +171,9 @@ impl ModelPolicy {
 
     fn predict(&mut self, observation: &Observation) -> Result<Vec<Action>, Unusable> {
         let frame = observation.frame.as_ref().ok_or_else(|| {
-            Unusable::Fatal(anyhow::anyhow!(
-                "the model policy needs camera frames, but the environment renders none"
-            ))
+            Unusable::Fatal(
+                "the model policy needs camera frames, but the environment renders none".into(),
+            )
         })?;
         let image: &RgbImage = &frame.rgb;
         let instruction = instruction_at(
@@ -216,7 +200,9 @@ impl ModelPolicy {
             }
             Err(err) => {
                 return Err(Unusable::Fatal(
-                    anyhow::Error::new(err).context("the model could not predict"),
+                    anyhow::Error::new(err)
+                        .context("the model could not predict")
+                        .into(),
                 ))
             }
         };
@@ -279,12 +265,100 @@ impl Policy for ModelPolicy {
                 );
                 Ok(vec![hold_action(observation)])
             }
-            Err(Unusable::Fatal(err)) => {
-                self.fatal = Some(err);
-                Err(SimError::EpisodeState("the model policy failed"))
-            }
+            Err(Unusable::Fatal(source)) => Err(SimError::Policy {
+                policy: self.name().to_owned(),
+                source,
+            }),
         }
     }
+
+    /// Records the measured joints of an observation the policy was not asked to act on (the
+    /// steps inside a chunk), so that the next instruction's history holds every step, as the
+    /// training records did. Calling it for an observation already seen does nothing.
+    fn observe(&mut self, observation: &Observation) {
+        // Steps never observed (a loop that only shows the chunk boundaries) are filled with
+        // the nearest later state.
+        while self.history.len() < observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+        if self.history.len() == observation.step {
+            self.history.push(observation.joint_positions.clone());
+        }
+    }
+
+    fn counts(&self) -> PolicyCounts {
+        PolicyCounts {
+            predictions: self.stats.predictions,
+            parse_failures: self.stats.parse_failures,
+        }
+    }
+}
+
+/// Loads the model for `llarva eval --policy model|image-bc` (`model` and `adapter` as given
+/// with `--model` and `--adapter`) and the prompt spec found for them, and warns once when the
+/// evaluation's robot or control mode is not among the ones the model was trained on. Returns
+/// the policy, the model folder and the adapter folder.
+pub fn load_model_policy(
+    image_bc: bool,
+    model: Option<&Path>,
+    adapter: Option<&Path>,
+    keep_traces: bool,
+    config: &EnvConfig,
+) -> anyhow::Result<(ModelPolicy, PathBuf, Option<PathBuf>)> {
+    if image_bc {
+        let Some(dir) = model else {
+            anyhow::bail!("--policy image-bc needs --model DIR (a folder from `llarva image-bc`)");
+        };
+        if adapter.is_some() {
+            anyhow::bail!("--adapter is read only with --policy model");
+        }
+        let model = llarva_model::ImageBc::load(dir, false)
+            .with_context(|| format!("cannot load the image-BC model in {}", dir.display()))?;
+        if model.config().action_dim == 0 {
+            anyhow::bail!(
+                "{} regresses no action (it was trained with --trace-only): it cannot act",
+                dir.display()
+            );
+        }
+        return Ok((ModelPolicy::image_bc(model), dir.to_path_buf(), None));
+    }
+    let model_dir = &crate::models::resolve(model)?;
+    let adapter = crate::models::resolve_adapter(model_dir, adapter)?;
+    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
+    if spec.steps == 0 {
+        anyhow::bail!(
+            "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
+            adapter.as_deref().unwrap_or(model_dir).display()
+        );
+    }
+    let model = crate::models::load(model_dir, adapter.as_deref())?;
+    let control = prompt_control(config.control).to_string();
+    if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
+        let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on {} control, not {control:?}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    let robot = config.robot.name();
+    if !spec.robots.is_empty() && !spec.robots.contains_key(robot) {
+        let known: Vec<&str> = spec.robots.keys().map(String::as_str).collect();
+        tracing::warn!(
+            "the model was trained on the {} robot(s), not the {robot}: expect poor actions",
+            known.join(", ")
+        );
+    }
+    tracing::info!(
+        history = spec.history,
+        steps = spec.steps,
+        trace = spec.trace,
+        adapter = ?adapter,
+        "model loaded from {}",
+        model_dir.display()
+    );
+    let mut policy = ModelPolicy::new(model, spec);
+    policy.keep_traces(keep_traces);
+    Ok((policy, model_dir.clone(), adapter))
 }
 
 #[cfg(test)]
