@@ -205,7 +205,8 @@ mod tests {
 }
 
 /// One frame's entry in a demos folder's `grounding.json`: the image (relative to the file, as
-/// in the records) and where each named object is seen in it.
+/// in the records) and where each named object is seen in it. Training reads these files with
+/// [`llarva_model::read_grounding_items`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GroundingFrame {
     /// The frame, relative to the folder of `grounding.json`.
@@ -220,72 +221,4 @@ pub fn write_grounding(path: &std::path::Path, frames: &[GroundingFrame]) -> any
     let bytes = serde_json::to_vec(frames).context("serialising the grounding labels")?;
     llarva_model::write_atomic(path, &bytes)
         .with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// Reads a `grounding.json`, naming the file when it cannot.
-pub fn read_grounding(path: &std::path::Path) -> anyhow::Result<Vec<GroundingFrame>> {
-    use anyhow::Context;
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| {
-        format!(
-            "{} is not a grounding.json of `llarva demos`",
-            path.display()
-        )
-    })
-}
-
-/// One named object seen in one frame of a `grounding.json`: the example of a grounding
-/// question ("where is the purple sphere in the image?").
-#[derive(Debug, Clone)]
-pub struct GroundingItem {
-    /// The frame.
-    pub image: std::path::PathBuf,
-    /// The frame's episode, for the validation split ([`crate::train::episode_key`]).
-    pub episode: String,
-    /// The object's name.
-    pub object: String,
-    /// Where it is seen, floored to whole pixels (labels are centres of visible pixels).
-    pub at: llarva_prompt::Point,
-}
-
-/// The objects of `grounding.json` files seen by at least `min_pixels` pixels, one item each.
-///
-/// # Errors
-/// A file that does not read or parse, or a frame that does not exist, named; no object at
-/// all.
-pub fn read_grounding_items(
-    paths: &[std::path::PathBuf],
-    min_pixels: u32,
-) -> anyhow::Result<Vec<GroundingItem>> {
-    let mut items = Vec::new();
-    for path in paths {
-        let root = path.parent().unwrap_or(std::path::Path::new("."));
-        for frame in read_grounding(path)? {
-            let image = root.join(&frame.image);
-            if !image.is_file() {
-                anyhow::bail!(
-                    "{}: the frame {} does not exist",
-                    path.display(),
-                    image.display()
-                );
-            }
-            let episode = crate::train::episode_key(path, &frame.image);
-            for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
-                items.push(GroundingItem {
-                    image: image.clone(),
-                    episode: episode.clone(),
-                    object: object.name.clone(),
-                    at: llarva_prompt::Point {
-                        x: object.x.floor() as i32,
-                        y: object.y.floor() as i32,
-                    },
-                });
-            }
-        }
-    }
-    if items.is_empty() {
-        anyhow::bail!("the grounding files name no object seen by {min_pixels} pixels or more");
-    }
-    Ok(items)
 }

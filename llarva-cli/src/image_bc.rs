@@ -8,22 +8,18 @@
 //! `llarva eval --policy image-bc --model OUT` runs.
 //!
 //! The run writes what `pretrain` writes: `OUT/checkpoints/last` every N steps (`--resume`),
-//! `train_log.jsonl`, `val_log.jsonl`, `loss_curve.png` and `training.json`.
-
-use std::time::Instant;
+//! `train_log.jsonl`, `val_log.jsonl`, `loss_curve.png` and `training.json`; the loop, the split
+//! and the shuffle are the model crate's [`llarva_model::TrainingRun`], as for `pretrain`.
 
 use anyhow::{bail, Context};
 use clap::Args;
 use llarva_model::{
-    Augment, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, TrainConfig, Trainer,
+    named_config, read_grounding_items, read_items, split_by_episode, Augment, ImageBc,
+    ImageBcConfig, NormStats, TrainConfig, Trainer, TrainingItem, TrainingRun, TRAIN_LOG,
 };
-
 use llarva_prompt::{ControlMode, Instruction, Response};
 
-use crate::train::{
-    append_json_line, batch_indices, draw_loss_curve, named_config, prepare_out, read_items, split,
-    validation_loss, CommonArgs, Item, RunData, Summary, ValPoint,
-};
+use crate::train::{cli_error, report, CommonArgs, Progress};
 
 /// Train an image-to-action regressor: vision pre-training or the image-only BC baseline.
 #[derive(Debug, Args)]
@@ -76,10 +72,13 @@ pub struct ImageBcArgs {
 /// The items of `grounding.json` files: one per frame and object seen by at least
 /// `min_pixels` pixels, whose task is the object's name and whose trace is the one point where
 /// it is seen (the rest of the instruction is not read by a trace-only model).
-fn grounding_items(paths: &[std::path::PathBuf], min_pixels: u32) -> anyhow::Result<Vec<Item>> {
-    Ok(crate::dataset::read_grounding_items(paths, min_pixels)?
+fn grounding_items(
+    paths: &[std::path::PathBuf],
+    min_pixels: u32,
+) -> anyhow::Result<Vec<TrainingItem>> {
+    Ok(read_grounding_items(paths, min_pixels)?
         .into_iter()
-        .map(|g| Item {
+        .map(|g| TrainingItem {
             image: g.image,
             episode: g.episode,
             instruction: Instruction {
@@ -98,24 +97,9 @@ fn grounding_items(paths: &[std::path::PathBuf], min_pixels: u32) -> anyhow::Res
         .collect())
 }
 
-fn examples(model: &ImageBc, items: &[&Item]) -> anyhow::Result<Vec<ImageBcExample>> {
-    items
-        .iter()
-        .map(|item| {
-            let image = crate::image_input::load_rgb(&item.image)
-                .with_context(|| format!("cannot read {}", item.image.display()))?;
-            model
-                .example(image, &item.instruction, &item.response)
-                .with_context(|| {
-                    format!("cannot make a training example of {}", item.image.display())
-                })
-        })
-        .collect()
-}
-
 /// The model of a fresh run, its sizes read off the first training record.
-fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
-    let model_config = named_config(&args.config)?;
+fn fresh_model(args: &ImageBcArgs, train: &[TrainingItem]) -> anyhow::Result<ImageBc> {
+    let model_config = named_config(&args.config).with_context(|| "--config")?;
     let config = if args.grounding {
         ImageBcConfig::trace_only(&model_config, 1)
     } else if args.trace_only {
@@ -159,162 +143,68 @@ fn fresh_model(args: &ImageBcArgs, train: &[Item]) -> anyhow::Result<ImageBc> {
 /// Runs `llarva image-bc`.
 pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     let common = &args.common;
-    if common.batch_size == 0 || common.checkpoint_every == 0 {
-        bail!("--batch-size and --checkpoint-every must be at least 1");
-    }
-    if !(0.0..1.0).contains(&common.val_fraction) {
-        bail!("--val-fraction {} must be in [0, 1)", common.val_fraction);
-    }
-    prepare_out(common)?;
-    let out = &common.out;
+    let config = common.run_config()?;
+    config.prepare_out().map_err(cli_error)?;
     let items = if args.grounding {
         grounding_items(&common.data, args.min_pixels)?
     } else {
         read_items(&common.data)?
     };
-    let (train, val) = split(items, common.val_fraction, common.seed);
+    let (train, val) = split_by_episode(items, common.val_fraction, common.seed);
     if train.is_empty() {
         bail!("no training records are left after the validation split");
     }
-    let run_data = RunData {
-        datasets: common.data.clone(),
-        train_records: train.len(),
-        val_records: val.len(),
-        grounding_records: 0,
+    let run = TrainingRun {
+        config: &config,
+        train: &train,
+        val: &val,
+        grounding: &[],
+        grounding_share: 0.0,
+        validate_at_stop: true,
     };
-    let ckpt = out.join("checkpoints/last");
-    let (model, mut trainer, resumed) = if common.resume {
-        run_data.check_resume(&ckpt)?;
+    let ckpt = config.checkpoint_dir();
+    let (model, mut trainer) = if common.resume {
+        run.run_data().check_resume(&ckpt)?;
         let model = ImageBc::load(&ckpt, true)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
         let trainer = Trainer::resume_for(&model, &ckpt, &candle_core::Device::Cpu)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
-        let step = trainer.steps();
-        (model, trainer, Some(step))
+        (model, trainer)
     } else {
         let model = fresh_model(&args, &train)?;
-        let total = common
-            .max_steps
-            .unwrap_or(common.epochs * train.len().div_ceil(common.batch_size))
-            .max(1);
-        let config = TrainConfig {
-            schedule: LrSchedule {
-                peak: common.lr.unwrap_or(5e-4),
-                warmup_steps: common.warmup.unwrap_or(total / 20).clamp(1, total),
-                total_steps: total,
-                min_ratio: 0.1,
-            },
+        let total = config.total_steps(train.len());
+        let trainer_config = TrainConfig {
+            schedule: config.schedule(total, 5e-4),
             batch_size: common.batch_size,
             seed: common.seed,
             // Colour jitter only. Shifts would move the trace targets with the image
             // (`ImageBc` does), but on grounding they did no better at 600 steps
             // (docs/training.md).
-            augment: (!common.no_augment).then_some(Augment {
+            augment: config.augment.then_some(Augment {
                 max_shift_px: 0,
                 ..Augment::default()
             }),
-            log: Some(out.join("train_log.jsonl")),
+            log: Some(common.out.join(TRAIN_LOG)),
             ..TrainConfig::default()
         };
-        let trainer = Trainer::new(&model, config)?;
-        (model, trainer, None)
+        let trainer = Trainer::new(&model, trainer_config)?;
+        (model, trainer)
     };
-    let total = trainer.config().schedule.total_steps;
-    let (batch_size, seed) = (trainer.config().batch_size, trainer.config().seed);
-    let trainable = trainer.parameter_count();
-    let bar = crate::sim_args::progress(total as u64, "image-bc", common.json);
-    bar.set_position(trainer.steps() as u64);
-    let (started, first_step) = (Instant::now(), trainer.steps());
-    let (mut last_loss, mut last_val) = (None, None);
-    while trainer.steps() < total {
-        let step = trainer.steps();
-        let chosen: Vec<&Item> = batch_indices(train.len(), batch_size, seed, step)
-            .into_iter()
-            .map(|i| &train[i])
-            .collect();
-        let report = trainer
-            .step(&model, &examples(&model, &chosen)?)
-            .with_context(|| format!("training step {step}"))?;
-        if !report.loss.is_finite() {
-            bail!(
-                "the loss became {} at step {step}; lower --lr and --resume from the last checkpoint",
-                report.loss
-            );
-        }
-        last_loss = Some(report.loss);
-        bar.inc(1);
-        bar.set_message(format!("loss {:.4} lr {:.2e}", report.loss, report.lr));
-        let done = trainer.steps();
-        let stop = common.stop_after == Some(done - first_step) && done < total;
-        if done % common.checkpoint_every == 0 || done == total || stop {
-            if let Some(loss) =
-                validation_loss(&model, &val, common.val_records, batch_size, examples)?
-            {
-                append_json_line(&out.join("val_log.jsonl"), &ValPoint { step: done, loss })?;
-                last_val = Some(loss);
-                bar.println(format!("step {done}: validation loss {loss:.4}"));
-            }
-            run_data.save_checkpoint(&trainer, &model, &ckpt)?;
-        }
-        if stop {
-            bar.finish_and_clear();
-            crate::output::print(|w| {
-                writeln!(
-                    w,
-                    "stopped at step {done} of {total} as asked; continue with --resume"
-                )
-            })?;
-            return Ok(());
-        }
+    let mut progress = Progress::new("image-bc", common.json);
+    let outcome = run.run(&mut trainer, &model, &mut |event| progress.observe(event));
+    progress.finish();
+    let outcome = outcome.map_err(cli_error)?;
+    if !outcome.stopped_early {
+        model
+            .save(&common.out)
+            .with_context(|| format!("cannot save the model in {}", common.out.display()))?;
     }
-    bar.finish_and_clear();
-    let wall = started.elapsed().as_secs_f64();
-    model
-        .save(out)
-        .with_context(|| format!("cannot save the model in {}", out.display()))?;
-    let summary = Summary {
-        command: "image-bc",
-        out: out.clone(),
-        base: None,
-        datasets: common.data.clone(),
-        trace_only: Some(model.config().action_dim == 0),
-        train_records: train.len(),
-        grounding_records: None,
-        val_records: val.len(),
-        trainable_parameters: trainable,
-        steps: trainer.steps(),
-        batch_size,
-        peak_lr: trainer.config().schedule.peak,
-        final_train_loss: last_loss,
-        final_val_loss: last_val,
-        wall_time_s: wall,
-        samples_per_s: ((trainer.steps() - first_step) * batch_size) as f64 / wall.max(1e-9),
-        resumed_from_step: resumed,
-        loss_curve: draw_loss_curve(out, "image-bc", "mean squared error (normalised units)")?,
-    };
-    llarva_model::write_atomic(
-        &out.join("training.json"),
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
-    )?;
-    crate::output::print(|w| {
-        if common.json {
-            serde_json::to_writer_pretty(&mut *w, &summary)?;
-            return writeln!(w);
-        }
-        writeln!(
-            w,
-            "image-bc: {} steps of {batch_size} on {} records ({} held out) in {wall:.1} s, {:.1} samples/s",
-            summary.steps, summary.train_records, summary.val_records, summary.samples_per_s
-        )?;
-        if let (Some(loss), Some(val)) = (last_loss, last_val) {
-            writeln!(w, "final train loss {loss:.4}, validation loss {val:.4}")?;
-        }
-        writeln!(
-            w,
-            "saved the model in {}; loss curve {}",
-            out.display(),
-            summary.loss_curve.display()
-        )
-    })?;
-    Ok(())
+    report(
+        "image-bc",
+        common,
+        &outcome,
+        None,
+        Some(model.config().action_dim == 0),
+        "mean squared error (normalised units)",
+    )
 }

@@ -1,43 +1,36 @@
-//! Loading a model folder and an optional adapter folder, as every command that predicts does.
+//! Which model folder a command uses: `--model`, else `$LLARVA_MODEL`, else the checkout's
+//! `models/llarva-tiny`. Opening the folder (its default adapter, the adapter's
+//! normalisation, the prompt settings) is the model crate's [`llarva_model::ModelFolder`];
+//! the functions here keep the names the commands call.
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
-use llarva_model::{Llarva, NormStats};
+use anyhow::bail;
+use llarva_model::{AdapterChoice, Llarva, ModelFolder};
 
 /// Loads the model in `model_dir` and applies the adapter in `adapter_dir`, with the
-/// normalisation statistics the adapter was trained with when it carries them (fine-tuning
-/// on a robot or control mode the base never saw adds statistics for it).
+/// normalisation statistics the adapter was trained with ([`llarva_model::load_with_adapter`]).
 ///
 /// # Errors
 /// One sentence naming the folder at fault: missing, not a model, or an adapter of another
 /// base.
 pub fn load(model_dir: &Path, adapter_dir: Option<&Path>) -> anyhow::Result<Llarva> {
-    if !model_dir.is_dir() {
-        bail!("model folder {} does not exist", model_dir.display());
-    }
-    let device = candle_core::Device::Cpu;
-    let mut model = Llarva::load(model_dir, &device)
-        .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
-    if let Some(adapter) = adapter_dir {
-        if !adapter.is_dir() {
-            bail!("adapter folder {} does not exist", adapter.display());
-        }
-        model = model.with_adapter_from(adapter).with_context(|| {
-            format!(
-                "cannot apply the adapter in {} to the model in {}",
-                adapter.display(),
-                model_dir.display()
-            )
-        })?;
-        let stats = adapter.join("normalization.json");
-        if stats.is_file() {
-            let stats = NormStats::from_file(&stats)
-                .with_context(|| format!("cannot read {}", stats.display()))?;
-            model.set_stats(Some(stats));
-        }
-    }
-    Ok(model)
+    Ok(llarva_model::load_with_adapter(
+        model_dir,
+        adapter_dir,
+        &candle_core::Device::Cpu,
+    )?)
+}
+
+/// Opens the model folder `--model` names (see [`resolve`]) with the adapter `--adapter`
+/// names (a folder, the name of one under the model's `adapters/`, `none`, or by default the
+/// one its `default_adapter` file names).
+///
+/// # Errors
+/// As [`resolve`] and [`ModelFolder::open`].
+pub fn open(model: Option<&Path>, adapter: Option<&Path>) -> anyhow::Result<ModelFolder> {
+    let dir = resolve(model)?;
+    Ok(ModelFolder::open(dir, AdapterChoice::from_arg(adapter))?)
 }
 
 /// The environment variable that names the default model folder.
@@ -73,16 +66,10 @@ pub fn resolve(model: Option<&Path>) -> anyhow::Result<PathBuf> {
     )
 }
 
-/// The file in a model folder that names its default adapter: one line, the name of a folder
-/// under the model's `adapters/` (the shipped model's says `rlbench`).
-pub const DEFAULT_ADAPTER_FILE: &str = "default_adapter";
-
-/// What `--adapter` says to use without an adapter.
-pub const NO_ADAPTER: &str = "none";
-
 /// The adapter folder to apply on top of `model_dir`: `--adapter` when given (a folder, the
 /// name of one under `model_dir/adapters/`, or `none`), else the model's default adapter
-/// when its folder names one in [`DEFAULT_ADAPTER_FILE`], else none.
+/// when its folder names one in [`llarva_model::DEFAULT_ADAPTER_FILE`], else none
+/// ([`llarva_model::resolve_adapter`]).
 ///
 /// # Errors
 /// When the adapter named does not exist, or the default-adapter file names a missing folder.
@@ -90,65 +77,8 @@ pub fn resolve_adapter(
     model_dir: &Path,
     adapter: Option<&Path>,
 ) -> anyhow::Result<Option<PathBuf>> {
-    match adapter {
-        Some(given) if given.as_os_str() == NO_ADAPTER => Ok(None),
-        Some(given) if given.is_dir() => Ok(Some(given.to_path_buf())),
-        Some(given) => {
-            let named = model_dir.join("adapters").join(given);
-            if given.components().count() == 1 && named.is_dir() {
-                return Ok(Some(named));
-            }
-            bail!(
-                "adapter folder {} does not exist (nor does {})",
-                given.display(),
-                named.display()
-            )
-        }
-        None => {
-            let file = model_dir.join(DEFAULT_ADAPTER_FILE);
-            if !file.is_file() {
-                return Ok(None);
-            }
-            let text = std::fs::read_to_string(&file)
-                .with_context(|| format!("cannot read {}", file.display()))?;
-            let name = text.trim();
-            let dir = model_dir.join("adapters").join(name);
-            if name.is_empty() || !dir.is_dir() {
-                bail!(
-                    "{} names the default adapter {name:?}, but {} is not a folder (pass --adapter DIR, or --adapter none for the bare model)",
-                    file.display(),
-                    dir.display()
-                );
-            }
-            Ok(Some(dir))
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn adapters_resolve_by_folder_name_default_and_none() {
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let model = dir.path();
-        let named = model.join("adapters/rlbench");
-        std::fs::create_dir_all(&named).unwrap_or_else(|e| panic!("{e}"));
-        let resolve = |a: Option<&str>| resolve_adapter(model, a.map(Path::new));
-        // No default file: no adapter.
-        assert_eq!(resolve(None).ok(), Some(None));
-        std::fs::write(model.join(DEFAULT_ADAPTER_FILE), "rlbench\n")
-            .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(resolve(None).ok(), Some(Some(named.clone())));
-        assert_eq!(resolve(Some("none")).ok(), Some(None));
-        assert_eq!(resolve(Some("rlbench")).ok(), Some(Some(named.clone())));
-        let full = named.display().to_string();
-        assert_eq!(resolve(Some(&full)).ok(), Some(Some(named.clone())));
-        let missing = resolve(Some("chunks")).err().map(|e| e.to_string());
-        assert!(missing.is_some_and(|m| m.contains("chunks")));
-        std::fs::write(model.join(DEFAULT_ADAPTER_FILE), "gone").unwrap_or_else(|e| panic!("{e}"));
-        let broken = resolve(None).err().map(|e| e.to_string());
-        assert!(broken.is_some_and(|m| m.contains("default_adapter") && m.contains("gone")));
-    }
+    Ok(llarva_model::resolve_adapter(
+        model_dir,
+        &AdapterChoice::from_arg(adapter),
+    )?)
 }

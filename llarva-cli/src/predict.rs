@@ -10,7 +10,6 @@ use llarva_trace::{IntPixel, Trace};
 use serde::Serialize;
 
 use crate::image_input::load_rgb;
-use crate::spec::PromptSpec;
 
 /// Predict the visual trace and the next actions for one camera image.
 #[derive(Debug, Args)]
@@ -81,12 +80,8 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let model_dir = &crate::models::resolve(args.model.as_deref())?;
-    if !model_dir.is_dir() {
-        anyhow::bail!("model folder {} does not exist", model_dir.display());
-    }
-    let adapter = crate::models::resolve_adapter(model_dir, args.adapter.as_deref())?;
-    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
+    let folder = crate::models::open(args.model.as_deref(), args.adapter.as_deref())?;
+    let spec = &folder.spec;
     let steps = args.steps.unwrap_or(spec.steps);
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
@@ -104,8 +99,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         .check()
         .context("the previous joint states (--history) are malformed")?;
     let image = load_rgb(&args.image)?;
-    let model = crate::models::load(model_dir, adapter.as_deref())?;
-    let response: Response = model
+    let response: Response = folder
+        .model
         .predict(&image, &instruction)
         .context("prediction failed")?;
     let answer = response.to_text(&Format::default());

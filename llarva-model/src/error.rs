@@ -67,12 +67,135 @@ pub enum ModelError {
     /// A training batch was empty or malformed.
     #[error("invalid training data: {0}")]
     Data(String),
+    /// A model or adapter folder that was named does not exist.
+    #[error("{what} folder {} does not exist", path.display())]
+    MissingFolder {
+        /// What the folder should hold: "model" or "adapter".
+        what: &'static str,
+        /// The folder.
+        path: PathBuf,
+    },
+    /// An adapter was asked for by a path or name that is neither a folder nor the name of
+    /// one under the model's `adapters/`.
+    #[error("adapter folder {} does not exist (nor does {})", given.display(), named.display())]
+    MissingAdapter {
+        /// The path or name given.
+        given: PathBuf,
+        /// Where it was looked for under the model's `adapters/`.
+        named: PathBuf,
+    },
+    /// A model folder's `default_adapter` file names a folder that is not there.
+    #[error(
+        "{} names the default adapter {name:?}, but {} is not a folder (name another adapter, or none for the bare model)",
+        file.display(),
+        dir.display()
+    )]
+    DefaultAdapter {
+        /// The `default_adapter` file.
+        file: PathBuf,
+        /// The name it holds.
+        name: String,
+        /// The folder that name points to.
+        dir: PathBuf,
+    },
+    /// A dataset file, or a record in it, cannot be trained on.
+    #[error("{}: {message}", path.display())]
+    Dataset {
+        /// The dataset (or `grounding.json`) file.
+        path: PathBuf,
+        /// What is wrong, naming the record or image at fault.
+        message: String,
+    },
+    /// The training loss stopped being a finite number.
+    #[error("the loss became {loss} at step {step}; lower the learning rate (now {peak_lr}) and resume from the last checkpoint")]
+    Diverged {
+        /// The step whose loss is not finite.
+        step: usize,
+        /// The loss.
+        loss: f32,
+        /// The schedule's peak learning rate.
+        peak_lr: f64,
+    },
+    /// A checkpoint's `run_data.json` records other data than the run was given.
+    #[error("{message}")]
+    OtherData {
+        /// The checkpoint folder.
+        checkpoint: PathBuf,
+        /// What differs, naming the checkpoint and both data sets.
+        message: String,
+    },
+    /// A training run's output folder holds files and was not to be resumed or overwritten.
+    #[error("the output folder {} is not empty; resume its run, overwrite it, or choose another folder", out.display())]
+    OutputOccupied {
+        /// The output folder.
+        out: PathBuf,
+    },
+    /// A run to resume has no checkpoint in its output folder.
+    #[error("{} holds no checkpoint to resume (checkpoints/last)", out.display())]
+    NoCheckpoint {
+        /// The output folder.
+        out: PathBuf,
+    },
+    /// An image file could not be opened or read.
+    #[error("cannot read image {}: {source}", path.display())]
+    ImageUnreadable {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// An image file has no bytes.
+    #[error("image {} is an empty file", path.display())]
+    ImageEmpty {
+        /// The file.
+        path: PathBuf,
+    },
+    /// An image file's bytes are not a format the crate decodes.
+    #[error("{} is not a PNG or JPEG image", path.display())]
+    ImageFormat {
+        /// The file.
+        path: PathBuf,
+    },
+    /// An image header claims a size beyond [`crate::MAX_IMAGE_SIDE_PX`].
+    #[error("image {} claims to be {width}x{height} pixels; the limit is {} on each side", path.display(), crate::MAX_IMAGE_SIDE_PX)]
+    ImageTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Claimed width in pixels.
+        width: u32,
+        /// Claimed height in pixels.
+        height: u32,
+    },
+    /// An image header or its pixel data is broken (a truncated file, say).
+    #[error("image {} cannot be decoded ({message}); is the file truncated or corrupt?", path.display())]
+    ImageCorrupt {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's message.
+        message: String,
+    },
+    /// An operation on a named file or folder failed; `context` says which and what.
+    #[error("{context}: {source}")]
+    Context {
+        /// What was being done, naming the file or folder ("cannot load the model in DIR").
+        context: String,
+        /// Why it failed.
+        source: Box<ModelError>,
+    },
 }
 
 /// The crate's result type.
 pub type Result<T> = std::result::Result<T, ModelError>;
 
 impl ModelError {
+    /// This error with `context` before it (a sentence fragment naming the file or folder).
+    pub fn context(self, context: impl Into<String>) -> ModelError {
+        ModelError::Context {
+            context: context.into(),
+            source: Box::new(self),
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> ModelError {
         ModelError::Io {
             path: path.into(),

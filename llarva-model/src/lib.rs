@@ -31,6 +31,13 @@
 //! regression head, pre-trains the encoder on trace points ([`Llarva::init_vision_tower`]
 //! starts a model from it) and is the image-only behaviour-cloning baseline.
 //!
+//! # Opening a model folder and training
+//! [`ModelFolder::open`] opens a folder the way the `llarva` binary does: the default (or a
+//! named, or no) adapter with its normalisation, and the [`PromptSpec`] (h, n, trace) the
+//! instruction should follow. [`LlarvaTraining`] is a whole pre-training or fine-tuning run
+//! (validation split by whole episodes, the one shuffle [`batch_indices`], checkpoints and
+//! resume, logs), built on [`TrainingRun`], which trains any [`RunModel`].
+//!
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]
 
@@ -38,15 +45,18 @@ pub mod bench;
 mod checkpoint;
 mod config;
 mod error;
+mod folder;
 pub mod fused;
 mod fused_layer;
 mod gguf;
 mod image_bc;
+mod image_file;
 mod layers;
 mod llama;
 mod lora;
 mod model;
 mod preprocess;
+mod run;
 mod softmax;
 mod stats;
 mod store;
@@ -57,9 +67,14 @@ mod vision;
 pub use checkpoint::{read_safetensors, write_atomic, AdapterConfig, PEFT_PREFIX};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
+pub use folder::{
+    load_with_adapter, resolve_adapter, AdapterChoice, ModelFolder, PromptSpec,
+    DEFAULT_ADAPTER_FILE, NORMALIZATION_FILE, NO_ADAPTER, PROMPT_SPEC_FILE,
+};
 pub use fused::Kernels;
 pub use gguf::read_gguf_llama;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
+pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX};
 pub use layers::{Activation, LayerNorm, RmsNorm};
 pub use llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
 pub use lora::{Linear, LoraAdapter, LoraConfig, Mode};
@@ -68,11 +83,17 @@ pub use model::{
     VISION_TOWER,
 };
 pub use preprocess::{expand_to_square, preprocess, Augment};
+pub use run::{
+    append_json_line, episode_key, extend_stats, grounding_step, grounding_steps, named_config,
+    read_grounding_items, read_items, read_points, split_by_episode, validation_loss,
+    GroundingItem, LlarvaStart, LlarvaTraining, LogPoint, RunConfig, RunData, RunEvent, RunModel,
+    RunOutcome, TrainingItem, TrainingRun, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
+};
 pub use softmax::scaled_softmax;
 pub use stats::{Moments, NormStats, RobotStats};
 pub use store::{ParamStore, SplitMix64};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };
-pub use train::{LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 pub use vision::{Projector, VisionTransformer};

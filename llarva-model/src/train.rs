@@ -292,6 +292,33 @@ impl AdamW {
     }
 }
 
+/// The indices of the examples of step `step` among `len`, `batch_size` at a time: every
+/// epoch is a fresh seeded permutation of all `len`, cut into batches, so each example comes
+/// once per epoch (the last batch of an epoch may be smaller). The one shuffle of the crate:
+/// [`Trainer::fit`] and [`crate::TrainingRun`] both draw their batches from it.
+///
+/// ```
+/// let mut seen: Vec<usize> = (0..3).flat_map(|s| llarva_model::batch_indices(10, 4, 7, s)).collect();
+/// seen.sort();
+/// assert_eq!(seen, (0..10).collect::<Vec<_>>());
+/// ```
+pub fn batch_indices(len: usize, batch_size: usize, seed: u64, step: usize) -> Vec<usize> {
+    let batch_size = batch_size.max(1);
+    let per_epoch = len.div_ceil(batch_size).max(1);
+    let (epoch, index) = (step / per_epoch, step % per_epoch);
+    let mut order: Vec<usize> = (0..len).collect();
+    let mut rng = SplitMix64::new(seed ^ (epoch as u64).wrapping_mul(0x2545_F491));
+    for i in (1..order.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    order
+        .chunks(batch_size)
+        .nth(index)
+        .map(<[usize]>::to_vec)
+        .unwrap_or_default()
+}
+
 /// An optimizer over a model's trainable variables.
 ///
 /// ```no_run
@@ -489,21 +516,10 @@ impl Trainer {
         Ok((norm as f32, scale))
     }
 
-    /// The examples of step `step` under the seeded per-epoch shuffle.
-    fn batch_indices(&self, len: usize, step: usize) -> Vec<usize> {
-        let per_epoch = len.div_ceil(self.config.batch_size).max(1);
-        let (epoch, index) = (step / per_epoch, step % per_epoch);
-        let mut order: Vec<usize> = (0..len).collect();
-        let mut rng = SplitMix64::new(self.config.seed ^ (epoch as u64).wrapping_mul(0x2545_F491));
-        for i in (1..order.len()).rev() {
-            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-            order.swap(i, j);
-        }
-        order
-            .chunks(self.config.batch_size)
-            .nth(index)
-            .map(<[usize]>::to_vec)
-            .unwrap_or_default()
+    /// The examples of step `step` under the seeded per-epoch shuffle ([`batch_indices`]
+    /// with the config's batch size and seed).
+    pub fn batch_indices(&self, len: usize, step: usize) -> Vec<usize> {
+        batch_indices(len, self.config.batch_size, self.config.seed, step)
     }
 
     /// Trains until `epochs` passes over `examples` are done (continuing from the trainer's
@@ -641,5 +657,27 @@ impl Trainer {
             }
         }
         Ok(trainer)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batches_cover_each_epoch_once() {
+        for (len, batch) in [(10usize, 4usize), (12, 3), (1, 8), (7, 7)] {
+            let per_epoch = len.div_ceil(batch);
+            for epoch in 0..3 {
+                let mut seen: Vec<usize> = (epoch * per_epoch..(epoch + 1) * per_epoch)
+                    .flat_map(|s| batch_indices(len, batch, 7, s))
+                    .collect();
+                seen.sort();
+                assert_eq!(seen, (0..len).collect::<Vec<_>>(), "{len} by {batch}");
+            }
+        }
+        assert_ne!(batch_indices(10, 4, 7, 0), batch_indices(10, 4, 7, 3));
+        assert_eq!(batch_indices(10, 4, 7, 5), batch_indices(10, 4, 7, 5));
+        assert_ne!(batch_indices(40, 4, 7, 0), batch_indices(40, 4, 8, 0));
     }
 }

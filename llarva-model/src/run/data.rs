@@ -1,0 +1,226 @@
+//! Reading what a training run learns from: the records of LLaVA datasets (as `llarva demos`
+//! writes them) and the grounding questions of `grounding.json` files, with each record's
+//! episode for the validation split.
+//!
+//! Only the paths and texts are read here; images are decoded batch by batch when their
+//! step comes ([`crate::read_rgb`]), so a data set of any size trains in constant memory.
+
+use std::path::{Path, PathBuf};
+
+use llarva_prompt::{read_dataset, Instruction, Point, Response};
+use serde::Deserialize;
+
+use crate::error::{ModelError, Result};
+
+/// One training record, its image decoded when its batch comes.
+#[derive(Debug, Clone)]
+pub struct TrainingItem {
+    /// The camera image.
+    pub image: PathBuf,
+    /// The record's episode ([`episode_key`]), for the validation split.
+    pub episode: String,
+    /// The question.
+    pub instruction: Instruction,
+    /// The answer to learn.
+    pub response: Response,
+}
+
+/// One named object seen in one frame of a `grounding.json`: the example of a grounding
+/// question ("where is the purple sphere in the image?").
+#[derive(Debug, Clone)]
+pub struct GroundingItem {
+    /// The frame.
+    pub image: PathBuf,
+    /// The frame's episode, for the validation split ([`episode_key`]).
+    pub episode: String,
+    /// The object's name.
+    pub object: String,
+    /// Where it is seen, floored to whole pixels (labels are centres of visible pixels).
+    pub at: Point,
+}
+
+/// The key that groups a dataset's records by episode for the validation split: records of one
+/// episode share their image's grandparent folder (`episodes/<task>/<seed>/front_rgb/<frame>.png`).
+///
+/// ```
+/// use std::path::Path;
+/// let a = llarva_model::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/0.png");
+/// let b = llarva_model::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/9.png");
+/// assert_eq!(a, b);
+/// ```
+pub fn episode_key(dataset: &Path, image: &str) -> String {
+    Path::new(image)
+        .parent()
+        .and_then(Path::parent)
+        .map(|p| format!("{}:{}", dataset.display(), p.display()))
+        .unwrap_or_else(|| format!("{}:{image}", dataset.display()))
+}
+
+/// The folder of the episode a frame belongs to (`.../<task>/<seed>` above `front_rgb/`).
+pub(crate) fn episode_dir(image: &Path) -> Option<&Path> {
+    image.parent()?.parent()
+}
+
+/// Reads every dataset (images relative to each file's folder); records without an answer
+/// are skipped.
+///
+/// # Errors
+/// [`ModelError::Dataset`] naming the file and the first bad record or missing image;
+/// [`ModelError::Context`] for a file that cannot be read; [`ModelError::Data`] when no
+/// record has an answer.
+pub fn read_items(paths: &[PathBuf]) -> Result<Vec<TrainingItem>> {
+    let mut items = Vec::new();
+    for path in paths {
+        let records = read_dataset(path).map_err(|e| {
+            ModelError::from(e).context(format!("cannot read the dataset {}", path.display()))
+        })?;
+        let root = path.parent().unwrap_or(Path::new("."));
+        let fault = |message: String| ModelError::Dataset {
+            path: path.clone(),
+            message,
+        };
+        let mut failures = 0usize;
+        let mut first_failure = None;
+        for record in records {
+            match record {
+                Ok(sample) => {
+                    let Some(response) = sample.response else {
+                        continue;
+                    };
+                    let Some(relative) = sample.image else {
+                        return Err(fault(format!(
+                            "record {} has no image; training needs one per record",
+                            sample.id
+                        )));
+                    };
+                    let image = root.join(&relative);
+                    if !image.is_file() {
+                        return Err(fault(format!(
+                            "record {} names the image {}, which does not exist",
+                            sample.id,
+                            image.display()
+                        )));
+                    }
+                    items.push(TrainingItem {
+                        episode: episode_key(path, &relative),
+                        image,
+                        instruction: sample.instruction,
+                        response,
+                    });
+                }
+                Err(err) => {
+                    failures += 1;
+                    first_failure.get_or_insert(err);
+                }
+            }
+        }
+        if let Some(err) = first_failure {
+            return Err(fault(format!(
+                "{failures} record(s) do not parse, the first: {err} (run `llarva data check {}`)",
+                path.display()
+            )));
+        }
+    }
+    if items.is_empty() {
+        return Err(ModelError::Data(
+            "the datasets hold no record with an answer to train on".into(),
+        ));
+    }
+    Ok(items)
+}
+
+/// A frame's entry in `grounding.json`, as far as training reads it.
+#[derive(Debug, Deserialize)]
+struct GroundingFrame {
+    image: String,
+    objects: Vec<SeenObject>,
+}
+
+/// A named object of a frame: where the centre of its visible pixels is, and how many.
+#[derive(Debug, Deserialize)]
+struct SeenObject {
+    name: String,
+    x: f64,
+    y: f64,
+    pixels: u32,
+}
+
+/// The objects of `grounding.json` files (as `llarva demos` writes them) seen by at least
+/// `min_pixels` pixels, one item each.
+///
+/// # Errors
+/// A file that does not read or parse, or a frame that does not exist, named; no object at
+/// all ([`ModelError::Data`]).
+pub fn read_grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<GroundingItem>> {
+    let mut items = Vec::new();
+    for path in paths {
+        let root = path.parent().unwrap_or(Path::new("."));
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            ModelError::io(path, e).context(format!("cannot read {}", path.display()))
+        })?;
+        let frames: Vec<GroundingFrame> =
+            serde_json::from_str(&text).map_err(|e| ModelError::Dataset {
+                path: path.clone(),
+                message: format!("not a grounding.json of `llarva demos` ({e})"),
+            })?;
+        for frame in frames {
+            let image = root.join(&frame.image);
+            if !image.is_file() {
+                return Err(ModelError::Dataset {
+                    path: path.clone(),
+                    message: format!("the frame {} does not exist", image.display()),
+                });
+            }
+            let episode = episode_key(path, &frame.image);
+            for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
+                items.push(GroundingItem {
+                    image: image.clone(),
+                    episode: episode.clone(),
+                    object: object.name.clone(),
+                    at: Point {
+                        x: object.x.floor() as i32,
+                        y: object.y.floor() as i32,
+                    },
+                });
+            }
+        }
+    }
+    if items.is_empty() {
+        return Err(ModelError::Data(format!(
+            "the grounding files name no object seen by {min_pixels} pixels or more"
+        )));
+    }
+    Ok(items)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grounding_files_give_one_item_per_object_seen_enough() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let frame = dir.path().join("reach/0/front_rgb/0.png");
+        std::fs::create_dir_all(frame.parent().unwrap_or(dir.path()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        image::RgbImage::new(4, 4)
+            .save(&frame)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let file = dir.path().join("grounding.json");
+        let text = r#"[{"image": "reach/0/front_rgb/0.png", "objects": [
+            {"name": "red sphere", "x": 2.7, "y": 1.2, "pixels": 9},
+            {"name": "tiny cube", "x": 0.5, "y": 0.5, "pixels": 1}]}]"#;
+        std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
+        let items =
+            read_grounding_items(std::slice::from_ref(&file), 4).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(items.len(), 1);
+        assert_eq!(
+            (items[0].object.as_str(), items[0].at),
+            ("red sphere", Point { x: 2, y: 1 })
+        );
+        let none = read_grounding_items(&[file], 100)
+            .err()
+            .map(|e| e.to_string());
+        assert!(none.is_some_and(|m| m.contains("100 pixels")));
+    }
+}

@@ -1,0 +1,586 @@
+//! A training run as the `llarva` commands make one: datasets read into items, a validation
+//! split by whole episodes, batches from the one seeded shuffle ([`crate::batch_indices`]),
+//! images decoded batch by batch, an optional share of grounding steps, a validation loss
+//! and a checkpoint every N steps, JSON Lines logs, and a resume that continues the same loss
+//! curve and refuses other data.
+//!
+//! [`TrainingRun::run`] is the loop for any [`RunModel`] (the LLARVA model and
+//! [`crate::ImageBc`]); [`LlarvaTraining`] is the whole of step 1 (pre-training) or step 2
+//! (LoRA fine-tuning): it builds or resumes the model, runs, and saves the model or adapter
+//! with its normalisation and [`crate::PromptSpec`].
+//!
+//! It shows no progress and prints nothing: callers get [`RunEvent`]s through a callback,
+//! and draw the loss curve from the logs themselves.
+
+mod data;
+mod llarva;
+mod logs;
+mod split;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use image::RgbImage;
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::error::{ModelError, Result};
+use crate::image_file::read_rgb;
+use crate::stats::NormStats;
+use crate::train::{batch_indices, LrSchedule, StepReport, Trainable, Trainer};
+
+pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
+pub use llarva::{LlarvaStart, LlarvaTraining};
+pub use logs::{
+    append_json_line, read_points, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
+};
+pub use split::split_by_episode;
+
+/// The settings of one training run, as `llarva pretrain`, `fine-tune` and `image-bc` take
+/// them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunConfig {
+    /// Dataset files (LLaVA JSON or JSON Lines); images are read relative to each file's
+    /// folder.
+    pub datasets: Vec<PathBuf>,
+    /// The output folder.
+    pub out: PathBuf,
+    /// Passes over the training records.
+    pub epochs: usize,
+    /// Stop after this many optimizer steps in all (instead of the epochs' count).
+    pub max_steps: Option<usize>,
+    /// Peak learning rate (default: the model's, see [`LlarvaStart::default_lr`]).
+    pub lr: Option<f64>,
+    /// Records per optimizer step.
+    pub batch_size: usize,
+    /// Warmup steps (default: 5% of the steps).
+    pub warmup: Option<usize>,
+    /// Seed of the initialisation, the split, the shuffle, augmentation and dropout.
+    pub seed: u64,
+    /// Write a checkpoint (and compute the validation loss) every this many steps.
+    pub checkpoint_every: usize,
+    /// Share of the episodes held out for the validation loss (0 turns it off).
+    pub val_fraction: f64,
+    /// Validation records used at each evaluation, spread over the held-out episodes.
+    pub val_records: usize,
+    /// Augment the images (brightness and contrast jitter).
+    pub augment: bool,
+    /// Stop after this many steps of this invocation, leaving a checkpoint to resume from.
+    pub stop_after: Option<usize>,
+    /// Continue the run whose checkpoint is in [`RunConfig::checkpoint_dir`].
+    pub resume: bool,
+    /// Replace what `out` holds.
+    pub overwrite: bool,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            datasets: Vec::new(),
+            out: PathBuf::from("run"),
+            epochs: 3,
+            max_steps: None,
+            lr: None,
+            batch_size: 8,
+            warmup: None,
+            seed: 0,
+            checkpoint_every: 200,
+            val_fraction: 0.05,
+            val_records: 64,
+            augment: true,
+            stop_after: None,
+            resume: false,
+            overwrite: false,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Checks the values that have a range.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the value.
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 {
+            return Err(ModelError::Config("batch_size must be at least 1".into()));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(ModelError::Config(
+                "checkpoint_every must be at least 1".into(),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(ModelError::Config(format!(
+                "val_fraction {} must be in [0, 1)",
+                self.val_fraction
+            )));
+        }
+        Ok(())
+    }
+
+    /// Where the latest checkpoint is kept: `OUT/checkpoints/last`.
+    pub fn checkpoint_dir(&self) -> PathBuf {
+        self.out.join("checkpoints/last")
+    }
+
+    /// Prepares the output folder: refuses to clobber a previous run unless
+    /// [`RunConfig::overwrite`] (then removes its checkpoints, logs and curve), and checks
+    /// that a resumed run has a checkpoint.
+    ///
+    /// # Errors
+    /// [`ModelError::OutputOccupied`], [`ModelError::NoCheckpoint`]; [`ModelError::Io`].
+    pub fn prepare_out(&self) -> Result<()> {
+        let out = &self.out;
+        if self.resume {
+            if !self.checkpoint_dir().is_dir() {
+                return Err(ModelError::NoCheckpoint { out: out.clone() });
+            }
+            return Ok(());
+        }
+        let occupied = out
+            .read_dir()
+            .map(|mut entries| entries.next().is_some())
+            .unwrap_or(false);
+        if occupied {
+            if !self.overwrite {
+                return Err(ModelError::OutputOccupied { out: out.clone() });
+            }
+            for name in ["checkpoints", TRAIN_LOG, VAL_LOG, "loss_curve.png"] {
+                let path = out.join(name);
+                if path.is_dir() {
+                    std::fs::remove_dir_all(&path).map_err(|e| ModelError::io(&path, e))?;
+                } else if path.exists() {
+                    std::fs::remove_file(&path).map_err(|e| ModelError::io(&path, e))?;
+                }
+            }
+        }
+        std::fs::create_dir_all(out).map_err(|e| ModelError::io(out, e))
+    }
+
+    /// The steps of a fresh run on `train_records` records: `max_steps`, else the epochs'
+    /// count, at least 1.
+    pub fn total_steps(&self, train_records: usize) -> usize {
+        self.max_steps
+            .unwrap_or(self.epochs * train_records.div_ceil(self.batch_size.max(1)))
+            .max(1)
+    }
+
+    /// The schedule of a fresh run of `total` steps: `lr` (else `default_peak`), warmup as
+    /// given (else 5% of the steps), cosine decay to a tenth.
+    pub fn schedule(&self, total: usize, default_peak: f64) -> LrSchedule {
+        LrSchedule {
+            peak: self.lr.unwrap_or(default_peak),
+            warmup_steps: self.warmup.unwrap_or(total / 20).clamp(1, total),
+            total_steps: total,
+            min_ratio: 0.1,
+        }
+    }
+}
+
+/// The configuration a name gives: `tiny` (llarva-tiny, the default model), `micro`
+/// (seconds to train, for smoke tests), a preset name, or a `config.json` file.
+///
+/// # Errors
+/// [`ModelError::Context`] naming the file or name.
+pub fn named_config(name: &str) -> Result<Config> {
+    let preset = match name {
+        "tiny" => "llarva-tiny",
+        "micro" => "llarva-micro",
+        other => other,
+    };
+    if Path::new(preset).is_file() {
+        return Config::from_file(preset).map_err(|e| e.context(preset.to_string()));
+    }
+    Config::preset(preset).map_err(|e| e.context(format!("{name:?}: not a preset or a file")))
+}
+
+/// `known` statistics, with those of the pairs of robot and control mode in `items` that it
+/// lacks (fine-tuning on a robot the base never saw).
+pub fn extend_stats(known: Option<&NormStats>, items: &[TrainingItem]) -> NormStats {
+    let fresh = NormStats::from_samples(items.iter().map(|i| (&i.instruction, &i.response)));
+    let mut stats = known.cloned().unwrap_or_default();
+    for (key, value) in fresh.robots {
+        stats.robots.entry(key).or_insert(value);
+    }
+    stats
+}
+
+/// A model that a [`TrainingRun`] trains: it makes its examples from dataset items, with the
+/// item's image decoded.
+pub trait RunModel: Trainable {
+    /// The example of a dataset record.
+    ///
+    /// # Errors
+    /// When the record does not fit the model.
+    fn example_of_record(&self, item: &TrainingItem, image: RgbImage) -> Result<Self::Example>;
+
+    /// The example of a grounding question (by default, the model cannot learn one).
+    ///
+    /// # Errors
+    /// [`ModelError::Data`] by default.
+    fn example_of_grounding(
+        &self,
+        _item: &GroundingItem,
+        _image: RgbImage,
+    ) -> Result<Self::Example> {
+        Err(ModelError::Data(
+            "this model does not train on grounding questions".into(),
+        ))
+    }
+}
+
+fn record_examples<M: RunModel>(model: &M, items: &[&TrainingItem]) -> Result<Vec<M::Example>> {
+    items
+        .iter()
+        .map(|item| {
+            let image = read_rgb(&item.image)?;
+            model.example_of_record(item, image).map_err(|e| {
+                e.context(format!(
+                    "cannot make a training example of {}",
+                    item.image.display()
+                ))
+            })
+        })
+        .collect()
+}
+
+fn grounding_examples<M: RunModel>(model: &M, items: &[&GroundingItem]) -> Result<Vec<M::Example>> {
+    items
+        .iter()
+        .map(|item| {
+            let image = read_rgb(&item.image)?;
+            model.example_of_grounding(item, image).map_err(|e| {
+                e.context(format!(
+                    "cannot make a grounding example of {}",
+                    item.image.display()
+                ))
+            })
+        })
+        .collect()
+}
+
+/// Mean loss over at most `limit` validation records, spread over the held-out episodes
+/// rather than the first episode's, in batches of `batch`; `None` with no records.
+///
+/// # Errors
+/// As the model's examples and loss.
+pub fn validation_loss<M: RunModel>(
+    model: &M,
+    val: &[TrainingItem],
+    limit: usize,
+    batch: usize,
+) -> Result<Option<f32>> {
+    if val.is_empty() || limit == 0 {
+        return Ok(None);
+    }
+    let stride = (val.len() / limit).max(1);
+    let chosen: Vec<&TrainingItem> = val.iter().step_by(stride).take(limit).collect();
+    let (mut sum, mut count) = (0f64, 0usize);
+    for chunk in chosen.chunks(batch.max(1)) {
+        let examples = record_examples(model, chunk)?;
+        let loss = Trainable::loss(model, &examples)?.to_scalar::<f32>()?;
+        sum += f64::from(loss) * chunk.len() as f64;
+        count += chunk.len();
+    }
+    Ok(Some((sum / count as f64) as f32))
+}
+
+/// Mixed into the seed of the grounding batches' shuffle.
+const GROUNDING_SEED: u64 = 0x6772_6f75_6e64;
+
+/// How many of the steps before `step` were grounding steps, with `share` of them spread
+/// evenly.
+pub fn grounding_steps(step: usize, share: f64) -> usize {
+    (step as f64 * share).floor() as usize
+}
+
+/// `Some(k)` when step `step` is the `k`-th grounding step (the share of them spread evenly),
+/// `None` when it trains on records.
+pub fn grounding_step(step: usize, share: f64) -> Option<usize> {
+    let k = grounding_steps(step, share);
+    (share > 0.0 && grounding_steps(step + 1, share) > k).then_some(k)
+}
+
+/// What a run reports as it goes, for a progress display.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RunEvent {
+    /// Before the first step of this invocation.
+    Started {
+        /// The step it starts from (above 0 when resumed).
+        first_step: usize,
+        /// The step it ends at.
+        total_steps: usize,
+    },
+    /// An optimizer step is done.
+    Step(StepReport),
+    /// A validation loss after `step` steps.
+    Validation {
+        /// Steps done.
+        step: usize,
+        /// The mean loss over the validation records.
+        loss: f32,
+    },
+}
+
+/// What a run did (serialised, it is the record a run summary holds).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunOutcome {
+    /// Records trained on.
+    pub train_records: usize,
+    /// Grounding questions co-trained on.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub grounding_records: usize,
+    /// Records held out.
+    pub val_records: usize,
+    /// Numbers the optimizer updates.
+    pub trainable_parameters: usize,
+    /// Steps done at the end.
+    pub steps: usize,
+    /// Records per step.
+    pub batch_size: usize,
+    /// The schedule's peak learning rate.
+    pub peak_lr: f64,
+    /// The loss of the last step taken.
+    pub final_train_loss: Option<f32>,
+    /// The last validation loss.
+    pub final_val_loss: Option<f32>,
+    /// Seconds this invocation trained.
+    pub wall_time_s: f64,
+    /// Training records per second of this invocation.
+    pub samples_per_s: f64,
+    /// The step a resumed run continued from.
+    pub resumed_from_step: Option<usize>,
+    /// The step this invocation started from.
+    #[serde(skip)]
+    pub first_step: usize,
+    /// The run's total steps.
+    #[serde(skip)]
+    pub total_steps: usize,
+    /// Whether it stopped at [`RunConfig::stop_after`], leaving a checkpoint and nothing
+    /// else.
+    #[serde(skip)]
+    pub stopped_early: bool,
+}
+
+fn is_zero(count: &usize) -> bool {
+    *count == 0
+}
+
+/// One run's data and settings; [`TrainingRun::run`] trains on them.
+#[derive(Debug, Clone)]
+pub struct TrainingRun<'a> {
+    /// The settings.
+    pub config: &'a RunConfig,
+    /// The records trained on.
+    pub train: &'a [TrainingItem],
+    /// The held-out records.
+    pub val: &'a [TrainingItem],
+    /// Grounding questions co-trained on (none for most runs).
+    pub grounding: &'a [GroundingItem],
+    /// The share of steps whose batch is grounding questions, in (0, 1) when there are any.
+    pub grounding_share: f64,
+    /// Compute the validation loss also when stopping at [`RunConfig::stop_after`].
+    pub validate_at_stop: bool,
+}
+
+impl TrainingRun<'_> {
+    /// What the checkpoints record of the data, to refuse a resume on other data.
+    pub fn run_data(&self) -> RunData {
+        RunData {
+            datasets: self.config.datasets.clone(),
+            train_records: self.train.len(),
+            val_records: self.val.len(),
+            grounding_records: self.grounding.len(),
+        }
+    }
+
+    /// Trains `model` with `trainer` from its step to the schedule's end (or
+    /// [`RunConfig::stop_after`] steps), telling `observe` of each step and validation.
+    /// Every [`RunConfig::checkpoint_every`] steps and at the end: the validation loss
+    /// (appended to `val_log.jsonl`) and a checkpoint with its [`RunData`].
+    ///
+    /// # Errors
+    /// [`ModelError::Diverged`] when the loss is not finite; [`ModelError::Context`] naming
+    /// the step or image at fault; as the checkpoint.
+    pub fn run<M: RunModel>(
+        &self,
+        trainer: &mut Trainer,
+        model: &M,
+        observe: &mut dyn FnMut(&RunEvent),
+    ) -> Result<RunOutcome> {
+        let config = self.config;
+        let total = trainer.config().schedule.total_steps;
+        let (batch_size, seed) = (trainer.config().batch_size, trainer.config().seed);
+        let peak_lr = trainer.config().schedule.peak;
+        let share = if self.grounding.is_empty() {
+            0.0
+        } else {
+            self.grounding_share
+        };
+        let data = self.run_data();
+        let (ckpt, val_log) = (config.checkpoint_dir(), config.out.join(VAL_LOG));
+        let first_step = trainer.steps();
+        tracing::info!(
+            train = self.train.len(),
+            val = self.val.len(),
+            total,
+            trainable = trainer.parameter_count(),
+            "training"
+        );
+        observe(&RunEvent::Started {
+            first_step,
+            total_steps: total,
+        });
+        let started = Instant::now();
+        let mut outcome = RunOutcome {
+            train_records: self.train.len(),
+            val_records: self.val.len(),
+            grounding_records: self.grounding.len(),
+            trainable_parameters: trainer.parameter_count(),
+            first_step,
+            steps: first_step,
+            total_steps: total,
+            batch_size,
+            peak_lr,
+            final_train_loss: None,
+            final_val_loss: None,
+            wall_time_s: 0.0,
+            samples_per_s: 0.0,
+            resumed_from_step: config.resume.then_some(first_step),
+            stopped_early: false,
+        };
+        while trainer.steps() < total {
+            let step = trainer.steps();
+            let batch = match grounding_step(step, share) {
+                Some(index) => {
+                    let chosen: Vec<&GroundingItem> = batch_indices(
+                        self.grounding.len(),
+                        batch_size,
+                        seed ^ GROUNDING_SEED,
+                        index,
+                    )
+                    .into_iter()
+                    .map(|i| &self.grounding[i])
+                    .collect();
+                    grounding_examples(model, &chosen)?
+                }
+                None => {
+                    let record_step = step - grounding_steps(step, share);
+                    let chosen: Vec<&TrainingItem> =
+                        batch_indices(self.train.len(), batch_size, seed, record_step)
+                            .into_iter()
+                            .map(|i| &self.train[i])
+                            .collect();
+                    record_examples(model, &chosen)?
+                }
+            };
+            let report = trainer
+                .step(model, &batch)
+                .map_err(|e| e.context(format!("training step {step}")))?;
+            if !report.loss.is_finite() {
+                return Err(ModelError::Diverged {
+                    step,
+                    loss: report.loss,
+                    peak_lr,
+                });
+            }
+            outcome.final_train_loss = Some(report.loss);
+            observe(&RunEvent::Step(report));
+            let done = trainer.steps();
+            let stop = config.stop_after == Some(done - first_step) && done < total;
+            if done % config.checkpoint_every == 0
+                || done == total
+                || (stop && self.validate_at_stop)
+            {
+                if let Some(loss) =
+                    validation_loss(model, self.val, config.val_records, batch_size)?
+                {
+                    append_json_line(&val_log, &LogPoint { step: done, loss })?;
+                    outcome.final_val_loss = Some(loss);
+                    observe(&RunEvent::Validation { step: done, loss });
+                }
+                data.save_checkpoint(trainer, model, &ckpt)?;
+            } else if stop {
+                data.save_checkpoint(trainer, model, &ckpt)?;
+            }
+            if stop {
+                outcome.stopped_early = true;
+                break;
+            }
+        }
+        outcome.steps = trainer.steps();
+        outcome.wall_time_s = started.elapsed().as_secs_f64();
+        outcome.samples_per_s =
+            ((outcome.steps - first_step) * batch_size) as f64 / outcome.wall_time_s.max(1e-9);
+        Ok(outcome)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grounding_steps_are_spread_evenly_and_numbered() {
+        let steps: Vec<Option<usize>> = (0..8).map(|s| grounding_step(s, 0.5)).collect();
+        assert_eq!(
+            steps,
+            [None, Some(0), None, Some(1), None, Some(2), None, Some(3)]
+        );
+        let quarter: Vec<usize> = (0..12)
+            .filter(|s| grounding_step(*s, 0.25).is_some())
+            .collect();
+        assert_eq!(quarter, [3, 7, 11]);
+        // Record steps are numbered without gaps between the grounding ones.
+        let records: Vec<usize> = (0..12)
+            .filter(|s| grounding_step(*s, 0.25).is_none())
+            .map(|s| s - grounding_steps(s, 0.25))
+            .collect();
+        assert_eq!(records, (0..9).collect::<Vec<_>>());
+        assert!((0..10).all(|s| grounding_step(s, 0.0).is_none()));
+    }
+
+    #[test]
+    fn the_output_folder_is_not_clobbered_unless_asked() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let out = dir.path().join("out");
+        let config = RunConfig {
+            out: out.clone(),
+            ..RunConfig::default()
+        };
+        assert!(config.prepare_out().is_ok());
+        std::fs::write(out.join(TRAIN_LOG), "{}").unwrap_or_else(|e| panic!("{e}"));
+        let refused = config.prepare_out().err().map(|e| e.to_string());
+        assert!(refused.is_some_and(|m| m.contains("not empty")));
+        let overwrite = RunConfig {
+            overwrite: true,
+            ..config.clone()
+        };
+        assert!(overwrite.prepare_out().is_ok());
+        assert!(!out.join(TRAIN_LOG).exists());
+        let resume = RunConfig {
+            resume: true,
+            ..config
+        };
+        assert!(resume.prepare_out().is_err(), "no checkpoint to resume");
+    }
+
+    #[test]
+    fn the_schedule_defaults_follow_the_run() {
+        let config = RunConfig {
+            batch_size: 4,
+            epochs: 2,
+            ..RunConfig::default()
+        };
+        assert_eq!(config.total_steps(10), 6);
+        assert_eq!(config.total_steps(0), 1);
+        let schedule = config.schedule(100, 1e-3);
+        assert_eq!((schedule.peak, schedule.warmup_steps), (1e-3, 5));
+        assert!(RunConfig {
+            val_fraction: 1.0,
+            ..RunConfig::default()
+        }
+        .validate()
+        .is_err());
+    }
+}
