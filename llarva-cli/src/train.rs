@@ -202,6 +202,9 @@ pub(crate) fn cli_error(err: ModelError) -> anyhow::Error {
         } => anyhow::anyhow!(
             "the loss became {loss} at step {step}; lower --lr (now {peak_lr}) and --resume from the last checkpoint"
         ),
+        ModelError::VisionInit { path, source } => {
+            anyhow::Error::from(*source).context(format!("--vision-init {}", path.display()))
+        }
         other => other.into(),
     }
 }

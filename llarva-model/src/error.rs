@@ -174,6 +174,14 @@ pub enum ModelError {
         /// The decoder's message.
         message: String,
     },
+    /// The encoder a run was to start its vision tower from does not load or fit.
+    #[error("cannot start the vision tower from {}: {source}", path.display())]
+    VisionInit {
+        /// The encoder's weights file.
+        path: PathBuf,
+        /// Why it failed.
+        source: Box<ModelError>,
+    },
     /// An operation on a named file or folder failed; `context` says which and what.
     #[error("{context}: {source}")]
     Context {

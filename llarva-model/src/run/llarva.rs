@@ -110,8 +110,9 @@ impl LlarvaTraining {
     /// # Errors
     /// As [`RunConfig::prepare_out`], [`read_items`], [`read_grounding_items`] and
     /// [`TrainingRun::run`]; [`ModelError::Config`] for a grounding share outside (0, 1) or a
-    /// base that holds an adapter already; [`ModelError::Context`] naming the base, vision
-    /// encoder or checkpoint that does not load.
+    /// base that holds an adapter already; [`ModelError::VisionInit`] for a vision encoder that
+    /// does not load or fit; [`ModelError::Context`] naming the base or checkpoint that does not
+    /// load.
     pub fn run(&self, device: &Device, observe: &mut dyn FnMut(&RunEvent)) -> Result<RunOutcome> {
         let config = &self.config;
         config.validate()?;
@@ -238,8 +239,10 @@ impl LlarvaTraining {
                     } else {
                         path.clone()
                     };
-                    let context =
-                        |e: ModelError| e.context(format!("the vision encoder {}", file.display()));
+                    let context = |e: ModelError| ModelError::VisionInit {
+                        path: file.clone(),
+                        source: Box::new(e),
+                    };
                     let tensors = read_safetensors(&file, device).map_err(context)?;
                     let copied = model.init_vision_tower(&tensors).map_err(context)?;
                     tracing::info!(copied, from = %file.display(), "vision tower initialised");
