@@ -112,6 +112,19 @@ fn pretrain_then_a_stopped_and_resumed_fine_tune_continue_the_same_curve() {
         .iter()
         .any(|e| matches!(e, RunEvent::Validation { step: 2, .. })));
 
+    // Step 1 stopped after 3 steps and resumed.
+    let pre = dir.path().join("pre");
+    let mut first = training(&data, &pre);
+    first.config.stop_after = Some(3);
+    assert!(first.run(&device, &mut |_| {}).unwrap().stopped_early);
+    let mut rest = training(&data, &pre);
+    rest.config.resume = true;
+    rest.run(&device, &mut |_| {}).unwrap();
+    let (a, b) = (losses(&whole), losses(&pre));
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-4, "pretrain: {a:?} vs {b:?}");
+    }
+
     // Step 2 on that base, in one go and stopped after 3 steps then resumed.
     let fine_tune = |out: &Path| LlarvaTraining {
         start: LlarvaStart::FineTune {

@@ -262,7 +262,13 @@ impl LlarvaTraining {
                 base_model.with_new_adapter(lora.clone(), config.seed)?
             }
         };
-        model.set_stats(Some(extend_stats(model.stats(), train)));
+        // Through JSON and back, as a resumed run reads them from the checkpoint: serde_json
+        // may parse a number one unit in the last place off, which can change a rounded digit
+        // of a normalised value in the text, and a resumed run would then train on other tokens.
+        let stats = extend_stats(model.stats(), train);
+        let text = serde_json::to_string(&stats).map_err(|e| ModelError::Data(e.to_string()))?;
+        let stats = serde_json::from_str(&text).map_err(|e| ModelError::Data(e.to_string()))?;
+        model.set_stats(Some(stats));
         let total = config.total_steps(train.len());
         let trainer_config = TrainConfig {
             schedule: config.schedule(total, self.start.default_lr()),
