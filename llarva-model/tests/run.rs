@@ -1,6 +1,7 @@
-//! The training run of the library, as `llarva pretrain` and `fine-tune` make it: a fine-tuning
-//! run stopped and resumed gives the loss curve of an uninterrupted one, the folder it writes opens with
-//! [`ModelFolder::open`], and a resume on other data is refused.
+//! The training run of the library, as `llarva pretrain` and `fine-tune` make it: a
+//! pretrain and a fine-tune stopped and resumed give the loss curves of uninterrupted ones,
+//! the folders they write open with [`ModelFolder::open`], and a resume on other data is
+//! refused.
 #![allow(clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
@@ -91,7 +92,7 @@ fn losses(out: &Path) -> Vec<f64> {
 }
 
 #[test]
-fn pretrain_then_a_stopped_and_resumed_fine_tune_continue_the_same_curve() {
+fn stopped_and_resumed_runs_continue_the_same_curve() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 4);
     let device = candle_core::Device::Cpu;
