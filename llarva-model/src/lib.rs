@@ -40,6 +40,13 @@
 //! feature, `bench` measures this machine (it needs `candle-transformers`, a reference the
 //! library does not otherwise build).
 //!
+//! # Opening a model folder and training
+//! [`ModelFolder::open`] opens a folder the way the `llarva` binary does: the default (or a
+//! named, or no) adapter with its normalisation, and the [`PromptSpec`] (h, n, trace) the
+//! instruction should follow. [`run::LlarvaTraining`] is a whole pre-training or fine-tuning run
+//! (validation split by whole episodes, the one shuffle [`batch_indices`], checkpoints and
+//! resume, logs), built on [`run::TrainingRun`], which trains any [`run::RunModel`].
+//!
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]
 
@@ -48,16 +55,19 @@ pub mod bench;
 mod checkpoint;
 mod config;
 mod error;
+mod folder;
 mod fused;
 mod fused_layer;
 mod gguf;
 mod image_bc;
+mod image_file;
 pub mod internals;
 mod layers;
 mod llama;
 mod lora;
 mod model;
 mod preprocess;
+pub mod run;
 mod softmax;
 mod stats;
 mod store;
@@ -68,9 +78,14 @@ mod vision;
 pub use checkpoint::{read_safetensors, AdapterConfig};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
+pub use folder::{
+    load_with_adapter, resolve_adapter, AdapterChoice, ModelFolder, PromptSpec,
+    DEFAULT_ADAPTER_FILE, NORMALIZATION_FILE, NO_ADAPTER, PROMPT_SPEC_FILE,
+};
 pub use fused::Kernels;
 pub use fused_layer::DecodeThreads;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
+pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX};
 pub use layers::Activation;
 pub use lora::{LoraConfig, Mode};
 pub use model::{
@@ -83,7 +98,7 @@ pub use store::{ParamStore, SplitMix64};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };
-pub use train::{LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 
 // Kept at the root until the `llarva` binary names it `internals::write_atomic` (its data,
 // eval, plot, spec, train and image-bc commands call it); not part of the library's surface.
