@@ -1,29 +1,16 @@
 //! `llarva`: the LLARVA command line.
 //!
-//! A thin composition of the workspace's libraries: it parses arguments, calls them, and
-//! reports. It holds no grammar, physics or model code of its own beyond the adapters between
-//! the crates (simulated episodes to dataset records).
+//! A thin composition of the workspace's libraries: it parses arguments, calls them, shows
+//! progress and prints. The bridges between the libraries (a model as a policy, episodes as
+//! records) are this package's library, `llarva_cli`; the commands are in `cmd/`.
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-mod bench;
-mod data;
-mod dataset;
-mod demos;
-mod eval;
-mod image_bc;
-mod image_input;
-mod media;
-mod model_policy;
-mod models;
-mod output;
-mod plot;
-mod predict;
-mod sim_args;
-mod spec;
-mod train;
+mod cmd;
+
+use cmd::{bench, data, demos, eval, image_bc, predict, train};
 
 #[cfg(test)]
 mod tests {

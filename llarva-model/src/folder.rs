@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
-use llarva_prompt::{AnswerOrder, ControlMode, Instruction, Sample};
+use llarva_prompt::{AnswerOrder, ControlPhrase, Instruction, Sample};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::write_atomic;
@@ -150,14 +150,14 @@ pub fn load_with_adapter(
 ///
 /// ```
 /// use llarva_model::{AdapterChoice, ModelFolder};
-/// use llarva_prompt::ControlMode;
+/// use llarva_prompt::ControlPhrase;
 ///
 /// let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/llarva-tiny");
 /// let folder = ModelFolder::open(dir, AdapterChoice::Default)?;
 /// assert!(folder.adapter.as_deref().is_some_and(|a| a.ends_with("rlbench")));
 /// let instruction = folder.spec.instruction(
 ///     "Franka",
-///     ControlMode::JointVelocity,
+///     ControlPhrase::JointVelocity,
 ///     "open the top drawer",
 ///     vec![vec![0.0; 7]; folder.spec.history],
 /// );
@@ -340,7 +340,7 @@ impl PromptSpec {
     pub fn instruction(
         &self,
         robot: &str,
-        control: ControlMode,
+        control: ControlPhrase,
         task: &str,
         history: Vec<Vec<f64>>,
     ) -> Instruction {

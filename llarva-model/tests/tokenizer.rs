@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use llarva_model::Tokenizer;
-use llarva_prompt::{AnswerOrder, ControlMode, Format, Instruction, Point, Response};
+use llarva_prompt::{AnswerOrder, ControlPhrase, Format, Instruction, Point, Response};
 use proptest::prelude::*;
 
 fn value() -> impl Strategy<Value = f64> {
@@ -12,10 +12,10 @@ fn value() -> impl Strategy<Value = f64> {
 
 fn instruction() -> impl Strategy<Value = Instruction> {
     let control = prop_oneof![
-        Just(ControlMode::JointVelocity),
-        Just(ControlMode::DeltaJointPosition),
-        Just(ControlMode::AbsoluteEndEffector),
-        "[a-z]{1,8}( [a-z]{1,8})?".prop_map(|t: String| ControlMode::from_text(&t)),
+        Just(ControlPhrase::JointVelocity),
+        Just(ControlPhrase::DeltaJointPosition),
+        Just(ControlPhrase::AbsoluteEndEffector),
+        "[a-z]{1,8}( [a-z]{1,8})?".prop_map(|t: String| ControlPhrase::from_text(&t)),
     ];
     (
         "[A-Z][a-zA-Z0-9]{0,6}",

@@ -9,7 +9,7 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 use llarva_prompt::{
-    AnswerShape, ControlMode, Format, ImageSize, Instruction, Point, Response, ResponsePrefix,
+    AnswerShape, ControlPhrase, Format, ImageSize, Instruction, Point, Response, ResponsePrefix,
 };
 
 fn rlbench_instruction() -> Instruction {
@@ -23,7 +23,7 @@ fn rlbench_instruction() -> Instruction {
         .collect();
     Instruction {
         robot: "Franka".into(),
-        control: ControlMode::JointVelocity,
+        control: ControlPhrase::JointVelocity,
         task: "push the maroon button, then push the green button".into(),
         history,
         horizon: Some(1),

@@ -17,20 +17,21 @@ use crate::error::{Grammar, PromptError, Result};
 use crate::format::Format;
 use crate::grammar::{count, end, fail, list_of_lists, lit, to_prompt_error, ws, Res};
 
-/// How the robot is commanded: the `[M]` of the template.
+/// How the robot is commanded, as an instruction writes it: the `[M]` of the template.
 ///
-/// The five modes LLARVA's data uses have variants; any other text is kept verbatim in
-/// [`ControlMode::Other`], so that a dataset with a new mode still loads and prints unchanged.
+/// This is text with a meaning, not a mode anything runs: the simulator's own type is
+/// `llarva_sim::ControlMode`, and `llarva_cli::control` converts between the two. The five modes LLARVA's data uses have variants; any other text is kept verbatim in
+/// [`ControlPhrase::Other`], so that a dataset with a new mode still loads and prints unchanged.
 ///
 /// ```
-/// use llarva_prompt::ControlMode;
-/// assert_eq!(ControlMode::from_text("joint velocity"), ControlMode::JointVelocity);
-/// assert_eq!(ControlMode::from_text("delta end effector"), ControlMode::DeltaEndEffector);
-/// assert_eq!(ControlMode::from_text("joint").as_str(), "joint");
+/// use llarva_prompt::ControlPhrase;
+/// assert_eq!(ControlPhrase::from_text("joint velocity"), ControlPhrase::JointVelocity);
+/// assert_eq!(ControlPhrase::from_text("delta end effector"), ControlPhrase::DeltaEndEffector);
+/// assert_eq!(ControlPhrase::from_text("joint").as_str(), "joint");
 /// ```
 #[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(into = "String", from = "String")]
-pub enum ControlMode {
+pub enum ControlPhrase {
     /// Joint velocities (rad/s), as RLBench's joint-velocity action mode.
     JointVelocity,
     /// Changes of joint position (rad) per step.
@@ -46,34 +47,34 @@ pub enum ControlMode {
     Other(String),
 }
 
-impl ControlMode {
+impl ControlPhrase {
     /// The canonical text of the mode, as the template writes it before `control`.
     ///
     /// ```
-    /// use llarva_prompt::ControlMode;
-    /// assert_eq!(ControlMode::DeltaEndEffector.as_str(), "delta end-effector");
+    /// use llarva_prompt::ControlPhrase;
+    /// assert_eq!(ControlPhrase::DeltaEndEffector.as_str(), "delta end-effector");
     /// ```
     pub fn as_str(&self) -> &str {
         match self {
-            ControlMode::JointVelocity => "joint velocity",
-            ControlMode::DeltaJointPosition => "delta joint position",
-            ControlMode::AbsoluteJointPosition => "absolute joint position",
-            ControlMode::DeltaEndEffector => "delta end-effector",
-            ControlMode::AbsoluteEndEffector => "absolute end-effector",
-            ControlMode::Other(text) => text,
+            ControlPhrase::JointVelocity => "joint velocity",
+            ControlPhrase::DeltaJointPosition => "delta joint position",
+            ControlPhrase::AbsoluteJointPosition => "absolute joint position",
+            ControlPhrase::DeltaEndEffector => "delta end-effector",
+            ControlPhrase::AbsoluteEndEffector => "absolute end-effector",
+            ControlPhrase::Other(text) => text,
         }
     }
 
     /// Reads a mode's text. Case, hyphens versus spaces, `eef` for end-effector and the words
     /// `position`/`pose` are not significant for the five known modes; other text becomes
-    /// [`ControlMode::Other`] verbatim.
+    /// [`ControlPhrase::Other`] verbatim.
     ///
     /// ```
-    /// use llarva_prompt::ControlMode;
-    /// assert_eq!(ControlMode::from_text("Absolute EEF pose"), ControlMode::AbsoluteEndEffector);
-    /// assert_eq!(ControlMode::from_text("torque"), ControlMode::Other("torque".into()));
+    /// use llarva_prompt::ControlPhrase;
+    /// assert_eq!(ControlPhrase::from_text("Absolute EEF pose"), ControlPhrase::AbsoluteEndEffector);
+    /// assert_eq!(ControlPhrase::from_text("torque"), ControlPhrase::Other("torque".into()));
     /// ```
-    pub fn from_text(text: &str) -> ControlMode {
+    pub fn from_text(text: &str) -> ControlPhrase {
         let normal = text.trim().to_ascii_lowercase().replace(['-', '_'], " ");
         let words: Vec<&str> = normal.split_whitespace().collect();
         let key = words.join(" ");
@@ -82,29 +83,29 @@ impl ControlMode {
             .replace(" pose", "")
             .replace(" position", "");
         match key.as_str() {
-            "joint velocity" => ControlMode::JointVelocity,
-            "delta joint" => ControlMode::DeltaJointPosition,
-            "absolute joint" => ControlMode::AbsoluteJointPosition,
-            "delta eef" => ControlMode::DeltaEndEffector,
-            "absolute eef" => ControlMode::AbsoluteEndEffector,
-            _ => ControlMode::Other(text.to_string()),
+            "joint velocity" => ControlPhrase::JointVelocity,
+            "delta joint" => ControlPhrase::DeltaJointPosition,
+            "absolute joint" => ControlPhrase::AbsoluteJointPosition,
+            "delta eef" => ControlPhrase::DeltaEndEffector,
+            "absolute eef" => ControlPhrase::AbsoluteEndEffector,
+            _ => ControlPhrase::Other(text.to_string()),
         }
     }
 }
 
-impl From<String> for ControlMode {
+impl From<String> for ControlPhrase {
     fn from(text: String) -> Self {
-        ControlMode::from_text(&text)
+        ControlPhrase::from_text(&text)
     }
 }
 
-impl From<ControlMode> for String {
-    fn from(mode: ControlMode) -> Self {
+impl From<ControlPhrase> for String {
+    fn from(mode: ControlPhrase) -> Self {
         mode.as_str().to_string()
     }
 }
 
-impl fmt::Display for ControlMode {
+impl fmt::Display for ControlPhrase {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())
     }
@@ -113,11 +114,11 @@ impl fmt::Display for ControlMode {
 /// A LLARVA instruction `l_t`: who acts, how, on what, from which states, and what to predict.
 ///
 /// ```
-/// use llarva_prompt::{ControlMode, Instruction};
+/// use llarva_prompt::{ControlPhrase, Instruction};
 ///
 /// let instruction = Instruction {
 ///     robot: "Franka".into(),
-///     control: ControlMode::JointVelocity,
+///     control: ControlPhrase::JointVelocity,
 ///     task: "open the top drawer".into(),
 ///     history: vec![vec![0.0, -0.7854], vec![0.01, -0.78]],
 ///     horizon: Some(1),
@@ -137,7 +138,7 @@ pub struct Instruction {
     /// The robot's name, as written (`Franka`, `Sawyer`, `UR5`, `xArm`, `WidowX`, ...).
     pub robot: String,
     /// The control mode.
-    pub control: ControlMode,
+    pub control: ControlPhrase,
     /// The task in words, without the surrounding quotes.
     pub task: String,
     /// The last `h` proprioceptive states, oldest first (the current one last).
@@ -164,12 +165,12 @@ impl Instruction {
     ///   (`the`)? `action of the next` (n)? `step`/`steps`, then `?`.
     ///
     /// ```
-    /// use llarva_prompt::{ControlMode, Instruction};
+    /// use llarva_prompt::{ControlPhrase, Instruction};
     /// let release = "You are a Franka robot using the joint control. The task is \"stack 2 red \
     ///     blocks\", and the previous five (including current) steps is [[1.0, 2.0], [0, 0], \
     ///     [0, 0], [0, 0], [0, 0]], can you predict action of the next 1 step?";
     /// let parsed = Instruction::parse(release).unwrap();
-    /// assert_eq!(parsed.control, ControlMode::Other("joint".into()));
+    /// assert_eq!(parsed.control, ControlPhrase::Other("joint".into()));
     /// assert_eq!(parsed.history.len(), 5);
     /// assert_eq!(parsed.horizon, Some(1));
     /// assert!(!parsed.ask_trace);
@@ -259,7 +260,7 @@ impl Instruction {
     pub fn example() -> Instruction {
         Instruction {
             robot: "Franka".into(),
-            control: ControlMode::JointVelocity,
+            control: ControlPhrase::JointVelocity,
             task: "open the top drawer".into(),
             history: vec![vec![0.0; 7]; 5],
             horizon: Some(1),
@@ -362,7 +363,7 @@ fn intro(input: &str) -> Res<'_, &str> {
 }
 
 /// control := (`the `)? mode ` control.`
-fn control(input: &str) -> Res<'_, ControlMode> {
+fn control(input: &str) -> Res<'_, ControlPhrase> {
     // Every leading `the`, so that what the printer writes back parses to the same mode.
     let mut input = input;
     while let Some(rest) = input.strip_prefix("the ") {
@@ -371,7 +372,7 @@ fn control(input: &str) -> Res<'_, ControlMode> {
     match input.find(" control.") {
         Some(at) if at > 0 => Ok((
             &input[at + " control.".len()..],
-            ControlMode::from_text(&input[..at]),
+            ControlPhrase::from_text(&input[..at]),
         )),
         _ => fail(input, "a control mode followed by ` control.`"),
     }
@@ -519,7 +520,7 @@ mod tests {
         );
         let parsed = Instruction::parse(&text).unwrap();
         assert_eq!(parsed.robot, "Franka");
-        assert_eq!(parsed.control, ControlMode::JointVelocity);
+        assert_eq!(parsed.control, ControlPhrase::JointVelocity);
         assert_eq!(
             parsed.task,
             "push the maroon button, then push the green button"
@@ -539,7 +540,7 @@ mod tests {
             ))
         );
         let parsed = Instruction::parse(&text).unwrap();
-        assert_eq!(parsed.control, ControlMode::Other("joint".into()));
+        assert_eq!(parsed.control, ControlPhrase::Other("joint".into()));
         assert_eq!(parsed.horizon, Some(1));
         assert!(!parsed.ask_trace);
         assert_eq!(parsed.history[0], vec![0.0; 7]);
@@ -565,7 +566,7 @@ mod tests {
         );
         let parsed = Instruction::parse(&text).unwrap();
         assert_eq!(parsed.robot, "WidowX");
-        assert_eq!(parsed.control, ControlMode::DeltaEndEffector);
+        assert_eq!(parsed.control, ControlPhrase::DeltaEndEffector);
         assert_eq!(parsed.horizon, None);
         assert!(parsed.ask_trace);
     }
@@ -589,7 +590,7 @@ mod tests {
         let parsed = Instruction::parse(text).unwrap();
         assert_eq!(parsed.robot, "xArm");
         assert_eq!(parsed.task, "pick the cube");
-        assert_eq!(parsed.control, ControlMode::AbsoluteEndEffector);
+        assert_eq!(parsed.control, ControlPhrase::AbsoluteEndEffector);
         assert_eq!(parsed.horizon, Some(2));
     }
 
@@ -628,12 +629,12 @@ mod tests {
     #[test]
     fn every_control_mode_prints_and_parses() {
         for control in [
-            ControlMode::JointVelocity,
-            ControlMode::DeltaJointPosition,
-            ControlMode::AbsoluteJointPosition,
-            ControlMode::DeltaEndEffector,
-            ControlMode::AbsoluteEndEffector,
-            ControlMode::Other("joint torque".into()),
+            ControlPhrase::JointVelocity,
+            ControlPhrase::DeltaJointPosition,
+            ControlPhrase::AbsoluteJointPosition,
+            ControlPhrase::DeltaEndEffector,
+            ControlPhrase::AbsoluteEndEffector,
+            ControlPhrase::Other("joint torque".into()),
         ] {
             let instruction = Instruction {
                 control: control.clone(),
@@ -651,7 +652,7 @@ mod tests {
             .to_string()
             .replace("using joint velocity", "using the the x y");
         let parsed = Instruction::parse(&text).unwrap();
-        assert_eq!(parsed.control, ControlMode::Other("x y".into()));
+        assert_eq!(parsed.control, ControlPhrase::Other("x y".into()));
         let printed = parsed.to_string();
         assert_eq!(Instruction::parse(&printed).unwrap().to_string(), printed);
     }

@@ -66,7 +66,7 @@ mod response;
 pub use error::{Grammar, PromptError, Result};
 pub use format::{AnswerOrder, Format};
 pub use grounding::Grounding;
-pub use instruction::{ControlMode, Instruction};
+pub use instruction::{ControlPhrase, Instruction};
 pub use prefix::{AnswerShape, CharSet, ResponsePrefix};
 #[cfg(feature = "json")]
 pub use record::{parse_dataset, read_dataset, write_dataset};

@@ -1,6 +1,6 @@
 //! The release's annotation files load in full; a file with planted faults reports exactly them.
 
-use llarva_prompt::{read_dataset, ControlMode, PromptError};
+use llarva_prompt::{read_dataset, ControlPhrase, PromptError};
 
 fn data(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -32,7 +32,7 @@ fn release_files_parse_to_the_expected_values() {
     assert_eq!(first.image.as_deref(), Some("episode0/front_rgb/95.png"));
     assert_eq!(
         first.instruction.control,
-        ControlMode::Other("joint".into())
+        ControlPhrase::Other("joint".into())
     );
     assert_eq!(first.instruction.history[0], vec![0.0; 7]);
     let response = first.response.as_ref().unwrap();
@@ -43,7 +43,7 @@ fn release_files_parse_to_the_expected_values() {
     let oxe = read_dataset(data("oxe_with_trace.json")).unwrap();
     let first = oxe[0].as_ref().unwrap();
     assert_eq!(first.instruction.robot, "WidowX");
-    assert_eq!(first.instruction.control, ControlMode::DeltaEndEffector);
+    assert_eq!(first.instruction.control, ControlPhrase::DeltaEndEffector);
     assert_eq!(first.instruction.horizon, None);
     let response = first.response.as_ref().unwrap();
     assert_eq!(response.actions.len(), 8);

@@ -2,7 +2,7 @@
 //! canonical answers of a shape.
 
 use llarva_prompt::{
-    AnswerOrder, AnswerShape, ControlMode, Format, Grounding, ImageSize, Instruction, Point,
+    AnswerOrder, AnswerShape, ControlPhrase, Format, Grounding, ImageSize, Instruction, Point,
     Response, ResponsePrefix,
 };
 use proptest::prelude::*;
@@ -29,16 +29,16 @@ fn rows(decimals: u8, max_rows: usize, max_dim: usize) -> impl Strategy<Value = 
     })
 }
 
-fn control() -> impl Strategy<Value = ControlMode> {
+fn control() -> impl Strategy<Value = ControlPhrase> {
     prop_oneof![
-        Just(ControlMode::JointVelocity),
-        Just(ControlMode::DeltaJointPosition),
-        Just(ControlMode::AbsoluteJointPosition),
-        Just(ControlMode::DeltaEndEffector),
-        Just(ControlMode::AbsoluteEndEffector),
+        Just(ControlPhrase::JointVelocity),
+        Just(ControlPhrase::DeltaJointPosition),
+        Just(ControlPhrase::AbsoluteJointPosition),
+        Just(ControlPhrase::DeltaEndEffector),
+        Just(ControlPhrase::AbsoluteEndEffector),
         "[a-z]{2,9}( [a-z]{2,9})?"
-            .prop_map(|t| ControlMode::from_text(&t))
-            .prop_filter("other modes only", |m| matches!(m, ControlMode::Other(_))),
+            .prop_map(|t| ControlPhrase::from_text(&t))
+            .prop_filter("other modes only", |m| matches!(m, ControlPhrase::Other(_))),
     ]
 }
 

@@ -3,7 +3,7 @@
 
 use candle_core::Device;
 use llarva_model::{Config, Llarva, Tokenizer, TrainExample};
-use llarva_prompt::{ControlMode, Instruction, Point, Response};
+use llarva_prompt::{ControlPhrase, Instruction, Point, Response};
 
 /// Width 32, 2 layers, 4 query / 2 key-value heads; a 1-layer ViT with patch 16 on 32x32
 /// (4 image tokens).
@@ -24,7 +24,7 @@ pub fn micro_model(seed: u64, trainable: bool) -> Llarva {
 pub fn short_instruction(state: [f64; 2], ask_trace: bool) -> Instruction {
     Instruction {
         robot: "Franka".into(),
-        control: ControlMode::JointVelocity,
+        control: ControlPhrase::JointVelocity,
         task: "push".into(),
         history: vec![state.to_vec()],
         horizon: Some(1),

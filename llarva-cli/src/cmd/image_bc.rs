@@ -18,9 +18,9 @@ use llarva_model::run::{
     TRAIN_LOG,
 };
 use llarva_model::{Augment, ImageBc, ImageBcConfig, NormStats, TrainConfig, Trainer};
-use llarva_prompt::{ControlMode, Instruction, Response};
+use llarva_prompt::{ControlPhrase, Instruction, Response};
 
-use crate::train::{cli_error, report, CommonArgs, Progress};
+use crate::cmd::train::{cli_error, report, CommonArgs, Progress};
 
 /// Train an image-to-action regressor: vision pre-training or the image-only BC baseline.
 #[derive(Debug, Args)]
@@ -84,7 +84,7 @@ fn grounding_items(
             episode: g.episode,
             instruction: Instruction {
                 robot: String::new(),
-                control: ControlMode::JointVelocity,
+                control: ControlPhrase::JointVelocity,
                 task: g.object,
                 history: Vec::new(),
                 horizon: None,

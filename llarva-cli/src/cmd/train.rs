@@ -20,7 +20,7 @@ use llarva_model::run::{
 use llarva_model::{LoraConfig, ModelError};
 use serde::Serialize;
 
-use crate::plot::{self, Curve};
+use crate::cmd::plot::{self, Curve};
 
 /// Options shared by both training steps.
 #[derive(Debug, Clone, Args)]
@@ -234,7 +234,8 @@ impl Progress {
                 first_step,
                 total_steps,
             } => {
-                let bar = crate::sim_args::progress(total_steps as u64, self.command, self.quiet);
+                let bar =
+                    crate::cmd::sim_args::progress(total_steps as u64, self.command, self.quiet);
                 bar.set_position(first_step as u64);
                 self.bar = Some(bar);
             }
@@ -287,7 +288,7 @@ pub(crate) fn report(
 ) -> anyhow::Result<()> {
     let out = &common.out;
     if outcome.stopped_early {
-        return Ok(crate::output::print(|w| {
+        return Ok(crate::cmd::output::print(|w| {
             writeln!(
                 w,
                 "stopped at step {} of {} as asked; the checkpoint is in {}, continue with --resume",
@@ -314,7 +315,7 @@ pub(crate) fn report(
     let text = serde_json::to_string_pretty(&summary)?;
     llarva_model::write_atomic(&out.join("training.json"), text.as_bytes())?;
     let o = outcome;
-    crate::output::print(|w| {
+    crate::cmd::output::print(|w| {
         if common.json {
             return writeln!(w, "{text}");
         }

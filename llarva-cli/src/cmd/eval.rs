@@ -17,12 +17,12 @@ use llarva_sim::{
     PlayedEpisode, Policy, RandomPolicy, Shard, SimError, EVAL_SEED_BASE,
 };
 
-use crate::media::{
+use crate::cmd::media::{
     executed_trace, media_paths, predicted_trace, save_gif, save_trace_png, GIF_FPS, GIF_SCALE,
     TRACE_SCALE,
 };
-use crate::model_policy::{load_model_policy, ModelEpisodeStats};
-use crate::sim_args::{progress, SceneArgs};
+use crate::cmd::sim_args::{progress, SceneArgs};
+use llarva_cli::{load_model_policy, ModelEpisodeStats};
 
 /// Which policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -281,7 +281,7 @@ fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()
             print_table(report)?;
             eprintln!("report written to {}", path.display());
         }
-        Some(None) => crate::output::print(|out| {
+        Some(None) => crate::cmd::output::print(|out| {
             serde_json::to_writer_pretty(&mut *out, report)?;
             writeln!(out)
         })?,
@@ -300,7 +300,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 }
 
 fn print_table(report: &EvalReport) -> anyhow::Result<()> {
-    crate::output::print(|out| out.write_all(report.table().as_bytes()))
+    crate::cmd::output::print(|out| out.write_all(report.table().as_bytes()))
         .context("writing the table")
 }
 

@@ -4,12 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use llarva_prompt::{ControlMode, Format, Instruction, Response};
+use llarva_prompt::{ControlPhrase, Format, Instruction, Response};
 use llarva_trace::draw::{overlay, save_png, OverlayStyle};
 use llarva_trace::{IntPixel, Trace};
 use serde::Serialize;
 
-use crate::image_input::load_rgb;
+use llarva_model::read_rgb;
 
 /// Predict the visual trace and the next actions for one camera image.
 #[derive(Debug, Args)]
@@ -80,7 +80,7 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let folder = crate::models::open(args.model.as_deref(), args.adapter.as_deref())?;
+    let folder = llarva_cli::models::open(args.model.as_deref(), args.adapter.as_deref())?;
     let spec = &folder.spec;
     let steps = args.steps.unwrap_or(spec.steps);
     if steps == 0 {
@@ -89,7 +89,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let history = read_history(&args, spec.history)?;
     let instruction = Instruction {
         robot: args.robot.clone(),
-        control: ControlMode::from_text(&args.control),
+        control: ControlPhrase::from_text(&args.control),
         task: args.task.clone(),
         history,
         horizon: Some(steps),
@@ -98,7 +98,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     instruction
         .check()
         .context("the previous joint states (--history) are malformed")?;
-    let image = load_rgb(&args.image)?;
+    let image = read_rgb(&args.image)?;
     let response: Response = folder
         .model
         .predict(&image, &instruction)
@@ -121,7 +121,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         actions: &response.actions,
         trace,
     };
-    crate::output::print(|out| {
+    crate::cmd::output::print(|out| {
         if args.json {
             serde_json::to_writer_pretty(&mut *out, &prediction)?;
             return writeln!(out);

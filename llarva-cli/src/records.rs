@@ -5,10 +5,10 @@
 //! does), the next `n` actions, and the visual trace `P_{t:N}` of the tool centre point,
 //! subsampled the release's way (stride `floor(len / K)`).
 
-use llarva_prompt::{
-    ControlMode as PromptControl, Format, Instruction, Point, Record, RecordId, Response,
-};
+use llarva_prompt::{Format, Instruction, Point, Record, RecordId, Response};
 use llarva_sim::{frame_name, ControlMode as SimControl, Episode};
+
+use crate::control::phrase;
 
 /// How episodes become records.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,16 +37,6 @@ impl Default for RecordOptions {
     }
 }
 
-/// The instruction's words for a simulator control mode.
-pub fn prompt_control(mode: SimControl) -> PromptControl {
-    match mode {
-        SimControl::JointVelocity => PromptControl::JointVelocity,
-        SimControl::DeltaJointPosition => PromptControl::DeltaJointPosition,
-        SimControl::DeltaEndEffector => PromptControl::DeltaEndEffector,
-        SimControl::JointPosition => PromptControl::AbsoluteJointPosition,
-    }
-}
-
 /// The instruction at step `t` of a rollout whose joint positions so far are `joints`
 /// (`joints[t]` the current one): the last `h` states, zero-padded before the first.
 pub fn instruction_at(
@@ -70,7 +60,7 @@ pub fn instruction_at(
         .collect();
     Instruction {
         robot: robot.to_string(),
-        control: prompt_control(control),
+        control: phrase(control),
         task: task.to_string(),
         history,
         horizon: Some(options.steps),
@@ -171,6 +161,7 @@ pub fn episode_records(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use llarva_prompt::ControlPhrase;
 
     #[test]
     fn history_is_zero_padded_at_the_start() {
@@ -200,7 +191,7 @@ mod tests {
             &options,
         );
         assert_eq!(last.history, joints);
-        assert_eq!(last.control, PromptControl::JointVelocity);
+        assert_eq!(last.control, ControlPhrase::JointVelocity);
     }
 }
 

@@ -10,8 +10,8 @@ use llarva_sim::{
 };
 use serde::Serialize;
 
-use crate::dataset::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
-use crate::sim_args::{progress, SceneArgs};
+use crate::cmd::sim_args::{progress, SceneArgs};
+use llarva_cli::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
 
 /// Record expert demonstrations and write them as a LLaVA-format dataset.
 ///
@@ -172,7 +172,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
     let annotations = args.out.join("annotations.json");
     write_dataset(&annotations, &records, Layout::Array)?;
     let grounding_path = args.out.join("grounding.json");
-    crate::dataset::write_grounding(&grounding_path, &grounding)?;
+    llarva_cli::records::write_grounding(&grounding_path, &grounding)?;
     let summary = Summary {
         out: args.out.clone(),
         annotations,
@@ -183,7 +183,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         frames_skipped_short_tail: totals.short_tail,
         frames_skipped_no_trace: totals.no_trace,
     };
-    crate::output::print(|out| {
+    crate::cmd::output::print(|out| {
         if args.json {
             serde_json::to_writer_pretty(&mut *out, &summary)?;
             writeln!(out)

@@ -25,14 +25,14 @@ use std::time::Instant;
 
 use anyhow::Context;
 use image::RgbImage;
-use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError};
+use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError, ModelFolder, PromptSpec};
 use llarva_prompt::{Point, Response};
 use llarva_sim::{
     Action, BoxError, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts, SimError,
 };
 
-use crate::dataset::{instruction_at, prompt_control, RecordOptions};
-use crate::spec::PromptSpec;
+use crate::control::phrase;
+use crate::records::{instruction_at, RecordOptions};
 
 /// What one episode of a [`ModelPolicy`] did, for the report and the media.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -322,17 +322,19 @@ pub fn load_model_policy(
         }
         return Ok((ModelPolicy::image_bc(model), dir.to_path_buf(), None));
     }
-    let model_dir = &crate::models::resolve(model)?;
-    let adapter = crate::models::resolve_adapter(model_dir, adapter)?;
-    let spec = PromptSpec::find(model_dir, adapter.as_deref())?;
+    let ModelFolder {
+        model,
+        dir: model_dir,
+        adapter,
+        spec,
+    } = crate::models::open(model, adapter)?;
     if spec.steps == 0 {
         anyhow::bail!(
             "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
-            adapter.as_deref().unwrap_or(model_dir).display()
+            adapter.as_deref().unwrap_or(&model_dir).display()
         );
     }
-    let model = crate::models::load(model_dir, adapter.as_deref())?;
-    let control = prompt_control(config.control).to_string();
+    let control = phrase(config.control).to_string();
     if !spec.controls.is_empty() && !spec.controls.contains_key(&control) {
         let known: Vec<&str> = spec.controls.keys().map(String::as_str).collect();
         tracing::warn!(
@@ -358,7 +360,7 @@ pub fn load_model_policy(
     );
     let mut policy = ModelPolicy::new(model, spec);
     policy.keep_traces(keep_traces);
-    Ok((policy, model_dir.clone(), adapter))
+    Ok((policy, model_dir, adapter))
 }
 
 #[cfg(test)]

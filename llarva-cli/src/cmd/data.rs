@@ -92,7 +92,7 @@ fn check(file: &Path, json: bool, image_root: Option<&Path>) -> anyhow::Result<E
         failed: failures.len(),
         failures,
     };
-    crate::output::print(|out| {
+    crate::cmd::output::print(|out| {
         if json {
             serde_json::to_writer_pretty(&mut *out, &report).map_err(std::io::Error::from)?;
             writeln!(out)
@@ -148,7 +148,7 @@ fn check_image(sample: &Sample, root: &Path) -> Result<(), String> {
     // Release paths may start with `/` and still be relative to the root.
     let path = root.join(relative.trim_start_matches('/'));
     // Decode in full: a dataset with a truncated frame should fail here, not mid-training.
-    let image = crate::image_input::load_rgb(&path).map_err(|e| e.to_string())?;
+    let image = llarva_model::read_rgb(&path).map_err(|e| e.to_string())?;
     let size = ImageSize {
         width: image.width(),
         height: image.height(),

@@ -1,0 +1,14 @@
+//! One module per command of the `llarva` binary, and the pieces they share (scene flags and
+//! progress bars, loss-curve pictures, episode media, JSON output).
+
+pub mod bench;
+pub mod data;
+pub mod demos;
+pub mod eval;
+pub mod image_bc;
+pub mod media;
+pub mod output;
+pub mod plot;
+pub mod predict;
+pub mod sim_args;
+pub mod train;

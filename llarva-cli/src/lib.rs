@@ -1,0 +1,33 @@
+//! The bridges between the llarva-rs libraries that no library can hold alone, since each
+//! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
+//! episodes written as LLaVA records ([`records`]), and the control mode as the simulator runs
+//! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
+//! Rust program can use them the same way.
+//!
+//! ```no_run
+//! use llarva_cli::load_model_policy;
+//! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
+//!
+//! let config = EnvConfig::default();
+//! // The shipped default model with its default adapter, as `llarva eval --sim` loads it.
+//! let (policy, _, _) = load_model_policy(false, None, None, false, &config)?;
+//! let grid = EvalGrid {
+//!     episodes: 2,
+//!     seeds: 1,
+//!     ..EvalGrid::new(vec![Task::ReachTarget])
+//! };
+//! let report = evaluate_grid(&grid, &config, |_| policy.duplicate(), &EvalOptions::default())?;
+//! println!("{}", report.table());
+//! # Ok::<(), anyhow::Error>(())
+//! ```
+//!
+//! The dependency arrows of the workspace stay one way: this crate uses all the others and
+//! none uses it.
+#![warn(missing_docs)]
+
+pub mod control;
+pub mod models;
+mod policy;
+pub mod records;
+
+pub use policy::{hold_action, load_model_policy, ModelEpisodeStats, ModelPolicy};
