@@ -46,6 +46,8 @@
 //! instruction should follow. [`run::LlarvaTraining`] is a whole pre-training or fine-tuning run
 //! (validation split by whole episodes, the one shuffle [`batch_indices`], checkpoints and
 //! resume, logs), built on [`run::TrainingRun`], which trains any [`run::RunModel`].
+//! `cargo run --release -p llarva-model --example predict` opens the shipped default model and
+//! predicts on the simulator frame in the repository's `samples/`.
 //!
 //! It depends on `llarva-prompt` only among its siblings.
 #![warn(missing_docs)]

@@ -44,8 +44,8 @@ pub struct GroundingItem {
 ///
 /// ```
 /// use std::path::Path;
-/// let a = llarva_model::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/0.png");
-/// let b = llarva_model::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/9.png");
+/// let a = llarva_model::run::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/0.png");
+/// let b = llarva_model::run::episode_key(Path::new("d/records.json"), "reach/0/front_rgb/9.png");
 /// assert_eq!(a, b);
 /// ```
 pub fn episode_key(dataset: &Path, image: &str) -> String {
