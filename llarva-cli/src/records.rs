@@ -197,7 +197,7 @@ mod tests {
 
 /// One frame's entry in a demos folder's `grounding.json`: the image (relative to the file, as
 /// in the records) and where each named object is seen in it. Training reads these files with
-/// [`llarva_model::read_grounding_items`].
+/// [`llarva_model::run::read_grounding_items`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GroundingFrame {
     /// The frame, relative to the folder of `grounding.json`.

@@ -295,7 +295,7 @@ impl AdamW {
 /// The indices of the examples of step `step` among `len`, `batch_size` at a time: every
 /// epoch is a fresh seeded permutation of all `len`, cut into batches, so each example comes
 /// once per epoch (the last batch of an epoch may be smaller). The one shuffle of the crate:
-/// [`Trainer::fit`] and [`crate::TrainingRun`] both draw their batches from it.
+/// [`Trainer::fit`] and [`crate::run::TrainingRun`] both draw their batches from it.
 ///
 /// ```
 /// let mut seen: Vec<usize> = (0..3).flat_map(|s| llarva_model::batch_indices(10, 4, 7, s)).collect();

@@ -2,7 +2,7 @@
 //! a validation episode is trained on (neighbouring frames of one episode are near copies).
 //!
 //! It only partitions; which held-out records a validation pass reads is
-//! [`crate::validation_loss`]'s choice.
+//! [`crate::run::validation_loss`]'s choice.
 
 use std::collections::HashSet;
 
