@@ -10,8 +10,7 @@ use candle_transformers::models::llama as stock;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use llarva_model::internals::{KvCache, Llama};
 use llarva_model::{
-    Config, DecodeThreads, Llarva, LrSchedule, Mode, ParamStore, TextConfig, Tokenizer,
-    TrainConfig, Trainer,
+    Config, DecodeThreads, Llarva, LrSchedule, Mode, ParamStore, Tokenizer, TrainConfig, Trainer,
 };
 use llarva_prompt::{AnswerShape, ImageSize, Instruction, Point, Response};
 
@@ -42,30 +41,6 @@ fn sample() -> (Instruction, Response) {
         actions: vec![vec![0.012, -0.034, 0.5, -0.25, 0.0, 0.101, -0.9, 1.0]],
     };
     (instruction, response)
-}
-
-/// candle's stock llama with the dimensions of `cfg` and the decoder weights of `store`.
-fn stock_llama(cfg: &TextConfig, store: &ParamStore) -> (stock::Llama, stock::Config) {
-    let tensors: std::collections::HashMap<String, Tensor> =
-        store.tensors().unwrap().into_iter().collect();
-    let scfg = stock::LlamaConfig {
-        hidden_size: cfg.hidden_size,
-        intermediate_size: cfg.intermediate_size,
-        vocab_size: cfg.vocab_size,
-        num_hidden_layers: cfg.num_hidden_layers,
-        num_attention_heads: cfg.num_attention_heads,
-        num_key_value_heads: cfg.num_key_value_heads,
-        rms_norm_eps: cfg.rms_norm_eps,
-        rope_theta: cfg.rope_theta as f32,
-        bos_token_id: None,
-        eos_token_id: None,
-        rope_scaling: None,
-        max_position_embeddings: cfg.max_position_embeddings,
-        tie_word_embeddings: Some(false),
-    }
-    .into_config(false);
-    let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
-    (stock::Llama::load(vb, &scfg).unwrap(), scfg)
 }
 
 fn predict(c: &mut Criterion) {
@@ -232,7 +207,7 @@ fn against_stock(c: &mut Criterion) {
     let dev = Device::Cpu;
     let store = ParamStore::random(1, false);
     let ours = Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
-    let (theirs, scfg) = stock_llama(&cfg, &store);
+    let (theirs, scfg) = llarva_model::bench::stock_llama(&cfg, &store).unwrap();
     let ids: Vec<u32> = (0..256u32)
         .map(|i| (i * 7) % cfg.vocab_size as u32)
         .collect();
