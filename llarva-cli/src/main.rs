@@ -2,7 +2,7 @@
 //!
 //! A thin composition of the workspace's libraries: it parses arguments, calls them, shows
 //! progress and prints. The bridges between the libraries (a model as a policy, episodes as
-//! records) are this package's library, `llarva_cli`; the commands are in `cmd/`.
+//! records) are the crate `llarva_bridge`; the commands are in `cmd/`.
 
 use std::process::ExitCode;
 

@@ -20,7 +20,7 @@ use crate::grammar::{count, end, fail, list_of_lists, lit, to_prompt_error, ws, 
 /// How the robot is commanded, as an instruction writes it: the `[M]` of the template.
 ///
 /// This is text with a meaning, not a mode anything runs: the simulator's own type is
-/// `llarva_sim::ControlMode`, and `llarva_cli::control` converts between the two. The five modes LLARVA's data uses have variants; any other text is kept verbatim in
+/// `llarva_sim::ControlMode`, and `llarva_bridge::control` converts between the two. The five modes LLARVA's data uses have variants; any other text is kept verbatim in
 /// [`ControlPhrase::Other`], so that a dataset with a new mode still loads and prints unchanged.
 ///
 /// ```

@@ -11,7 +11,7 @@ use llarva_sim::{
 use serde::Serialize;
 
 use crate::cmd::sim_args::{progress, SceneArgs};
-use llarva_cli::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
+use llarva_bridge::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
 
 /// Record expert demonstrations and write them as a LLaVA-format dataset.
 ///
@@ -172,7 +172,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
     let annotations = args.out.join("annotations.json");
     write_dataset(&annotations, &records, Layout::Array)?;
     let grounding_path = args.out.join("grounding.json");
-    llarva_cli::records::write_grounding(&grounding_path, &grounding)?;
+    llarva_bridge::records::write_grounding(&grounding_path, &grounding)?;
     let summary = Summary {
         out: args.out.clone(),
         annotations,

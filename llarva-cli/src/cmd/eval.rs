@@ -22,7 +22,7 @@ use crate::cmd::media::{
     TRACE_SCALE,
 };
 use crate::cmd::sim_args::{progress, SceneArgs};
-use llarva_cli::{load_model_policy, ModelEpisodeStats};
+use llarva_bridge::{load_model_policy, ModelEpisodeStats};
 
 /// Which policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

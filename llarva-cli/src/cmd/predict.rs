@@ -80,7 +80,7 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let folder = llarva_cli::models::open(args.model.as_deref(), args.adapter.as_deref())?;
+    let folder = llarva_bridge::models::open(args.model.as_deref(), args.adapter.as_deref())?;
     let spec = &folder.spec;
     let steps = args.steps.unwrap_or(spec.steps);
     if steps == 0 {

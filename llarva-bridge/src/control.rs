@@ -9,7 +9,7 @@ use llarva_sim::ControlMode;
 /// "absolute joint position").
 ///
 /// ```
-/// use llarva_cli::control::phrase;
+/// use llarva_bridge::control::phrase;
 /// use llarva_sim::ControlMode;
 ///
 /// assert_eq!(phrase(ControlMode::JointVelocity).to_string(), "joint velocity");
@@ -27,7 +27,7 @@ pub fn phrase(mode: ControlMode) -> ControlPhrase {
 /// does not run (absolute end-effector poses, the release's bare "joint", any other text).
 ///
 /// ```
-/// use llarva_cli::control::mode;
+/// use llarva_bridge::control::mode;
 /// use llarva_prompt::ControlPhrase;
 /// use llarva_sim::ControlMode;
 ///

@@ -5,7 +5,7 @@
 //! Rust program can use them the same way.
 //!
 //! ```no_run
-//! use llarva_cli::load_model_policy;
+//! use llarva_bridge::load_model_policy;
 //! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
 //!
 //! let config = EnvConfig::default();
