@@ -20,6 +20,7 @@ pub fn phrase(mode: ControlMode) -> ControlPhrase {
         ControlMode::DeltaJointPosition => ControlPhrase::DeltaJointPosition,
         ControlMode::DeltaEndEffector => ControlPhrase::DeltaEndEffector,
         ControlMode::JointPosition => ControlPhrase::AbsoluteJointPosition,
+        ControlMode::EndEffectorKeyframe => ControlPhrase::EndEffectorKeyframe,
     }
 }
 
@@ -40,6 +41,7 @@ pub fn mode(phrase: &ControlPhrase) -> Option<ControlMode> {
         ControlPhrase::DeltaJointPosition => Some(ControlMode::DeltaJointPosition),
         ControlPhrase::DeltaEndEffector => Some(ControlMode::DeltaEndEffector),
         ControlPhrase::AbsoluteJointPosition => Some(ControlMode::JointPosition),
+        ControlPhrase::EndEffectorKeyframe => Some(ControlMode::EndEffectorKeyframe),
         ControlPhrase::AbsoluteEndEffector | ControlPhrase::Other(_) => None,
     }
 }

@@ -224,11 +224,13 @@ impl ModelPolicy {
 }
 
 /// The action that keeps the robot where it is: zero velocity or delta, the measured joints for
-/// absolute joint position control, the gripper as it is.
+/// absolute joint position control, the measured gripper pose for keyframe control, the
+/// gripper as it is.
 pub fn hold_action(observation: &Observation) -> Action {
     let values = match observation.control {
         ControlMode::JointPosition => observation.joint_positions.clone(),
         ControlMode::DeltaEndEffector => vec![0.0; 6],
+        ControlMode::EndEffectorKeyframe => llarva_sim::keyframe_values(&observation.tcp).to_vec(),
         ControlMode::JointVelocity | ControlMode::DeltaJointPosition => {
             vec![0.0; observation.joint_positions.len()]
         }

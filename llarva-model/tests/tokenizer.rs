@@ -15,6 +15,7 @@ fn instruction() -> impl Strategy<Value = Instruction> {
         Just(ControlPhrase::JointVelocity),
         Just(ControlPhrase::DeltaJointPosition),
         Just(ControlPhrase::AbsoluteEndEffector),
+        Just(ControlPhrase::EndEffectorKeyframe),
         "[a-z]{1,8}( [a-z]{1,8})?".prop_map(|t: String| ControlPhrase::from_text(&t)),
     ];
     (

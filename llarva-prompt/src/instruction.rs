@@ -20,7 +20,9 @@ use crate::grammar::{count, end, fail, list_of_lists, lit, to_prompt_error, ws, 
 /// How the robot is commanded, as an instruction writes it: the `[M]` of the template.
 ///
 /// This is text with a meaning, not a mode anything runs: the simulator's own type is
-/// `llarva_sim::ControlMode`, and `llarva_bridge::control` converts between the two. The five modes LLARVA's data uses have variants; any other text is kept verbatim in
+/// `llarva_sim::ControlMode`, and `llarva_bridge::control` converts between the two. The five
+/// modes LLARVA's data uses and the keyframe mode of llarva-rs's simulator have variants; any
+/// other text is kept verbatim in
 /// [`ControlPhrase::Other`], so that a dataset with a new mode still loads and prints unchanged.
 ///
 /// ```
@@ -42,6 +44,10 @@ pub enum ControlPhrase {
     DeltaEndEffector,
     /// Absolute end-effector poses.
     AbsoluteEndEffector,
+    /// End-effector keyframes: each action is the next pose the gripper is to reach (the
+    /// next-best-pose interface of PerAct), reached by a motion planner over many control
+    /// ticks; "the next n steps" are the next n keyframes.
+    EndEffectorKeyframe,
     /// Any other mode, kept as written (the release's RLBench files say `joint`). The parser
     /// drops a leading `the`, so text starting with `the ` does not round-trip.
     Other(String),
@@ -61,12 +67,14 @@ impl ControlPhrase {
             ControlPhrase::AbsoluteJointPosition => "absolute joint position",
             ControlPhrase::DeltaEndEffector => "delta end-effector",
             ControlPhrase::AbsoluteEndEffector => "absolute end-effector",
+            ControlPhrase::EndEffectorKeyframe => "end-effector keyframe",
             ControlPhrase::Other(text) => text,
         }
     }
 
     /// Reads a mode's text. Case, hyphens versus spaces, `eef` for end-effector and the words
-    /// `position`/`pose` are not significant for the five known modes; other text becomes
+    /// `position`/`pose` are not significant for the six known modes (`keyframe eef` and
+    /// `eef keyframe` are the same); other text becomes
     /// [`ControlPhrase::Other`] verbatim.
     ///
     /// ```
@@ -88,6 +96,7 @@ impl ControlPhrase {
             "absolute joint" => ControlPhrase::AbsoluteJointPosition,
             "delta eef" => ControlPhrase::DeltaEndEffector,
             "absolute eef" => ControlPhrase::AbsoluteEndEffector,
+            "eef keyframe" | "keyframe eef" => ControlPhrase::EndEffectorKeyframe,
             _ => ControlPhrase::Other(text.to_string()),
         }
     }
@@ -634,6 +643,7 @@ mod tests {
             ControlPhrase::AbsoluteJointPosition,
             ControlPhrase::DeltaEndEffector,
             ControlPhrase::AbsoluteEndEffector,
+            ControlPhrase::EndEffectorKeyframe,
             ControlPhrase::Other("joint torque".into()),
         ] {
             let instruction = Instruction {

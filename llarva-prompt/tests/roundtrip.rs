@@ -36,6 +36,7 @@ fn control() -> impl Strategy<Value = ControlPhrase> {
         Just(ControlPhrase::AbsoluteJointPosition),
         Just(ControlPhrase::DeltaEndEffector),
         Just(ControlPhrase::AbsoluteEndEffector),
+        Just(ControlPhrase::EndEffectorKeyframe),
         "[a-z]{2,9}( [a-z]{2,9})?"
             .prop_map(|t| ControlPhrase::from_text(&t))
             .prop_filter("other modes only", |m| matches!(m, ControlPhrase::Other(_))),

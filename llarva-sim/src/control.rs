@@ -26,15 +26,20 @@ pub enum ControlMode {
     DeltaEndEffector,
     /// Absolute joint positions (rad).
     JointPosition,
+    /// The next keyframe: an absolute TCP pose and the gripper, reached by the segment planner
+    /// over as many control ticks as the motion needs (see [`crate::keyframe_pose`] for the
+    /// numbers). Episode limits count keyframes ([`crate::Task::keyframe_limit`]).
+    EndEffectorKeyframe,
 }
 
 impl ControlMode {
     /// Every mode, in a fixed order.
-    pub const ALL: [ControlMode; 4] = [
+    pub const ALL: [ControlMode; 5] = [
         ControlMode::JointVelocity,
         ControlMode::DeltaJointPosition,
         ControlMode::DeltaEndEffector,
         ControlMode::JointPosition,
+        ControlMode::EndEffectorKeyframe,
     ];
 
     /// The words the instruction uses: "You are a Franka robot using the joint velocity control".
@@ -44,13 +49,21 @@ impl ControlMode {
             ControlMode::DeltaJointPosition => "delta joint position",
             ControlMode::DeltaEndEffector => "delta end-effector",
             ControlMode::JointPosition => "joint position",
+            ControlMode::EndEffectorKeyframe => "end-effector keyframe",
         }
+    }
+
+    /// Whether one action is a whole keyframe segment (many control ticks) rather than one
+    /// control tick.
+    pub fn is_keyframe(self) -> bool {
+        self == ControlMode::EndEffectorKeyframe
     }
 
     /// Values per action, the gripper included, for a robot with `dof` joints.
     pub fn action_len(self, dof: usize) -> usize {
         match self {
             ControlMode::DeltaEndEffector => 7,
+            ControlMode::EndEffectorKeyframe => crate::KEYFRAME_ACTION_LEN,
             _ => dof + 1,
         }
     }
@@ -76,11 +89,14 @@ impl std::str::FromStr for ControlMode {
             "delta joint position" => Ok(ControlMode::DeltaJointPosition),
             "delta end effector" | "end effector" | "delta ee" => Ok(ControlMode::DeltaEndEffector),
             "joint position" | "absolute joint position" => Ok(ControlMode::JointPosition),
+            "end effector keyframe" | "keyframe" | "ee keyframe" => {
+                Ok(ControlMode::EndEffectorKeyframe)
+            }
             _ => Err(SimError::UnknownName {
                 what: "control mode",
                 name: s.to_owned(),
-                expected:
-                    "joint velocity, delta joint position, delta end-effector, joint position",
+                expected: "joint velocity, delta joint position, delta end-effector, joint \
+                           position, end-effector keyframe",
             }),
         }
     }
@@ -103,7 +119,8 @@ impl std::str::FromStr for ControlMode {
 pub struct Action {
     /// How `values` are read.
     pub mode: ControlMode,
-    /// The arm command: one value per joint, or 6 for [`ControlMode::DeltaEndEffector`].
+    /// The arm command: one value per joint, or 6 for [`ControlMode::DeltaEndEffector`] and
+    /// [`ControlMode::EndEffectorKeyframe`].
     pub values: Vec<f64>,
     /// Gripper command, 1.0 open, 0.0 closed.
     pub gripper_open: f64,

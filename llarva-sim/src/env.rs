@@ -8,8 +8,9 @@ use llarva_trace::Camera;
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    render, Action, ControlMode, Frame, IkOptions, PhysicsSettings, Pose, RenderSettings,
-    RobotKind, Scene, SimError, Task, VisibleObject, World,
+    keyframe_pose, render, smoothstep, Action, ControlMode, Frame, IkOptions, KeyframeSettings,
+    PhysicsSettings, Pose, RenderSettings, Robot, RobotKind, Scene, SegmentEnd, SimError, Task,
+    VisibleObject, World,
 };
 
 /// Where a camera is and what it sees: a look-at (metres, world frame), a vertical field of view
@@ -98,6 +99,9 @@ pub struct EnvConfig {
     pub physics: PhysicsSettings,
     /// Whether observations carry an image at all (off for fast physics-only rollouts).
     pub render_images: bool,
+    /// How keyframe actions are executed ([`ControlMode::EndEffectorKeyframe`] only).
+    #[serde(default)]
+    pub keyframe: KeyframeSettings,
 }
 
 impl Default for EnvConfig {
@@ -109,6 +113,7 @@ impl Default for EnvConfig {
             render: RenderSettings::default(),
             physics: PhysicsSettings::default(),
             render_images: true,
+            keyframe: KeyframeSettings::default(),
         }
     }
 }
@@ -116,7 +121,7 @@ impl Default for EnvConfig {
 /// What a policy sees after a reset or a step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
-    /// Control steps taken in this episode.
+    /// Actions taken in this episode: control steps, or keyframes in keyframe control.
     pub step: usize,
     /// The camera frame (colour, depth, segmentation); `None` when rendering is off.
     pub frame: Option<Frame>,
@@ -152,6 +157,11 @@ pub struct StepOutcome {
     pub success: bool,
     /// Whether the episode is over (success or the step limit).
     pub done: bool,
+    /// Control ticks the action ran: 1, or the segment's ticks in keyframe control (0 when
+    /// not even its first pose was in reach).
+    pub ticks: usize,
+    /// How the action's motion ended ([`SegmentEnd::Arrived`] in the one-tick modes).
+    pub segment: SegmentEnd,
 }
 
 /// A world, a task scene and a camera, driven by [`Action`]s.
@@ -177,6 +187,8 @@ pub struct Env {
     world: Option<World>,
     scene: Option<Scene>,
     steps: usize,
+    /// Control ticks run in this episode.
+    ticks: usize,
     done: bool,
     /// The end-effector target integrated by delta end-effector control.
     ee_target: Pose,
@@ -201,6 +213,7 @@ const MAX_TARGET_LEAD_RAD: f64 = 0.2;
 impl Env {
     /// An environment; call [`Env::reset`] before stepping.
     pub fn new(config: EnvConfig) -> Result<Self, SimError> {
+        config.keyframe.validate()?;
         let camera = config.camera.camera()?;
         Ok(Self {
             config,
@@ -208,6 +221,7 @@ impl Env {
             world: None,
             scene: None,
             steps: 0,
+            ticks: 0,
             done: false,
             ee_target: Pose::IDENTITY,
             render_s: 0.0,
@@ -234,9 +248,25 @@ impl Env {
         self.scene.as_ref()
     }
 
-    /// Control steps taken in this episode.
+    /// Actions taken in this episode: control steps, or keyframes in keyframe control.
     pub fn steps(&self) -> usize {
         self.steps
+    }
+
+    /// Control ticks run in this episode (equal to [`Env::steps`] except in keyframe control).
+    pub fn ticks(&self) -> usize {
+        self.ticks
+    }
+
+    /// Actions before the episode counts as failed: the task's step limit, or its keyframe
+    /// limit in keyframe control. `None` before [`Env::reset`].
+    pub fn action_limit(&self) -> Option<usize> {
+        let scene = self.scene.as_ref()?;
+        Some(if self.config.control.is_keyframe() {
+            scene.task.keyframe_limit()
+        } else {
+            scene.step_limit
+        })
     }
 
     /// Seconds spent rendering in this episode.
@@ -257,6 +287,7 @@ impl Env {
         self.world = Some(world);
         self.scene = Some(scene);
         self.steps = 0;
+        self.ticks = 0;
         self.done = false;
         self.render_s = 0.0;
         self.observe()
@@ -312,6 +343,7 @@ impl Env {
 
     /// The joint targets `action` asks for, clamped to the joint limits and to what the speed
     /// limits allow in one control period; an error (and no change) for a malformed action.
+    /// In keyframe control, the first control tick's targets of the segment to the keyframe.
     pub fn joint_targets_for(&self, action: &Action) -> Result<Vec<f64>, SimError> {
         let (world, _) = self.parts()?;
         let robot = world.robot();
@@ -339,6 +371,19 @@ impl Env {
                 .map(|(t, d)| t + d)
                 .collect(),
             ControlMode::JointPosition => action.values.clone(),
+            ControlMode::EndEffectorKeyframe => {
+                let start = world.tcp_pose();
+                let goal = keyframe_pose(&action.values);
+                let ticks = self.segment_ticks(world, &start, &goal, action.opens_gripper());
+                let first = start.interpolate(&goal, smoothstep(1.0 / ticks as f64));
+                robot
+                    .inverse_kinematics(
+                        &(world.base().inverse() * first),
+                        &measured,
+                        &IkOptions::default(),
+                    )?
+                    .joints
+            }
             ControlMode::DeltaEndEffector => {
                 let goal = self.delta_ee_goal(action);
                 robot
@@ -350,17 +395,18 @@ impl Env {
                     .joints
             }
         };
-        for ((w, p), (m, joint)) in wanted
-            .iter_mut()
-            .zip(&previous)
-            .zip(measured.iter().zip(&robot.joints))
-        {
-            let step = joint.max_speed_rad_s * dt;
-            *w = w.clamp(p - step, p + step);
-            *w = w.clamp(m - MAX_TARGET_LEAD_RAD, m + MAX_TARGET_LEAD_RAD);
-            *w = w.clamp(joint.lower_rad, joint.upper_rad);
-        }
+        clamp_targets(robot, &previous, &measured, &mut wanted, dt);
         Ok(wanted)
+    }
+
+    /// Control ticks of the planned path from `start` to `goal`.
+    fn segment_ticks(&self, world: &World, start: &Pose, goal: &Pose, open: bool) -> usize {
+        self.config.keyframe.segment_ticks(
+            (goal.translation - start.translation).length(),
+            goal.rotation.angle_between(start.rotation),
+            open != world.gripper_commanded_open(),
+            world.settings().control_dt_s,
+        )
     }
 
     fn delta_ee_goal(&self, action: &Action) -> Pose {
@@ -373,7 +419,10 @@ impl Env {
         )
     }
 
-    /// Applies one action for one control period (20 Hz by default), then observes.
+    /// Applies one action for one control period (20 Hz by default), then observes. In keyframe
+    /// control the action is a whole segment: the arm moves to the keyframe over as many
+    /// control ticks as the motion needs ([`KeyframeSettings`]), and the observation is taken
+    /// on arrival; the outcome says how many ticks ran and how the segment ended.
     ///
     /// Errors, leaving the world untouched, when the action has the wrong mode or length or holds
     /// NaN or an infinity, before [`Env::reset`], and after the episode is done.
@@ -382,6 +431,9 @@ impl Env {
             return Err(SimError::EpisodeState(
                 "the episode is over (success or step limit); call reset",
             ));
+        }
+        if self.config.control.is_keyframe() {
+            return self.step_keyframe(action);
         }
         let targets = self.joint_targets_for(action)?;
         if action.mode == ControlMode::DeltaEndEffector {
@@ -396,17 +448,124 @@ impl Env {
         scene.update(world)?;
         let success = scene.success(world)?;
         self.steps += 1;
+        self.ticks += 1;
         self.done = success || self.steps >= scene.step_limit;
         let observation = self.observe()?;
         Ok(StepOutcome {
             observation,
             success,
             done: self.done,
+            ticks: 1,
+            segment: SegmentEnd::Arrived,
+        })
+    }
+
+    /// One keyframe: the planned path from the measured TCP to the keyframe, one IK solve and
+    /// one control tick per pose along it, then up to `settle_ticks` for the arm to arrive.
+    fn step_keyframe(&mut self, action: &Action) -> Result<StepOutcome, SimError> {
+        let (world, _) = self.parts()?;
+        if action.mode != self.config.control {
+            return Err(SimError::ControlMismatch {
+                expected: self.config.control.name(),
+                found: action.mode.name(),
+            });
+        }
+        action.validate(world.robot().dof())?;
+        let settings = self.config.keyframe;
+        let goal = keyframe_pose(&action.values);
+        let start = world.tcp_pose();
+        let open = action.opens_gripper();
+        let planned = self.segment_ticks(world, &start, &goal, open);
+        let robot = world.robot().clone();
+        let to_base = world.base().inverse();
+        let dt = world.settings().control_dt_s;
+        let ik = IkOptions::default();
+        let (Some(world), Some(scene)) = (self.world.as_mut(), self.scene.as_mut()) else {
+            return Err(SimError::EpisodeState("call reset before step"));
+        };
+        world.set_gripper(open);
+        let mut ticks = 0;
+        let mut lagging = 0;
+        let mut end = None;
+        for t in 1..=planned {
+            let pose = start.interpolate(&goal, smoothstep(t as f64 / planned as f64));
+            let measured = world.joint_positions();
+            let solution = robot.inverse_kinematics(&(to_base * pose), &measured, &ik)?;
+            if solution.position_error_m > settings.reach_tolerance_m {
+                end = Some(SegmentEnd::Unreachable);
+                break;
+            }
+            let mut targets = solution.joints;
+            let previous = world.joint_targets().to_vec();
+            clamp_targets(&robot, &previous, &measured, &mut targets, dt);
+            world.set_joint_targets(&targets)?;
+            world.step();
+            ticks += 1;
+            scene.update(world)?;
+            if scene.success(world)? {
+                end = Some(SegmentEnd::Succeeded);
+                break;
+            }
+            let lag = (world.tcp_pose().translation - pose.translation).length();
+            lagging = if lag > settings.blocked_lag_m {
+                lagging + 1
+            } else {
+                0
+            };
+            if lagging >= settings.blocked_ticks {
+                end = Some(SegmentEnd::Blocked);
+                break;
+            }
+        }
+        let mut settled = 0;
+        while end.is_none() {
+            let off = (world.tcp_pose().translation - goal.translation).length();
+            if off <= settings.arrival_tolerance_m {
+                end = Some(SegmentEnd::Arrived);
+            } else if settled >= settings.settle_ticks || ticks >= settings.max_ticks {
+                end = Some(SegmentEnd::Blocked);
+            } else {
+                world.step();
+                ticks += 1;
+                settled += 1;
+                scene.update(world)?;
+                if scene.success(world)? {
+                    end = Some(SegmentEnd::Succeeded);
+                }
+            }
+        }
+        let success = scene.success(world)?;
+        self.ee_target = goal;
+        self.steps += 1;
+        self.ticks += ticks;
+        self.done = success || self.steps >= scene.task.keyframe_limit();
+        let observation = self.observe()?;
+        Ok(StepOutcome {
+            observation,
+            success,
+            done: self.done,
+            ticks,
+            segment: end.unwrap_or(SegmentEnd::Arrived),
         })
     }
 
     /// Whether the episode is over.
     pub fn is_done(&self) -> bool {
         self.done
+    }
+}
+
+/// Clamps `wanted` joint targets to what the speed limits allow from the `previous` targets in
+/// one control period, to `MAX_TARGET_LEAD_RAD` of the `measured` joints, and to the limits.
+fn clamp_targets(robot: &Robot, previous: &[f64], measured: &[f64], wanted: &mut [f64], dt: f64) {
+    for ((w, p), (m, joint)) in wanted
+        .iter_mut()
+        .zip(previous)
+        .zip(measured.iter().zip(&robot.joints))
+    {
+        let step = joint.max_speed_rad_s * dt;
+        *w = w.clamp(p - step, p + step);
+        *w = w.clamp(m - MAX_TARGET_LEAD_RAD, m + MAX_TARGET_LEAD_RAD);
+        *w = w.clamp(joint.lower_rad, joint.upper_rad);
     }
 }

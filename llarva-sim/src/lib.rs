@@ -18,7 +18,8 @@
 //! - [`render`]: colour, depth and segmentation through a [`Camera`] from `llarva-trace`.
 //! - [`Task`] and [`Scene`]: scenes from seeds, instructions, success conditions, keyframes.
 //! - [`Env`]: a world, a scene, a camera and a [`ControlMode`], stepped by [`Action`]s at 20 Hz
-//!   with physics substeps.
+//!   with physics substeps; in keyframe control ([`ControlMode::EndEffectorKeyframe`]) an
+//!   action is the next TCP pose, reached by the segment planner over many ticks.
 //! - [`ExpertPolicy`], [`RandomPolicy`]; [`record_episode`] and [`Episode`] for datasets on
 //!   disk; [`record_episode_with`] and [`ActionNoise`] for demos that show the way back from
 //!   off-path states.
@@ -52,6 +53,7 @@ mod control;
 mod env;
 mod error;
 mod eval;
+mod keyframe;
 mod math;
 mod policy;
 mod record;
@@ -70,9 +72,12 @@ pub use eval::{
     Shard, TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
 };
 pub use glam;
+pub use keyframe::{
+    keyframe_pose, keyframe_values, KeyframeSettings, SegmentEnd, KEYFRAME_ACTION_LEN,
+};
 pub use llarva_trace::Camera;
 pub use math::{smoothstep, Pose};
-pub use policy::{ExpertPolicy, Policy, PolicyCounts, RandomPolicy};
+pub use policy::{keyframe_action, ExpertPolicy, Policy, PolicyCounts, RandomPolicy};
 pub use record::{
     frame_name, record_episode, record_episode_with, ActionNoise, Episode, StepRecord,
     EPISODE_FORMAT_VERSION,

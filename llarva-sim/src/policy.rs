@@ -212,6 +212,25 @@ impl ExpertPolicy {
         (from, open)
     }
 
+    /// In keyframe control: the next `chunk` keyframes of the plan as actions (after the last,
+    /// the last again: hold there).
+    fn next_keyframes(&mut self) -> Vec<Action> {
+        let mut chunk = Vec::with_capacity(self.chunk);
+        for _ in 0..self.chunk {
+            let Some(kf) = self
+                .keyframes
+                .get(self.segment)
+                .or(self.keyframes.last())
+                .copied()
+            else {
+                break;
+            };
+            self.segment = (self.segment + 1).min(self.keyframes.len());
+            chunk.push(keyframe_action(&kf));
+        }
+        chunk
+    }
+
     /// Control steps the plan takes.
     pub fn plan_length(&self) -> usize {
         self.keyframes.iter().map(|k| k.ticks).sum()
@@ -251,6 +270,7 @@ impl ExpertPolicy {
                 let dr = rotation_error(pose.rotation, self.previous_pose.rotation);
                 vec![dp.x, dp.y, dp.z, dr.x, dr.y, dr.z]
             }
+            ControlMode::EndEffectorKeyframe => crate::keyframe_values(&pose).to_vec(),
         };
         self.previous_joints = q.clone();
         self.previous_pose = pose;
@@ -285,6 +305,9 @@ impl Policy for ExpertPolicy {
     }
 
     fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        if observation.control.is_keyframe() {
+            return Ok(self.next_keyframes());
+        }
         let mut seed = observation.joint_positions.clone();
         // Velocity and delta commands are taken from the measured joints, so that a command the
         // environment clamped (a blocked arm, a speed limit) does not leave a lasting offset;
@@ -305,6 +328,15 @@ impl Policy for ExpertPolicy {
         }
         Ok(chunk)
     }
+}
+
+/// A keyframe of a plan as a keyframe-control action.
+pub fn keyframe_action(keyframe: &Keyframe) -> Action {
+    Action::new(
+        ControlMode::EndEffectorKeyframe,
+        crate::keyframe_values(&keyframe.pose).to_vec(),
+        if keyframe.gripper_open { 1.0 } else { 0.0 },
+    )
 }
 
 /// The share of what is left to the keyframe that a feedback expert's command closes.
@@ -362,6 +394,16 @@ impl Policy for RandomPolicy {
             ControlMode::DeltaEndEffector => (0..6)
                 .map(|i| s * if i < 3 { 0.02 } else { 0.1 } * self.rng.uniform(-1.0, 1.0))
                 .collect(),
+            // A keyframe within `scale` of 20 cm of the gripper, turned by up to `scale` of a
+            // quarter turn about the vertical.
+            ControlMode::EndEffectorKeyframe => {
+                let mut v = crate::keyframe_values(&observation.tcp).to_vec();
+                for x in &mut v[..3] {
+                    *x += s * 0.2 * self.rng.uniform(-1.0, 1.0);
+                }
+                v[5] += s * std::f64::consts::FRAC_PI_2 * self.rng.uniform(-1.0, 1.0);
+                v
+            }
         };
         if self.rng.unit() < 0.05 {
             self.gripper_open = !self.gripper_open;

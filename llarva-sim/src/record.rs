@@ -224,6 +224,9 @@ pub fn record_episode(
 /// expert does not observe, so a perturbation of the delta would stay in that pose for good.
 /// There the commanded pose is offset by `e * dt` (m and rad) instead, which the expert's
 /// labels do not correct: noise in that mode varies the states, not the lesson.
+///
+/// In keyframe control each keyframe's position and orientation values move by `e * dt`
+/// (metres and radians): `std` 0.2 is about 1 cm per axis at 20 Hz.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActionNoise {
     /// Standard deviation of the stationary noise, per second.
@@ -315,7 +318,11 @@ impl Policy for Perturbed<'_> {
                     // which the expert does not see: the noise moves that pose by the
                     // offset e (its change per step), so the offset stays bounded.
                     ControlMode::DeltaEndEffector => (e - e0) * self.dt,
-                    ControlMode::DeltaJointPosition | ControlMode::JointPosition => e * self.dt,
+                    // Keyframes: metres and radians, as the joint positions (std 0.2 moves
+                    // a keyframe by 1 cm per axis at 20 Hz).
+                    ControlMode::DeltaJointPosition
+                    | ControlMode::JointPosition
+                    | ControlMode::EndEffectorKeyframe => e * self.dt,
                 };
             }
             self.clean.push_back(action);

@@ -163,10 +163,15 @@ fn random_policy_runs_in_every_mode_without_errors() {
         .unwrap();
         let mut obs = env.reset(Task::SlideBlock, 3).unwrap();
         let mut policy = RandomPolicy::new(11, 1.0);
+        // 25 steps, or fewer where the episode's limit is lower (keyframe control's).
         for _ in 0..25 {
             let action = policy.act(&obs).unwrap().remove(0);
-            obs = env.step(&action).unwrap().observation;
+            let out = env.step(&action).unwrap();
+            obs = out.observation;
             assert!(obs.joint_positions.iter().all(|q| q.is_finite()));
+            if out.done {
+                break;
+            }
         }
     }
 }

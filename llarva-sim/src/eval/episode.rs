@@ -18,8 +18,16 @@ pub struct EpisodeOutcome {
     pub seed: u64,
     /// Whether the success condition held before the step limit.
     pub success: bool,
-    /// Control steps taken.
+    /// Actions taken: control steps, or keyframes in keyframe control.
     pub steps: usize,
+    /// Control ticks run (equal to `steps` except in keyframe control; 0 in reports from
+    /// before the field).
+    #[serde(default)]
+    pub ticks: usize,
+    /// Keyframes whose segment stopped short of the pose: out of reach or blocked
+    /// ([`SegmentEnd::is_short`](crate::SegmentEnd::is_short)); 0 outside keyframe control.
+    #[serde(default)]
+    pub short_keyframes: usize,
     /// Wall time of the whole episode, seconds.
     pub wall_time_s: f64,
     /// Time spent inside the policy, seconds.
@@ -65,7 +73,7 @@ pub enum EpisodeEvent<'a> {
 }
 
 /// Plays one episode of `task` from `seed`: reset, then ask `policy` and apply its chunk one
-/// action per control step, until success, the task's step limit, or `max_steps` steps (which
+/// action per control step (one keyframe segment in keyframe control), until success, the task's step limit, or `max_steps` steps (which
 /// can only lower the task's limit). The policy [observes](Policy::observe) every observation
 /// after an action, those inside its chunks included; `visit` then sees the start and every
 /// step, with the policy (to keep frames or tool-centre-point positions, say).
@@ -100,6 +108,7 @@ pub fn play_episode<P: Policy + ?Sized>(
     let limit = max_steps.unwrap_or(usize::MAX);
     let mut policy_time_s = 0.0;
     let mut success = false;
+    let mut short_keyframes = 0;
     'episode: while env.steps() < limit {
         let t = Instant::now();
         let chunk = policy.act(&observation)?;
@@ -110,6 +119,7 @@ pub fn play_episode<P: Policy + ?Sized>(
         for action in &chunk {
             let outcome = env.step(action)?;
             success = outcome.success;
+            short_keyframes += usize::from(outcome.segment.is_short());
             policy.observe(&outcome.observation);
             visit(
                 policy,
@@ -131,6 +141,8 @@ pub fn play_episode<P: Policy + ?Sized>(
         seed,
         success,
         steps: env.steps(),
+        ticks: env.ticks(),
+        short_keyframes,
         wall_time_s: started.elapsed().as_secs_f64(),
         policy_time_s,
         render_time_s: env.render_seconds(),

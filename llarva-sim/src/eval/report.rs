@@ -56,6 +56,10 @@ pub struct TaskSummary {
     /// Answers that did not parse or had the wrong shape, over all episodes (must be 0).
     #[serde(default)]
     pub parse_failures: usize,
+    /// Keyframes that stopped short of their pose (out of reach or blocked), over all
+    /// episodes; 0 outside keyframe control.
+    #[serde(default)]
+    pub short_keyframes: usize,
     /// Median over episodes of the policy's time per control step, milliseconds.
     pub policy_ms_per_step_p50: f64,
     /// 95th percentile of the same.
@@ -186,6 +190,7 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 mean_steps: steps as f64 / runs.len() as f64,
                 predictions: runs.iter().map(|r| r.predictions).sum(),
                 parse_failures: runs.iter().map(|r| r.parse_failures).sum(),
+                short_keyframes: runs.iter().map(|r| r.outcome.short_keyframes).sum(),
                 policy_ms_per_step_p50: percentile(&per_step_ms, 0.5),
                 policy_ms_per_step_p95: percentile(&per_step_ms, 0.95),
                 env_steps_per_s: if env_time > 0.0 {
@@ -311,7 +316,35 @@ fn text_table(report: &EvalReport) -> String {
         text.push_str(&line(&row));
         text.push('\n');
     }
+    if let Some(note) = short_keyframes_note(report) {
+        text.push_str(&note);
+        text.push('\n');
+    }
     text
+}
+
+/// A line naming, per task, the keyframes that stopped short of their pose, when any did.
+fn short_keyframes_note(report: &EvalReport) -> Option<String> {
+    let short: Vec<String> = report
+        .summary
+        .iter()
+        .filter(|r| r.short_keyframes > 0)
+        .map(|r| {
+            let keyframes = r.mean_steps * r.episodes as f64;
+            format!(
+                "{} {} of {:.0}",
+                r.task.name(),
+                r.short_keyframes,
+                keyframes
+            )
+        })
+        .collect();
+    (!short.is_empty()).then(|| {
+        format!(
+            "keyframes short of their pose (out of reach or blocked): {}",
+            short.join(", ")
+        )
+    })
 }
 
 /// The report as Markdown: a title, the command in a code block when given, then the table.
@@ -328,6 +361,9 @@ fn markdown(report: &EvalReport, command: Option<&str>) -> String {
     for row in table_rows(report) {
         let cells: Vec<String> = row.iter().map(|c| escape(c)).collect();
         text.push_str(&format!("| {} |\n", cells.join(" | ")));
+    }
+    if let Some(note) = short_keyframes_note(report) {
+        text.push_str(&format!("\n{note}\n"));
     }
     text
 }
@@ -403,6 +439,8 @@ mod tests {
                 seed: EVAL_SEED_BASE + episode as u64,
                 success,
                 steps: 10,
+                ticks: 10,
+                short_keyframes: usize::from(!success),
                 wall_time_s: 1.0,
                 policy_time_s: policy_ms * 10.0 / 1e3,
                 render_time_s: 0.0,
@@ -465,6 +503,10 @@ mod tests {
         assert_eq!(row.success_mean_pct, 75.0);
         assert!((row.policy_ms_per_step_p50 - 3.0).abs() < 1e-9);
         assert!((row.policy_ms_per_step_p95 - 4.0).abs() < 1e-9);
+        assert_eq!(row.short_keyframes, 1);
+        assert!(report.table().contains(
+            "keyframes short of their pose (out of reach or blocked): reach_target 1 of 40"
+        ));
     }
 
     #[test]
@@ -485,7 +527,9 @@ mod tests {
             lines[8].starts_with("| reach_target | 50.0 ± 70.7 | 2 | 10.0 | 1/20 |"),
             "{text}"
         );
-        assert_eq!(lines.len(), 9);
+        // The failed run stopped one keyframe short: a note under the table says so.
+        assert_eq!(lines.len(), 11, "{text}");
+        assert!(lines[10].starts_with("keyframes short of their pose"), "{text}");
         // Without a command, no code block; the plain table has the same rows.
         let bare = report.markdown(None);
         assert!(
@@ -495,7 +539,7 @@ mod tests {
             "{bare}"
         );
         let table = report.table();
-        assert_eq!(table.lines().count(), 3, "{table}");
+        assert_eq!(table.lines().count(), 4, "{table}");
         assert!(
             table
                 .lines()

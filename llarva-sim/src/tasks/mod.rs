@@ -131,6 +131,23 @@ impl Task {
         }
     }
 
+    /// Keyframes before an episode in keyframe control
+    /// ([`ControlMode::EndEffectorKeyframe`](crate::ControlMode::EndEffectorKeyframe)) counts as
+    /// failed: half as many again as the scripted expert uses at most (and at least three
+    /// more), so that a policy may correct a keyframe or two.
+    pub fn keyframe_limit(self) -> usize {
+        match self {
+            Task::ReachTarget => 5,
+            Task::PickAndLift => 10,
+            Task::PushButtons => 16,
+            Task::SlideBlock => 10,
+            Task::StackBlocks => 24,
+            Task::Destack => 12,
+            Task::OpenDrawer => 10,
+            Task::PutInDrawer => 24,
+        }
+    }
+
     /// Control steps before an episode counts as failed.
     pub fn step_limit(self) -> usize {
         match self {
