@@ -183,3 +183,64 @@ fn bad_arguments_are_one_clear_error() {
     assert_eq!(run.status.code(), Some(2));
     assert!(text(&run.stderr).contains("--sim"));
 }
+
+#[test]
+fn keyframe_demos_write_one_record_per_keyframe_and_the_probe_measures_a_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos");
+    let run = llarva(&[
+        "demos",
+        "--task",
+        "pick_and_lift",
+        "--control",
+        "keyframe",
+        "--episodes",
+        "1",
+        "--image-size",
+        "64",
+        "--json",
+        "--out",
+        path(&out),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    // The expert picks and lifts in 5 keyframes: 5 records, each answering with the next
+    // keyframe (position, roll, pitch, yaw, gripper) and the gripper pose as the state.
+    let samples = llarva_prompt::read_dataset(out.join("annotations.json")).unwrap();
+    let samples: Vec<_> = samples.into_iter().map(|s| s.unwrap()).collect();
+    assert_eq!(samples.len(), 5);
+    for sample in &samples {
+        assert_eq!(
+            sample.instruction.control,
+            llarva_prompt::ControlPhrase::EndEffectorKeyframe
+        );
+        assert!(sample.instruction.history.iter().all(|s| s.len() == 7));
+        assert_eq!(sample.response.as_ref().unwrap().actions[0].len(), 7);
+    }
+
+    // The expert asked about its own keyframes is exact; the random policy is not.
+    let probe = |policy: &str| {
+        let run = llarva(&[
+            "eval",
+            "--sim",
+            "--probe",
+            "--control",
+            "keyframe",
+            "--policy",
+            policy,
+            "--task",
+            "destack",
+            "--episodes",
+            "2",
+            "--json",
+        ]);
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+        report["summary"][0]["position_cm_p50"].as_f64().unwrap()
+    };
+    assert_eq!(probe("expert"), 0.0);
+    assert!(probe("random") > 2.0);
+    // Without keyframe control the probe has nothing to ask.
+    let per_tick = llarva(&["eval", "--sim", "--probe", "--policy", "expert"]);
+    assert!(!per_tick.status.success());
+    assert!(text(&per_tick.stderr).contains("--control keyframe"));
+}

@@ -1,7 +1,7 @@
 //! A LLARVA model as a [`Policy`]: the adapter between llarva-model and llarva-sim.
 //!
 //! Each call builds the instruction exactly as `llarva demos` built the training records
-//! ([`instruction_at`] with the model's [`PromptSpec`]: h previous joint states, n actions, the
+//! ([`instruction_at`] with the model's [`PromptSpec`]: h previous states, n actions, the
 //! trace on or off), predicts greedily (a model that writes the actions first stops after them,
 //! unless the episode pictures need its trace), and returns all n actions of the chunk, which
 //! the evaluation loop executes in order before asking again.
@@ -32,7 +32,7 @@ use llarva_sim::{
 };
 
 use crate::control::phrase;
-use crate::records::{instruction_at, RecordOptions};
+use crate::records::{instruction_at, state_of, RecordOptions};
 
 /// What one episode of a [`ModelPolicy`] did, for the report and the media.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -59,7 +59,7 @@ pub struct ModelPolicy {
     model: Predictor,
     spec: PromptSpec,
     generation: GenerationConfig,
-    /// Measured joint positions, one per control step of this episode (`history[t]` at step t).
+    /// The states of this episode ([`state_of`]), one per step (`history[t]` at step t).
     history: Vec<Vec<f64>>,
     scene_seed: u64,
     stats: ModelEpisodeStats,
@@ -274,17 +274,23 @@ impl Policy for ModelPolicy {
         }
     }
 
-    /// Records the measured joints of an observation the policy was not asked to act on (the
-    /// steps inside a chunk), so that the next instruction's history holds every step, as the
+    /// Records the state of an observation the policy was not asked to act on (the steps
+    /// inside a chunk), so that the next instruction's history holds every step, as the
     /// training records did. Calling it for an observation already seen does nothing.
     fn observe(&mut self, observation: &Observation) {
+        let state = state_of(
+            observation.control,
+            &observation.joint_positions,
+            &observation.tcp,
+            observation.gripper_open,
+        );
         // Steps never observed (a loop that only shows the chunk boundaries) are filled with
         // the nearest later state.
         while self.history.len() < observation.step {
-            self.history.push(observation.joint_positions.clone());
+            self.history.push(state.clone());
         }
         if self.history.len() == observation.step {
-            self.history.push(observation.joint_positions.clone());
+            self.history.push(state);
         }
     }
 
@@ -391,6 +397,8 @@ mod tests {
             assert_eq!(hold.gripper_open, obs.gripper_open);
             if control == ControlMode::JointPosition {
                 assert_eq!(hold.values, obs.joint_positions);
+            } else if control.is_keyframe() {
+                assert_eq!(hold.values, llarva_sim::keyframe_values(&obs.tcp));
             } else {
                 assert!(hold.values.iter().all(|v| *v == 0.0), "{control}");
             }

@@ -1,12 +1,20 @@
 //! Simulated episodes to LLaVA records: the bridge between llarva-sim and llarva-prompt.
 //!
 //! For every frame `t` of an episode that has `n` actions after it, one record: the frame as
-//! the image, the last `h` joint positions (zero-padded at the episode's start, as the release
-//! does), the next `n` actions, and the visual trace `P_{t:N}` of the tool centre point,
-//! subsampled the release's way (stride `floor(len / K)`).
+//! the image, the last `h` states (zero-padded at the episode's start, as the release does),
+//! the next `n` actions, and the visual trace `P_{t:N}` of the tool centre point, subsampled
+//! the release's way (stride `floor(len / K)`).
+//!
+//! A state is what [`state_of`] makes of a step: the measured joint positions in the per-tick
+//! control modes (the release's convention), and the measured gripper pose in keyframe
+//! control, written as a keyframe action is (position, roll, pitch, yaw, then the gripper).
+//! In keyframe control a frame is the start of a segment, so an episode of a few keyframes
+//! gives a few records, each answering with the next keyframe(s), and the trace runs through
+//! the keyframes reached.
 
 use llarva_prompt::{Format, Instruction, Point, Record, RecordId, Response};
-use llarva_sim::{frame_name, ControlMode as SimControl, Episode};
+use llarva_sim::glam::{DQuat, DVec3};
+use llarva_sim::{frame_name, keyframe_values, ControlMode as SimControl, Episode, Pose};
 
 use crate::control::phrase;
 
@@ -37,8 +45,34 @@ impl Default for RecordOptions {
     }
 }
 
-/// The instruction at step `t` of a rollout whose joint positions so far are `joints`
-/// (`joints[t]` the current one): the last `h` states, zero-padded before the first.
+/// One state of an instruction's history: the measured joints, or in keyframe control the
+/// measured gripper pose as a keyframe action writes it (`[x, y, z, roll, pitch, yaw,
+/// gripper_open]`, see [`llarva_sim::keyframe_pose`]). Measured rather than commanded, so a
+/// keyframe the arm fell short of shows where the arm is.
+///
+/// ```
+/// use llarva_bridge::records::state_of;
+/// use llarva_sim::{ControlMode, Env, EnvConfig, Task};
+///
+/// let mut env = Env::new(EnvConfig { render_images: false, ..EnvConfig::default() })?;
+/// let obs = env.reset(Task::ReachTarget, 0)?;
+/// assert_eq!(state_of(ControlMode::JointVelocity, &obs.joint_positions, &obs.tcp, 1.0), obs.joint_positions);
+/// let keyframe = state_of(ControlMode::EndEffectorKeyframe, &obs.joint_positions, &obs.tcp, 1.0);
+/// assert_eq!(keyframe.len(), 7);
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+pub fn state_of(control: SimControl, joints: &[f64], tcp: &Pose, gripper_open: f64) -> Vec<f64> {
+    if control.is_keyframe() {
+        let mut state = keyframe_values(tcp).to_vec();
+        state.push(gripper_open);
+        state
+    } else {
+        joints.to_vec()
+    }
+}
+
+/// The instruction at step `t` of a rollout whose states so far are `joints` (`joints[t]` the
+/// current one, each made by [`state_of`]): the last `h` states, zero-padded before the first.
 pub fn instruction_at(
     robot: &str,
     control: SimControl,
@@ -94,7 +128,14 @@ pub fn episode_records(
     let joints: Vec<Vec<f64>> = episode
         .steps
         .iter()
-        .map(|s| s.joint_positions.clone())
+        .map(|s| {
+            let [x, y, z, w] = s.tcp_orientation_xyzw;
+            let tcp = Pose::new(
+                DVec3::from_array(s.tcp_position_m),
+                DQuat::from_xyzw(x, y, z, w),
+            );
+            state_of(episode.control, &s.joint_positions, &tcp, s.gripper_open)
+        })
         .collect();
     let actions: Vec<&Vec<f64>> = episode
         .steps

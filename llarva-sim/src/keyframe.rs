@@ -190,7 +190,9 @@ pub fn keyframe_values(pose: &Pose) -> [f64; 6] {
     let turn = (pose.rotation * down(0.0).inverse()).normalize();
     let (yaw, pitch, roll) = turn.to_euler(EulerRot::ZYX);
     let p = pose.translation;
-    [p.x, p.y, p.z, roll, pitch, yaw]
+    // Rounding noise of the conversion (1e-17 rad of pitch) is zero, and zero has no sign, so
+    // that a text written from these values reads `0.0`, not `-0.0`.
+    [p.x, p.y, p.z, roll, pitch, yaw].map(|v| if v.abs() < 1e-12 { 0.0 } else { v })
 }
 
 #[cfg(test)]

@@ -26,7 +26,8 @@
 //! - Evaluation: [`play_episode`] (the one episode loop) and [`evaluate`] over a list of seeds;
 //!   [`EvalGrid`] (tasks x seeds x episodes, scene seeds from [`EVAL_SEED_BASE`], [`Shard`]s)
 //!   played by [`evaluate_grid`] on worker threads into an [`EvalReport`] with plain-text and
-//!   Markdown tables; [`merge`] joins the reports of shards. The `evaluate` example
+//!   Markdown tables; [`merge`] joins the reports of shards; [`probe_keyframes`] measures how
+//!   far a policy's keyframes are from the expert's, open loop. The `evaluate` example
 //!   (`cargo run -p llarva-sim --example evaluate`) scores the expert and the random policy
 //!   on two tasks.
 //!
@@ -67,9 +68,10 @@ pub use control::{Action, ControlMode};
 pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
 pub use error::{BoxError, SimError};
 pub use eval::{
-    evaluate, evaluate_grid, evaluate_grid_with, merge, play_episode, success_rate, summarize,
-    EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob, EvalOptions, EvalReport, PlayedEpisode, Run,
-    Shard, TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
+    evaluate, evaluate_grid, evaluate_grid_with, merge, play_episode, probe_keyframes,
+    success_rate, summarize, EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob, EvalOptions,
+    EvalReport, KeyframeError, PlayedEpisode, ProbeReport, ProbeSummary, Run, Shard, TaskSummary,
+    EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
 };
 pub use glam;
 pub use keyframe::{

@@ -32,10 +32,11 @@ pub struct DemosArgs {
     /// The output folder.
     #[arg(long)]
     out: PathBuf,
-    /// Previous joint states in each instruction (h).
+    /// Previous states in each instruction (h): joint positions, or the gripper pose in
+    /// keyframe control.
     #[arg(long, default_value_t = 5)]
     history: usize,
-    /// Actions per answer (n).
+    /// Actions per answer (n): control steps, or keyframes in keyframe control.
     #[arg(long, default_value_t = 1)]
     steps: usize,
     /// Leave the visual trace out of the answers.

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use llarva_sim::{
-    evaluate_grid_with, Env, EnvConfig, EvalGrid, EvalOptions, EvalReport, ExpertPolicy,
-    PlayedEpisode, Policy, RandomPolicy, Shard, SimError, EVAL_SEED_BASE,
+    evaluate_grid_with, probe_keyframes, Env, EnvConfig, EvalGrid, EvalOptions, EvalReport,
+    ExpertPolicy, PlayedEpisode, Policy, RandomPolicy, Shard, SimError, Task, EVAL_SEED_BASE,
 };
 
 use crate::cmd::media::{
@@ -91,6 +91,13 @@ pub struct EvalArgs {
     /// DIR/TASK/seedS_epE.gif and DIR/TASK/seedS_epE_trace.png (S the seed, E the episode).
     #[arg(long, value_name = "DIR")]
     save_episodes: Option<PathBuf>,
+    /// Instead of playing closed loop, probe the policy's keyframes (needs `--control
+    /// keyframe`): the expert plays --episodes scenes per task from --first-seed, and before
+    /// each of its keyframes the policy is asked for its own; the table gives the position
+    /// error (cm) and rotation error (degrees), median and p90, and how often the gripper
+    /// command agrees. Says where a failure comes from, which success rates do not.
+    #[arg(long)]
+    probe: bool,
 }
 
 fn default_jobs() -> usize {
@@ -198,12 +205,22 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         render_images: is_model || args.save_episodes.is_some(),
         ..EnvConfig::default()
     };
+    if args.probe {
+        return run_probe(&args, &tasks, &config);
+    }
     if let Some(max) = args.max_steps {
-        for task in tasks.iter().filter(|t| t.step_limit() < max) {
+        let limit = |t: &Task| {
+            if config.control.is_keyframe() {
+                t.keyframe_limit()
+            } else {
+                t.step_limit()
+            }
+        };
+        for task in tasks.iter().filter(|t| limit(t) < max) {
             tracing::warn!(
                 "--max-steps {max} is above {task}'s own limit of {} steps, which the simulator \
                  keeps",
-                task.step_limit()
+                limit(task)
             );
         }
     }
@@ -270,6 +287,54 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         eprintln!("episode media written under {}", root.display());
     }
     emit(&report, args.json)
+}
+
+/// `llarva eval --sim --probe`: the keyframe probe over the tasks, printed or as JSON.
+fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Result<()> {
+    if !config.control.is_keyframe() {
+        anyhow::bail!("--probe asks for keyframes: add --control keyframe");
+    }
+    if args.shard.is_some() || args.save_episodes.is_some() || args.report.is_some() {
+        anyhow::bail!("--probe runs in one process and writes only its table or --json");
+    }
+    let mut policy: Box<dyn Policy> = match args.policy {
+        PolicyKind::Model | PolicyKind::ImageBc => Box::new(
+            load_model_policy(
+                args.policy == PolicyKind::ImageBc,
+                args.model.as_deref(),
+                args.adapter.as_deref(),
+                false,
+                config,
+            )?
+            .0,
+        ),
+        kind => make_policy(kind, 0),
+    };
+    let to_stdout = matches!(args.json, Some(None));
+    let bar = progress((tasks.len() * args.episodes) as u64, "probe", to_stdout);
+    let report = probe_keyframes(
+        &mut policy,
+        config,
+        tasks,
+        args.episodes,
+        args.first_seed,
+        || bar.inc(1),
+    )?;
+    bar.finish_and_clear();
+    let table = report.table();
+    match &args.json {
+        Some(Some(path)) => {
+            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?;
+            eprintln!("probe report written to {}", path.display());
+        }
+        Some(None) => crate::cmd::output::print(|out| {
+            serde_json::to_writer_pretty(&mut *out, &report)?;
+            writeln!(out)
+        })?,
+        None => crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?,
+    }
+    Ok(())
 }
 
 /// Prints the table, or the JSON report to stdout or a file.

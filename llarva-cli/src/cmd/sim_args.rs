@@ -14,7 +14,8 @@ pub struct SceneArgs {
     #[arg(long, default_value = "franka")]
     pub robot: String,
     /// The control mode the policy writes: "joint velocity", "delta joint position",
-    /// "delta end-effector" or "joint position".
+    /// "delta end-effector", "joint position", or "keyframe" (end-effector keyframes: each
+    /// action is the next gripper pose, reached by the simulator's planner).
     #[arg(long, default_value = "joint velocity")]
     pub control: String,
 }

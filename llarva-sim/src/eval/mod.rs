@@ -1,6 +1,7 @@
 //! Evaluation: the one episode loop ([`play_episode`], [`evaluate`]), the grid of tasks x seeds
 //! x episodes with its seed scheme and shards ([`EvalGrid`]), the workers that play a grid
-//! ([`evaluate_grid`]), and the report with its tables and merging ([`EvalReport`], [`merge`]).
+//! ([`evaluate_grid`]), the report with its tables and merging ([`EvalReport`], [`merge`]), and
+//! the open-loop keyframe probe ([`probe_keyframes`]).
 //!
 //! A policy's own randomness is seeded with the seed index, and the scenes come from the grid's
 //! seed scheme: the same scenes for every policy, so tables compare. The report does not depend
@@ -9,12 +10,14 @@
 
 mod episode;
 mod grid;
+mod probe;
 mod report;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use episode::{evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome};
 pub use grid::{EvalGrid, EvalJob, Shard, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE};
+pub use probe::{probe_keyframes, KeyframeError, ProbeReport, ProbeSummary};
 pub use report::{merge, summarize, EvalReport, Run, TaskSummary};
 
 use crate::{Env, EnvConfig, Observation, Policy, SimError};

@@ -132,7 +132,7 @@ impl EvalReport {
 }
 
 /// The nearest-rank `q` quantile of sorted values; 0 for none.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+pub(super) fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }
@@ -529,7 +529,10 @@ mod tests {
         );
         // The failed run stopped one keyframe short: a note under the table says so.
         assert_eq!(lines.len(), 11, "{text}");
-        assert!(lines[10].starts_with("keyframes short of their pose"), "{text}");
+        assert!(
+            lines[10].starts_with("keyframes short of their pose"),
+            "{text}"
+        );
         // Without a command, no code block; the plain table has the same rows.
         let bare = report.markdown(None);
         assert!(

@@ -1,0 +1,313 @@
+//! The keyframe probe: how far a policy's next keyframe is from the expert's, open loop, on
+//! the expert's own episodes. Closed-loop success says whether a policy solves a task; this
+//! says where it fails: perception (the position is off), the grasp's turn, or the gripper.
+//!
+//! Each scene is played by the scripted expert in keyframe control. Before each of the
+//! expert's keyframes the policy is asked for its action on the same observation (it
+//! [observes](Policy::observe) every observation, so its history is the expert's), and its
+//! first action is compared with the expert's keyframe: the position error, the rotation
+//! error (up to the parallel gripper's half turn about its axis), and whether the gripper
+//! command agrees. The expert's keyframe is then executed, so every question is on the path.
+
+use std::time::Instant;
+
+use glam::DQuat;
+use serde::{Deserialize, Serialize};
+
+use super::report::percentile;
+use crate::{keyframe_pose, Env, EnvConfig, ExpertPolicy, Policy, SimError, Task};
+
+/// One question of the probe: the policy's keyframe against the expert's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeError {
+    /// The task.
+    pub task: Task,
+    /// The scene seed.
+    pub seed: u64,
+    /// Which keyframe of the episode (from 0).
+    pub keyframe: usize,
+    /// Distance between the two positions, metres.
+    pub position_error_m: f64,
+    /// Angle between the two orientations, radians, the smaller of the two a parallel
+    /// gripper cannot tell apart (turned by a half turn about its axis, or not).
+    pub rotation_error_rad: f64,
+    /// Whether the two gripper commands agree (open or closed).
+    pub gripper_agrees: bool,
+    /// Seconds the policy took to answer.
+    pub policy_time_s: f64,
+}
+
+/// One task's row of the probe's table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProbeSummary {
+    /// The task.
+    pub task: Task,
+    /// Scenes played.
+    pub scenes: usize,
+    /// Keyframes asked about.
+    pub keyframes: usize,
+    /// Median position error, centimetres.
+    pub position_cm_p50: f64,
+    /// 90th percentile of the position error, centimetres.
+    pub position_cm_p90: f64,
+    /// Median rotation error, degrees.
+    pub rotation_deg_p50: f64,
+    /// 90th percentile of the rotation error, degrees.
+    pub rotation_deg_p90: f64,
+    /// Keyframes whose gripper command agrees, percent.
+    pub gripper_agree_pct: f64,
+    /// Median time of one answer, milliseconds.
+    pub policy_ms_p50: f64,
+}
+
+/// What [`probe_keyframes`] measured: every question and the table computed from them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProbeReport {
+    /// The policy's name.
+    pub policy: String,
+    /// The robot.
+    pub robot: String,
+    /// Scenes per task.
+    pub scenes: usize,
+    /// The first scene's seed; scene e plays seed `first_seed + e`.
+    pub first_seed: u64,
+    /// One row per task, in the order asked.
+    pub summary: Vec<ProbeSummary>,
+    /// Every question.
+    pub errors: Vec<KeyframeError>,
+}
+
+impl ProbeReport {
+    /// The table as aligned plain text: a title line, a header, one row per task, and a
+    /// mean row (of the per-task medians) when there are several tasks.
+    pub fn table(&self) -> String {
+        let mut text = format!(
+            "keyframe probe of policy {} on {}, {} scenes per task from seed {}\n",
+            self.policy, self.robot, self.scenes, self.first_seed
+        );
+        text.push_str(&format!(
+            "{:<15} {:>9} {:>17} {:>17} {:>10} {:>10}\n",
+            "task",
+            "keyframes",
+            "position cm p50/90",
+            "rotation ° p50/90",
+            "gripper %",
+            "policy ms"
+        ));
+        for r in &self.summary {
+            text.push_str(&format!(
+                "{:<15} {:>9} {:>17} {:>17} {:>10.1} {:>10.1}\n",
+                r.task.name(),
+                r.keyframes,
+                format!("{:.2} / {:.2}", r.position_cm_p50, r.position_cm_p90),
+                format!("{:.1} / {:.1}", r.rotation_deg_p50, r.rotation_deg_p90),
+                r.gripper_agree_pct,
+                r.policy_ms_p50
+            ));
+        }
+        if self.summary.len() > 1 {
+            let n = self.summary.len() as f64;
+            let mean = |f: fn(&ProbeSummary) -> f64| self.summary.iter().map(f).sum::<f64>() / n;
+            text.push_str(&format!(
+                "{:<15} {:>9} {:>17} {:>17} {:>10.1}\n",
+                "mean",
+                self.summary.iter().map(|r| r.keyframes).sum::<usize>(),
+                format!(
+                    "{:.2} / {:.2}",
+                    mean(|r| r.position_cm_p50),
+                    mean(|r| r.position_cm_p90)
+                ),
+                format!(
+                    "{:.1} / {:.1}",
+                    mean(|r| r.rotation_deg_p50),
+                    mean(|r| r.rotation_deg_p90)
+                ),
+                mean(|r| r.gripper_agree_pct)
+            ));
+        }
+        text
+    }
+}
+
+/// The row of one task from its questions.
+fn summarize_task(task: Task, scenes: usize, errors: &[&KeyframeError]) -> ProbeSummary {
+    let sorted = |f: fn(&KeyframeError) -> f64| {
+        let mut v: Vec<f64> = errors.iter().map(|e| f(e)).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let position = sorted(|e| 100.0 * e.position_error_m);
+    let rotation = sorted(|e| e.rotation_error_rad.to_degrees());
+    let time = sorted(|e| 1e3 * e.policy_time_s);
+    let agree = errors.iter().filter(|e| e.gripper_agrees).count();
+    ProbeSummary {
+        task,
+        scenes,
+        keyframes: errors.len(),
+        position_cm_p50: percentile(&position, 0.5),
+        position_cm_p90: percentile(&position, 0.9),
+        rotation_deg_p50: percentile(&rotation, 0.5),
+        rotation_deg_p90: percentile(&rotation, 0.9),
+        gripper_agree_pct: 100.0 * agree as f64 / errors.len().max(1) as f64,
+        policy_ms_p50: percentile(&time, 0.5),
+    }
+}
+
+/// The angle between two gripper orientations, up to the half turn about the gripper's own
+/// axis that a parallel gripper cannot tell apart.
+fn gripper_angle(a: DQuat, b: DQuat) -> f64 {
+    let flipped = b * DQuat::from_rotation_z(std::f64::consts::PI);
+    a.angle_between(b).min(a.angle_between(flipped))
+}
+
+/// Runs the probe: `scenes` scenes of each task from `first_seed`, the expert acting in
+/// keyframe control and `policy` asked before each of its keyframes. `on_scene` is called
+/// after each scene (for a progress bar).
+///
+/// ```
+/// use llarva_sim::{probe_keyframes, ControlMode, EnvConfig, ExpertPolicy, Task};
+///
+/// let config = EnvConfig { control: ControlMode::EndEffectorKeyframe, render_images: false, ..EnvConfig::default() };
+/// // The expert asked about its own keyframes is exact.
+/// let report = probe_keyframes(&mut ExpertPolicy::new(), &config, &[Task::PickAndLift], 2, 0, || {})?;
+/// assert_eq!(report.summary[0].position_cm_p90, 0.0);
+/// assert_eq!(report.summary[0].gripper_agree_pct, 100.0);
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+///
+/// # Errors
+/// When `config` is not keyframe control, and what the environment or the policy return.
+pub fn probe_keyframes(
+    policy: &mut dyn Policy,
+    config: &EnvConfig,
+    tasks: &[Task],
+    scenes: usize,
+    first_seed: u64,
+    mut on_scene: impl FnMut(),
+) -> Result<ProbeReport, SimError> {
+    if !config.control.is_keyframe() {
+        return Err(SimError::ControlMismatch {
+            expected: crate::ControlMode::EndEffectorKeyframe.name(),
+            found: config.control.name(),
+        });
+    }
+    let mut env = Env::new(config.clone())?;
+    let mut expert = ExpertPolicy::new();
+    let mut errors = Vec::new();
+    for &task in tasks {
+        for e in 0..scenes {
+            let seed = first_seed + e as u64;
+            let mut observation = env.reset(task, seed)?;
+            expert.reset(&env)?;
+            policy.reset(&env)?;
+            for keyframe in 0.. {
+                let truth = expert.act(&observation)?.remove(0);
+                let started = Instant::now();
+                let guess = policy.act(&observation)?;
+                let policy_time_s = started.elapsed().as_secs_f64();
+                let guess = guess
+                    .first()
+                    .ok_or_else(|| SimError::EmptyChunk(policy.name().to_owned()))?;
+                guess.validate(config.robot.robot().dof())?;
+                let (want, got) = (keyframe_pose(&truth.values), keyframe_pose(&guess.values));
+                errors.push(KeyframeError {
+                    task,
+                    seed,
+                    keyframe,
+                    position_error_m: (want.translation - got.translation).length(),
+                    rotation_error_rad: gripper_angle(want.rotation, got.rotation),
+                    gripper_agrees: truth.opens_gripper() == guess.opens_gripper(),
+                    policy_time_s,
+                });
+                let out = env.step(&truth)?;
+                policy.observe(&out.observation);
+                observation = out.observation;
+                if out.done {
+                    break;
+                }
+            }
+            on_scene();
+        }
+    }
+    let summary = tasks
+        .iter()
+        .map(|&task| {
+            let of_task: Vec<&KeyframeError> = errors.iter().filter(|e| e.task == task).collect();
+            summarize_task(task, scenes, &of_task)
+        })
+        .collect();
+    Ok(ProbeReport {
+        policy: policy.name().to_owned(),
+        robot: config.robot.name().to_owned(),
+        scenes,
+        first_seed,
+        summary,
+        errors,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{ControlMode, RandomPolicy};
+
+    fn config() -> EnvConfig {
+        EnvConfig {
+            control: ControlMode::EndEffectorKeyframe,
+            render_images: false,
+            ..EnvConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_random_policy_is_far_off_and_the_table_says_so() {
+        let tasks = [Task::ReachTarget, Task::Destack];
+        let report = probe_keyframes(
+            &mut RandomPolicy::new(1, 1.0),
+            &config(),
+            &tasks,
+            2,
+            7,
+            || {},
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(report.summary.len(), 2);
+        for row in &report.summary {
+            assert!(row.keyframes >= 2, "{row:?}");
+            assert!(row.position_cm_p50 > 2.0, "{row:?}");
+        }
+        // The questions are the expert's keyframes: 7 per destack scene, as it plays them.
+        let destack = report.errors.iter().filter(|e| e.task == Task::Destack);
+        assert_eq!(destack.count(), 14);
+        let table = report.table();
+        assert!(
+            table.lines().count() == 5 && table.contains("destack"),
+            "{table}"
+        );
+    }
+
+    #[test]
+    fn the_probe_needs_keyframe_control() {
+        let per_tick = EnvConfig {
+            render_images: false,
+            ..EnvConfig::default()
+        };
+        let err = probe_keyframes(
+            &mut RandomPolicy::new(1, 1.0),
+            &per_tick,
+            &[Task::ReachTarget],
+            1,
+            0,
+            || {},
+        );
+        assert!(matches!(err, Err(SimError::ControlMismatch { .. })));
+    }
+
+    #[test]
+    fn a_half_turn_about_the_gripper_axis_is_no_error() {
+        let a = crate::down(0.3);
+        let b = a * DQuat::from_rotation_z(std::f64::consts::PI);
+        assert!(gripper_angle(a, b) < 1e-6);
+        assert!((gripper_angle(a, crate::down(0.5)) - 0.2).abs() < 1e-6);
+    }
+}
