@@ -145,3 +145,88 @@ fn an_empty_file_is_an_error_naming_it() {
         assert!(err.contains(name) && err.contains("empty"), "{name}: {err}");
     }
 }
+
+/// Image paths of a hostile annotation file stay inside the image root in every command
+/// that reads one: `data check` reports each record, `pretrain` and `image-bc` refuse.
+#[test]
+fn image_paths_cannot_leave_the_image_root() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let made = llarva(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--image-size",
+        "32",
+        "--out",
+        common::arg(&demos),
+    ]);
+    assert!(made.status.success(), "{}", common::text(&made.stderr));
+    // A real image outside the root, reachable by `..`, by its absolute path and by symlinks.
+    let good = "episodes/reach_target/000000/front_rgb/000000.png";
+    let outside = dir.path().join("outside.png");
+    std::fs::copy(demos.join(good), &outside).unwrap();
+    std::os::unix::fs::symlink(&outside, demos.join("link.png")).unwrap();
+    std::os::unix::fs::symlink(dir.path(), demos.join("up")).unwrap();
+    let text = std::fs::read_to_string(demos.join("annotations.json")).unwrap();
+    let records: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    let hostile = [
+        "../outside.png".to_string(),
+        outside.to_str().unwrap().to_string(),
+        "link.png".to_string(),
+        "up/outside.png".to_string(),
+        "episodes\\reach_target\\000000\\front_rgb\\000000.png".to_string(),
+        format!("/{good}"),
+    ];
+    let evil: Vec<serde_json::Value> = hostile
+        .iter()
+        .map(|image| {
+            let mut r = records[0].clone();
+            r["image"] = image.clone().into();
+            r
+        })
+        .collect();
+    let file = demos.join("evil.json");
+    std::fs::write(&file, serde_json::to_vec(&evil).unwrap()).unwrap();
+
+    let check = llarva(&[
+        "data",
+        "check",
+        common::arg(&file),
+        "--image-root",
+        common::arg(&demos),
+    ]);
+    assert_eq!(check.status.code(), Some(1));
+    let report = stdout(&check);
+    // The last one, with a leading `/`, is the root's own frame: the one record that is ok.
+    assert!(report.starts_with("1 ok, 5 failed\n"), "{report}");
+    for needle in [
+        "`..` segment",
+        "cannot be opened under",
+        "through a symlink",
+        "backslash",
+    ] {
+        assert!(report.contains(needle), "{needle:?} not in {report}");
+    }
+
+    // Training reads the same file the same way: it refuses, naming the record and the rule.
+    let evil_one = demos.join("evil_one.json");
+    std::fs::write(&evil_one, serde_json::to_vec(&evil[..1]).unwrap()).unwrap();
+    for command in ["pretrain", "image-bc"] {
+        let out = dir.path().join(command);
+        let run = llarva(&[
+            command,
+            "--data",
+            common::arg(&evil_one),
+            "--out",
+            common::arg(&out),
+            "--config",
+            "micro",
+            "--max-steps",
+            "1",
+        ]);
+        common::assert_clear_error(&run, "`..` segment");
+    }
+}

@@ -59,6 +59,7 @@ mod format;
 mod grammar;
 mod grounding;
 mod instruction;
+mod paths;
 mod prefix;
 mod record;
 mod response;
@@ -67,6 +68,7 @@ pub use error::{Grammar, PromptError, Result};
 pub use format::{AnswerOrder, Format};
 pub use grounding::Grounding;
 pub use instruction::{ControlPhrase, Instruction};
+pub use paths::{resolve_image, ImagePathError};
 pub use prefix::{AnswerShape, CharSet, ResponsePrefix};
 #[cfg(feature = "json")]
 pub use record::{parse_dataset, read_dataset, write_dataset};

@@ -145,8 +145,8 @@ fn check_image(sample: &Sample, root: &Path) -> Result<(), String> {
     let Some(relative) = &sample.image else {
         return Ok(());
     };
-    // Release paths may start with `/` and still be relative to the root.
-    let path = root.join(relative.trim_start_matches('/'));
+    // Confined to the root (a leading `/` is the root), as every reader of a dataset does.
+    let path = llarva_prompt::resolve_image(root, relative).map_err(|e| e.to_string())?;
     // Decode in full: a dataset with a truncated frame should fail here, not mid-training.
     let image = llarva_model::read_rgb(&path).map_err(|e| e.to_string())?;
     let size = ImageSize {

@@ -143,13 +143,14 @@ impl Llarva {
     }
 
     /// Training examples from parsed dataset records (llarva-prompt's [`Sample`]s with an
-    /// answer), images read from `image_root`. Records without answer are skipped.
+    /// answer), images read from `image_root` and confined to it
+    /// ([`llarva_prompt::resolve_image`]). Records without answer are skipped.
     ///
     /// [`Sample`]: llarva_prompt::Sample
     ///
     /// # Errors
-    /// [`ModelError::Data`] for a record without image, [`ModelError::Image`] naming an
-    /// image that does not load.
+    /// [`ModelError::Data`] for a record without image or whose image path leaves the root,
+    /// [`ModelError::Image`] naming an image that does not load.
     pub fn examples_from_samples(
         &self,
         samples: &[llarva_prompt::Sample],
@@ -166,7 +167,9 @@ impl Llarva {
                     sample.id
                 )));
             };
-            let image = load_image(&image_root.join(relative))?;
+            let path = llarva_prompt::resolve_image(image_root, relative)
+                .map_err(|e| ModelError::Data(format!("record {:?}: {e}", sample.id)))?;
+            let image = load_image(&path)?;
             out.push(self.example_from_image(image, &sample.instruction, response)?);
         }
         Ok(out)

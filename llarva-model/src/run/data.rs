@@ -61,8 +61,8 @@ pub(crate) fn episode_dir(image: &Path) -> Option<&Path> {
     image.parent()?.parent()
 }
 
-/// Reads every dataset (images relative to each file's folder); records without an answer
-/// are skipped.
+/// Reads every dataset (images relative to each file's folder and confined to it:
+/// [`llarva_prompt::resolve_image`]); records without an answer are skipped.
 ///
 /// # Errors
 /// [`ModelError::Dataset`] naming the file and the first bad record or missing image;
@@ -93,14 +93,8 @@ pub fn read_items(paths: &[PathBuf]) -> Result<Vec<TrainingItem>> {
                             sample.id
                         )));
                     };
-                    let image = root.join(&relative);
-                    if !image.is_file() {
-                        return Err(fault(format!(
-                            "record {} names the image {}, which does not exist",
-                            sample.id,
-                            image.display()
-                        )));
-                    }
+                    let image = llarva_prompt::resolve_image(root, &relative)
+                        .map_err(|e| fault(format!("record {}: {e}", sample.id)))?;
                     items.push(TrainingItem {
                         episode: episode_key(path, &relative),
                         image,
@@ -164,13 +158,12 @@ pub fn read_grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<Gr
                 message: format!("not a grounding.json of `llarva demos` ({e})"),
             })?;
         for frame in frames {
-            let image = root.join(&frame.image);
-            if !image.is_file() {
-                return Err(ModelError::Dataset {
+            let image = llarva_prompt::resolve_image(root, &frame.image).map_err(|e| {
+                ModelError::Dataset {
                     path: path.clone(),
-                    message: format!("the frame {} does not exist", image.display()),
-                });
-            }
+                    message: e.to_string(),
+                }
+            })?;
             let episode = episode_key(path, &frame.image);
             for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
                 items.push(GroundingItem {
