@@ -52,6 +52,104 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// A test hook for crash-consistency tests: with `LLARVA_TEST_ABORT_AT=<point>:<n>` in the
+/// environment, the process aborts (as a `kill -9` would stop it: no destructor, no flush) the
+/// n-th time it reaches `point`. Without the variable it does nothing.
+#[doc(hidden)]
+pub fn crash_point(point: &str) {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static TARGET: OnceLock<Option<(String, usize)>> = OnceLock::new();
+    static SEEN: OnceLock<Mutex<HashMap<String, usize>>> = OnceLock::new();
+    let target = TARGET.get_or_init(|| {
+        let text = std::env::var("LLARVA_TEST_ABORT_AT").ok()?;
+        let (name, n) = text.rsplit_once(':').unwrap_or((text.as_str(), "1"));
+        Some((name.to_owned(), n.parse().unwrap_or(1)))
+    });
+    let Some((name, n)) = target else {
+        return;
+    };
+    if name != point {
+        return;
+    }
+    let seen = SEEN.get_or_init(|| Mutex::new(HashMap::new()));
+    let mut seen = seen
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let count = seen.entry(point.to_owned()).or_insert(0);
+    *count += 1;
+    if *count == *n {
+        std::process::abort();
+    }
+}
+
+/// Flushes a folder's entries (the names of files created or renamed in it) to disk.
+fn sync_dir(dir: &Path) -> Result<()> {
+    #[cfg(unix)]
+    std::fs::File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| ModelError::io(dir, e))?;
+    #[cfg(not(unix))]
+    let _ = dir;
+    Ok(())
+}
+
+/// `dir`'s sibling `.<name>.<suffix>`.
+pub(crate) fn sibling(dir: &Path, suffix: &str) -> PathBuf {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "checkpoint".into());
+    dir.with_file_name(format!(".{name}.{suffix}"))
+}
+
+/// Puts the previous checkpoint back where a commit interrupted between its two renames
+/// left none: when `dir` is missing and its `.<name>.old` sibling is there, that sibling is
+/// renamed to `dir`. Returns whether it did. [`crate::Trainer::resume`] and every commit
+/// call it first.
+///
+/// # Errors
+/// [`ModelError::Io`] naming the folder.
+pub fn recover_checkpoint(dir: &Path) -> Result<bool> {
+    let old = sibling(dir, "old");
+    if dir.exists() || !old.is_dir() {
+        return Ok(false);
+    }
+    std::fs::rename(&old, dir).map_err(|e| ModelError::io(dir, e))?;
+    if let Some(parent) = dir.parent() {
+        sync_dir(parent)?;
+    }
+    Ok(true)
+}
+
+/// Replaces the checkpoint folder `dir` with the complete folder `staging` (every file in it
+/// written and synced): the previous checkpoint is renamed aside, the new one renamed into
+/// place, and the previous one removed. A kill at any point leaves either `dir` complete, or
+/// no `dir` and the previous checkpoint beside it, which [`recover_checkpoint`] puts back.
+pub(crate) fn commit_dir(staging: &Path, dir: &Path) -> Result<()> {
+    sync_dir(staging)?;
+    crash_point("checkpoint-staged");
+    recover_checkpoint(dir)?;
+    let old = sibling(dir, "old");
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+        }
+        std::fs::rename(dir, &old).map_err(|e| ModelError::io(dir, e))?;
+        sync_dir(parent)?;
+        crash_point("checkpoint-old-moved");
+    }
+    std::fs::rename(staging, dir).map_err(|e| ModelError::io(dir, e))?;
+    sync_dir(parent)?;
+    crash_point("checkpoint-new-moved");
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+    }
+    crash_point("checkpoint-old-removed");
+    Ok(())
+}
+
 pub(crate) fn safetensors_bytes(
     tensors: &BTreeMap<String, Tensor>,
     path: &Path,

@@ -12,7 +12,6 @@
 //! from generators seeded by (seed, e) and (seed, s), and the optimizer's moments are saved with
 //! each checkpoint, so a resumed run continues the same loss curve.
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::{backprop::GradStore, Tensor, TensorId, Var};
@@ -436,16 +435,7 @@ impl Trainer {
         };
         self.step += 1;
         if let Some(path) = &self.config.log {
-            let line = serde_json::to_string(&report).map_err(|source| ModelError::Json {
-                path: path.clone(),
-                source,
-            })?;
-            let mut file = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(path)
-                .map_err(|e| ModelError::io(path, e))?;
-            writeln!(file, "{line}").map_err(|e| ModelError::io(path, e))?;
+            crate::run::append_json_line(path, &report)?;
         }
         Ok(report)
     }
@@ -563,11 +553,22 @@ impl Trainer {
     /// # Errors
     /// [`ModelError::Io`] naming the file.
     pub fn save_checkpoint(&self, model: &impl Trainable, dir: &Path) -> Result<()> {
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "checkpoint".into());
-        let staging = dir.with_file_name(format!(".{name}.partial"));
+        self.save_checkpoint_with(model, dir, &[])
+    }
+
+    /// [`Trainer::save_checkpoint`] with more files in the checkpoint (`(name, bytes)`),
+    /// committed with it in the same step: a reader (and a resume after a kill) sees all of
+    /// them from the same checkpoint or none.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] naming the file or folder.
+    pub fn save_checkpoint_with(
+        &self,
+        model: &impl Trainable,
+        dir: &Path,
+        extra: &[(&str, &[u8])],
+    ) -> Result<()> {
+        let staging = crate::checkpoint::sibling(dir, "partial");
         if staging.exists() {
             std::fs::remove_dir_all(&staging).map_err(|e| ModelError::io(&staging, e))?;
         }
@@ -599,18 +600,10 @@ impl Trainer {
             source,
         })?;
         write_atomic(&state_path, text.as_bytes())?;
-        let old = dir.with_file_name(format!(".{name}.old"));
-        if dir.exists() {
-            if old.exists() {
-                std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
-            }
-            std::fs::rename(dir, &old).map_err(|e| ModelError::io(dir, e))?;
+        for (name, bytes) in extra {
+            write_atomic(&staging.join(name), bytes)?;
         }
-        std::fs::rename(&staging, dir).map_err(|e| ModelError::io(dir, e))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
-        }
-        Ok(())
+        crate::checkpoint::commit_dir(&staging, dir)
     }
 
     /// Loads a checkpoint written by [`Trainer::save_checkpoint`]: the model (trainable as it
@@ -619,6 +612,7 @@ impl Trainer {
     /// # Errors
     /// As [`Llarva::load`], plus the trainer's files.
     pub fn resume(dir: &Path, device: &candle_core::Device) -> Result<(Llarva, Trainer)> {
+        crate::checkpoint::recover_checkpoint(dir)?;
         let model = if dir.join("adapter_config.json").exists() {
             Llarva::load(dir, device)?
         } else {

@@ -169,3 +169,81 @@ fn stopped_and_resumed_runs_continue_the_same_curve() {
     assert!(matches!(err, ModelError::OtherData { .. }), "{err}");
     assert!(err.to_string().contains("same data"), "{err}");
 }
+
+/// The file operations of a checkpoint commit, where `LLARVA_TEST_ABORT_AT` can stop the
+/// process as `kill -9` would.
+const COMMIT_POINTS: [&str; 4] = [
+    "checkpoint-staged",
+    "checkpoint-old-moved",
+    "checkpoint-new-moved",
+    "checkpoint-old-removed",
+];
+
+/// The process that is killed: a run of [`training`] with the data and output folder its
+/// parent names. It aborts at the parent's crash point, so it never returns.
+#[test]
+#[ignore = "the child process of a_kill_at_any_step_of_a_checkpoint_commit_resumes_the_same_run"]
+fn crash_child() {
+    let data = std::env::var("LLARVA_CRASH_DATA").expect("run by its parent test only");
+    let out = std::env::var("LLARVA_CRASH_OUT").expect("run by its parent test only");
+    let device = candle_core::Device::Cpu;
+    training(Path::new(&data), Path::new(&out))
+        .run(&device, &mut |_| {})
+        .unwrap();
+    panic!("the run went past its crash point");
+}
+
+#[test]
+fn a_kill_at_any_step_of_a_checkpoint_commit_resumes_the_same_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 4);
+    let device = candle_core::Device::Cpu;
+    let whole = dir.path().join("whole");
+    training(&data, &whole).run(&device, &mut |_| {}).unwrap();
+    for point in COMMIT_POINTS {
+        let out = dir.path().join(point);
+        // Killed in the second commit (step 4 of 5), when a first checkpoint exists.
+        let child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["crash_child", "--exact", "--ignored", "--nocapture"])
+            .env("LLARVA_CRASH_DATA", &data)
+            .env("LLARVA_CRASH_OUT", &out)
+            .env("LLARVA_TEST_ABORT_AT", format!("{point}:2"))
+            .output()
+            .unwrap();
+        assert!(
+            !child.status.success() && child.status.code().is_none(),
+            "{point}: the child should die by a signal: {}",
+            String::from_utf8_lossy(&child.stderr)
+        );
+        let mut rest = training(&data, &out);
+        rest.config.resume = true;
+        let resumed = rest
+            .run(&device, &mut |_| {})
+            .unwrap_or_else(|e| panic!("{point}: resume failed: {e}"));
+        assert!(resumed.resumed_from_step.is_some(), "{point}");
+        let (a, b) = (losses(&whole), losses(&out));
+        assert_eq!(a.len(), b.len(), "{point}: {a:?} vs {b:?}");
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-4, "{point}: {a:?} vs {b:?}");
+        }
+        let weights = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+        assert_eq!(weights(&whole), weights(&out), "{point}: other weights");
+    }
+}
+
+#[test]
+fn a_resume_with_no_checkpoint_yet_starts_from_the_beginning() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 4);
+    let out = dir.path().join("out");
+    // A run killed before its first checkpoint leaves a log and nothing to resume.
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join(TRAIN_LOG), "{\"step\": 0, \"loss\": 9.0}\n{\"st").unwrap();
+    let mut run = training(&data, &out);
+    run.config.resume = true;
+    let outcome = run.run(&candle_core::Device::Cpu, &mut |_| {}).unwrap();
+    assert_eq!((outcome.steps, outcome.resumed_from_step), (5, None));
+    let curve = losses(&out);
+    assert_eq!(curve.len(), 5);
+    assert!(curve[0] < 9.0, "the old log was replaced: {curve:?}");
+}

@@ -164,7 +164,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
         validate_at_stop: true,
     };
     let ckpt = config.checkpoint_dir();
-    let (model, mut trainer) = if common.resume {
+    let (model, mut trainer) = if config.resumes() {
         run.run_data().check_resume(&ckpt)?;
         let model = ImageBc::load(&ckpt, true)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;

@@ -394,8 +394,11 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     if !args.grounding.is_empty() && !in_range {
         bail!("--grounding-share {share} must be between 0 and 1 (exclusive)");
     }
-    // A resumed run continues its checkpoint's architecture.
-    let config = if args.common.resume {
+    // A resumed run continues its checkpoint's architecture (a resume with no checkpoint yet
+    // starts from the beginning, with the given one).
+    let checkpoint = args.common.out.join("checkpoints");
+    let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
+    let config = if args.common.resume && has_checkpoint {
         None
     } else {
         let mut config = named_config(&args.config).with_context(|| "--config")?;

@@ -147,7 +147,7 @@ impl LlarvaTraining {
             validate_at_stop: false,
         };
         let ckpt = config.checkpoint_dir();
-        let (model, mut trainer) = if config.resume {
+        let (model, mut trainer) = if config.resumes() {
             run.run_data().check_resume(&ckpt)?;
             Trainer::resume(&ckpt, device)
                 .map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?

@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::write_atomic;
 use crate::error::{ModelError, Result};
 use crate::train::{Trainable, Trainer};
 
@@ -31,35 +30,65 @@ pub struct LogPoint {
     pub loss: f32,
 }
 
-/// Appends `value` as one JSON line to `path`, creating the file.
+/// Appends `value` as one JSON line to `path`, creating the file. The line and its newline
+/// go out in one write, so a kill leaves the line whole or, at worst, a last line without its
+/// end, which [`read_points`] skips and [`repair_log`] cuts.
 ///
 /// # Errors
 /// [`ModelError::Io`] naming the file.
 pub fn append_json_line<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     use std::io::Write;
-    let line = serde_json::to_string(value).map_err(|source| ModelError::Json {
+    let mut line = serde_json::to_vec(value).map_err(|source| ModelError::Json {
         path: path.to_path_buf(),
         source,
     })?;
+    line.push(b'\n');
     let mut file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
         .map_err(|e| ModelError::io(path, e))?;
-    writeln!(file, "{line}").map_err(|e| ModelError::io(path, e))
+    file.write_all(&line).map_err(|e| ModelError::io(path, e))
+}
+
+/// Cuts a torn last line (one without its newline, left by a kill) off a JSON Lines log, so
+/// that the next line appended starts a line of its own. Returns whether it cut anything; a
+/// missing file is left alone.
+///
+/// # Errors
+/// [`ModelError::Io`] naming the file.
+pub fn repair_log(path: &Path) -> Result<bool> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(ModelError::io(path, e)),
+    };
+    if bytes.is_empty() || bytes.ends_with(b"\n") {
+        return Ok(false);
+    }
+    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .map_err(|e| ModelError::io(path, e))?;
+    file.set_len(keep as u64)
+        .and_then(|()| file.sync_all())
+        .map_err(|e| ModelError::io(path, e))?;
+    Ok(true)
 }
 
 /// The (step, loss) points of a JSON Lines log (`train_log.jsonl`, whose steps count from 0
 /// and are shifted by `step_offset` to count steps done, or `val_log.jsonl`); a step logged
 /// twice (a run resumed from an earlier checkpoint) keeps its last value. A missing file has
-/// no points.
+/// no points; a torn last line (no newline after it: a kill while it was written) is skipped.
 ///
 /// # Errors
 /// [`ModelError::Json`] naming the file with a bad line.
 pub fn read_points(path: &Path, step_offset: usize) -> Result<Vec<(f64, f64)>> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
+    let complete = text.rfind('\n').map_or("", |i| &text[..=i]);
     let mut by_step = BTreeMap::new();
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+    for line in complete.lines().filter(|l| !l.trim().is_empty()) {
         let point: LogPoint = serde_json::from_str(line).map_err(|source| ModelError::Json {
             path: path.to_path_buf(),
             source,
@@ -119,7 +148,8 @@ impl RunData {
         Ok(())
     }
 
-    /// Writes the checkpoint of `model` and `trainer` to `ckpt`, with this record beside it.
+    /// Writes the checkpoint of `model` and `trainer` to `ckpt`, with this record inside it,
+    /// committed in one step ([`Trainer::save_checkpoint_with`]).
     ///
     /// # Errors
     /// [`ModelError::Context`] naming the checkpoint; [`ModelError::Io`].
@@ -129,15 +159,14 @@ impl RunData {
         model: &impl Trainable,
         ckpt: &Path,
     ) -> Result<()> {
-        trainer
-            .save_checkpoint(model, ckpt)
-            .map_err(|e| e.context(format!("cannot write the checkpoint {}", ckpt.display())))?;
         let path = ckpt.join(RUN_DATA_FILE);
         let text = serde_json::to_string_pretty(self).map_err(|source| ModelError::Json {
             path: path.clone(),
             source,
         })?;
-        write_atomic(&path, text.as_bytes())
+        trainer
+            .save_checkpoint_with(model, ckpt, &[(RUN_DATA_FILE, text.as_bytes())])
+            .map_err(|e| e.context(format!("cannot write the checkpoint {}", ckpt.display())))
     }
 }
 
@@ -184,7 +213,19 @@ mod tests {
         for (step, loss) in [(2, 1.0), (4, 0.5), (4, 0.25)] {
             append_json_line(&log, &LogPoint { step, loss }).unwrap_or_else(|e| panic!("{e}"));
         }
+        // A torn last line (a kill mid-write) is skipped, then cut.
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&log)
+            .and_then(|mut f| std::io::Write::write_all(&mut f, b"{\"step\": 9, \"lo"))
+            .unwrap_or_else(|e| panic!("{e}"));
         let points = read_points(&log, 1).unwrap_or_else(|e| panic!("{e}"));
+        assert!(repair_log(&log).unwrap_or_else(|e| panic!("{e}")));
+        assert!(!repair_log(&log).unwrap_or_else(|e| panic!("{e}")));
+        assert_eq!(
+            read_points(&log, 1).unwrap_or_else(|e| panic!("{e}")),
+            points
+        );
         assert_eq!(points, vec![(3.0, 1.0), (5.0, 0.25)]);
         let none = read_points(&dir.path().join("missing.jsonl"), 0);
         assert!(none.is_ok_and(|p| p.is_empty()));

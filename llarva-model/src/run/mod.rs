@@ -32,7 +32,7 @@ use crate::train::{batch_indices, LrSchedule, StepReport, Trainable, Trainer};
 pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
 pub use llarva::{LlarvaStart, LlarvaTraining};
 pub use logs::{
-    append_json_line, read_points, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
+    append_json_line, read_points, repair_log, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
 };
 pub use split::split_by_episode;
 
@@ -123,26 +123,48 @@ impl RunConfig {
         self.out.join("checkpoints/last")
     }
 
+    /// Whether this run continues a checkpoint: [`RunConfig::resume`] is set and the output
+    /// folder holds one (after [`RunConfig::prepare_out`], which puts back a checkpoint that
+    /// an interrupted commit left aside).
+    pub fn resumes(&self) -> bool {
+        self.resume && self.checkpoint_dir().is_dir()
+    }
+
     /// Prepares the output folder: refuses to clobber a previous run unless
-    /// [`RunConfig::overwrite`] (then removes its checkpoints, logs and curve), and checks
-    /// that a resumed run has a checkpoint.
+    /// [`RunConfig::overwrite`] (then removes its checkpoints, logs and curve). A resumed run
+    /// gets back a checkpoint an interrupted commit left aside and its logs lose a torn last
+    /// line; a resume with no checkpoint yet (a run stopped before its first) starts from the
+    /// beginning, replacing that run's logs.
     ///
     /// # Errors
-    /// [`ModelError::OutputOccupied`], [`ModelError::NoCheckpoint`]; [`ModelError::Io`].
+    /// [`ModelError::OutputOccupied`]; [`ModelError::Io`].
     pub fn prepare_out(&self) -> Result<()> {
         let out = &self.out;
         if self.resume {
-            if !self.checkpoint_dir().is_dir() {
-                return Err(ModelError::NoCheckpoint { out: out.clone() });
+            let ckpt = self.checkpoint_dir();
+            if crate::checkpoint::recover_checkpoint(&ckpt)? {
+                tracing::warn!(
+                    "{}: the last checkpoint commit was interrupted; resuming from the one before",
+                    ckpt.display()
+                );
             }
-            return Ok(());
+            if ckpt.is_dir() {
+                for log in [TRAIN_LOG, VAL_LOG] {
+                    repair_log(&out.join(log))?;
+                }
+                return Ok(());
+            }
+            tracing::info!(
+                "{}: no checkpoint to resume yet; starting from the beginning",
+                out.display()
+            );
         }
         let occupied = out
             .read_dir()
             .map(|mut entries| entries.next().is_some())
             .unwrap_or(false);
         if occupied {
-            if !self.overwrite {
+            if !self.overwrite && !self.resume {
                 return Err(ModelError::OutputOccupied { out: out.clone() });
             }
             for name in ["checkpoints", TRAIN_LOG, VAL_LOG, "loss_curve.png"] {
@@ -446,7 +468,7 @@ impl TrainingRun<'_> {
             final_val_loss: None,
             wall_time_s: 0.0,
             samples_per_s: 0.0,
-            resumed_from_step: config.resume.then_some(first_step),
+            resumed_from_step: config.resumes().then_some(first_step),
             stopped_early: false,
         };
         while trainer.steps() < total {
