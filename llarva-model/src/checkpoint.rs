@@ -174,10 +174,11 @@ pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     write_atomic(path, text.as_bytes())
 }
 
-/// Reads a safetensors file into memory (no mmap: the workspace forbids `unsafe`).
+/// Reads a safetensors file into memory (no mmap: the workspace forbids `unsafe`), every
+/// tensor as f32 and checked to be finite.
 ///
 /// # Errors
-/// [`ModelError::Io`] naming the file.
+/// [`ModelError::Io`] naming the file (and the tensor, for NaN or infinite values).
 pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
     let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
     let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
@@ -186,10 +187,28 @@ pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String,
             std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
         )
     })?;
-    // Weights are f32 on CPU (bf16 matmuls are widened there anyway).
+    // Weights are f32 on CPU (bf16 matmuls are widened there anyway), and finite: a NaN or an
+    // infinity would only show up as garbage answers.
     tensors
         .into_iter()
-        .map(|(k, v)| Ok((k, v.to_dtype(candle_core::DType::F32)?)))
+        .map(|(k, v)| {
+            let v = v.to_dtype(candle_core::DType::F32)?;
+            let finite = v
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .all(|x| x.is_finite());
+            if !finite {
+                return Err(ModelError::io(
+                    path,
+                    std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!("tensor `{k}` holds NaN or infinite values; the file is corrupt"),
+                    ),
+                ));
+            }
+            Ok((k, v))
+        })
         .collect()
 }
 

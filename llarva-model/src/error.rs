@@ -61,6 +61,24 @@ pub enum ModelError {
         /// The robot/control pairs the checkpoint has statistics for.
         known: String,
     },
+    /// A state of the instruction's history has another number of values than the states the
+    /// model was trained on for this robot and control mode.
+    #[error(
+        "state {index} of the history has {found} values, but the model's {robot} states with \
+         {control} control have {expected}"
+    )]
+    StateDimension {
+        /// Which state of the history (from 0, oldest first).
+        index: usize,
+        /// Values it has.
+        found: usize,
+        /// Values the model's states have.
+        expected: usize,
+        /// The robot of the instruction.
+        robot: String,
+        /// The control mode of the instruction.
+        control: String,
+    },
     /// Constrained generation found no token that keeps the answer valid, or ran out of tokens.
     #[error("generation failed: {0}")]
     Generation(String),

@@ -15,6 +15,16 @@ use crate::error::{ModelError, Result};
 /// claiming more is either broken or hostile.
 pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
 
+/// The most pixels a header may claim per byte of its file. PNG's deflate cannot squeeze
+/// more than about 350 RGB pixels into a byte, nor JPEG more than a few hundred even for one
+/// flat colour; a small file that claims a huge image is refused before any allocation.
+pub const MAX_PIXELS_PER_FILE_BYTE: u64 = 2000;
+
+/// One line of an error message: a decoder's message may hold newlines.
+fn one_line(message: &str) -> String {
+    message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
 fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>> {
     let io = |source| ModelError::ImageUnreadable {
         path: path.to_path_buf(),
@@ -54,7 +64,7 @@ pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
     };
     let (width, height) = reader(path)?
         .into_dimensions()
-        .map_err(|e| corrupt(e.to_string()))?;
+        .map_err(|e| corrupt(one_line(&e.to_string())))?;
     if width > MAX_IMAGE_SIDE_PX || height > MAX_IMAGE_SIDE_PX {
         return Err(ModelError::ImageTooLarge {
             path: path.to_path_buf(),
@@ -64,6 +74,17 @@ pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
     }
     if width == 0 || height == 0 {
         return Err(corrupt(format!("{width}x{height} pixels")));
+    }
+    let bytes = std::fs::metadata(path)
+        .map_err(|source| ModelError::ImageUnreadable {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .len();
+    if u64::from(width) * u64::from(height) > MAX_PIXELS_PER_FILE_BYTE * bytes {
+        return Err(corrupt(format!(
+            "the header claims {width}x{height} pixels in a file of {bytes} bytes"
+        )));
     }
     Ok((width, height))
 }
@@ -81,10 +102,28 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     limits.max_image_width = Some(MAX_IMAGE_SIDE_PX);
     limits.max_image_height = Some(MAX_IMAGE_SIDE_PX);
     reader.limits(limits);
-    let image = reader.decode().map_err(|e| ModelError::ImageCorrupt {
+    let corrupt = |message: String| ModelError::ImageCorrupt {
         path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+        message,
+    };
+    if reader.format() == Some(image::ImageFormat::Jpeg) {
+        // The JPEG decoder fills a cut-off scan with grey and says nothing: the data must end
+        // with its end-of-image marker (after the scan), or the file is short.
+        let bytes = std::fs::read(path).map_err(|source| ModelError::ImageUnreadable {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let scan = bytes.windows(2).position(|w| w == [0xFF, 0xDA]);
+        let end = bytes.windows(2).rposition(|w| w == [0xFF, 0xD9]);
+        if !matches!((scan, end), (Some(s), Some(e)) if e > s) {
+            return Err(corrupt(
+                "the JPEG data ends before its end-of-image marker".into(),
+            ));
+        }
+    }
+    let image = reader
+        .decode()
+        .map_err(|e| corrupt(one_line(&e.to_string())))?;
     Ok(image.to_rgb8())
 }
 
@@ -156,6 +195,38 @@ mod tests {
             read_rgb(&truncated),
             Err(ModelError::ImageCorrupt { .. })
         ));
+
+        // A JPEG cut short decodes to grey without a word from the decoder: refused.
+        let mut jpeg = Vec::new();
+        image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([(x * 4) as u8, (y * 4) as u8, 9]))
+            .write_to(
+                &mut std::io::Cursor::new(&mut jpeg),
+                image::ImageFormat::Jpeg,
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+        let whole = write("whole.jpg", &jpeg);
+        assert!(read_rgb(&whole).is_ok());
+        let short = write("short.jpg", &jpeg[..jpeg.len() * 2 / 3]);
+        let err = read_rgb(&short)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("end-of-image"), "{err}");
+        // A JPEG header claiming 8000x8000 in a file of a few hundred bytes.
+        let sof = jpeg
+            .windows(2)
+            .position(|w| w == [0xFF, 0xC0])
+            .unwrap_or_else(|| panic!("a baseline JPEG has an SOF0 marker"));
+        let mut huge = jpeg.clone();
+        huge[sof + 5..sof + 7].copy_from_slice(&8000u16.to_be_bytes());
+        huge[sof + 7..sof + 9].copy_from_slice(&8000u16.to_be_bytes());
+        let huge = write("huge.jpg", &huge);
+        let err = read_rgb(&huge)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("8000x8000") && err.contains("bytes"), "{err}");
+        assert!(!err.contains('\n'), "{err}");
 
         let missing = dir.path().join("missing.png");
         assert!(matches!(

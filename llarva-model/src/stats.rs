@@ -149,11 +149,28 @@ impl NormStats {
     /// The instruction with its history normalised (the text the model reads).
     ///
     /// # Errors
-    /// [`ModelError::MissingStats`].
+    /// [`ModelError::MissingStats`]; [`ModelError::StateDimension`] when a state of the
+    /// history has another number of values than the states this robot and control mode were
+    /// trained on (3 values on a 7-joint Franka, say).
     pub fn normalize_instruction(&self, instruction: &Instruction) -> Result<Instruction> {
         let stats = self.get(instruction)?;
         let mut out = instruction.clone();
         if let Some(states) = &stats.states {
+            let dim = states.mean.len();
+            if let Some((i, row)) = instruction
+                .history
+                .iter()
+                .enumerate()
+                .find(|(_, r)| r.len() != dim)
+            {
+                return Err(ModelError::StateDimension {
+                    index: i,
+                    found: row.len(),
+                    expected: dim,
+                    robot: instruction.robot.clone(),
+                    control: instruction.control.to_string(),
+                });
+            }
             out.history = instruction
                 .history
                 .iter()
@@ -216,5 +233,33 @@ impl NormStats {
             path: path.to_path_buf(),
             source,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use llarva_prompt::{Instruction, Response};
+
+    #[test]
+    fn a_history_of_the_wrong_dimension_is_refused_by_name() {
+        let trained = Instruction::example();
+        let dim = trained.history[0].len();
+        let answer = Response {
+            trace: None,
+            actions: vec![vec![0.0; 8]],
+        };
+        let stats = NormStats::from_samples([(&trained, &answer)]);
+        assert!(stats.normalize_instruction(&trained).is_ok());
+        let short = Instruction {
+            history: vec![vec![1.0, 2.0, 3.0]],
+            ..Instruction::example()
+        };
+        let err = stats.normalize_instruction(&short).unwrap_err();
+        assert!(
+            matches!(err, ModelError::StateDimension { index: 0, found: 3, expected, .. } if expected == dim),
+            "{err}"
+        );
+        assert!(err.to_string().contains("has 3 values"), "{err}");
     }
 }

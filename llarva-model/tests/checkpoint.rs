@@ -205,3 +205,34 @@ fn missing_weights_and_bad_configs_are_named() {
         .to_string();
     assert!(err.contains("config.json"), "{err}");
 }
+
+#[test]
+fn weights_holding_nan_or_infinity_are_refused_on_load() {
+    let model = common::micro_model(23, true);
+    let dir = tempfile::tempdir().unwrap();
+    model.save(dir.path()).unwrap();
+    let file = dir.path().join("model.safetensors");
+    let mut tensors = llarva_model::read_safetensors(&file, &Device::Cpu).unwrap();
+    for bad in [f32::NAN, f32::INFINITY] {
+        let (name, first) = tensors
+            .iter()
+            .next()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .unwrap();
+        let mut values = first.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        values[0] = bad;
+        let poisoned = Tensor::from_vec(values, first.shape(), &Device::Cpu).unwrap();
+        tensors.insert(name.clone(), poisoned);
+        let map: std::collections::HashMap<String, Tensor> = tensors.clone().into_iter().collect();
+        candle_core::safetensors::save(&map, &file).unwrap();
+        let err = Llarva::load(dir.path(), &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains(&name) && err.contains("NaN or infinite"),
+            "{err}"
+        );
+        tensors.insert(name, first);
+    }
+}
