@@ -126,7 +126,37 @@ fn eval_reports_success_and_shards_merge() {
     // The same shard twice is an error, not a silently doubled count.
     let twice = llarva(&["report", "merge", path(&shards[0]), path(&shards[0])]);
     assert_eq!(twice.status.code(), Some(2));
-    assert!(text(&twice.stderr).contains("two reports"));
+    assert!(
+        text(&twice.stderr).contains("given twice"),
+        "{}",
+        text(&twice.stderr)
+    );
+
+    // One shard of two is not the grid, unless a partial merge is asked for, which says so.
+    let one = llarva(&["report", "merge", path(&shards[0])]);
+    assert_eq!(one.status.code(), Some(2));
+    assert!(
+        text(&one.stderr).contains("2 of the grid's 4 episodes"),
+        "{}",
+        text(&one.stderr)
+    );
+    let partial = llarva(&["report", "merge", path(&shards[0]), "--allow-partial"]);
+    assert!(partial.status.success(), "{}", text(&partial.stderr));
+    assert!(text(&partial.stdout).contains("PARTIAL: 2 of 4 episodes"));
+
+    // The merged report reads back and merges again.
+    let again = dir.path().join("merged.json");
+    let written = llarva(&[
+        "report",
+        "merge",
+        path(&shards[0]),
+        path(&shards[1]),
+        "--json",
+        path(&again),
+    ]);
+    assert!(written.status.success(), "{}", text(&written.stderr));
+    let reread = llarva(&["report", "merge", path(&again)]);
+    assert!(reread.status.success(), "{}", text(&reread.stderr));
 }
 
 #[test]

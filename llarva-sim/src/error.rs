@@ -137,6 +137,24 @@ pub enum SimError {
     /// [`crate::merge`] was given no reports.
     #[error("no reports to merge")]
     NoReports,
+    /// Merged reports are not the shards of one grid: a label that is not `i/n`, shards of
+    /// different counts, or an episode that lies outside the grid the reports name.
+    #[error("the reports are not shards of one evaluation: {0}")]
+    MergeInvalid(String),
+    /// Merged reports do not cover their grid (a shard is missing); `allow_partial` merges
+    /// them anyway, marked partial.
+    #[error(
+        "the reports hold {found} of the grid's {expected} episodes (missing, for one: {missing}); \
+         give every shard, or allow a partial merge"
+    )]
+    MergeIncomplete {
+        /// Episodes the reports hold.
+        found: usize,
+        /// Episodes of the grid.
+        expected: usize,
+        /// One missing episode, in words.
+        missing: String,
+    },
     /// A policy returned an empty chunk of actions.
     #[error("policy `{0}` returned no actions")]
     EmptyChunk(String),

@@ -397,6 +397,10 @@ pub struct MergeArgs {
     /// Write the merged report as JSON: to PATH, or to stdout instead of the table.
     #[arg(long, value_name = "PATH", num_args = 0..=1)]
     json: Option<Option<PathBuf>>,
+    /// Merge shards that do not cover the whole grid (some still running); the table says
+    /// it is partial. Without it, a missing episode is an error.
+    #[arg(long)]
+    allow_partial: bool,
 }
 
 /// Runs `llarva report merge`.
@@ -409,7 +413,10 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
             .with_context(|| format!("{} is not an eval report", path.display()))?;
         reports.push(report);
     }
-    let report = llarva_sim::merge(reports).map_err(|err| {
+    let options = llarva_sim::MergeOptions {
+        allow_partial: args.allow_partial,
+    };
+    let report = llarva_sim::merge_with(reports, options).map_err(|err| {
         let culprit = match &err {
             SimError::ReportMismatch { index, .. } => args.reports.get(*index),
             _ => None,

@@ -29,11 +29,20 @@ pub struct EpisodeOutcome {
     #[serde(default)]
     pub short_keyframes: usize,
     /// Wall time of the whole episode, seconds.
+    #[serde(deserialize_with = "f64_or_null")]
     pub wall_time_s: f64,
     /// Time spent inside the policy, seconds.
+    #[serde(deserialize_with = "f64_or_null")]
     pub policy_time_s: f64,
     /// Time spent rendering observations, seconds.
+    #[serde(deserialize_with = "f64_or_null")]
     pub render_time_s: f64,
+}
+
+/// A number of a report as JSON holds it: JSON has no infinity or NaN, and serde_json writes
+/// them as `null`, which reads back as NaN, so that a report always reads back.
+pub(crate) fn f64_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// Runs `policy` on `task` once per seed, each in a fresh scene, until success or the step limit.

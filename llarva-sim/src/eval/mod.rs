@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub use episode::{evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome};
 pub use grid::{EvalGrid, EvalJob, Shard, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE};
 pub use probe::{probe_keyframes, KeyframeError, ProbeReport, ProbeSummary};
-pub use report::{merge, summarize, EvalReport, Run, TaskSummary};
+pub use report::{merge, merge_with, summarize, EvalReport, MergeOptions, Run, TaskSummary};
 
 use crate::{Env, EnvConfig, Observation, Policy, SimError};
 
@@ -179,6 +179,8 @@ where
         first_seed: grid.first_seed,
         max_steps: options.max_steps,
         shards: grid.shard.iter().map(ToString::to_string).collect(),
+        tasks: grid.tasks.clone(),
+        partial: false,
         summary: summarize(&runs),
         runs,
     })

@@ -61,11 +61,14 @@ pub struct TaskSummary {
     #[serde(default)]
     pub short_keyframes: usize,
     /// Median over episodes of the policy's time per control step, milliseconds.
+    #[serde(deserialize_with = "super::episode::f64_or_null")]
     pub policy_ms_per_step_p50: f64,
     /// 95th percentile of the same.
+    #[serde(deserialize_with = "super::episode::f64_or_null")]
     pub policy_ms_per_step_p95: f64,
     /// Control steps per second of the environment alone (wall time less policy time;
     /// rendering included).
+    #[serde(deserialize_with = "super::episode::f64_or_null")]
     pub env_steps_per_s: f64,
 }
 
@@ -98,6 +101,13 @@ pub struct EvalReport {
     pub max_steps: Option<usize>,
     /// The shards this report covers (`i/n`), empty for a whole run.
     pub shards: Vec<String>,
+    /// The grid's tasks, in its order (empty in reports from before the field: then the
+    /// tasks its runs hold).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<Task>,
+    /// Whether this is a merge of some of the grid's shards only ([`MergeOptions`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub partial: bool,
     /// Every episode.
     pub runs: Vec<Run>,
     /// The table, computed from `runs`.
@@ -105,6 +115,18 @@ pub struct EvalReport {
 }
 
 impl EvalReport {
+    /// The grid's tasks: [`EvalReport::tasks`], or for reports from before that field the
+    /// tasks of the runs, in suite order.
+    pub fn grid_tasks(&self) -> Vec<Task> {
+        if !self.tasks.is_empty() {
+            return self.tasks.clone();
+        }
+        Task::ALL
+            .into_iter()
+            .filter(|t| self.runs.iter().any(|r| r.outcome.task == *t))
+            .collect()
+    }
+
     /// The table computed from [`EvalReport::runs`]: what [`EvalReport::summary`] holds after
     /// [`crate::evaluate_grid`] or [`merge`].
     pub fn summarize(&self) -> Vec<TaskSummary> {
@@ -241,7 +263,12 @@ fn title(report: &EvalReport) -> String {
         } else {
             format!(", shards {}", report.shards.join(" "))
         }
-    )
+    ) + &if report.partial {
+        let expected = report.grid_tasks().len() * report.seeds * report.episodes;
+        format!(" (PARTIAL: {} of {expected} episodes)", report.runs.len())
+    } else {
+        String::new()
+    }
 }
 
 /// The table's cells, one row per task, then a mean row when there are several tasks. Parse
@@ -378,20 +405,47 @@ fn same_folder(a: &Option<String>, b: &Option<String>) -> bool {
     name(a) == name(b)
 }
 
+/// How [`merge_with`] joins reports.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MergeOptions {
+    /// Merge reports that do not cover their grid (a shard still running, say); the merged
+    /// report is marked [`EvalReport::partial`] and its title says how many episodes it holds.
+    pub allow_partial: bool,
+}
+
+/// Joins the reports of shards of one evaluation into one report, its summary recomputed:
+/// [`merge_with`] with no partial merges.
+///
+/// # Errors
+/// As [`merge_with`].
+pub fn merge(reports: impl IntoIterator<Item = EvalReport>) -> Result<EvalReport, SimError> {
+    merge_with(reports, MergeOptions::default())
+}
+
 /// Joins the reports of shards of one evaluation into one report, its summary recomputed.
+/// The reports must be shards of one grid: the same settings, shard labels `i/n` of one `n`,
+/// every episode inside the grid (its task, seed index, episode index and scene seed), none
+/// twice, and, unless [`MergeOptions::allow_partial`], every episode of the grid present.
 ///
 /// # Errors
 /// [`SimError::NoReports`] for none; [`SimError::ReportMismatch`] when a report comes from
 /// another evaluation (policy, model or adapter folder by its last component, robot, control,
-/// episodes, seeds, first seed or step limit differ from the first report's);
-/// [`SimError::DuplicateEpisode`] when an episode appears twice (a shard given twice).
-pub fn merge(reports: impl IntoIterator<Item = EvalReport>) -> Result<EvalReport, SimError> {
+/// tasks, episodes, seeds, first seed or step limit differ from the first report's);
+/// [`SimError::MergeInvalid`] for a bad shard label or an episode outside the grid;
+/// [`SimError::DuplicateEpisode`] when an episode appears twice (a shard given twice);
+/// [`SimError::MergeIncomplete`] when episodes are missing and partial merges are not allowed.
+pub fn merge_with(
+    reports: impl IntoIterator<Item = EvalReport>,
+    options: MergeOptions,
+) -> Result<EvalReport, SimError> {
     let mut merged: Option<EvalReport> = None;
     for (index, report) in reports.into_iter().enumerate() {
         let Some(acc) = merged.as_mut() else {
             merged = Some(report);
             continue;
         };
+        let same_tasks =
+            acc.tasks.is_empty() || report.tasks.is_empty() || acc.tasks == report.tasks;
         let differs = [
             ("policy", acc.policy == report.policy),
             ("model", same_folder(&acc.model, &report.model)),
@@ -399,6 +453,7 @@ pub fn merge(reports: impl IntoIterator<Item = EvalReport>) -> Result<EvalReport
             ("step limit", acc.max_steps == report.max_steps),
             ("robot", acc.robot == report.robot),
             ("control", acc.control == report.control),
+            ("tasks", same_tasks),
             ("episodes", acc.episodes == report.episodes),
             ("seeds", acc.seeds == report.seeds),
             ("first seed", acc.first_seed == report.first_seed),
@@ -408,20 +463,83 @@ pub fn merge(reports: impl IntoIterator<Item = EvalReport>) -> Result<EvalReport
         if let Some((field, _)) = differs {
             return Err(SimError::ReportMismatch { index, field });
         }
+        if acc.tasks.is_empty() {
+            acc.tasks = report.tasks;
+        }
         acc.shards.extend(report.shards);
         acc.runs.extend(report.runs);
     }
     let mut report = merged.ok_or(SimError::NoReports)?;
+    let mut counts = HashSet::new();
+    let mut labels = HashSet::new();
+    for label in &report.shards {
+        let shard: super::grid::Shard = label.parse()?;
+        counts.insert(shard.count());
+        if !labels.insert(shard.index()) {
+            return Err(SimError::MergeInvalid(format!(
+                "shard {label} is given twice"
+            )));
+        }
+    }
+    if counts.len() > 1 {
+        return Err(SimError::MergeInvalid(format!(
+            "the shards {} split the grid in different numbers of parts",
+            report.shards.join(" ")
+        )));
+    }
+    let tasks = report.grid_tasks();
     let mut seen = HashSet::new();
     for run in &report.runs {
-        if !seen.insert((run.outcome.task, run.seed_index, run.episode)) {
+        let task = run.outcome.task;
+        let scene = report.first_seed
+            + super::grid::SEED_STRIDE * run.seed_index as u64
+            + run.episode as u64;
+        if !tasks.contains(&task)
+            || run.seed_index >= report.seeds
+            || run.episode >= report.episodes
+            || run.outcome.seed != scene
+        {
+            return Err(SimError::MergeInvalid(format!(
+                "episode {} of seed {} of {task} (scene seed {}) is not in the grid of {} \
+                 episodes x {} seeds from scene seed {}",
+                run.episode,
+                run.seed_index,
+                run.outcome.seed,
+                report.episodes,
+                report.seeds,
+                report.first_seed
+            )));
+        }
+        if !seen.insert((task, run.seed_index, run.episode)) {
             return Err(SimError::DuplicateEpisode {
-                task: run.outcome.task,
+                task,
                 seed_index: run.seed_index,
                 episode: run.episode,
             });
         }
     }
+    let expected = tasks.len() * report.seeds * report.episodes;
+    if seen.len() < expected {
+        if !options.allow_partial {
+            let missing = tasks
+                .iter()
+                .flat_map(|&t| {
+                    (0..report.seeds)
+                        .flat_map(move |s| (0..report.episodes).map(move |e| (t, s, e)))
+                })
+                .find(|key| !seen.contains(key))
+                .map_or_else(String::new, |(t, s, e)| {
+                    format!("episode {e} of seed {s} of {t}")
+                });
+            return Err(SimError::MergeIncomplete {
+                found: seen.len(),
+                expected,
+                missing,
+            });
+        }
+        report.partial = true;
+    }
+    report.shards.sort();
     report.summary = summarize(&report.runs);
     Ok(report)
 }
@@ -436,7 +554,7 @@ mod tests {
             episode,
             outcome: EpisodeOutcome {
                 task: Task::ReachTarget,
-                seed: EVAL_SEED_BASE + episode as u64,
+                seed: EVAL_SEED_BASE + crate::SEED_STRIDE * seed_index as u64 + episode as u64,
                 success,
                 steps: 10,
                 ticks: 10,
@@ -462,6 +580,8 @@ mod tests {
             first_seed: EVAL_SEED_BASE,
             max_steps: Some(10),
             shards: Vec::new(),
+            tasks: vec![Task::ReachTarget],
+            partial: false,
             summary: summarize(&runs),
             runs,
         }
@@ -594,5 +714,98 @@ mod tests {
             "{err}"
         );
         assert!(matches!(merge([]), Err(SimError::NoReports)));
+    }
+
+    #[test]
+    fn a_merge_must_cover_its_grid_unless_partial_is_allowed() {
+        let shard = |i: usize, runs| EvalReport {
+            shards: vec![format!("{i}/2")],
+            ..report(runs)
+        };
+        let a = shard(0, vec![run(0, 0, true, 1.0), run(1, 0, true, 1.0)]);
+        let b = shard(1, vec![run(0, 1, false, 1.0), run(1, 1, true, 1.0)]);
+        assert!(merge([a.clone(), b.clone()]).is_ok_and(|m| !m.partial));
+        // One shard of two.
+        let err = merge([a.clone()]).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                SimError::MergeIncomplete {
+                    found: 2,
+                    expected: 4,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let partial = merge_with(
+            [a.clone()],
+            MergeOptions {
+                allow_partial: true,
+            },
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert!(partial.partial);
+        assert!(
+            partial.table().contains("PARTIAL: 2 of 4 episodes"),
+            "{}",
+            partial.table()
+        );
+        // Labels that are not i/n of one n.
+        let five_of_two = EvalReport {
+            shards: vec!["5/2".into()],
+            ..b.clone()
+        };
+        assert!(matches!(
+            merge([a.clone(), five_of_two]),
+            Err(SimError::BadShard(_))
+        ));
+        let of_three = EvalReport {
+            shards: vec!["1/3".into()],
+            ..b.clone()
+        };
+        assert!(matches!(
+            merge([a.clone(), of_three]),
+            Err(SimError::MergeInvalid(_))
+        ));
+        // An episode outside the grid, and one whose scene is not the grid's.
+        let outside = shard(1, vec![run(0, 1, true, 1.0), run(1, 5, true, 1.0)]);
+        assert!(matches!(
+            merge([a.clone(), outside]),
+            Err(SimError::MergeInvalid(_))
+        ));
+        let mut moved = b.clone();
+        moved.runs[0].outcome.seed += 1;
+        assert!(matches!(
+            merge([a.clone(), moved]),
+            Err(SimError::MergeInvalid(_))
+        ));
+        // Shards of other tasks.
+        let other_tasks = EvalReport {
+            tasks: vec![Task::Destack],
+            ..b
+        };
+        assert!(matches!(
+            merge([a, other_tasks]),
+            Err(SimError::ReportMismatch { field: "tasks", .. })
+        ));
+    }
+
+    #[test]
+    fn a_report_with_non_finite_figures_reads_back_and_merges() {
+        let mut runs = vec![
+            run(0, 0, true, 1.0),
+            run(0, 1, true, 1.0),
+            run(1, 0, true, 1.0),
+            run(1, 1, true, 1.0),
+        ];
+        runs[0].outcome.wall_time_s = f64::INFINITY;
+        let report = report(runs);
+        // JSON has no infinity: serde_json writes null, which must read back.
+        let text = serde_json::to_string(&report).unwrap_or_else(|e| panic!("{e}"));
+        assert!(text.contains("null"), "{text}");
+        let back: EvalReport = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
+        assert!(back.runs[0].outcome.wall_time_s.is_nan());
+        assert!(merge([back]).is_ok());
     }
 }
