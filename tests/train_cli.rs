@@ -284,7 +284,8 @@ fn training_input_errors_are_clear() {
             s(&out),
             "--resume",
         ],
-        "checkpoint",
+        // No checkpoint yet: the resume starts from the beginning, which needs a base.
+        "no model there",
     );
 }
 

@@ -247,3 +247,36 @@ fn a_resume_with_no_checkpoint_yet_starts_from_the_beginning() {
     assert_eq!(curve.len(), 5);
     assert!(curve[0] < 9.0, "the old log was replaced: {curve:?}");
 }
+
+#[test]
+fn a_resume_with_other_settings_is_refused_not_ignored() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 4);
+    let out = dir.path().join("out");
+    let device = candle_core::Device::Cpu;
+    let mut first = training(&data, &out);
+    first.config.stop_after = Some(2);
+    assert!(first.run(&device, &mut |_| {}).unwrap().stopped_early);
+    let changes: [(&str, fn(&mut RunConfig)); 3] = [
+        ("--max-steps", |c| c.max_steps = Some(9)),
+        ("--lr", |c| c.lr = Some(0.5)),
+        ("--batch-size", |c| c.batch_size = 3),
+    ];
+    for (flag, change) in changes {
+        let mut rest = training(&data, &out);
+        rest.config.resume = true;
+        change(&mut rest.config);
+        let err = rest.run(&device, &mut |_| {}).unwrap_err().to_string();
+        assert!(
+            err.contains(flag) && err.contains("checkpoint's"),
+            "{flag}: {err}"
+        );
+    }
+    // The same settings resume.
+    let mut rest = training(&data, &out);
+    rest.config.resume = true;
+    assert_eq!(
+        rest.run(&device, &mut |_| {}).unwrap().resumed_from_step,
+        Some(2)
+    );
+}

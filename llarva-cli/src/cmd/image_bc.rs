@@ -170,6 +170,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
         let trainer = Trainer::resume_for(&model, &ckpt, &candle_core::Device::Cpu)
             .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
+        config.check_resumed(trainer.config())?;
         (model, trainer)
     } else {
         let model = fresh_model(&args, &train)?;

@@ -83,9 +83,10 @@ pub struct PretrainArgs {
     #[command(flatten)]
     common: CommonArgs,
     /// The architecture: `tiny` (llarva-tiny, the default model), `micro` (seconds to train,
-    /// for smoke tests), a preset name, or a `config.json` file.
-    #[arg(long, default_value = "tiny")]
-    config: String,
+    /// for smoke tests), a preset name, or a `config.json` file. Default: tiny; a resumed run
+    /// keeps its checkpoint's, and refuses another.
+    #[arg(long)]
+    config: Option<String>,
     /// Which part of the answer the model writes first, overriding the config's: the trace
     /// (plans before acting, the paper's order) or the actions (inference can stop after them).
     #[arg(long, value_enum)]
@@ -399,9 +400,16 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     let checkpoint = args.common.out.join("checkpoints");
     let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
     let config = if args.common.resume && has_checkpoint {
+        if args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some() {
+            bail!(
+                "--resume continues the checkpoint's architecture; leave out --config, \
+                 --answer-order and --pointing-weight (or start a new run with --overwrite)"
+            );
+        }
         None
     } else {
-        let mut config = named_config(&args.config).with_context(|| "--config")?;
+        let name = args.config.as_deref().unwrap_or("tiny");
+        let mut config = named_config(name).with_context(|| "--config")?;
         if let Some(order) = args.answer_order {
             config.answer_format.order = order.into();
         }
@@ -431,7 +439,10 @@ pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
     if args.lora_r == 0 {
         bail!("--lora-r must be at least 1");
     }
-    if !args.common.resume && !args.base.join("config.json").is_file() {
+    let checkpoint = args.common.out.join("checkpoints");
+    let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
+    // A resume with no checkpoint yet starts from the beginning, on the base.
+    if !(args.common.resume && has_checkpoint) && !args.base.join("config.json").is_file() {
         bail!(
             "--base {}: no model there (config.json is missing)",
             args.base.display()

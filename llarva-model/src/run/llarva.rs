@@ -149,8 +149,10 @@ impl LlarvaTraining {
         let ckpt = config.checkpoint_dir();
         let (model, mut trainer) = if config.resumes() {
             run.run_data().check_resume(&ckpt)?;
-            Trainer::resume(&ckpt, device)
-                .map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?
+            let (model, trainer) = Trainer::resume(&ckpt, device)
+                .map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?;
+            config.check_resumed(trainer.config())?;
+            (model, trainer)
         } else {
             self.fresh(&train, device)?
         };

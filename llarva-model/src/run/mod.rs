@@ -27,7 +27,7 @@ use crate::config::Config;
 use crate::error::{ModelError, Result};
 use crate::image_file::read_rgb;
 use crate::stats::NormStats;
-use crate::train::{batch_indices, LrSchedule, StepReport, Trainable, Trainer};
+use crate::train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 
 pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
 pub use llarva::{LlarvaStart, LlarvaTraining};
@@ -128,6 +128,51 @@ impl RunConfig {
     /// an interrupted commit left aside).
     pub fn resumes(&self) -> bool {
         self.resume && self.checkpoint_dir().is_dir()
+    }
+
+    /// Checks the settings of a resumed run against its checkpoint's trainer: a schedule or
+    /// batch setting given for the resume (`max_steps`, `lr`, `warmup`, `batch_size`, `seed`)
+    /// must be the checkpoint's, since the run continues the checkpoint's schedule and
+    /// shuffle. None is ignored silently.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the setting, its value and the checkpoint's.
+    pub fn check_resumed(&self, saved: &TrainConfig) -> Result<()> {
+        let schedule = &saved.schedule;
+        let differs = |name: &str, given: String, kept: String| {
+            Err(ModelError::Config(format!(
+                "--resume continues the checkpoint's settings, but {name} is {given} where the \
+                 checkpoint's is {kept}; resume with {kept} (or leave it out), or start a new run"
+            )))
+        };
+        if let Some(steps) = self.max_steps.filter(|&s| s != schedule.total_steps) {
+            return differs(
+                "--max-steps",
+                steps.to_string(),
+                schedule.total_steps.to_string(),
+            );
+        }
+        if let Some(lr) = self.lr.filter(|&lr| lr != schedule.peak) {
+            return differs("--lr", lr.to_string(), schedule.peak.to_string());
+        }
+        if let Some(warmup) = self.warmup.filter(|&w| w != schedule.warmup_steps) {
+            return differs(
+                "--warmup",
+                warmup.to_string(),
+                schedule.warmup_steps.to_string(),
+            );
+        }
+        if self.batch_size != saved.batch_size {
+            return differs(
+                "--batch-size",
+                self.batch_size.to_string(),
+                saved.batch_size.to_string(),
+            );
+        }
+        if self.seed != saved.seed {
+            return differs("--seed", self.seed.to_string(), saved.seed.to_string());
+        }
+        Ok(())
     }
 
     /// Prepares the output folder: refuses to clobber a previous run unless
