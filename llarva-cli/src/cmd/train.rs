@@ -442,7 +442,8 @@ pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
     let checkpoint = args.common.out.join("checkpoints");
     let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
     // A resume with no checkpoint yet starts from the beginning, on the base.
-    if !(args.common.resume && has_checkpoint) && !args.base.join("config.json").is_file() {
+    let resumes = args.common.resume && has_checkpoint;
+    if !resumes && !args.base.join("config.json").is_file() {
         bail!(
             "--base {}: no model there (config.json is missing)",
             args.base.display()
