@@ -257,7 +257,8 @@ fn a_resume_with_other_settings_is_refused_not_ignored() {
     let mut first = training(&data, &out);
     first.config.stop_after = Some(2);
     assert!(first.run(&device, &mut |_| {}).unwrap().stopped_early);
-    let changes: [(&str, fn(&mut RunConfig)); 3] = [
+    type Change = fn(&mut RunConfig);
+    let changes: [(&str, Change); 3] = [
         ("--max-steps", |c| c.max_steps = Some(9)),
         ("--lr", |c| c.lr = Some(0.5)),
         ("--batch-size", |c| c.batch_size = 3),
