@@ -114,6 +114,15 @@ fn bad_inputs_are_clear_errors() {
     );
     assert_clear_error(&predict(&good, &["--history", "[1, 2, 3]"]), "--history");
 
+    // A cause the message already quotes is not printed again: one line, once.
+    let broken = dir.path().join("broken-model");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::write(broken.join("config.json"), "{").unwrap();
+    let run = llarva(&["predict", s(&good), "--task", "x", "--model", s(&broken)]);
+    assert_clear_error(&run, "invalid JSON");
+    let stderr = text(&run.stderr);
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+
     let missing = dir.path().join("no-such-model");
     let run = llarva(&["predict", s(&good), "--task", "x", "--model", s(&missing)]);
     assert_clear_error(&run, "no-such-model");

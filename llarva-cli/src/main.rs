@@ -142,11 +142,23 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(err) => {
-            // One sentence per cause, no backtrace (candle appends one to its errors when
-            // RUST_BACKTRACE is set).
-            eprintln!("error: {}", without_backtrace(&err.to_string()));
+            // One line per cause that says something new (errors that quote their source
+            // are not repeated by it), no backtrace (candle appends one to its errors when
+            // RUST_BACKTRACE is set), no newline inside a line.
+            let line = |e: &dyn std::error::Error| {
+                without_backtrace(&e.to_string())
+                    .split_whitespace()
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            };
+            let mut said = line(err.as_ref());
+            eprintln!("error: {said}");
             for cause in err.chain().skip(1) {
-                eprintln!("  caused by: {}", without_backtrace(&cause.to_string()));
+                let text = line(cause);
+                if !said.contains(&text) {
+                    eprintln!("  caused by: {text}");
+                    said.push_str(&text);
+                }
             }
             ExitCode::from(2)
         }
