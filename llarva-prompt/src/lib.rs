@@ -59,7 +59,7 @@ mod format;
 mod grammar;
 mod grounding;
 mod instruction;
-mod paths;
+pub mod paths;
 mod prefix;
 mod record;
 mod response;

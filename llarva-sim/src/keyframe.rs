@@ -1,5 +1,5 @@
-//! Keyframe control ([`ControlMode::EndEffectorKeyframe`]): an action names the next pose of the
-//! tool centre point and the gripper, and [`Env::step`](crate::Env::step) moves the arm there
+//! Keyframe control ([`ControlMode::EndEffectorKeyframe`](crate::ControlMode)): an action
+//! names the next pose of the tool centre point and the gripper, and [`Env::step`](crate::Env::step) moves the arm there
 //! with the expert's own segment planner (smoothstep in position, slerp in orientation, IK each
 //! control tick warm-started from the measured joints), running as many control ticks as the
 //! motion needs. This is the next-best-pose interface of PerAct and C2FARM, and RLBench's

@@ -54,7 +54,7 @@ mod control;
 mod env;
 mod error;
 mod eval;
-mod keyframe;
+pub mod keyframe;
 mod math;
 mod policy;
 mod record;
