@@ -127,7 +127,7 @@ fn image_root_checks_that_images_exist() {
     assert_eq!(output.status.code(), Some(1));
     let text = stdout(&output);
     assert!(text.starts_with("0 ok, 2 failed\n"), "{text}");
-    assert!(text.contains("cannot read image"), "{text}");
+    assert!(text.contains("cannot be opened under"), "{text}");
 }
 
 #[test]
