@@ -629,7 +629,15 @@ mod tests {
             resume: true,
             ..config
         };
-        assert!(resume.prepare_out().is_err(), "no checkpoint to resume");
+        // No checkpoint yet: the resume starts from the beginning.
+        assert!(resume.prepare_out().is_ok());
+        assert!(!resume.resumes());
+        // A commit killed between its renames left the previous checkpoint aside: it is put
+        // back, and the run resumes from it.
+        let aside = out.join("checkpoints/.last.old");
+        std::fs::create_dir_all(&aside).unwrap_or_else(|e| panic!("{e}"));
+        assert!(resume.prepare_out().is_ok());
+        assert!(resume.resumes() && !aside.exists());
     }
 
     #[test]
