@@ -388,6 +388,13 @@ fn train(command: &'static str, common: &CommonArgs, start: LlarvaStart) -> anyh
     )
 }
 
+/// Whether the run in `out` has a checkpoint to resume: `checkpoints/last`, or the previous
+/// one that an interrupted commit left aside (which the resume puts back).
+fn has_checkpoint(out: &std::path::Path) -> bool {
+    let checkpoints = out.join("checkpoints");
+    checkpoints.join("last").is_dir() || checkpoints.join(".last.old").is_dir()
+}
+
 /// Runs `llarva pretrain`.
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     let share = args.grounding_share;
@@ -397,8 +404,7 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     }
     // A resumed run continues its checkpoint's architecture (a resume with no checkpoint yet
     // starts from the beginning, with the given one).
-    let checkpoint = args.common.out.join("checkpoints");
-    let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
+    let has_checkpoint = has_checkpoint(&args.common.out);
     let config = if args.common.resume && has_checkpoint {
         if args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some() {
             bail!(
@@ -439,8 +445,7 @@ pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
     if args.lora_r == 0 {
         bail!("--lora-r must be at least 1");
     }
-    let checkpoint = args.common.out.join("checkpoints");
-    let has_checkpoint = checkpoint.join("last").is_dir() || checkpoint.join(".last.old").is_dir();
+    let has_checkpoint = has_checkpoint(&args.common.out);
     // A resume with no checkpoint yet starts from the beginning, on the base.
     let resumes = args.common.resume && has_checkpoint;
     if !resumes && !args.base.join("config.json").is_file() {
