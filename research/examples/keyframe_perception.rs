@@ -1,0 +1,803 @@
+//! How well does a small convolutional network find the expert's next keyframe in 3-D, from one
+//! rendered frame and the task's words? The question behind a keyframe (next-best-pose)
+//! interface: the expert's keyframes executed with 1 cm of noise per axis still solve 95 % of
+//! the tasks, so a policy that names the next TCP position to about 1 cm from the camera would
+//! be enough.
+//!
+//! Data. For each task, scenes `Env::reset(task, seed)` with the default configuration (front
+//! camera, 128 x 128), training seeds from 0, held-out seeds from 2 000 000 (the evaluation
+//! range 1 000 000+ is not touched). The planned [`ExpertPolicy`] plays the episode; before
+//! keyframe k the frame is rendered after sum(ticks of keyframes 0..k) control steps, i.e. at
+//! the start of segment k, which is what a keyframe policy would see. Only that frame is
+//! rendered (`render_images: false` while stepping, then `Env::render_with(env.camera())`,
+//! the same pixels `observe` would give). Keyframes that do not move the TCP (gripper-only
+//! holds: the same position as the keyframe before, within 1 mm) are skipped: their target is
+//! where the TCP already is. Keyframes after an episode ended early (success before the last
+//! holds) are counted and dropped.
+//!
+//! Conditioning, through FiLM (a per-channel scale and shift from a 2-layer MLP) after five of
+//! the network's blocks: the task (one-hot of 8), the keyframe's index in the episode
+//! (one-hot of 24) and the description's content words in the order they are said: up to
+//! three slots, each a one-hot over the 20 palette colours and the drawer names (bottom,
+//! middle, top). Order matters for push_buttons, where keyframe k concerns the
+//! ⌊(k - 1) / 4⌋-th named button; the MLP's hidden layer can pair the keyframe index with a
+//! slot. A bag of words would lose that order.
+//!
+//! Network: a small U-Net on 128 x 128 (RGB, two coordinate channels and, by default, the
+//! rendered depth): a stride-2 block to 64 x 64 (32 channels), a block, three stride-2 blocks
+//! down to 8 x 8 (64 channels), a block there, and nearest-neighbour upsampling with skip
+//! sums back to 64 x 64; every block is conv 3x3, BatchNorm, ReLU. The head writes two 64 x 64
+//! maps: heat-map logits and the camera depth (z along the optical axis, as
+//! `Camera::unproject` takes it). Losses: cross-entropy between the 64 x 64 spatial softmax
+//! (built from plain ops, `candle_nn::ops::log_softmax`) and a Gaussian (sigma 2 cells of the
+//! map, 4 px of the image) at the keyframe's projected pixel; plus the depth map's L1 error in
+//! cm weighted by the same Gaussian and by 0.1. Readout: the heat map's peak, refined by the
+//! softmax-weighted mean over a (2r+1)^2 window around it (`KP_WINDOW` = r, default 2; 0 is
+//! the peak cell's centre), the depth map read bilinearly there, lifted with
+//! `Camera::unproject`. Step 0 checks that every trainable variable gets a non-zero gradient.
+//!
+//! Printed per task on the held-out scenes: median and p90 of the 3-D error (cm), of the pixel
+//! error (px of the 128 x 128 image) and of the depth error (cm), and the 3-D error's median
+//! with the true pixel and the predicted depth, and with the predicted pixel and the true
+//! depth (which part limits).
+//!
+//! ```sh
+//! RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 cargo run -p llarva-research \
+//!     --example keyframe_perception -- TASKS SCENES_PER_TASK STEPS [BATCH]
+//! ```
+//!
+//! TASKS is `all`, `first4` (reach_target, pick_and_lift, destack, open_drawer) or a comma
+//! list of task names. A debug build is the fastest overall here: the simulator and candle are
+//! optimised in the dev profile (see the workspace's `Cargo.toml`) and only this file and
+//! llarva-trace are not. Options, from the environment: `KP_TEST` held-out scenes per task
+//! (default 50), `KP_DEPTH=0` leaves the depth image out of the input, `KP_SHIFT=S` shifts
+//! training images by up to S px (default 0), `KP_WINDOW=R` the readout window, `KP_LR`
+//! (default 2e-3). The figures, with their commands, are in `research/README.md`.
+#![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::{linear, AdamW, Linear, Module, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use llarva_sim::{Camera, Env, EnvConfig, ExpertPolicy, Policy, SimRng, Task, PALETTE};
+use llarva_trace::Pixel;
+
+type Res<T> = Result<T, Box<dyn std::error::Error>>;
+
+/// Image side, pixels.
+const SIZE: usize = 128;
+/// Heat-map side, cells (2 image pixels each).
+const MAP: usize = 64;
+/// Keyframe indices the conditioning has room for.
+const KEYFRAMES: usize = 24;
+const DRAWERS: [&str; 3] = ["bottom", "middle", "top"];
+/// Words a slot can hold: the palette's colours and the drawer names.
+const WORDS: usize = PALETTE.len() + DRAWERS.len();
+const SLOTS: usize = 3;
+const COND: usize = Task::ALL.len() + KEYFRAMES + SLOTS * WORDS;
+/// Heat-map target's standard deviation, cells of the map.
+const SIGMA: f64 = 2.0;
+/// Depth maps are `DEPTH_MID + DEPTH_SCALE * raw`, metres.
+const DEPTH_MID: f64 = 1.2;
+const DEPTH_SCALE: f64 = 0.3;
+/// Depth input where a ray hits nothing, metres.
+const DEPTH_FAR: f32 = 3.0;
+/// Weight of the depth loss (per cm) against the heat map's cross-entropy.
+const DEPTH_WEIGHT: f64 = 0.1;
+
+/// One keyframe to find: the frame at the start of its segment and where it is.
+struct Sample {
+    task: usize,
+    cond: Vec<f32>,
+    rgb: Vec<u8>,
+    depth_mm: Vec<u16>,
+    /// The keyframe's projected pixel, 128 x 128 image coordinates.
+    pixel: [f64; 2],
+    /// Its camera depth, metres.
+    z: f64,
+    /// Its position, world frame, metres.
+    position: [f64; 3],
+}
+
+#[derive(Default)]
+struct DataStats {
+    scenes: usize,
+    holds: usize,
+    cut: usize,
+    out_of_frame: usize,
+}
+
+fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// The content words of a description in the order said, as slot indices.
+fn slots(description: &str) -> Vec<usize> {
+    description
+        .split(|c: char| !c.is_alphanumeric())
+        .filter_map(|w| {
+            PALETTE.iter().position(|(n, _)| *n == w).or_else(|| {
+                DRAWERS
+                    .iter()
+                    .position(|d| *d == w)
+                    .map(|i| PALETTE.len() + i)
+            })
+        })
+        .take(SLOTS)
+        .collect()
+}
+
+fn condition(task: Task, keyframe: usize, description: &str) -> Vec<f32> {
+    let mut out = vec![0f32; COND];
+    let t = Task::ALL.iter().position(|&x| x == task).unwrap();
+    out[t] = 1.0;
+    out[Task::ALL.len() + keyframe.min(KEYFRAMES - 1)] = 1.0;
+    for (s, w) in slots(description).into_iter().enumerate() {
+        out[Task::ALL.len() + KEYFRAMES + s * WORDS + w] = 1.0;
+    }
+    out
+}
+
+/// The moving keyframes of the scenes of `task` with the given seeds.
+fn build(task: Task, seeds: std::ops::Range<u64>, stats: &mut DataStats) -> Res<Vec<Sample>> {
+    let mut env = Env::new(EnvConfig {
+        render_images: false,
+        ..EnvConfig::default()
+    })?;
+    let t = Task::ALL.iter().position(|&x| x == task).unwrap();
+    let mut out = Vec::new();
+    for seed in seeds {
+        let mut obs = env.reset(task, seed)?;
+        let scene = env.scene().unwrap();
+        let keyframes = scene.keyframes().to_vec();
+        let description = scene.description().to_owned();
+        let mut policy = ExpertPolicy::new();
+        policy.reset(&env)?;
+        stats.scenes += 1;
+        let mut from = obs.tcp.translation;
+        for (k, kf) in keyframes.iter().enumerate() {
+            let to = kf.pose.translation;
+            let moves = (to - from).length() > 1e-3;
+            from = to;
+            if !moves {
+                stats.holds += 1;
+            } else if env.is_done() {
+                stats.cut += 1;
+            } else {
+                let camera = env.camera();
+                let frame = env.render_with(camera)?;
+                let position = [to.x, to.y, to.z];
+                let z = camera.world_to_camera(position)[2];
+                let p = camera
+                    .project(position)
+                    .ok_or("a keyframe behind the camera")?;
+                if !camera.in_frame(p) {
+                    stats.out_of_frame += 1;
+                }
+                let depth_mm = frame
+                    .depth_m
+                    .iter()
+                    .map(|d| (d.min(DEPTH_FAR) * 1000.0).round() as u16)
+                    .collect();
+                out.push(Sample {
+                    task: t,
+                    cond: condition(task, k, &description),
+                    rgb: frame.rgb.into_raw(),
+                    depth_mm,
+                    pixel: [p.x, p.y],
+                    z,
+                    position,
+                });
+            }
+            for _ in 0..kf.ticks {
+                if env.is_done() {
+                    break;
+                }
+                let actions = policy.act(&obs)?;
+                obs = env.step(&actions[0])?.observation;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The Gaussian heat-map target (sums to 1) at a 128 x 128 image pixel, clamped into the map.
+fn gaussian(pixel: [f64; 2]) -> Vec<f32> {
+    let cx = (pixel[0] / 2.0).clamp(0.0, MAP as f64);
+    let cy = (pixel[1] / 2.0).clamp(0.0, MAP as f64);
+    let mut w = vec![0f32; MAP * MAP];
+    let mut sum = 0.0;
+    for y in 0..MAP {
+        for x in 0..MAP {
+            let dx = x as f64 + 0.5 - cx;
+            let dy = y as f64 + 0.5 - cy;
+            let v = (-(dx * dx + dy * dy) / (2.0 * SIGMA * SIGMA)).exp();
+            w[y * MAP + x] = v as f32;
+            sum += v;
+        }
+    }
+    for v in &mut w {
+        *v /= sum as f32;
+    }
+    w
+}
+
+struct Batch {
+    images: Tensor,
+    cond: Tensor,
+    weights: Tensor,
+    z: Tensor,
+}
+
+/// The network's input for samples `idx`, each shifted by `shifts[i]` pixels.
+fn batch(
+    data: &[Sample],
+    idx: &[usize],
+    shifts: &[(i64, i64)],
+    depth_input: bool,
+    dev: &Device,
+) -> Res<Batch> {
+    let channels = if depth_input { 6 } else { 5 };
+    let plane = SIZE * SIZE;
+    let mut images = vec![0f32; idx.len() * channels * plane];
+    let (mut cond, mut weights, mut z) = (Vec::new(), Vec::new(), Vec::new());
+    for (b, (&i, &(dx, dy))) in idx.iter().zip(shifts).enumerate() {
+        let s = &data[i];
+        let base = b * channels * plane;
+        for y in 0..SIZE {
+            let sy = (y as i64 - dy).clamp(0, SIZE as i64 - 1) as usize;
+            for x in 0..SIZE {
+                let sx = (x as i64 - dx).clamp(0, SIZE as i64 - 1) as usize;
+                let src = sy * SIZE + sx;
+                // Patch-major: grid cell (y / PATCH, x / PATCH), then the pixel in the patch.
+                let cell = (y / PATCH) * GRID + x / PATCH;
+                let within = (y % PATCH) * PATCH + x % PATCH;
+                let o = base + (cell * PATCH * PATCH + within) * channels;
+                for c in 0..3 {
+                    images[o + c] = f32::from(s.rgb[3 * src + c]) / 255.0 - 0.5;
+                }
+                images[o + 3] = 2.0 * (x as f32 + 0.5) / SIZE as f32 - 1.0;
+                images[o + 4] = 2.0 * (y as f32 + 0.5) / SIZE as f32 - 1.0;
+                if depth_input {
+                    let d = f64::from(s.depth_mm[src]) / 1000.0;
+                    images[o + 5] = ((d - DEPTH_MID) / DEPTH_SCALE) as f32;
+                }
+            }
+        }
+        cond.extend_from_slice(&s.cond);
+        weights.extend(gaussian([s.pixel[0] + dx as f64, s.pixel[1] + dy as f64]));
+        z.push(s.z as f32);
+    }
+    let n = idx.len();
+    Ok(Batch {
+        images: Tensor::from_vec(images, (n, GRID, GRID, PATCH * PATCH * channels), dev)?,
+        cond: Tensor::from_vec(cond, (n, COND), dev)?,
+        weights: Tensor::from_vec(weights, (n, MAP * MAP), dev)?,
+        z: Tensor::from_vec(z, (n, 1), dev)?,
+    })
+}
+
+/// A 3x3 convolution (padding 1, stride 1 or 2) on channels-last tensors `(b, h, w, c)`, as
+/// nine shifted views concatenated and one matrix product. candle's `conv2d` has a backward
+/// pass, but on the CPU it goes through `conv_transpose2d` and a conv whose kernel is the whole
+/// gradient map: ten times the forward's time here (3.5 s against 0.32 s for a batch of 8).
+/// Narrow, cat and matmul are all differentiable and fast.
+struct Conv3 {
+    lin: Linear,
+    stride: usize,
+    cout: usize,
+}
+
+impl Conv3 {
+    fn new(vb: VarBuilder, cin: usize, cout: usize, stride: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            lin: linear(9 * cin, cout, vb)?,
+            stride,
+            cout,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let (oh, ow) = (h / self.stride, w / self.stride);
+        let mut cols = Vec::with_capacity(9);
+        if self.stride == 1 {
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    cols.push(p.narrow(1, dy, h)?.narrow(2, dx, w)?.contiguous()?);
+                }
+            }
+        } else {
+            // Row 2i + dy of the padded input is (i + dy / 2, dy % 2) of its pairs of rows.
+            let q = p.reshape((b, (h + 2) / 2, 2, (w + 2) / 2, 2, c))?;
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    cols.push(
+                        q.narrow(1, dy / 2, oh)?
+                            .narrow(2, dy % 2, 1)?
+                            .narrow(3, dx / 2, ow)?
+                            .narrow(4, dx % 2, 1)?
+                            .reshape((b, oh, ow, c))?,
+                    );
+                }
+            }
+        }
+        let cols = Tensor::cat(&cols, 3)?.reshape((b * oh * ow, 9 * c))?;
+        self.lin.forward(&cols)?.reshape((b, oh, ow, self.cout))
+    }
+}
+
+/// BatchNorm over the channels of a channels-last tensor, from plain ops.
+struct Bn {
+    weight: Tensor,
+    bias: Tensor,
+    running: std::cell::RefCell<(Tensor, Tensor)>,
+}
+
+impl Bn {
+    fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
+        let dev = vb.device().clone();
+        Ok(Self {
+            weight: vb.get_with_hints(c, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(c, "bias", candle_nn::Init::Const(0.0))?,
+            running: std::cell::RefCell::new((
+                Tensor::zeros(c, DType::F32, &dev)?,
+                Tensor::ones(c, DType::F32, &dev)?,
+            )),
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let shape = x.dims().to_vec();
+        let c = shape[3];
+        let flat = x.reshape(((), c))?;
+        let normed = if train {
+            let mean = flat.mean_keepdim(0)?;
+            let centred = flat.broadcast_sub(&mean)?;
+            let var = centred.sqr()?.mean_keepdim(0)?;
+            let mut running = self.running.borrow_mut();
+            let m = ((&running.0 * 0.9)? + (mean.detach().squeeze(0)? * 0.1)?)?;
+            let v = ((&running.1 * 0.9)? + (var.detach().squeeze(0)? * 0.1)?)?;
+            *running = (m, v);
+            centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?
+        } else {
+            let running = self.running.borrow();
+            flat.broadcast_sub(&running.0)?
+                .broadcast_div(&(&running.1 + 1e-5)?.sqrt()?)?
+        };
+        normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)?
+            .reshape(shape)
+    }
+}
+
+/// Conv 3x3, BatchNorm, ReLU.
+struct Block {
+    conv: Conv3,
+    bn: Bn,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, cin: usize, cout: usize, stride: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            conv: Conv3::new(vb.pp("conv"), cin, cout, stride)?,
+            bn: Bn::new(vb.pp("bn"), cout)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        self.bn.forward(&self.conv.forward(x)?, train)?.relu()
+    }
+}
+
+/// A 1x1 convolution on a channels-last tensor.
+fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let y = lin.forward(&x.reshape((b * h * w, c))?)?;
+    let cout = y.dim(1)?;
+    y.reshape((b, h, w, cout))
+}
+
+/// Nearest-neighbour upsampling by 2 of a channels-last tensor.
+fn up2(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    x.reshape((b, h, 1, w, 1, c))?
+        .broadcast_as((b, h, 2, w, 2, c))?
+        .contiguous()?
+        .reshape((b, 2 * h, 2 * w, c))
+}
+
+/// Channels of the FiLM'd blocks, in order.
+const FILM: [usize; 5] = [64, 64, 64, 64, 64];
+/// The input is cut into 4 x 4 pixel patches (space to depth), so that the network runs at
+/// 32 x 32 and the heat map's 2 x 2 sub-cells come out of each cell's features (depth to space).
+const PATCH: usize = 4;
+const GRID: usize = SIZE / PATCH;
+
+struct Net {
+    e1: Linear,
+    e1_bn: Bn,
+    e2: Block,
+    d2: Block,
+    d3: Block,
+    d4: Block,
+    u16: Block,
+    u32: Block,
+    head: Linear,
+    film1: Linear,
+    film2: Linear,
+}
+
+impl Net {
+    fn new(vb: VarBuilder, cin: usize) -> candle_core::Result<Self> {
+        let film_out = 2 * FILM.iter().sum::<usize>();
+        let sub = MAP / GRID;
+        Ok(Self {
+            e1: linear(PATCH * PATCH * cin, 64, vb.pp("e1"))?,
+            e1_bn: Bn::new(vb.pp("e1_bn"), 64)?,
+            e2: Block::new(vb.pp("e2"), 64, 64, 1)?,
+            d2: Block::new(vb.pp("d2"), 64, 64, 2)?,
+            d3: Block::new(vb.pp("d3"), 64, 64, 2)?,
+            d4: Block::new(vb.pp("d4"), 64, 64, 1)?,
+            u16: Block::new(vb.pp("u16"), 64, 64, 1)?,
+            u32: Block::new(vb.pp("u32"), 64, 64, 1)?,
+            head: linear(64, 2 * sub * sub, vb.pp("head"))?,
+            film1: linear(COND, 128, vb.pp("film1"))?,
+            film2: linear(128, film_out, vb.pp("film2"))?,
+        })
+    }
+
+    /// Heat-map logits and depth (metres), each `(batch, MAP * MAP)`, from patch features
+    /// `(batch, GRID, GRID, PATCH * PATCH * channels)`.
+    fn forward(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        train: bool,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let b = x.dim(0)?;
+        let f = self.film2.forward(&self.film1.forward(cond)?.relu()?)?;
+        let mut offset = 0;
+        let mut film = |x: Tensor, c: usize| -> candle_core::Result<Tensor> {
+            let gamma = (f.narrow(1, offset, c)?.reshape((b, 1, 1, c))? + 1.0)?;
+            let beta = f.narrow(1, offset + c, c)?.reshape((b, 1, 1, c))?;
+            offset += 2 * c;
+            x.broadcast_mul(&gamma)?.broadcast_add(&beta)
+        };
+        let h = self
+            .e1_bn
+            .forward(&pointwise(&self.e1, x)?, train)?
+            .relu()?;
+        let h = film(h, FILM[0])?;
+        let h32 = film(self.e2.forward(&h, train)?, FILM[1])?;
+        let h16 = film(self.d2.forward(&h32, train)?, FILM[2])?;
+        let h8 = self.d3.forward(&h16, train)?;
+        let h8 = film(self.d4.forward(&h8, train)?, FILM[3])?;
+        let u = self.u16.forward(&(up2(&h8)? + &h16)?, train)?;
+        let u = film(self.u32.forward(&(up2(&u)? + &h32)?, train)?, FILM[4])?;
+        let out = pointwise(&self.head, &u)?;
+        // Depth to space: cell (i, j)'s sub-cell (a, c) is map cell (sub i + a, sub j + c).
+        let sub = MAP / GRID;
+        let to_map = |t: Tensor| -> candle_core::Result<Tensor> {
+            t.reshape((b, GRID, GRID, sub, sub))?
+                .permute((0, 1, 3, 2, 4))?
+                .contiguous()?
+                .reshape((b, MAP * MAP))
+        };
+        let logits = to_map(out.narrow(3, 0, sub * sub)?)?;
+        let depth = to_map(out.narrow(3, sub * sub, sub * sub)?)?;
+        let depth = ((depth * DEPTH_SCALE)? + DEPTH_MID)?;
+        Ok((logits, depth))
+    }
+}
+
+/// The training loss and its two parts (cross-entropy, depth error in cm).
+fn loss(net: &Net, batch: &Batch) -> candle_core::Result<(Tensor, f32, f32)> {
+    let (logits, depth) = net.forward(&batch.images, &batch.cond, true)?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+    let ce = (logp * &batch.weights)?.sum(1)?.mean(0)?.neg()?;
+    let dz = (depth.broadcast_sub(&batch.z)?.abs()? * &batch.weights)?
+        .sum(1)?
+        .mean(0)?;
+    let dz_cm = (dz * 100.0)?;
+    let total = (&ce + (&dz_cm * DEPTH_WEIGHT)?)?;
+    Ok((total, ce.to_scalar::<f32>()?, dz_cm.to_scalar::<f32>()?))
+}
+
+fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Bilinear read of a map at continuous map coordinates (cell centres at i + 0.5).
+fn bilinear(map: &[f32], x: f64, y: f64) -> f64 {
+    let fx = (x - 0.5).clamp(0.0, (MAP - 1) as f64);
+    let fy = (y - 0.5).clamp(0.0, (MAP - 1) as f64);
+    let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(MAP - 1), (y0 + 1).min(MAP - 1));
+    let (ax, ay) = (fx - x0 as f64, fy - y0 as f64);
+    let at = |x: usize, y: usize| f64::from(map[y * MAP + x]);
+    (1.0 - ay) * ((1.0 - ax) * at(x0, y0) + ax * at(x1, y0))
+        + ay * ((1.0 - ax) * at(x0, y1) + ax * at(x1, y1))
+}
+
+/// The readout: peak of the logits, then the softmax-weighted mean over a window; map coords.
+fn readout(logits: &[f32], radius: usize) -> (f64, f64) {
+    let (mut best, mut bi) = (f32::NEG_INFINITY, 0);
+    for (i, &v) in logits.iter().enumerate() {
+        if v > best {
+            best = v;
+            bi = i;
+        }
+    }
+    let (px, py) = (bi % MAP, bi / MAP);
+    let r = radius as i64;
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for y in (py as i64 - r).max(0)..=(py as i64 + r).min(MAP as i64 - 1) {
+        for x in (px as i64 - r).max(0)..=(px as i64 + r).min(MAP as i64 - 1) {
+            let w = f64::from(logits[y as usize * MAP + x as usize] - best).exp();
+            sw += w;
+            sx += w * (x as f64 + 0.5);
+            sy += w * (y as f64 + 0.5);
+        }
+    }
+    (sx / sw, sy / sw)
+}
+
+#[derive(Default)]
+struct Errors {
+    cm: Vec<f64>,
+    px: Vec<f64>,
+    depth_cm: Vec<f64>,
+    true_pixel_cm: Vec<f64>,
+    true_depth_cm: Vec<f64>,
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Held-out errors per task.
+fn evaluate(
+    net: &Net,
+    data: &[Sample],
+    camera: &Camera,
+    depth_input: bool,
+    radius: usize,
+    dev: &Device,
+) -> Res<Vec<Errors>> {
+    let mut errors: Vec<Errors> = (0..Task::ALL.len()).map(|_| Errors::default()).collect();
+    let idx: Vec<usize> = (0..data.len()).collect();
+    for chunk in idx.chunks(64) {
+        let b = batch(data, chunk, &vec![(0, 0); chunk.len()], depth_input, dev)?;
+        let (logits, depth) = net.forward(&b.images, &b.cond, false)?;
+        let logits: Vec<Vec<f32>> = logits.to_vec2()?;
+        let depth: Vec<Vec<f32>> = depth.to_vec2()?;
+        for ((&i, l), d) in chunk.iter().zip(&logits).zip(&depth) {
+            let s = &data[i];
+            let (mx, my) = readout(l, radius);
+            let pixel = Pixel::new(2.0 * mx, 2.0 * my);
+            let z = bilinear(d, mx, my);
+            let z_at_truth = bilinear(d, s.pixel[0] / 2.0, s.pixel[1] / 2.0);
+            let truth = Pixel::new(s.pixel[0], s.pixel[1]);
+            let e = &mut errors[s.task];
+            let lift = |p: Pixel, z: f64| camera.unproject(p, z.max(0.05));
+            e.cm.push(100.0 * distance(lift(pixel, z)?, s.position));
+            e.true_pixel_cm
+                .push(100.0 * distance(lift(truth, z_at_truth)?, s.position));
+            e.true_depth_cm
+                .push(100.0 * distance(lift(pixel, s.z)?, s.position));
+            e.px.push(((pixel.x - truth.x).powi(2) + (pixel.y - truth.y).powi(2)).sqrt());
+            e.depth_cm.push(100.0 * (z - s.z).abs());
+        }
+    }
+    Ok(errors)
+}
+
+/// Checks once that every trainable variable gets a non-zero gradient.
+fn check_gradients(vars: &[(String, candle_core::Var)], grads: &candle_core::backprop::GradStore) {
+    let mut dead = Vec::new();
+    for (name, var) in vars {
+        let norm = grads
+            .get(var.as_tensor())
+            .and_then(|g| g.sqr().ok()?.sum_all().ok()?.to_scalar::<f32>().ok())
+            .unwrap_or(0.0);
+        if norm.is_nan() || norm <= 0.0 {
+            dead.push(name.clone());
+        }
+    }
+    if dead.is_empty() {
+        println!(
+            "gradient check: all {} trainable tensors get a non-zero gradient",
+            vars.len()
+        );
+    } else {
+        println!("gradient check: NO gradient for {dead:?}");
+    }
+}
+
+fn main() -> Res<()> {
+    let args: Vec<String> = std::env::args().collect();
+    if args.len() < 4 {
+        return Err(
+            "usage: keyframe_perception TASKS|all|first4 SCENES_PER_TASK STEPS [BATCH]".into(),
+        );
+    }
+    let tasks: Vec<Task> = match args[1].as_str() {
+        "all" => Task::ALL.to_vec(),
+        "first4" => vec![
+            Task::ReachTarget,
+            Task::PickAndLift,
+            Task::Destack,
+            Task::OpenDrawer,
+        ],
+        list => list.split(',').map(str::parse).collect::<Result<_, _>>()?,
+    };
+    let scenes: u64 = args[2].parse()?;
+    let steps: usize = args[3].parse()?;
+    let batch_size: usize = args.get(4).map_or(Ok(32), |s| s.parse())?;
+    let test_scenes: u64 = env_or("KP_TEST", 50);
+    let depth_input = env_or("KP_DEPTH", 1) != 0;
+    let shift: i64 = env_or("KP_SHIFT", 0);
+    let radius: usize = env_or("KP_WINDOW", 2);
+    let lr: f64 = env_or("KP_LR", 2e-3);
+    println!(
+        "tasks {:?}, {scenes} training scenes per task, {steps} steps of batch {batch_size}, \
+         {test_scenes} held-out scenes per task; depth input {depth_input}, shift {shift} px, \
+         readout window {radius}, lr {lr}",
+        tasks.iter().map(|t| t.name()).collect::<Vec<_>>()
+    );
+
+    let started = Instant::now();
+    let (mut train, mut test) = (Vec::new(), Vec::new());
+    let (mut train_stats, mut test_stats) = (DataStats::default(), DataStats::default());
+    for &task in &tasks {
+        let t0 = Instant::now();
+        let n0 = train.len();
+        train.extend(build(task, 0..scenes, &mut train_stats)?);
+        let m0 = test.len();
+        test.extend(build(
+            task,
+            2_000_000..2_000_000 + test_scenes,
+            &mut test_stats,
+        )?);
+        println!(
+            "{}: {} training and {} held-out keyframes in {:.1} s",
+            task.name(),
+            train.len() - n0,
+            test.len() - m0,
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    for (what, s) in [("training", &train_stats), ("held-out", &test_stats)] {
+        println!(
+            "{what}: {} scenes, {} hold keyframes skipped, {} keyframes after an early end \
+             dropped, {} keyframes outside the frame (kept, target clamped)",
+            s.scenes, s.holds, s.cut, s.out_of_frame
+        );
+    }
+    let data_s = started.elapsed().as_secs_f64();
+    println!("data: {data_s:.1} s");
+
+    let dev = Device::Cpu;
+    let camera = *Env::new(EnvConfig::default())?.camera();
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let net = Net::new(vb, if depth_input { 6 } else { 5 })?;
+    let mut trainable: Vec<(String, candle_core::Var)> = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    trainable.sort_by(|a, b| a.0.cmp(&b.0));
+    let parameters: usize = trainable.iter().map(|(_, v)| v.elem_count()).sum();
+    println!("{parameters} parameters in {} tensors", trainable.len());
+    let mut opt = AdamW::new(
+        trainable.iter().map(|(_, v)| v.clone()).collect(),
+        ParamsAdamW {
+            lr,
+            weight_decay: 1e-4,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut rng = SimRng::new(7);
+    let t_train = Instant::now();
+    let (mut ce_sum, mut dz_sum, mut n_sum) = (0.0, 0.0, 0);
+    for step in 0..steps {
+        let warm = 50.min(steps / 10).max(1);
+        let rate = if step < warm {
+            lr * (step + 1) as f64 / warm as f64
+        } else {
+            let p = (step - warm) as f64 / (steps - warm).max(1) as f64;
+            lr * (0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
+        };
+        opt.set_learning_rate(rate);
+        let idx: Vec<usize> = (0..batch_size).map(|_| rng.below(train.len())).collect();
+        let shifts: Vec<(i64, i64)> = (0..batch_size)
+            .map(|_| {
+                if shift == 0 {
+                    (0, 0)
+                } else {
+                    let span = (2 * shift + 1) as usize;
+                    (
+                        rng.below(span) as i64 - shift,
+                        rng.below(span) as i64 - shift,
+                    )
+                }
+            })
+            .collect();
+        let b = batch(&train, &idx, &shifts, depth_input, &dev)?;
+        let (total, ce, dz) = loss(&net, &b)?;
+        let grads = total.backward()?;
+        if step == 0 {
+            check_gradients(&trainable, &grads);
+        }
+        opt.step(&grads)?;
+        ce_sum += f64::from(ce);
+        dz_sum += f64::from(dz);
+        n_sum += 1;
+        if (step + 1) % 100 == 0 || step + 1 == steps {
+            println!(
+                "step {}: cross-entropy {:.3}, depth error {:.2} cm (means over the last {n_sum} \
+                 steps), {:.0} s",
+                step + 1,
+                ce_sum / f64::from(n_sum),
+                dz_sum / f64::from(n_sum),
+                t_train.elapsed().as_secs_f64()
+            );
+            (ce_sum, dz_sum, n_sum) = (0.0, 0.0, 0);
+        }
+    }
+    let train_s = t_train.elapsed().as_secs_f64();
+    let errors = evaluate(&net, &test, &camera, depth_input, radius, &dev)?;
+    println!(
+        "\nheld-out keyframes (seeds from 2 000 000), after {steps} steps of batch {batch_size} \
+         ({:.1} min of training, {:.1} min of data):",
+        train_s / 60.0,
+        data_s / 60.0
+    );
+    println!(
+        "| task | keyframes | 3-D median cm | 3-D p90 cm | pixel median px | pixel p90 px | \
+         depth median cm | 3-D median, true pixel | 3-D median, true depth |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let mut all = Errors::default();
+    for (t, e) in errors.iter().enumerate() {
+        if e.cm.is_empty() {
+            continue;
+        }
+        print_row(Task::ALL[t].name(), e);
+        all.cm.extend(&e.cm);
+        all.px.extend(&e.px);
+        all.depth_cm.extend(&e.depth_cm);
+        all.true_pixel_cm.extend(&e.true_pixel_cm);
+        all.true_depth_cm.extend(&e.true_depth_cm);
+    }
+    print_row("all", &all);
+    Ok(())
+}
+
+fn print_row(name: &str, e: &Errors) {
+    println!(
+        "| {name} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+        e.cm.len(),
+        quantile(&e.cm, 0.5),
+        quantile(&e.cm, 0.9),
+        quantile(&e.px, 0.5),
+        quantile(&e.px, 0.9),
+        quantile(&e.depth_cm, 0.5),
+        quantile(&e.true_pixel_cm, 0.5),
+        quantile(&e.true_depth_cm, 0.5),
+    );
+}
