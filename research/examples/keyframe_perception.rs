@@ -23,18 +23,26 @@
 //! ⌊(k - 1) / 4⌋-th named button; the MLP's hidden layer can pair the keyframe index with a
 //! slot. A bag of words would lose that order.
 //!
-//! Network: a small U-Net on 128 x 128 (RGB, two coordinate channels and, by default, the
-//! rendered depth): a stride-2 block to 64 x 64 (32 channels), a block, three stride-2 blocks
-//! down to 8 x 8 (64 channels), a block there, and nearest-neighbour upsampling with skip
-//! sums back to 64 x 64; every block is conv 3x3, BatchNorm, ReLU. The head writes two 64 x 64
-//! maps: heat-map logits and the camera depth (z along the optical axis, as
-//! `Camera::unproject` takes it). Losses: cross-entropy between the 64 x 64 spatial softmax
-//! (built from plain ops, `candle_nn::ops::log_softmax`) and a Gaussian (sigma 2 cells of the
-//! map, 4 px of the image) at the keyframe's projected pixel; plus the depth map's L1 error in
-//! cm weighted by the same Gaussian and by 0.1. Readout: the heat map's peak, refined by the
-//! softmax-weighted mean over a (2r+1)^2 window around it (`KP_WINDOW` = r, default 2; 0 is
-//! the peak cell's centre), the depth map read bilinearly there, lifted with
-//! `Camera::unproject`. Step 0 checks that every trainable variable gets a non-zero gradient.
+//! Network: a small U-Net. The 128 x 128 input (RGB, two coordinate channels and, by default,
+//! the rendered depth) is cut into 4 x 4 patches (space to depth, 32 x 32 cells of 96 values);
+//! a per-cell linear layer and a block at 32 x 32 (64 channels), two stride-2 blocks to 8 x 8,
+//! a block there, and nearest-neighbour upsampling with skip sums back to 32 x 32; every block
+//! is conv 3x3, BatchNorm, ReLU, all channels-last. The head writes, per 32 x 32 cell, its
+//! 2 x 2 sub-cells' heat-map logits and camera depths (depth to space), so the maps are
+//! 64 x 64: heat-map logits and the depth z along the optical axis, as `Camera::unproject`
+//! takes it. Losses: cross-entropy between the 64 x 64 spatial softmax (built from plain ops,
+//! `candle_nn::ops::log_softmax`) and a Gaussian (sigma 2 cells of the map, 4 px of the image)
+//! at the keyframe's projected pixel; plus the depth map's L1 error in cm weighted by the same
+//! Gaussian and by 0.1. Training samples a task uniformly, then one of its keyframes.
+//! Readout: the heat map's peak, refined by the softmax-weighted mean over a (2r+1)^2 window
+//! around it (`KP_WINDOW` = r, default 2; 0 is the peak cell's centre; every r from 0 to 4 is
+//! printed), the depth map read bilinearly there, lifted with `Camera::unproject`. Step 0
+//! checks that every trainable variable gets a non-zero gradient.
+//!
+//! Speed (1 thread): candle's `conv2d` backward on the CPU goes through `conv_transpose2d`,
+//! ten times the forward's time, so the convolutions here are nine shifted views, a concat and
+//! one matrix product; BatchNorm is plain ops too. glibc's default of returning large blocks to
+//! the system doubles the backward's time in page faults: the commands set `MALLOC_*`.
 //!
 //! Printed per task on the held-out scenes: median and p90 of the 3-D error (cm), of the pixel
 //! error (px of the 128 x 128 image) and of the depth error (cm), and the 3-D error's median
@@ -42,12 +50,15 @@
 //! depth (which part limits).
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 cargo run -p llarva-research \
-//!     --example keyframe_perception -- TASKS SCENES_PER_TASK STEPS [BATCH]
+//! MALLOC_MMAP_THRESHOLD_=4294967296 MALLOC_TRIM_THRESHOLD_=17179869184 \
+//! MALLOC_TOP_PAD_=1073741824 RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 \
+//!     cargo run -p llarva-research --example keyframe_perception -- \
+//!     TASKS KEYFRAMES_PER_TASK STEPS [BATCH]
 //! ```
 //!
 //! TASKS is `all`, `first4` (reach_target, pick_and_lift, destack, open_drawer) or a comma
-//! list of task names. A debug build is the fastest overall here: the simulator and candle are
+//! list of task names; each task gets training scenes from seed 0 until it has
+//! KEYFRAMES_PER_TASK keyframes; BATCH defaults to 32. A debug build is the fastest overall here: the simulator and candle are
 //! optimised in the dev profile (see the workspace's `Cargo.toml`) and only this file and
 //! llarva-trace are not. Options, from the environment: `KP_TEST` held-out scenes per task
 //! (default 50), `KP_DEPTH=0` leaves the depth image out of the input, `KP_SHIFT=S` shifts
@@ -88,6 +99,8 @@ const DEPTH_WEIGHT: f64 = 0.1;
 /// One keyframe to find: the frame at the start of its segment and where it is.
 struct Sample {
     task: usize,
+    /// The keyframe's index in its episode.
+    keyframe: usize,
     cond: Vec<f32>,
     rgb: Vec<u8>,
     depth_mm: Vec<u16>,
@@ -141,15 +154,29 @@ fn condition(task: Task, keyframe: usize, description: &str) -> Vec<f32> {
     out
 }
 
-/// The moving keyframes of the scenes of `task` with the given seeds.
-fn build(task: Task, seeds: std::ops::Range<u64>, stats: &mut DataStats) -> Res<Vec<Sample>> {
+/// The moving keyframes of the scenes of `task` from seed `first` on: `scenes` scenes, or as
+/// many as it takes to reach `keyframes` keyframes when that is given.
+fn build(
+    task: Task,
+    first: u64,
+    scenes: u64,
+    keyframes: Option<usize>,
+    stats: &mut DataStats,
+) -> Res<Vec<Sample>> {
     let mut env = Env::new(EnvConfig {
         render_images: false,
         ..EnvConfig::default()
     })?;
     let t = Task::ALL.iter().position(|&x| x == task).unwrap();
     let mut out = Vec::new();
-    for seed in seeds {
+    for seed in first.. {
+        let enough = match keyframes {
+            Some(n) => out.len() >= n,
+            None => seed >= first + scenes,
+        };
+        if enough {
+            break;
+        }
         let mut obs = env.reset(task, seed)?;
         let scene = env.scene().unwrap();
         let keyframes = scene.keyframes().to_vec();
@@ -184,6 +211,7 @@ fn build(task: Task, seeds: std::ops::Range<u64>, stats: &mut DataStats) -> Res<
                     .collect();
                 out.push(Sample {
                     task: t,
+                    keyframe: k,
                     cond: condition(task, k, &description),
                     rgb: frame.rgb.into_raw(),
                     depth_mm,
@@ -560,6 +588,8 @@ struct Errors {
     depth_cm: Vec<f64>,
     true_pixel_cm: Vec<f64>,
     true_depth_cm: Vec<f64>,
+    /// The 3-D errors by keyframe index.
+    by_keyframe: Vec<Vec<f64>>,
 }
 
 fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -572,10 +602,13 @@ fn evaluate(
     data: &[Sample],
     camera: &Camera,
     depth_input: bool,
-    radius: usize,
+    radii: &[usize],
     dev: &Device,
-) -> Res<Vec<Errors>> {
-    let mut errors: Vec<Errors> = (0..Task::ALL.len()).map(|_| Errors::default()).collect();
+) -> Res<Vec<Vec<Errors>>> {
+    let mut by_radius: Vec<Vec<Errors>> = radii
+        .iter()
+        .map(|_| (0..Task::ALL.len()).map(|_| Errors::default()).collect())
+        .collect();
     let idx: Vec<usize> = (0..data.len()).collect();
     for chunk in idx.chunks(64) {
         let b = batch(data, chunk, &vec![(0, 0); chunk.len()], depth_input, dev)?;
@@ -583,24 +616,31 @@ fn evaluate(
         let logits: Vec<Vec<f32>> = logits.to_vec2()?;
         let depth: Vec<Vec<f32>> = depth.to_vec2()?;
         for ((&i, l), d) in chunk.iter().zip(&logits).zip(&depth) {
-            let s = &data[i];
-            let (mx, my) = readout(l, radius);
-            let pixel = Pixel::new(2.0 * mx, 2.0 * my);
-            let z = bilinear(d, mx, my);
-            let z_at_truth = bilinear(d, s.pixel[0] / 2.0, s.pixel[1] / 2.0);
-            let truth = Pixel::new(s.pixel[0], s.pixel[1]);
-            let e = &mut errors[s.task];
-            let lift = |p: Pixel, z: f64| camera.unproject(p, z.max(0.05));
-            e.cm.push(100.0 * distance(lift(pixel, z)?, s.position));
-            e.true_pixel_cm
-                .push(100.0 * distance(lift(truth, z_at_truth)?, s.position));
-            e.true_depth_cm
-                .push(100.0 * distance(lift(pixel, s.z)?, s.position));
-            e.px.push(((pixel.x - truth.x).powi(2) + (pixel.y - truth.y).powi(2)).sqrt());
-            e.depth_cm.push(100.0 * (z - s.z).abs());
+            for (&radius, errors) in radii.iter().zip(by_radius.iter_mut()) {
+                let s = &data[i];
+                let (mx, my) = readout(l, radius);
+                let pixel = Pixel::new(2.0 * mx, 2.0 * my);
+                let z = bilinear(d, mx, my);
+                let z_at_truth = bilinear(d, s.pixel[0] / 2.0, s.pixel[1] / 2.0);
+                let truth = Pixel::new(s.pixel[0], s.pixel[1]);
+                let e = &mut errors[s.task];
+                let lift = |p: Pixel, z: f64| camera.unproject(p, z.max(0.05));
+                let cm = 100.0 * distance(lift(pixel, z)?, s.position);
+                e.cm.push(cm);
+                if e.by_keyframe.len() <= s.keyframe {
+                    e.by_keyframe.resize(s.keyframe + 1, Vec::new());
+                }
+                e.by_keyframe[s.keyframe].push(cm);
+                e.true_pixel_cm
+                    .push(100.0 * distance(lift(truth, z_at_truth)?, s.position));
+                e.true_depth_cm
+                    .push(100.0 * distance(lift(pixel, s.z)?, s.position));
+                e.px.push(((pixel.x - truth.x).powi(2) + (pixel.y - truth.y).powi(2)).sqrt());
+                e.depth_cm.push(100.0 * (z - s.z).abs());
+            }
         }
     }
-    Ok(errors)
+    Ok(by_radius)
 }
 
 /// Checks once that every trainable variable gets a non-zero gradient.
@@ -629,7 +669,7 @@ fn main() -> Res<()> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 4 {
         return Err(
-            "usage: keyframe_perception TASKS|all|first4 SCENES_PER_TASK STEPS [BATCH]".into(),
+            "usage: keyframe_perception TASKS|all|first4 KEYFRAMES_PER_TASK STEPS [BATCH]".into(),
         );
     }
     let tasks: Vec<Task> = match args[1].as_str() {
@@ -642,7 +682,7 @@ fn main() -> Res<()> {
         ],
         list => list.split(',').map(str::parse).collect::<Result<_, _>>()?,
     };
-    let scenes: u64 = args[2].parse()?;
+    let per_task: usize = args[2].parse()?;
     let steps: usize = args[3].parse()?;
     let batch_size: usize = args.get(4).map_or(Ok(32), |s| s.parse())?;
     let test_scenes: u64 = env_or("KP_TEST", 50);
@@ -651,7 +691,7 @@ fn main() -> Res<()> {
     let radius: usize = env_or("KP_WINDOW", 2);
     let lr: f64 = env_or("KP_LR", 2e-3);
     println!(
-        "tasks {:?}, {scenes} training scenes per task, {steps} steps of batch {batch_size}, \
+        "tasks {:?}, {per_task} training keyframes per task, {steps} steps of batch {batch_size}, \
          {test_scenes} held-out scenes per task; depth input {depth_input}, shift {shift} px, \
          readout window {radius}, lr {lr}",
         tasks.iter().map(|t| t.name()).collect::<Vec<_>>()
@@ -663,15 +703,13 @@ fn main() -> Res<()> {
     for &task in &tasks {
         let t0 = Instant::now();
         let n0 = train.len();
-        train.extend(build(task, 0..scenes, &mut train_stats)?);
+        let scenes0 = train_stats.scenes;
+        train.extend(build(task, 0, 0, Some(per_task), &mut train_stats)?);
+        let used = train_stats.scenes - scenes0;
         let m0 = test.len();
-        test.extend(build(
-            task,
-            2_000_000..2_000_000 + test_scenes,
-            &mut test_stats,
-        )?);
+        test.extend(build(task, 2_000_000, test_scenes, None, &mut test_stats)?);
         println!(
-            "{}: {} training and {} held-out keyframes in {:.1} s",
+            "{}: {} training keyframes from {used} scenes and {} held-out keyframes in {:.1} s",
             task.name(),
             train.len() - n0,
             test.len() - m0,
@@ -688,6 +726,10 @@ fn main() -> Res<()> {
     let data_s = started.elapsed().as_secs_f64();
     println!("data: {data_s:.1} s");
 
+    let by_task: Vec<Vec<usize>> = (0..Task::ALL.len())
+        .map(|t| (0..train.len()).filter(|&i| train[i].task == t).collect())
+        .filter(|v: &Vec<usize>| !v.is_empty())
+        .collect();
     let dev = Device::Cpu;
     let camera = *Env::new(EnvConfig::default())?.camera();
     let varmap = VarMap::new();
@@ -723,7 +765,13 @@ fn main() -> Res<()> {
             lr * (0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
         };
         opt.set_learning_rate(rate);
-        let idx: Vec<usize> = (0..batch_size).map(|_| rng.below(train.len())).collect();
+        // Task-balanced: a task, then one of its keyframes.
+        let idx: Vec<usize> = (0..batch_size)
+            .map(|_| {
+                let of_task = &by_task[rng.below(by_task.len())];
+                of_task[rng.below(of_task.len())]
+            })
+            .collect();
         let shifts: Vec<(i64, i64)> = (0..batch_size)
             .map(|_| {
                 if shift == 0 {
@@ -760,7 +808,21 @@ fn main() -> Res<()> {
         }
     }
     let train_s = t_train.elapsed().as_secs_f64();
-    let errors = evaluate(&net, &test, &camera, depth_input, radius, &dev)?;
+    let radii = [0, 1, 2, 3, 4];
+    let by_radius = evaluate(&net, &test, &camera, depth_input, &radii, &dev)?;
+    println!("\nreadout windows, all held-out keyframes:");
+    for (r, errors) in radii.iter().zip(&by_radius) {
+        let cm: Vec<f64> = errors.iter().flat_map(|e| e.cm.iter().copied()).collect();
+        let px: Vec<f64> = errors.iter().flat_map(|e| e.px.iter().copied()).collect();
+        println!(
+            "radius {r}: 3-D median {:.2} cm, p90 {:.2} cm; pixel median {:.2} px, p90 {:.2} px",
+            quantile(&cm, 0.5),
+            quantile(&cm, 0.9),
+            quantile(&px, 0.5),
+            quantile(&px, 0.9)
+        );
+    }
+    let errors = &by_radius[radii.iter().position(|&r| r == radius).unwrap_or(2)];
     println!(
         "\nheld-out keyframes (seeds from 2 000 000), after {steps} steps of batch {batch_size} \
          ({:.1} min of training, {:.1} min of data):",
@@ -785,6 +847,19 @@ fn main() -> Res<()> {
         all.true_depth_cm.extend(&e.true_depth_cm);
     }
     print_row("all", &all);
+    println!("\n3-D error by keyframe index (median cm, keyframes):");
+    for (t, e) in errors.iter().enumerate() {
+        let parts: Vec<String> = e
+            .by_keyframe
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| !v.is_empty())
+            .map(|(k, v)| format!("k{k} {:.1} ({})", quantile(v, 0.5), v.len()))
+            .collect();
+        if !parts.is_empty() {
+            println!("{}: {}", Task::ALL[t].name(), parts.join(", "));
+        }
+    }
     Ok(())
 }
 
