@@ -101,6 +101,8 @@ struct Sample {
     task: usize,
     /// The keyframe's index in its episode.
     keyframe: usize,
+    /// The description's content words, as slot indices (see [`slots`]).
+    words: Vec<usize>,
     cond: Vec<f32>,
     rgb: Vec<u8>,
     depth_mm: Vec<u16>,
@@ -212,6 +214,7 @@ fn build(
                 out.push(Sample {
                     task: t,
                     keyframe: k,
+                    words: slots(&description),
                     cond: condition(task, k, &description),
                     rgb: frame.rgb.into_raw(),
                     depth_mm,
@@ -253,6 +256,37 @@ fn gaussian(pixel: [f64; 2]) -> Vec<f32> {
     w
 }
 
+/// What the network is given besides RGB and pixel coordinates.
+#[derive(Clone, Copy)]
+struct Inputs {
+    /// The rendered depth image.
+    depth: bool,
+    /// Per word slot, how well each pixel matches the named palette colour.
+    colour: bool,
+}
+
+impl Inputs {
+    fn channels(self) -> usize {
+        5 + usize::from(self.depth) + if self.colour { SLOTS } else { 0 }
+    }
+}
+
+/// How well a rendered pixel matches a palette colour under some shading: the pixel against
+/// the colour scaled by the best factor in [0.3, 1.2] (ambient 0.35 to full light), as
+/// `exp(-(d / 20)^2)` of the remaining RGB distance d.
+fn colour_match(pixel: &[u8], colour: [u8; 3]) -> f32 {
+    let p = [0, 1, 2].map(|i| f32::from(pixel[i]));
+    let c = colour.map(f32::from);
+    let cc = c.iter().map(|v| v * v).sum::<f32>().max(1.0);
+    let k = (p.iter().zip(&c).map(|(a, b)| a * b).sum::<f32>() / cc).clamp(0.3, 1.2);
+    let d2 = p
+        .iter()
+        .zip(&c)
+        .map(|(a, b)| (a - k * b).powi(2))
+        .sum::<f32>();
+    (-d2 / 400.0).exp()
+}
+
 struct Batch {
     images: Tensor,
     cond: Tensor,
@@ -265,10 +299,10 @@ fn batch(
     data: &[Sample],
     idx: &[usize],
     shifts: &[(i64, i64)],
-    depth_input: bool,
+    inputs: Inputs,
     dev: &Device,
 ) -> Res<Batch> {
-    let channels = if depth_input { 6 } else { 5 };
+    let channels = inputs.channels();
     let plane = SIZE * SIZE;
     let mut images = vec![0f32; idx.len() * channels * plane];
     let (mut cond, mut weights, mut z) = (Vec::new(), Vec::new(), Vec::new());
@@ -289,9 +323,19 @@ fn batch(
                 }
                 images[o + 3] = 2.0 * (x as f32 + 0.5) / SIZE as f32 - 1.0;
                 images[o + 4] = 2.0 * (y as f32 + 0.5) / SIZE as f32 - 1.0;
-                if depth_input {
+                let mut next = 5;
+                if inputs.depth {
                     let d = f64::from(s.depth_mm[src]) / 1000.0;
-                    images[o + 5] = ((d - DEPTH_MID) / DEPTH_SCALE) as f32;
+                    images[o + next] = ((d - DEPTH_MID) / DEPTH_SCALE) as f32;
+                    next += 1;
+                }
+                if inputs.colour {
+                    for slot in 0..SLOTS {
+                        if let Some((_, c)) = s.words.get(slot).and_then(|&w| PALETTE.get(w)) {
+                            images[o + next + slot] =
+                                colour_match(&s.rgb[3 * src..3 * src + 3], *c);
+                        }
+                    }
                 }
             }
         }
@@ -601,7 +645,7 @@ fn evaluate(
     net: &Net,
     data: &[Sample],
     camera: &Camera,
-    depth_input: bool,
+    inputs: Inputs,
     radii: &[usize],
     dev: &Device,
 ) -> Res<Vec<Vec<Errors>>> {
@@ -611,7 +655,7 @@ fn evaluate(
         .collect();
     let idx: Vec<usize> = (0..data.len()).collect();
     for chunk in idx.chunks(64) {
-        let b = batch(data, chunk, &vec![(0, 0); chunk.len()], depth_input, dev)?;
+        let b = batch(data, chunk, &vec![(0, 0); chunk.len()], inputs, dev)?;
         let (logits, depth) = net.forward(&b.images, &b.cond, false)?;
         let logits: Vec<Vec<f32>> = logits.to_vec2()?;
         let depth: Vec<Vec<f32>> = depth.to_vec2()?;
@@ -686,15 +730,20 @@ fn main() -> Res<()> {
     let steps: usize = args[3].parse()?;
     let batch_size: usize = args.get(4).map_or(Ok(32), |s| s.parse())?;
     let test_scenes: u64 = env_or("KP_TEST", 50);
-    let depth_input = env_or("KP_DEPTH", 1) != 0;
+    let inputs = Inputs {
+        depth: env_or("KP_DEPTH", 1) != 0,
+        colour: env_or("KP_COLOUR", 0) != 0,
+    };
     let shift: i64 = env_or("KP_SHIFT", 0);
     let radius: usize = env_or("KP_WINDOW", 2);
     let lr: f64 = env_or("KP_LR", 2e-3);
     println!(
         "tasks {:?}, {per_task} training keyframes per task, {steps} steps of batch {batch_size}, \
-         {test_scenes} held-out scenes per task; depth input {depth_input}, shift {shift} px, \
+         {test_scenes} held-out scenes per task; depth input {}, colour-match input {}, shift {shift} px, \
          readout window {radius}, lr {lr}",
-        tasks.iter().map(|t| t.name()).collect::<Vec<_>>()
+        tasks.iter().map(|t| t.name()).collect::<Vec<_>>(),
+        inputs.depth,
+        inputs.colour
     );
 
     let started = Instant::now();
@@ -726,6 +775,38 @@ fn main() -> Res<()> {
     let data_s = started.elapsed().as_secs_f64();
     println!("data: {data_s:.1} s");
 
+    if inputs.colour {
+        // Does the colour-match channel find the named object? The centroid of the pixels that
+        // match the first named colour (> 0.5), against keyframe 0's pixel.
+        for (t, task) in Task::ALL.iter().enumerate() {
+            let mut d = Vec::new();
+            for s in test.iter().filter(|s| s.task == t && s.keyframe == 0) {
+                let Some((_, c)) = s.words.first().and_then(|&w| PALETTE.get(w)) else {
+                    continue;
+                };
+                let (mut n, mut sx, mut sy) = (0.0, 0.0, 0.0);
+                for (i, px) in s.rgb.chunks(3).enumerate() {
+                    if colour_match(px, *c) > 0.5 {
+                        n += 1.0;
+                        sx += (i % SIZE) as f64 + 0.5;
+                        sy += (i / SIZE) as f64 + 0.5;
+                    }
+                }
+                if n > 0.0 {
+                    d.push(((sx / n - s.pixel[0]).powi(2) + (sy / n - s.pixel[1]).powi(2)).sqrt());
+                }
+            }
+            if !d.is_empty() {
+                println!(
+                    "{}: the first named colour's matching pixels centre {:.1} px (median, {} \
+                     frames) from keyframe 0's pixel",
+                    task.name(),
+                    quantile(&d, 0.5),
+                    d.len()
+                );
+            }
+        }
+    }
     let by_task: Vec<Vec<usize>> = (0..Task::ALL.len())
         .map(|t| (0..train.len()).filter(|&i| train[i].task == t).collect())
         .filter(|v: &Vec<usize>| !v.is_empty())
@@ -734,7 +815,7 @@ fn main() -> Res<()> {
     let camera = *Env::new(EnvConfig::default())?.camera();
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let net = Net::new(vb, if depth_input { 6 } else { 5 })?;
+    let net = Net::new(vb, inputs.channels())?;
     let mut trainable: Vec<(String, candle_core::Var)> = varmap
         .data()
         .lock()
@@ -785,7 +866,7 @@ fn main() -> Res<()> {
                 }
             })
             .collect();
-        let b = batch(&train, &idx, &shifts, depth_input, &dev)?;
+        let b = batch(&train, &idx, &shifts, inputs, &dev)?;
         let (total, ce, dz) = loss(&net, &b)?;
         let grads = total.backward()?;
         if step == 0 {
@@ -809,7 +890,7 @@ fn main() -> Res<()> {
     }
     let train_s = t_train.elapsed().as_secs_f64();
     let radii = [0, 1, 2, 3, 4];
-    let by_radius = evaluate(&net, &test, &camera, depth_input, &radii, &dev)?;
+    let by_radius = evaluate(&net, &test, &camera, inputs, &radii, &dev)?;
     println!("\nreadout windows, all held-out keyframes:");
     for (r, errors) in radii.iter().zip(&by_radius) {
         let cm: Vec<f64> = errors.iter().flat_map(|e| e.cm.iter().copied()).collect();
