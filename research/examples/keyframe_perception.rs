@@ -58,12 +58,28 @@
 //!
 //! TASKS is `all`, `first4` (reach_target, pick_and_lift, destack, open_drawer) or a comma
 //! list of task names; each task gets training scenes from seed 0 until it has
-//! KEYFRAMES_PER_TASK keyframes; BATCH defaults to 32. A debug build is the fastest overall here: the simulator and candle are
-//! optimised in the dev profile (see the workspace's `Cargo.toml`) and only this file and
-//! llarva-trace are not. Options, from the environment: `KP_TEST` held-out scenes per task
-//! (default 50), `KP_DEPTH=0` leaves the depth image out of the input, `KP_SHIFT=S` shifts
+//! KEYFRAMES_PER_TASK keyframes; BATCH defaults to 32. A debug build is the fastest overall
+//! here: the simulator, the model crate and candle are optimised in the dev profile (see the
+//! workspace's `Cargo.toml`), only this file and llarva-trace are not, and a release build of
+//! every dependency takes about 10 minutes on this machine. Options, from the environment:
+//! `KP_TEST` held-out scenes per task (default 50), `KP_DEPTH=0` leaves the depth image out
+//! of the input, `KP_COLOUR=1` adds one input channel per word slot: how well each pixel
+//! matches the named palette colour under shading (`colour_match`), `KP_SHIFT=S` shifts
 //! training images by up to S px (default 0), `KP_WINDOW=R` the readout window, `KP_LR`
-//! (default 2e-3). The figures, with their commands, are in `research/README.md`.
+//! (default 2e-3).
+//!
+//! Figures (2-core machine shared with another job, 1 thread, debug build; `ENV` stands for
+//! the `MALLOC_*`, `RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1` settings above, and every run
+//! has `KP_TEST=30`, i.e. 1 440 held-out keyframes from 240 scenes; 3-D median / p90 over all
+//! of them with the default readout window 2):
+//! - `ENV KP_TEST=30 cargo run -p llarva-research --example keyframe_perception -- all 800
+//!   900 16`: 2.59 / 12.68 cm, pixel 1.99 / 14.78 px (12.0 min of training, 4.8 of data).
+//! - `... -- all 800 1800 16`: 1.80 / 10.13 cm, pixel 1.61 / 10.70 px (22.1 min); with
+//!   readout window 4, 1.66 / 10.09 cm. reach_target fails (17.6 cm; the pixel is off by a
+//!   median 12 px, p90 58 px, and with the true pixel it would be 1.9 cm), the
+//!   first keyframe towards a named object among distractors fails on most tasks, later ones
+//!   are 1-2 cm; destack's placing keyframe (k4, 10.7 cm) goes to a random free spot that no
+//!   image shows.
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Instant;
