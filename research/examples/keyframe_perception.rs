@@ -79,7 +79,12 @@
 //!   median 12 px, p90 58 px, and with the true pixel it would be 1.9 cm), the
 //!   first keyframe towards a named object among distractors fails on most tasks, later ones
 //!   are 1-2 cm; destack's placing keyframe (k4, 10.7 cm) goes to a random free spot that no
-//!   image shows.
+//!   image shows, and stack_blocks' first (k0, 19.7 cm) to whichever of two blocks of the named
+//!   colour the expert lists first: both are arbitrary, not perception errors.
+//! - `ENV KP_TEST=30 KP_COLOUR=1 ... -- all 800 900 16`: 2.23 / 7.15 cm, pixel 1.74 / 8.51 px
+//!   (13.8 min); reach_target 2.63 / 6.68 cm (pixel 1.53 px) where it failed without, the
+//!   first two buttons of push_buttons 2.2 and 2.8 cm; the third (k9, 13 examples) and
+//!   slide_block's push poses (k0, k2, k4: 6-11 cm) still fail.
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Instant;
