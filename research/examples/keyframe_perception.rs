@@ -85,6 +85,10 @@
 //!   (13.8 min); reach_target 2.63 / 6.68 cm (pixel 1.53 px) where it failed without, the
 //!   first two buttons of push_buttons 2.2 and 2.8 cm; the third (k9, 13 examples) and
 //!   slide_block's push poses (k0, k2, k4: 6-11 cm) still fail.
+//! - `ENV KP_TEST=30 KP_COLOUR=1 KP_DEPTH=0 ... -- all 800 900 16`: 2.28 / 7.33 cm, pixel
+//!   1.76 / 7.53 px (13.8 min): the depth image as input changes little overall at this
+//!   length, except where the target floats (reach_target 4.79 cm, depth off by 4.5 cm,
+//!   against 2.63 cm and 2.24 with it).
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Instant;
