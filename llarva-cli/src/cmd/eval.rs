@@ -69,8 +69,8 @@ pub struct EvalArgs {
     /// seeds (which start at 0); another S evaluates on other scenes.
     #[arg(long, value_name = "S", default_value_t = EVAL_SEED_BASE)]
     first_seed: u64,
-    /// End each episode after at most N control steps (default: the task's own limit, which
-    /// also caps N).
+    /// End each episode after at most N actions: control steps, or keyframes with `--control
+    /// keyframe` (default: the task's own limit, which also caps N).
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
     /// Episodes played at once, each worker with its own simulator (and its own copy of the

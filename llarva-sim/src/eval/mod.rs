@@ -25,8 +25,9 @@ use crate::{Env, EnvConfig, Observation, Policy, SimError};
 /// How [`evaluate_grid`] plays its episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EvalOptions {
-    /// End each episode after at most this many control steps (the task's own limit still
-    /// applies); `None` for the task's limit. Must be at least 1.
+    /// End each episode after at most this many actions: control steps, or keyframes in
+    /// keyframe control (the task's own limit still applies); `None` for the task's limit.
+    /// Must be at least 1.
     pub max_steps: Option<usize>,
     /// Episodes played at once, each worker with its own environment and its own policies.
     /// The report does not depend on it. At least 1.
