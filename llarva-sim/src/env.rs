@@ -345,15 +345,8 @@ impl Env {
     /// limits allow in one control period; an error (and no change) for a malformed action.
     /// In keyframe control, the first control tick's targets of the segment to the keyframe.
     pub fn joint_targets_for(&self, action: &Action) -> Result<Vec<f64>, SimError> {
-        let (world, _) = self.parts()?;
+        let world = self.checked(action)?;
         let robot = world.robot();
-        if action.mode != self.config.control {
-            return Err(SimError::ControlMismatch {
-                expected: self.config.control.name(),
-                found: action.mode.name(),
-            });
-        }
-        action.validate(robot.dof())?;
         let dt = world.settings().control_dt_s;
         let measured = world.joint_positions();
         let previous = world.joint_targets().to_vec();
@@ -397,6 +390,19 @@ impl Env {
         };
         clamp_targets(robot, &previous, &measured, &mut wanted, dt);
         Ok(wanted)
+    }
+
+    /// The world, once `action` is checked: the environment's mode, the right length, finite.
+    fn checked(&self, action: &Action) -> Result<&World, SimError> {
+        let (world, _) = self.parts()?;
+        if action.mode != self.config.control {
+            return Err(SimError::ControlMismatch {
+                expected: self.config.control.name(),
+                found: action.mode.name(),
+            });
+        }
+        action.validate(world.robot().dof())?;
+        Ok(world)
     }
 
     /// Control ticks of the planned path from `start` to `goal`.
@@ -463,14 +469,7 @@ impl Env {
     /// One keyframe: the planned path from the measured TCP to the keyframe, one IK solve and
     /// one control tick per pose along it, then up to `settle_ticks` for the arm to arrive.
     fn step_keyframe(&mut self, action: &Action) -> Result<StepOutcome, SimError> {
-        let (world, _) = self.parts()?;
-        if action.mode != self.config.control {
-            return Err(SimError::ControlMismatch {
-                expected: self.config.control.name(),
-                found: action.mode.name(),
-            });
-        }
-        action.validate(world.robot().dof())?;
+        let world = self.checked(action)?;
         let settings = self.config.keyframe;
         let goal = keyframe_pose(&action.values);
         let start = world.tcp_pose();

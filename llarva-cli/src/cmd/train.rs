@@ -388,13 +388,6 @@ fn train(command: &'static str, common: &CommonArgs, start: LlarvaStart) -> anyh
     )
 }
 
-/// Whether the run in `out` has a checkpoint to resume: `checkpoints/last`, or the previous
-/// one that an interrupted commit left aside (which the resume puts back).
-fn has_checkpoint(out: &std::path::Path) -> bool {
-    let checkpoints = out.join("checkpoints");
-    checkpoints.join("last").is_dir() || checkpoints.join(".last.old").is_dir()
-}
-
 /// Runs `llarva pretrain`.
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     let share = args.grounding_share;
@@ -404,7 +397,7 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     }
     // A resumed run continues its checkpoint's architecture (a resume with no checkpoint yet
     // starts from the beginning, with the given one).
-    let has_checkpoint = has_checkpoint(&args.common.out);
+    let has_checkpoint = args.common.run_config()?.has_checkpoint();
     let config = if args.common.resume && has_checkpoint {
         if args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some() {
             bail!(
@@ -445,7 +438,7 @@ pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
     if args.lora_r == 0 {
         bail!("--lora-r must be at least 1");
     }
-    let has_checkpoint = has_checkpoint(&args.common.out);
+    let has_checkpoint = args.common.run_config()?.has_checkpoint();
     // A resume with no checkpoint yet starts from the beginning, on the base.
     let resumes = args.common.resume && has_checkpoint;
     if !resumes && !args.base.join("config.json").is_file() {

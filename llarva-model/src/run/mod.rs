@@ -123,6 +123,15 @@ impl RunConfig {
         self.out.join("checkpoints/last")
     }
 
+    /// Whether the output folder holds a checkpoint to resume: [`RunConfig::checkpoint_dir`],
+    /// or the previous one that an interrupted commit left beside it (which
+    /// [`RunConfig::prepare_out`] puts back). Unlike [`RunConfig::resumes`], true before
+    /// `prepare_out` too.
+    pub fn has_checkpoint(&self) -> bool {
+        let dir = self.checkpoint_dir();
+        dir.is_dir() || crate::checkpoint::sibling(&dir, "old").is_dir()
+    }
+
     /// Whether this run continues a checkpoint: [`RunConfig::resume`] is set and the output
     /// folder holds one (after [`RunConfig::prepare_out`], which puts back a checkpoint that
     /// an interrupted commit left aside).
