@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Regenerates the demos and retrains the default model (llarva-tiny) from a seed: step 1
 # pre-training on a mix of robots, control modes and tasks, then the step-2 LoRA adapters,
-# then copies the result into models/llarva-tiny.
+# then the keyframe model (the default adapter: `llarva train-keyframes`, which makes its own
+# data in the simulator), then copies the result into models/llarva-tiny.
 #
 #   scripts/default_model.sh              # the full run (hours on 2 cores)
 #   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
+#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 90 min)
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
@@ -21,7 +23,10 @@
 # learns where every named object is seen, `llarva image-bc --grounding` on the demos'
 # grounding.json, with attention readouts and the pointing loss; default 0), POINTING (the
 # weight of the decoder's pointing loss in step 1, `--pointing-weight`: the first answer state
-# learns the patch where the trace ends; kept by the step-2 adapters; default 0).
+# learns the patch where the trace ends; kept by the step-2 adapters; default 0), BASE (0:
+# skip the demos, step 0, step 1 and the LoRA adapters, and ship only the keyframe model;
+# default 1), KF_KEYFRAMES, KF_STEPS, KF_BATCH (the keyframe model's training keyframes per
+# task, steps and batch; by SCALE).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -38,7 +43,8 @@ TRACE_POINTS=${TRACE_POINTS:-16}
 # Actions first: the policy stops decoding after them (half the latency of a trace-first
 # answer); the trace still trains as an auxiliary target.
 ORDER=${ORDER:-actions-first}
-ADAPTERS=${ADAPTERS:-rlbench chunks}
+ADAPTERS=${ADAPTERS:-rlbench chunks keyframe}
+BASE=${BASE:-1}
 VISION=${VISION:-0}
 BASELINE=${BASELINE:-1}
 NOISE=${NOISE:-0}
@@ -62,6 +68,9 @@ case "$SCALE" in
     # The image-to-action regressors (vision pre-training, the baseline) run at about
     # 35 samples/s: 700 steps of 32 in about 11 minutes.
     BC_BATCH=32; BC_LIMIT=(--max-steps 700 --trace-points 8)
+    # The keyframe model: about 7 minutes of data on 2 threads, then about 0.7 s a step.
+    KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-2500}" --steps "${KF_STEPS:-6000}"
+        --batch-size "${KF_BATCH:-16}" --checkpoint-every 250)
     ;;
   smoke)
     CONFIG=micro; IMAGE=32
@@ -69,6 +78,8 @@ case "$SCALE" in
     PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=20
     PRE_LIMIT=(--max-steps 30); FT_LIMIT=(--max-steps 30)
     BC_BATCH=8; BC_LIMIT=(--max-steps 10 --trace-points 4)
+    KF=(--task reach_target,pick_and_lift --keyframes-per-task "${KF_KEYFRAMES:-12}"
+        --steps "${KF_STEPS:-6}" --batch-size "${KF_BATCH:-4}" --checkpoint-every 3)
     SHIP=0
     ;;
   *) echo "SCALE must be full or smoke, not $SCALE" >&2; exit 2 ;;
@@ -99,6 +110,7 @@ train() { # COMMAND OUT ARGS... (ARGS end with the step limits)
     --checkpoint-every "$EVERY" "${resume[@]}" "$@"
 }
 
+if [[ "$BASE" == 1 ]]; then
 # Step 1 data: every task, both robots, three control modes, h = 5, n = 1, with traces.
 log "pre-training demos"
 # Each robot and control mode gets scenes of its own (seed blocks 1 000 apart).
@@ -157,7 +169,8 @@ for a in $ADAPTERS; do
   case "$a" in
     rlbench) log "step 2: the eight-task adapter (Franka, joint velocity, h = 5, n = 1)" ;;
     chunks) log "step 2: the chunked adapter (delta joint position, h = 16, n = 16)" ;;
-    *) echo "unknown adapter $a (rlbench, chunks)" >&2; exit 2 ;;
+    keyframe) continue ;;
+    *) echo "unknown adapter $a (rlbench, chunks, keyframe)" >&2; exit 2 ;;
   esac
   train fine-tune "$WORK/adapters/$a" --base "$WORK/base" --epochs "$FT_EPOCHS" \
     "${FT_LIMIT[@]}" --data "$WORK/data/$a/annotations.json"
@@ -169,23 +182,47 @@ if [[ "$BASELINE" == 1 && " $ADAPTERS " == *" rlbench "* ]]; then
     "${BC_LIMIT[@]}" --data "$WORK/data/rlbench/annotations.json"
 fi
 
+fi # BASE
+
+if [[ " $ADAPTERS " == *" keyframe "* ]]; then
+  log "the keyframe model (end-effector keyframe control, the default adapter)"
+  out="$WORK/adapters/keyframe"
+  if [[ ! -f "$out/keyframe_model.safetensors" ]]; then
+    resume=()
+    if [[ -d "$out/checkpoints/last" ]]; then resume=(--resume); fi
+    timed "$LLARVA" train-keyframes --out "$out" --seed "$SEED" "${KF[@]}" "${resume[@]}"
+  fi
+fi
+
 if [[ "$SHIP" == 1 ]]; then
   log "shipping into models/llarva-tiny"
   dest=models/llarva-tiny
   mkdir -p "$dest/adapters"
+  if [[ "$BASE" == 1 ]]; then
   for f in config.json model.safetensors tokenizer.json normalization.json llarva_prompt.json \
            loss_curve.png training.json; do
     cp "$WORK/base/$f" "$dest/$f"
   done
+  fi
   for a in $ADAPTERS; do
+    if [[ "$a" == keyframe ]]; then
+      mkdir -p "$dest/adapters/keyframe"
+      for f in keyframe_config.json keyframe_model.safetensors keyframe_training.json \
+               llarva_prompt.json; do
+        cp "$WORK/adapters/keyframe/$f" "$dest/adapters/keyframe/$f"
+      done
+      continue
+    fi
     mkdir -p "$dest/adapters/$a"
     for f in adapter_config.json adapter_model.safetensors normalization.json \
              llarva_prompt.json loss_curve.png training.json; do
       cp "$WORK/adapters/$a/$f" "$dest/adapters/$a/$f"
     done
   done
-  # predict and eval apply the eight-task adapter unless --adapter says otherwise.
-  if [[ " $ADAPTERS " == *" rlbench "* ]]; then echo rlbench > "$dest/default_adapter"; fi
+  # predict and eval apply the keyframe model (else the eight-task adapter) unless --adapter
+  # says otherwise.
+  if [[ " $ADAPTERS " == *" keyframe "* ]]; then echo keyframe > "$dest/default_adapter";
+  elif [[ " $ADAPTERS " == *" rlbench "* ]]; then echo rlbench > "$dest/default_adapter"; fi
   du -sh "$dest"
 fi
 log "done: $WORK"

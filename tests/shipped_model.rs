@@ -1,6 +1,7 @@
 //! The shipped default model, `models/llarva-tiny`: its files are complete and small enough to
-//! ship, and `llarva predict` and `llarva eval --sim` use it (with its default adapter) when
-//! no model is named.
+//! ship, and `llarva predict` and `llarva eval --sim` use it (with its default adapter, the
+//! keyframe model, in keyframe control) when no model is named; its per-step `rlbench`
+//! adapter stays beside it.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -59,14 +60,28 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
             "models/llarva-tiny/{file} is missing"
         );
     }
-    let adapter = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
-    let adapter = dir.join("adapters").join(adapter.trim());
+    let default = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
+    assert_eq!(default.trim(), "keyframe");
+    let keyframe = dir.join("adapters/keyframe");
+    for file in [
+        "keyframe_config.json",
+        "keyframe_model.safetensors",
+        "keyframe_training.json",
+        "llarva_prompt.json",
+    ] {
+        assert!(
+            keyframe.join(file).is_file(),
+            "{}/{file}",
+            keyframe.display()
+        );
+    }
+    let rlbench = dir.join("adapters/rlbench");
     for file in [
         "adapter_config.json",
         "adapter_model.safetensors",
         "llarva_prompt.json",
     ] {
-        assert!(adapter.join(file).is_file(), "{}/{file}", adapter.display());
+        assert!(rlbench.join(file).is_file(), "{}/{file}", rlbench.display());
     }
     let bytes = folder_bytes(&dir);
     assert!(bytes < 50 << 20, "models/llarva-tiny holds {bytes} bytes");
@@ -80,14 +95,14 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
 #[test]
 fn predict_and_eval_use_the_shipped_model_by_default() {
     let sample = repo().join("samples/open_drawer.png");
-    let history = repo().join("samples/open_drawer_history.json");
+    let depth = repo().join("samples/open_drawer_depth.png");
     let run = llarva_default(&[
         "predict",
         sample.to_str().unwrap(),
         "--task",
         "open the top drawer",
-        "--history-file",
-        history.to_str().unwrap(),
+        "--depth",
+        depth.to_str().unwrap(),
         "--json",
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
@@ -96,8 +111,8 @@ fn predict_and_eval_use_the_shipped_model_by_default() {
     assert_eq!(response.actions.len(), 1);
     assert_eq!(
         response.actions[0].len(),
-        8,
-        "7 joint velocities and the gripper"
+        7,
+        "a gripper pose and the gripper"
     );
     assert!(response.actions[0].iter().all(|v| v.is_finite()));
 
@@ -112,6 +127,58 @@ fn predict_and_eval_use_the_shipped_model_by_default() {
         "1",
         "--seeds",
         "1",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(report["policy"], "model");
+    assert_eq!(report["control"], "end-effector keyframe");
+    let adapter = report["adapter"].as_str().unwrap();
+    assert!(adapter.ends_with("adapters/keyframe"), "{adapter}");
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert!(runs[0]["predictions"].as_u64().unwrap() >= 1);
+    assert_eq!(runs[0]["parse_failures"], 0);
+}
+
+#[test]
+fn the_per_step_adapter_still_runs_in_joint_velocity_control() {
+    let sample = repo().join("samples/open_drawer.png");
+    let history = repo().join("samples/open_drawer_history.json");
+    let run = llarva_default(&[
+        "predict",
+        sample.to_str().unwrap(),
+        "--task",
+        "open the top drawer",
+        "--adapter",
+        "rlbench",
+        "--history-file",
+        history.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let response = llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
+    assert_eq!(
+        response.actions[0].len(),
+        8,
+        "7 joint velocities and the gripper"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("report.json");
+    let run = llarva_default(&[
+        "eval",
+        "--sim",
+        "--adapter",
+        "rlbench",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
         "--max-steps",
         "3",
         "--json",
@@ -120,11 +187,10 @@ fn predict_and_eval_use_the_shipped_model_by_default() {
     assert!(run.status.success(), "{}", text(&run.stderr));
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
-    assert_eq!(report["policy"], "model");
-    let adapter = report["adapter"].as_str().unwrap();
-    assert!(adapter.ends_with("adapters/rlbench"), "{adapter}");
-    let runs = report["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 1);
-    assert_eq!(runs[0]["predictions"], 3);
-    assert_eq!(runs[0]["parse_failures"], 0);
+    assert_eq!(report["control"], "joint velocity");
+    assert!(report["adapter"]
+        .as_str()
+        .unwrap()
+        .ends_with("adapters/rlbench"));
+    assert_eq!(report["runs"][0]["predictions"], 3);
 }

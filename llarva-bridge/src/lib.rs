@@ -26,6 +26,7 @@
 #![warn(missing_docs)]
 
 pub mod control;
+pub mod keyframe;
 pub mod models;
 mod policy;
 pub mod records;

@@ -57,3 +57,50 @@ pub fn resolve(model: Option<&Path>) -> anyhow::Result<PathBuf> {
         shipped.display()
     )
 }
+
+/// The control mode the model `--model` and `--adapter` name was trained for, when it was
+/// trained for exactly one the simulator runs (read from its `llarva_prompt.json`; a keyframe
+/// model is always keyframe control). `llarva eval` plays that mode unless `--control` says
+/// otherwise.
+///
+/// # Errors
+/// As [`resolve`], and an adapter that does not resolve.
+pub fn trained_control(
+    model: Option<&Path>,
+    adapter: Option<&Path>,
+) -> anyhow::Result<Option<llarva_sim::ControlMode>> {
+    if keyframe_folder(model, adapter)?.is_some() {
+        return Ok(Some(llarva_sim::ControlMode::EndEffectorKeyframe));
+    }
+    let dir = resolve(model)?;
+    let adapter_dir = llarva_model::resolve_adapter(&dir, &AdapterChoice::from_arg(adapter))?;
+    let spec = llarva_model::PromptSpec::find(&dir, adapter_dir.as_deref())?;
+    let mut modes = spec
+        .controls
+        .keys()
+        .filter_map(|text| crate::control::mode(&llarva_prompt::ControlPhrase::from_text(text)));
+    Ok(match (modes.next(), modes.next()) {
+        (Some(only), None) => Some(only),
+        _ => None,
+    })
+}
+
+/// The folder of the keyframe model ([`llarva_model::KeyframeNet`]) that `--model` and
+/// `--adapter` name, if they name one: the model folder itself, or its adapter (the default
+/// adapter of the shipped model is one).
+///
+/// # Errors
+/// As [`resolve`], and an adapter that does not resolve.
+pub fn keyframe_folder(
+    model: Option<&Path>,
+    adapter: Option<&Path>,
+) -> anyhow::Result<Option<PathBuf>> {
+    let dir = resolve(model)?;
+    if llarva_model::KeyframeNet::is_saved_in(&dir) {
+        return Ok(Some(dir));
+    }
+    Ok(
+        llarva_model::resolve_adapter(&dir, &AdapterChoice::from_arg(adapter))?
+            .filter(|a| llarva_model::KeyframeNet::is_saved_in(a)),
+    )
+}

@@ -21,14 +21,19 @@
 //! holds no model or physics code: it only composes them.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
 use image::RgbImage;
-use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError, ModelFolder, PromptSpec};
+use llarva_model::{
+    GenerationConfig, ImageBc, KeyframeNet, KeyframeQuery, Llarva, ModelError, ModelFolder,
+    PromptSpec,
+};
 use llarva_prompt::{Point, Response};
 use llarva_sim::{
-    Action, BoxError, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts, SimError,
+    Action, BoxError, Camera, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts,
+    SimError,
 };
 
 use crate::control::phrase;
@@ -52,6 +57,7 @@ pub struct ModelEpisodeStats {
 enum Predictor {
     Llarva(Box<Llarva>),
     ImageBc(Box<ImageBc>),
+    Keyframe(Arc<KeyframeNet>),
 }
 
 /// A [`Llarva`] model (or an [`ImageBc`] baseline) driving the simulated robot.
@@ -62,6 +68,8 @@ pub struct ModelPolicy {
     /// The states of this episode ([`state_of`]), one per step (`history[t]` at step t).
     history: Vec<Vec<f64>>,
     scene_seed: u64,
+    /// The episode's camera (a keyframe model's pixels are lifted through it).
+    camera: Option<Camera>,
     stats: ModelEpisodeStats,
 }
 
@@ -102,6 +110,18 @@ impl ModelPolicy {
         ModelPolicy::with(Predictor::ImageBc(Box::new(model)), spec)
     }
 
+    /// The keyframe model as a policy (keyframe control only): one keyframe per call, from
+    /// the frame, its depth, the task's words and the number of keyframes taken so far.
+    pub fn keyframe(model: KeyframeNet) -> Self {
+        let spec = PromptSpec {
+            history: 1,
+            steps: 1,
+            trace: true,
+            ..PromptSpec::default()
+        };
+        ModelPolicy::with(Predictor::Keyframe(Arc::new(model)), spec)
+    }
+
     fn with(model: Predictor, spec: PromptSpec) -> Self {
         ModelPolicy {
             model,
@@ -114,6 +134,7 @@ impl ModelPolicy {
             },
             history: Vec::new(),
             scene_seed: 0,
+            camera: None,
             stats: ModelEpisodeStats::default(),
         }
     }
@@ -176,6 +197,10 @@ impl ModelPolicy {
             )
         })?;
         let image: &RgbImage = &frame.rgb;
+        if let Predictor::Keyframe(model) = &self.model {
+            let model = Arc::clone(model);
+            return self.predict_keyframe(&model, observation, frame);
+        }
         let instruction = instruction_at(
             observation.robot.name(),
             observation.control,
@@ -188,6 +213,7 @@ impl ModelPolicy {
         let predicted = match &self.model {
             Predictor::Llarva(model) => model.predict_with(image, &instruction, &self.generation),
             Predictor::ImageBc(model) => model.predict(image, &instruction),
+            Predictor::Keyframe(_) => unreachable!("answered above"),
         };
         self.stats
             .call_ms
@@ -223,6 +249,60 @@ impl ModelPolicy {
     }
 }
 
+impl ModelPolicy {
+    fn predict_keyframe(
+        &mut self,
+        model: &KeyframeNet,
+        observation: &Observation,
+        frame: &llarva_sim::Frame,
+    ) -> Result<Vec<Action>, Unusable> {
+        if !observation.control.is_keyframe() {
+            return Err(Unusable::Fatal(
+                format!(
+                    "the keyframe model names keyframes, and the environment runs {} control; pass --control keyframe",
+                    observation.control
+                )
+                .into(),
+            ));
+        }
+        let camera = self.camera.ok_or_else(|| {
+            Unusable::Fatal("the keyframe policy was not reset with its environment".into())
+        })?;
+        let query = KeyframeQuery {
+            rgb: &frame.rgb,
+            depth_m: Some(&frame.depth_m),
+            description: &observation.description,
+            keyframe: observation.step,
+        };
+        let started = Instant::now();
+        let readout = model.predict(&query);
+        self.stats
+            .call_ms
+            .push(1e3 * started.elapsed().as_secs_f64());
+        self.stats.predictions += 1;
+        let readout = readout.map_err(|e| {
+            Unusable::Fatal(
+                anyhow::Error::new(e)
+                    .context("the keyframe model could not predict")
+                    .into(),
+            )
+        })?;
+        if self.stats.predictions == 1 {
+            self.stats.first_trace = Some(vec![Point {
+                x: readout.pixel[0].floor() as i32,
+                y: readout.pixel[1].floor() as i32,
+            }]);
+        }
+        let action = crate::keyframe::lift(
+            &readout,
+            Some(llarva_sim::keyframe_values(&observation.tcp)),
+            &camera,
+        )
+        .map_err(|e| Unusable::Parse(format!("the readout does not lift to a pose: {e}")))?;
+        Ok(vec![action])
+    }
+}
+
 /// The action that keeps the robot where it is: zero velocity or delta, the measured joints for
 /// absolute joint position control, the measured gripper pose for keyframe control, the
 /// gripper as it is.
@@ -243,6 +323,7 @@ impl Policy for ModelPolicy {
         match self.model {
             Predictor::Llarva(_) => "model",
             Predictor::ImageBc(_) => "image-bc",
+            Predictor::Keyframe(_) => "model",
         }
     }
 
@@ -250,6 +331,7 @@ impl Policy for ModelPolicy {
         self.history.clear();
         self.stats = ModelEpisodeStats::default();
         self.scene_seed = env.scene().map_or(0, |s| s.seed);
+        self.camera = Some(*env.camera());
         Ok(())
     }
 
@@ -330,6 +412,9 @@ pub fn load_model_policy(
         }
         return Ok((ModelPolicy::image_bc(model), dir.to_path_buf(), None));
     }
+    if let Some((policy, model_dir, adapter)) = open_keyframe(model, adapter, config)? {
+        return Ok((policy, model_dir, adapter));
+    }
     let ModelFolder {
         model,
         dir: model_dir,
@@ -369,6 +454,31 @@ pub fn load_model_policy(
     let mut policy = ModelPolicy::new(model, spec);
     policy.keep_traces(keep_traces);
     Ok((policy, model_dir, adapter))
+}
+
+/// The keyframe model `--model` (a keyframe folder itself) or its adapter names, if either
+/// does. Keyframe control only: any other control mode is an error that says so.
+fn open_keyframe(
+    model: Option<&Path>,
+    adapter: Option<&Path>,
+    config: &EnvConfig,
+) -> anyhow::Result<Option<(ModelPolicy, PathBuf, Option<PathBuf>)>> {
+    let Some(dir) = crate::models::keyframe_folder(model, adapter)? else {
+        return Ok(None);
+    };
+    let model_dir = crate::models::resolve(model)?;
+    let adapter_dir = (dir != model_dir).then(|| dir.clone());
+    if !config.control.is_keyframe() {
+        anyhow::bail!(
+            "{} is a keyframe model: it drives keyframe control, not {} (pass --control keyframe, or --adapter rlbench for the per-step model)",
+            dir.display(),
+            config.control
+        );
+    }
+    let net = KeyframeNet::load(&dir, false, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
+    tracing::info!("keyframe model loaded from {}", dir.display());
+    Ok(Some((ModelPolicy::keyframe(net), model_dir, adapter_dir)))
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
-use cmd::{bench, data, demos, eval, image_bc, predict, train};
+use cmd::{bench, data, demos, eval, image_bc, keyframe, predict, train};
 
 #[cfg(test)]
 mod tests {
@@ -52,6 +52,9 @@ enum Command {
     /// Train a vision encoder with a regression head: vision pre-training (`--trace-only`, for
     /// `pretrain --vision-init`) or the image-only behaviour-cloning baseline.
     ImageBc(image_bc::ImageBcArgs),
+    /// Train the keyframe model (next-best-pose control) on the scripted expert's keyframes,
+    /// rendered in the simulator.
+    TrainKeyframes(keyframe::TrainKeyframesArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
     /// Measure this machine on the default model: training, predict latency, decoding (needs
@@ -133,6 +136,7 @@ fn main() -> ExitCode {
         Command::Pretrain(args) => train::pretrain(args).map(|()| ExitCode::SUCCESS),
         Command::FineTune(args) => train::fine_tune(args).map(|()| ExitCode::SUCCESS),
         Command::ImageBc(args) => image_bc::run(args).map(|()| ExitCode::SUCCESS),
+        Command::TrainKeyframes(args) => keyframe::run(args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => eval::run(args).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => bench::run(args).map(|()| ExitCode::SUCCESS),
         Command::Report {

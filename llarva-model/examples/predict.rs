@@ -1,10 +1,12 @@
-//! Load the shipped default model and predict on the simulator frame in `samples/`.
+//! Load the shipped LLARVA model with its per-step `rlbench` adapter and predict on the
+//! simulator frame in `samples/`. (The folder's default adapter is the keyframe model, which
+//! `llarva predict --depth` runs.)
 //!
 //! ```sh
 //! cargo run --release -p llarva-model --example predict [-- MODEL_DIR]
 //! ```
 //!
-//! [`ModelFolder::open`] applies the folder's default adapter with its normalisation and reads
+//! [`ModelFolder::open`] applies the adapter with its normalisation and reads
 //! the prompt settings the model was trained with (h, n, trace); the instruction is built from
 //! them, the sample's joint history and a task phrase, and the answer comes back parsed: the
 //! visual trace in pixels of the frame and the next actions in the robot's units.
@@ -20,7 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = std::env::args()
         .nth(1)
         .map_or_else(|| root.join("models/llarva-tiny"), PathBuf::from);
-    let folder = ModelFolder::open(&dir, AdapterChoice::Default)?;
+    let folder = ModelFolder::open(&dir, AdapterChoice::Given("rlbench".into()))?;
     println!(
         "model {} with adapter {}: h = {}, n = {}, trace {}",
         folder.dir.display(),

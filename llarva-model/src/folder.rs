@@ -130,6 +130,14 @@ pub fn load_with_adapter(
                 path: adapter.to_path_buf(),
             });
         }
+        if crate::KeyframeNet::is_saved_in(adapter) {
+            return Err(ModelError::Config(format!(
+                "{} is a keyframe model (KeyframeNet), not a LoRA adapter of the base: load it \
+                 with KeyframeNet::load, or choose a LoRA adapter (the shipped model's is \
+                 adapters/rlbench)",
+                adapter.display()
+            )));
+        }
         model = model.with_adapter_from(adapter).map_err(|e| {
             e.context(format!(
                 "cannot apply the adapter in {} to the model in {}",
@@ -153,7 +161,8 @@ pub fn load_with_adapter(
 /// use llarva_prompt::ControlPhrase;
 ///
 /// let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/llarva-tiny");
-/// let folder = ModelFolder::open(dir, AdapterChoice::Default)?;
+/// // The shipped model's LoRA adapter (its default adapter is the keyframe model).
+/// let folder = ModelFolder::open(dir, AdapterChoice::Given("rlbench".into()))?;
 /// assert!(folder.adapter.as_deref().is_some_and(|a| a.ends_with("rlbench")));
 /// let instruction = folder.spec.instruction(
 ///     "Franka",

@@ -64,6 +64,7 @@ mod gguf;
 mod image_bc;
 mod image_file;
 pub mod internals;
+mod keyframe;
 mod layers;
 mod llama;
 mod lora;
@@ -88,6 +89,10 @@ pub use fused::Kernels;
 pub use fused_layer::DecodeThreads;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
 pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX};
+pub use keyframe::{
+    colour_match, KeyframeConfig, KeyframeExample, KeyframeNet, KeyframeQuery, KeyframeReadout,
+    KeyframeTarget, KEYFRAME_CONFIG, KEYFRAME_WEIGHTS,
+};
 pub use layers::Activation;
 pub use lora::{LoraConfig, Mode};
 pub use model::{

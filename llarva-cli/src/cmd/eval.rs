@@ -13,8 +13,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use llarva_sim::{
-    evaluate_grid_with, probe_keyframes, Env, EnvConfig, EvalGrid, EvalOptions, EvalReport,
-    ExpertPolicy, PlayedEpisode, Policy, RandomPolicy, Shard, SimError, Task, EVAL_SEED_BASE,
+    evaluate_grid_with, probe_keyframes, ControlMode, Env, EnvConfig, EvalGrid, EvalOptions,
+    EvalReport, ExpertPolicy, PlayedEpisode, Policy, RandomPolicy, Shard, SimError, Task,
+    EVAL_SEED_BASE,
 };
 
 use crate::cmd::media::{
@@ -197,9 +198,17 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if !is_model && (args.model.is_some() || args.adapter.is_some()) {
         anyhow::bail!("--model and --adapter are read only with --policy model or image-bc");
     }
+    let control = if args.policy == PolicyKind::Model && args.scene.control.is_none() {
+        let trained =
+            llarva_bridge::models::trained_control(args.model.as_deref(), args.adapter.as_deref())?;
+        args.scene
+            .control_or(trained.unwrap_or(ControlMode::JointVelocity))?
+    } else {
+        args.scene.control()?
+    };
     let config = EnvConfig {
         robot: args.scene.robot()?,
-        control: args.scene.control()?,
+        control,
         // The model looks at frames and the media are made of them; the scripted policies
         // need neither, and physics alone is many times faster.
         render_images: is_model || args.save_episodes.is_some(),

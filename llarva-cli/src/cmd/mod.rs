@@ -6,6 +6,7 @@ pub mod data;
 pub mod demos;
 pub mod eval;
 pub mod image_bc;
+pub mod keyframe;
 pub mod media;
 pub mod output;
 pub mod plot;

@@ -54,6 +54,13 @@ pub struct PredictArgs {
     /// Print the answer as JSON.
     #[arg(long)]
     json: bool,
+    /// With a keyframe model: the frame's depth image, a 16-bit grey PNG in millimetres (0
+    /// where nothing is hit), as `samples/` has one.
+    #[arg(long, value_name = "PNG")]
+    depth: Option<PathBuf>,
+    /// With a keyframe model: keyframes the episode has taken so far.
+    #[arg(long, default_value_t = 0)]
+    keyframe: usize,
 }
 
 #[derive(Debug, Serialize)]
@@ -78,8 +85,87 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
     })
 }
 
+/// Reads a 16-bit depth PNG in millimetres as metres (0 is nothing hit: infinitely far).
+fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result<Vec<f32>> {
+    let depth = image::open(path)
+        .with_context(|| format!("cannot read the depth image {}", path.display()))?
+        .into_luma16();
+    if depth.dimensions() != (width, height) {
+        anyhow::bail!(
+            "the depth image {} is {} x {}, the frame {width} x {height}",
+            path.display(),
+            depth.width(),
+            depth.height()
+        );
+    }
+    Ok(depth
+        .into_raw()
+        .into_iter()
+        .map(|mm| {
+            if mm == 0 {
+                f32::INFINITY
+            } else {
+                f32::from(mm) / 1000.0
+            }
+        })
+        .collect())
+}
+
+/// `llarva predict` with a keyframe model: the next keyframe, lifted through the simulator's
+/// default camera, written as a LLARVA answer (its trace is the keyframe's pixel).
+fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()> {
+    let net = llarva_model::KeyframeNet::load(dir, false, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
+    let image = read_rgb(&args.image)?;
+    let depth = match &args.depth {
+        Some(path) => Some(read_depth(path, image.width(), image.height())?),
+        None if net.config().depth_input => anyhow::bail!(
+            "{} is a keyframe model, which reads the frame's depth too: pass --depth FILE (a 16-bit PNG in millimetres, as samples/open_drawer_depth.png), or --adapter rlbench for the per-step model",
+            dir.display()
+        ),
+        None => None,
+    };
+    let history = match (&args.history, &args.history_file) {
+        (None, None) => None,
+        _ => Some(read_history(args, 1)?),
+    };
+    // The last state of a keyframe history is the gripper's pose (x, y, z, roll, pitch, yaw,
+    // gripper); a hold keeps it.
+    let now = history
+        .as_ref()
+        .and_then(|h| h.last())
+        .filter(|s| s.len() >= 6)
+        .map(|s| [s[0], s[1], s[2], s[3], s[4], s[5]]);
+    let readout = net
+        .predict(&llarva_model::KeyframeQuery {
+            rgb: &image,
+            depth_m: depth.as_deref(),
+            description: &args.task,
+            keyframe: args.keyframe,
+        })
+        .context("prediction failed")?;
+    let camera = llarva_sim::EnvConfig::default().camera.camera()?;
+    let action = llarva_bridge::keyframe::lift(&readout, now, &camera)?;
+    let mut values = action.values.clone();
+    values.push(action.gripper_open);
+    let point = llarva_prompt::Point {
+        x: readout.pixel[0].floor() as i32,
+        y: readout.pixel[1].floor() as i32,
+    };
+    let response = Response {
+        trace: (!args.no_trace).then(|| vec![point]),
+        actions: vec![values],
+    };
+    emit(args, &image, &response)
+}
+
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
+    if let Some(dir) =
+        llarva_bridge::models::keyframe_folder(args.model.as_deref(), args.adapter.as_deref())?
+    {
+        return run_keyframe(&args, &dir);
+    }
     let folder = llarva_bridge::models::open(args.model.as_deref(), args.adapter.as_deref())?;
     let spec = &folder.spec;
     let steps = args.steps.unwrap_or(spec.steps);
@@ -103,6 +189,11 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         .model
         .predict(&image, &instruction)
         .context("prediction failed")?;
+    emit(&args, &image, &response)
+}
+
+/// Prints an answer (and draws its overlay).
+fn emit(args: &PredictArgs, image: &image::RgbImage, response: &Response) -> anyhow::Result<()> {
     let answer = response.to_text(&Format::default());
     let trace: Option<Vec<[i32; 2]>> = response
         .trace
@@ -113,7 +204,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         let predicted = Trace::from_int_pixels(&pixels);
         // Small camera frames are upscaled so that the trace is legible.
         let scale = (512 / image.width().max(image.height()).max(1)).clamp(1, 8);
-        let drawn = overlay(&image, None, Some(&predicted), &OverlayStyle::scaled(scale))?;
+        let drawn = overlay(image, None, Some(&predicted), &OverlayStyle::scaled(scale))?;
         save_png(&drawn, path)?;
     }
     let prediction = Prediction {

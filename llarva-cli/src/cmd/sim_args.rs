@@ -15,9 +15,10 @@ pub struct SceneArgs {
     pub robot: String,
     /// The control mode the policy writes: "joint velocity", "delta joint position",
     /// "delta end-effector", "joint position", or "keyframe" (end-effector keyframes: each
-    /// action is the next gripper pose, reached by the simulator's planner).
-    #[arg(long, default_value = "joint velocity")]
-    pub control: String,
+    /// action is the next gripper pose, reached by the simulator's planner). By default the
+    /// one a model was trained for (`eval --policy model`), else "joint velocity".
+    #[arg(long)]
+    pub control: Option<String>,
 }
 
 impl SceneArgs {
@@ -43,11 +44,17 @@ impl SceneArgs {
             .with_context(|| format!("--robot {:?}", self.robot))
     }
 
-    /// The control mode asked for.
+    /// The control mode asked for, else `default`.
+    pub fn control_or(&self, default: ControlMode) -> anyhow::Result<ControlMode> {
+        match &self.control {
+            None => Ok(default),
+            Some(text) => text.parse().with_context(|| format!("--control {text:?}")),
+        }
+    }
+
+    /// The control mode asked for, else joint velocity.
     pub fn control(&self) -> anyhow::Result<ControlMode> {
-        self.control
-            .parse()
-            .with_context(|| format!("--control {:?}", self.control))
+        self.control_or(ControlMode::JointVelocity)
     }
 }
 

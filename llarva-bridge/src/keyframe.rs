@@ -1,0 +1,511 @@
+//! The keyframe model ([`KeyframeNet`]) in the simulator: its vocabulary, its training data
+//! from the scripted expert, its answer lifted to a keyframe action, and its training run.
+//!
+//! **Data.** [`expert_examples`] plays the expert in keyframe control and keeps, before each
+//! keyframe, the frame the policy would see (colour and depth), the task's words, the
+//! keyframe's index, and the keyframe: the pixel and camera depth its TCP position projects
+//! to, its yaw, whether it holds the TCP in place (a gripper-only keyframe: within 1 mm and
+//! 0.01 rad of the pose before it) and the gripper. Scenes come from seeds far from the
+//! evaluation's (1 000 000 up): training from 0, the held-out check from 2 000 000.
+//!
+//! **Acting** ([`lift`]): the heat map's pixel and the depth map's depth at it, through the
+//! camera's inverse projection, give the position; the yaw map's value the yaw (the gripper
+//! points down, roll and pitch 0, as every expert keyframe does); a hold keeps the measured
+//! TCP pose. The keyframe index is the number of keyframes the episode has taken
+//! (`Observation::step`), the policy's own clock.
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use llarva_model::{
+    KeyframeConfig, KeyframeExample, KeyframeNet, KeyframeReadout, KeyframeTarget, LrSchedule,
+    SplitMix64, TrainConfig, Trainer,
+};
+use llarva_sim::{
+    Action, Camera, ControlMode, Env, EnvConfig, ExpertPolicy, Observation, Policy, RobotKind,
+    SimError, Task, PALETTE,
+};
+use llarva_trace::Pixel;
+use serde::{Deserialize, Serialize};
+
+/// Words of the drawer tasks read into slots, like the colours.
+pub const DRAWER_WORDS: [&str; 3] = ["bottom", "middle", "top"];
+
+/// Seed of the first held-out scene of [`expert_examples`] checks (training uses seeds from 0,
+/// the evaluation from 1 000 000).
+pub const HELD_OUT_FIRST_SEED: u64 = 2_000_000;
+
+/// The keyframe model's vocabulary for the simulator's tasks: the words of their descriptions
+/// as a bag (colours and drawer names excluded), the palette's colours and the drawer names as
+/// slot words, and the palette's RGB for the colour-match inputs.
+///
+/// # Errors
+/// When a scene cannot be built.
+pub fn sim_config() -> Result<KeyframeConfig, SimError> {
+    let slot_words: Vec<String> = PALETTE
+        .iter()
+        .map(|(name, _)| name.to_string())
+        .chain(DRAWER_WORDS.iter().map(|w| w.to_string()))
+        .collect();
+    let word_colours = PALETTE
+        .iter()
+        .map(|(name, rgb)| (name.to_string(), *rgb))
+        .collect();
+    let mut env = Env::new(EnvConfig {
+        render_images: false,
+        ..EnvConfig::default()
+    })?;
+    let mut bag = std::collections::BTreeSet::new();
+    for task in Task::ALL {
+        // A few scenes per task say every phrasing (push_buttons names one to three buttons).
+        for seed in 0..12 {
+            env.reset(task, seed)?;
+            let Some(scene) = env.scene() else { continue };
+            for w in scene
+                .description()
+                .split(|c: char| !c.is_alphanumeric())
+                .filter(|w| !w.is_empty())
+            {
+                let w = w.to_lowercase();
+                if !slot_words.contains(&w) && w.parse::<f64>().is_err() {
+                    bag.insert(w);
+                }
+            }
+        }
+    }
+    Ok(KeyframeConfig::new(
+        bag.into_iter().collect(),
+        slot_words,
+        word_colours,
+    ))
+}
+
+/// What [`expert_examples`] made.
+#[derive(Debug, Default)]
+pub struct ExpertData {
+    /// The examples, in scene order.
+    pub examples: Vec<KeyframeExample>,
+    /// Scenes played.
+    pub scenes: usize,
+    /// Keyframes the expert asked for after the episode had ended (success before its last
+    /// holds), not kept.
+    pub after_end: usize,
+}
+
+/// The expert's keyframes of `task` on the scenes `seeds` (or, with `keyframes`, from the
+/// first seed until that many are kept), each with the frame seen before it. `config` is the
+/// environment's (its control mode is set to keyframe control and rendering on).
+///
+/// # Errors
+/// What the environment or the expert return; a keyframe behind the camera.
+pub fn expert_examples(
+    task: Task,
+    config: &EnvConfig,
+    seeds: Range<u64>,
+    keyframes: Option<usize>,
+) -> Result<ExpertData, SimError> {
+    let mut env = Env::new(EnvConfig {
+        control: ControlMode::EndEffectorKeyframe,
+        render_images: true,
+        ..config.clone()
+    })?;
+    let mut data = ExpertData::default();
+    for seed in seeds {
+        if keyframes.is_some_and(|n| data.examples.len() >= n) {
+            break;
+        }
+        let mut obs = env.reset(task, seed)?;
+        let camera = *env.camera();
+        let mut expert = ExpertPolicy::new();
+        expert.reset(&env)?;
+        data.scenes += 1;
+        let description: Arc<str> = obs.description.as_str().into();
+        'episode: while !env.is_done() {
+            for action in expert.act(&obs)? {
+                if env.is_done() {
+                    data.after_end += 1;
+                    break 'episode;
+                }
+                let frame = obs.frame.as_ref().ok_or(SimError::EpisodeState(
+                    "keyframe data needs rendered frames",
+                ))?;
+                let target = target_of(&action, &obs, &camera)?;
+                data.examples.push(KeyframeExample {
+                    rgb: Arc::new(frame.rgb.clone()),
+                    depth_m: Some(Arc::new(frame.depth_m.clone())),
+                    description: description.clone(),
+                    keyframe: obs.step,
+                    target,
+                });
+                obs = env.step(&action)?.observation;
+            }
+        }
+    }
+    Ok(data)
+}
+
+/// The target of an expert keyframe action seen from `camera`.
+fn target_of(
+    action: &Action,
+    obs: &Observation,
+    camera: &Camera,
+) -> Result<KeyframeTarget, SimError> {
+    let v = &action.values;
+    let position = [v[0], v[1], v[2]];
+    let pixel = camera.project(position).ok_or(SimError::EpisodeState(
+        "an expert keyframe behind the camera",
+    ))?;
+    let now = llarva_sim::keyframe_values(&obs.tcp);
+    let moved = (0..3).map(|i| (v[i] - now[i]).powi(2)).sum::<f64>().sqrt();
+    Ok(KeyframeTarget {
+        pixel: [pixel.x, pixel.y],
+        depth_m: camera.world_to_camera(position)[2],
+        yaw: v[5],
+        hold: moved < 1e-3 && (v[5] - now[5]).abs() < 0.01,
+        gripper_open: action.gripper_open > 0.5,
+    })
+}
+
+/// The keyframe action a readout names, seen from `camera`. `now` is the TCP pose as keyframe
+/// values ([`llarva_sim::keyframe_values`]), which a hold keeps; without it a hold goes where
+/// the heat map points (at the gripper, in a hold).
+///
+/// # Errors
+/// A depth that is not positive and finite.
+pub fn lift(
+    readout: &KeyframeReadout,
+    now: Option<[f64; 6]>,
+    camera: &Camera,
+) -> Result<Action, llarva_trace::TraceError> {
+    let values = match now {
+        Some(now) if readout.hold > 0.5 => now.to_vec(),
+        _ => {
+            let p = camera.unproject(
+                Pixel::new(readout.pixel[0], readout.pixel[1]),
+                readout.depth_m,
+            )?;
+            vec![p[0], p[1], p[2], 0.0, 0.0, readout.yaw]
+        }
+    };
+    let gripper = if readout.gripper_open > 0.5 { 1.0 } else { 0.0 };
+    Ok(Action::new(
+        ControlMode::EndEffectorKeyframe,
+        values,
+        gripper,
+    ))
+}
+
+/// A training run of the keyframe model on the expert's keyframes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeTraining {
+    /// The tasks, each sampled equally often.
+    pub tasks: Vec<Task>,
+    /// The robot.
+    pub robot: RobotKind,
+    /// Training keyframes per task (scenes from seed 0 until there are this many).
+    pub keyframes_per_task: usize,
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Examples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (linear warm-up, cosine decay to 2 %).
+    pub lr: f64,
+    /// Seed of the weights and of the sampling.
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+}
+
+impl Default for KeyframeTraining {
+    fn default() -> Self {
+        KeyframeTraining {
+            tasks: Task::ALL.to_vec(),
+            robot: RobotKind::Franka,
+            keyframes_per_task: 2000,
+            steps: 6000,
+            batch_size: 16,
+            lr: 2e-3,
+            seed: 0,
+            checkpoint_every: 250,
+        }
+    }
+}
+
+/// What a training run reports as it goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum KeyframeProgress {
+    /// The data of one task is ready: its index among the run's tasks, keyframes, scenes.
+    Data(usize, usize, usize),
+    /// A step is done: its index (from 0), loss, and the loss parts (heat-map cross-entropy,
+    /// depth error in cm, yaw error in rad, heads' binary cross-entropy).
+    Step(usize, f32, [f32; 4]),
+}
+
+/// The file in the output folder that says how the model was trained.
+pub const TRAINING_FILE: &str = "keyframe_training.json";
+
+impl KeyframeTraining {
+    /// Where the run's checkpoint is, under its output folder.
+    pub fn checkpoint_dir(out: &Path) -> PathBuf {
+        out.join("checkpoints").join("last")
+    }
+
+    /// Runs the training into `out`: the data, then the steps (from the checkpoint in `out`
+    /// when `resume` is set and there is one), checkpoints every `checkpoint_every` steps, and
+    /// the final model in `out` itself (with [`TRAINING_FILE`] and the prompt spec).
+    ///
+    /// # Errors
+    /// When the data cannot be made, the checkpoint cannot be read or written, or a resumed
+    /// checkpoint was trained with other settings.
+    pub fn run(
+        &self,
+        out: &Path,
+        resume: bool,
+        mut progress: impl FnMut(KeyframeProgress),
+    ) -> anyhow::Result<KeyframeNet> {
+        if self.tasks.is_empty() || self.batch_size == 0 || self.steps == 0 {
+            anyhow::bail!("a keyframe training run needs at least one task, step and example");
+        }
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        let settings_path = out.join(TRAINING_FILE);
+        let checkpoint = KeyframeTraining::checkpoint_dir(out);
+        let device = candle_core::Device::Cpu;
+        let resumed = if resume {
+            KeyframeNet::resume(&checkpoint, &device)?
+        } else {
+            None
+        };
+        if resumed.is_some() {
+            let text = std::fs::read_to_string(&settings_path)
+                .with_context(|| format!("cannot read {}", settings_path.display()))?;
+            let before: KeyframeTraining = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a training file", settings_path.display()))?;
+            if &before != self {
+                anyhow::bail!(
+                    "--resume: {} was trained with other settings ({before:?}); use the same ones or another --out",
+                    out.display()
+                );
+            }
+        }
+        llarva_model::internals::write_atomic(
+            &settings_path,
+            serde_json::to_string_pretty(self)?.as_bytes(),
+        )?;
+
+        let data = self.data(&mut progress)?;
+        let (net, mut trainer) = if let Some((net, trainer)) = resumed {
+            tracing::info!(
+                step = trainer.steps(),
+                "resumed from {}",
+                checkpoint.display()
+            );
+            (net, trainer)
+        } else {
+            let net = KeyframeNet::new(sim_config()?, self.seed, &device)?;
+            let trainer = Trainer::new(&net, self.train_config(out))?;
+            (net, trainer)
+        };
+        while trainer.steps() < self.steps {
+            let step = trainer.steps();
+            let batch = self.batch(&data, step);
+            let report = trainer.step(&net, &batch)?;
+            let parts = if step % 50 == 0 {
+                llarva_model::Trainable::set_training(&net, 0, false);
+                net.loss_parts(&batch)?.1
+            } else {
+                [f32::NAN; 4]
+            };
+            progress(KeyframeProgress::Step(step, report.loss, parts));
+            if trainer.steps() % self.checkpoint_every.max(1) == 0 || trainer.steps() == self.steps
+            {
+                trainer.save_checkpoint(&net, &checkpoint)?;
+            }
+        }
+        net.save(out)?;
+        let mut spec = llarva_model::PromptSpec {
+            history: 1,
+            steps: 1,
+            trace: true,
+            ..llarva_model::PromptSpec::default()
+        };
+        spec.robots.insert(
+            self.robot.name().to_string(),
+            data.iter().map(Vec::len).sum(),
+        );
+        spec.controls.insert(
+            crate::control::phrase(ControlMode::EndEffectorKeyframe).to_string(),
+            data.iter().map(Vec::len).sum(),
+        );
+        spec.write(out)?;
+        Ok(net)
+    }
+
+    fn train_config(&self, out: &Path) -> TrainConfig {
+        TrainConfig {
+            schedule: LrSchedule {
+                peak: self.lr,
+                warmup_steps: 50.min(self.steps / 10).max(1),
+                total_steps: self.steps,
+                min_ratio: 0.02,
+            },
+            weight_decay: 1e-4,
+            max_grad_norm: None,
+            batch_size: self.batch_size,
+            seed: self.seed,
+            augment: None,
+            log: Some(out.join("keyframe_log.jsonl")),
+            ..TrainConfig::default()
+        }
+    }
+
+    /// The examples of every task, made on two threads.
+    fn data(
+        &self,
+        progress: &mut impl FnMut(KeyframeProgress),
+    ) -> anyhow::Result<Vec<Vec<KeyframeExample>>> {
+        let config = EnvConfig {
+            robot: self.robot,
+            ..EnvConfig::default()
+        };
+        let started = Instant::now();
+        let threads = std::thread::available_parallelism()
+            .map_or(1, usize::from)
+            .clamp(1, self.tasks.len());
+        let mut out: Vec<Option<ExpertData>> = (0..self.tasks.len()).map(|_| None).collect();
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let (sender, receiver) = std::sync::mpsc::channel();
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            for _ in 0..threads {
+                let sender = sender.clone();
+                let (next, config) = (&next, &config);
+                scope.spawn(move || loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&task) = self.tasks.get(i) else {
+                        break;
+                    };
+                    let made =
+                        expert_examples(task, config, 0..u64::MAX, Some(self.keyframes_per_task));
+                    if sender.send((i, made)).is_err() {
+                        break;
+                    }
+                });
+            }
+            drop(sender);
+            for (i, made) in receiver {
+                let made = made.with_context(|| {
+                    format!("cannot make the keyframes of {}", self.tasks[i].name())
+                })?;
+                progress(KeyframeProgress::Data(i, made.examples.len(), made.scenes));
+                out[i] = Some(made);
+            }
+            Ok(())
+        })?;
+        tracing::info!(
+            seconds = started.elapsed().as_secs_f64(),
+            "keyframe data ready"
+        );
+        Ok(out
+            .into_iter()
+            .map(|d| d.map(|d| d.examples).unwrap_or_default())
+            .collect())
+    }
+
+    /// The batch of step `step`: a task uniformly, then one of its keyframes, seeded by the
+    /// step (so a resumed run draws what the uninterrupted one would have).
+    fn batch(&self, data: &[Vec<KeyframeExample>], step: usize) -> Vec<KeyframeExample> {
+        let mut rng =
+            SplitMix64::new(self.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let tasks: Vec<&Vec<KeyframeExample>> = data.iter().filter(|d| !d.is_empty()).collect();
+        (0..self.batch_size)
+            .map(|_| {
+                let of = tasks[(rng.next_u64() % tasks.len() as u64) as usize];
+                of[(rng.next_u64() % of.len() as u64) as usize].clone()
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expert_keyframes_project_into_the_frame_and_holds_are_marked() -> anyhow::Result<()> {
+        let data = expert_examples(Task::PickAndLift, &EnvConfig::default(), 0..2, None)?;
+        assert_eq!(data.scenes, 2);
+        assert!(data.examples.len() >= 6, "{}", data.examples.len());
+        // A pick closes the gripper in place: one hold per scene at least.
+        assert!(data.examples.iter().filter(|e| e.target.hold).count() >= 2);
+        for e in &data.examples {
+            let [x, y] = e.target.pixel;
+            assert!(
+                (0.0..128.0).contains(&x) && (0.0..128.0).contains(&y),
+                "{x}, {y}"
+            );
+            assert!(e.target.depth_m > 0.3 && e.target.depth_m < 3.0);
+            assert_eq!(e.depth_m.as_ref().map(|d| d.len()), Some(128 * 128));
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_perfect_readout_lifts_back_to_the_expert_keyframe() -> anyhow::Result<()> {
+        let mut env = Env::new(EnvConfig {
+            control: ControlMode::EndEffectorKeyframe,
+            ..EnvConfig::default()
+        })?;
+        let obs = env.reset(Task::Destack, 5)?;
+        let camera = *env.camera();
+        let mut expert = ExpertPolicy::new();
+        expert.reset(&env)?;
+        let action = expert.act(&obs)?.remove(0);
+        let t = target_of(&action, &obs, &camera)?;
+        let readout = KeyframeReadout {
+            pixel: t.pixel,
+            depth_m: t.depth_m,
+            yaw: t.yaw,
+            hold: 0.0,
+            gripper_open: 1.0,
+        };
+        let now = llarva_sim::keyframe_values(&obs.tcp);
+        let lifted = lift(&readout, Some(now), &camera)?;
+        for (a, b) in lifted.values.iter().zip(&action.values) {
+            assert!(
+                (a - b).abs() < 1e-6,
+                "{:?} against {:?}",
+                lifted.values,
+                action.values
+            );
+        }
+        assert_eq!(lifted.gripper_open, action.gripper_open);
+        // A hold keeps the measured pose.
+        let held = lift(
+            &KeyframeReadout {
+                hold: 0.9,
+                ..readout
+            },
+            Some(now),
+            &camera,
+        )?;
+        assert_eq!(held.values, now.to_vec());
+        Ok(())
+    }
+
+    #[test]
+    fn the_vocabulary_has_the_task_verbs_and_every_colour() -> anyhow::Result<()> {
+        let c = sim_config()?;
+        for w in ["reach", "push", "stack", "drawer", "slide"] {
+            assert!(
+                c.task_words.iter().any(|t| t == w),
+                "{w} missing from {:?}",
+                c.task_words
+            );
+        }
+        assert_eq!(c.slot_words.len(), PALETTE.len() + 3);
+        assert_eq!(c.word_colours.len(), PALETTE.len());
+        Ok(())
+    }
+}

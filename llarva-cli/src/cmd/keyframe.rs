@@ -1,0 +1,122 @@
+//! `llarva train-keyframes`: trains the keyframe model ([`llarva_model::KeyframeNet`]) on the
+//! scripted expert's keyframes, rendered in the simulator
+//! ([`llarva_bridge::keyframe::KeyframeTraining`]).
+//!
+//! The run writes `OUT/checkpoints/last` every `--checkpoint-every` steps (`--resume`
+//! continues from it, with the same settings), `keyframe_log.jsonl` (one line per step), and
+//! at the end the model itself in OUT, which `llarva eval --sim --control keyframe --model OUT`
+//! runs and `--probe` measures.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use llarva_bridge::keyframe::{KeyframeProgress, KeyframeTraining};
+
+use crate::cmd::sim_args::{progress, SceneArgs};
+
+/// Train the keyframe model on the expert's keyframes in the simulator.
+#[derive(Debug, Args)]
+pub struct TrainKeyframesArgs {
+    /// Output folder: the model, its checkpoints and its log.
+    #[arg(long)]
+    out: PathBuf,
+    /// Task name, a comma-separated list, or `all`.
+    #[arg(long, default_value = "all")]
+    task: String,
+    /// The robot: franka or sawyer.
+    #[arg(long, default_value = "franka")]
+    robot: String,
+    /// Training keyframes per task (expert scenes from seed 0 until there are this many).
+    #[arg(long, default_value_t = 2000)]
+    keyframes_per_task: usize,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = 6000)]
+    steps: usize,
+    /// Examples per step (a task drawn uniformly, then one of its keyframes).
+    #[arg(long, default_value_t = 16)]
+    batch_size: usize,
+    /// Peak learning rate (linear warm-up, cosine decay).
+    #[arg(long, default_value_t = 2e-3)]
+    lr: f64,
+    /// Seed of the weights and of the sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Continue from OUT's checkpoint (the settings must be the same).
+    #[arg(long)]
+    resume: bool,
+}
+
+/// Runs `llarva train-keyframes`.
+pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
+    let scene = SceneArgs {
+        task: args.task.clone(),
+        robot: args.robot.clone(),
+        control: Some("keyframe".into()),
+    };
+    let training = KeyframeTraining {
+        tasks: scene.tasks()?,
+        robot: scene.robot()?,
+        keyframes_per_task: args.keyframes_per_task,
+        steps: args.steps,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every,
+    };
+    let data_bar = progress(training.tasks.len() as u64, "keyframe data (tasks)", false);
+    let mut step_bar: Option<indicatif::ProgressBar> = None;
+    let tasks = training.tasks.clone();
+    let steps = training.steps as u64;
+    training.run(&args.out, args.resume, |event| match event {
+        KeyframeProgress::Data(i, keyframes, scenes) => {
+            data_bar.inc(1);
+            say(
+                &data_bar,
+                format!(
+                    "{}: {keyframes} keyframes from {scenes} scenes",
+                    tasks[i].name()
+                ),
+            );
+        }
+        KeyframeProgress::Step(step, loss, parts) => {
+            let bar = step_bar.get_or_insert_with(|| {
+                data_bar.finish_and_clear();
+                let bar = progress(steps, "train", false);
+                bar.set_position(step as u64);
+                bar
+            });
+            bar.inc(1);
+            bar.set_message(format!("loss {loss:.3}"));
+            if parts.iter().all(|p| p.is_finite()) && step % 500 == 0 {
+                say(
+                    bar,
+                    format!(
+                        "step {step}: loss {loss:.3} (heat map {:.3}, depth {:.2} cm, yaw {:.3} rad, heads {:.3})",
+                        parts[0], parts[1], parts[2], parts[3]
+                    ),
+                );
+            }
+        }
+    })?;
+    if let Some(bar) = step_bar {
+        bar.finish_and_clear();
+    }
+    eprintln!(
+        "keyframe model written to {0}; measure it with `llarva eval --sim --control keyframe --model {0} --probe`",
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// A line above the bar, or on stderr when the bar is hidden (not a terminal), so that a log
+/// file of the run still has it.
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}

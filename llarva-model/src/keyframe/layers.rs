@@ -1,0 +1,213 @@
+//! The layers of the [`KeyframeNet`](super::KeyframeNet), on channels-last tensors
+//! `(batch, height, width, channels)` and built from plain candle ops.
+//!
+//! candle's `conv2d` has a backward pass, but on the CPU it goes through `conv_transpose2d`
+//! and a convolution whose kernel is the whole gradient map: ten times the forward's time at
+//! these sizes (3.5 s against 0.32 s for a batch of 8). Nine shifted views, one concatenation
+//! and one matrix product compute the same 3 x 3 convolution, and all of them are
+//! differentiable and fast. BatchNorm is plain ops for the same reason.
+
+use std::sync::{Mutex, MutexGuard};
+
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{linear, Linear, VarBuilder};
+
+/// A 3 x 3 convolution with padding 1 and stride 1 or 2, as a matrix product over the nine
+/// shifted views of its input.
+pub(crate) struct Conv3 {
+    lin: Linear,
+    stride: usize,
+    cout: usize,
+}
+
+impl Conv3 {
+    pub(crate) fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        stride: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            lin: linear(9 * cin, cout, vb)?,
+            stride,
+            cout,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let (oh, ow) = (h / self.stride, w / self.stride);
+        let mut cols = Vec::with_capacity(9);
+        if self.stride == 1 {
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    cols.push(p.narrow(1, dy, h)?.narrow(2, dx, w)?.contiguous()?);
+                }
+            }
+        } else {
+            // Row 2i + dy of the padded input is row (i + dy / 2, dy % 2) of its row pairs.
+            let q = p.reshape((b, (h + 2) / 2, 2, (w + 2) / 2, 2, c))?;
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    cols.push(
+                        q.narrow(1, dy / 2, oh)?
+                            .narrow(2, dy % 2, 1)?
+                            .narrow(3, dx / 2, ow)?
+                            .narrow(4, dx % 2, 1)?
+                            .reshape((b, oh, ow, c))?,
+                    );
+                }
+            }
+        }
+        let cols = Tensor::cat(&cols, 3)?.reshape((b * oh * ow, 9 * c))?;
+        self.lin.forward(&cols)?.reshape((b, oh, ow, self.cout))
+    }
+}
+
+/// BatchNorm over the channels. The running statistics are not variables: they are saved
+/// beside the weights as `<name>.running_mean` and `<name>.running_var`.
+pub(crate) struct BatchNorm {
+    pub(crate) weight: Tensor,
+    pub(crate) bias: Tensor,
+    running: Mutex<(Tensor, Tensor)>,
+}
+
+/// Momentum of the running statistics.
+const BN_MOMENTUM: f64 = 0.1;
+const BN_EPS: f64 = 1e-5;
+
+impl BatchNorm {
+    pub(crate) fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
+        let dev = vb.device().clone();
+        Ok(Self {
+            weight: vb.get_with_hints(c, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(c, "bias", candle_nn::Init::Const(0.0))?,
+            running: Mutex::new((
+                Tensor::zeros(c, DType::F32, &dev)?,
+                Tensor::ones(c, DType::F32, &dev)?,
+            )),
+        })
+    }
+
+    /// The running mean and variance.
+    pub(crate) fn running(&self) -> MutexGuard<'_, (Tensor, Tensor)> {
+        // A poisoned lock only means a panic mid-update elsewhere; the pair is still whole.
+        self.running.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let shape = x.dims().to_vec();
+        let c = shape[3];
+        let flat = x.reshape(((), c))?;
+        let normed = if train {
+            let mean = flat.mean_keepdim(0)?;
+            let centred = flat.broadcast_sub(&mean)?;
+            let var = centred.sqr()?.mean_keepdim(0)?;
+            let mut running = self.running();
+            let m =
+                ((&running.0 * (1.0 - BN_MOMENTUM))? + (mean.detach().squeeze(0)? * BN_MOMENTUM)?)?;
+            let v =
+                ((&running.1 * (1.0 - BN_MOMENTUM))? + (var.detach().squeeze(0)? * BN_MOMENTUM)?)?;
+            *running = (m, v);
+            centred.broadcast_div(&(var + BN_EPS)?.sqrt()?)?
+        } else {
+            let running = self.running();
+            flat.broadcast_sub(&running.0)?
+                .broadcast_div(&(&running.1 + BN_EPS)?.sqrt()?)?
+        };
+        normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)?
+            .reshape(shape)
+    }
+}
+
+/// Convolution 3 x 3, BatchNorm, ReLU.
+pub(crate) struct Block {
+    conv: Conv3,
+    pub(crate) bn: BatchNorm,
+}
+
+impl Block {
+    pub(crate) fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        stride: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            conv: Conv3::new(vb.pp("conv"), cin, cout, stride)?,
+            bn: BatchNorm::new(vb.pp("bn"), cout)?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        self.bn.forward(&self.conv.forward(x)?, train)?.relu()
+    }
+}
+
+/// A 1 x 1 convolution.
+pub(crate) fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let y = lin.forward(&x.reshape((b * h * w, c))?)?;
+    let cout = y.dim(1)?;
+    y.reshape((b, h, w, cout))
+}
+
+/// Nearest-neighbour upsampling by 2.
+pub(crate) fn up2(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    x.reshape((b, h, 1, w, 1, c))?
+        .broadcast_as((b, h, 2, w, 2, c))?
+        .contiguous()?
+        .reshape((b, 2 * h, 2 * w, c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn the_shifted_view_convolution_matches_candles_conv2d() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let (cin, cout) = (3, 5);
+        for stride in [1, 2] {
+            let conv = Conv3::new(vb.pp(format!("s{stride}")), cin, cout, stride)?;
+            let x = Tensor::randn(0f32, 1.0, (2, 8, 8, cin), &dev)?;
+            let ours = conv.forward(&x)?;
+            // The linear's weight (cout, 9 cin) is ordered (dy, dx, c): as a conv kernel
+            // (cout, cin, 3, 3).
+            let kernel = conv
+                .lin
+                .weight()
+                .reshape((cout, 3, 3, cin))?
+                .permute((0, 3, 1, 2))?
+                .contiguous()?;
+            let bias = conv.lin.bias().cloned();
+            let nchw = x.permute((0, 3, 1, 2))?.contiguous()?;
+            let mut theirs = nchw.conv2d(&kernel, 1, stride, 1, 1)?;
+            if let Some(bias) = bias {
+                theirs = theirs.broadcast_add(&bias.reshape((1, cout, 1, 1))?)?;
+            }
+            let theirs = theirs.permute((0, 2, 3, 1))?;
+            let diff = (ours - theirs)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(diff < 1e-4, "stride {stride}: {diff}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn upsampling_repeats_each_cell_in_a_two_by_two_block() -> candle_core::Result<()> {
+        let x = Tensor::arange(0f32, 4.0, &Device::Cpu)?.reshape((1, 2, 2, 1))?;
+        let y: Vec<f32> = up2(&x)?.flatten_all()?.to_vec1()?;
+        assert_eq!(
+            y,
+            [0., 0., 1., 1., 0., 0., 1., 1., 2., 2., 3., 3., 2., 2., 3., 3.]
+        );
+        Ok(())
+    }
+}

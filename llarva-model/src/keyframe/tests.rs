@@ -1,0 +1,146 @@
+use super::*;
+
+fn config() -> KeyframeConfig {
+    let mut colours = BTreeMap::new();
+    colours.insert("red".to_string(), [250, 50, 50]);
+    colours.insert("blue".to_string(), [50, 50, 250]);
+    let mut c = KeyframeConfig::new(
+        vec!["reach".into(), "push".into()],
+        vec!["red".into(), "blue".into(), "top".into()],
+        colours,
+    );
+    c.image_size = 32;
+    c.map_size = 16;
+    c.width = 8;
+    c.keyframes = 4;
+    c
+}
+
+/// A frame with a red square at `(x, y)` (its top-left corner), the rest grey, and a flat depth.
+fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
+    let mut rgb = RgbImage::from_pixel(32, 32, image::Rgb([120, 120, 120]));
+    for dy in 0..4 {
+        for dx in 0..4 {
+            rgb.put_pixel(x + dx, y + dy, image::Rgb([240, 40, 40]));
+        }
+    }
+    KeyframeExample {
+        rgb: Arc::new(rgb),
+        depth_m: Some(Arc::new(vec![1.0; 32 * 32])),
+        description: "reach the red target".into(),
+        keyframe,
+        target: KeyframeTarget {
+            pixel: [f64::from(x) + 2.0, f64::from(y) + 2.0],
+            depth_m: 1.1,
+            yaw: 0.2,
+            hold: keyframe == 1,
+            gripper_open: true,
+        },
+    }
+}
+
+#[test]
+fn the_condition_holds_the_bag_the_index_and_the_slots_in_order() {
+    let c = config();
+    let v = c.condition("Push the blue button, then push the red one", 9);
+    // Bag: reach 0, push 1; index: 9 reads as the last (3); slots: blue then red.
+    let mut want = vec![0f32; c.condition_len()];
+    want[1] = 1.0;
+    want[2 + 3] = 1.0;
+    want[2 + 4 + 1] = 1.0;
+    want[2 + 4 + 3] = 1.0;
+    assert_eq!(v, want);
+    assert_eq!(c.slots_of("open the top drawer"), vec![2]);
+}
+
+#[test]
+fn sizes_that_do_not_fit_are_refused_by_name() {
+    let mut c = config();
+    c.map_size = 12;
+    let err = KeyframeNet::new(c, 0, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("map_size 12"), "{err}");
+}
+
+#[test]
+fn a_frame_of_the_wrong_size_or_without_depth_is_a_clear_error() -> Result<()> {
+    let net = KeyframeNet::new(config(), 0, &Device::Cpu)?;
+    let e = example(4, 4, 0);
+    let small = RgbImage::new(16, 16);
+    let q = KeyframeQuery {
+        rgb: &small,
+        ..e.query()
+    };
+    let err = net.predict(&q).unwrap_err().to_string();
+    assert!(err.contains("32 x 32") && err.contains("16 x 16"), "{err}");
+    let q = KeyframeQuery {
+        depth_m: None,
+        ..e.query()
+    };
+    let err = net.predict(&q).unwrap_err().to_string();
+    assert!(err.contains("depth"), "{err}");
+    Ok(())
+}
+
+#[test]
+fn training_finds_the_red_square_and_a_saved_model_answers_the_same() -> Result<()> {
+    let dev = Device::Cpu;
+    let net = KeyframeNet::new(config(), 3, &dev)?;
+    let data: Vec<KeyframeExample> = (0..24)
+        .map(|i| example(2 + (i * 7) % 26, 2 + (i * 11) % 26, (i % 2) as usize))
+        .collect();
+    let mut trainer = crate::Trainer::new(
+        &net,
+        crate::TrainConfig {
+            schedule: crate::LrSchedule {
+                peak: 5e-3,
+                warmup_steps: 5,
+                total_steps: 600,
+                min_ratio: 0.1,
+            },
+            max_grad_norm: None,
+            batch_size: 8,
+            augment: None,
+            ..crate::TrainConfig::default()
+        },
+    )?;
+    // The heat map sits on a plateau near the uniform distribution for the first few hundred
+    // steps at this size before it finds the square.
+    let first = trainer.step(&net, &data[..8])?.loss;
+    // Every trainable tensor gets a gradient (the layers are plain ops; none is cut off).
+    net.set_training(0, true);
+    let grads = net.loss(&data[..8])?.backward()?;
+    net.set_training(0, false);
+    for (name, var) in net.named_trainable_vars() {
+        let g = grads.get(var.as_tensor()).map(|g| {
+            g.sqr()
+                .and_then(|s| s.sum_all())
+                .and_then(|s| s.to_scalar::<f32>())
+        });
+        assert!(
+            matches!(g, Some(Ok(v)) if v > 0.0),
+            "{name} gets no gradient"
+        );
+    }
+    let mut last = first;
+    for step in 1..600 {
+        let idx = trainer.batch_indices(data.len(), step);
+        let batch: Vec<KeyframeExample> = idx.iter().map(|&i| data[i].clone()).collect();
+        last = trainer.step(&net, &batch)?.loss;
+    }
+    assert!(last < first * 0.6, "loss {first} -> {last}");
+    let held_out = example(13, 9, 0);
+    let r = net.predict(&held_out.query())?;
+    let err = ((r.pixel[0] - 15.0).powi(2) + (r.pixel[1] - 11.0).powi(2)).sqrt();
+    assert!(err < 4.0, "pixel {:?}, {err} px off", r.pixel);
+    assert!((r.depth_m - 1.1).abs() < 0.1, "depth {}", r.depth_m);
+    assert!(r.gripper_open > 0.5);
+
+    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    net.save(dir.path())?;
+    assert!(KeyframeNet::is_saved_in(dir.path()));
+    let back = KeyframeNet::load(dir.path(), false, &dev)?;
+    assert_eq!(back.predict(&held_out.query())?, r);
+    Ok(())
+}

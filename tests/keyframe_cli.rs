@@ -1,0 +1,145 @@
+//! End to end: `llarva train-keyframes` trains a (tiny) keyframe model in the simulator, resumes
+//! after an interruption, and `llarva eval --sim`, `eval --probe` and `predict --depth` run it.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+
+use common::{assert_clear_error, llarva, text};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn train(out: &Path, steps: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train-keyframes",
+        "--out",
+        s(out),
+        "--task",
+        "reach_target",
+        "--keyframes-per-task",
+        "6",
+        "--steps",
+        steps,
+        "--batch-size",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
+    args.extend_from_slice(extra);
+    llarva(&args)
+}
+
+#[test]
+fn a_keyframe_model_trains_resumes_and_runs_in_eval_probe_and_predict() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("kf");
+    let run = train(&out, "2", &[]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert!(out.join("checkpoints/last/optimizer.safetensors").is_file());
+    // More steps with the same settings are refused without --resume's match: a run of 4
+    // steps is other settings, so it is a clear error to resume it from the 2-step run.
+    let run = train(&out, "4", &["--resume"]);
+    assert_clear_error(&run, "other settings");
+    // The same settings resume (and the model is written again).
+    let run = train(&out, "2", &["--resume"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let log = std::fs::read_to_string(out.join("keyframe_log.jsonl")).unwrap();
+    assert_eq!(
+        log.lines().count(),
+        2,
+        "a finished run resumed takes no more steps"
+    );
+
+    // Closed loop: keyframe control is the model's own, so --control is not needed.
+    let report = dir.path().join("report.json");
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--model",
+        s(&out),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--json",
+        s(&report),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(report["control"], "end-effector keyframe", "{report}");
+    let runs = report["runs"].as_array().unwrap();
+    assert!(runs[0]["predictions"].as_u64().unwrap() >= 1);
+    assert_eq!(runs[0]["parse_failures"], 0);
+
+    // Another control mode is a clear error naming the fix.
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--model",
+        s(&out),
+        "--task",
+        "reach_target",
+        "--control",
+        "joint velocity",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+    ]);
+    assert_clear_error(&run, "--control keyframe");
+
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--probe",
+        "--control",
+        "keyframe",
+        "--model",
+        s(&out),
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let probe: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert!(probe["summary"][0]["position_cm_p50"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
+
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let image = repo.join("samples/open_drawer.png");
+    let depth = repo.join("samples/open_drawer_depth.png");
+    let run = llarva(&[
+        "predict",
+        s(&image),
+        "--task",
+        "open the top drawer",
+        "--model",
+        s(&out),
+        "--depth",
+        s(&depth),
+        "--json",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let answer = llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
+    assert_eq!(answer.actions[0].len(), 7, "a pose and the gripper");
+    let run = llarva(&[
+        "predict",
+        s(&image),
+        "--task",
+        "open the top drawer",
+        "--model",
+        s(&out),
+    ]);
+    assert_clear_error(&run, "--depth");
+}
