@@ -266,8 +266,14 @@ impl KeyframeTraining {
         resume: bool,
         mut progress: impl FnMut(KeyframeProgress),
     ) -> anyhow::Result<KeyframeNet> {
-        if self.tasks.is_empty() || self.batch_size == 0 || self.steps == 0 {
-            anyhow::bail!("a keyframe training run needs at least one task, step and example");
+        if self.tasks.is_empty()
+            || self.batch_size == 0
+            || self.steps == 0
+            || self.keyframes_per_task == 0
+        {
+            anyhow::bail!(
+                "a keyframe training run needs at least one task, step, example per batch and keyframe per task"
+            );
         }
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
         let settings_path = out.join(TRAINING_FILE);

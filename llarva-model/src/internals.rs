@@ -7,6 +7,7 @@
 //! make no promise of stability.
 pub use crate::checkpoint::{write_atomic, PEFT_PREFIX};
 pub use crate::gguf::read_gguf_llama;
+pub use crate::keyframe::layers::{pointwise, upsample2, BatchNormNhwc, Conv3x3, ConvBlock};
 pub use crate::layers::{LayerNorm, RmsNorm};
 pub use crate::llama::{Attention, DecoderLayer, KvCache, Llama, LoraSource, Mlp, Rotary};
 pub use crate::lora::{Linear, LoraAdapter};

@@ -5,7 +5,7 @@
 //! and a convolution whose kernel is the whole gradient map: ten times the forward's time at
 //! these sizes (3.5 s against 0.32 s for a batch of 8). Nine shifted views, one concatenation
 //! and one matrix product compute the same 3 x 3 convolution, and all of them are
-//! differentiable and fast. BatchNorm is plain ops for the same reason.
+//! differentiable and fast. BatchNormNhwc is plain ops for the same reason.
 
 use std::sync::{Mutex, MutexGuard};
 
@@ -14,14 +14,19 @@ use candle_nn::{linear, Linear, VarBuilder};
 
 /// A 3 x 3 convolution with padding 1 and stride 1 or 2, as a matrix product over the nine
 /// shifted views of its input.
-pub(crate) struct Conv3 {
+pub struct Conv3x3 {
     lin: Linear,
     stride: usize,
     cout: usize,
 }
 
-impl Conv3 {
-    pub(crate) fn new(
+impl Conv3x3 {
+    /// A convolution from `cin` to `cout` channels, weights from `vb` (one Linear of
+    /// `9 cin` inputs, ordered (dy, dx, channel)).
+    ///
+    /// # Errors
+    /// As the weights' creation.
+    pub fn new(
         vb: VarBuilder,
         cin: usize,
         cout: usize,
@@ -34,7 +39,11 @@ impl Conv3 {
         })
     }
 
-    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// `(b, h, w, cin)` to `(b, h / stride, w / stride, cout)`.
+    ///
+    /// # Errors
+    /// A shape that does not fit.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
         let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let (oh, ow) = (h / self.stride, w / self.stride);
@@ -65,11 +74,11 @@ impl Conv3 {
     }
 }
 
-/// BatchNorm over the channels. The running statistics are not variables: they are saved
+/// BatchNormNhwc over the channels. The running statistics are not variables: they are saved
 /// beside the weights as `<name>.running_mean` and `<name>.running_var`.
-pub(crate) struct BatchNorm {
-    pub(crate) weight: Tensor,
-    pub(crate) bias: Tensor,
+pub struct BatchNormNhwc {
+    weight: Tensor,
+    bias: Tensor,
     running: Mutex<(Tensor, Tensor)>,
 }
 
@@ -77,8 +86,12 @@ pub(crate) struct BatchNorm {
 const BN_MOMENTUM: f64 = 0.1;
 const BN_EPS: f64 = 1e-5;
 
-impl BatchNorm {
-    pub(crate) fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
+impl BatchNormNhwc {
+    /// BatchNorm over `c` channels: weight 1, bias 0, running mean 0 and variance 1.
+    ///
+    /// # Errors
+    /// As the weights' creation.
+    pub fn new(vb: VarBuilder, c: usize) -> candle_core::Result<Self> {
         let dev = vb.device().clone();
         Ok(Self {
             weight: vb.get_with_hints(c, "weight", candle_nn::Init::Const(1.0))?,
@@ -90,13 +103,18 @@ impl BatchNorm {
         })
     }
 
-    /// The running mean and variance.
-    pub(crate) fn running(&self) -> MutexGuard<'_, (Tensor, Tensor)> {
+    /// The running mean and variance (updated by every training-mode forward).
+    pub fn running(&self) -> MutexGuard<'_, (Tensor, Tensor)> {
         // A poisoned lock only means a panic mid-update elsewhere; the pair is still whole.
         self.running.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+    /// Normalises by the batch's statistics (`train`, which also updates the running ones) or
+    /// by the running ones.
+    ///
+    /// # Errors
+    /// A shape that does not fit.
+    pub fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let shape = x.dims().to_vec();
         let c = shape[3];
         let flat = x.reshape(((), c))?;
@@ -123,32 +141,48 @@ impl BatchNorm {
     }
 }
 
-/// Convolution 3 x 3, BatchNorm, ReLU.
-pub(crate) struct Block {
-    conv: Conv3,
-    pub(crate) bn: BatchNorm,
+/// Convolution 3 x 3, BatchNormNhwc, ReLU.
+pub struct ConvBlock {
+    conv: Conv3x3,
+    bn: BatchNormNhwc,
 }
 
-impl Block {
-    pub(crate) fn new(
+impl ConvBlock {
+    /// The block's BatchNorm.
+    pub fn batch_norm(&self) -> &BatchNormNhwc {
+        &self.bn
+    }
+
+    /// A block from `cin` to `cout` channels (`conv.*` and `bn.*` under `vb`).
+    ///
+    /// # Errors
+    /// As the weights' creation.
+    pub fn new(
         vb: VarBuilder,
         cin: usize,
         cout: usize,
         stride: usize,
     ) -> candle_core::Result<Self> {
         Ok(Self {
-            conv: Conv3::new(vb.pp("conv"), cin, cout, stride)?,
-            bn: BatchNorm::new(vb.pp("bn"), cout)?,
+            conv: Conv3x3::new(vb.pp("conv"), cin, cout, stride)?,
+            bn: BatchNormNhwc::new(vb.pp("bn"), cout)?,
         })
     }
 
-    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+    /// Convolution, BatchNorm (batch statistics when `train`), ReLU.
+    ///
+    /// # Errors
+    /// A shape that does not fit.
+    pub fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         self.bn.forward(&self.conv.forward(x)?, train)?.relu()
     }
 }
 
-/// A 1 x 1 convolution.
-pub(crate) fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+/// A 1 x 1 convolution: `lin` applied to every pixel.
+///
+/// # Errors
+/// A shape that does not fit.
+pub fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
     let (b, h, w, c) = x.dims4()?;
     let y = lin.forward(&x.reshape((b * h * w, c))?)?;
     let cout = y.dim(1)?;
@@ -156,7 +190,10 @@ pub(crate) fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor>
 }
 
 /// Nearest-neighbour upsampling by 2.
-pub(crate) fn up2(x: &Tensor) -> candle_core::Result<Tensor> {
+///
+/// # Errors
+/// A tensor that is not 4-D.
+pub fn upsample2(x: &Tensor) -> candle_core::Result<Tensor> {
     let (b, h, w, c) = x.dims4()?;
     x.reshape((b, h, 1, w, 1, c))?
         .broadcast_as((b, h, 2, w, 2, c))?
@@ -176,7 +213,7 @@ mod tests {
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let (cin, cout) = (3, 5);
         for stride in [1, 2] {
-            let conv = Conv3::new(vb.pp(format!("s{stride}")), cin, cout, stride)?;
+            let conv = Conv3x3::new(vb.pp(format!("s{stride}")), cin, cout, stride)?;
             let x = Tensor::randn(0f32, 1.0, (2, 8, 8, cin), &dev)?;
             let ours = conv.forward(&x)?;
             // The linear's weight (cout, 9 cin) is ordered (dy, dx, c): as a conv kernel
@@ -203,7 +240,7 @@ mod tests {
     #[test]
     fn upsampling_repeats_each_cell_in_a_two_by_two_block() -> candle_core::Result<()> {
         let x = Tensor::arange(0f32, 4.0, &Device::Cpu)?.reshape((1, 2, 2, 1))?;
-        let y: Vec<f32> = up2(&x)?.flatten_all()?.to_vec1()?;
+        let y: Vec<f32> = upsample2(&x)?.flatten_all()?.to_vec1()?;
         assert_eq!(
             y,
             [0., 0., 1., 1., 0., 0., 1., 1., 2., 2., 3., 3., 2., 2., 3., 3.]

@@ -1,43 +1,7 @@
-//! The keyframe model: where the tool should go next, found in one camera frame.
-//!
-//! In keyframe (next-best-pose) control a policy names the next pose of the tool centre point
-//! and the gripper, and the simulator's planner moves the arm there. An episode is then a
-//! handful of decisions, and success rests on perception: the expert's own keyframes executed
-//! with 1 cm of noise per axis still solve 95 % of the simulator's tasks. [`KeyframeNet`] is
-//! built for that measure. It reads the frame (colour, pixel coordinates and, by default, the
-//! rendered depth), the task's words and the keyframe's index in the episode, and writes dense
-//! maps over a 64 x 64 grid of the image:
-//!
-//! - a **heat map** whose peak is the pixel the keyframe's TCP position projects to (trained by
-//!   cross-entropy between its spatial softmax and a Gaussian at the true pixel: a dense
-//!   target that binds the colour word within minutes, where regressing 3-D positions learnt
-//!   nothing in this project's experiments);
-//! - a **depth map**: the keyframe's depth along the camera's optical axis, read where the heat
-//!   map peaks, so that the pixel lifts to 3-D (`Camera::unproject` in llarva-trace);
-//! - a **yaw map**: the grasp's turn about the vertical at that place;
-//!
-//! and two logits from the conditioning alone: whether the keyframe *holds* the TCP where it is
-//! (the gripper closes or opens in place) and whether the gripper is open during it.
-//!
-//! The network is a small U-Net over 4 x 4 pixel patches (space to depth: 32 x 32 cells), two
-//! stride-2 blocks down to 8 x 8 and back up with skip sums, every block a 3 x 3 convolution,
-//! BatchNorm and ReLU; FiLM (a per-channel scale and shift from a two-layer MLP of the
-//! conditioning) after five of them; each cell writes its 2 x 2 sub-cells of every map (depth
-//! to space). The conditioning is a bag of the task's words ([`KeyframeConfig::task_words`]),
-//! the keyframe's index (one-hot), and the description's *slot words* (colours, drawer names)
-//! in the order they are said, so that "push the red button, then the blue one" tells the
-//! first button from the second. Where [`KeyframeConfig::word_colours`] gives a slot word's
-//! colour, an input channel per slot says how well each pixel matches it under shading: the
-//! measured difference between finding a target sphere among distractors (2.6 cm) and not
-//! (17.6 cm) in the project's perception probe.
-//!
-//! This model has no camera: it answers in pixels and depth, and the caller (llarva-bridge,
-//! which knows the simulator's camera) lifts them to a pose.
-//!
-//! A saved model is a folder: [`KEYFRAME_CONFIG`] and [`KEYFRAME_WEIGHTS`] (the weights and
-//! the BatchNorm running statistics).
+//! The keyframe model ([`KeyframeNet`]): where the tool should go next, found in one camera
+//! frame.
 
-mod layers;
+pub(crate) mod layers;
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -53,7 +17,7 @@ use crate::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, write
 use crate::error::{ModelError, Result};
 use crate::store::ParamStore;
 use crate::train::Trainable;
-use layers::{pointwise, up2, BatchNorm, Block};
+use layers::{pointwise, upsample2, BatchNormNhwc, ConvBlock};
 
 /// The file that holds a [`KeyframeNet`]'s configuration.
 pub const KEYFRAME_CONFIG: &str = "keyframe_config.json";
@@ -326,20 +290,57 @@ struct Outputs {
     heads: Tensor,
 }
 
-/// The keyframe model (see the [module documentation](self)).
+/// The keyframe model: where the tool should go next, found in one camera frame.
+///
+/// In keyframe (next-best-pose) control a policy names the next pose of the tool centre point
+/// and the gripper, and the simulator's planner moves the arm there. An episode is then a
+/// handful of decisions, and success rests on perception: the expert's own keyframes executed
+/// with 1 cm of noise per axis still solve 95 % of the simulator's tasks. This model is
+/// built for that measure. It reads the frame (colour, pixel coordinates and, by default, the
+/// rendered depth), the task's words and the keyframe's index in the episode, and writes dense
+/// maps over a 64 x 64 grid of the image:
+///
+/// - a **heat map** whose peak is the pixel the keyframe's TCP position projects to (trained by
+///   cross-entropy between its spatial softmax and a Gaussian at the true pixel: a dense
+///   target that binds the colour word within minutes, where regressing 3-D positions learnt
+///   nothing in this project's experiments);
+/// - a **depth map**: the keyframe's depth along the camera's optical axis, read where the heat
+///   map peaks, so that the pixel lifts to 3-D (`Camera::unproject` in llarva-trace);
+/// - a **yaw map**: the grasp's turn about the vertical at that place;
+///
+/// and two logits from the conditioning alone: whether the keyframe *holds* the TCP where it is
+/// (the gripper closes or opens in place) and whether the gripper is open during it.
+///
+/// The network is a small U-Net over 4 x 4 pixel patches (space to depth: 32 x 32 cells), two
+/// stride-2 blocks down to 8 x 8 and back up with skip sums, every block a 3 x 3 convolution,
+/// BatchNormNhwc and ReLU; FiLM (a per-channel scale and shift from a two-layer MLP of the
+/// conditioning) after five of them; each cell writes its 2 x 2 sub-cells of every map (depth
+/// to space). The conditioning is a bag of the task's words ([`KeyframeConfig::task_words`]),
+/// the keyframe's index (one-hot), and the description's *slot words* (colours, drawer names)
+/// in the order they are said, so that "push the red button, then the blue one" tells the
+/// first button from the second. Where [`KeyframeConfig::word_colours`] gives a slot word's
+/// colour, an input channel per slot says how well each pixel matches it under shading: the
+/// measured difference between finding a target sphere among distractors (2.6 cm) and not
+/// (17.6 cm) in the project's perception probe.
+///
+/// This model has no camera: it answers in pixels and depth, and the caller (llarva-bridge,
+/// which knows the simulator's camera) lifts them to a pose.
+///
+/// A saved model is a folder: [`KEYFRAME_CONFIG`] and [`KEYFRAME_WEIGHTS`] (the weights and
+/// the BatchNormNhwc running statistics).
 pub struct KeyframeNet {
     config: KeyframeConfig,
     store: ParamStore,
     device: Device,
     training: AtomicBool,
     embed: Linear,
-    embed_bn: BatchNorm,
-    e2: Block,
-    d2: Block,
-    d3: Block,
-    d4: Block,
-    u16: Block,
-    u32: Block,
+    embed_bn: BatchNormNhwc,
+    e2: ConvBlock,
+    d2: ConvBlock,
+    d3: ConvBlock,
+    d4: ConvBlock,
+    u16: ConvBlock,
+    u32: ConvBlock,
     head: Linear,
     film1: Linear,
     film2: Linear,
@@ -371,13 +372,13 @@ impl KeyframeNet {
         let inputs = config.patch * config.patch * config.channels();
         Ok(KeyframeNet {
             embed: linear(inputs, w, vb.pp("embed"))?,
-            embed_bn: BatchNorm::new(vb.pp("embed_bn"), w)?,
-            e2: Block::new(vb.pp("e2"), w, w, 1)?,
-            d2: Block::new(vb.pp("d2"), w, w, 2)?,
-            d3: Block::new(vb.pp("d3"), w, w, 2)?,
-            d4: Block::new(vb.pp("d4"), w, w, 1)?,
-            u16: Block::new(vb.pp("u16"), w, w, 1)?,
-            u32: Block::new(vb.pp("u32"), w, w, 1)?,
+            embed_bn: BatchNormNhwc::new(vb.pp("embed_bn"), w)?,
+            e2: ConvBlock::new(vb.pp("e2"), w, w, 1)?,
+            d2: ConvBlock::new(vb.pp("d2"), w, w, 2)?,
+            d3: ConvBlock::new(vb.pp("d3"), w, w, 2)?,
+            d4: ConvBlock::new(vb.pp("d4"), w, w, 1)?,
+            u16: ConvBlock::new(vb.pp("u16"), w, w, 1)?,
+            u32: ConvBlock::new(vb.pp("u32"), w, w, 1)?,
             head: linear(w, 3 * sub * sub, vb.pp("head"))?,
             film1: linear(config.condition_len(), COND_HIDDEN, vb.pp("film1"))?,
             film2: linear(COND_HIDDEN, 2 * FILMED * w, vb.pp("film2"))?,
@@ -399,15 +400,15 @@ impl KeyframeNet {
         self.store.vars().iter().map(|v| v.elem_count()).sum()
     }
 
-    fn batch_norms(&self) -> [(&'static str, &BatchNorm); 7] {
+    fn batch_norms(&self) -> [(&'static str, &BatchNormNhwc); 7] {
         [
             ("embed_bn", &self.embed_bn),
-            ("e2.bn", &self.e2.bn),
-            ("d2.bn", &self.d2.bn),
-            ("d3.bn", &self.d3.bn),
-            ("d4.bn", &self.d4.bn),
-            ("u16.bn", &self.u16.bn),
-            ("u32.bn", &self.u32.bn),
+            ("e2.bn", self.e2.batch_norm()),
+            ("d2.bn", self.d2.batch_norm()),
+            ("d3.bn", self.d3.batch_norm()),
+            ("d4.bn", self.d4.batch_norm()),
+            ("u16.bn", self.u16.batch_norm()),
+            ("u32.bn", self.u32.batch_norm()),
         ]
     }
 
@@ -622,8 +623,8 @@ impl KeyframeNet {
         let h16 = film(self.d2.forward(&h32, train)?)?;
         let h8 = self.d3.forward(&h16, train)?;
         let h8 = film(self.d4.forward(&h8, train)?)?;
-        let u = self.u16.forward(&(up2(&h8)? + &h16)?, train)?;
-        let u = film(self.u32.forward(&(up2(&u)? + &h32)?, train)?)?;
+        let u = self.u16.forward(&(upsample2(&h8)? + &h16)?, train)?;
+        let u = film(self.u32.forward(&(upsample2(&u)? + &h32)?, train)?)?;
         let out = pointwise(&self.head, &u)?;
         let (grid, map) = (self.config.grid(), self.config.map_size);
         let sub = map / grid;

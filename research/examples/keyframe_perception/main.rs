@@ -300,20 +300,10 @@ impl Inputs {
     }
 }
 
-/// How well a rendered pixel matches a palette colour under some shading: the pixel against
-/// the colour scaled by the best factor in [0.3, 1.2] (ambient 0.35 to full light), as
-/// `exp(-(d / 20)^2)` of the remaining RGB distance d.
+/// How well a rendered pixel matches a palette colour under some shading
+/// ([`llarva_model::colour_match`]).
 fn colour_match(pixel: &[u8], colour: [u8; 3]) -> f32 {
-    let p = [0, 1, 2].map(|i| f32::from(pixel[i]));
-    let c = colour.map(f32::from);
-    let cc = c.iter().map(|v| v * v).sum::<f32>().max(1.0);
-    let k = (p.iter().zip(&c).map(|(a, b)| a * b).sum::<f32>() / cc).clamp(0.3, 1.2);
-    let d2 = p
-        .iter()
-        .zip(&c)
-        .map(|(a, b)| (a - k * b).powi(2))
-        .sum::<f32>();
-    (-d2 / 400.0).exp()
+    llarva_model::colour_match([pixel[0], pixel[1], pixel[2]], colour)
 }
 
 struct Batch {
