@@ -310,6 +310,12 @@ impl KeyframeTraining {
             );
             (net, trainer)
         } else {
+            // A fresh run's log starts empty (the trainer appends to it).
+            let log = out.join("keyframe_log.jsonl");
+            if log.exists() {
+                std::fs::remove_file(&log)
+                    .with_context(|| format!("cannot replace {}", log.display()))?;
+            }
             let net = KeyframeNet::new(sim_config()?, self.seed, &device)?;
             let trainer = Trainer::new(&net, self.train_config(out))?;
             (net, trainer)
