@@ -92,33 +92,30 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
     assert!(training["steps"].as_u64().unwrap() >= 1000);
 }
 
-#[test]
-fn predict_and_eval_use_the_shipped_model_by_default() {
+/// `llarva predict --json` on the sample frame with the default model and `extra` arguments:
+/// the parsed answer.
+fn predict_sample(extra: &[&str]) -> llarva_prompt::Response {
     let sample = repo().join("samples/open_drawer.png");
-    let depth = repo().join("samples/open_drawer_depth.png");
-    let run = llarva_default(&[
+    let mut args = vec![
         "predict",
         sample.to_str().unwrap(),
         "--task",
         "open the top drawer",
-        "--depth",
-        depth.to_str().unwrap(),
         "--json",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let run = llarva_default(&args);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
-    let response = llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
-    assert_eq!(response.actions.len(), 1);
-    assert_eq!(
-        response.actions[0].len(),
-        7,
-        "a gripper pose and the gripper"
-    );
-    assert!(response.actions[0].iter().all(|v| v.is_finite()));
+    llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap()
+}
 
+/// `llarva eval --sim` on one reach_target episode with the default model and `extra`
+/// arguments: the JSON report.
+fn eval_one_episode(extra: &[&str]) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
     let report = dir.path().join("report.json");
-    let run = llarva_default(&[
+    let mut args = vec![
         "eval",
         "--sim",
         "--task",
@@ -129,10 +126,26 @@ fn predict_and_eval_use_the_shipped_model_by_default() {
         "1",
         "--json",
         report.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let run = llarva_default(&args);
     assert!(run.status.success(), "{}", text(&run.stderr));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap()
+}
+
+#[test]
+fn predict_and_eval_use_the_shipped_model_by_default() {
+    let depth = repo().join("samples/open_drawer_depth.png");
+    let response = predict_sample(&["--depth", depth.to_str().unwrap()]);
+    assert_eq!(response.actions.len(), 1);
+    assert_eq!(
+        response.actions[0].len(),
+        7,
+        "a gripper pose and the gripper"
+    );
+    assert!(response.actions[0].iter().all(|v| v.is_finite()));
+
+    let report = eval_one_episode(&[]);
     assert_eq!(report["policy"], "model");
     assert_eq!(report["control"], "end-effector keyframe");
     let adapter = report["adapter"].as_str().unwrap();
@@ -145,48 +158,19 @@ fn predict_and_eval_use_the_shipped_model_by_default() {
 
 #[test]
 fn the_per_step_adapter_still_runs_in_joint_velocity_control() {
-    let sample = repo().join("samples/open_drawer.png");
     let history = repo().join("samples/open_drawer_history.json");
-    let run = llarva_default(&[
-        "predict",
-        sample.to_str().unwrap(),
-        "--task",
-        "open the top drawer",
+    let response = predict_sample(&[
         "--adapter",
         "rlbench",
         "--history-file",
         history.to_str().unwrap(),
-        "--json",
     ]);
-    assert!(run.status.success(), "{}", text(&run.stderr));
-    let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
-    let response = llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
     assert_eq!(
         response.actions[0].len(),
         8,
         "7 joint velocities and the gripper"
     );
-    let dir = tempfile::tempdir().unwrap();
-    let report = dir.path().join("report.json");
-    let run = llarva_default(&[
-        "eval",
-        "--sim",
-        "--adapter",
-        "rlbench",
-        "--task",
-        "reach_target",
-        "--episodes",
-        "1",
-        "--seeds",
-        "1",
-        "--max-steps",
-        "3",
-        "--json",
-        report.to_str().unwrap(),
-    ]);
-    assert!(run.status.success(), "{}", text(&run.stderr));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let report = eval_one_episode(&["--adapter", "rlbench", "--max-steps", "3"]);
     assert_eq!(report["control"], "joint velocity");
     assert!(report["adapter"]
         .as_str()
