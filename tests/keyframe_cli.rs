@@ -110,10 +110,10 @@ fn a_keyframe_model_trains_resumes_and_runs_in_eval_probe_and_predict() {
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let probe: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
-    assert!(probe["summary"][0]["position_cm_p50"]
-        .as_f64()
-        .unwrap()
-        .is_finite());
+    let row = &probe["summary"][0];
+    for field in ["position_cm_p50", "depth_cm_p50", "lateral_cm_p50"] {
+        assert!(row[field].as_f64().unwrap().is_finite(), "{field}: {row}");
+    }
 
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let image = repo.join("samples/open_drawer.png");

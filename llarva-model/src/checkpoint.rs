@@ -351,6 +351,7 @@ impl Llarva {
         for path in weight_files(dir)? {
             tensors.extend(read_safetensors(&path, device)?);
         }
+        let tensors = llava_hf_names(tensors);
         let stats_path = dir.join("normalization.json");
         let stats = if stats_path.exists() {
             Some(NormStats::from_file(&stats_path)?)
@@ -393,6 +394,41 @@ impl Llarva {
 }
 
 /// `model.safetensors`, or every `model-*.safetensors` shard, sorted.
+/// The weight names a llava-hf folder uses, from any layout transformers writes:
+///
+/// - 4.x before 4.52: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
+///   `language_model.model.*`, `language_model.lm_head.*` (kept as they are);
+/// - the composite layout of 4.52 and later (`model.vision_tower.*`,
+///   `model.multi_modal_projector.*`, `model.language_model.*`, `lm_head.*`);
+/// - a vision tower without its `vision_model.` level (`vision_tower.embeddings.*`, as 5.x
+///   writes it).
+///
+/// Other names pass through unchanged (a missing weight is then named when it is read).
+pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String, T> {
+    const COMPOSITE: [(&str, &str); 4] = [
+        ("model.language_model.", "language_model.model."),
+        ("lm_head.", "language_model.lm_head."),
+        ("model.vision_tower.", "vision_tower."),
+        ("model.multi_modal_projector.", "multi_modal_projector."),
+    ];
+    tensors
+        .into_iter()
+        .map(|(name, t)| {
+            let name = COMPOSITE
+                .iter()
+                .find_map(|(from, to)| name.strip_prefix(from).map(|rest| format!("{to}{rest}")))
+                .unwrap_or(name);
+            let name = match name.strip_prefix("vision_tower.") {
+                Some(rest) if !rest.starts_with("vision_model.") => {
+                    format!("vision_tower.vision_model.{rest}")
+                }
+                _ => name,
+            };
+            (name, t)
+        })
+        .collect()
+}
+
 fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let single = dir.join("model.safetensors");
     if single.exists() {
@@ -451,4 +487,43 @@ fn read_adapter(dir: &Path, device: &Device) -> Result<Adapter> {
         config: config.lora(),
         store: ParamStore::from_tensors(tensors, true),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_transformers_layout_reads_as_llava_hf_names() {
+        let names = |keys: &[&str]| -> Vec<String> {
+            llava_hf_names(keys.iter().map(|k| (k.to_string(), ())).collect())
+                .into_keys()
+                .collect()
+        };
+        let want = [
+            "language_model.lm_head.weight",
+            "language_model.model.layers.0.self_attn.q_proj.weight",
+            "multi_modal_projector.linear_1.weight",
+            "vision_tower.vision_model.embeddings.patch_embedding.weight",
+        ];
+        // transformers 4.x before 4.52: unchanged.
+        assert_eq!(names(&want), want);
+        // The composite layout (4.52 and later).
+        assert_eq!(
+            names(&[
+                "lm_head.weight",
+                "model.language_model.layers.0.self_attn.q_proj.weight",
+                "model.multi_modal_projector.linear_1.weight",
+                "model.vision_tower.vision_model.embeddings.patch_embedding.weight",
+            ]),
+            want
+        );
+        // A vision tower without its vision_model level (5.x), in either layout.
+        for tower in [
+            "vision_tower.embeddings.patch_embedding.weight",
+            "model.vision_tower.embeddings.patch_embedding.weight",
+        ] {
+            assert_eq!(names(&[tower]), [want[3]]);
+        }
+    }
 }

@@ -27,8 +27,29 @@ pub struct TextConfig {
     pub num_key_value_heads: Option<usize>,
     /// RMSNorm epsilon.
     pub rms_norm_eps: f64,
-    /// RoPE base.
+    /// RoPE base, as transformers 4.x writes it; see [`TextConfig::rope_base`].
     pub rope_theta: f64,
+    /// The RoPE settings as transformers 5.x writes them (`rope_theta`, `rope_type`); when
+    /// given, its base is the one used.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rope_parameters: Option<RopeParameters>,
+    /// transformers 4.x's RoPE scaling (`{"rope_type": "linear", "factor": 2.0}` ...). Only
+    /// none or `"default"` is implemented; any other is refused, never ignored.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rope_scaling: Option<RopeParameters>,
+    /// Width of one head when a config states it; it must be `hidden_size /
+    /// num_attention_heads`, the only one implemented.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub head_dim: Option<usize>,
+    /// The MLP's activation; only `"silu"` (Llama's) is implemented.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hidden_act: Option<String>,
+    /// Biases on the attention projections; only `false` is implemented.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub attention_bias: bool,
+    /// Biases on the MLP projections; only `false` is implemented.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub mlp_bias: bool,
     /// The longest sequence the RoPE table covers.
     pub max_position_embeddings: usize,
     /// Whether `lm_head` reuses `embed_tokens`.
@@ -50,11 +71,38 @@ impl Default for TextConfig {
             num_key_value_heads: None,
             rms_norm_eps: 1e-5,
             rope_theta: 10000.0,
+            rope_parameters: None,
+            rope_scaling: None,
+            head_dim: None,
+            hidden_act: None,
+            attention_bias: false,
+            mlp_bias: false,
             max_position_embeddings: 4096,
             tie_word_embeddings: false,
             bos_token_id: Some(1),
             eos_token_id: Some(2),
         }
+    }
+}
+
+/// RoPE settings: transformers 5.x's `rope_parameters`, or 4.x's `rope_scaling`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RopeParameters {
+    /// The base (5.x's `rope_parameters.rope_theta`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_theta: Option<f64>,
+    /// The kind of RoPE; `"default"` (or absent) is the only one implemented.
+    #[serde(default, alias = "type", skip_serializing_if = "Option::is_none")]
+    pub rope_type: Option<String>,
+    /// Every other setting (scaling factors and the like), kept to name it in an error.
+    #[serde(flatten)]
+    pub other: serde_json::Map<String, serde_json::Value>,
+}
+
+impl RopeParameters {
+    /// Whether these settings are plain RoPE (no scaling).
+    fn is_default(&self) -> bool {
+        self.rope_type.as_deref().is_none_or(|t| t == "default")
     }
 }
 
@@ -67,6 +115,22 @@ impl TextConfig {
     /// Width of one head.
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads.max(1)
+    }
+
+    /// The RoPE base used: `rope_parameters.rope_theta` when given (transformers 5.x), else
+    /// `rope_theta`.
+    ///
+    /// ```
+    /// let c: llarva_model::TextConfig =
+    ///     serde_json::from_str(r#"{"rope_parameters": {"rope_theta": 500000.0, "rope_type": "default"}}"#)?;
+    /// assert_eq!(c.rope_base(), 500000.0);
+    /// # Ok::<(), serde_json::Error>(())
+    /// ```
+    pub fn rope_base(&self) -> f64 {
+        self.rope_parameters
+            .as_ref()
+            .and_then(|r| r.rope_theta)
+            .unwrap_or(self.rope_theta)
     }
 
     /// Checks the dimensions fit together.
@@ -92,6 +156,39 @@ impl TextConfig {
             ))
         } else if self.vocab_size == 0 || self.num_hidden_layers == 0 {
             Some("text_config.vocab_size and num_hidden_layers must be positive".to_string())
+        } else if !(self.rope_base().is_finite() && self.rope_base() > 1.0) {
+            Some(format!(
+                "text_config's RoPE base {} must be a number above 1",
+                self.rope_base()
+            ))
+        } else if let Some((key, r)) = [
+            ("rope_parameters", &self.rope_parameters),
+            ("rope_scaling", &self.rope_scaling),
+        ]
+        .into_iter()
+        .find_map(|(k, r)| r.as_ref().filter(|r| !r.is_default()).map(|r| (k, r)))
+        {
+            Some(format!(
+                "text_config.{key}.rope_type {:?} ({:?}) is not implemented: only plain RoPE (\"default\") is",
+                r.rope_type.as_deref().unwrap_or_default(),
+                r.other
+            ))
+        } else if self.head_dim.is_some_and(|d| d != self.head_dim()) {
+            Some(format!(
+                "text_config.head_dim {:?} is not hidden_size / num_attention_heads ({}), the only head width implemented",
+                self.head_dim,
+                self.head_dim()
+            ))
+        } else if self.hidden_act.as_deref().is_some_and(|a| a != "silu") {
+            Some(format!(
+                "text_config.hidden_act {:?} is not implemented: the Llama MLP is \"silu\"",
+                self.hidden_act.as_deref().unwrap_or_default()
+            ))
+        } else if self.attention_bias || self.mlp_bias {
+            Some(
+                "text_config.attention_bias and mlp_bias must be false: the Llama layers here have no biases"
+                    .to_string(),
+            )
         } else {
             None
         };
@@ -336,6 +433,7 @@ impl Config {
                 tie_word_embeddings: false,
                 bos_token_id: Some(crate::tokenizer::BOS_ID),
                 eos_token_id: Some(crate::tokenizer::EOS_ID),
+                ..TextConfig::default()
             },
             vision_config: VisionConfig {
                 hidden_size: 192,
@@ -479,5 +577,62 @@ impl Config {
             self.vision_feature_layer
         };
         used.clamp(0, n) as usize
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn text(json: &str) -> TextConfig {
+        serde_json::from_str(json).unwrap_or_else(|e| panic!("{json}: {e}"))
+    }
+
+    #[test]
+    fn the_rope_base_comes_from_either_transformers_layout() {
+        assert_eq!(text(r#"{"rope_theta": 20000.0}"#).rope_base(), 20000.0);
+        let five = text(r#"{"rope_parameters": {"rope_theta": 500000.0, "rope_type": "default"}}"#);
+        assert_eq!(five.rope_base(), 500000.0);
+        five.validate().unwrap_or_else(|e| panic!("{e}"));
+        // Written back, it reads the same.
+        let back: TextConfig =
+            serde_json::from_str(&serde_json::to_string(&five).unwrap_or_default())
+                .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(back, five);
+        assert_eq!(TextConfig::default().rope_base(), 10000.0);
+    }
+
+    #[test]
+    fn settings_that_change_the_arithmetic_are_refused_by_name() {
+        for (json, names) in [
+            (
+                r#"{"rope_scaling": {"rope_type": "linear", "factor": 2.0}}"#,
+                "rope_scaling.rope_type \"linear\"",
+            ),
+            (
+                r#"{"rope_scaling": {"type": "dynamic", "factor": 2.0}}"#,
+                "rope_scaling.rope_type \"dynamic\"",
+            ),
+            (
+                r#"{"rope_parameters": {"rope_theta": 500000.0, "rope_type": "llama3", "factor": 8.0}}"#,
+                "rope_parameters.rope_type \"llama3\"",
+            ),
+            (r#"{"head_dim": 64}"#, "text_config.head_dim Some(64)"),
+            (r#"{"hidden_act": "gelu"}"#, "hidden_act \"gelu\""),
+            (r#"{"attention_bias": true}"#, "attention_bias"),
+            (r#"{"rope_theta": 0.0}"#, "RoPE base 0"),
+        ] {
+            let err = text(json).validate().expect_err(json).to_string();
+            assert!(err.contains(names), "{json}: {err}");
+        }
+        // What plain Llama configs say is accepted.
+        for json in [
+            r#"{"rope_scaling": null, "hidden_act": "silu", "head_dim": 128}"#,
+            r#"{"rope_scaling": {"rope_type": "default"}, "attention_bias": false}"#,
+        ] {
+            text(json)
+                .validate()
+                .unwrap_or_else(|e| panic!("{json}: {e}"));
+        }
     }
 }

@@ -122,6 +122,7 @@ pub fn read_gguf_llama(
         tie_word_embeddings: tied,
         bos_token_id: None,
         eos_token_id: None,
+        ..TextConfig::default()
     };
     config.validate()?;
     Ok((config, tensors))

@@ -23,6 +23,7 @@ fn text_config() -> TextConfig {
         tie_word_embeddings: false,
         bos_token_id: None,
         eos_token_id: None,
+        ..TextConfig::default()
     }
 }
 

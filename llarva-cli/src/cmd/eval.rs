@@ -95,8 +95,8 @@ pub struct EvalArgs {
     /// Instead of playing closed loop, probe the policy's keyframes (needs `--control
     /// keyframe`): the expert plays --episodes scenes per task from --first-seed, and before
     /// each of its keyframes the policy is asked for its own; the table gives the position
-    /// error (cm) and rotation error (degrees), median and p90, and how often the gripper
-    /// command agrees. Says where a failure comes from, which success rates do not.
+    /// error (cm, and its parts along the camera's axis and across it) and rotation error
+    /// (degrees), median and p90, and how often the gripper command agrees. Says where a failure comes from, which success rates do not.
     #[arg(long)]
     probe: bool,
 }

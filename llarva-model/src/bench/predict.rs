@@ -121,7 +121,7 @@ pub fn stock_llama(
         num_attention_heads: cfg.num_attention_heads,
         num_key_value_heads: cfg.num_key_value_heads,
         rms_norm_eps: cfg.rms_norm_eps,
-        rope_theta: cfg.rope_theta as f32,
+        rope_theta: cfg.rope_base() as f32,
         bos_token_id: None,
         eos_token_id: None,
         rope_scaling: None,

@@ -72,6 +72,18 @@ pub struct KeyframeConfig {
     /// The readout refines the heat map's peak by the softmax-weighted mean over a window of
     /// `2 r + 1` cells around it; this is r.
     pub readout_radius: usize,
+    /// Whether the depth map mixes two readings per cell: the observed depth (the nearest
+    /// surface the depth image shows within the cell) plus a learnt offset, and an absolute
+    /// depth, weighted by a learnt gate. A keyframe on a visible surface (a button, a sphere,
+    /// a grasp) then needs only its small offset; one in mid-air the absolute reading. Off in
+    /// models saved before it existed.
+    #[serde(default)]
+    pub depth_residual: bool,
+    /// Whether the yaw map is the doubled angle as a vector (cos 2ψ, sin 2ψ), which a parallel
+    /// gripper's half-turn symmetry leaves without a jump, instead of the angle itself. Off in
+    /// models saved before it existed.
+    #[serde(default)]
+    pub yaw_vector: bool,
 }
 
 impl KeyframeConfig {
@@ -101,7 +113,15 @@ impl KeyframeConfig {
             yaw_weight: 2.0,
             head_weight: 1.0,
             readout_radius: 2,
+            depth_residual: true,
+            yaw_vector: true,
         }
+    }
+
+    /// Output maps per cell: heat, depth, yaw, and the residual depth's offset and gate and the
+    /// yaw vector's second part when those are on.
+    pub fn maps(&self) -> usize {
+        3 + 2 * usize::from(self.depth_residual) + usize::from(self.yaw_vector)
     }
 
     /// Cells per side of the patch grid.
@@ -152,6 +172,15 @@ impl KeyframeConfig {
         }
         if !(self.depth_scale_m > 0.0 && self.depth_far_m > 0.0 && self.sigma_cells > 0.0) {
             return bad("depth_scale_m, depth_far_m and sigma_cells must be positive".into());
+        }
+        if self.depth_residual && !self.depth_input {
+            return bad("depth_residual needs depth_input".into());
+        }
+        if self.image_size % self.map_size != 0 {
+            return bad(format!(
+                "image_size {} is not a multiple of map_size {}",
+                self.image_size, self.map_size
+            ));
         }
         Ok(())
     }
@@ -285,7 +314,10 @@ struct Outputs {
     /// `(batch, map * map)` each.
     logits: Tensor,
     depth: Tensor,
+    /// The angle, or with [`KeyframeConfig::yaw_vector`] cos 2ψ.
     yaw: Tensor,
+    /// sin 2ψ, with [`KeyframeConfig::yaw_vector`].
+    yaw_sin: Option<Tensor>,
     /// `(batch, 2)`: hold, gripper open.
     heads: Tensor,
 }
@@ -379,7 +411,7 @@ impl KeyframeNet {
             d4: ConvBlock::new(vb.pp("d4"), w, w, 1)?,
             u16: ConvBlock::new(vb.pp("u16"), w, w, 1)?,
             u32: ConvBlock::new(vb.pp("u32"), w, w, 1)?,
-            head: linear(w, 3 * sub * sub, vb.pp("head"))?,
+            head: linear(w, config.maps() * sub * sub, vb.pp("head"))?,
             film1: linear(config.condition_len(), COND_HIDDEN, vb.pp("film1"))?,
             film2: linear(COND_HIDDEN, 2 * FILMED * w, vb.pp("film2"))?,
             cond_head: linear(COND_HIDDEN, 2, vb.pp("cond_head"))?,
@@ -538,15 +570,20 @@ impl KeyframeNet {
 
     /// The network's input `(b, grid, grid, patch * patch * channels)`, patch-major, and the
     /// conditioning `(b, condition_len)`.
-    fn inputs(&self, queries: &[KeyframeQuery<'_>]) -> Result<(Tensor, Tensor)> {
+    fn inputs(&self, queries: &[KeyframeQuery<'_>]) -> Result<Inputs> {
         let c = &self.config;
         let (size, patch, grid) = (c.image_size, c.patch, c.grid());
         let channels = c.channels();
         let plane = size * size;
         let mut images = vec![0f32; queries.len() * channels * plane];
         let mut cond = Vec::with_capacity(queries.len() * c.condition_len());
+        let map = c.map_size;
+        let mut observed = Vec::new();
         for (b, q) in queries.iter().enumerate() {
             self.check(q)?;
+            if let (true, Some(depth)) = (c.depth_residual, q.depth_m) {
+                observed.extend(observed_depth(depth, size, map, c.depth_far_m));
+            }
             let colours: Vec<Option<[u8; 3]>> = if c.word_colours.is_empty() {
                 Vec::new()
             } else {
@@ -590,17 +627,23 @@ impl KeyframeNet {
             cond.extend(c.condition(q.description, q.keyframe));
         }
         let n = queries.len();
-        Ok((
-            Tensor::from_vec(
+        Ok(Inputs {
+            image: Tensor::from_vec(
                 images,
                 (n, grid, grid, patch * patch * channels),
                 &self.device,
             )?,
-            Tensor::from_vec(cond, (n, c.condition_len()), &self.device)?,
-        ))
+            cond: Tensor::from_vec(cond, (n, c.condition_len()), &self.device)?,
+            observed: if c.depth_residual {
+                Some(Tensor::from_vec(observed, (n, map * map), &self.device)?)
+            } else {
+                None
+            },
+        })
     }
 
-    fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Outputs> {
+    fn forward(&self, inputs: &Inputs) -> Result<Outputs> {
+        let (x, cond) = (&inputs.image, &inputs.cond);
         let train = self.training.load(Ordering::Relaxed);
         let b = x.dim(0)?;
         let w = self.config.width;
@@ -636,11 +679,22 @@ impl KeyframeNet {
                 .contiguous()?
                 .reshape((b, map * map))
         };
-        let depth = ((to_map(1)? * self.config.depth_scale_m)? + self.config.depth_mid_m)?;
+        let c = &self.config;
+        let mut depth = ((to_map(1)? * c.depth_scale_m)? + c.depth_mid_m)?;
+        if let Some(observed) = &inputs.observed {
+            let near = (observed + (to_map(3)? * c.depth_scale_m)?)?;
+            let gate = candle_nn::ops::sigmoid(&to_map(4)?)?;
+            depth = ((&near - &depth)? * gate)?.add(&depth)?;
+        }
         Ok(Outputs {
             logits: to_map(0)?,
             depth,
             yaw: to_map(2)?,
+            yaw_sin: if c.yaw_vector {
+                Some(to_map(c.maps() - 1)?)
+            } else {
+                None
+            },
             heads,
         })
     }
@@ -653,11 +707,11 @@ impl KeyframeNet {
         if queries.is_empty() {
             return Ok(Vec::new());
         }
-        let (x, cond) = self.inputs(queries)?;
-        let out = self.forward(&x, &cond)?;
+        let out = self.forward(&self.inputs(queries)?)?;
         let logits: Vec<Vec<f32>> = out.logits.to_vec2()?;
         let depth: Vec<Vec<f32>> = out.depth.to_vec2()?;
         let yaw: Vec<Vec<f32>> = out.yaw.to_vec2()?;
+        let yaw_sin: Option<Vec<Vec<f32>>> = out.yaw_sin.map(|t| t.to_vec2()).transpose()?;
         let heads: Vec<Vec<f32>> = out.heads.to_vec2()?;
         let map = self.config.map_size;
         let scale = self.config.image_size as f64 / map as f64;
@@ -668,7 +722,13 @@ impl KeyframeNet {
                 KeyframeReadout {
                     pixel: [scale * mx, scale * my],
                     depth_m: bilinear(&depth[i], map, mx, my),
-                    yaw: bilinear(&yaw[i], map, mx, my),
+                    yaw: match &yaw_sin {
+                        Some(sin) => {
+                            0.5 * bilinear(&sin[i], map, mx, my)
+                                .atan2(bilinear(&yaw[i], map, mx, my))
+                        }
+                        None => bilinear(&yaw[i], map, mx, my),
+                    },
                     hold: sigmoid(heads[i][0]),
                     gripper_open: sigmoid(heads[i][1]),
                 }
@@ -692,8 +752,7 @@ impl KeyframeNet {
     /// # Errors
     /// As [`KeyframeNet::predict_many`].
     pub fn heat_map(&self, query: &KeyframeQuery<'_>) -> Result<Vec<f32>> {
-        let (x, cond) = self.inputs(std::slice::from_ref(query))?;
-        let out = self.forward(&x, &cond)?;
+        let out = self.forward(&self.inputs(std::slice::from_ref(query))?)?;
         Ok(candle_nn::ops::softmax_last_dim(&out.logits)?
             .squeeze(0)?
             .to_vec1()?)
@@ -728,16 +787,21 @@ impl KeyframeNet {
             return Err(ModelError::Data("empty batch".into()));
         }
         let queries: Vec<KeyframeQuery<'_>> = batch.iter().map(KeyframeExample::query).collect();
-        let (x, cond) = self.inputs(&queries)?;
-        let out = self.forward(&x, &cond)?;
+        let out = self.forward(&self.inputs(&queries)?)?;
         let n = batch.len();
         let map = self.config.map_size;
         let mut weights = Vec::with_capacity(n * map * map);
-        let (mut z, mut yaw, mut flags) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut z, mut yaw, mut yaw_sin, mut flags) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for e in batch {
             weights.extend(self.gaussian(e.target.pixel));
             z.push(e.target.depth_m as f32);
-            yaw.push(e.target.yaw as f32);
+            if self.config.yaw_vector {
+                yaw.push((2.0 * e.target.yaw).cos() as f32);
+                yaw_sin.push((2.0 * e.target.yaw).sin() as f32);
+            } else {
+                yaw.push(e.target.yaw as f32);
+            }
             flags.push(f32::from(u8::from(e.target.hold)));
             flags.push(f32::from(u8::from(e.target.gripper_open)));
         }
@@ -754,7 +818,13 @@ impl KeyframeNet {
                 .mean(0)
         };
         let dz_cm = (at_target(&out.depth, &z)? * 100.0)?;
-        let dyaw = at_target(&out.yaw, &yaw)?;
+        let mut dyaw = at_target(&out.yaw, &yaw)?;
+        if let Some(sin) = &out.yaw_sin {
+            // |Δcos 2ψ| + |Δsin 2ψ| is about 2.5 |Δψ| for small errors: halve it to read as
+            // radians, roughly.
+            let truth = Tensor::from_vec(yaw_sin, (n, 1), dev)?;
+            dyaw = ((dyaw + at_target(sin, &truth)?)? * 0.5)?;
+        }
         // Binary cross-entropy with logits, stable: max(l, 0) - l t + log(1 + exp(-|l|)).
         let l = &out.heads;
         let bce =
@@ -770,6 +840,36 @@ impl KeyframeNet {
         ];
         Ok((total, parts))
     }
+}
+
+/// What the network reads: the frames `(b, grid, grid, patch * patch * channels)`, the
+/// conditioning `(b, condition_len)`, and with [`KeyframeConfig::depth_residual`] the observed
+/// depth per map cell `(b, map * map)`.
+struct Inputs {
+    image: Tensor,
+    cond: Tensor,
+    observed: Option<Tensor>,
+}
+
+/// The nearest depth the image shows within each cell of a `map` x `map` grid over a `size`
+/// x `size` depth image, capped at `far` (a ray that hits nothing reads `far`).
+fn observed_depth(depth: &[f32], size: usize, map: usize, far: f64) -> Vec<f32> {
+    let k = size / map;
+    let far = far as f32;
+    let mut out = vec![far; map * map];
+    for y in 0..size {
+        for x in 0..size {
+            let d = depth[y * size + x];
+            let d = if d.is_finite() {
+                d.clamp(0.0, far)
+            } else {
+                far
+            };
+            let cell = &mut out[(y / k) * map + x / k];
+            *cell = cell.min(d);
+        }
+    }
+    out
 }
 
 /// The heat map's peak refined by the softmax-weighted mean over a window around it, in map

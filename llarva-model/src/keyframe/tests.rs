@@ -11,7 +11,7 @@ fn config() -> KeyframeConfig {
     );
     c.image_size = 32;
     c.map_size = 16;
-    c.width = 8;
+    c.width = 16;
     c.keyframes = 4;
     c
 }
@@ -142,5 +142,38 @@ fn training_finds_the_red_square_and_a_saved_model_answers_the_same() -> Result<
     assert!(KeyframeNet::is_saved_in(dir.path()));
     let back = KeyframeNet::load(dir.path(), false, &dev)?;
     assert_eq!(back.predict(&held_out.query())?, r);
+    Ok(())
+}
+
+#[test]
+fn the_observed_depth_is_the_nearest_surface_in_each_cell() {
+    // A 4 x 4 image over a 2 x 2 map: each cell is 2 x 2 pixels.
+    let mut depth = vec![2.0f32; 16];
+    depth[0] = 1.5; // cell (0, 0)
+    depth[7] = f32::INFINITY; // cell (1, 0): a ray that hit nothing
+    depth[15] = 9.0; // cell (1, 1), beyond the cap
+    let cells = observed_depth(&depth, 4, 2, 3.0);
+    assert_eq!(cells, vec![1.5, 2.0, 2.0, 2.0]);
+    assert_eq!(observed_depth(&[f32::NAN; 4], 2, 1, 3.0), vec![3.0]);
+}
+
+#[test]
+fn a_configuration_saved_before_the_residual_depth_and_yaw_vector_reads_as_the_old_layout(
+) -> Result<()> {
+    let mut old = serde_json::to_value(config()).map_err(|e| ModelError::Data(e.to_string()))?;
+    let fields = old.as_object_mut().expect("an object");
+    fields.remove("depth_residual");
+    fields.remove("yaw_vector");
+    let read: KeyframeConfig =
+        serde_json::from_value(old).map_err(|e| ModelError::Data(e.to_string()))?;
+    assert!(!read.depth_residual && !read.yaw_vector);
+    assert_eq!(read.maps(), 3);
+    assert_eq!(config().maps(), 6);
+    // Both layouts build and answer.
+    for c in [read, config()] {
+        let net = KeyframeNet::new(c, 0, &Device::Cpu)?;
+        let r = net.predict(&example(4, 4, 0).query())?;
+        assert!(r.depth_m.is_finite() && r.yaw.abs() <= std::f64::consts::PI);
+    }
     Ok(())
 }

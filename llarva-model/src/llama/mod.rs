@@ -77,7 +77,7 @@ impl Rotary {
         let dim = cfg.head_dim();
         let inv_freq: Vec<f32> = (0..dim)
             .step_by(2)
-            .map(|i| 1.0 / cfg.rope_theta.powf(i as f64 / dim as f64) as f32)
+            .map(|i| 1.0 / cfg.rope_base().powf(i as f64 / dim as f64) as f32)
             .collect();
         let inv_freq = Tensor::from_vec(inv_freq, (1, dim / 2), device)?;
         let positions = Tensor::arange(0u32, cfg.max_position_embeddings as u32, device)?

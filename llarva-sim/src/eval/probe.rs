@@ -8,6 +8,8 @@
 //! first action is compared with the expert's keyframe: the position error, the rotation
 //! error (up to the parallel gripper's half turn about its axis), and whether the gripper
 //! command agrees. The expert's keyframe is then executed, so every question is on the path.
+//! The position error is also split in the camera's frame: along its optical axis (depth,
+//! what a single image says least about) and across it (what the pixel says).
 
 use std::time::Instant;
 
@@ -28,6 +30,13 @@ pub struct KeyframeError {
     pub keyframe: usize,
     /// Distance between the two positions, metres.
     pub position_error_m: f64,
+    /// The position error's part along the camera's optical axis (the difference of the two
+    /// camera depths), metres.
+    #[serde(default)]
+    pub depth_error_m: f64,
+    /// The position error's part across the camera's optical axis, metres.
+    #[serde(default)]
+    pub lateral_error_m: f64,
     /// Angle between the two orientations, radians, the smaller of the two a parallel
     /// gripper cannot tell apart (turned by a half turn about its axis, or not).
     pub rotation_error_rad: f64,
@@ -50,6 +59,12 @@ pub struct ProbeSummary {
     pub position_cm_p50: f64,
     /// 90th percentile of the position error, centimetres.
     pub position_cm_p90: f64,
+    /// Median of the error's part along the camera's axis (depth), centimetres.
+    #[serde(default)]
+    pub depth_cm_p50: f64,
+    /// Median of the error's part across the camera's axis, centimetres.
+    #[serde(default)]
+    pub lateral_cm_p50: f64,
     /// Median rotation error, degrees.
     pub rotation_deg_p50: f64,
     /// 90th percentile of the rotation error, degrees.
@@ -86,20 +101,22 @@ impl ProbeReport {
             self.policy, self.robot, self.scenes, self.first_seed
         );
         text.push_str(&format!(
-            "{:<15} {:>9} {:>17} {:>17} {:>10} {:>10}\n",
+            "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10} {:>10}\n",
             "task",
             "keyframes",
             "position cm p50/90",
+            "depth/across p50",
             "rotation ° p50/90",
             "gripper %",
             "policy ms"
         ));
         for r in &self.summary {
             text.push_str(&format!(
-                "{:<15} {:>9} {:>17} {:>17} {:>10.1} {:>10.1}\n",
+                "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10.1} {:>10.1}\n",
                 r.task.name(),
                 r.keyframes,
                 format!("{:.2} / {:.2}", r.position_cm_p50, r.position_cm_p90),
+                format!("{:.2} / {:.2}", r.depth_cm_p50, r.lateral_cm_p50),
                 format!("{:.1} / {:.1}", r.rotation_deg_p50, r.rotation_deg_p90),
                 r.gripper_agree_pct,
                 r.policy_ms_p50
@@ -109,13 +126,18 @@ impl ProbeReport {
             let n = self.summary.len() as f64;
             let mean = |f: fn(&ProbeSummary) -> f64| self.summary.iter().map(f).sum::<f64>() / n;
             text.push_str(&format!(
-                "{:<15} {:>9} {:>17} {:>17} {:>10.1}\n",
+                "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10.1}\n",
                 "mean",
                 self.summary.iter().map(|r| r.keyframes).sum::<usize>(),
                 format!(
                     "{:.2} / {:.2}",
                     mean(|r| r.position_cm_p50),
                     mean(|r| r.position_cm_p90)
+                ),
+                format!(
+                    "{:.2} / {:.2}",
+                    mean(|r| r.depth_cm_p50),
+                    mean(|r| r.lateral_cm_p50)
                 ),
                 format!(
                     "{:.1} / {:.1}",
@@ -137,6 +159,8 @@ fn summarize_task(task: Task, scenes: usize, errors: &[&KeyframeError]) -> Probe
         v
     };
     let position = sorted(|e| 100.0 * e.position_error_m);
+    let depth = sorted(|e| 100.0 * e.depth_error_m);
+    let lateral = sorted(|e| 100.0 * e.lateral_error_m);
     let rotation = sorted(|e| e.rotation_error_rad.to_degrees());
     let time = sorted(|e| 1e3 * e.policy_time_s);
     let agree = errors.iter().filter(|e| e.gripper_agrees).count();
@@ -146,6 +170,8 @@ fn summarize_task(task: Task, scenes: usize, errors: &[&KeyframeError]) -> Probe
         keyframes: errors.len(),
         position_cm_p50: percentile(&position, 0.5),
         position_cm_p90: percentile(&position, 0.9),
+        depth_cm_p50: percentile(&depth, 0.5),
+        lateral_cm_p50: percentile(&lateral, 0.5),
         rotation_deg_p50: percentile(&rotation, 0.5),
         rotation_deg_p90: percentile(&rotation, 0.9),
         gripper_agree_pct: 100.0 * agree as f64 / errors.len().max(1) as f64,
@@ -210,11 +236,18 @@ pub fn probe_keyframes(
                     .ok_or_else(|| SimError::EmptyChunk(policy.name().to_owned()))?;
                 guess.validate(config.robot.robot().dof())?;
                 let (want, got) = (keyframe_pose(&truth.values), keyframe_pose(&guess.values));
+                let camera = env.camera();
+                let (a, b) = (
+                    camera.world_to_camera(want.translation.to_array()),
+                    camera.world_to_camera(got.translation.to_array()),
+                );
                 errors.push(KeyframeError {
                     task,
                     seed,
                     keyframe,
                     position_error_m: (want.translation - got.translation).length(),
+                    depth_error_m: (a[2] - b[2]).abs(),
+                    lateral_error_m: (a[0] - b[0]).hypot(a[1] - b[1]),
                     rotation_error_rad: gripper_angle(want.rotation, got.rotation),
                     gripper_agrees: truth.opens_gripper() == guess.opens_gripper(),
                     policy_time_s,
@@ -275,6 +308,14 @@ mod tests {
         for row in &report.summary {
             assert!(row.keyframes >= 2, "{row:?}");
             assert!(row.position_cm_p50 > 2.0, "{row:?}");
+        }
+        // The camera is a rigid transform: the two parts make up the whole error.
+        for e in &report.errors {
+            let whole = e.depth_error_m.hypot(e.lateral_error_m);
+            assert!(
+                (whole - e.position_error_m).abs() < 1e-9 && e.depth_error_m > 0.0,
+                "{e:?}"
+            );
         }
         // The questions are the expert's keyframes: 7 per destack scene, as it plays them.
         let destack = report.errors.iter().filter(|e| e.task == Task::Destack);
