@@ -8,7 +8,7 @@
 use glam::DVec3;
 use image::{GrayImage, Luma, Rgb as RgbPixel, RgbImage};
 use llarva_trace::{Camera, Pixel};
-use rapier3d::prelude::{Collider, ColliderHandle, Ray, RayIntersection};
+use rapier3d::prelude::{Collider, ColliderHandle, Ray, RayIntersection, ShapeType};
 use serde::{Deserialize, Serialize};
 
 use crate::math::to_vector;
@@ -223,6 +223,28 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
     }
 }
 
+/// How much each collider's box is grown for the cheap test before an exact ray cast, metres:
+/// far more than the f32 rounding of a cast, far less than any shape.
+const BOX_MARGIN: f64 = 1e-4;
+
+/// Where a ray `origin + t dir` (with `inv` = 1 / dir per axis) is inside a box, as the span
+/// `[t_in, t_out]`, or `None` when it misses the box before `limit`.
+fn ray_box(origin: DVec3, inv: DVec3, b: &Option<[DVec3; 2]>, limit: f64) -> Option<(f64, f64)> {
+    let Some(b) = b else {
+        return Some((0.0, limit));
+    };
+    let t0 = (b[0] - origin) * inv;
+    let t1 = (b[1] - origin) * inv;
+    let near = t0.min(t1).max_element().max(0.0);
+    let far = t0.max(t1).min_element().min(limit);
+    // NaN (a ray along a face) compares false: keep the shape, never skip it by mistake.
+    if near > far {
+        None
+    } else {
+        Some((near, far))
+    }
+}
+
 /// Side of a screen tile, pixels.
 const TILE: usize = 8;
 /// Cells of the light-space grid for shadow rays, per side.
@@ -235,6 +257,11 @@ const SHADOW_CELLS: usize = 32;
 /// ties going to the first listed, so the result does not depend on anything but the scene.
 struct Binned<'a> {
     colliders: Vec<&'a Collider>,
+    /// Each collider's world box, grown by [`BOX_MARGIN`], for shapes parry casts rays on in
+    /// closed form (balls, cuboids, capsules): a ray that misses the box misses the shape, so
+    /// the exact cast is skipped and the answer does not change, only its cost. `None` for the
+    /// others (cylinders), whose iterative casts can land a millimetre or two outside it.
+    boxes: Vec<Option<[DVec3; 2]>>,
     tiles_x: usize,
     tiles: Vec<Vec<usize>>,
     /// Shadow grid: two axes across the light, the grid's extent along them, and the cells.
@@ -258,9 +285,16 @@ impl<'a> Binned<'a> {
         colliders.sort_by_key(|(h, _)| h.into_raw_parts());
         let colliders: Vec<&Collider> = colliders.into_iter().map(|(_, c)| c).collect();
         let mut boxes = Vec::with_capacity(colliders.len());
+        let mut world_boxes = Vec::with_capacity(colliders.len());
         for (index, collider) in colliders.iter().enumerate() {
             let aabb = collider.compute_aabb();
-            let corners = corners(aabb.mins.as_dvec3(), aabb.maxs.as_dvec3());
+            let (lo, hi) = (aabb.mins.as_dvec3(), aabb.maxs.as_dvec3());
+            let closed_form = matches!(
+                collider.shape().shape_type(),
+                ShapeType::Ball | ShapeType::Cuboid | ShapeType::Capsule
+            );
+            world_boxes.push(closed_form.then(|| [lo - BOX_MARGIN, hi + BOX_MARGIN]));
+            let corners = corners(lo, hi);
             boxes.push(corners);
             // Screen rectangle of the box; a box reaching behind the camera may be anywhere.
             let mut lo = [f64::INFINITY; 2];
@@ -358,6 +392,7 @@ impl<'a> Binned<'a> {
         }
         Self {
             colliders,
+            boxes: world_boxes,
             tiles_x,
             tiles,
             light_axes,
@@ -378,7 +413,23 @@ impl<'a> Binned<'a> {
         let list = self.tiles.get((y / TILE) * self.tiles_x + x / TILE)?;
         let mut best: Option<(&'a Collider, RayIntersection)> = None;
         let mut limit = max_toi;
+        let origin = DVec3::new(
+            ray.origin.x.into(),
+            ray.origin.y.into(),
+            ray.origin.z.into(),
+        );
+        let inv = DVec3::new(ray.dir.x.into(), ray.dir.y.into(), ray.dir.z.into()).recip();
         for &index in list {
+            if ray_box(
+                origin,
+                inv,
+                &self.boxes[index],
+                f64::from(limit) + BOX_MARGIN,
+            )
+            .is_none()
+            {
+                continue;
+            }
             let c = self.colliders[index];
             if let Some(hit) = c
                 .shape()
@@ -407,8 +458,12 @@ impl<'a> Binned<'a> {
         } else {
             point.dot(light)
         };
+        let inv = light.recip();
         self.cells[cy * SHADOW_CELLS + cx].iter().any(|&index| {
             if self.light_reach[index] <= along {
+                return false;
+            }
+            if ray_box(point, inv, &self.boxes[index], f64::from(max_toi)).is_none() {
                 return false;
             }
             let c = self.colliders[index];
@@ -427,4 +482,70 @@ fn corners(lo: DVec3, hi: DVec3) -> [DVec3; 8] {
             if i & 4 == 0 { lo.z } else { hi.z },
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::to_vector;
+    use crate::math::Pose;
+    use glam::DQuat;
+    use proptest::prelude::*;
+    use rapier3d::prelude::ColliderBuilder;
+
+    proptest! {
+        /// The box test before an exact cast never skips a shape the cast would hit.
+        #[test]
+        fn the_box_test_never_skips_a_hit(
+            kind in 0usize..3,
+            size in 0.005f32..0.2,
+            at in prop::array::uniform3(-0.3f64..0.3),
+            turn in prop::array::uniform3(-3.2f32..3.2),
+            from in prop::array::uniform3(-1.0f64..1.0),
+            towards in prop::array::uniform3(-0.05f64..0.05),
+        ) {
+            let builder = match kind {
+                0 => ColliderBuilder::ball(size),
+                1 => ColliderBuilder::cuboid(size, 0.5 * size, 2.0 * size),
+                _ => ColliderBuilder::capsule_z(size, 0.5 * size),
+            };
+            let collider = builder
+                .position(
+                    Pose::new(
+                        DVec3::from_array(at),
+                        DQuat::from_euler(
+                            glam::EulerRot::XYZ,
+                            turn[0].into(),
+                            turn[1].into(),
+                            turn[2].into(),
+                        ),
+                    )
+                    .to_rapier(),
+                )
+                .build();
+            let aabb = collider.compute_aabb();
+            let b = Some([
+                aabb.mins.as_dvec3() - BOX_MARGIN,
+                aabb.maxs.as_dvec3() + BOX_MARGIN,
+            ]);
+            let origin = DVec3::from_array(from) * 2.0;
+            // Aim near the shape's centre, so that about half the rays hit it.
+            let dir = (DVec3::from_array(at) + DVec3::from_array(towards) * (size as f64 * 40.0)
+                - origin)
+                .normalize();
+            let ray = Ray::new(to_vector(origin), to_vector(dir));
+            let o = DVec3::new(ray.origin.x.into(), ray.origin.y.into(), ray.origin.z.into());
+            let inv = DVec3::new(ray.dir.x.into(), ray.dir.y.into(), ray.dir.z.into()).recip();
+            if let Some(hit) = collider
+                .shape()
+                .cast_ray_and_get_normal(collider.position(), &ray, 10.0, true)
+            {
+                let span = ray_box(o, inv, &b, 10.0);
+                prop_assert!(span.is_some(), "hit at {} skipped", hit.time_of_impact);
+                let (near, far) = span.unwrap_or_default();
+                let t = f64::from(hit.time_of_impact);
+                prop_assert!(near <= t && t <= far, "hit at {t} outside [{near}, {far}]");
+            }
+        }
+    }
 }
