@@ -1,6 +1,8 @@
 //! A deterministic CPU renderer: one ray per pixel cast against rapier's colliders (parry's exact
-//! ray casts, culled by screen tiles), flat colours with Lambert shading and optional hard
-//! shadows, with depth and segmentation images alongside.
+//! ray casts, culled by screen tiles and by each collider's box), flat colours with Lambert
+//! shading and optional hard shadows, with depth and segmentation images alongside. Rows are
+//! rendered on rayon's global pool (`RAYON_NUM_THREADS` sets its size); the bytes do not depend
+//! on it.
 //!
 //! No GPU, no meshes, no textures: what is seen is exactly what collides (plus marker shapes), in
 //! the colour the scene gave it. The same world and camera give the same bytes.
@@ -9,6 +11,7 @@ use glam::DVec3;
 use image::{GrayImage, Luma, Rgb as RgbPixel, RgbImage};
 use llarva_trace::{Camera, Pixel};
 use rapier3d::prelude::{Collider, ColliderHandle, Ray, RayIntersection, ShapeType};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::math::to_vector;
@@ -177,44 +180,50 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
     let eye = DVec3::from_array(camera.eye());
     let max_toi = settings.max_depth_m as f32;
     let scene = Binned::new(world, camera, light, settings.shadows);
-    for y in 0..height {
-        for x in 0..width {
-            let i = y * width + x;
-            let r = camera.ray(Pixel::new(x as f64 + 0.5, y as f64 + 0.5));
-            let dir = DVec3::from_array(r.direction);
-            let ray = Ray::new(to_vector(eye), to_vector(dir));
-            let Some((collider, hit)) = scene.first_hit(x, y, &ray, max_toi) else {
-                rgb[3 * i..3 * i + 3].copy_from_slice(&settings.background);
-                continue;
-            };
-            let (colour, segment) = world
-                .colours
-                .get(collider.user_data as usize)
-                .copied()
-                .unwrap_or(([255, 0, 255], SEGMENT_BACKGROUND));
-            let toi = f64::from(hit.time_of_impact);
-            let mut normal = hit.normal.as_dvec3();
-            if normal.dot(dir) > 0.0 {
-                normal = -normal;
-            }
-            let mut diffuse = normal.dot(light).max(0.0);
-            if settings.shadows && diffuse > 0.0 {
-                let point = eye + dir * toi + normal * 1e-3;
-                if scene.occluded(point, light, max_toi) {
-                    diffuse *= 0.25;
-                }
-            }
-            // A little light from the camera keeps faces turned from the sun readable.
-            let fill = 0.15 * (-normal.dot(dir)).max(0.0);
-            let shade =
-                (settings.ambient + (1.0 - settings.ambient) * diffuse * 0.85 + fill).min(1.0);
-            for (out, ch) in rgb[3 * i..3 * i + 3].iter_mut().zip(colour) {
-                *out = (f64::from(ch) * shade).round().clamp(0.0, 255.0) as u8;
-            }
-            depth_m[i] = (toi * dir.dot(forward)) as f32;
-            segmentation[i] = segment;
+    let pixel = |x: usize, y: usize| -> ([u8; 3], f32, u16) {
+        let r = camera.ray(Pixel::new(x as f64 + 0.5, y as f64 + 0.5));
+        let dir = DVec3::from_array(r.direction);
+        let ray = Ray::new(to_vector(eye), to_vector(dir));
+        let Some((collider, hit)) = scene.first_hit(x, y, &ray, max_toi) else {
+            return (settings.background, f32::INFINITY, SEGMENT_BACKGROUND);
+        };
+        let (colour, segment) = world
+            .colours
+            .get(collider.user_data as usize)
+            .copied()
+            .unwrap_or(([255, 0, 255], SEGMENT_BACKGROUND));
+        let toi = f64::from(hit.time_of_impact);
+        let mut normal = hit.normal.as_dvec3();
+        if normal.dot(dir) > 0.0 {
+            normal = -normal;
         }
-    }
+        let mut diffuse = normal.dot(light).max(0.0);
+        if settings.shadows && diffuse > 0.0 {
+            let point = eye + dir * toi + normal * 1e-3;
+            if scene.occluded(point, light, max_toi) {
+                diffuse *= 0.25;
+            }
+        }
+        // A little light from the camera keeps faces turned from the sun readable.
+        let fill = 0.15 * (-normal.dot(dir)).max(0.0);
+        let shade = (settings.ambient + (1.0 - settings.ambient) * diffuse * 0.85 + fill).min(1.0);
+        let rgb = colour.map(|ch| (f64::from(ch) * shade).round().clamp(0.0, 255.0) as u8);
+        (rgb, (toi * dir.dot(forward)) as f32, segment)
+    };
+    // Rows on rayon's pool: every pixel is computed on its own, so the bytes are the same on
+    // any number of threads.
+    rgb.par_chunks_mut(3 * width)
+        .zip(depth_m.par_chunks_mut(width))
+        .zip(segmentation.par_chunks_mut(width))
+        .enumerate()
+        .for_each(|(y, ((rgb_row, depth_row), segment_row))| {
+            for x in 0..width {
+                let (c, d, s) = pixel(x, y);
+                rgb_row[3 * x..3 * x + 3].copy_from_slice(&c);
+                depth_row[x] = d;
+                segment_row[x] = s;
+            }
+        });
     let rgb = RgbImage::from_raw(k.width, k.height, rgb).unwrap_or_default();
     Frame {
         rgb,
