@@ -502,6 +502,34 @@ mod tests {
     use proptest::prelude::*;
     use rapier3d::prelude::ColliderBuilder;
 
+    #[test]
+    fn the_frame_does_not_depend_on_the_thread_count() -> Result<(), Box<dyn std::error::Error>> {
+        let mut world = World::builder().build()?;
+        crate::Scene::build(crate::Task::PushButtons, &mut world, 3)?;
+        let camera = crate::CameraSpec::front().camera()?;
+        let settings = RenderSettings {
+            shadows: true,
+            ..RenderSettings::default()
+        };
+        let on = |threads: usize| -> Result<Frame, Box<dyn std::error::Error>> {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
+            Ok(pool.install(|| render(&world, &camera, &settings)))
+        };
+        let one = on(1)?;
+        assert_eq!(one, on(3)?);
+        // Something was drawn: the buttons' cylinders and the arm's capsules among others.
+        assert!(
+            one.segmentation
+                .iter()
+                .filter(|s| **s != SEGMENT_BACKGROUND)
+                .count()
+                > 1000
+        );
+        Ok(())
+    }
+
     proptest! {
         /// The box test before an exact cast never skips a shape the cast would hit.
         #[test]
