@@ -400,6 +400,15 @@ pub struct Config {
     /// prediction alone does not teach it (docs/training.md).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub pointing_weight: f64,
+    /// Which encoder states feed the projector, as llava-hf names it: `"default"` (the patches,
+    /// CLS dropped: LLaVA's `mm_vision_select_feature` "patch") is the only one implemented;
+    /// `"full"` is refused, never ignored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vision_feature_select_strategy: Option<String>,
+    /// Whether the projector's linears have biases (transformers 5.x writes it); only `true`,
+    /// LLaVA's, is implemented.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub multimodal_projector_bias: Option<bool>,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -459,6 +468,8 @@ impl Config {
             },
             default_action_dim: 8,
             pointing_weight: 0.0,
+            vision_feature_select_strategy: None,
+            multimodal_projector_bias: None,
         }
     }
 
@@ -504,6 +515,8 @@ impl Config {
             answer_format: llarva_prompt::Format::default(),
             default_action_dim: 8,
             pointing_weight: 0.0,
+            vision_feature_select_strategy: None,
+            multimodal_projector_bias: None,
         }
     }
 
@@ -546,6 +559,20 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         self.text_config.validate()?;
         self.vision_config.validate()?;
+        if let Some(s) = self
+            .vision_feature_select_strategy
+            .as_deref()
+            .filter(|s| *s != "default")
+        {
+            return Err(ModelError::Config(format!(
+                "vision_feature_select_strategy {s:?} is not implemented: only \"default\" (the patch states, CLS dropped) is"
+            )));
+        }
+        if self.multimodal_projector_bias == Some(false) {
+            return Err(ModelError::Config(
+                "multimodal_projector_bias false is not implemented: the projector's linears have biases".into(),
+            ));
+        }
         if !(self.pointing_weight.is_finite() && self.pointing_weight >= 0.0) {
             return Err(ModelError::Config(format!(
                 "pointing_weight {} must be a number >= 0",
@@ -621,10 +648,31 @@ mod tests {
             (r#"{"hidden_act": "gelu"}"#, "hidden_act \"gelu\""),
             (r#"{"attention_bias": true}"#, "attention_bias"),
             (r#"{"rope_theta": 0.0}"#, "RoPE base 0"),
+            (r#"{"mlp_bias": true}"#, "mlp_bias"),
         ] {
             let err = text(json).validate().expect_err(json).to_string();
             assert!(err.contains(names), "{json}: {err}");
         }
+        // The whole config: the projector's input and biases.
+        for (json, names) in [
+            (
+                r#"{"text_config": {}, "vision_config": {}, "vision_feature_select_strategy": "full"}"#,
+                "vision_feature_select_strategy \"full\"",
+            ),
+            (
+                r#"{"text_config": {}, "vision_config": {}, "multimodal_projector_bias": false}"#,
+                "multimodal_projector_bias false",
+            ),
+        ] {
+            let c: Config = serde_json::from_str(json).unwrap_or_else(|e| panic!("{json}: {e}"));
+            let err = c.validate().expect_err(json).to_string();
+            assert!(err.contains(names), "{json}: {err}");
+        }
+        let fine: Config = serde_json::from_str(
+            r#"{"text_config": {}, "vision_config": {}, "vision_feature_select_strategy": "default", "multimodal_projector_bias": true}"#,
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        fine.validate().unwrap_or_else(|e| panic!("{e}"));
         // What plain Llama configs say is accepted.
         for json in [
             r#"{"rope_scaling": null, "hidden_act": "silu", "head_dim": 128}"#,
