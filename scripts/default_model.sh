@@ -6,7 +6,7 @@
 #
 #   scripts/default_model.sh              # the full run (hours on 2 cores)
 #   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
-#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 90 min)
+#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 70 min)
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
@@ -69,7 +69,7 @@ case "$SCALE" in
     # 35 samples/s: 700 steps of 32 in about 11 minutes.
     BC_BATCH=32; BC_LIMIT=(--max-steps 700 --trace-points 8)
     # The keyframe model: about 7 minutes of data on 2 threads, then about 0.7 s a step.
-    KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-2500}" --steps "${KF_STEPS:-6000}"
+    KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-3000}" --steps "${KF_STEPS:-5000}"
         --batch-size "${KF_BATCH:-16}" --checkpoint-every 250)
     ;;
   smoke)

@@ -224,8 +224,8 @@ impl Default for KeyframeTraining {
         KeyframeTraining {
             tasks: Task::ALL.to_vec(),
             robot: RobotKind::Franka,
-            keyframes_per_task: 2000,
-            steps: 6000,
+            keyframes_per_task: 3000,
+            steps: 5000,
             batch_size: 16,
             lr: 2e-3,
             seed: 0,

@@ -27,10 +27,10 @@ pub struct TrainKeyframesArgs {
     #[arg(long, default_value = "franka")]
     robot: String,
     /// Training keyframes per task (expert scenes from seed 0 until there are this many).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 3000)]
     keyframes_per_task: usize,
     /// Optimizer steps.
-    #[arg(long, default_value_t = 6000)]
+    #[arg(long, default_value_t = 5000)]
     steps: usize,
     /// Examples per step (a task drawn uniformly, then one of its keyframes).
     #[arg(long, default_value_t = 16)]
