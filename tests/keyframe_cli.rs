@@ -39,13 +39,20 @@ fn a_keyframe_model_trains_resumes_and_runs_in_eval_probe_and_predict() {
     let run = train(&out, "2", &[]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     assert!(out.join("checkpoints/last/optimizer.safetensors").is_file());
+    assert!(out.join("loss_curve.png").is_file());
     // More steps with the same settings are refused without --resume's match: a run of 4
     // steps is other settings, so it is a clear error to resume it from the 2-step run.
     let run = train(&out, "4", &["--resume"]);
     assert_clear_error(&run, "other settings");
-    // The same settings resume (and the model is written again).
+    // The same settings resume (and the model is written again), without making the data
+    // again: the run had finished.
     let run = train(&out, "2", &["--resume"]);
     assert!(run.status.success(), "{}", text(&run.stderr));
+    assert!(
+        !text(&run.stderr).contains("keyframes from"),
+        "{}",
+        text(&run.stderr)
+    );
     let log = std::fs::read_to_string(out.join("keyframe_log.jsonl")).unwrap();
     assert_eq!(
         log.lines().count(),

@@ -255,7 +255,8 @@ impl KeyframeTraining {
 
     /// Runs the training into `out`: the data, then the steps (from the checkpoint in `out`
     /// when `resume` is set and there is one), checkpoints every `checkpoint_every` steps, and
-    /// the final model in `out` itself (with [`TRAINING_FILE`] and the prompt spec).
+    /// the final model in `out` itself (with [`TRAINING_FILE`] and the prompt spec). Resuming
+    /// a finished run makes no data and trains nothing; it returns the model.
     ///
     /// # Errors
     /// When the data cannot be made, the checkpoint cannot be read or written, or a resumed
@@ -294,6 +295,17 @@ impl KeyframeTraining {
                     "--resume: {} was trained with other settings ({before:?}); use the same ones or another --out",
                     out.display()
                 );
+            }
+        }
+        // A finished run resumed: its model and prompt spec are in `out` already, and making
+        // the data again would change nothing.
+        if let Some((net, trainer)) = &resumed {
+            if trainer.steps() >= self.steps
+                && KeyframeNet::is_saved_in(out)
+                && out.join(llarva_model::PROMPT_SPEC_FILE).is_file()
+            {
+                net.save(out)?;
+                return Ok(KeyframeNet::load(out, false, &device)?);
             }
         }
         llarva_model::internals::write_atomic(
