@@ -274,3 +274,36 @@ fn keyframe_demos_write_one_record_per_keyframe_and_the_probe_measures_a_policy(
     assert!(!per_tick.status.success());
     assert!(text(&per_tick.stderr).contains("--control keyframe"));
 }
+
+#[test]
+fn bench_sim_reports_the_simulator_and_names_a_failing_peer() {
+    let run = llarva(&["bench", "--sim", "--quick", "--json"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["physics"].as_array().unwrap().len(), 8, "{report}");
+    for field in [
+        "physics_steps_per_s_median",
+        "render_shadows_per_s",
+        "render_no_shadows_per_s",
+        "control_with_render_per_s",
+        "control_physics_only_per_s",
+    ] {
+        assert!(report[field].as_f64().unwrap() > 0.0, "{field}: {report}");
+    }
+    assert!(report["mujoco"].is_null());
+    // The table says how to get the MuJoCo ratio.
+    assert!(
+        text(&run.stderr).contains("--mujoco"),
+        "{}",
+        text(&run.stderr)
+    );
+
+    // A peer script that prints no rate is a clear error naming it.
+    let dir = tempfile::tempdir().unwrap();
+    let script = dir.path().join("peer.py");
+    std::fs::write(&script, "print('hello')\n").unwrap();
+    let run = llarva(&["bench", "--sim", "--quick", "--mujoco", path(&script)]);
+    assert!(!run.status.success());
+    let err = text(&run.stderr);
+    assert!(err.contains("peer.py") && err.contains("steps/s"), "{err}");
+}

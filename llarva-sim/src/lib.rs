@@ -50,6 +50,7 @@
 //! capsules, balls and cylinders. The Sawyer carries the Franka's gripper.
 #![warn(missing_docs)]
 
+pub mod bench;
 mod control;
 mod env;
 mod error;

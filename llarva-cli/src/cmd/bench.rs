@@ -1,6 +1,8 @@
 //! `llarva bench`: measures this machine on the default model and prints a table, or a JSON
 //! report with `--json`. The measurements are llarva-model's `bench` module, built with this
-//! crate's `bench` feature; without it the command says how to build it.
+//! crate's `bench` feature; without it the command says how to build it. `llarva bench --sim`
+//! measures the simulator instead (`llarva_sim::bench`), in any build, with MuJoCo beside it
+//! when `--mujoco SCRIPT` names the peer.
 use std::path::PathBuf;
 
 use clap::Args;
@@ -21,6 +23,139 @@ pub struct BenchArgs {
     /// Sequences per training step.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// Measure the simulator instead of the model (needs no feature): physics steps/s per task
+    /// scene, renders/s with and without shadows, control steps/s with and without rendering.
+    #[arg(long)]
+    pub sim: bool,
+    /// With --sim: a Python script that prints MuJoCo's physics rate on a comparable scene as
+    /// "N physics steps/s" (the project's peer is `../shared/bench/mujoco_panda_speed.py`,
+    /// after `pip install mujoco`); it is run in the same session and the ratio printed.
+    #[arg(long, value_name = "SCRIPT", requires = "sim")]
+    pub mujoco: Option<PathBuf>,
+    /// The Python that runs --mujoco's script (a virtual environment's, say).
+    #[arg(
+        long,
+        value_name = "PYTHON",
+        default_value = "python3",
+        requires = "mujoco"
+    )]
+    pub python: PathBuf,
+}
+
+/// MuJoCo's figure, run beside the simulator's.
+#[derive(Debug, serde::Serialize)]
+struct MujocoFigure {
+    script: PathBuf,
+    /// What the script printed.
+    line: String,
+    steps_per_s: f64,
+    /// The simulator's median physics rate over its task scenes, as a share of MuJoCo's.
+    ratio: f64,
+}
+
+/// The report of `llarva bench --sim`.
+#[derive(Debug, serde::Serialize)]
+struct SimReport {
+    #[serde(flatten)]
+    sim: llarva_sim::bench::BenchReport,
+    mujoco: Option<MujocoFigure>,
+}
+
+/// Runs `python script` and reads "N physics steps/s" from what it prints.
+fn mujoco_rate(
+    python: &std::path::Path,
+    script: &std::path::Path,
+) -> anyhow::Result<(String, f64)> {
+    use anyhow::Context;
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .output()
+        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    if !out.status.success() {
+        anyhow::bail!(
+            "{} {} failed ({}): {}{}; MuJoCo needs `pip install mujoco`",
+            python.display(),
+            script.display(),
+            out.status,
+            text.trim(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    let line = text
+        .lines()
+        .find(|l| l.contains("steps/s"))
+        .with_context(|| format!("{} printed no \"steps/s\" line: {text}", script.display()))?;
+    let words: Vec<&str> = line.split_whitespace().collect();
+    let rate = words
+        .windows(3)
+        .find(|w| w[1] == "physics" && w[2] == "steps/s")
+        .and_then(|w| w[0].parse::<f64>().ok())
+        .with_context(|| format!("{}: no \"N physics steps/s\" in {line:?}", script.display()))?;
+    Ok((line.trim().to_string(), rate))
+}
+
+/// `llarva bench --sim`.
+fn run_sim(args: &BenchArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let settings = if args.quick {
+        llarva_sim::bench::BenchSettings::quick()
+    } else {
+        llarva_sim::bench::BenchSettings::default()
+    };
+    let started = std::time::Instant::now();
+    let sim = llarva_sim::bench::run_bench(&settings, |what| {
+        eprintln!("[{:>5.1} s] {what}", started.elapsed().as_secs_f64());
+    })
+    .context("the simulator benchmark failed")?;
+    let mujoco = match &args.mujoco {
+        Some(script) => {
+            eprintln!(
+                "[{:>5.1} s] MuJoCo: {} {}",
+                started.elapsed().as_secs_f64(),
+                args.python.display(),
+                script.display()
+            );
+            let (line, steps_per_s) = mujoco_rate(&args.python, script)?;
+            Some(MujocoFigure {
+                script: script.clone(),
+                line,
+                steps_per_s,
+                ratio: sim.physics_steps_per_s_median / steps_per_s,
+            })
+        }
+        None => None,
+    };
+    let mut table = sim.table();
+    match &mujoco {
+        Some(m) => table.push_str(&format!(
+            "MuJoCo, same session: {:.0} physics steps/s ({}); llarva-sim's median is {:.2}x it\n",
+            m.steps_per_s, m.line, m.ratio
+        )),
+        None => table.push_str(
+            "for the ratio to MuJoCo in the same run: pip install mujoco, then add --mujoco ../shared/bench/mujoco_panda_speed.py\n",
+        ),
+    }
+    let report = SimReport { sim, mujoco };
+    write_report(args, &table, &serde_json::to_string_pretty(&report)?)
+}
+
+/// Prints the table, and the JSON where `--json` asks.
+fn write_report(args: &BenchArgs, table: &str, json: &str) -> anyhow::Result<()> {
+    use anyhow::Context;
+    match args.json.as_deref() {
+        Some(path) if path.as_os_str() == "-" => {
+            eprint!("{table}");
+            println!("{json}");
+        }
+        Some(path) => {
+            llarva_model::internals::write_atomic(path, format!("{json}\n").as_bytes())
+                .with_context(|| format!("cannot write {}", path.display()))?;
+            print!("{table}");
+        }
+        None => print!("{table}"),
+    }
+    Ok(())
 }
 
 /// How to build the binary with `llarva bench`.
@@ -33,8 +168,13 @@ const BUILD_WITH_BENCH: &str = "cargo run --release -p llarva-cli --features ben
 /// # Errors
 /// Always.
 #[cfg(not(feature = "bench"))]
-pub fn run(_args: BenchArgs) -> anyhow::Result<()> {
-    anyhow::bail!("this llarva was built without the bench feature; run `{BUILD_WITH_BENCH}`")
+pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    if args.sim {
+        return run_sim(&args);
+    }
+    anyhow::bail!(
+        "this llarva was built without the bench feature; run `{BUILD_WITH_BENCH}` (or `llarva bench --sim` for the simulator)"
+    )
 }
 
 /// Runs the benchmark.
@@ -45,6 +185,10 @@ pub fn run(_args: BenchArgs) -> anyhow::Result<()> {
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use llarva_model::bench::{self, BenchConfig};
+
+    if args.sim {
+        return run_sim(&args);
+    }
 
     let config = BenchConfig {
         quick: args.quick,
@@ -57,19 +201,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         eprintln!("[{:>5.1} s] {what}", started.elapsed().as_secs_f64());
     })
     .context("the benchmark failed")?;
-    let table = report.table();
-    let json = serde_json::to_string_pretty(&report)?;
-    match args.json.as_deref() {
-        Some(path) if path.as_os_str() == "-" => {
-            eprint!("{table}");
-            println!("{json}");
-        }
-        Some(path) => {
-            std::fs::write(path, json + "\n")
-                .with_context(|| format!("cannot write {}", path.display()))?;
-            print!("{table}");
-        }
-        None => print!("{table}"),
-    }
-    Ok(())
+    write_report(
+        &args,
+        &report.table(),
+        &serde_json::to_string_pretty(&report)?,
+    )
 }
