@@ -65,6 +65,17 @@ pub struct KeyframeConfig {
     pub sigma_cells: f64,
     /// Weight of the depth error (per cm) against the heat map's cross-entropy.
     pub depth_weight: f64,
+    /// Standard deviation, map cells, of the Gaussian that weights the depth error around the
+    /// target; `None` uses [`KeyframeConfig::sigma_cells`] (models saved before it existed).
+    ///
+    /// The target depth is one number for the whole window, but with
+    /// [`KeyframeConfig::depth_residual`] each cell reaches it from its own observed depth:
+    /// cells on a small object need a small offset, cells beside it (where the table behind
+    /// shows) a large negative one. A wide window asks the network for offsets that jump
+    /// within a cell or two, and its smooth answer is too near at the object's centre, where
+    /// the readout is. A window about the readout's own size avoids that.
+    #[serde(default)]
+    pub depth_sigma_cells: Option<f64>,
     /// Weight of the yaw error (per radian).
     pub yaw_weight: f64,
     /// Weight of the hold and gripper logits' binary cross-entropy.
@@ -109,7 +120,8 @@ impl KeyframeConfig {
             depth_scale_m: 0.3,
             depth_far_m: 3.0,
             sigma_cells: 2.0,
-            depth_weight: 0.1,
+            depth_weight: 0.2,
+            depth_sigma_cells: Some(0.75),
             yaw_weight: 2.0,
             head_weight: 1.0,
             readout_radius: 2,
@@ -170,8 +182,15 @@ impl KeyframeConfig {
         if self.width == 0 || self.keyframes == 0 {
             return bad("width and keyframes must be at least 1".into());
         }
-        if !(self.depth_scale_m > 0.0 && self.depth_far_m > 0.0 && self.sigma_cells > 0.0) {
-            return bad("depth_scale_m, depth_far_m and sigma_cells must be positive".into());
+        if !(self.depth_scale_m > 0.0
+            && self.depth_far_m > 0.0
+            && self.sigma_cells > 0.0
+            && self.depth_sigma_cells.is_none_or(|s| s > 0.0))
+        {
+            return bad(
+                "depth_scale_m, depth_far_m, sigma_cells and depth_sigma_cells must be positive"
+                    .into(),
+            );
         }
         if self.depth_residual && !self.depth_input {
             return bad("depth_residual needs depth_input".into());
@@ -758,13 +777,14 @@ impl KeyframeNet {
             .to_vec1()?)
     }
 
-    /// The Gaussian heat-map target (sums to 1) at an image pixel, clamped into the map.
-    fn gaussian(&self, pixel: [f64; 2]) -> Vec<f32> {
+    /// A Gaussian over the map (sums to 1) at an image pixel, clamped into the map, with
+    /// standard deviation `sigma` cells.
+    fn gaussian(&self, pixel: [f64; 2], sigma: f64) -> Vec<f32> {
         let map = self.config.map_size;
         let scale = map as f64 / self.config.image_size as f64;
         let cx = (pixel[0] * scale).clamp(0.0, map as f64);
         let cy = (pixel[1] * scale).clamp(0.0, map as f64);
-        let s2 = 2.0 * self.config.sigma_cells.powi(2);
+        let s2 = 2.0 * sigma.powi(2);
         let mut w: Vec<f64> = (0..map * map)
             .map(|i| {
                 let dx = (i % map) as f64 + 0.5 - cx;
@@ -790,11 +810,17 @@ impl KeyframeNet {
         let out = self.forward(&self.inputs(&queries)?)?;
         let n = batch.len();
         let map = self.config.map_size;
+        let c = &self.config;
+        let depth_sigma = c.depth_sigma_cells.filter(|&s| s != c.sigma_cells);
         let mut weights = Vec::with_capacity(n * map * map);
+        let mut depth_weights = Vec::with_capacity(depth_sigma.map_or(0, |_| n * map * map));
         let (mut z, mut yaw, mut yaw_sin, mut flags) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for e in batch {
-            weights.extend(self.gaussian(e.target.pixel));
+            weights.extend(self.gaussian(e.target.pixel, c.sigma_cells));
+            if let Some(sigma) = depth_sigma {
+                depth_weights.extend(self.gaussian(e.target.pixel, sigma));
+            }
             z.push(e.target.depth_m as f32);
             if self.config.yaw_vector {
                 yaw.push((2.0 * e.target.yaw).cos() as f32);
@@ -807,17 +833,23 @@ impl KeyframeNet {
         }
         let dev = &self.device;
         let weights = Tensor::from_vec(weights, (n, map * map), dev)?;
+        let depth_weights = match depth_sigma {
+            Some(_) => Tensor::from_vec(depth_weights, (n, map * map), dev)?,
+            None => weights.clone(),
+        };
         let z = Tensor::from_vec(z, (n, 1), dev)?;
         let yaw = Tensor::from_vec(yaw, (n, 1), dev)?;
         let flags = Tensor::from_vec(flags, (n, 2), dev)?;
         let logp = candle_nn::ops::log_softmax(&out.logits, D::Minus1)?;
         let ce = (logp * &weights)?.sum(1)?.mean(0)?.neg()?;
-        let at_target = |map: &Tensor, truth: &Tensor| -> candle_core::Result<Tensor> {
-            (map.broadcast_sub(truth)?.abs()? * &weights)?
-                .sum(1)?
-                .mean(0)
-        };
-        let dz_cm = (at_target(&out.depth, &z)? * 100.0)?;
+        let near_target =
+            |map: &Tensor, truth: &Tensor, weights: &Tensor| -> candle_core::Result<Tensor> {
+                (map.broadcast_sub(truth)?.abs()? * weights)?
+                    .sum(1)?
+                    .mean(0)
+            };
+        let at_target = |map: &Tensor, truth: &Tensor| near_target(map, truth, &weights);
+        let dz_cm = (near_target(&out.depth, &z, &depth_weights)? * 100.0)?;
         let mut dyaw = at_target(&out.yaw, &yaw)?;
         if let Some(sin) = &out.yaw_sin {
             // |Δcos 2ψ| + |Δsin 2ψ| is about 2.5 |Δψ| for small errors: halve it to read as
@@ -829,7 +861,6 @@ impl KeyframeNet {
         let l = &out.heads;
         let bce =
             ((l.relu()? - (l * &flags)?)? + (l.abs()?.neg()?.exp()? + 1.0)?.log()?)?.mean_all()?;
-        let c = &self.config;
         let total = (((&ce + (&dz_cm * c.depth_weight)?)? + (&dyaw * c.yaw_weight)?)?
             + (&bce * (2.0 * c.head_weight))?)?;
         let parts = [

@@ -164,9 +164,11 @@ fn a_configuration_saved_before_the_residual_depth_and_yaw_vector_reads_as_the_o
     let fields = old.as_object_mut().expect("an object");
     fields.remove("depth_residual");
     fields.remove("yaw_vector");
+    fields.remove("depth_sigma_cells");
     let read: KeyframeConfig =
         serde_json::from_value(old).map_err(|e| ModelError::Data(e.to_string()))?;
     assert!(!read.depth_residual && !read.yaw_vector);
+    assert_eq!(read.depth_sigma_cells, None);
     assert_eq!(read.maps(), 3);
     assert_eq!(config().maps(), 6);
     // Both layouts build and answer.
@@ -175,5 +177,38 @@ fn a_configuration_saved_before_the_residual_depth_and_yaw_vector_reads_as_the_o
         let r = net.predict(&example(4, 4, 0).query())?;
         assert!(r.depth_m.is_finite() && r.yaw.abs() <= std::f64::consts::PI);
     }
+    Ok(())
+}
+
+#[test]
+fn the_depth_error_is_weighted_by_its_own_window() -> Result<()> {
+    // The target pixel (7, 7) is the centre of map cell (3, 3).
+    let e = example(5, 5, 0);
+    let mut wide = config();
+    wide.depth_sigma_cells = None;
+    let mut sharp = wide.clone();
+    sharp.depth_sigma_cells = Some(0.05);
+    let (wide, sharp) = (
+        KeyframeNet::new(wide, 4, &Device::Cpu)?,
+        KeyframeNet::new(sharp, 4, &Device::Cpu)?,
+    );
+    let (_, w) = wide.loss_parts(std::slice::from_ref(&e))?;
+    let (_, s) = sharp.loss_parts(std::slice::from_ref(&e))?;
+    // The same weights: the heat map, yaw and heads are scored alike, the depth is not.
+    assert_eq!([w[0], w[2], w[3]], [s[0], s[2], s[3]]);
+    assert_ne!(w[1], s[1]);
+    // A window well inside one cell scores that cell's depth alone.
+    let out = sharp.forward(&sharp.inputs(&[e.query()])?)?;
+    let depth: Vec<f32> = out.depth.squeeze(0)?.to_vec1()?;
+    let at = f64::from(depth[3 * 16 + 3]);
+    let want = 100.0 * (at - 1.1).abs();
+    assert!((f64::from(s[1]) - want).abs() < 1e-3, "{} vs {want}", s[1]);
+    // A window that is not positive is refused by name.
+    let mut bad = config();
+    bad.depth_sigma_cells = Some(0.0);
+    let err = KeyframeNet::new(bad, 0, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("depth_sigma_cells"), "{err}");
     Ok(())
 }

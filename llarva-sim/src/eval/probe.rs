@@ -34,6 +34,10 @@ pub struct KeyframeError {
     /// camera depths), metres.
     #[serde(default)]
     pub depth_error_m: f64,
+    /// The policy's camera depth minus the expert's, metres: negative when the policy's
+    /// keyframe is nearer the camera (in front of or above its target), positive behind it.
+    #[serde(default)]
+    pub depth_signed_m: f64,
     /// The position error's part across the camera's optical axis, metres.
     #[serde(default)]
     pub lateral_error_m: f64,
@@ -65,6 +69,10 @@ pub struct ProbeSummary {
     /// Median of the error's part across the camera's axis, centimetres.
     #[serde(default)]
     pub lateral_cm_p50: f64,
+    /// Mean of the signed depth error ([`KeyframeError::depth_signed_m`]), centimetres: a
+    /// bias towards (negative) or away from the camera.
+    #[serde(default)]
+    pub depth_bias_cm: f64,
     /// Median rotation error, degrees.
     pub rotation_deg_p50: f64,
     /// 90th percentile of the rotation error, degrees.
@@ -101,22 +109,24 @@ impl ProbeReport {
             self.policy, self.robot, self.scenes, self.first_seed
         );
         text.push_str(&format!(
-            "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10} {:>10}\n",
+            "{:<15} {:>9} {:>17} {:>17} {:>10} {:>17} {:>10} {:>10}\n",
             "task",
             "keyframes",
             "position cm p50/90",
             "depth/across p50",
+            "depth bias",
             "rotation ° p50/90",
             "gripper %",
             "policy ms"
         ));
         for r in &self.summary {
             text.push_str(&format!(
-                "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10.1} {:>10.1}\n",
+                "{:<15} {:>9} {:>17} {:>17} {:>10.2} {:>17} {:>10.1} {:>10.1}\n",
                 r.task.name(),
                 r.keyframes,
                 format!("{:.2} / {:.2}", r.position_cm_p50, r.position_cm_p90),
                 format!("{:.2} / {:.2}", r.depth_cm_p50, r.lateral_cm_p50),
+                r.depth_bias_cm,
                 format!("{:.1} / {:.1}", r.rotation_deg_p50, r.rotation_deg_p90),
                 r.gripper_agree_pct,
                 r.policy_ms_p50
@@ -126,7 +136,7 @@ impl ProbeReport {
             let n = self.summary.len() as f64;
             let mean = |f: fn(&ProbeSummary) -> f64| self.summary.iter().map(f).sum::<f64>() / n;
             text.push_str(&format!(
-                "{:<15} {:>9} {:>17} {:>17} {:>17} {:>10.1}\n",
+                "{:<15} {:>9} {:>17} {:>17} {:>10.2} {:>17} {:>10.1}\n",
                 "mean",
                 self.summary.iter().map(|r| r.keyframes).sum::<usize>(),
                 format!(
@@ -139,6 +149,7 @@ impl ProbeReport {
                     mean(|r| r.depth_cm_p50),
                     mean(|r| r.lateral_cm_p50)
                 ),
+                mean(|r| r.depth_bias_cm),
                 format!(
                     "{:.1} / {:.1}",
                     mean(|r| r.rotation_deg_p50),
@@ -164,6 +175,8 @@ fn summarize_task(task: Task, scenes: usize, errors: &[&KeyframeError]) -> Probe
     let rotation = sorted(|e| e.rotation_error_rad.to_degrees());
     let time = sorted(|e| 1e3 * e.policy_time_s);
     let agree = errors.iter().filter(|e| e.gripper_agrees).count();
+    let bias =
+        errors.iter().map(|e| 100.0 * e.depth_signed_m).sum::<f64>() / errors.len().max(1) as f64;
     ProbeSummary {
         task,
         scenes,
@@ -172,6 +185,7 @@ fn summarize_task(task: Task, scenes: usize, errors: &[&KeyframeError]) -> Probe
         position_cm_p90: percentile(&position, 0.9),
         depth_cm_p50: percentile(&depth, 0.5),
         lateral_cm_p50: percentile(&lateral, 0.5),
+        depth_bias_cm: bias,
         rotation_deg_p50: percentile(&rotation, 0.5),
         rotation_deg_p90: percentile(&rotation, 0.9),
         gripper_agree_pct: 100.0 * agree as f64 / errors.len().max(1) as f64,
@@ -247,6 +261,7 @@ pub fn probe_keyframes(
                     keyframe,
                     position_error_m: (want.translation - got.translation).length(),
                     depth_error_m: (a[2] - b[2]).abs(),
+                    depth_signed_m: b[2] - a[2],
                     lateral_error_m: (a[0] - b[0]).hypot(a[1] - b[1]),
                     rotation_error_rad: gripper_angle(want.rotation, got.rotation),
                     gripper_agrees: truth.opens_gripper() == guess.opens_gripper(),
@@ -316,6 +331,7 @@ mod tests {
                 (whole - e.position_error_m).abs() < 1e-9 && e.depth_error_m > 0.0,
                 "{e:?}"
             );
+            assert_eq!(e.depth_signed_m.abs(), e.depth_error_m, "{e:?}");
         }
         // The questions are the expert's keyframes: 7 per destack scene, as it plays them.
         let destack = report.errors.iter().filter(|e| e.task == Task::Destack);
