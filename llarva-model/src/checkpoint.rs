@@ -213,6 +213,10 @@ pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String,
 }
 
 /// PEFT's `adapter_config.json`.
+///
+/// Every key that changes the arithmetic is read or refused: a key this crate does not
+/// implement (DoRA, rsLoRA, per-module ranks, LoRA biases, ...) is accepted only at its
+/// neutral value (`null`, `false`, `{}`, `[]`), otherwise [`AdapterConfig::check`] names it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AdapterConfig {
     /// Always `LORA`.
@@ -227,8 +231,9 @@ pub struct AdapterConfig {
     /// Dropout on the adapter's input.
     #[serde(default)]
     pub lora_dropout: f32,
-    /// Linear names that carry an adapter.
-    pub target_modules: Vec<String>,
+    /// The Linears that carry an adapter: a list of names or path suffixes, or a regular
+    /// expression on module paths.
+    pub target_modules: TargetModules,
     /// Modules trained fully and saved with the adapter (the projector).
     #[serde(default)]
     pub modules_to_save: Option<Vec<String>>,
@@ -238,32 +243,119 @@ pub struct AdapterConfig {
     /// The base model's folder or hub id.
     #[serde(default)]
     pub base_model_name_or_path: Option<String>,
+    /// Every other key PEFT writes, kept so that [`AdapterConfig::check`] can refuse what
+    /// changes the arithmetic.
+    #[serde(flatten)]
+    pub other: serde_json::Map<String, serde_json::Value>,
 }
 
+/// PEFT's `target_modules`: a list of module names (or path suffixes), or one regular
+/// expression that a module's whole path must match.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum TargetModules {
+    /// Module names or path suffixes (`q_proj`, `layers.0.self_attn.q_proj`).
+    List(Vec<String>),
+    /// A regular expression on module paths, as PEFT reads a string. This crate takes the
+    /// modules it selected from the weights the adapter holds.
+    Pattern(String),
+}
+
+/// Keys of `adapter_config.json` that do not change what the adapter computes at inference.
+const HARMLESS_ADAPTER_KEYS: [&str; 10] = [
+    "auto_mapping",
+    "revision",
+    "inference_mode",
+    "init_lora_weights",
+    "peft_version",
+    "megatron_core",
+    "qalora_group_size",
+    "loftq_config",
+    "ensure_weight_tying",
+    "runtime_config",
+];
+
 impl AdapterConfig {
-    /// The PEFT file for a LoRA config.
+    /// The PEFT file for a LoRA config. Modules chosen one by one
+    /// ([`LoraConfig::modules`]) are written as path suffixes from `layers.`, which PEFT
+    /// matches in every transformers layout.
     pub fn from_lora(lora: &LoraConfig) -> AdapterConfig {
+        let targets = match &lora.modules {
+            Some(modules) => modules
+                .iter()
+                .map(|m| {
+                    m.find("layers.")
+                        .map_or(m.as_str(), |at| &m[at..])
+                        .to_string()
+                })
+                .collect(),
+            None => lora.target_modules.clone(),
+        };
         AdapterConfig {
             peft_type: "LORA".into(),
             task_type: Some("CAUSAL_LM".into()),
             r: lora.r,
             lora_alpha: lora.lora_alpha,
             lora_dropout: lora.lora_dropout,
-            target_modules: lora.target_modules.clone(),
+            target_modules: TargetModules::List(targets),
             modules_to_save: Some(vec![PROJECTOR.into()]),
             bias: Some("none".into()),
             base_model_name_or_path: None,
+            other: serde_json::Map::new(),
         }
     }
 
-    /// The LoRA config it describes.
-    pub fn lora(&self) -> LoraConfig {
+    /// The LoRA config it describes; `modules` are the exact modules, for a pattern.
+    pub fn lora(&self, modules: Option<std::collections::BTreeSet<String>>) -> LoraConfig {
         LoraConfig {
             r: self.r,
             lora_alpha: self.lora_alpha,
             lora_dropout: self.lora_dropout,
-            target_modules: self.target_modules.clone(),
+            target_modules: match &self.target_modules {
+                TargetModules::List(list) => list.clone(),
+                TargetModules::Pattern(_) => Vec::new(),
+            },
+            modules,
         }
+    }
+
+    /// Refuses what this crate would compute differently from PEFT: another `peft_type`, a
+    /// `bias` other than `none`, and any key outside the ones it reads at a value other than
+    /// its neutral one (`use_dora: true`, a `rank_pattern`, `layers_to_transform`, ...).
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the key and its value.
+    pub fn check(&self) -> Result<()> {
+        if self.peft_type != "LORA" {
+            return Err(ModelError::Config(format!(
+                "peft_type {:?} is not LORA",
+                self.peft_type
+            )));
+        }
+        if self.bias.as_deref().is_some_and(|b| b != "none") {
+            return Err(ModelError::Config(format!(
+                "bias {:?}: only \"none\" is implemented",
+                self.bias
+            )));
+        }
+        if self.r == 0 {
+            return Err(ModelError::Config("LoRA rank r must be at least 1".into()));
+        }
+        for (key, value) in &self.other {
+            let neutral = match value {
+                serde_json::Value::Null | serde_json::Value::Bool(false) => true,
+                serde_json::Value::Object(map) => map.is_empty(),
+                serde_json::Value::Array(list) => list.is_empty(),
+                _ => false,
+            };
+            if !neutral && !HARMLESS_ADAPTER_KEYS.contains(&key.as_str()) {
+                return Err(ModelError::Config(format!(
+                    "{key} = {value} changes what the adapter computes, and llarva does not \
+                     implement it (only plain LoRA: {key} must be null, false or empty)"
+                )));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -359,7 +451,7 @@ impl Llarva {
             None
         };
         let adapter = if dir.join("adapter_config.json").exists() {
-            Some(read_adapter(dir, device)?)
+            Some(with_projector(read_adapter(dir, device)?, &tensors)?)
         } else {
             None
         };
@@ -379,11 +471,12 @@ impl Llarva {
     /// # Errors
     /// As [`Llarva::load`].
     pub fn with_adapter_from(&self, dir: impl AsRef<Path>) -> Result<Llarva> {
-        let adapter = read_adapter(dir.as_ref(), self.device())?;
+        let base = self.base_tensors()?;
+        let adapter = with_projector(read_adapter(dir.as_ref(), self.device())?, &base)?;
         let mut model = Llarva::from_parts(
             self.config().clone(),
             self.tokenizer().clone(),
-            ParamStore::from_tensors(self.base_tensors()?, false),
+            ParamStore::from_tensors(base, false),
             Some(adapter),
             self.stats().cloned(),
             self.device(),
@@ -393,7 +486,6 @@ impl Llarva {
     }
 }
 
-/// `model.safetensors`, or every `model-*.safetensors` shard, sorted.
 /// The weight names a llava-hf folder uses, from any layout transformers writes:
 ///
 /// - 4.x before 4.52: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
@@ -429,6 +521,7 @@ pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String
         .collect()
 }
 
+/// `model.safetensors`, or every `model-*.safetensors` shard, sorted.
 fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let single = dir.join("model.safetensors");
     if single.exists() {
@@ -464,27 +557,82 @@ fn read_adapter(dir: &Path, device: &Device) -> Result<Adapter> {
         path: config_path.clone(),
         source,
     })?;
-    if config.peft_type != "LORA" {
-        return Err(ModelError::Config(format!(
-            "{}: peft_type {:?} is not LORA",
-            config_path.display(),
-            config.peft_type
-        )));
-    }
+    let named = |e: ModelError| ModelError::Config(format!("{}: {e}", config_path.display()));
+    config.check().map_err(named)?;
     let path = dir.join("adapter_model.safetensors");
-    let tensors = read_safetensors(&path, device)?
-        .into_iter()
-        .map(|(k, v)| {
-            // PEFT may insert the adapter name: `.lora_A.default.weight`.
-            let k = k
-                .strip_prefix(PEFT_PREFIX)
-                .unwrap_or(&k)
-                .replace(".default.", ".");
-            (k, v)
-        })
-        .collect();
+    let tensors: BTreeMap<String, Tensor> = llava_hf_names(
+        read_safetensors(&path, device)?
+            .into_iter()
+            .map(|(k, v)| {
+                // PEFT may insert the adapter name: `.lora_A.default.weight`.
+                let k = k
+                    .strip_prefix(PEFT_PREFIX)
+                    .unwrap_or(&k)
+                    .replace(".default.", ".");
+                (k, v)
+            })
+            .collect(),
+    );
+    // The modules the file adapts, and whether the crate applies an adapter to each.
+    let mut modules = std::collections::BTreeSet::new();
+    for name in tensors.keys() {
+        if let Some(module) = name
+            .strip_suffix(".lora_A.weight")
+            .or_else(|| name.strip_suffix(".lora_B.weight"))
+        {
+            modules.insert(module.to_string());
+        } else if !name.starts_with(PROJECTOR) {
+            return Err(ModelError::Config(format!(
+                "{}: weight `{name}` is neither a LoRA matrix nor the projector; llarva would \
+                 ignore it",
+                path.display()
+            )));
+        }
+    }
+    let pattern = matches!(config.target_modules, TargetModules::Pattern(_));
+    let lora = config.lora(pattern.then(|| modules.clone()));
+    for module in &modules {
+        let decoder_linear = module.starts_with("language_model.model.layers.")
+            && LoraConfig::ALL_DECODER_LINEARS
+                .iter()
+                .any(|l| module.ends_with(&format!(".{l}")));
+        if !decoder_linear {
+            return Err(ModelError::Config(format!(
+                "{}: the adapter has LoRA weights for `{module}`; llarva adapts only the \
+                 decoder's Linears ({}), so it would ignore them",
+                path.display(),
+                LoraConfig::ALL_DECODER_LINEARS.join(", ")
+            )));
+        }
+        if !lora.targets_path(module) {
+            return Err(ModelError::Config(format!(
+                "{}: the adapter has LoRA weights for `{module}`, which target_modules in {} \
+                 does not name",
+                path.display(),
+                config_path.display()
+            )));
+        }
+    }
     Ok(Adapter {
-        config: config.lora(),
+        config: lora,
+        store: ParamStore::from_tensors(tensors, true),
+    })
+}
+
+/// `adapter` with the base's projector when its file holds none (PEFT adapters that train
+/// only the LoRA matrices).
+fn with_projector(adapter: Adapter, base: &BTreeMap<String, Tensor>) -> Result<Adapter> {
+    let mut tensors = adapter.store.tensors()?;
+    if tensors.keys().any(|k| k.starts_with(PROJECTOR)) {
+        return Ok(adapter);
+    }
+    tensors.extend(
+        base.iter()
+            .filter(|(k, _)| k.starts_with(PROJECTOR))
+            .map(|(k, v)| (k.clone(), v.clone())),
+    );
+    Ok(Adapter {
+        config: adapter.config,
         store: ParamStore::from_tensors(tensors, true),
     })
 }

@@ -78,7 +78,7 @@ mod tokenizer;
 mod train;
 mod vision;
 
-pub use checkpoint::{read_safetensors, AdapterConfig};
+pub use checkpoint::{read_safetensors, AdapterConfig, TargetModules};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
 pub use folder::{

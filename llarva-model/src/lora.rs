@@ -4,6 +4,7 @@
 //! adapter leaves the model unchanged. The base weight is whatever the base store holds (frozen
 //! plain tensors for LoRA training); `A` and `B` come from their own trainable store, under
 //! PEFT's names `<module path>.lora_A.weight` and `<module path>.lora_B.weight`.
+use std::collections::BTreeSet;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{Module, Tensor, D};
@@ -30,8 +31,15 @@ pub struct LoraConfig {
     /// Dropout on the adapter's input during training.
     #[serde(default)]
     pub lora_dropout: f32,
-    /// The Linear module names (last path component) that carry an adapter.
+    /// The Linear modules that carry an adapter, as PEFT matches a list: a module whose path
+    /// is an entry or ends with `.` and an entry (`q_proj`, or `layers.0.self_attn.q_proj`).
     pub target_modules: Vec<String>,
+    /// The exact modules that carry an adapter (paths as this crate names them:
+    /// `language_model.model.layers.0.self_attn.q_proj`), when an adapter named them by a
+    /// pattern (PEFT's regex `target_modules`): they are the modules its file has weights
+    /// for. `None`: [`LoraConfig::target_modules`] decides.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub modules: Option<BTreeSet<String>>,
 }
 
 impl LoraConfig {
@@ -61,12 +69,38 @@ impl LoraConfig {
                 .iter()
                 .map(|s| s.to_string())
                 .collect(),
+            modules: None,
         }
     }
 
-    /// Whether a Linear named `module` (its last path component) carries an adapter.
+    /// Whether a Linear named `module` (its last path component) is in
+    /// [`LoraConfig::target_modules`].
     pub fn targets(&self, module: &str) -> bool {
         self.target_modules.iter().any(|t| t == module)
+    }
+
+    /// Whether the Linear at `path` (this crate's module path) carries an adapter.
+    ///
+    /// ```
+    /// use llarva_model::LoraConfig;
+    /// let mut lora = LoraConfig::new(4, 8.0);
+    /// assert!(lora.targets_path("language_model.model.layers.1.self_attn.q_proj"));
+    /// lora.target_modules = vec!["layers.0.self_attn.q_proj".into()];
+    /// assert!(lora.targets_path("language_model.model.layers.0.self_attn.q_proj"));
+    /// assert!(!lora.targets_path("language_model.model.layers.1.self_attn.q_proj"));
+    /// // A module whose path only ends in the same letters is not targeted.
+    /// assert!(!lora.targets_path("language_model.model.xlayers.0.self_attn.q_proj"));
+    /// ```
+    pub fn targets_path(&self, path: &str) -> bool {
+        match &self.modules {
+            Some(modules) => modules.contains(path),
+            None => self.target_modules.iter().any(|t| {
+                path == t
+                    || path
+                        .strip_suffix(t.as_str())
+                        .is_some_and(|rest| rest.ends_with('.'))
+            }),
+        }
     }
 
     /// `lora_alpha / r`.

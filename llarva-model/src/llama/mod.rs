@@ -39,8 +39,8 @@ pub(crate) fn linear(
     mode: &Mode,
 ) -> Result<Linear> {
     let adapter = lora
-        .filter(|l| l.config.targets(name))
-        .map(|l| (l.config, l.vb.pp(name)));
+        .map(|l| (l.config, l.vb.pp(name)))
+        .filter(|(config, vb)| config.targets_path(&vb.prefix()));
     Linear::new(in_dim, out_dim, bias, vb.pp(name), adapter, mode.clone())
 }
 

@@ -1,0 +1,117 @@
+//! Folders that transformers and peft wrote (`tests/fixtures/hf/`, made by
+//! `scripts/hf_fixtures/run.sh`): each loads with [`Llarva::load`] and gives the logits that
+//! transformers gave on the same input, to 1e-4.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use llarva_model::{read_safetensors, Llarva};
+
+const TOLERANCE: f32 = 1e-4;
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/hf")
+        .join(name)
+}
+
+/// The crate's logits on a fixture's stored input, and transformers' logits.
+fn both(model: &Llarva, inputs: &Path) -> (Tensor, Tensor) {
+    let io = read_safetensors(&inputs.join("llarva_fixture.safetensors"), &Device::Cpu).unwrap();
+    let ids: Vec<u32> = io["input_ids"]
+        .to_vec1::<f32>()
+        .unwrap()
+        .into_iter()
+        .map(|v| v as u32)
+        .collect();
+    let ours = model.logits(&io["pixel_values"], &ids).unwrap();
+    (ours, io["logits"].clone())
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+fn assert_matches(name: &str, model: &Llarva, inputs: &Path) {
+    let (ours, theirs) = both(model, inputs);
+    let diff = max_diff(&ours, &theirs);
+    eprintln!("{name}: max abs diff {diff:.2e}");
+    let scale: f32 = theirs
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(
+        diff < TOLERANCE && scale > 0.1,
+        "{name}: logits differ from transformers' by {diff} (largest logit {scale})"
+    );
+}
+
+#[test]
+fn a_llava_hf_folder_from_transformers_4_gives_its_logits() {
+    let dir = fixture("llava_hf_4x");
+    let model = Llarva::load(&dir, &Device::Cpu).unwrap();
+    assert_matches("llava_hf_4x", &model, &dir);
+}
+
+#[test]
+fn a_llava_hf_folder_from_transformers_5_with_rope_theta_500000_gives_its_logits() {
+    let dir = fixture("llava_hf_5x_rope");
+    let model = Llarva::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(model.config().text_config.rope_base(), 500_000.0);
+    assert_matches("llava_hf_5x_rope", &model, &dir);
+}
+
+#[test]
+fn a_peft_adapter_with_a_regex_target_and_no_projector_gives_its_logits() {
+    let dir = fixture("peft_regex_targets");
+    let base = Llarva::load(dir.join("base"), &Device::Cpu).unwrap();
+    assert_matches("peft_regex_targets/base", &base, &dir.join("base"));
+    let adapted = base.with_adapter_from(dir.join("adapter")).unwrap();
+    let lora = &adapted.adapter().unwrap().config;
+    // The pattern picked q, v and down in both layers: six modules.
+    assert_eq!(lora.modules.as_ref().map(|m| m.len()), Some(6), "{lora:?}");
+    assert_matches("peft_regex_targets/adapter", &adapted, &dir.join("adapter"));
+    // The adapter changes the logits: the comparison above is not the base's.
+    let (with, _) = both(&adapted, &dir.join("adapter"));
+    let (without, _) = both(&base, &dir.join("adapter"));
+    assert!(max_diff(&with, &without) > 1e-2);
+}
+
+#[test]
+fn adapter_settings_that_change_the_arithmetic_are_refused_by_name() {
+    let src = fixture("peft_regex_targets");
+    let base = Llarva::load(src.join("base"), &Device::Cpu).unwrap();
+    for (key, value) in [
+        ("use_dora", serde_json::json!(true)),
+        ("rank_pattern", serde_json::json!({"q_proj": 8})),
+        ("layers_to_transform", serde_json::json!([0])),
+        ("bias", serde_json::json!("all")),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        for file in ["adapter_config.json", "adapter_model.safetensors"] {
+            std::fs::copy(src.join("adapter").join(file), dir.path().join(file)).unwrap();
+        }
+        let path = dir.path().join("adapter_config.json");
+        let mut config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        config[key] = value;
+        std::fs::write(&path, config.to_string()).unwrap();
+        let err = base.with_adapter_from(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains(key) && err.contains("adapter_config.json"),
+            "{key}: {err}"
+        );
+    }
+}

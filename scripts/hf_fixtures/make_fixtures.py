@@ -1,0 +1,206 @@
+#!/usr/bin/env python3
+"""Writes the tiny Hugging Face fixtures of llarva-model/tests/fixtures/hf/ and the logits that
+transformers gives on them, so that the crate's tests compare against folders transformers and
+peft wrote themselves, without Python.
+
+Each fixture is a folder with:
+  - what transformers (and peft) saved: config.json, model.safetensors, adapter files;
+  - tokenizer.json: a 64-word WordLevel tokenizer (the crate needs one to load a folder);
+  - llarva_fixture.safetensors: the inputs (`pixel_values` 3 x 30 x 30, `input_ids` with one
+    image token) and `logits`, transformers' output on them (positions x vocab, the image token
+    expanded to the 25 image features as transformers does);
+  - llarva_fixture.json: the versions that wrote it and what it covers.
+
+Run it with the transformers version a fixture needs on PYTHONPATH (scripts/hf_fixtures/run.sh
+installs both and runs every fixture). Weights are random (seeded) and small: each fixture is
+well under 1 MB.
+
+  python make_fixtures.py OUT_DIR FIXTURE
+"""
+import json
+import os
+import sys
+
+import torch
+import transformers
+from safetensors.torch import save_file
+from tokenizers import Tokenizer, models, pre_tokenizers
+
+VOCAB = 64
+IMAGE_TOKEN = 4
+IMAGE = 30
+PATCH = 6
+FEATURES = (IMAGE // PATCH) ** 2
+
+
+def tokenizer(path):
+    words = ["<pad>", "<s>", "</s>", "<unk>", "<image>"] + [f"w{i}" for i in range(VOCAB - 5)]
+    tok = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tok.save(path)
+
+
+def llava_config(rope_theta):
+    from transformers import CLIPVisionConfig, LlamaConfig, LlavaConfig
+
+    vision = CLIPVisionConfig(
+        hidden_size=32,
+        intermediate_size=48,
+        num_hidden_layers=3,
+        num_attention_heads=4,
+        image_size=IMAGE,
+        patch_size=PATCH,
+        projection_dim=16,
+        hidden_act="quick_gelu",
+    )
+    text = LlamaConfig(
+        vocab_size=VOCAB,
+        hidden_size=32,
+        intermediate_size=56,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        max_position_embeddings=128,
+        rms_norm_eps=1e-5,
+        rope_theta=rope_theta,
+        tie_word_embeddings=False,
+        bos_token_id=1,
+        eos_token_id=2,
+        pad_token_id=0,
+    )
+    return LlavaConfig(
+        vision_config=vision,
+        text_config=text,
+        image_token_index=IMAGE_TOKEN,
+        projector_hidden_act="gelu",
+        vision_feature_layer=-2,
+        vision_feature_select_strategy="default",
+    )
+
+
+def perturbed(model, seed):
+    """Every weight redrawn at a scale where each one matters to the logits."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("norm.weight") or "layernorm" in name or "layrnorm" in name:
+                if name.endswith("weight"):
+                    p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
+                    continue
+            p.copy_(0.15 * torch.randn(p.shape, generator=g))
+    return model.eval()
+
+
+def inputs(seed):
+    g = torch.Generator().manual_seed(seed + 1)
+    pixels = torch.randn((1, 3, IMAGE, IMAGE), generator=g)
+    text = [1, IMAGE_TOKEN] + torch.randint(5, VOCAB, (10,), generator=g).tolist()
+    return pixels, text
+
+
+def expanded(ids):
+    out = []
+    for i in ids:
+        out.extend([i] * FEATURES if i == IMAGE_TOKEN else [i])
+    return out
+
+
+def logits_of(model, pixels, ids):
+    with torch.no_grad():
+        out = model(input_ids=torch.tensor([expanded(ids)]), pixel_values=pixels)
+    return out.logits[0].float()
+
+
+def write_inputs(out, pixels, ids, logits, covers, extra=None):
+    save_file(
+        {
+            "pixel_values": pixels[0].contiguous(),
+            "input_ids": torch.tensor(ids, dtype=torch.float32),
+            "logits": logits.contiguous(),
+        },
+        os.path.join(out, "llarva_fixture.safetensors"),
+    )
+    meta = {
+        "covers": covers,
+        "transformers": transformers.__version__,
+        "torch": torch.__version__,
+    }
+    meta.update(extra or {})
+    with open(os.path.join(out, "llarva_fixture.json"), "w") as f:
+        json.dump(meta, f, indent=2)
+        f.write("\n")
+
+
+def llava_hf(out, rope_theta, seed, covers):
+    from transformers import LlavaForConditionalGeneration
+
+    torch.manual_seed(seed)
+    model = perturbed(LlavaForConditionalGeneration(llava_config(rope_theta)), seed)
+    model.save_pretrained(out, safe_serialization=True)
+    tokenizer(os.path.join(out, "tokenizer.json"))
+    pixels, ids = inputs(seed)
+    write_inputs(out, pixels, ids, logits_of(model, pixels, ids), covers)
+    return model
+
+
+def peft_adapter(out, seed, covers):
+    """A LoRA adapter written by peft with a regex `target_modules` string and no
+    projector, on the llava-hf base of the same seed (saved beside it in `base/`)."""
+    import peft
+
+    base_dir = os.path.join(out, "base")
+    os.makedirs(base_dir, exist_ok=True)
+    base = llava_hf(base_dir, 10000.0, seed, "the base of the adapter beside it")
+    config = peft.LoraConfig(
+        r=4,
+        lora_alpha=8,
+        lora_dropout=0.0,
+        target_modules=r".*language_model.*\.(q_proj|v_proj|down_proj)",
+    )
+    model = peft.get_peft_model(base, config)
+    g = torch.Generator().manual_seed(seed + 2)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "lora_" in name:
+                p.copy_(0.2 * torch.randn(p.shape, generator=g))
+    model.eval()
+    adapter_dir = os.path.join(out, "adapter")
+    model.save_pretrained(adapter_dir)
+    pixels, ids = inputs(seed)
+    write_inputs(
+        adapter_dir,
+        pixels,
+        ids,
+        logits_of(model, pixels, ids),
+        covers,
+        {"peft": peft.__version__},
+    )
+
+
+def main():
+    out, fixture = sys.argv[1], sys.argv[2]
+    os.makedirs(out, exist_ok=True)
+    major = int(transformers.__version__.split(".")[0])
+    if fixture == "llava_hf_4x":
+        assert major == 4, transformers.__version__
+        llava_hf(out, 10000.0, 1, "LlavaForConditionalGeneration as transformers 4.x saves it")
+    elif fixture == "llava_hf_5x_rope":
+        assert major == 5, transformers.__version__
+        llava_hf(
+            out,
+            500000.0,
+            2,
+            "LlavaForConditionalGeneration as transformers 5.x saves it, rope_theta 500 000",
+        )
+    elif fixture == "peft_regex_targets":
+        peft_adapter(
+            out,
+            3,
+            "a peft LoRA adapter with a regex string target_modules and no projector",
+        )
+    else:
+        sys.exit(f"unknown fixture {fixture}")
+
+
+if __name__ == "__main__":
+    main()
