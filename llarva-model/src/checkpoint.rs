@@ -187,6 +187,44 @@ pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String,
             std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
         )
     })?;
+    finite_f32(path, tensors)
+}
+
+/// Reads a weights file: safetensors, or a PyTorch `.bin`/`.pt`/`.pth` archive through
+/// candle's pickle reader, which rebuilds the tensors and executes nothing. Every tensor is
+/// f32 and checked to be finite.
+///
+/// # Errors
+/// [`ModelError::Io`] naming the file.
+pub(crate) fn read_weights(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
+    let pickle = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| matches!(e, "bin" | "pt" | "pth"));
+    if !pickle {
+        return read_safetensors(path, device);
+    }
+    let invalid = |e: String| {
+        ModelError::io(
+            path,
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("not a PyTorch weights archive this reader can take ({e}); convert it to safetensors"),
+            ),
+        )
+    };
+    let tensors = candle_core::pickle::read_all(path).map_err(|e| invalid(e.to_string()))?;
+    let tensors = tensors
+        .into_iter()
+        .map(|(k, v)| Ok((k, v.to_device(device)?)))
+        .collect::<Result<std::collections::HashMap<_, _>>>()?;
+    finite_f32(path, tensors)
+}
+
+fn finite_f32(
+    path: &Path,
+    tensors: std::collections::HashMap<String, Tensor>,
+) -> Result<BTreeMap<String, Tensor>> {
     // Weights are f32 on CPU (bf16 matmuls are widened there anyway), and finite: a NaN or an
     // infinity would only show up as garbage answers.
     tensors
@@ -437,13 +475,34 @@ impl Llarva {
     }
 
     fn load_with(dir: &Path, device: &Device, trainable: bool) -> Result<Llarva> {
-        let config = Config::from_file(dir.join("config.json"))?;
-        let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
-        let mut tensors = BTreeMap::new();
-        for path in weight_files(dir)? {
-            tensors.extend(read_safetensors(&path, device)?);
-        }
-        let tensors = llava_hf_names(tensors);
+        let config_path = dir.join("config.json");
+        let text =
+            std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+                path: config_path.clone(),
+                source,
+            })?;
+        let layout = if crate::llava_original::is_original(&json) {
+            Layout::Original
+        } else {
+            Layout::LlavaHf
+        };
+        let (config, tokenizer, tensors) = match layout {
+            Layout::Original => {
+                let original = crate::llava_original::load(dir, &json, device)?;
+                (original.config, original.tokenizer, original.tensors)
+            }
+            Layout::LlavaHf => {
+                let config = Config::from_file(&config_path)?;
+                let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+                let mut tensors = BTreeMap::new();
+                for path in weight_files(dir)? {
+                    tensors.extend(read_weights(&path, device)?);
+                }
+                (config, tokenizer, llava_hf_names(tensors))
+            }
+        };
         let stats_path = dir.join("normalization.json");
         let stats = if stats_path.exists() {
             Some(NormStats::from_file(&stats_path)?)
@@ -451,7 +510,10 @@ impl Llarva {
             None
         };
         let adapter = if dir.join("adapter_config.json").exists() {
-            Some(with_projector(read_adapter(dir, device)?, &tensors)?)
+            Some(with_projector(
+                read_adapter(dir, device, layout)?,
+                &tensors,
+            )?)
         } else {
             None
         };
@@ -472,7 +534,10 @@ impl Llarva {
     /// As [`Llarva::load`].
     pub fn with_adapter_from(&self, dir: impl AsRef<Path>) -> Result<Llarva> {
         let base = self.base_tensors()?;
-        let adapter = with_projector(read_adapter(dir.as_ref(), self.device())?, &base)?;
+        let adapter = with_projector(
+            read_adapter(dir.as_ref(), self.device(), Layout::LlavaHf)?,
+            &base,
+        )?;
         let mut model = Llarva::from_parts(
             self.config().clone(),
             self.tokenizer().clone(),
@@ -521,11 +586,16 @@ pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String
         .collect()
 }
 
-/// `model.safetensors`, or every `model-*.safetensors` shard, sorted.
-fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+/// `model.safetensors`, or every `model-*.safetensors` shard, sorted; without those,
+/// `pytorch_model.bin` or its `pytorch_model-*.bin` shards.
+pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let single = dir.join("model.safetensors");
     if single.exists() {
         return Ok(vec![single]);
+    }
+    let bin = dir.join("pytorch_model.bin");
+    if bin.exists() {
+        return Ok(vec![bin]);
     }
     let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
     let mut shards: Vec<PathBuf> = entries
@@ -536,20 +606,41 @@ fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
                 .is_some_and(|n| n.starts_with("model-") && n.ends_with(".safetensors"))
         })
         .collect();
+    if shards.is_empty() {
+        shards = std::fs::read_dir(dir)
+            .map_err(|e| ModelError::io(dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("pytorch_model-") && n.ends_with(".bin"))
+            })
+            .collect();
+    }
     shards.sort();
     if shards.is_empty() {
         return Err(ModelError::io(
             &single,
             std::io::Error::new(
                 std::io::ErrorKind::NotFound,
-                "no model.safetensors or model-*.safetensors shards in the folder",
+                "no model.safetensors, model-*.safetensors shards or pytorch_model*.bin in the \
+                 folder",
             ),
         ));
     }
     Ok(shards)
 }
 
-fn read_adapter(dir: &Path, device: &Device) -> Result<Adapter> {
+/// Which code base's weight names a folder uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    /// transformers' llava-hf (every version's, [`llava_hf_names`]).
+    LlavaHf,
+    /// The original LLaVA code base's ([`crate::llava_original`]).
+    Original,
+}
+
+fn read_adapter(dir: &Path, device: &Device, layout: Layout) -> Result<Adapter> {
     let config_path = dir.join("adapter_config.json");
     let text =
         std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
@@ -559,20 +650,30 @@ fn read_adapter(dir: &Path, device: &Device) -> Result<Adapter> {
     })?;
     let named = |e: ModelError| ModelError::Config(format!("{}: {e}", config_path.display()));
     config.check().map_err(named)?;
-    let path = dir.join("adapter_model.safetensors");
-    let tensors: BTreeMap<String, Tensor> = llava_hf_names(
-        read_safetensors(&path, device)?
+    let safetensors = dir.join("adapter_model.safetensors");
+    let path = if safetensors.exists() || !dir.join("adapter_model.bin").exists() {
+        safetensors
+    } else {
+        dir.join("adapter_model.bin")
+    };
+    let stripped: BTreeMap<String, Tensor> = read_weights(&path, device)?
+        .into_iter()
+        .map(|(k, v)| {
+            // PEFT may insert the adapter name: `.lora_A.default.weight`.
+            let k = k
+                .strip_prefix(PEFT_PREFIX)
+                .unwrap_or(&k)
+                .replace(".default.", ".");
+            (k, v)
+        })
+        .collect();
+    let tensors = match layout {
+        Layout::LlavaHf => llava_hf_names(stripped),
+        Layout::Original => stripped
             .into_iter()
-            .map(|(k, v)| {
-                // PEFT may insert the adapter name: `.lora_A.default.weight`.
-                let k = k
-                    .strip_prefix(PEFT_PREFIX)
-                    .unwrap_or(&k)
-                    .replace(".default.", ".");
-                (k, v)
-            })
+            .filter_map(|(k, v)| crate::llava_original::original_name(&k).map(|k| (k, v)))
             .collect(),
-    );
+    };
     // The modules the file adapts, and whether the crate applies an adapter to each.
     let mut modules = std::collections::BTreeSet::new();
     for name in tensors.keys() {

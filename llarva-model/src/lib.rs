@@ -67,6 +67,7 @@ pub mod internals;
 mod keyframe;
 mod layers;
 mod llama;
+mod llava_original;
 mod lora;
 mod model;
 mod preprocess;

@@ -325,6 +325,22 @@ impl Tokenizer {
             .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))
     }
 
+    /// This tokenizer with `token` as a special token, and its id: the one it has, or the
+    /// next free one (original LLaVA folders have no `<image>` token; their code splices the
+    /// image in at the text `<image>`).
+    pub(crate) fn with_special_token(&self, token: &str) -> (Tokenizer, u32) {
+        if let Some(id) = self.token_to_id(token) {
+            return (self.clone(), id);
+        }
+        let mut inner = self.inner.clone();
+        inner.add_special_tokens(&[tokenizers::AddedToken::from(token.to_string(), true)]);
+        let tokenizer = Tokenizer::wrap(inner);
+        let id = tokenizer
+            .token_to_id(token)
+            .unwrap_or(tokenizer.vocab_size() as u32 - 1);
+        (tokenizer, id)
+    }
+
     fn wrap(inner: tokenizers::Tokenizer) -> Tokenizer {
         let size = inner.get_vocab_size(true);
         let surfaces = (0..size as u32)

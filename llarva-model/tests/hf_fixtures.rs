@@ -115,3 +115,57 @@ fn adapter_settings_that_change_the_arithmetic_are_refused_by_name() {
         );
     }
 }
+
+#[test]
+fn an_original_llava_lora_run_with_its_pickles_gives_its_logits() {
+    // lora/ holds the adapter (adapter_model.bin), non_lora_trainables.bin and a llava_llama
+    // config; the base decoder (vicuna/) and CLIP tower (clip/) are the folders it names.
+    let dir = fixture("llava_original_lora").join("lora");
+    let model = Llarva::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(model.config().vision_feature_layer, -2);
+    let lora = &model.adapter().unwrap().config;
+    assert_eq!((lora.r, lora.target_modules.len()), (4, 7));
+    assert_matches("llava_original_lora", &model, &dir);
+}
+
+#[test]
+fn original_llava_settings_the_crate_does_not_implement_are_refused_by_name() {
+    let src = fixture("llava_original_lora");
+    for (key, value) in [
+        ("mm_projector_type", serde_json::json!("linear")),
+        ("mm_use_im_start_end", serde_json::json!(true)),
+        ("mm_vision_select_feature", serde_json::json!("cls_patch")),
+        ("mm_vision_tower", serde_json::json!("nowhere/clip-vit")),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let lora = dir.path().join("lora");
+        std::fs::create_dir(&lora).unwrap();
+        for entry in std::fs::read_dir(src.join("lora")).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), lora.join(entry.file_name())).unwrap();
+        }
+        let mut config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(lora.join("config.json")).unwrap())
+                .unwrap();
+        config[key] = value;
+        // The base and tower by absolute path, so that only `key` is at fault.
+        if key != "mm_vision_tower" {
+            config["mm_vision_tower"] = src.join("clip").display().to_string().into();
+        }
+        std::fs::write(lora.join("config.json"), config.to_string()).unwrap();
+        let mut adapter: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(lora.join("adapter_config.json")).unwrap(),
+        )
+        .unwrap();
+        adapter["base_model_name_or_path"] = src.join("vicuna").display().to_string().into();
+        std::fs::write(lora.join("adapter_config.json"), adapter.to_string()).unwrap();
+        let err = match Llarva::load(&lora, &Device::Cpu) {
+            Ok(_) => panic!("{key}: loaded"),
+            Err(e) => e.to_string(),
+        };
+        assert!(
+            err.contains(key) && err.contains("config.json"),
+            "{key}: {err}"
+        );
+    }
+}

@@ -177,6 +177,123 @@ def peft_adapter(out, seed, covers):
     )
 
 
+def llava_original(out, seed, covers):
+    """A LoRA run of the original LLaVA code base, as LLARVA's release keeps it: `lora/` holds
+    config.json (model_type llava_llama, the mm_* keys), adapter_config.json, adapter_model.bin
+    and non_lora_trainables.bin (the projector, PyTorch pickles with LLaVA's key names) and
+    tokenizer.json; the base decoder is `vicuna/` (named by base_model_name_or_path) and the
+    vision tower `clip/` (named by mm_vision_tower), as transformers writes a CLIPVisionModel.
+
+    The LLaVA code base is not on PyPI: the folder is written in its layout from a llava-hf
+    model, and the logits are that model's with the same adapter (the same arithmetic)."""
+    import peft
+    from transformers import CLIPVisionModel, LlavaForConditionalGeneration
+
+    torch.manual_seed(seed)
+    config = llava_config(10000.0)
+    model = perturbed(LlavaForConditionalGeneration(config), seed)
+    state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+
+    def part(prefix):
+        return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+
+    clip = CLIPVisionModel(config.vision_config)
+    tower = part("model.vision_tower.")
+    # transformers 5.x's CLIPVisionModel has no `vision_model` level in memory.
+    module = getattr(clip, "vision_model", clip)
+    module.load_state_dict(
+        {k[len("vision_model."):] if k.startswith("vision_model.") else k: v for k, v in tower.items()}
+    )
+    clip.save_pretrained(os.path.join(out, "clip"), safe_serialization=True)
+
+    vicuna = os.path.join(out, "vicuna")
+    os.makedirs(vicuna, exist_ok=True)
+    decoder = {"model." + k: v for k, v in part("model.language_model.").items()}
+    decoder["lm_head.weight"] = state["lm_head.weight"]
+    save_file(decoder, os.path.join(vicuna, "model.safetensors"))
+    text = config.text_config.to_dict()
+    with open(os.path.join(vicuna, "config.json"), "w") as f:
+        json.dump(dict(text, architectures=["LlamaForCausalLM"]), f, indent=2)
+
+    lora_dir = os.path.join(out, "lora")
+    os.makedirs(lora_dir, exist_ok=True)
+    targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+    pattern = r".*language_model.*\.(" + "|".join(targets) + ")"
+    adapted = peft.get_peft_model(model, peft.LoraConfig(r=4, lora_alpha=8, target_modules=pattern))
+    g = torch.Generator().manual_seed(seed + 2)
+    with torch.no_grad():
+        for name, p in adapted.named_parameters():
+            if "lora_" in name:
+                p.copy_(0.2 * torch.randn(p.shape, generator=g))
+    adapted.eval()
+    lora = {}
+    for k, v in adapted.state_dict().items():
+        if "lora_" in k:
+            k = k.replace(".default.", ".").replace(
+                "base_model.model.model.language_model.", "base_model.model.model."
+            )
+            lora[k] = v.detach().clone().contiguous()
+    torch.save(lora, os.path.join(lora_dir, "adapter_model.bin"))
+    projector = {
+        "base_model.model.model.mm_projector.0." + k[len("linear_1."):]: v
+        for k, v in part("model.multi_modal_projector.").items()
+        if k.startswith("linear_1.")
+    }
+    projector.update(
+        {
+            "base_model.model.model.mm_projector.2." + k[len("linear_2."):]: v
+            for k, v in part("model.multi_modal_projector.").items()
+            if k.startswith("linear_2.")
+        }
+    )
+    torch.save(projector, os.path.join(lora_dir, "non_lora_trainables.bin"))
+    with open(os.path.join(lora_dir, "adapter_config.json"), "w") as f:
+        json.dump(
+            {
+                "peft_type": "LORA",
+                "task_type": "CAUSAL_LM",
+                "r": 4,
+                "lora_alpha": 8,
+                "lora_dropout": 0.05,
+                "target_modules": targets,
+                "bias": "none",
+                "base_model_name_or_path": "../vicuna",
+                "fan_in_fan_out": False,
+                "inference_mode": True,
+                "init_lora_weights": True,
+                "modules_to_save": None,
+            },
+            f,
+            indent=2,
+        )
+    original = dict(
+        text,
+        architectures=["LlavaLlamaForCausalLM"],
+        model_type="llava_llama",
+        mm_vision_tower="../clip",
+        mm_hidden_size=config.vision_config.hidden_size,
+        mm_projector_type="mlp2x_gelu",
+        mm_vision_select_layer=-2,
+        mm_vision_select_feature="patch",
+        image_aspect_ratio="pad",
+        mm_use_im_start_end=False,
+        mm_use_im_patch_token=False,
+        tune_mm_mlp_adapter=False,
+    )
+    with open(os.path.join(lora_dir, "config.json"), "w") as f:
+        json.dump(original, f, indent=2)
+    tokenizer(os.path.join(lora_dir, "tokenizer.json"))
+    pixels, ids = inputs(seed)
+    write_inputs(
+        lora_dir,
+        pixels,
+        ids,
+        logits_of(adapted, pixels, ids),
+        covers,
+        {"peft": peft.__version__},
+    )
+
+
 def main():
     out, fixture = sys.argv[1], sys.argv[2]
     os.makedirs(out, exist_ok=True)
@@ -197,6 +314,13 @@ def main():
             out,
             3,
             "a peft LoRA adapter with a regex string target_modules and no projector",
+        )
+    elif fixture == "llava_original_lora":
+        llava_original(
+            out,
+            4,
+            "a LoRA run of the original LLaVA code base: llava_llama config, PEFT adapter and "
+            "non_lora_trainables.bin as PyTorch pickles, base and CLIP tower in their own folders",
         )
     else:
         sys.exit(f"unknown fixture {fixture}")

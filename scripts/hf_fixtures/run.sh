@@ -25,6 +25,7 @@ rm -rf "$OUT.new" && mkdir -p "$OUT.new"
 PYTHONPATH=$TF4 "$PY" "$MAKE" "$OUT.new/llava_hf_4x" llava_hf_4x
 "$PY" "$MAKE" "$OUT.new/llava_hf_5x_rope" llava_hf_5x_rope
 "$PY" "$MAKE" "$OUT.new/peft_regex_targets" peft_regex_targets
+"$PY" "$MAKE" "$OUT.new/llava_original_lora" llava_original_lora
 # peft's model card is boilerplate.
 find "$OUT.new" -name README.md -delete
 rm -rf "$OUT" && mv "$OUT.new" "$OUT"

@@ -115,7 +115,12 @@ impl Llarva {
         device: &Device,
     ) -> Result<Llarva> {
         config.validate()?;
-        if tokenizer.vocab_size() > config.text_config.vocab_size {
+        // One token past the table is allowed when it is the image token, which is never
+        // embedded (original LLaVA folders: `<image>` is added after the vocabulary).
+        let vocab = config.text_config.vocab_size;
+        let image_past_the_table =
+            tokenizer.vocab_size() == vocab + 1 && config.image_token_index as usize == vocab;
+        if tokenizer.vocab_size() > vocab && !image_past_the_table {
             return Err(ModelError::Config(format!(
                 "the tokenizer has {} tokens but text_config.vocab_size is {}",
                 tokenizer.vocab_size(),
