@@ -299,6 +299,64 @@ pub enum TargetModules {
     Pattern(String),
 }
 
+/// The key layout of a written PEFT adapter: the module names of the transformers llava-hf
+/// model that peft loads it onto.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PeftLayout {
+    /// transformers 4.x before 4.52: `language_model.model.layers.N.*`,
+    /// `multi_modal_projector.*` (this crate's own names).
+    Transformers4,
+    /// transformers 4.52 and later, and 5.x: `model.language_model.layers.N.*`,
+    /// `model.multi_modal_projector.*`, `lm_head`. The default: today's.
+    #[default]
+    Transformers5,
+}
+
+impl PeftLayout {
+    /// A module or weight path in this layout, from this crate's name.
+    ///
+    /// ```
+    /// use llarva_model::PeftLayout;
+    /// let ours = "language_model.model.layers.0.self_attn.q_proj";
+    /// assert_eq!(PeftLayout::Transformers4.name(ours), ours);
+    /// assert_eq!(PeftLayout::Transformers5.name(ours), "model.language_model.layers.0.self_attn.q_proj");
+    /// assert_eq!(PeftLayout::Transformers5.name("multi_modal_projector.linear_1.weight"), "model.multi_modal_projector.linear_1.weight");
+    /// ```
+    pub fn name(self, ours: &str) -> String {
+        match self {
+            PeftLayout::Transformers4 => ours.to_string(),
+            PeftLayout::Transformers5 => {
+                const MAP: [(&str, &str); 4] = [
+                    ("language_model.model.", "model.language_model."),
+                    ("language_model.lm_head", "lm_head"),
+                    ("multi_modal_projector.", "model.multi_modal_projector."),
+                    ("vision_tower.", "model.vision_tower."),
+                ];
+                MAP.iter()
+                    .find_map(|(from, to)| {
+                        ours.strip_prefix(from).map(|rest| format!("{to}{rest}"))
+                    })
+                    .unwrap_or_else(|| ours.to_string())
+            }
+        }
+    }
+
+    /// The layout a command-line value names: `transformers4` (or `4`), `transformers5` (or `5`).
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the value.
+    pub fn from_arg(arg: &str) -> Result<PeftLayout> {
+        match arg {
+            "transformers4" | "4" => Ok(PeftLayout::Transformers4),
+            "transformers5" | "5" => Ok(PeftLayout::Transformers5),
+            other => Err(ModelError::Config(format!(
+                "PEFT layout {other:?}: expected transformers4 or transformers5"
+            ))),
+        }
+    }
+}
+
 /// Keys of `adapter_config.json` that do not change what the adapter computes at inference.
 const HARMLESS_ADAPTER_KEYS: [&str; 10] = [
     "auto_mapping",
@@ -314,20 +372,54 @@ const HARMLESS_ADAPTER_KEYS: [&str; 10] = [
 ];
 
 impl AdapterConfig {
-    /// The PEFT file for a LoRA config. Modules chosen one by one
-    /// ([`LoraConfig::modules`]) are written as path suffixes from `layers.`, which PEFT
-    /// matches in every transformers layout.
+    /// The PEFT file for a LoRA config, in [`PeftLayout::default`]'s names.
     pub fn from_lora(lora: &LoraConfig) -> AdapterConfig {
-        let targets = match &lora.modules {
+        AdapterConfig::for_layout(lora, PeftLayout::default())
+    }
+
+    /// The PEFT file for a LoRA config, for peft to load onto the llava-hf model of `layout`.
+    /// `target_modules` is a regular expression on that model's module paths that selects the
+    /// decoder's Linears alone: a plain list (`q_proj`, ...) would also match the CLIP tower's
+    /// `q_proj`, `k_proj` and `v_proj` in peft.
+    ///
+    /// ```
+    /// use llarva_model::{AdapterConfig, LoraConfig, PeftLayout, TargetModules};
+    /// let config = AdapterConfig::for_layout(&LoraConfig::new(4, 8.0), PeftLayout::Transformers5);
+    /// let TargetModules::Pattern(p) = &config.target_modules else { panic!() };
+    /// assert!(p.starts_with(r"model\.language_model\.layers\.\d+\."), "{p}");
+    /// ```
+    pub fn for_layout(lora: &LoraConfig, layout: PeftLayout) -> AdapterConfig {
+        let escape = |s: &str| s.replace('.', r"\.");
+        let pattern = match &lora.modules {
             Some(modules) => modules
                 .iter()
-                .map(|m| {
-                    m.find("layers.")
-                        .map_or(m.as_str(), |at| &m[at..])
-                        .to_string()
-                })
-                .collect(),
-            None => lora.target_modules.clone(),
+                .map(|m| escape(&layout.name(m)))
+                .collect::<Vec<_>>()
+                .join("|"),
+            None => {
+                let (layer_names, others): (Vec<&String>, Vec<&String>) = lora
+                    .target_modules
+                    .iter()
+                    .partition(|t| LoraConfig::ALL_DECODER_LINEARS.contains(&t.as_str()));
+                let root = escape(&layout.name("language_model.model.layers."));
+                let mut alternatives = Vec::new();
+                if !layer_names.is_empty() {
+                    let names: Vec<&str> = layer_names.iter().map(|s| s.as_str()).collect();
+                    alternatives.push(format!(
+                        r"{root}\d+\.(self_attn|mlp)\.({})",
+                        names.join("|")
+                    ));
+                }
+                for other in others {
+                    let ours = if other == "lm_head" {
+                        "language_model.lm_head".to_string()
+                    } else {
+                        format!("language_model.model.{other}")
+                    };
+                    alternatives.push(escape(&layout.name(&ours)));
+                }
+                alternatives.join("|")
+            }
         };
         AdapterConfig {
             peft_type: "LORA".into(),
@@ -335,7 +427,7 @@ impl AdapterConfig {
             r: lora.r,
             lora_alpha: lora.lora_alpha,
             lora_dropout: lora.lora_dropout,
-            target_modules: TargetModules::List(targets),
+            target_modules: TargetModules::Pattern(pattern),
             modules_to_save: Some(vec![PROJECTOR.into()]),
             bias: Some("none".into()),
             base_model_name_or_path: None,
@@ -430,11 +522,21 @@ impl Llarva {
 
     /// Saves the adapter to `dir` in PEFT's layout: `adapter_config.json` and
     /// `adapter_model.safetensors` with keys `base_model.model.<module path>.lora_A.weight`
-    /// (and the projector's weights under `base_model.model.multi_modal_projector.*`).
+    /// (and the projector's weights as `modules_to_save`), module paths as transformers 5.x
+    /// names them ([`PeftLayout::default`]; [`Llarva::save_adapter_as`] picks another).
     ///
     /// # Errors
     /// [`ModelError::Config`] when the model has no adapter, [`ModelError::Io`].
     pub fn save_adapter(&self, dir: impl AsRef<Path>) -> Result<()> {
+        self.save_adapter_as(dir, PeftLayout::default())
+    }
+
+    /// [`Llarva::save_adapter`] in the key layout that peft loads onto the llava-hf model of
+    /// the transformers version `layout` names. Either layout loads back here.
+    ///
+    /// # Errors
+    /// As [`Llarva::save_adapter`].
+    pub fn save_adapter_as(&self, dir: impl AsRef<Path>, layout: PeftLayout) -> Result<()> {
         let dir = dir.as_ref();
         let adapter = self
             .adapter()
@@ -442,13 +544,13 @@ impl Llarva {
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
         write_json(
             &dir.join("adapter_config.json"),
-            &AdapterConfig::from_lora(&adapter.config),
+            &AdapterConfig::for_layout(&adapter.config, layout),
         )?;
         let tensors: BTreeMap<String, Tensor> = adapter
             .store
             .tensors()?
             .into_iter()
-            .map(|(k, v)| (format!("{PEFT_PREFIX}{k}"), v))
+            .map(|(k, v)| (format!("{PEFT_PREFIX}{}", layout.name(&k)), v))
             .collect();
         let path = dir.join("adapter_model.safetensors");
         write_atomic(&path, &safetensors_bytes(&tensors, &path)?)

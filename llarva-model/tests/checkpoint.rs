@@ -79,10 +79,11 @@ fn peft_adapter_round_trips_and_merges() {
     let tensors =
         llarva_model::read_safetensors(&dir.path().join("adapter_model.safetensors"), &Device::Cpu)
             .unwrap();
+    // transformers 5.x's names, the default.
     assert!(tensors.contains_key(
-        "base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_A.weight"
+        "base_model.model.model.language_model.layers.0.self_attn.q_proj.lora_A.weight"
     ));
-    assert!(tensors.contains_key("base_model.model.multi_modal_projector.linear_1.weight"));
+    assert!(tensors.contains_key("base_model.model.model.multi_modal_projector.linear_1.weight"));
 
     let back = Llarva::load(dir.path(), &Device::Cpu).unwrap();
     let (a, b) = (logits(&model), logits(&back));
@@ -107,6 +108,22 @@ fn peft_adapter_round_trips_and_merges() {
     let adapter_dir = tempfile::tempdir().unwrap();
     model.save_adapter(adapter_dir.path()).unwrap();
     let applied = base.with_adapter_from(adapter_dir.path()).unwrap();
+    assert_eq!(max_diff(&a, &logits(&applied)), 0.0);
+
+    // So does one written in transformers 4.x's names.
+    let old_dir = tempfile::tempdir().unwrap();
+    model
+        .save_adapter_as(old_dir.path(), llarva_model::PeftLayout::Transformers4)
+        .unwrap();
+    let tensors = llarva_model::read_safetensors(
+        &old_dir.path().join("adapter_model.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(tensors.contains_key(
+        "base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_A.weight"
+    ));
+    let applied = base.with_adapter_from(old_dir.path()).unwrap();
     assert_eq!(max_diff(&a, &logits(&applied)), 0.0);
 }
 

@@ -10,10 +10,14 @@ use llarva_model::{read_safetensors, Llarva};
 
 const TOLERANCE: f32 = 1e-4;
 
+/// A fixture folder: under `tests/fixtures/hf/`, or under `$LLARVA_HF_FIXTURES` (where
+/// `scripts/hf_fixtures/run.sh` makes new ones).
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/hf")
-        .join(name)
+    let root = std::env::var_os("LLARVA_HF_FIXTURES").map_or_else(
+        || Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hf"),
+        PathBuf::from,
+    );
+    root.join(name)
 }
 
 /// The crate's logits on a fixture's stored input, and transformers' logits.
@@ -166,6 +170,104 @@ fn original_llava_settings_the_crate_does_not_implement_are_refused_by_name() {
         assert!(
             err.contains(key) && err.contains("config.json"),
             "{key}: {err}"
+        );
+    }
+}
+
+/// A model on a fixture's base with a fresh adapter on every decoder Linear whose matrices
+/// are set to fixed, non-zero values (so the adapter changes the logits), the same on every
+/// run.
+fn with_fixed_adapter(base: &Llarva) -> Llarva {
+    let fresh = base
+        .with_new_adapter(llarva_model::LoraConfig::new(4, 8.0), 0)
+        .unwrap();
+    let adapter = fresh.adapter().unwrap();
+    let tensors = adapter
+        .store
+        .tensors()
+        .unwrap()
+        .into_iter()
+        .enumerate()
+        .map(|(k, (name, t))| {
+            if !name.contains("lora_") {
+                return (name, t);
+            }
+            let n = t.elem_count();
+            let values: Vec<f32> = (0..n)
+                .map(|i| 0.2 * ((i * 7 + k * 13) as f32 * 0.37).sin())
+                .collect();
+            (
+                name,
+                Tensor::from_vec(values, t.dims(), &Device::Cpu).unwrap(),
+            )
+        })
+        .collect();
+    Llarva::new(
+        base.config().clone(),
+        base.tokenizer().clone(),
+        llarva_model::ParamStore::from_tensors(base.base_tensors().unwrap(), false),
+        Some(llarva_model::Adapter {
+            config: adapter.config.clone(),
+            store: llarva_model::ParamStore::from_tensors(tensors, true),
+        }),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+/// The adapters this crate writes for peft, with the base each goes on: the fixture's name,
+/// the base's fixture, the layout.
+const WRITTEN: [(&str, &str, llarva_model::PeftLayout); 2] = [
+    (
+        "written_adapter_4x",
+        "llava_hf_4x",
+        llarva_model::PeftLayout::Transformers4,
+    ),
+    (
+        "written_adapter_5x",
+        "llava_hf_5x_rope",
+        llarva_model::PeftLayout::Transformers5,
+    ),
+];
+
+/// Writes the adapters of [`WRITTEN`] into the fixtures (step 1 of
+/// `scripts/hf_fixtures/run.sh`; peft then loads each one and stores its logits).
+#[test]
+#[ignore = "writes fixtures: run by scripts/hf_fixtures/run.sh"]
+fn write_adapters_for_peft() {
+    for (name, base, layout) in WRITTEN {
+        let model = with_fixed_adapter(&Llarva::load(fixture(base), &Device::Cpu).unwrap());
+        let out = fixture(name);
+        std::fs::create_dir_all(&out).unwrap();
+        model.save_adapter_as(&out, layout).unwrap();
+    }
+}
+
+#[test]
+fn adapters_this_crate_writes_give_in_peft_the_logits_they_give_here() {
+    for (name, base, layout) in WRITTEN {
+        let dir = fixture(name);
+        let base_model = Llarva::load(fixture(base), &Device::Cpu).unwrap();
+        // What the crate writes today is what peft read.
+        let model = with_fixed_adapter(&base_model);
+        let now = tempfile::tempdir().unwrap();
+        model.save_adapter_as(now.path(), layout).unwrap();
+        for file in ["adapter_config.json", "adapter_model.safetensors"] {
+            assert_eq!(
+                std::fs::read(now.path().join(file)).unwrap(),
+                std::fs::read(dir.join(file)).unwrap(),
+                "{name}/{file} is not what the crate writes now: remake the fixtures"
+            );
+        }
+        // peft's logits (transformers and peft versions in llarva_fixture.json), and ours.
+        let loaded = base_model.with_adapter_from(&dir).unwrap();
+        assert_matches(name, &loaded, &dir);
+        assert_matches(name, &model, &dir);
+        let (with, _) = both(&loaded, &dir);
+        let (without, _) = both(&base_model, &dir);
+        assert!(
+            max_diff(&with, &without) > 1e-2,
+            "{name}: the adapter changes nothing"
         );
     }
 }

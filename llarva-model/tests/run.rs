@@ -131,6 +131,7 @@ fn stopped_and_resumed_runs_continue_the_same_curve() {
         start: LlarvaStart::FineTune {
             base: whole.clone(),
             lora: LoraConfig::new(4, 8.0),
+            peft_layout: llarva_model::PeftLayout::default(),
         },
         ..training(&data, out)
     };

@@ -294,6 +294,29 @@ def llava_original(out, seed, covers):
     )
 
 
+def peft_logits(out, base_dir):
+    """Loads the adapter this crate wrote in `out` with peft onto the llava-hf folder
+    `base_dir`, and stores peft's logits on the base fixture's input beside it."""
+    import peft
+    from safetensors.torch import load_file
+    from transformers import LlavaForConditionalGeneration
+
+    base = LlavaForConditionalGeneration.from_pretrained(base_dir).eval()
+    model = peft.PeftModel.from_pretrained(base, out).eval()
+    io = load_file(os.path.join(base_dir, "llarva_fixture.safetensors"))
+    pixels = io["pixel_values"].unsqueeze(0)
+    ids = [int(v) for v in io["input_ids"].tolist()]
+    write_inputs(
+        out,
+        pixels,
+        ids,
+        logits_of(model, pixels, ids),
+        "an adapter written by llarva (Llarva::save_adapter_as), loaded by peft onto "
+        + os.path.basename(base_dir),
+        {"peft": peft.__version__},
+    )
+
+
 def main():
     out, fixture = sys.argv[1], sys.argv[2]
     os.makedirs(out, exist_ok=True)
@@ -315,6 +338,8 @@ def main():
             3,
             "a peft LoRA adapter with a regex string target_modules and no projector",
         )
+    elif fixture.startswith("written_adapter_"):
+        peft_logits(out, sys.argv[3])
     elif fixture == "llava_original_lora":
         llava_original(
             out,

@@ -149,6 +149,14 @@ pub struct FineTuneArgs {
     /// The adapter's scale numerator (the update is scaled by alpha / r).
     #[arg(long, default_value_t = 32.0)]
     lora_alpha: f64,
+    /// The key layout of the written adapter, for peft to load it onto transformers' llava-hf
+    /// model: `transformers5` (4.52 and later, and 5.x) or `transformers4` (before 4.52).
+    #[arg(long, default_value = "transformers5", value_parser = parse_peft_layout)]
+    peft_layout: llarva_model::PeftLayout,
+}
+
+fn parse_peft_layout(arg: &str) -> Result<llarva_model::PeftLayout, String> {
+    llarva_model::PeftLayout::from_arg(arg).map_err(|e| e.to_string())
 }
 
 impl CommonArgs {
@@ -453,6 +461,7 @@ pub fn fine_tune(args: FineTuneArgs) -> anyhow::Result<()> {
         LlarvaStart::FineTune {
             base: args.base,
             lora: LoraConfig::new(args.lora_r, args.lora_alpha),
+            peft_layout: args.peft_layout,
         },
     )
 }

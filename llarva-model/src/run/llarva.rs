@@ -80,6 +80,9 @@ pub enum LlarvaStart {
         base: PathBuf,
         /// The adapter's shape.
         lora: LoraConfig,
+        /// The key layout the adapter is written in (which transformers version peft loads
+        /// it onto).
+        peft_layout: crate::PeftLayout,
     },
 }
 
@@ -165,8 +168,8 @@ impl LlarvaTraining {
             LlarvaStart::Pretrain { .. } => model
                 .save(out)
                 .map_err(|e| e.context(format!("cannot save the model in {}", out.display())))?,
-            LlarvaStart::FineTune { .. } => {
-                model.save_adapter(out).map_err(|e| {
+            LlarvaStart::FineTune { peft_layout, .. } => {
+                model.save_adapter_as(out, *peft_layout).map_err(|e| {
                     e.context(format!("cannot save the adapter in {}", out.display()))
                 })?;
                 // The statistics the adapter was trained with, which may add robots and
@@ -251,7 +254,7 @@ impl LlarvaTraining {
                 }
                 model
             }
-            LlarvaStart::FineTune { base, lora } => {
+            LlarvaStart::FineTune { base, lora, .. } => {
                 let base_model = Llarva::load(base, device).map_err(|e| {
                     e.context(format!("cannot load the base model in {}", base.display()))
                 })?;
