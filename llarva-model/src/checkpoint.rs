@@ -733,6 +733,9 @@ pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(shards)
 }
 
+/// The vision encoder's Linears, which an adapter read from a file may adapt.
+const VISION_LINEARS: [&str; 6] = ["q_proj", "k_proj", "v_proj", "out_proj", "fc1", "fc2"];
+
 /// Which code base's weight names a folder uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Layout {
@@ -792,22 +795,32 @@ fn read_adapter(dir: &Path, device: &Device, layout: Layout) -> Result<Adapter> 
             )));
         }
     }
-    let pattern = matches!(config.target_modules, TargetModules::Pattern(_));
-    let lora = config.lora(pattern.then(|| modules.clone()));
+    // The adapter applies where its file has weights: a list matches the CLIP tower's
+    // `q_proj` too in peft, and a pattern is whatever peft selected with it.
+    let lora = config.lora(Some(modules.clone()));
     for module in &modules {
         let decoder_linear = module.starts_with("language_model.model.layers.")
             && LoraConfig::ALL_DECODER_LINEARS
                 .iter()
                 .any(|l| module.ends_with(&format!(".{l}")));
-        if !decoder_linear {
+        let vision_linear = module.starts_with("vision_tower.vision_model.encoder.layers.")
+            && VISION_LINEARS
+                .iter()
+                .any(|l| module.ends_with(&format!(".{l}")));
+        if !decoder_linear && !vision_linear {
             return Err(ModelError::Config(format!(
                 "{}: the adapter has LoRA weights for `{module}`; llarva adapts only the \
-                 decoder's Linears ({}), so it would ignore them",
+                 decoder's Linears ({}) and the vision encoder's ({}), so it would ignore them",
                 path.display(),
-                LoraConfig::ALL_DECODER_LINEARS.join(", ")
+                LoraConfig::ALL_DECODER_LINEARS.join(", "),
+                VISION_LINEARS.join(", ")
             )));
         }
-        if !lora.targets_path(module) {
+        let listed = match &config.target_modules {
+            TargetModules::List(_) => config.lora(None).targets_path(module),
+            TargetModules::Pattern(_) => true,
+        };
+        if !listed {
             return Err(ModelError::Config(format!(
                 "{}: the adapter has LoRA weights for `{module}`, which target_modules in {} \
                  does not name",

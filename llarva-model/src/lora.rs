@@ -35,9 +35,11 @@ pub struct LoraConfig {
     /// is an entry or ends with `.` and an entry (`q_proj`, or `layers.0.self_attn.q_proj`).
     pub target_modules: Vec<String>,
     /// The exact modules that carry an adapter (paths as this crate names them:
-    /// `language_model.model.layers.0.self_attn.q_proj`), when an adapter named them by a
-    /// pattern (PEFT's regex `target_modules`): they are the modules its file has weights
-    /// for. `None`: [`LoraConfig::target_modules`] decides.
+    /// `language_model.model.layers.0.self_attn.q_proj`,
+    /// `vision_tower.vision_model.encoder.layers.0.mlp.fc1`), for an adapter read from a
+    /// file: the modules the file has weights for (what peft selected with a list or a
+    /// pattern). Only such an adapter reaches the vision encoder. `None` (a fresh adapter):
+    /// [`LoraConfig::target_modules`] decides, on the decoder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub modules: Option<BTreeSet<String>>,
 }

@@ -12,10 +12,23 @@ use candle_nn::VarBuilder;
 use crate::config::{Config, VisionConfig};
 use crate::fused::Kernels;
 use crate::layers::{Activation, LayerNorm};
+use crate::llama::{child, LoraSource};
 use crate::lora::{Linear, Mode};
 
 fn lin(i: usize, o: usize, vb: VarBuilder, mode: &Mode) -> Result<Linear> {
     Linear::new(i, o, true, vb, None, mode.clone())
+}
+
+/// A Linear with a bias at `vb.pp(name)`, with an adapter where `lora` has one for it.
+fn adapted(
+    i: usize,
+    o: usize,
+    vb: &VarBuilder,
+    lora: Option<&LoraSource>,
+    name: &str,
+    mode: &Mode,
+) -> Result<Linear> {
+    crate::llama::linear(i, o, true, vb, lora, name, mode)
 }
 
 #[derive(Debug, Clone)]
@@ -33,18 +46,26 @@ struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    fn new(cfg: &VisionConfig, vb: VarBuilder, mode: &Mode) -> Result<EncoderLayer> {
+    fn new(
+        cfg: &VisionConfig,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: &Mode,
+    ) -> Result<EncoderLayer> {
         let d = cfg.hidden_size;
         let attn = vb.pp("self_attn");
+        let attn_lora = child(lora, "self_attn");
+        let (mlp, mlp_lora) = (vb.pp("mlp"), child(lora, "mlp"));
+        let i = cfg.intermediate_size;
         Ok(EncoderLayer {
             layer_norm1: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("layer_norm1"))?,
-            q_proj: lin(d, d, attn.pp("q_proj"), mode)?,
-            k_proj: lin(d, d, attn.pp("k_proj"), mode)?,
-            v_proj: lin(d, d, attn.pp("v_proj"), mode)?,
-            out_proj: lin(d, d, attn.pp("out_proj"), mode)?,
+            q_proj: adapted(d, d, &attn, attn_lora.as_ref(), "q_proj", mode)?,
+            k_proj: adapted(d, d, &attn, attn_lora.as_ref(), "k_proj", mode)?,
+            v_proj: adapted(d, d, &attn, attn_lora.as_ref(), "v_proj", mode)?,
+            out_proj: adapted(d, d, &attn, attn_lora.as_ref(), "out_proj", mode)?,
             layer_norm2: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("layer_norm2"))?,
-            fc1: lin(d, cfg.intermediate_size, vb.pp("mlp").pp("fc1"), mode)?,
-            fc2: lin(cfg.intermediate_size, d, vb.pp("mlp").pp("fc2"), mode)?,
+            fc1: adapted(d, i, &mlp, mlp_lora.as_ref(), "fc1", mode)?,
+            fc2: adapted(i, d, &mlp, mlp_lora.as_ref(), "fc2", mode)?,
             heads: cfg.num_attention_heads,
             act: cfg.hidden_act,
         })
@@ -184,7 +205,24 @@ impl VisionTransformer {
         vb: VarBuilder,
         mode: &Mode,
     ) -> Result<VisionTransformer> {
+        VisionTransformer::with_lora(cfg, layers, vb, None, mode)
+    }
+
+    /// [`VisionTransformer::new`] with LoRA adapters on the encoder's Linears that `lora`
+    /// (rooted where `vb` is) targets.
+    ///
+    /// # Errors
+    /// As [`VisionTransformer::new`].
+    pub fn with_lora(
+        cfg: &VisionConfig,
+        layers: usize,
+        vb: VarBuilder,
+        lora: Option<&LoraSource>,
+        mode: &Mode,
+    ) -> Result<VisionTransformer> {
         let vm = vb.pp("vision_model");
+        let lora = child(lora, "vision_model");
+        let lora_layers = child(child(lora.as_ref(), "encoder").as_ref(), "layers");
         let emb = vm.pp("embeddings");
         let d = cfg.hidden_size;
         let p = cfg.patch_size / cfg.stem_stride().max(1);
@@ -214,7 +252,15 @@ impl VisionTransformer {
         )?;
         let pre_layrnorm = LayerNorm::new(d, cfg.layer_norm_eps, vm.pp("pre_layrnorm"))?;
         let layers = (0..layers.min(cfg.num_hidden_layers))
-            .map(|i| EncoderLayer::new(cfg, vm.pp("encoder").pp("layers").pp(i), mode))
+            .map(|i| {
+                let layer_lora = child(lora_layers.as_ref(), &i.to_string());
+                EncoderLayer::new(
+                    cfg,
+                    vm.pp("encoder").pp("layers").pp(i),
+                    layer_lora.as_ref(),
+                    mode,
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(VisionTransformer {
             stem,

@@ -94,6 +94,32 @@ fn a_peft_adapter_with_a_regex_target_and_no_projector_gives_its_logits() {
 }
 
 #[test]
+fn a_peft_adapter_on_the_vision_tower_too_gives_its_logits() {
+    let dir = fixture("peft_regex_targets");
+    let base = Llarva::load(dir.join("base"), &Device::Cpu).unwrap();
+    let adapted = base.with_adapter_from(dir.join("adapter_vision")).unwrap();
+    let modules = adapted.adapter().unwrap().config.modules.clone().unwrap();
+    let vision = modules
+        .iter()
+        .filter(|m| m.starts_with("vision_tower."))
+        .count();
+    // q, out and fc1 in each of the 3 encoder layers; q and o in each of the 2 decoder layers.
+    assert_eq!((vision, modules.len()), (9, 13), "{modules:?}");
+    assert_matches(
+        "peft_regex_targets/adapter_vision",
+        &adapted,
+        &dir.join("adapter_vision"),
+    );
+    // Merged into the base, the adapter gives the same logits.
+    let merged = adapted.merge_adapter().unwrap();
+    assert_matches(
+        "peft_regex_targets/adapter_vision merged",
+        &merged,
+        &dir.join("adapter_vision"),
+    );
+}
+
+#[test]
 fn adapter_settings_that_change_the_arithmetic_are_refused_by_name() {
     let src = fixture("peft_regex_targets");
     let base = Llarva::load(src.join("base"), &Device::Cpu).unwrap();

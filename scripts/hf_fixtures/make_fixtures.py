@@ -144,37 +144,39 @@ def llava_hf(out, rope_theta, seed, covers):
 
 
 def peft_adapter(out, seed, covers):
-    """A LoRA adapter written by peft with a regex `target_modules` string and no
-    projector, on the llava-hf base of the same seed (saved beside it in `base/`)."""
+    """LoRA adapters written by peft with a regex `target_modules` string and no projector,
+    on the llava-hf base of the same seed (saved beside them in `base/`): `adapter/` on the
+    decoder, `adapter_vision/` on the decoder and the CLIP tower."""
     import peft
 
     base_dir = os.path.join(out, "base")
     os.makedirs(base_dir, exist_ok=True)
     base = llava_hf(base_dir, 10000.0, seed, "the base of the adapter beside it")
-    config = peft.LoraConfig(
-        r=4,
-        lora_alpha=8,
-        lora_dropout=0.0,
-        target_modules=r".*language_model.*\.(q_proj|v_proj|down_proj)",
-    )
-    model = peft.get_peft_model(base, config)
-    g = torch.Generator().manual_seed(seed + 2)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if "lora_" in name:
-                p.copy_(0.2 * torch.randn(p.shape, generator=g))
-    model.eval()
-    adapter_dir = os.path.join(out, "adapter")
-    model.save_pretrained(adapter_dir)
-    pixels, ids = inputs(seed)
-    write_inputs(
-        adapter_dir,
-        pixels,
-        ids,
-        logits_of(model, pixels, ids),
-        covers,
-        {"peft": peft.__version__},
-    )
+    for name, target in [
+        ("adapter", r".*language_model.*\.(q_proj|v_proj|down_proj)"),
+        # LoRA on the CLIP tower too (its attention and first MLP Linear).
+        ("adapter_vision", r".*(language_model.*\.(q_proj|o_proj)|vision_tower.*\.(q_proj|out_proj|fc1))"),
+    ]:
+        config = peft.LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=target)
+        model = peft.get_peft_model(base, config)
+        g = torch.Generator().manual_seed(seed + 2)
+        with torch.no_grad():
+            for pname, p in model.named_parameters():
+                if "lora_" in pname:
+                    p.copy_(0.2 * torch.randn(p.shape, generator=g))
+        model.eval()
+        adapter_dir = os.path.join(out, name)
+        model.save_pretrained(adapter_dir)
+        pixels, ids = inputs(seed)
+        write_inputs(
+            adapter_dir,
+            pixels,
+            ids,
+            logits_of(model, pixels, ids),
+            covers + (", on the vision tower too" if name == "adapter_vision" else ""),
+            {"peft": peft.__version__},
+        )
+        base = model.unload()
 
 
 def llava_original(out, seed, covers):

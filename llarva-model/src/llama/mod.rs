@@ -44,7 +44,7 @@ pub(crate) fn linear(
     Linear::new(in_dim, out_dim, bias, vb.pp(name), adapter, mode.clone())
 }
 
-fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<LoraSource<'a>> {
+pub(crate) fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<LoraSource<'a>> {
     lora.map(|l| LoraSource {
         config: l.config,
         vb: l.vb.pp(name),

@@ -129,10 +129,20 @@ impl Llarva {
         }
         let mode = Mode::new(0x5eed);
         let vb = base.var_builder(device);
-        let vision = VisionTransformer::new(
+        // The vision tower gets adapters only where an adapter read from a file has weights
+        // for them ([`LoraConfig::modules`]); a fresh adapter's names mean the decoder's.
+        let vision_lora = adapter
+            .as_ref()
+            .filter(|a| a.config.modules.is_some())
+            .map(|a| LoraSource {
+                config: &a.config,
+                vb: a.store.var_builder(device).pp("vision_tower"),
+            });
+        let vision = VisionTransformer::with_lora(
             &config.vision_config,
             config.vision_layers_used(),
             vb.pp("vision_tower"),
+            vision_lora.as_ref(),
             &mode,
         )?;
         let projector_vb = match &adapter {
