@@ -688,6 +688,19 @@ pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String
         .collect()
 }
 
+/// The files of `dir` whose names start with `prefix` and end with `suffix`.
+fn files_named(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<PathBuf>> {
+    Ok(std::fs::read_dir(dir)
+        .map_err(|e| ModelError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(prefix) && n.ends_with(suffix))
+        })
+        .collect())
+}
+
 /// `model.safetensors`, or every `model-*.safetensors` shard, sorted; without those,
 /// `pytorch_model.bin` or its `pytorch_model-*.bin` shards.
 pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -699,25 +712,9 @@ pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
     if bin.exists() {
         return Ok(vec![bin]);
     }
-    let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
-    let mut shards: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("model-") && n.ends_with(".safetensors"))
-        })
-        .collect();
+    let mut shards = files_named(dir, "model-", ".safetensors")?;
     if shards.is_empty() {
-        shards = std::fs::read_dir(dir)
-            .map_err(|e| ModelError::io(dir, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("pytorch_model-") && n.ends_with(".bin"))
-            })
-            .collect();
+        shards = files_named(dir, "pytorch_model-", ".bin")?;
     }
     shards.sort();
     if shards.is_empty() {

@@ -3,6 +3,8 @@
 #![allow(clippy::unwrap_used)]
 mod common;
 
+use common::max_diff;
+
 use candle_core::{Device, Tensor};
 use llarva_model::{Llarva, LoraConfig, TrainConfig, Trainer};
 
@@ -15,17 +17,6 @@ fn logits(model: &Llarva) -> Tensor {
         .copied()
         .collect();
     model.logits(&example.image, &ids).unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 fn lora_trained() -> Llarva {

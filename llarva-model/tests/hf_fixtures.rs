@@ -2,10 +2,12 @@
 //! `scripts/hf_fixtures/run.sh`): each loads with [`Llarva::load`] and gives the logits that
 //! transformers gave on the same input, to 1e-4.
 #![allow(clippy::unwrap_used)]
+mod common;
 
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
+use common::max_diff;
 use llarva_model::{read_safetensors, Llarva};
 
 const TOLERANCE: f32 = 1e-4;
@@ -31,18 +33,6 @@ fn both(model: &Llarva, inputs: &Path) -> (Tensor, Tensor) {
         .collect();
     let ours = model.logits(&io["pixel_values"], &ids).unwrap();
     (ours, io["logits"].clone())
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 fn assert_matches(name: &str, model: &Llarva, inputs: &Path) {

@@ -91,6 +91,17 @@ def perturbed(model, seed):
     return model.eval()
 
 
+def with_random_lora(model, seed):
+    """`model` (a peft model) with every LoRA matrix redrawn, B included (peft starts B at
+    zero, which would leave the logits unchanged)."""
+    g = torch.Generator().manual_seed(seed + 2)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "lora_" in name:
+                p.copy_(0.2 * torch.randn(p.shape, generator=g))
+    return model.eval()
+
+
 def inputs(seed):
     g = torch.Generator().manual_seed(seed + 1)
     pixels = torch.randn((1, 3, IMAGE, IMAGE), generator=g)
@@ -158,13 +169,7 @@ def peft_adapter(out, seed, covers):
         ("adapter_vision", r".*(language_model.*\.(q_proj|o_proj)|vision_tower.*\.(q_proj|out_proj|fc1))"),
     ]:
         config = peft.LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=target)
-        model = peft.get_peft_model(base, config)
-        g = torch.Generator().manual_seed(seed + 2)
-        with torch.no_grad():
-            for pname, p in model.named_parameters():
-                if "lora_" in pname:
-                    p.copy_(0.2 * torch.randn(p.shape, generator=g))
-        model.eval()
+        model = with_random_lora(peft.get_peft_model(base, config), seed)
         adapter_dir = os.path.join(out, name)
         model.save_pretrained(adapter_dir)
         pixels, ids = inputs(seed)
@@ -221,13 +226,10 @@ def llava_original(out, seed, covers):
     os.makedirs(lora_dir, exist_ok=True)
     targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
     pattern = r".*language_model.*\.(" + "|".join(targets) + ")"
-    adapted = peft.get_peft_model(model, peft.LoraConfig(r=4, lora_alpha=8, target_modules=pattern))
-    g = torch.Generator().manual_seed(seed + 2)
-    with torch.no_grad():
-        for name, p in adapted.named_parameters():
-            if "lora_" in name:
-                p.copy_(0.2 * torch.randn(p.shape, generator=g))
-    adapted.eval()
+    adapted = with_random_lora(
+        peft.get_peft_model(model, peft.LoraConfig(r=4, lora_alpha=8, target_modules=pattern)),
+        seed,
+    )
     lora = {}
     for k, v in adapted.state_dict().items():
         if "lora_" in k:

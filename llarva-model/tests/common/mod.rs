@@ -69,6 +69,19 @@ pub fn synthetic_examples(model: &Llarva, count: usize) -> Vec<TrainExample> {
 }
 
 /// The sum of `t`'s absolute values.
+/// The largest absolute difference between two tensors of the same shape.
+pub fn max_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
 pub fn abs_sum(t: &candle_core::Tensor) -> f32 {
     t.abs()
         .unwrap()
