@@ -124,17 +124,7 @@ fn scaled_softmax_matches_plain_ops_forward_and_backward() {
             D::Minus1,
         )
         .unwrap();
-        let diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap()
-        };
-        assert!(diff(&fused, &plain) < 1e-6);
+        assert!(common::max_diff(&fused, &plain) < 1e-6);
         let g1 = (&fused * &w)
             .unwrap()
             .sum_all()
@@ -151,7 +141,11 @@ fn scaled_softmax_matches_plain_ops_forward_and_backward() {
             g1.get(x.as_tensor()).unwrap(),
             g2.get(x.as_tensor()).unwrap(),
         );
-        assert!(diff(g1, g2) < 1e-5, "t={t} kv={kv}: {}", diff(g1, g2));
+        assert!(
+            common::max_diff(g1, g2) < 1e-5,
+            "t={t} kv={kv}: {}",
+            common::max_diff(g1, g2)
+        );
         assert!(common::abs_sum(g1) > 0.0);
     }
 }

@@ -21,14 +21,7 @@ fn randn(shape: &[usize], seed: u64) -> Tensor {
 
 /// max |a - b| / max |b|.
 fn rel(a: &Tensor, b: &Tensor) -> f32 {
-    let diff: f32 = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = common::max_diff(a, b);
     let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
     diff / scale.max(1e-20)
 }

@@ -38,14 +38,7 @@ fn full_training_lowers_the_loss_by_a_large_factor() {
     // The snapshot taken before training is a copy: variables are updated in place.
     let name = "language_model.model.layers.0.self_attn.q_proj.weight";
     let after = model.base_tensors().unwrap();
-    let moved: f32 = (&before[name] - &after[name])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let moved = common::max_diff(&before[name], &after[name]);
     assert!(moved > 0.0);
     let lines = std::fs::read_to_string(&log).unwrap();
     assert_eq!(lines.lines().count(), trainer.steps());
