@@ -53,7 +53,9 @@ pub(super) fn build_chest(
     plan: &mut Plan,
 ) -> Result<Chest, SimError> {
     let target = rng.below(3);
-    // Turned 35 to 55 degrees to one side, so that the front camera sees the drawer fronts.
+    // Turned 35 to 55 degrees to one side. The fronts face the robot, so the front camera, on
+    // the table's other side, sees the chest's back and one side: the knobs show as a few
+    // pixels at its edge at most (docs/results.md, the keyframe model's causes).
     let side = if rng.below(2) == 0 { -1.0 } else { 1.0 };
     let yaw = side * rng.uniform(0.6, 0.95);
     let centre = DVec3::new(rng.uniform(0.62, 0.68), rng.uniform(-0.12, 0.12), T);
