@@ -286,7 +286,7 @@ pub(crate) fn load(dir: &Path, json: &Value, device: &Device) -> Result<Original
         ));
     }
     let (tokenizer, image_token) =
-        Tokenizer::from_file(&tokenizer_path)?.with_special_token(IMAGE_TOKEN);
+        Tokenizer::from_file(&tokenizer_path)?.with_special_token(IMAGE_TOKEN)?;
     let hf = serde_json::json!({
         "text_config": json,
         "vision_config": vision_config,

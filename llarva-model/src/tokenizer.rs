@@ -328,17 +328,22 @@ impl Tokenizer {
     /// This tokenizer with `token` as a special token, and its id: the one it has, or the
     /// next free one (original LLaVA folders have no `<image>` token; their code splices the
     /// image in at the text `<image>`).
-    pub(crate) fn with_special_token(&self, token: &str) -> (Tokenizer, u32) {
+    ///
+    /// # Errors
+    /// [`ModelError::Tokenizer`] where the tokenizer refuses the token.
+    pub(crate) fn with_special_token(&self, token: &str) -> Result<(Tokenizer, u32)> {
         if let Some(id) = self.token_to_id(token) {
-            return (self.clone(), id);
+            return Ok((self.clone(), id));
         }
         let mut inner = self.inner.clone();
-        inner.add_special_tokens(&[tokenizers::AddedToken::from(token.to_string(), true)]);
+        inner
+            .add_special_tokens([tokenizers::AddedToken::from(token.to_string(), true)])
+            .map_err(|e| ModelError::Tokenizer(format!("adding {token}: {e}")))?;
         let tokenizer = Tokenizer::wrap(inner);
         let id = tokenizer
             .token_to_id(token)
             .unwrap_or(tokenizer.vocab_size() as u32 - 1);
-        (tokenizer, id)
+        Ok((tokenizer, id))
     }
 
     fn wrap(inner: tokenizers::Tokenizer) -> Tokenizer {

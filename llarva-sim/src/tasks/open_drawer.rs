@@ -25,8 +25,6 @@ pub(super) struct Chest {
     pub(super) target: usize,
     /// The chest's turn about z, radians.
     pub(super) yaw: f64,
-    /// The chest's centre on the table.
-    pub(super) centre: DVec3,
     /// The chest's frame: x points out of the drawers' fronts.
     pub(super) chest_pose: Pose,
     /// The direction the drawers open, world frame.
@@ -53,12 +51,13 @@ pub(super) fn build_chest(
     plan: &mut Plan,
 ) -> Result<Chest, SimError> {
     let target = rng.below(3);
-    // Turned 35 to 55 degrees to one side. The fronts face the robot, so the front camera, on
-    // the table's other side, sees the chest's back and one side: the knobs show as a few
-    // pixels at its edge at most (docs/results.md, the keyframe model's causes).
+    // To one side of the table's centre line, turned 86 to 106 degrees so that the fronts face
+    // the centre line and a little towards the front camera, on the table's far side: it sees
+    // them and their knobs, and the arm reaches them from its front. (Turned 34-54 degrees,
+    // before release 4, the fronts faced the robot and the camera saw the chest's back.)
     let side = if rng.below(2) == 0 { -1.0 } else { 1.0 };
-    let yaw = side * rng.uniform(0.6, 0.95);
-    let centre = DVec3::new(rng.uniform(0.62, 0.68), rng.uniform(-0.12, 0.12), T);
+    let yaw = side * rng.uniform(1.5, 1.85);
+    let centre = DVec3::new(rng.uniform(0.52, 0.6), side * rng.uniform(0.15, 0.25), T);
     // The chest's frame: x points out of the drawers' fronts, towards the robot.
     let facing = DQuat::from_rotation_z(PI + yaw);
     let chest_pose = Pose::new(centre, facing);
@@ -188,7 +187,6 @@ pub(super) fn build_chest(
         handles,
         target,
         yaw,
-        centre,
         chest_pose,
         out,
         pull,

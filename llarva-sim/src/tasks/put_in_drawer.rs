@@ -25,7 +25,6 @@ pub(super) fn build(
     let Chest {
         target,
         yaw,
-        centre,
         chest_pose,
         out,
         pull,
@@ -34,11 +33,12 @@ pub(super) fn build(
         ..
     } = chest;
     let (d, h) = (DRAWER_DEPTH, DRAWER_HEIGHT);
-    // The block sits on the table beside the chest, on the side the drawers do not open to.
-    let side = if out.y > 0.0 { -1.0 } else { 1.0 };
+    // The block sits on the table across the centre line from the chest, nearer the robot than
+    // the chest and its pulled drawer reach (x = 0.34 at the nearest), where the camera sees it.
+    let side = if out.y > 0.0 { 1.0 } else { -1.0 };
     let spot = DVec3::new(
-        rng.uniform(0.36, 0.46),
-        centre.y + side * rng.uniform(0.25, 0.31),
+        rng.uniform(0.26, 0.3),
+        side * rng.uniform(0.08, 0.2),
         T + CUBE_HALF,
     );
     let c = rng.below(PALETTE.len());
