@@ -139,17 +139,17 @@ impl TextConfig {
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
         let heads = self.num_attention_heads;
-        let fault = if heads == 0 || self.hidden_size % heads != 0 {
+        let fault = if heads == 0 || !self.hidden_size.is_multiple_of(heads) {
             Some(format!(
                 "text_config.hidden_size {} is not a multiple of num_attention_heads {heads}",
                 self.hidden_size
             ))
-        } else if self.kv_heads() == 0 || heads % self.kv_heads() != 0 {
+        } else if self.kv_heads() == 0 || !heads.is_multiple_of(self.kv_heads()) {
             Some(format!(
                 "text_config.num_attention_heads {heads} is not a multiple of num_key_value_heads {}",
                 self.kv_heads()
             ))
-        } else if self.head_dim() % 2 != 0 {
+        } else if !self.head_dim().is_multiple_of(2) {
             Some(format!(
                 "text_config head dimension {} is odd",
                 self.head_dim()
@@ -268,12 +268,13 @@ impl VisionConfig {
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
-        let fault = if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
+        let fault = if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             Some(format!(
                 "vision_config.image_size {} is not a multiple of patch_size {}",
                 self.image_size, self.patch_size
             ))
-        } else if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0
+        } else if self.num_attention_heads == 0
+            || !self.hidden_size.is_multiple_of(self.num_attention_heads)
         {
             Some(format!(
                 "vision_config.hidden_size {} is not a multiple of num_attention_heads {}",
@@ -283,7 +284,7 @@ impl VisionConfig {
             Some("vision_config.num_hidden_layers must be positive".to_string())
         } else if self.stem_channels.contains(&0) {
             Some("vision_config.stem_channels must all be positive".to_string())
-        } else if self.stem_stride() == 0 || self.patch_size % self.stem_stride() != 0 {
+        } else if self.stem_stride() == 0 || !self.patch_size.is_multiple_of(self.stem_stride()) {
             Some(format!(
                 "vision_config.patch_size {} is not a multiple of the stem's stride 2^{} (one \
                  halving per stem_channels entry)",

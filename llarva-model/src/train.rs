@@ -539,7 +539,7 @@ impl Trainer {
             if let (Some(every), Some(dir)) =
                 (self.config.checkpoint_every, &self.config.checkpoint_dir)
             {
-                if self.step % every == 0 || self.step == total {
+                if self.step.is_multiple_of(every) || self.step == total {
                     self.save_checkpoint(model, &dir.join("last"))?;
                 }
             }

@@ -81,7 +81,7 @@ pub(crate) fn encoder_layer_inference(
         eps,
         act,
     } = *dims;
-    if d == 0 || heads == 0 || d % heads != 0 || t == 0 || x.len() % (t * d) != 0 {
+    if d == 0 || heads == 0 || d % heads != 0 || t == 0 || !x.len().is_multiple_of(t * d) {
         candle_core::bail!(
             "encoder layer: {} values for {t} positions of {dims:?}",
             x.len()

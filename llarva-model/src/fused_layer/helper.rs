@@ -256,7 +256,7 @@ impl Mailbox {
                 }
                 std::hint::spin_loop();
                 spins = spins.wrapping_add(1);
-                if spins % 64 == 0 && idle.elapsed() > HELPER_SPIN {
+                if spins.is_multiple_of(64) && idle.elapsed() > HELPER_SPIN {
                     self.sleeping.store(true, SeqCst);
                     if !self.posted.load(SeqCst) && !self.stop.load(SeqCst) {
                         std::thread::park();

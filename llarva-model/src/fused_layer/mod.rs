@@ -177,8 +177,8 @@ impl<'a> Weights<'a> {
 fn check(dims: &LayerDims, t: usize, d: usize, cos: &Tensor, sin: &Tensor) -> Result<()> {
     if d != dims.d
         || dims.kv_heads == 0
-        || dims.heads % dims.kv_heads != 0
-        || dims.head_dim % 2 != 0
+        || !dims.heads.is_multiple_of(dims.kv_heads)
+        || !dims.head_dim.is_multiple_of(2)
     {
         candle_core::bail!("decoder layer: {dims:?} for rows of {d}");
     }

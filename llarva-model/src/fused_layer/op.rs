@@ -180,7 +180,7 @@ pub(super) fn forward(
     let (qw, kvw) = (dims.qw(), dims.kvw());
     let w3 = qw + 2 * kvw;
     let n = x.len() / d;
-    if n % t != 0 || x.len() % d != 0 {
+    if !n.is_multiple_of(t) || !x.len().is_multiple_of(d) {
         candle_core::bail!(
             "decoder layer: {} values for rows of {d} in sequences of {t}",
             x.len()

@@ -163,17 +163,17 @@ impl KeyframeConfig {
     /// [`ModelError::Config`] naming the value at fault.
     pub fn validate(&self) -> Result<()> {
         let bad = |what: String| Err(ModelError::Config(format!("keyframe model: {what}")));
-        if self.patch == 0 || self.image_size % self.patch != 0 {
+        if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) {
             return bad(format!(
                 "image_size {} is not a multiple of patch {}",
                 self.image_size, self.patch
             ));
         }
         let grid = self.grid();
-        if grid % 4 != 0 {
+        if !grid.is_multiple_of(4) {
             return bad(format!("the patch grid ({grid}) must be a multiple of 4"));
         }
-        if self.map_size == 0 || self.map_size % grid != 0 {
+        if self.map_size == 0 || !self.map_size.is_multiple_of(grid) {
             return bad(format!(
                 "map_size {} is not a multiple of the patch grid {grid}",
                 self.map_size
@@ -195,7 +195,7 @@ impl KeyframeConfig {
         if self.depth_residual && !self.depth_input {
             return bad("depth_residual needs depth_input".into());
         }
-        if self.image_size % self.map_size != 0 {
+        if !self.image_size.is_multiple_of(self.map_size) {
             return bad(format!(
                 "image_size {} is not a multiple of map_size {}",
                 self.image_size, self.map_size

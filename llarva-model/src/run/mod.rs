@@ -564,7 +564,7 @@ impl TrainingRun<'_> {
             observe(&RunEvent::Step(report));
             let done = trainer.steps();
             let stop = config.stop_after == Some(done - first_step) && done < total;
-            if done % config.checkpoint_every == 0
+            if done.is_multiple_of(config.checkpoint_every)
                 || done == total
                 || (stop && self.validate_at_stop)
             {
