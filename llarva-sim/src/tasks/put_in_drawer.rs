@@ -14,8 +14,8 @@ pub(super) struct PutInDrawer {
     item: ObjectHandle,
 }
 
-/// The chest and a block across the centre line from it; the expert pulls the drawer open, then picks the block
-/// and puts it in the tray.
+/// The chest and a block across the centre line from it; the expert pulls the drawer open,
+/// then picks the block and puts it in the tray.
 pub(super) fn build(
     world: &mut World,
     rng: &mut SimRng,
