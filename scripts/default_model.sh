@@ -6,7 +6,7 @@
 #
 #   scripts/default_model.sh              # the full run (hours on 2 cores)
 #   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
-#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 70 min)
+#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe models (about 70 min each)
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
@@ -26,7 +26,8 @@
 # learns the patch where the trace ends; kept by the step-2 adapters; default 0), BASE (0:
 # skip the demos, step 0, step 1 and the LoRA adapters, and ship only the keyframe model;
 # default 1), KF_KEYFRAMES, KF_STEPS, KF_BATCH (the keyframe model's training keyframes per
-# task, steps and batch; by SCALE).
+# task, steps and batch; by SCALE), KF_MEMBERS (keyframe models trained with seeds SEED,
+# SEED + 1, ... that answer as one ensemble; default 2, about 70 minutes each).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -52,6 +53,7 @@ FREEZE=${FREEZE:-0}
 TASK_WORDS=${TASK_WORDS:-0}
 GROUNDING=${GROUNDING:-0}
 POINTING=${POINTING:-0}
+KF_MEMBERS=${KF_MEMBERS:-2}
 
 case "$SCALE" in
   full)
@@ -187,10 +189,27 @@ fi # BASE
 if [[ " $ADAPTERS " == *" keyframe "* ]]; then
   log "the keyframe model (end-effector keyframe control, the default adapter)"
   out="$WORK/adapters/keyframe"
-  if [[ ! -f "$out/keyframe_model.safetensors" ]]; then
-    resume=()
-    if [[ -d "$out/checkpoints/last" ]]; then resume=(--resume); fi
-    timed "$LLARVA" train-keyframes --out "$out" --seed "$SEED" "${KF[@]}" "${resume[@]}"
+  # Member 0 in the folder itself (seed SEED), member i in seed<SEED+i>/ (seed SEED + i); with
+  # more than one, keyframe_ensemble.json names them (docs/formats.md).
+  members=(".")
+  for (( i = 0; i < KF_MEMBERS; i++ )); do
+    m="$out"; s=$(( SEED + i ))
+    if (( i > 0 )); then m="$out/seed$s"; members+=("seed$s"); fi
+    if [[ ! -f "$m/keyframe_model.safetensors" ]]; then
+      resume=()
+      if [[ -d "$m/checkpoints/last" ]]; then resume=(--resume); fi
+      timed "$LLARVA" train-keyframes --out "$m" --seed "$s" "${KF[@]}" "${resume[@]}"
+    fi
+  done
+  if (( KF_MEMBERS > 1 )); then
+    list=$(printf '"%s", ' "${members[@]}")
+    echo "{\"members\": [${list%, }]}" > "$out/keyframe_ensemble.json"
+  else
+    rm -f "$out/keyframe_ensemble.json"
+  fi
+  if [[ "$SCALE" == smoke ]]; then
+    # The folder loads and drives the simulator, as one model or as the ensemble.
+    "$LLARVA" eval --sim --model "$out" --task reach_target --episodes 1 --seeds 1
   fi
 fi
 
@@ -206,11 +225,22 @@ if [[ "$SHIP" == 1 ]]; then
   fi
   for a in $ADAPTERS; do
     if [[ "$a" == keyframe ]]; then
+      rm -rf "$dest/adapters/keyframe"
       mkdir -p "$dest/adapters/keyframe"
       for f in keyframe_config.json keyframe_model.safetensors keyframe_training.json \
                llarva_prompt.json; do
         cp "$WORK/adapters/keyframe/$f" "$dest/adapters/keyframe/$f"
       done
+      for (( i = 1; i < KF_MEMBERS; i++ )); do
+        m="seed$(( SEED + i ))"
+        mkdir -p "$dest/adapters/keyframe/$m"
+        for f in keyframe_config.json keyframe_model.safetensors keyframe_training.json; do
+          cp "$WORK/adapters/keyframe/$m/$f" "$dest/adapters/keyframe/$m/$f"
+        done
+      done
+      if [[ -f "$WORK/adapters/keyframe/keyframe_ensemble.json" ]]; then
+        cp "$WORK/adapters/keyframe/keyframe_ensemble.json" "$dest/adapters/keyframe/"
+      fi
       continue
     fi
     mkdir -p "$dest/adapters/$a"

@@ -96,11 +96,11 @@ pub fn keyframe_folder(
     adapter: Option<&Path>,
 ) -> anyhow::Result<Option<PathBuf>> {
     let dir = resolve(model)?;
-    if llarva_model::KeyframeNet::is_saved_in(&dir) {
+    if llarva_model::KeyframeEnsemble::is_saved_in(&dir) {
         return Ok(Some(dir));
     }
     Ok(
         llarva_model::resolve_adapter(&dir, &AdapterChoice::from_arg(adapter))?
-            .filter(|a| llarva_model::KeyframeNet::is_saved_in(a)),
+            .filter(|a| llarva_model::KeyframeEnsemble::is_saved_in(a)),
     )
 }

@@ -27,8 +27,8 @@ use std::time::Instant;
 use anyhow::Context;
 use image::RgbImage;
 use llarva_model::{
-    GenerationConfig, ImageBc, KeyframeNet, KeyframeQuery, Llarva, ModelError, ModelFolder,
-    PromptSpec,
+    GenerationConfig, ImageBc, KeyframeEnsemble, KeyframeNet, KeyframeQuery, Llarva, ModelError,
+    ModelFolder, PromptSpec,
 };
 use llarva_prompt::{Point, Response};
 use llarva_sim::{
@@ -57,7 +57,7 @@ pub struct ModelEpisodeStats {
 enum Predictor {
     Llarva(Box<Llarva>),
     ImageBc(Box<ImageBc>),
-    Keyframe(Arc<KeyframeNet>),
+    Keyframe(Arc<KeyframeEnsemble>),
 }
 
 /// A [`Llarva`] model (or an [`ImageBc`] baseline) driving the simulated robot.
@@ -113,6 +113,13 @@ impl ModelPolicy {
     /// The keyframe model as a policy (keyframe control only): one keyframe per call, from
     /// the frame, its depth, the task's words and the number of keyframes taken so far.
     pub fn keyframe(model: KeyframeNet) -> Self {
+        // One model is an ensemble of one, which answers exactly as the model does.
+        ModelPolicy::keyframe_ensemble(KeyframeEnsemble::from(model))
+    }
+
+    /// Keyframe models that answer as one ([`KeyframeEnsemble`]) as a policy, as
+    /// [`ModelPolicy::keyframe`].
+    pub fn keyframe_ensemble(model: KeyframeEnsemble) -> Self {
         let spec = PromptSpec {
             history: 1,
             steps: 1,
@@ -252,7 +259,7 @@ impl ModelPolicy {
 impl ModelPolicy {
     fn predict_keyframe(
         &mut self,
-        model: &KeyframeNet,
+        model: &KeyframeEnsemble,
         observation: &Observation,
         frame: &llarva_sim::Frame,
     ) -> Result<Vec<Action>, Unusable> {
@@ -475,10 +482,18 @@ fn open_keyframe(
             config.control
         );
     }
-    let net = KeyframeNet::load(&dir, false, &candle_core::Device::Cpu)
+    let net = KeyframeEnsemble::load(&dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
-    tracing::info!("keyframe model loaded from {}", dir.display());
-    Ok(Some((ModelPolicy::keyframe(net), model_dir, adapter_dir)))
+    tracing::info!(
+        "keyframe model loaded from {} ({} member(s))",
+        dir.display(),
+        net.members().len()
+    );
+    Ok(Some((
+        ModelPolicy::keyframe_ensemble(net),
+        model_dir,
+        adapter_dir,
+    )))
 }
 
 #[cfg(test)]

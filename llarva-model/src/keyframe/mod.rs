@@ -1,6 +1,7 @@
 //! The keyframe model ([`KeyframeNet`]): where the tool should go next, found in one camera
 //! frame.
 
+mod ensemble;
 pub(crate) mod layers;
 
 use std::collections::BTreeMap;
@@ -17,6 +18,7 @@ use crate::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, write
 use crate::error::{ModelError, Result};
 use crate::store::ParamStore;
 use crate::train::Trainable;
+pub use ensemble::{EnsembleManifest, KeyframeEnsemble, KEYFRAME_ENSEMBLE};
 use layers::{pointwise, upsample2, BatchNormNhwc, ConvBlock};
 
 /// The file that holds a [`KeyframeNet`]'s configuration.
@@ -723,6 +725,15 @@ impl KeyframeNet {
     /// # Errors
     /// [`ModelError::Data`] for a frame of the wrong size or a missing depth image.
     pub fn predict_many(&self, queries: &[KeyframeQuery<'_>]) -> Result<Vec<KeyframeReadout>> {
+        Ok(self
+            .query_maps(queries)?
+            .iter()
+            .map(|m| read_out(&self.config, m))
+            .collect())
+    }
+
+    /// The maps and head logits of each query, as [`read_out`] reads them.
+    pub(crate) fn query_maps(&self, queries: &[KeyframeQuery<'_>]) -> Result<Vec<QueryMaps>> {
         if queries.is_empty() {
             return Ok(Vec::new());
         }
@@ -732,25 +743,19 @@ impl KeyframeNet {
         let yaw: Vec<Vec<f32>> = out.yaw.to_vec2()?;
         let yaw_sin: Option<Vec<Vec<f32>>> = out.yaw_sin.map(|t| t.to_vec2()).transpose()?;
         let heads: Vec<Vec<f32>> = out.heads.to_vec2()?;
-        let map = self.config.map_size;
-        let scale = self.config.image_size as f64 / map as f64;
-        let sigmoid = |v: f32| 1.0 / (1.0 + (-f64::from(v)).exp());
-        Ok((0..queries.len())
-            .map(|i| {
-                let (mx, my) = peak(&logits[i], map, self.config.readout_radius);
-                KeyframeReadout {
-                    pixel: [scale * mx, scale * my],
-                    depth_m: bilinear(&depth[i], map, mx, my),
-                    yaw: match &yaw_sin {
-                        Some(sin) => {
-                            0.5 * bilinear(&sin[i], map, mx, my)
-                                .atan2(bilinear(&yaw[i], map, mx, my))
-                        }
-                        None => bilinear(&yaw[i], map, mx, my),
-                    },
-                    hold: sigmoid(heads[i][0]),
-                    gripper_open: sigmoid(heads[i][1]),
-                }
+        let mut yaw_sin = yaw_sin.map(Vec::into_iter);
+        Ok(logits
+            .into_iter()
+            .zip(depth)
+            .zip(yaw)
+            .zip(heads)
+            .map(|(((logits, depth), yaw), heads)| QueryMaps {
+                logits,
+                depth,
+                yaw,
+                yaw_sin: yaw_sin.as_mut().and_then(Iterator::next),
+                hold: sigmoid(heads[0]),
+                gripper_open: sigmoid(heads[1]),
             })
             .collect())
     }
@@ -901,6 +906,45 @@ fn observed_depth(depth: &[f32], size: usize, map: usize, far: f64) -> Vec<f32> 
         }
     }
     out
+}
+
+/// One query's maps over the `map_size`² cells (row-major) and its heads, before the readout.
+#[derive(Debug, Clone)]
+pub(crate) struct QueryMaps {
+    /// The heat map's logits (any per-map constant added: the readout is shift-invariant).
+    pub(crate) logits: Vec<f32>,
+    /// The keyframe's depth, metres.
+    pub(crate) depth: Vec<f32>,
+    /// The yaw, or with [`KeyframeConfig::yaw_vector`] cos 2ψ.
+    pub(crate) yaw: Vec<f32>,
+    /// sin 2ψ, with [`KeyframeConfig::yaw_vector`].
+    pub(crate) yaw_sin: Option<Vec<f32>>,
+    /// Probability of a hold.
+    pub(crate) hold: f64,
+    /// Probability that the gripper is open.
+    pub(crate) gripper_open: f64,
+}
+
+/// The readout of one query's maps: the heat map's peak, refined over
+/// [`KeyframeConfig::readout_radius`] cells, with the depth and yaw maps read there.
+pub(crate) fn read_out(config: &KeyframeConfig, m: &QueryMaps) -> KeyframeReadout {
+    let map = config.map_size;
+    let scale = config.image_size as f64 / map as f64;
+    let (mx, my) = peak(&m.logits, map, config.readout_radius);
+    KeyframeReadout {
+        pixel: [scale * mx, scale * my],
+        depth_m: bilinear(&m.depth, map, mx, my),
+        yaw: match &m.yaw_sin {
+            Some(sin) => 0.5 * bilinear(sin, map, mx, my).atan2(bilinear(&m.yaw, map, mx, my)),
+            None => bilinear(&m.yaw, map, mx, my),
+        },
+        hold: m.hold,
+        gripper_open: m.gripper_open,
+    }
+}
+
+fn sigmoid(v: f32) -> f64 {
+    1.0 / (1.0 + (-f64::from(v)).exp())
 }
 
 /// The heat map's peak refined by the softmax-weighted mean over a window around it, in map

@@ -212,3 +212,96 @@ fn the_depth_error_is_weighted_by_its_own_window() -> Result<()> {
     assert!(err.contains("depth_sigma_cells"), "{err}");
     Ok(())
 }
+
+#[test]
+fn an_ensemble_of_one_answers_as_its_model_and_two_alike_as_either() -> Result<()> {
+    let dev = Device::Cpu;
+    let q = example(9, 13, 0);
+    let net = KeyframeNet::new(config(), 5, &dev)?;
+    let want = net.predict(&q.query())?;
+    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    net.save(dir.path())?;
+    // A folder with one model loads as an ensemble of one.
+    let one = KeyframeEnsemble::load(dir.path(), &dev)?;
+    assert_eq!(one.members().len(), 1);
+    assert_eq!(one.predict(&q.query())?, want);
+    // The same model twice: the mean maps are its maps.
+    net.save(dir.path().join("again"))?;
+    KeyframeEnsemble::write_manifest(dir.path(), &[".".into(), "again".into()])?;
+    assert!(KeyframeEnsemble::is_saved_in(dir.path()));
+    let two = KeyframeEnsemble::load(dir.path(), &dev)?;
+    assert_eq!(two.members().len(), 2);
+    let r = two.predict(&q.query())?;
+    let dp = (r.pixel[0] - want.pixel[0]).hypot(r.pixel[1] - want.pixel[1]);
+    assert!(dp < 1e-4, "{:?} vs {:?}", r.pixel, want.pixel);
+    assert!((r.depth_m - want.depth_m).abs() < 1e-5);
+    assert!((r.yaw - want.yaw).abs() < 1e-5 && (r.hold - want.hold).abs() < 1e-9);
+    let heat = two.heat_map(&q.query())?;
+    assert!((heat.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    Ok(())
+}
+
+#[test]
+fn an_ensemble_takes_the_stronger_peak_of_its_mean_map() -> Result<()> {
+    // Two models that disagree: the mean probability map is their average, and the readout
+    // is that map's peak, not a point between their answers.
+    let dev = Device::Cpu;
+    let q = example(3, 3, 0);
+    let (a, b) = (
+        KeyframeNet::new(config(), 1, &dev)?,
+        KeyframeNet::new(config(), 2, &dev)?,
+    );
+    let (ha, hb) = (a.heat_map(&q.query())?, b.heat_map(&q.query())?);
+    let ensemble = KeyframeEnsemble::new(vec![a, b])?;
+    let mean = ensemble.heat_map(&q.query())?;
+    for i in 0..mean.len() {
+        assert!((mean[i] - 0.5 * (ha[i] + hb[i])).abs() < 1e-6);
+    }
+    let best = (0..mean.len())
+        .max_by(|&i, &j| mean[i].total_cmp(&mean[j]))
+        .unwrap_or(0);
+    let r = ensemble.predict(&q.query())?;
+    // The readout's cell (map 16 over a 32-pixel frame: 2 pixels a cell) is within the
+    // refinement window (radius 2 cells) of the mean map's peak.
+    let (cx, cy) = (r.pixel[0] / 2.0, r.pixel[1] / 2.0);
+    let (px, py) = ((best % 16) as f64 + 0.5, (best / 16) as f64 + 0.5);
+    assert!(
+        (cx - px).abs() <= 2.0 && (cy - py).abs() <= 2.0,
+        "{cx},{cy} vs {px},{py}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
+    let dev = Device::Cpu;
+    let err = KeyframeEnsemble::new(Vec::new()).unwrap_err().to_string();
+    assert!(err.contains("at least one member"), "{err}");
+    let mut other = config();
+    other.map_size = 8;
+    let err = KeyframeEnsemble::new(vec![
+        KeyframeNet::new(config(), 0, &dev)?,
+        KeyframeNet::new(other, 0, &dev)?,
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("member 1") && err.contains("map 8 / 16"),
+        "{err}"
+    );
+    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    let manifest = dir.path().join(KEYFRAME_ENSEMBLE);
+    for (text, want) in [
+        (r#"{"members": ["../elsewhere"]}"#, "not a folder inside"),
+        (r#"{"members": ["missing"]}"#, "holds no keyframe model"),
+        (r#"{"members": []}"#, "names no members"),
+        (r#"{"members": "a"}"#, KEYFRAME_ENSEMBLE),
+    ] {
+        std::fs::write(&manifest, text).map_err(|e| ModelError::io(&manifest, e))?;
+        let err = KeyframeEnsemble::load(dir.path(), &dev)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(want), "{text}: {err}");
+    }
+    Ok(())
+}
