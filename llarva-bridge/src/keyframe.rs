@@ -123,6 +123,11 @@ pub fn expert_examples(
         expert.reset(&env)?;
         data.scenes += 1;
         let description: Arc<str> = obs.description.as_str().into();
+        // The episode's first frame, which models with `first_frame` read beside each one.
+        let first = obs
+            .frame
+            .as_ref()
+            .map(|f| (Arc::new(f.rgb.clone()), Some(Arc::new(f.depth_m.clone()))));
         'episode: while !env.is_done() {
             for action in expert.act(&obs)? {
                 if env.is_done() {
@@ -138,6 +143,7 @@ pub fn expert_examples(
                     depth_m: Some(Arc::new(frame.depth_m.clone())),
                     description: description.clone(),
                     keyframe: obs.step,
+                    first: first.clone(),
                     target,
                 });
                 obs = env.step(&action)?.observation;
@@ -217,6 +223,10 @@ pub struct KeyframeTraining {
     pub seed: u64,
     /// Steps between checkpoints.
     pub checkpoint_every: usize,
+    /// Whether the model reads the episode's first frame beside the current one
+    /// ([`KeyframeConfig::first_frame`]); off in runs saved before it existed.
+    #[serde(default)]
+    pub first_frame: bool,
 }
 
 impl Default for KeyframeTraining {
@@ -230,6 +240,7 @@ impl Default for KeyframeTraining {
             lr: 2e-3,
             seed: 0,
             checkpoint_every: 250,
+            first_frame: false,
         }
     }
 }
@@ -328,7 +339,9 @@ impl KeyframeTraining {
                 std::fs::remove_file(&log)
                     .with_context(|| format!("cannot replace {}", log.display()))?;
             }
-            let net = KeyframeNet::new(sim_config()?, self.seed, &device)?;
+            let mut config = sim_config()?;
+            config.first_frame = self.first_frame;
+            let net = KeyframeNet::new(config, self.seed, &device)?;
             let trainer = Trainer::new(&net, self.train_config(out))?;
             (net, trainer)
         };

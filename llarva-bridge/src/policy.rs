@@ -70,6 +70,9 @@ pub struct ModelPolicy {
     scene_seed: u64,
     /// The episode's camera (a keyframe model's pixels are lifted through it).
     camera: Option<Camera>,
+    /// The episode's first frame, for a keyframe model that reads it
+    /// ([`llarva_model::KeyframeConfig::first_frame`]).
+    first_frame: Option<Arc<llarva_sim::Frame>>,
     stats: ModelEpisodeStats,
 }
 
@@ -142,6 +145,7 @@ impl ModelPolicy {
             history: Vec::new(),
             scene_seed: 0,
             camera: None,
+            first_frame: None,
             stats: ModelEpisodeStats::default(),
         }
     }
@@ -275,11 +279,18 @@ impl ModelPolicy {
         let camera = self.camera.ok_or_else(|| {
             Unusable::Fatal("the keyframe policy was not reset with its environment".into())
         })?;
+        if model.config().first_frame && self.first_frame.is_none() {
+            // Asked first after the reset: this is the episode's first frame.
+            self.first_frame = Some(Arc::new(frame.clone()));
+        }
+        let first = self.first_frame.clone();
         let query = KeyframeQuery {
             rgb: &frame.rgb,
             depth_m: Some(&frame.depth_m),
             description: &observation.description,
             keyframe: observation.step,
+            first_rgb: first.as_deref().map(|f| &f.rgb),
+            first_depth_m: first.as_deref().map(|f| f.depth_m.as_slice()),
         };
         let started = Instant::now();
         let readout = model.predict(&query);
@@ -339,6 +350,7 @@ impl Policy for ModelPolicy {
         self.stats = ModelEpisodeStats::default();
         self.scene_seed = env.scene().map_or(0, |s| s.seed);
         self.camera = Some(*env.camera());
+        self.first_frame = None;
         Ok(())
     }
 

@@ -44,6 +44,10 @@ pub struct TrainKeyframesArgs {
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 250)]
     checkpoint_every: usize,
+    /// Give the model the episode's first frame beside the current one (what the scene looked
+    /// like before the arm moved in front of it).
+    #[arg(long)]
+    first_frame: bool,
     /// Continue from OUT's checkpoint (the settings must be the same).
     #[arg(long)]
     resume: bool,
@@ -65,6 +69,7 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
         lr: args.lr,
         seed: args.seed,
         checkpoint_every: args.checkpoint_every,
+        first_frame: args.first_frame,
     };
     let data_bar = progress(training.tasks.len() as u64, "keyframe data (tasks)", false);
     let mut step_bar: Option<indicatif::ProgressBar> = None;

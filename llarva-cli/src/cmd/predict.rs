@@ -61,6 +61,13 @@ pub struct PredictArgs {
     /// With a keyframe model: keyframes the episode has taken so far.
     #[arg(long, default_value_t = 0)]
     keyframe: usize,
+    /// With a keyframe model that reads the episode's first frame: that frame (default: the
+    /// image itself, as at the first keyframe).
+    #[arg(long, value_name = "IMAGE")]
+    first_image: Option<PathBuf>,
+    /// The first frame's depth image, as --depth (default: --depth, with the image itself).
+    #[arg(long, value_name = "PNG")]
+    first_depth: Option<PathBuf>,
 }
 
 #[derive(Debug, Serialize)]
@@ -136,12 +143,36 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         .and_then(|h| h.last())
         .filter(|s| s.len() >= 6)
         .map(|s| [s[0], s[1], s[2], s[3], s[4], s[5]]);
+    let (first_image, first_depth) = match &args.first_image {
+        Some(path) => {
+            let first = read_rgb(path)?;
+            let depth = match &args.first_depth {
+                Some(d) => Some(read_depth(d, first.width(), first.height())?),
+                None if net.config().first_frame && net.config().depth_input => anyhow::bail!(
+                    "{} reads the first frame's depth too: pass --first-depth FILE with --first-image",
+                    dir.display()
+                ),
+                None => None,
+            };
+            (Some(first), depth)
+        }
+        None if args.first_depth.is_some() => {
+            anyhow::bail!("--first-depth needs --first-image")
+        }
+        None => (None, None),
+    };
     let readout = net
         .predict(&llarva_model::KeyframeQuery {
             rgb: &image,
             depth_m: depth.as_deref(),
             description: &args.task,
             keyframe: args.keyframe,
+            first_rgb: Some(first_image.as_ref().unwrap_or(&image)),
+            first_depth_m: if first_image.is_some() {
+                first_depth.as_deref()
+            } else {
+                depth.as_deref()
+            },
         })
         .context("prediction failed")?;
     let camera = llarva_sim::EnvConfig::default().camera.camera()?;

@@ -97,6 +97,12 @@ pub struct KeyframeConfig {
     /// models saved before it existed.
     #[serde(default)]
     pub yaw_vector: bool,
+    /// Whether the episode's first frame (colour, depth and colour-match channels) is an input
+    /// beside the current one: what the scene looked like before the arm moved in front of it
+    /// (pick_and_lift's goal sphere, for one, is mostly hidden behind the arm when the lift is
+    /// asked for). Off in models saved before it existed.
+    #[serde(default)]
+    pub first_frame: bool,
 }
 
 impl KeyframeConfig {
@@ -129,6 +135,7 @@ impl KeyframeConfig {
             readout_radius: 2,
             depth_residual: true,
             yaw_vector: true,
+            first_frame: false,
         }
     }
 
@@ -145,8 +152,14 @@ impl KeyframeConfig {
 
     /// Input channels per pixel.
     pub fn channels(&self) -> usize {
-        BASE_CHANNELS
-            + usize::from(self.depth_input)
+        // x and y once, then each frame's own channels.
+        BASE_CHANNELS - 3 + self.frame_channels() * (1 + usize::from(self.first_frame))
+    }
+
+    /// Input channels per pixel of one frame: RGB, the depth if it is an input, a colour match
+    /// per slot if the slot words have colours.
+    fn frame_channels(&self) -> usize {
+        3 + usize::from(self.depth_input)
             + if self.word_colours.is_empty() {
                 0
             } else {
@@ -272,6 +285,11 @@ pub struct KeyframeQuery<'a> {
     pub description: &'a str,
     /// Keyframes taken so far in the episode.
     pub keyframe: usize,
+    /// The episode's first frame (needed when [`KeyframeConfig::first_frame`]; at the first
+    /// keyframe it is `rgb` itself).
+    pub first_rgb: Option<&'a RgbImage>,
+    /// The first frame's depth image (needed when the model reads both).
+    pub first_depth_m: Option<&'a [f32]>,
 }
 
 /// Where the next keyframe is, as the model reads it out.
@@ -315,6 +333,8 @@ pub struct KeyframeExample {
     pub description: Arc<str>,
     /// The keyframe's index in its episode.
     pub keyframe: usize,
+    /// The episode's first frame and its depth (read when [`KeyframeConfig::first_frame`]).
+    pub first: Option<(Arc<RgbImage>, Option<Arc<Vec<f32>>>)>,
     /// What the model should answer.
     pub target: KeyframeTarget,
 }
@@ -326,6 +346,11 @@ impl KeyframeExample {
             depth_m: self.depth_m.as_deref().map(Vec::as_slice),
             description: &self.description,
             keyframe: self.keyframe,
+            first_rgb: self.first.as_ref().map(|(rgb, _)| rgb.as_ref()),
+            first_depth_m: self
+                .first
+                .as_ref()
+                .and_then(|(_, d)| d.as_deref().map(Vec::as_slice)),
         }
     }
 }
@@ -586,6 +611,29 @@ impl KeyframeNet {
                 Some(_) => {}
             }
         }
+        if self.config.first_frame {
+            match q.first_rgb {
+                None => return Err(ModelError::Data(
+                    "the keyframe model reads the episode's first frame too, and none was given"
+                        .into(),
+                )),
+                Some(first) if first.dimensions() != (n, n) => {
+                    return Err(ModelError::Data(format!(
+                        "the keyframe model reads {n} x {n} frames, the first frame is {} x {}",
+                        first.width(),
+                        first.height()
+                    )))
+                }
+                Some(_) => {}
+            }
+            if self.config.depth_input
+                && q.first_depth_m.is_none_or(|d| d.len() != (n * n) as usize)
+            {
+                return Err(ModelError::Data(format!(
+                    "the keyframe model reads the first frame's depth image too: {n} x {n} values"
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -616,31 +664,46 @@ impl KeyframeNet {
                     })
                     .collect()
             };
-            let raw = q.rgb.as_raw();
             let base = b * channels * plane;
-            for y in 0..size {
-                for x in 0..size {
-                    let src = y * size + x;
-                    let cell = (y / patch) * grid + x / patch;
-                    let within = (y % patch) * patch + x % patch;
-                    let o = base + (cell * patch * patch + within) * channels;
-                    let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
-                    for (k, v) in rgb.iter().enumerate() {
-                        images[o + k] = f32::from(*v) / 255.0 - 0.5;
-                    }
-                    images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
-                    images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
-                    let mut next = BASE_CHANNELS;
-                    if let (true, Some(depth)) = (c.depth_input, q.depth_m) {
-                        let d = f64::from(depth[src]);
-                        let d = if d.is_finite() { d } else { c.depth_far_m };
-                        let d = d.clamp(0.0, c.depth_far_m);
-                        images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
-                        next += 1;
-                    }
-                    for (s, colour) in colours.iter().enumerate() {
-                        if let Some(colour) = colour {
-                            images[o + next + s] = colour_match(rgb, *colour);
+            let mut frames = vec![(q.rgb, q.depth_m, BASE_CHANNELS)];
+            if c.first_frame {
+                if let Some(first) = q.first_rgb {
+                    frames.push((first, q.first_depth_m, 2 + c.frame_channels()));
+                }
+            }
+            for (rgb_image, depth_m, start) in frames {
+                let raw = rgb_image.as_raw();
+                for y in 0..size {
+                    for x in 0..size {
+                        let src = y * size + x;
+                        let cell = (y / patch) * grid + x / patch;
+                        let within = (y % patch) * patch + x % patch;
+                        let o = base + (cell * patch * patch + within) * channels;
+                        let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
+                        // The current frame: RGB, then x and y, then the rest from
+                        // BASE_CHANNELS; the first frame's RGB and the rest after them.
+                        let rgb_at = if start == BASE_CHANNELS { 0 } else { start };
+                        for (k, v) in rgb.iter().enumerate() {
+                            images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
+                        }
+                        let mut next = if start == BASE_CHANNELS {
+                            images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
+                            images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
+                            BASE_CHANNELS
+                        } else {
+                            start + 3
+                        };
+                        if let (true, Some(depth)) = (c.depth_input, depth_m) {
+                            let d = f64::from(depth[src]);
+                            let d = if d.is_finite() { d } else { c.depth_far_m };
+                            let d = d.clamp(0.0, c.depth_far_m);
+                            images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
+                            next += 1;
+                        }
+                        for (s, colour) in colours.iter().enumerate() {
+                            if let Some(colour) = colour {
+                                images[o + next + s] = colour_match(rgb, *colour);
+                            }
                         }
                     }
                 }

@@ -29,6 +29,7 @@ fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
         depth_m: Some(Arc::new(vec![1.0; 32 * 32])),
         description: "reach the red target".into(),
         keyframe,
+        first: None,
         target: KeyframeTarget {
             pixel: [f64::from(x) + 2.0, f64::from(y) + 2.0],
             depth_m: 1.1,
@@ -165,9 +166,10 @@ fn a_configuration_saved_before_the_residual_depth_and_yaw_vector_reads_as_the_o
     fields.remove("depth_residual");
     fields.remove("yaw_vector");
     fields.remove("depth_sigma_cells");
+    fields.remove("first_frame");
     let read: KeyframeConfig =
         serde_json::from_value(old).map_err(|e| ModelError::Data(e.to_string()))?;
-    assert!(!read.depth_residual && !read.yaw_vector);
+    assert!(!read.depth_residual && !read.yaw_vector && !read.first_frame);
     assert_eq!(read.depth_sigma_cells, None);
     assert_eq!(read.maps(), 3);
     assert_eq!(config().maps(), 6);
@@ -303,5 +305,61 @@ fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
             .to_string();
         assert!(err.contains(want), "{text}: {err}");
     }
+    Ok(())
+}
+
+#[test]
+fn a_model_that_reads_the_first_frame_finds_what_only_that_frame_shows() -> Result<()> {
+    let dev = Device::Cpu;
+    let mut c = config();
+    c.first_frame = true;
+    // RGB, x, y, depth, a colour match per slot; then the first frame's RGB, depth and matches.
+    assert_eq!(c.channels(), 2 + 2 * (3 + 1 + c.slots));
+    let net = KeyframeNet::new(c, 3, &dev)?;
+    // The square is in the first frame only; the current frame is all grey.
+    let hidden = |x: u32, y: u32| {
+        let mut e = example(x, y, 0);
+        e.first = Some((e.rgb.clone(), e.depth_m.clone()));
+        e.rgb = Arc::new(RgbImage::from_pixel(32, 32, image::Rgb([120, 120, 120])));
+        e
+    };
+    let no_first = example(4, 4, 0);
+    let err = net.predict(&no_first.query()).unwrap_err().to_string();
+    assert!(err.contains("first frame"), "{err}");
+    let data: Vec<KeyframeExample> = (0..24)
+        .map(|i| hidden(2 + (i * 7) % 26, 2 + (i * 11) % 26))
+        .collect();
+    let mut trainer = crate::Trainer::new(
+        &net,
+        crate::TrainConfig {
+            schedule: crate::LrSchedule {
+                peak: 5e-3,
+                warmup_steps: 5,
+                total_steps: 600,
+                min_ratio: 0.1,
+            },
+            max_grad_norm: None,
+            batch_size: 8,
+            augment: None,
+            ..crate::TrainConfig::default()
+        },
+    )?;
+    for step in 0..600 {
+        let idx = trainer.batch_indices(data.len(), step);
+        let batch: Vec<KeyframeExample> = idx.iter().map(|&i| data[i].clone()).collect();
+        trainer.step(&net, &batch)?;
+    }
+    let held_out = hidden(13, 9);
+    let r = net.predict(&held_out.query())?;
+    let err = ((r.pixel[0] - 15.0).powi(2) + (r.pixel[1] - 11.0).powi(2)).sqrt();
+    assert!(err < 4.0, "pixel {:?}, {err} px off", r.pixel);
+    // A first frame of the wrong size is refused by name.
+    let small = RgbImage::new(16, 16);
+    let q = KeyframeQuery {
+        first_rgb: Some(&small),
+        ..held_out.query()
+    };
+    let err = net.predict(&q).unwrap_err().to_string();
+    assert!(err.contains("first frame is 16 x 16"), "{err}");
     Ok(())
 }
