@@ -218,9 +218,7 @@ impl KeyframeEnsemble {
     /// # Errors
     /// As [`KeyframeNet::predict_many`].
     pub fn predict(&self, query: &KeyframeQuery<'_>) -> Result<KeyframeReadout> {
-        let mut out = self.predict_many(std::slice::from_ref(query))?;
-        out.pop()
-            .ok_or_else(|| ModelError::Data("no readout for the query".into()))
+        super::only(self.predict_many(std::slice::from_ref(query))?)
     }
 
     /// The members' mean heat map of one query, as probabilities over the `map_size`² cells,

@@ -828,9 +828,7 @@ impl KeyframeNet {
     /// # Errors
     /// As [`KeyframeNet::predict_many`].
     pub fn predict(&self, query: &KeyframeQuery<'_>) -> Result<KeyframeReadout> {
-        let mut out = self.predict_many(std::slice::from_ref(query))?;
-        out.pop()
-            .ok_or_else(|| ModelError::Data("no readout for the query".into()))
+        only(self.predict_many(std::slice::from_ref(query))?)
     }
 
     /// The heat map of one query as probabilities over the `map_size`² cells, row-major (for
@@ -1004,6 +1002,12 @@ pub(crate) fn read_out(config: &KeyframeConfig, m: &QueryMaps) -> KeyframeReadou
         hold: m.hold,
         gripper_open: m.gripper_open,
     }
+}
+
+/// The one readout of a one-query call.
+pub(crate) fn only(mut out: Vec<KeyframeReadout>) -> Result<KeyframeReadout> {
+    out.pop()
+        .ok_or_else(|| ModelError::Data("no readout for the query".into()))
 }
 
 fn sigmoid(v: f32) -> f64 {

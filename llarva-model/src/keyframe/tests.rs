@@ -16,6 +16,25 @@ fn config() -> KeyframeConfig {
     c
 }
 
+/// The trainer of the training tests: 600 steps of 8 at a peak learning rate of 5e-3.
+fn trainer_of(net: &KeyframeNet) -> Result<crate::Trainer> {
+    crate::Trainer::new(
+        net,
+        crate::TrainConfig {
+            schedule: crate::LrSchedule {
+                peak: 5e-3,
+                warmup_steps: 5,
+                total_steps: 600,
+                min_ratio: 0.1,
+            },
+            max_grad_norm: None,
+            batch_size: 8,
+            augment: None,
+            ..crate::TrainConfig::default()
+        },
+    )
+}
+
 /// A frame with a red square at `(x, y)` (its top-left corner), the rest grey, and a flat depth.
 fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
     let mut rgb = RgbImage::from_pixel(32, 32, image::Rgb([120, 120, 120]));
@@ -91,21 +110,7 @@ fn training_finds_the_red_square_and_a_saved_model_answers_the_same() -> Result<
     let data: Vec<KeyframeExample> = (0..24)
         .map(|i| example(2 + (i * 7) % 26, 2 + (i * 11) % 26, (i % 2) as usize))
         .collect();
-    let mut trainer = crate::Trainer::new(
-        &net,
-        crate::TrainConfig {
-            schedule: crate::LrSchedule {
-                peak: 5e-3,
-                warmup_steps: 5,
-                total_steps: 600,
-                min_ratio: 0.1,
-            },
-            max_grad_norm: None,
-            batch_size: 8,
-            augment: None,
-            ..crate::TrainConfig::default()
-        },
-    )?;
+    let mut trainer = trainer_of(&net)?;
     // The heat map sits on a plateau near the uniform distribution for the first few hundred
     // steps at this size before it finds the square.
     let first = trainer.step(&net, &data[..8])?.loss;
@@ -329,21 +334,7 @@ fn a_model_that_reads_the_first_frame_finds_what_only_that_frame_shows() -> Resu
     let data: Vec<KeyframeExample> = (0..24)
         .map(|i| hidden(2 + (i * 7) % 26, 2 + (i * 11) % 26))
         .collect();
-    let mut trainer = crate::Trainer::new(
-        &net,
-        crate::TrainConfig {
-            schedule: crate::LrSchedule {
-                peak: 5e-3,
-                warmup_steps: 5,
-                total_steps: 600,
-                min_ratio: 0.1,
-            },
-            max_grad_norm: None,
-            batch_size: 8,
-            augment: None,
-            ..crate::TrainConfig::default()
-        },
-    )?;
+    let mut trainer = trainer_of(&net)?;
     for step in 0..600 {
         let idx = trainer.batch_indices(data.len(), step);
         let batch: Vec<KeyframeExample> = idx.iter().map(|&i| data[i].clone()).collect();
