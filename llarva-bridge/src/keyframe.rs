@@ -21,8 +21,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use llarva_model::{
-    KeyframeConfig, KeyframeExample, KeyframeNet, KeyframeReadout, KeyframeTarget, LrSchedule,
-    SplitMix64, TrainConfig, Trainer,
+    EpisodeFrame, KeyframeConfig, KeyframeExample, KeyframeNet, KeyframeReadout, KeyframeTarget,
+    LrSchedule, SplitMix64, TrainConfig, Trainer,
 };
 use llarva_sim::{
     Action, Camera, ControlMode, Env, EnvConfig, ExpertPolicy, Observation, Policy, RobotKind,
@@ -124,10 +124,10 @@ pub fn expert_examples(
         data.scenes += 1;
         let description: Arc<str> = obs.description.as_str().into();
         // The episode's first frame, which models with `first_frame` read beside each one.
-        let first = obs
-            .frame
-            .as_ref()
-            .map(|f| (Arc::new(f.rgb.clone()), Some(Arc::new(f.depth_m.clone()))));
+        let first = obs.frame.as_ref().map(|f| EpisodeFrame {
+            rgb: Arc::new(f.rgb.clone()),
+            depth_m: Some(Arc::new(f.depth_m.clone())),
+        });
         'episode: while !env.is_done() {
             for action in expert.act(&obs)? {
                 if env.is_done() {

@@ -322,6 +322,15 @@ pub struct KeyframeTarget {
     pub gripper_open: bool,
 }
 
+/// A frame kept for the whole episode (shared, so that examples clone cheaply).
+#[derive(Debug, Clone)]
+pub struct EpisodeFrame {
+    /// The colour image.
+    pub rgb: Arc<RgbImage>,
+    /// Its depth image, metres.
+    pub depth_m: Option<Arc<Vec<f32>>>,
+}
+
 /// One training example: the frame at the start of a keyframe's segment and the keyframe.
 #[derive(Debug, Clone)]
 pub struct KeyframeExample {
@@ -333,8 +342,8 @@ pub struct KeyframeExample {
     pub description: Arc<str>,
     /// The keyframe's index in its episode.
     pub keyframe: usize,
-    /// The episode's first frame and its depth (read when [`KeyframeConfig::first_frame`]).
-    pub first: Option<(Arc<RgbImage>, Option<Arc<Vec<f32>>>)>,
+    /// The episode's first frame (read when [`KeyframeConfig::first_frame`]).
+    pub first: Option<EpisodeFrame>,
     /// What the model should answer.
     pub target: KeyframeTarget,
 }
@@ -346,11 +355,11 @@ impl KeyframeExample {
             depth_m: self.depth_m.as_deref().map(Vec::as_slice),
             description: &self.description,
             keyframe: self.keyframe,
-            first_rgb: self.first.as_ref().map(|(rgb, _)| rgb.as_ref()),
+            first_rgb: self.first.as_ref().map(|f| f.rgb.as_ref()),
             first_depth_m: self
                 .first
                 .as_ref()
-                .and_then(|(_, d)| d.as_deref().map(Vec::as_slice)),
+                .and_then(|f| f.depth_m.as_deref().map(Vec::as_slice)),
         }
     }
 }

@@ -324,7 +324,10 @@ fn a_model_that_reads_the_first_frame_finds_what_only_that_frame_shows() -> Resu
     // The square is in the first frame only; the current frame is all grey.
     let hidden = |x: u32, y: u32| {
         let mut e = example(x, y, 0);
-        e.first = Some((e.rgb.clone(), e.depth_m.clone()));
+        e.first = Some(EpisodeFrame {
+            rgb: e.rgb.clone(),
+            depth_m: e.depth_m.clone(),
+        });
         e.rgb = Arc::new(RgbImage::from_pixel(32, 32, image::Rgb([120, 120, 120])));
         e
     };
