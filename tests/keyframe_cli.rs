@@ -150,3 +150,88 @@ fn a_keyframe_model_trains_resumes_and_runs_in_eval_probe_and_predict() {
     ]);
     assert_clear_error(&run, "--depth");
 }
+
+#[test]
+fn a_first_frame_model_and_an_ensemble_run_in_eval_and_predict() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("kf");
+    let run = train(&plain, "2", &[]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    // A model that reads the episode's first frame beside the current one, as the ensemble's
+    // second member (its readout is the same shape; its inputs may differ).
+    let first = plain.join("first");
+    let run = train(&first, "2", &["--first-frame", "--seed", "1"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(first.join("keyframe_config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["first_frame"], true);
+    std::fs::write(
+        plain.join("keyframe_ensemble.json"),
+        r#"{"members": [".", "first"]}"#,
+    )
+    .unwrap();
+
+    for model in [&first, &plain] {
+        let run = llarva(&[
+            "eval",
+            "--sim",
+            "--model",
+            s(model),
+            "--task",
+            "pick_and_lift",
+            "--episodes",
+            "1",
+            "--seeds",
+            "1",
+            "--json",
+        ]);
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+        assert!(report["runs"][0]["predictions"].as_u64().unwrap() >= 1);
+        assert_eq!(report["runs"][0]["parse_failures"], 0, "{report}");
+    }
+
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let image = repo.join("samples/open_drawer.png");
+    let depth = repo.join("samples/open_drawer_depth.png");
+    let predict = |extra: &[&str]| {
+        let mut args = vec![
+            "predict",
+            s(&image),
+            "--task",
+            "open the top drawer",
+            "--model",
+            s(&plain),
+            "--depth",
+            s(&depth),
+            "--keyframe",
+            "2",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        llarva(&args)
+    };
+    // Without --first-image the image is its own first frame; with it, the first frame given.
+    for extra in [
+        &[][..],
+        &["--first-image", s(&image), "--first-depth", s(&depth)][..],
+    ] {
+        let run = predict(extra);
+        assert!(run.status.success(), "{extra:?}: {}", text(&run.stderr));
+        let prediction: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+        let answer =
+            llarva_prompt::Response::parse(prediction["answer"].as_str().unwrap()).unwrap();
+        assert_eq!(answer.actions[0].len(), 7, "a pose and the gripper");
+    }
+    assert_clear_error(&predict(&["--first-image", s(&image)]), "--first-depth");
+    assert_clear_error(&predict(&["--first-depth", s(&depth)]), "--first-image");
+
+    // An ensemble member that is not there is named.
+    std::fs::write(
+        plain.join("keyframe_ensemble.json"),
+        r#"{"members": [".", "elsewhere"]}"#,
+    )
+    .unwrap();
+    assert_clear_error(&predict(&[]), "elsewhere");
+}

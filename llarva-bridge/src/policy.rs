@@ -279,7 +279,7 @@ impl ModelPolicy {
         let camera = self.camera.ok_or_else(|| {
             Unusable::Fatal("the keyframe policy was not reset with its environment".into())
         })?;
-        if model.config().first_frame && self.first_frame.is_none() {
+        if model.reads_first_frame() && self.first_frame.is_none() {
             // Asked first after the reset: this is the episode's first frame.
             self.first_frame = Some(Arc::new(frame.clone()));
         }

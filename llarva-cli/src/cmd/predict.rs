@@ -126,7 +126,7 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
     let image = read_rgb(&args.image)?;
     let depth = match &args.depth {
         Some(path) => Some(read_depth(path, image.width(), image.height())?),
-        None if net.config().depth_input => anyhow::bail!(
+        None if net.reads_depth() => anyhow::bail!(
             "{} is a keyframe model, which reads the frame's depth too: pass --depth FILE (a 16-bit PNG in millimetres, as samples/open_drawer_depth.png), or --adapter rlbench for the per-step model",
             dir.display()
         ),
@@ -148,7 +148,7 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
             let first = read_rgb(path)?;
             let depth = match &args.first_depth {
                 Some(d) => Some(read_depth(d, first.width(), first.height())?),
-                None if net.config().first_frame && net.config().depth_input => anyhow::bail!(
+                None if net.reads_first_frame() && net.reads_depth() => anyhow::bail!(
                     "{} reads the first frame's depth too: pass --first-depth FILE with --first-image",
                     dir.display()
                 ),

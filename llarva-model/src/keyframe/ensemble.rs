@@ -164,6 +164,16 @@ impl KeyframeEnsemble {
         self.first().config()
     }
 
+    /// Whether a member reads the depth image.
+    pub fn reads_depth(&self) -> bool {
+        self.members.iter().any(|m| m.config().depth_input)
+    }
+
+    /// Whether a member reads the episode's first frame ([`KeyframeConfig::first_frame`]).
+    pub fn reads_first_frame(&self) -> bool {
+        self.members.iter().any(|m| m.config().first_frame)
+    }
+
     /// Reads out the next keyframe for each query from the members' mean maps.
     ///
     /// # Errors
