@@ -674,13 +674,17 @@ impl KeyframeNet {
                     .collect()
             };
             let base = b * channels * plane;
-            let mut frames = vec![(q.rgb, q.depth_m, BASE_CHANNELS)];
+            // Each frame: its image and depth, where its RGB goes and where its depth and colour
+            // matches follow. The current frame's RGB is followed by x and y; the first
+            // frame's channels come after all of the current frame's.
+            let mut frames = vec![(q.rgb, q.depth_m, 0, BASE_CHANNELS)];
             if c.first_frame {
                 if let Some(first) = q.first_rgb {
-                    frames.push((first, q.first_depth_m, 2 + c.frame_channels()));
+                    let at = BASE_CHANNELS - 3 + c.frame_channels();
+                    frames.push((first, q.first_depth_m, at, at + 3));
                 }
             }
-            for (rgb_image, depth_m, start) in frames {
+            for (rgb_image, depth_m, rgb_at, rest_at) in frames {
                 let raw = rgb_image.as_raw();
                 for y in 0..size {
                     for x in 0..size {
@@ -689,19 +693,14 @@ impl KeyframeNet {
                         let within = (y % patch) * patch + x % patch;
                         let o = base + (cell * patch * patch + within) * channels;
                         let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
-                        // The current frame: RGB, then x and y, then the rest from
-                        // BASE_CHANNELS; the first frame's RGB and the rest after them.
-                        let rgb_at = if start == BASE_CHANNELS { 0 } else { start };
                         for (k, v) in rgb.iter().enumerate() {
                             images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
                         }
-                        let mut next = if start == BASE_CHANNELS {
+                        if rgb_at == 0 {
                             images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
                             images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
-                            BASE_CHANNELS
-                        } else {
-                            start + 3
-                        };
+                        }
+                        let mut next = rest_at;
                         if let (true, Some(depth)) = (c.depth_input, depth_m) {
                             let d = f64::from(depth[src]);
                             let d = if d.is_finite() { d } else { c.depth_far_m };
