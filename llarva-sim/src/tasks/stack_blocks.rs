@@ -10,8 +10,8 @@ pub(super) struct StackBlocks {
     platform: DVec3,
 }
 
-/// A platform and four blocks, two of the named colour. The expert picks each of those and
-/// places it on the platform, the second on the first.
+/// A platform and four blocks, two of the named colour. The expert picks each of those, the
+/// one nearer the robot first, and places it on the platform, the second on the first.
 pub(super) fn build(
     world: &mut World,
     rng: &mut SimRng,
@@ -45,6 +45,12 @@ pub(super) fn build(
             yaw,
         ))?;
         blocks.push((h, at, yaw));
+    }
+    // The expert takes the named block nearer the robot first (the higher of the two in the
+    // front camera's image), so that which block comes first shows in the picture: an order
+    // the scene's drawing alone decides would make the first pick a coin toss to imitate.
+    if blocks[1].1.x < blocks[0].1.x {
+        blocks.swap(0, 1);
     }
     for (level, &(_, at, yaw)) in blocks[..2].iter().enumerate() {
         let place_z = top + CUBE_HALF + 2.0 * CUBE_HALF * level as f64 + 0.004;
