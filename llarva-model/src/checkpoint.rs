@@ -174,20 +174,133 @@ pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     write_atomic(path, text.as_bytes())
 }
 
-/// Reads a safetensors file into memory (no mmap: the workspace forbids `unsafe`), every
-/// tensor as f32 and checked to be finite.
+/// The precision a loaded model holds its weight matrices in.
+///
+/// ```
+/// use llarva_model::Precision;
+/// // A model whose weight files take 14 GB (a 7B model in f16) keeps its matrices in f16.
+/// assert_eq!(Precision::Auto.half_for(14_000_000_000, false), true);
+/// assert_eq!(Precision::Auto.half_for(23_000_000, false), false);
+/// // Training always reads f32.
+/// assert_eq!(Precision::F16.half_for(14_000_000_000, true), false);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32, unless the weight files take more than [`Precision::AUTO_HALF_BYTES`]: then
+    /// [`Precision::F16`], so that a 7B model fits a 16 GB machine (the default).
+    #[default]
+    Auto,
+    /// Every weight in f32: exact, 4 bytes a parameter.
+    F32,
+    /// Weight matrices (the Linears and the token embeddings) in f16, 2 bytes a parameter;
+    /// vectors, convolution kernels and position tables in f32. A product with an f16 matrix
+    /// rounds its input to f16 and accumulates in f32 (about 1e-3 relative error). bf16
+    /// files are converted (f16 holds every bf16 weight of magnitude up to 65 504 to more
+    /// bits). For inference: a trainable load reads f32 whatever this says.
+    F16,
+}
+
+impl Precision {
+    /// Above this many bytes of weight files, [`Precision::Auto`] keeps matrices in f16.
+    pub const AUTO_HALF_BYTES: u64 = 2 << 30;
+
+    /// Whether a model of `file_bytes` bytes of weight files is held in f16 (never for a
+    /// `trainable` load).
+    pub fn half_for(self, file_bytes: u64, trainable: bool) -> bool {
+        !trainable
+            && match self {
+                Precision::Auto => file_bytes > Precision::AUTO_HALF_BYTES,
+                Precision::F32 => false,
+                Precision::F16 => true,
+            }
+    }
+}
+
+fn invalid_data(path: &Path, message: impl std::fmt::Display) -> ModelError {
+    ModelError::io(
+        path,
+        std::io::Error::new(std::io::ErrorKind::InvalidData, message.to_string()),
+    )
+}
+
+/// Calls `each` with every tensor of a safetensors file, read one at a time: the file is
+/// never held whole in memory (the workspace forbids the `unsafe` of an mmap), so loading a
+/// model takes its weights' memory and one tensor more.
+fn read_safetensors_each(
+    path: &Path,
+    device: &Device,
+    mut each: impl FnMut(String, Tensor) -> Result<()>,
+) -> Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    let io = |e| ModelError::io(path, e);
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let file_len = file.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len)
+        .map_err(|_| invalid_data(path, "not a safetensors file (shorter than its header)"))?;
+    let header_len = u64::from_le_bytes(len);
+    if header_len > 100_000_000 || 8 + header_len > file_len {
+        return Err(invalid_data(
+            path,
+            format!(
+                "not a safetensors file (a header of {header_len} bytes in a file of {file_len})"
+            ),
+        ));
+    }
+    let mut header = vec![0u8; header_len as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    let header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&header).map_err(|e| {
+            invalid_data(
+                path,
+                format!("the safetensors header is not valid JSON: {e}"),
+            )
+        })?;
+    let data_start = 8 + header_len;
+    let mut infos = header
+        .into_iter()
+        .filter(|(name, _)| name != "__metadata__")
+        .map(|(name, value)| {
+            serde_json::from_value::<safetensors::tensor::TensorInfo>(value)
+                .map(|info| (name.clone(), info))
+                .map_err(|e| invalid_data(path, format!("tensor `{name}` in the header: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    infos.sort_by_key(|(_, info)| info.data_offsets.0);
+    for (name, info) in infos {
+        let dtype = candle_core::DType::try_from(info.dtype)
+            .map_err(|e| invalid_data(path, format!("tensor `{name}`: {e}")))?;
+        let (begin, end) = info.data_offsets;
+        let expected = info.shape.iter().product::<usize>() * dtype.size_in_bytes();
+        if end < begin || end - begin != expected || data_start + end as u64 > file_len {
+            return Err(invalid_data(
+                path,
+                format!(
+                    "tensor `{name}` ({:?} {:?}) has bytes {begin}..{end}, which do not fit its \
+                     shape or the file (truncated?)",
+                    info.dtype, info.shape
+                ),
+            ));
+        }
+        file.seek(SeekFrom::Start(data_start + begin as u64))
+            .map_err(io)?;
+        let mut bytes = vec![0u8; expected];
+        file.read_exact(&mut bytes).map_err(io)?;
+        each(
+            name,
+            Tensor::from_raw_buffer(&bytes, dtype, &info.shape, device)?,
+        )?;
+    }
+    Ok(())
+}
+
+/// Reads a safetensors file one tensor at a time, every tensor as f32 and checked to be
+/// finite.
 ///
 /// # Errors
 /// [`ModelError::Io`] naming the file (and the tensor, for NaN or infinite values).
 pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
-    let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
-    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
-        ModelError::io(
-            path,
-            std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
-        )
-    })?;
-    finite_f32(path, tensors)
+    read_weights_in(path, device, false)
 }
 
 /// Reads a weights file: safetensors, or a PyTorch `.bin`/`.pt`/`.pth` archive through
@@ -197,57 +310,76 @@ pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String,
 /// # Errors
 /// [`ModelError::Io`] naming the file.
 pub(crate) fn read_weights(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
+    read_weights_in(path, device, false)
+}
+
+/// [`read_weights`], with the matrices (rank-2 tensors) in f16 when `half`
+/// ([`Precision::F16`]).
+pub(crate) fn read_weights_in(
+    path: &Path,
+    device: &Device,
+    half: bool,
+) -> Result<BTreeMap<String, Tensor>> {
+    let mut out = BTreeMap::new();
+    let mut keep = |name: String, tensor: Tensor| -> Result<()> {
+        let tensor = checked(path, &name, tensor, half)?;
+        out.insert(name, tensor);
+        Ok(())
+    };
     let pickle = path
         .extension()
         .and_then(|e| e.to_str())
         .is_some_and(|e| matches!(e, "bin" | "pt" | "pth"));
     if !pickle {
-        return read_safetensors(path, device);
+        read_safetensors_each(path, device, keep)?;
+        return Ok(out);
     }
-    let invalid = |e: String| {
-        ModelError::io(
+    let tensors = candle_core::pickle::read_all(path).map_err(|e| {
+        invalid_data(
             path,
-            std::io::Error::new(
-                std::io::ErrorKind::InvalidData,
-                format!("not a PyTorch weights archive this reader can take ({e}); convert it to safetensors"),
-            ),
+            format!("not a PyTorch weights archive this reader can take ({e}); convert it to safetensors"),
         )
-    };
-    let tensors = candle_core::pickle::read_all(path).map_err(|e| invalid(e.to_string()))?;
-    let tensors = tensors
-        .into_iter()
-        .map(|(k, v)| Ok((k, v.to_device(device)?)))
-        .collect::<Result<std::collections::HashMap<_, _>>>()?;
-    finite_f32(path, tensors)
+    })?;
+    for (name, tensor) in tensors {
+        keep(name, tensor.to_device(device)?)?;
+    }
+    Ok(out)
 }
 
-fn finite_f32(
-    path: &Path,
-    tensors: std::collections::HashMap<String, Tensor>,
-) -> Result<BTreeMap<String, Tensor>> {
-    // Weights are f32 on CPU (bf16 matmuls are widened there anyway), and finite: a NaN or an
-    // infinity would only show up as garbage answers.
-    tensors
-        .into_iter()
-        .map(|(k, v)| {
-            let v = v.to_dtype(candle_core::DType::F32)?;
-            let finite = v
-                .flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .all(|x| x.is_finite());
-            if !finite {
-                return Err(ModelError::io(
-                    path,
-                    std::io::Error::new(
-                        std::io::ErrorKind::InvalidData,
-                        format!("tensor `{k}` holds NaN or infinite values; the file is corrupt"),
-                    ),
-                ));
-            }
-            Ok((k, v))
-        })
-        .collect()
+/// The sum of the sizes of `files` in bytes (what [`Precision::Auto`] decides on).
+pub(crate) fn files_bytes(files: &[PathBuf]) -> Result<u64> {
+    files.iter().try_fold(0, |sum, f| {
+        Ok(sum
+            + std::fs::metadata(f)
+                .map_err(|e| ModelError::io(f, e))?
+                .len())
+    })
+}
+
+/// `tensor` in the dtype it is kept in (f16 for a matrix when `half`, else f32), checked to
+/// be finite: a NaN or an infinity would only show up as garbage answers.
+fn checked(path: &Path, name: &str, tensor: Tensor, half: bool) -> Result<Tensor> {
+    let dtype = if half && tensor.rank() == 2 {
+        candle_core::DType::F16
+    } else {
+        candle_core::DType::F32
+    };
+    let tensor = tensor.to_dtype(dtype)?;
+    let finite = tensor
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1::<f32>()?
+        .iter()
+        .all(|x| x.is_finite());
+    if !finite {
+        let what = if dtype == candle_core::DType::F16 {
+            "NaN or infinite values (in f16: a value beyond 65 504 overflows; load it in f32)"
+        } else {
+            "NaN or infinite values; the file is corrupt"
+        };
+        return Err(invalid_data(path, format!("tensor `{name}` holds {what}")));
+    }
+    Ok(tensor)
 }
 
 /// PEFT's `adapter_config.json`.
@@ -564,8 +696,29 @@ impl Llarva {
     /// # Errors
     /// [`ModelError::Io`], [`ModelError::Json`] or [`ModelError::Config`] naming the file;
     /// [`ModelError::Candle`] naming a missing weight.
+    ///
+    /// The weight matrices are held in f16 when the weight files take more than
+    /// [`Precision::AUTO_HALF_BYTES`] (a 7B model), else in f32; [`Llarva::load_in`] chooses.
     pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<Llarva> {
-        Llarva::load_with(dir.as_ref(), device, false)
+        Llarva::load_with(dir.as_ref(), device, false, Precision::Auto)
+    }
+
+    /// [`Llarva::load`] with the weight matrices held in `precision`.
+    ///
+    /// ```
+    /// use candle_core::Device;
+    /// use llarva_model::{Llarva, Precision};
+    /// let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/llarva-tiny");
+    /// let half = Llarva::load_in(dir, &Device::Cpu, Precision::F16)?;
+    /// let full = Llarva::load(dir, &Device::Cpu)?;
+    /// assert!(half.weight_bytes() * 10 < full.weight_bytes() * 6);
+    /// # Ok::<(), llarva_model::ModelError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// As [`Llarva::load`].
+    pub fn load_in(dir: impl AsRef<Path>, device: &Device, precision: Precision) -> Result<Llarva> {
+        Llarva::load_with(dir.as_ref(), device, false, precision)
     }
 
     /// [`Llarva::load`] with every base weight a trainable variable.
@@ -573,10 +726,16 @@ impl Llarva {
     /// # Errors
     /// As [`Llarva::load`].
     pub fn load_trainable(dir: impl AsRef<Path>, device: &Device) -> Result<Llarva> {
-        Llarva::load_with(dir.as_ref(), device, true)
+        Llarva::load_with(dir.as_ref(), device, true, Precision::F32)
     }
 
-    fn load_with(dir: &Path, device: &Device, trainable: bool) -> Result<Llarva> {
+    fn load_with(
+        dir: &Path,
+        device: &Device,
+        trainable: bool,
+        precision: Precision,
+    ) -> Result<Llarva> {
+        let precision = if trainable { Precision::F32 } else { precision };
         let config_path = dir.join("config.json");
         let text =
             std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
@@ -592,15 +751,17 @@ impl Llarva {
         };
         let (config, tokenizer, tensors) = match layout {
             Layout::Original => {
-                let original = crate::llava_original::load(dir, &json, device)?;
+                let original = crate::llava_original::load(dir, &json, device, precision)?;
                 (original.config, original.tokenizer, original.tensors)
             }
             Layout::LlavaHf => {
                 let config = Config::from_file(&config_path)?;
                 let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
                 let mut tensors = BTreeMap::new();
-                for path in weight_files(dir)? {
-                    tensors.extend(read_weights(&path, device)?);
+                let files = weight_files(dir)?;
+                let half = precision.half_for(files_bytes(&files)?, false);
+                for path in files {
+                    tensors.extend(read_weights_in(&path, device, half)?);
                 }
                 (config, tokenizer, llava_hf_names(tensors))
             }

@@ -79,7 +79,7 @@ mod tokenizer;
 mod train;
 mod vision;
 
-pub use checkpoint::{read_safetensors, AdapterConfig, PeftLayout, TargetModules};
+pub use checkpoint::{read_safetensors, AdapterConfig, PeftLayout, Precision, TargetModules};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
 pub use folder::{

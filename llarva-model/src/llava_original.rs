@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::checkpoint::read_weights;
+use crate::checkpoint::{files_bytes, read_weights_in, Precision};
 use crate::config::Config;
 use crate::error::{ModelError, Result};
 use crate::tokenizer::{Tokenizer, IMAGE_TOKEN};
@@ -183,8 +183,14 @@ fn check_settings(path: &Path, json: &Value) -> Result<()> {
 
 /// Loads an original LLaVA folder: its config (`config_path`'s JSON, already read), the
 /// vision tower it names, the base weights (its own, or the adapter's base folder's), and
-/// the projector from `non_lora_trainables.bin` when the folder has one.
-pub(crate) fn load(dir: &Path, json: &Value, device: &Device) -> Result<Original> {
+/// the projector from `non_lora_trainables.bin` when the folder has one; matrices in f16
+/// when `precision` says so for the decoder's weight files.
+pub(crate) fn load(
+    dir: &Path,
+    json: &Value,
+    device: &Device,
+    precision: Precision,
+) -> Result<Original> {
     let config_path = dir.join("config.json");
     check_settings(&config_path, json)?;
     let cache = hub_cache();
@@ -222,8 +228,10 @@ pub(crate) fn load(dir: &Path, json: &Value, device: &Device) -> Result<Original
             }
         }
     };
-    for path in crate::checkpoint::weight_files(&weights_dir)? {
-        for (name, t) in read_weights(&path, device)? {
+    let files = crate::checkpoint::weight_files(&weights_dir)?;
+    let half = precision.half_for(files_bytes(&files)?, false);
+    for path in files {
+        for (name, t) in read_weights_in(&path, device, half)? {
             if let Some(name) = original_name(&name) {
                 tensors.insert(name, t);
             }
@@ -231,7 +239,7 @@ pub(crate) fn load(dir: &Path, json: &Value, device: &Device) -> Result<Original
     }
     let non_lora = dir.join("non_lora_trainables.bin");
     if non_lora.exists() {
-        for (name, t) in read_weights(&non_lora, device)? {
+        for (name, t) in read_weights_in(&non_lora, device, half)? {
             if let Some(name) = original_name(&non_lora_name(&name)) {
                 tensors.insert(name, t);
             }
@@ -267,7 +275,7 @@ pub(crate) fn load(dir: &Path, json: &Value, device: &Device) -> Result<Original
             )
         })?;
         for path in crate::checkpoint::weight_files(&tower)? {
-            for (name, t) in read_weights(&path, device)? {
+            for (name, t) in read_weights_in(&path, device, half)? {
                 if let Some(name) = clip_name(&name) {
                     tensors.insert(name, t);
                 }

@@ -276,9 +276,19 @@ impl Linear {
         }
     }
 
-    /// The base weight, `out x in`.
+    /// The base weight, `out x in`: f32, or f16 in a model loaded with
+    /// [`crate::Precision::F16`].
     pub fn weight(&self) -> &Tensor {
         &self.weight
+    }
+
+    /// Whether the layer is a plain f32 product (no adapter, no bias, a contiguous f32
+    /// weight): what the hand-written whole-layer kernels read in place.
+    pub fn is_plain_f32(&self) -> bool {
+        self.lora.is_none()
+            && self.bias.is_none()
+            && self.weight.dtype() == candle_core::DType::F32
+            && self.weight.is_contiguous()
     }
 
     /// The bias, if any.
@@ -297,7 +307,12 @@ impl Linear {
     /// On a shape mismatch between the adapter and the weight.
     pub fn merged(&self) -> candle_core::Result<Linear> {
         let weight = match &self.lora {
-            Some(l) => (&self.weight + (l.b.matmul(&l.a)? * l.scale)?)?.detach(),
+            Some(l) => {
+                let update = (l.b.matmul(&l.a)? * l.scale)?;
+                (self.weight.to_dtype(update.dtype())? + update)?
+                    .to_dtype(self.weight.dtype())?
+                    .detach()
+            }
             None => self.weight.clone(),
         };
         Ok(Linear {
@@ -319,7 +334,15 @@ impl Linear {
         };
         let rows = x.elem_count() / in_dim.max(1);
         let flat = x.reshape((rows, in_dim))?;
-        let mut y = flat.matmul(&self.weight.t()?)?;
+        let mut y = if self.weight.dtype() == flat.dtype() {
+            flat.matmul(&self.weight.t()?)?
+        } else {
+            // An f16 matrix ([`crate::Precision::F16`]): the input rounded to its dtype, the
+            // product accumulated in f32 by gemm, the result back in the input's dtype.
+            flat.to_dtype(self.weight.dtype())?
+                .matmul(&self.weight.t()?)?
+                .to_dtype(flat.dtype())?
+        };
         if let Some(bias) = &self.bias {
             y = y.broadcast_add(bias)?;
         }

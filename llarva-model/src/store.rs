@@ -215,6 +215,18 @@ impl ParamStore {
         Ok(out)
     }
 
+    /// The bytes the store's tensors take (f16 ones 2 a value, f32 ones 4).
+    pub fn bytes(&self) -> usize {
+        let inner = self.lock();
+        let size = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
+        inner.tensors.values().map(size).sum::<usize>()
+            + inner
+                .vars
+                .values()
+                .map(|v| size(v.as_tensor()))
+                .sum::<usize>()
+    }
+
     /// Whether the store holds `name`.
     pub fn contains(&self, name: &str) -> bool {
         let inner = self.lock();
@@ -249,6 +261,13 @@ impl candle_nn::var_builder::SimpleBackend for ParamStore {
                         tensor.shape()
                     );
                 }
+                // A frozen store hands out f16 matrices as they are ([`crate::Precision::F16`]):
+                // the layers that read them multiply in f16 or widen what they need.
+                let dtype = if !inner.trainable && tensor.dtype() == DType::F16 {
+                    DType::F16
+                } else {
+                    dtype
+                };
                 tensor.to_device(device)?.to_dtype(dtype)?
             }
             None if inner.create_missing => {

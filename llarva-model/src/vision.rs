@@ -6,7 +6,7 @@
 //! ...), so the same code runs the default model's small ViT trained from scratch and a frozen
 //! CLIP ViT-L/14-336 from a llava-hf checkpoint. It is written from differentiable ops
 //! (the patch embedding is a reshape and a matmul, LayerNorm from plain ops), so it trains.
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::{Config, VisionConfig};
@@ -112,9 +112,9 @@ impl EncoderLayer {
             &self.fc2,
         ];
         let biases: Option<Vec<&Tensor>> = linears.iter().map(|l| l.bias()).collect();
-        let plain = linears
-            .iter()
-            .all(|l| l.lora().is_none() && l.weight().is_contiguous());
+        let plain = linears.iter().all(|l| {
+            l.lora().is_none() && l.weight().dtype() == DType::F32 && l.weight().is_contiguous()
+        });
         let (Some(bias), true) = (biases, plain && kernels != Kernels::Reference) else {
             return self.forward(x, kernels);
         };
@@ -245,11 +245,12 @@ impl VisionTransformer {
             emb.pp("patch_embedding")
                 .get_with_hints((d, c, p, p), "weight", randn)?;
         let class_embedding = emb.get_with_hints(d, "class_embedding", randn)?;
-        let position_embedding = emb.pp("position_embedding").get_with_hints(
-            (cfg.num_patches() + 1, d),
-            "weight",
-            randn,
-        )?;
+        // The position table is a matrix, which an f16 load keeps in f16; it is small, and
+        // added, not multiplied: widened here.
+        let position_embedding = emb
+            .pp("position_embedding")
+            .get_with_hints((cfg.num_patches() + 1, d), "weight", randn)?
+            .to_dtype(DType::F32)?;
         let pre_layrnorm = LayerNorm::new(d, cfg.layer_norm_eps, vm.pp("pre_layrnorm"))?;
         let layers = (0..layers.min(cfg.num_hidden_layers))
             .map(|i| {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use common::max_diff;
-use llarva_model::{read_safetensors, Llarva};
+use llarva_model::{read_safetensors, Llarva, Precision};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -36,6 +36,13 @@ fn both(model: &Llarva, inputs: &Path) -> (Tensor, Tensor) {
 }
 
 fn assert_matches(name: &str, model: &Llarva, inputs: &Path) {
+    assert_matches_to(name, model, inputs, TOLERANCE);
+}
+
+/// Matrices in f16 round each product's input and weights to 11 bits: about 1e-3 of a logit.
+const F16_TOLERANCE: f32 = 2e-2;
+
+fn assert_matches_to(name: &str, model: &Llarva, inputs: &Path, tolerance: f32) {
     let (ours, theirs) = both(model, inputs);
     let diff = max_diff(&ours, &theirs);
     eprintln!("{name}: max abs diff {diff:.2e}");
@@ -47,7 +54,7 @@ fn assert_matches(name: &str, model: &Llarva, inputs: &Path) {
         .to_scalar()
         .unwrap();
     assert!(
-        diff < TOLERANCE && scale > 0.1,
+        diff < tolerance && scale > 0.1,
         "{name}: logits differ from transformers' by {diff} (largest logit {scale})"
     );
 }
@@ -57,6 +64,94 @@ fn a_llava_hf_folder_from_transformers_4_gives_its_logits() {
     let dir = fixture("llava_hf_4x");
     let model = Llarva::load(&dir, &Device::Cpu).unwrap();
     assert_matches("llava_hf_4x", &model, &dir);
+}
+
+#[test]
+fn folders_load_in_f16_and_give_their_logits_to_f16_rounding() {
+    let dir = fixture("llava_hf_4x");
+    let full = Llarva::load(&dir, &Device::Cpu).unwrap();
+    let half = Llarva::load_in(&dir, &Device::Cpu, Precision::F16).unwrap();
+    // The matrices take half the bytes; vectors and the patch kernel stay f32.
+    assert!(
+        half.weight_bytes() < full.weight_bytes() * 6 / 10,
+        "{} vs {}",
+        half.weight_bytes(),
+        full.weight_bytes()
+    );
+    assert_matches_to("llava_hf_4x in f16", &half, &dir, F16_TOLERANCE);
+    // A small folder loads in f32 by default: bit for bit the f32 load.
+    let auto = Llarva::load_in(&dir, &Device::Cpu, Precision::Auto).unwrap();
+    assert_eq!(auto.weight_bytes(), full.weight_bytes());
+    // An adapter on an f16 base (the original layout: LoRA run, pickles, CLIP folder), and
+    // merged into it.
+    let lora = fixture("llava_original_lora").join("lora");
+    let half = Llarva::load_in(&lora, &Device::Cpu, Precision::F16).unwrap();
+    assert_matches_to("llava_original_lora in f16", &half, &lora, F16_TOLERANCE);
+    let dir = fixture("peft_regex_targets");
+    let base = Llarva::load_in(dir.join("base"), &Device::Cpu, Precision::F16).unwrap();
+    let adapted = base.with_adapter_from(dir.join("adapter_vision")).unwrap();
+    let vision = dir.join("adapter_vision");
+    assert_matches_to("adapter_vision on f16", &adapted, &vision, F16_TOLERANCE);
+    let merged = adapted.merge_adapter().unwrap();
+    // The merged matrices stay f16 (the adapter's own projector comes in f32).
+    let base_f32 = Llarva::load(dir.join("base"), &Device::Cpu).unwrap();
+    assert!(merged.weight_bytes() < base_f32.weight_bytes() * 6 / 10);
+    assert_matches_to(
+        "adapter_vision merged in f16",
+        &merged,
+        &vision,
+        F16_TOLERANCE,
+    );
+}
+
+#[test]
+fn a_folder_stored_in_bf16_loads_in_f32_and_in_f16() {
+    let src = fixture("llava_hf_4x");
+    let tmp = tempfile::tempdir().unwrap();
+    for file in ["config.json", "tokenizer.json"] {
+        std::fs::copy(src.join(file), tmp.path().join(file)).unwrap();
+    }
+    let tensors = read_safetensors(&src.join("model.safetensors"), &Device::Cpu).unwrap();
+    let bf16: Vec<(String, Tensor)> = tensors
+        .into_iter()
+        .map(|(k, v)| (k, v.to_dtype(candle_core::DType::BF16).unwrap()))
+        .collect();
+    safetensors::serialize_to_file(
+        bf16.iter().map(|(k, v)| (k.as_str(), v)),
+        None,
+        &tmp.path().join("model.safetensors"),
+    )
+    .unwrap();
+    for precision in [Precision::F32, Precision::F16] {
+        let model = Llarva::load_in(tmp.path(), &Device::Cpu, precision).unwrap();
+        // bf16 keeps 8 bits of each weight: the logits move by about 1e-2.
+        assert_matches_to("llava_hf_4x in bf16", &model, &src, 5e-2);
+    }
+}
+
+#[test]
+fn a_truncated_or_corrupt_safetensors_file_is_named() {
+    let src = fixture("llava_hf_4x").join("model.safetensors");
+    let tmp = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(&src).unwrap();
+    let cut = tmp.path().join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() - 100]).unwrap();
+    let err = read_safetensors(&cut, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("cut.safetensors") && err.contains("truncated"),
+        "{err}"
+    );
+    let junk = tmp.path().join("junk.safetensors");
+    std::fs::write(&junk, b"\x10\0\0\0\0\0\0\0not json at all!").unwrap();
+    let err = read_safetensors(&junk, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("junk.safetensors") && err.contains("JSON"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -328,7 +328,7 @@ impl DecoderLayer {
     }
 
     /// Whether the layer can run as one op: no Linear carries an adapter or a bias, and every
-    /// weight is contiguous.
+    /// weight is a contiguous f32 matrix.
     fn packed_ready(&self) -> bool {
         let a = &self.self_attn;
         let m = &self.mlp;
@@ -342,7 +342,7 @@ impl DecoderLayer {
             &m.down_proj,
         ]
         .iter()
-        .all(|l| l.lora().is_none() && l.bias().is_none() && l.weight().is_contiguous())
+        .all(|l| l.is_plain_f32())
     }
 
     fn dims(&self) -> Result<crate::fused_layer::LayerDims> {
@@ -621,7 +621,10 @@ impl Llama {
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
         let mut dims = ids.dims().to_vec();
         let flat = ids.flatten_all()?;
-        let rows = self.embed_tokens.index_select(&flat, 0)?;
+        let rows = self
+            .embed_tokens
+            .index_select(&flat, 0)?
+            .to_dtype(candle_core::DType::F32)?;
         dims.push(self.cfg.hidden_size);
         rows.reshape(dims)
     }
@@ -787,7 +790,7 @@ impl Llama {
     /// When `hidden` does not hold `d` values.
     pub(crate) fn step_logits(&self, hidden: &Tensor) -> Result<Vec<f32>> {
         let head = &self.lm_head;
-        if head.lora().is_some() || head.bias().is_some() || !head.weight().device().is_cpu() {
+        if !head.is_plain_f32() || !head.weight().device().is_cpu() {
             return self.logits(&hidden.flatten_all()?)?.to_vec1();
         }
         let x: Vec<f32> = hidden.detach().flatten_all()?.to_vec1()?;

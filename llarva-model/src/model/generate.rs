@@ -52,8 +52,9 @@ impl Default for GenerationConfig {
     }
 }
 
-/// What generation produced.
-#[derive(Debug, Clone, PartialEq)]
+/// What generation produced. Two generations are equal when they wrote the same tokens in
+/// the same passes, whatever they took in time.
+#[derive(Debug, Clone)]
 pub struct Generation {
     /// The answer text.
     pub text: String,
@@ -64,6 +65,26 @@ pub struct Generation {
     /// Passes through the decoder, the prompt's prefill included: one per answer token
     /// without jump-forward decoding ([`Llarva::set_jump_forward`]), one per choice with it.
     pub forwards: usize,
+    /// Seconds from the start until the first token's scores: the vision encoder and the
+    /// prompt's prefill (the time to the first token).
+    pub prefill_s: f64,
+    /// Seconds of the whole generation.
+    pub total_s: f64,
+}
+
+impl PartialEq for Generation {
+    fn eq(&self, other: &Generation) -> bool {
+        (&self.text, &self.tokens, self.prompt_positions, self.forwards)
+            == (&other.text, &other.tokens, other.prompt_positions, other.forwards)
+    }
+}
+
+impl Generation {
+    /// Decoder passes per second after the prefill (`None` with a single pass).
+    pub fn decode_per_s(&self) -> Option<f64> {
+        let after = self.total_s - self.prefill_s;
+        (self.forwards > 1 && after > 0.0).then(|| (self.forwards - 1) as f64 / after)
+    }
 }
 
 /// Tokens grouped by their first character, for fast masking.
@@ -245,6 +266,8 @@ impl Llarva {
         stop_after_actions: bool,
         mut pick: impl FnMut(Option<&[f32]>, &[(u32, ResponsePrefix)], usize) -> Result<usize>,
     ) -> Result<Generation> {
+        let start = std::time::Instant::now();
+        let mut prefill_s = None;
         let mut prefix = ResponsePrefix::new(shape)?;
         let features = self.image_features_inference(&image.unsqueeze(0)?)?;
         let prompt_embeds = self.embed_sequence(prompt, &features.get(0)?)?;
@@ -327,6 +350,7 @@ impl Llarva {
                     let state = self.language_model.forward_embeds_last(&x, &mut cache)?;
                     forwards += 1;
                     let scores = self.language_model.step_logits(&state)?;
+                    prefill_s.get_or_insert_with(|| start.elapsed().as_secs_f64());
                     pick(Some(&scores), &candidates, tokens.len())?
                 };
                 let (token, next) = candidates[index.min(candidates.len() - 1)];
@@ -344,11 +368,14 @@ impl Llarva {
                 }
             }
         }
+        let total_s = start.elapsed().as_secs_f64();
         Ok(Generation {
             text,
             tokens,
             prompt_positions,
             forwards,
+            prefill_s: prefill_s.unwrap_or(total_s),
+            total_s,
         })
     }
 }

@@ -169,8 +169,12 @@ impl Llarva {
             };
             let head = vb.pp("pointing_head");
             Some(PointingHead {
-                query: head.get_with_hints((POINTING_WIDTH, d), "query.weight", init)?,
-                key: head.get_with_hints((POINTING_WIDTH, d), "key.weight", init)?,
+                query: head
+                    .get_with_hints((POINTING_WIDTH, d), "query.weight", init)?
+                    .to_dtype(candle_core::DType::F32)?,
+                key: head
+                    .get_with_hints((POINTING_WIDTH, d), "key.weight", init)?
+                    .to_dtype(candle_core::DType::F32)?,
             })
         } else {
             None
@@ -432,6 +436,12 @@ impl Llarva {
         Ok(self.base.tensors()?)
     }
 
+    /// The bytes the base weights take in memory ([`crate::Precision`]: 2 a value for f16
+    /// matrices, 4 for f32), without the adapter.
+    pub fn weight_bytes(&self) -> usize {
+        self.base.bytes()
+    }
+
     /// The same model with the adapter folded into the base weights (`W + (alpha/r) B A`,
     /// the adapter's projector replacing the base's), frozen, without adapter.
     ///
@@ -453,7 +463,9 @@ impl Llarva {
                     let w = tensors.get(&key).ok_or_else(|| {
                         ModelError::Config(format!("adapter targets {module}, not in the base"))
                     })?;
-                    let merged = (w + (b.matmul(a)? * scale)?)?;
+                    // In f32, then back to the base's precision (f16 matrices stay f16).
+                    let update = (b.matmul(a)? * scale)?;
+                    let merged = (w.to_dtype(update.dtype())? + update)?.to_dtype(w.dtype())?;
                     tensors.insert(key, merged);
                 } else if !name.contains(".lora_") {
                     tensors.insert(name.clone(), a.clone());
