@@ -71,8 +71,10 @@ case "$SCALE" in
     # 35 samples/s: 700 steps of 32 in about 11 minutes.
     BC_BATCH=32; BC_LIMIT=(--max-steps 700 --trace-points 8)
     # The keyframe model: about 7 minutes of data on 2 threads, then about 0.7 s a step.
+    # With the episode's first frame as a second input (`--first-frame`): what the arm hides
+    # later (pick_and_lift's target sphere) is seen there.
     KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-3000}" --steps "${KF_STEPS:-5000}"
-        --batch-size "${KF_BATCH:-16}" --checkpoint-every 250)
+        --batch-size "${KF_BATCH:-16}" --checkpoint-every 250 --first-frame)
     ;;
   smoke)
     CONFIG=micro; IMAGE=32
@@ -81,7 +83,7 @@ case "$SCALE" in
     PRE_LIMIT=(--max-steps 30); FT_LIMIT=(--max-steps 30)
     BC_BATCH=8; BC_LIMIT=(--max-steps 10 --trace-points 4)
     KF=(--task reach_target,pick_and_lift --keyframes-per-task "${KF_KEYFRAMES:-12}"
-        --steps "${KF_STEPS:-6}" --batch-size "${KF_BATCH:-4}" --checkpoint-every 3)
+        --steps "${KF_STEPS:-6}" --batch-size "${KF_BATCH:-4}" --checkpoint-every 3 --first-frame)
     SHIP=0
     ;;
   *) echo "SCALE must be full or smoke, not $SCALE" >&2; exit 2 ;;
