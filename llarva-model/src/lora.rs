@@ -170,6 +170,9 @@ impl Mode {
     }
 }
 
+/// Below this many rows, a product with an f16 weight runs row by row.
+const F16_ROW_BY_ROW: usize = 8;
+
 /// The adapter of one Linear.
 #[derive(Debug, Clone)]
 pub struct LoraAdapter {
@@ -339,9 +342,20 @@ impl Linear {
         } else {
             // An f16 matrix ([`crate::Precision::F16`]): the input rounded to its dtype, the
             // product accumulated in f32 by gemm, the result back in the input's dtype.
-            flat.to_dtype(self.weight.dtype())?
-                .matmul(&self.weight.t()?)?
-                .to_dtype(flat.dtype())?
+            let x = flat.to_dtype(self.weight.dtype())?;
+            let w = self.weight.t()?;
+            // gemm's f16 kernel takes 8 times as long for 2 rows as for 1 (a 4096 x 11008
+            // weight: 48 against 6 ms, `research/examples/half_matmul`): a decoding step's few
+            // rows go one at a time.
+            let y = if (2..F16_ROW_BY_ROW).contains(&rows) {
+                let each = (0..rows)
+                    .map(|r| x.narrow(0, r, 1)?.matmul(&w))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                Tensor::cat(&each, 0)?
+            } else {
+                x.matmul(&w)?
+            };
+            y.to_dtype(flat.dtype())?
         };
         if let Some(bias) = &self.bias {
             y = y.broadcast_add(bias)?;
@@ -361,5 +375,42 @@ impl Linear {
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         Linear::forward(self, x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_all())
+            .and_then(|d| d.to_scalar::<f32>())
+            .unwrap_or(f32::INFINITY)
+    }
+
+    #[test]
+    fn an_f16_weight_gives_the_f32_product_to_f16_rounding_for_any_row_count() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 0.05, (24, 40), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 0.1, 24, &dev).unwrap();
+        let full = Linear::from_weights(w.clone(), Some(bias.clone()));
+        let half = Linear::from_weights(w.to_dtype(DType::F16).unwrap(), Some(bias));
+        // 1 row, the row-by-row range, and the plain product beyond it.
+        for rows in [1, 3, F16_ROW_BY_ROW - 1, F16_ROW_BY_ROW, 20] {
+            let x = Tensor::randn(0f32, 1.0, (1, rows, 40), &dev).unwrap();
+            let (a, b) = (full.forward(&x).unwrap(), half.forward(&x).unwrap());
+            assert_eq!((b.dims(), b.dtype()), (a.dims(), DType::F32));
+            let diff = max_diff(&a, &b);
+            assert!(diff < 5e-3, "{rows} rows: {diff}");
+            // Each row as it would be alone.
+            let last = half.forward(&x.narrow(1, rows - 1, 1).unwrap()).unwrap();
+            let same = max_diff(&last, &b.narrow(1, rows - 1, 1).unwrap());
+            assert!(same < 1e-6, "{rows} rows: the last row moved by {same}");
+        }
+        // Merging an adapter keeps the weight's precision.
+        assert_eq!(half.merged().unwrap().weight().dtype(), DType::F16);
     }
 }

@@ -65,6 +65,21 @@ fn main() {
             },
             reps,
         );
+        let mut y16t = None;
+        let f16t_ms = median_ms(
+            || {
+                let x16 = x.to_dtype(DType::F16).unwrap();
+                let y = w16
+                    .matmul(&x16.t().unwrap())
+                    .unwrap()
+                    .t()
+                    .unwrap()
+                    .to_dtype(DType::F32)
+                    .unwrap();
+                y16t = Some(y);
+            },
+            reps,
+        );
         let widen_ms = median_ms(
             || {
                 let w = w16.to_dtype(DType::F32).unwrap();
@@ -98,8 +113,10 @@ fn main() {
             .unwrap();
         println!(
             "{m:4} rows: f32 {f32_ms:8.2} ms | f16 x f16 {f16_ms:8.2} ms (max err {:.1e}) | \
+             f16 as W x^T {f16t_ms:8.2} ms (max err {:.1e}) | \
              f16 widened to f32 {widen_ms:8.2} ms | Q8_0 {q8_ms:8.2} ms (max err {:.1e}); |y| max {scale:.2}",
             err(y16.as_ref().unwrap()),
+            err(y16t.as_ref().unwrap()),
             err(yq.as_ref().unwrap()),
         );
     }

@@ -74,8 +74,17 @@ pub struct Generation {
 
 impl PartialEq for Generation {
     fn eq(&self, other: &Generation) -> bool {
-        (&self.text, &self.tokens, self.prompt_positions, self.forwards)
-            == (&other.text, &other.tokens, other.prompt_positions, other.forwards)
+        (
+            &self.text,
+            &self.tokens,
+            self.prompt_positions,
+            self.forwards,
+        ) == (
+            &other.text,
+            &other.tokens,
+            other.prompt_positions,
+            other.forwards,
+        )
     }
 }
 
