@@ -300,7 +300,13 @@ fn read_safetensors_each(
 /// # Errors
 /// [`ModelError::Io`] naming the file (and the tensor, for NaN or infinite values).
 pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>> {
-    read_weights_in(path, device, false)
+    let mut out = BTreeMap::new();
+    read_safetensors_each(path, device, |name, tensor| {
+        let tensor = checked(path, &name, tensor, false)?;
+        out.insert(name, tensor);
+        Ok(())
+    })?;
+    Ok(out)
 }
 
 /// Reads a weights file: safetensors, or a PyTorch `.bin`/`.pt`/`.pth` archive through

@@ -134,24 +134,22 @@ fn a_truncated_or_corrupt_safetensors_file_is_named() {
     let src = fixture("llava_hf_4x").join("model.safetensors");
     let tmp = tempfile::tempdir().unwrap();
     let bytes = std::fs::read(&src).unwrap();
-    let cut = tmp.path().join("cut.safetensors");
-    std::fs::write(&cut, &bytes[..bytes.len() - 100]).unwrap();
-    let err = read_safetensors(&cut, &Device::Cpu)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("cut.safetensors") && err.contains("truncated"),
-        "{err}"
-    );
-    let junk = tmp.path().join("junk.safetensors");
-    std::fs::write(&junk, b"\x10\0\0\0\0\0\0\0not json at all!").unwrap();
-    let err = read_safetensors(&junk, &Device::Cpu)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("junk.safetensors") && err.contains("JSON"),
-        "{err}"
-    );
+    let cases: [(&str, &[u8], &str); 2] = [
+        ("cut.safetensors", &bytes[..bytes.len() - 100], "truncated"),
+        (
+            "junk.safetensors",
+            b"\x10\0\0\0\0\0\0\0not json at all!",
+            "JSON",
+        ),
+    ];
+    for (name, contents, says) in cases {
+        let path = tmp.path().join(name);
+        std::fs::write(&path, contents).unwrap();
+        let err = read_safetensors(&path, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(name) && err.contains(says), "{err}");
+    }
 }
 
 #[test]
