@@ -207,8 +207,13 @@ pub fn lift(
 /// A training run of the keyframe model on the expert's keyframes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KeyframeTraining {
-    /// The tasks, each sampled equally often.
+    /// The tasks, each sampled equally often unless `task_weights` says otherwise.
     pub tasks: Vec<Task>,
+    /// How often each of `tasks` is drawn, relative to the others (same order and length);
+    /// empty draws them uniformly. Tasks that the model already solves can give their share
+    /// to those it does not.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub task_weights: Vec<f64>,
     /// The robot.
     pub robot: RobotKind,
     /// Training keyframes per task (scenes from seed 0 until there are this many).
@@ -233,6 +238,7 @@ impl Default for KeyframeTraining {
     fn default() -> Self {
         KeyframeTraining {
             tasks: Task::ALL.to_vec(),
+            task_weights: Vec::new(),
             robot: RobotKind::Franka,
             keyframes_per_task: 3000,
             steps: 5000,
@@ -286,6 +292,26 @@ impl KeyframeTraining {
             anyhow::bail!(
                 "a keyframe training run needs at least one task, step, example per batch and keyframe per task"
             );
+        }
+        if !self.task_weights.is_empty() {
+            if self.task_weights.len() != self.tasks.len() {
+                anyhow::bail!(
+                    "{} task weights for {} tasks: give one per task",
+                    self.task_weights.len(),
+                    self.tasks.len()
+                );
+            }
+            if let Some((task, w)) = self
+                .tasks
+                .iter()
+                .zip(&self.task_weights)
+                .find(|(_, w)| !(w.is_finite() && **w > 0.0))
+            {
+                anyhow::bail!(
+                    "the weight of {} is {w}: task weights must be positive",
+                    task.name()
+                );
+            }
         }
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
         let settings_path = out.join(TRAINING_FILE);
@@ -450,15 +476,36 @@ impl KeyframeTraining {
             .collect())
     }
 
-    /// The batch of step `step`: a task uniformly, then one of its keyframes, seeded by the
-    /// step (so a resumed run draws what the uninterrupted one would have).
+    /// The batch of step `step`: a task (uniformly, or by `task_weights`), then one of its
+    /// keyframes, seeded by the step (so a resumed run draws what the uninterrupted one would
+    /// have).
     fn batch(&self, data: &[Vec<KeyframeExample>], step: usize) -> Vec<KeyframeExample> {
         let mut rng =
             SplitMix64::new(self.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let tasks: Vec<&Vec<KeyframeExample>> = data.iter().filter(|d| !d.is_empty()).collect();
+        let tasks: Vec<(&Vec<KeyframeExample>, f64)> = data
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| !d.is_empty())
+            .map(|(i, d)| (d, self.task_weights.get(i).copied().unwrap_or(1.0)))
+            .collect();
+        let total: f64 = tasks.iter().map(|(_, w)| w).sum();
         (0..self.batch_size)
             .map(|_| {
-                let of = tasks[(rng.next_u64() % tasks.len() as u64) as usize];
+                let of = if self.task_weights.is_empty() {
+                    // The uniform draw of runs saved before weights existed, kept so that
+                    // they resume as they began.
+                    tasks[(rng.next_u64() % tasks.len() as u64) as usize].0
+                } else {
+                    let mut left = rng.next_f64() * total;
+                    tasks
+                        .iter()
+                        .find(|(_, w)| {
+                            left -= w;
+                            left < 0.0
+                        })
+                        .unwrap_or(&tasks[tasks.len() - 1])
+                        .0
+                };
                 of[(rng.next_u64() % of.len() as u64) as usize].clone()
             })
             .collect()
@@ -529,6 +576,62 @@ mod tests {
         )?;
         assert_eq!(held.values, now.to_vec());
         Ok(())
+    }
+
+    #[test]
+    fn task_weights_set_how_often_each_task_is_drawn() {
+        let example = |task: Task| KeyframeExample {
+            rgb: Arc::new(image::RgbImage::new(1, 1)),
+            depth_m: None,
+            description: task.name().into(),
+            keyframe: 0,
+            first: None,
+            target: KeyframeTarget {
+                pixel: [0.0; 2],
+                depth_m: 1.0,
+                yaw: 0.0,
+                hold: false,
+                gripper_open: true,
+            },
+        };
+        let data = vec![
+            vec![example(Task::ReachTarget)],
+            vec![example(Task::PushButtons)],
+        ];
+        let training = KeyframeTraining {
+            tasks: vec![Task::ReachTarget, Task::PushButtons],
+            task_weights: vec![1.0, 3.0],
+            batch_size: 400,
+            ..KeyframeTraining::default()
+        };
+        let pushes = training
+            .batch(&data, 7)
+            .iter()
+            .filter(|e| e.description.as_ref() == Task::PushButtons.name())
+            .count();
+        // 3 in 4 expected: 300 of 400, binomial sd 8.7.
+        assert!((260..=340).contains(&pushes), "{pushes} of 400");
+        let uniform = KeyframeTraining {
+            task_weights: Vec::new(),
+            ..training.clone()
+        };
+        let pushes = uniform
+            .batch(&data, 7)
+            .iter()
+            .filter(|e| e.description.as_ref() == Task::PushButtons.name())
+            .count();
+        assert!((160..=240).contains(&pushes), "{pushes} of 400");
+        // Weights that do not fit are refused before any data is made.
+        let dir = std::env::temp_dir().join("llarva-task-weights-refused");
+        for bad in [vec![1.0], vec![1.0, 0.0], vec![1.0, f64::NAN]] {
+            let err = KeyframeTraining {
+                task_weights: bad,
+                ..training.clone()
+            }
+            .run(&dir, false, |_| {})
+            .unwrap_err();
+            assert!(err.to_string().contains("weight"), "{err}");
+        }
     }
 
     #[test]

@@ -58,6 +58,7 @@ mod eval;
 pub mod keyframe;
 mod math;
 mod policy;
+mod raycast;
 mod record;
 mod render;
 mod rng;

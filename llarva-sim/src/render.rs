@@ -9,12 +9,13 @@
 
 use glam::DVec3;
 use image::{GrayImage, Luma, Rgb as RgbPixel, RgbImage};
-use llarva_trace::{Camera, Pixel};
-use rapier3d::prelude::{Collider, ColliderHandle, Ray, RayIntersection, ShapeType};
+use llarva_trace::Camera;
+use rapier3d::prelude::{Collider, ColliderHandle, Ray};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::math::to_vector;
+use crate::raycast::Primitive;
 use crate::{Rgb, World, SEGMENT_BACKGROUND};
 
 /// Shading settings.
@@ -178,13 +179,16 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
     let light = settings.light_direction.try_normalize().unwrap_or(DVec3::Z);
     let forward = DVec3::from_array(camera.rotation()[2]);
     let eye = DVec3::from_array(camera.eye());
-    let max_toi = settings.max_depth_m as f32;
+    let max_toi = settings.max_depth_m;
+    let light_inv = light.recip();
     let scene = Binned::new(world, camera, light, settings.shadows);
-    let pixel = |x: usize, y: usize| -> ([u8; 3], f32, u16) {
-        let r = camera.ray(Pixel::new(x as f64 + 0.5, y as f64 + 0.5));
-        let dir = DVec3::from_array(r.direction);
-        let ray = Ray::new(to_vector(eye), to_vector(dir));
-        let Some((collider, hit)) = scene.first_hit(x, y, &ray, max_toi) else {
+    // A pixel's ray through its centre, as `Camera::ray` makes it: the camera's axes (the
+    // rows of its rotation) weighted by the pixel's normalized image coordinates.
+    let axes = camera.rotation().map(DVec3::from_array);
+    let across: Vec<f64> = (0..width).map(|x| (x as f64 + 0.5 - k.cx) / k.fx).collect();
+    let pixel = |x: usize, y: usize, down: DVec3| -> ([u8; 3], f32, u16) {
+        let dir = (axes[0] * across[x] + down).normalize();
+        let Some((collider, toi, mut normal)) = scene.first_hit(x, y, eye, dir, max_toi) else {
             return (settings.background, f32::INFINITY, SEGMENT_BACKGROUND);
         };
         let (colour, segment) = world
@@ -192,22 +196,21 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
             .get(collider.user_data as usize)
             .copied()
             .unwrap_or(([255, 0, 255], SEGMENT_BACKGROUND));
-        let toi = f64::from(hit.time_of_impact);
-        let mut normal = hit.normal.as_dvec3();
         if normal.dot(dir) > 0.0 {
             normal = -normal;
         }
         let mut diffuse = normal.dot(light).max(0.0);
         if settings.shadows && diffuse > 0.0 {
             let point = eye + dir * toi + normal * 1e-3;
-            if scene.occluded(point, light, max_toi) {
+            if scene.occluded(point, light, light_inv, max_toi) {
                 diffuse *= 0.25;
             }
         }
         // A little light from the camera keeps faces turned from the sun readable.
         let fill = 0.15 * (-normal.dot(dir)).max(0.0);
         let shade = (settings.ambient + (1.0 - settings.ambient) * diffuse * 0.85 + fill).min(1.0);
-        let rgb = colour.map(|ch| (f64::from(ch) * shade).round().clamp(0.0, 255.0) as u8);
+        // Rounded to nearest (shade is in [0, 1], so the value is never negative).
+        let rgb = colour.map(|ch| (f64::from(ch) * shade + 0.5).min(255.0) as u8);
         (rgb, (toi * dir.dot(forward)) as f32, segment)
     };
     // Rows on rayon's pool: every pixel is computed on its own, so the bytes are the same on
@@ -217,8 +220,9 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
         .zip(segmentation.par_chunks_mut(width))
         .enumerate()
         .for_each(|(y, ((rgb_row, depth_row), segment_row))| {
+            let down = axes[1] * ((y as f64 + 0.5 - k.cy) / k.fy) + axes[2];
             for x in 0..width {
-                let (c, d, s) = pixel(x, y);
+                let (c, d, s) = pixel(x, y, down);
                 rgb_row[3 * x..3 * x + 3].copy_from_slice(&c);
                 depth_row[x] = d;
                 segment_row[x] = s;
@@ -266,11 +270,16 @@ const SHADOW_CELLS: usize = 32;
 /// ties going to the first listed, so the result does not depend on anything but the scene.
 struct Binned<'a> {
     colliders: Vec<&'a Collider>,
-    /// Each collider's world box, grown by [`BOX_MARGIN`], for shapes parry casts rays on in
-    /// closed form (balls, cuboids, capsules): a ray that misses the box misses the shape, so
-    /// the exact cast is skipped and the answer does not change, only its cost. `None` for the
-    /// others (cylinders), whose iterative casts can land a millimetre or two outside it.
+    /// Each collider's world box, grown by [`BOX_MARGIN`], for the shapes cast in closed form
+    /// (`primitives`): a ray that misses the box misses the shape, so the exact cast is
+    /// skipped and the answer does not change, only its cost. `None` for the others.
     boxes: Vec<Option<[DVec3; 2]>>,
+    /// Each collider's shape in the world for closed-form casts ([`Primitive`]); `None` for a
+    /// shape that keeps parry's cast.
+    primitives: Vec<Option<Primitive>>,
+    /// The camera's eye in each primitive's frame ([`Primitive::local_origin`]): every camera
+    /// ray starts there.
+    eye_local: Vec<DVec3>,
     tiles_x: usize,
     tiles: Vec<Vec<usize>>,
     /// Shadow grid: two axes across the light, the grid's extent along them, and the cells.
@@ -286,6 +295,7 @@ struct Binned<'a> {
 impl<'a> Binned<'a> {
     fn new(world: &'a World, camera: &Camera, light: DVec3, shadows: bool) -> Self {
         let k = camera.intrinsics();
+        let eye = DVec3::from_array(camera.eye());
         let tiles_x = (k.width as usize).div_ceil(TILE);
         let tiles_y = (k.height as usize).div_ceil(TILE);
         let mut tiles = vec![Vec::new(); tiles_x * tiles_y];
@@ -295,14 +305,17 @@ impl<'a> Binned<'a> {
         let colliders: Vec<&Collider> = colliders.into_iter().map(|(_, c)| c).collect();
         let mut boxes = Vec::with_capacity(colliders.len());
         let mut world_boxes = Vec::with_capacity(colliders.len());
+        let mut primitives = Vec::with_capacity(colliders.len());
         for (index, collider) in colliders.iter().enumerate() {
             let aabb = collider.compute_aabb();
             let (lo, hi) = (aabb.mins.as_dvec3(), aabb.maxs.as_dvec3());
-            let closed_form = matches!(
-                collider.shape().shape_type(),
-                ShapeType::Ball | ShapeType::Cuboid | ShapeType::Capsule
+            let primitive = Primitive::of(collider);
+            world_boxes.push(
+                primitive
+                    .is_some()
+                    .then(|| [lo - BOX_MARGIN, hi + BOX_MARGIN]),
             );
-            world_boxes.push(closed_form.then(|| [lo - BOX_MARGIN, hi + BOX_MARGIN]));
+            primitives.push(primitive);
             let corners = corners(lo, hi);
             boxes.push(corners);
             // Screen rectangle of the box; a box reaching behind the camera may be anywhere.
@@ -402,6 +415,11 @@ impl<'a> Binned<'a> {
         Self {
             colliders,
             boxes: world_boxes,
+            eye_local: primitives
+                .iter()
+                .map(|p| p.map_or(eye, |p| p.local_origin(eye)))
+                .collect(),
+            primitives,
             tiles_x,
             tiles,
             light_axes,
@@ -412,48 +430,52 @@ impl<'a> Binned<'a> {
         }
     }
 
+    /// The nearest collider the ray `origin + t dir` (unit `dir`) of pixel `(x, y)` hits
+    /// before `max_toi`, its distance and its normal; ties go to the first listed.
     fn first_hit(
         &self,
         x: usize,
         y: usize,
-        ray: &Ray,
-        max_toi: f32,
-    ) -> Option<(&'a Collider, RayIntersection)> {
+        origin: DVec3,
+        dir: DVec3,
+        max_toi: f64,
+    ) -> Option<(&'a Collider, f64, DVec3)> {
         let list = self.tiles.get((y / TILE) * self.tiles_x + x / TILE)?;
-        let mut best: Option<(&'a Collider, RayIntersection)> = None;
+        let mut best: Option<(&'a Collider, f64, DVec3)> = None;
         let mut limit = max_toi;
-        let origin = DVec3::new(
-            ray.origin.x.into(),
-            ray.origin.y.into(),
-            ray.origin.z.into(),
-        );
-        let inv = DVec3::new(ray.dir.x.into(), ray.dir.y.into(), ray.dir.z.into()).recip();
+        let inv = dir.recip();
         for &index in list {
-            if ray_box(
-                origin,
-                inv,
-                &self.boxes[index],
-                f64::from(limit) + BOX_MARGIN,
-            )
-            .is_none()
-            {
+            if ray_box(origin, inv, &self.boxes[index], limit + BOX_MARGIN).is_none() {
                 continue;
             }
             let c = self.colliders[index];
-            if let Some(hit) = c
-                .shape()
-                .cast_ray_and_get_normal(c.position(), ray, limit, true)
-            {
-                if best.is_none() || hit.time_of_impact < limit {
-                    limit = hit.time_of_impact;
-                    best = Some((c, hit));
+            let hit = match &self.primitives[index] {
+                Some(p) => p
+                    .cast_local(self.eye_local[index], dir, limit)
+                    .map(|h| (h.t, h.normal)),
+                None => c
+                    .shape()
+                    .cast_ray_and_get_normal(
+                        c.position(),
+                        &Ray::new(to_vector(origin), to_vector(dir)),
+                        limit as f32,
+                        true,
+                    )
+                    .map(|h| (f64::from(h.time_of_impact), h.normal.as_dvec3())),
+            };
+            if let Some((t, normal)) = hit {
+                if best.is_none() || t < limit {
+                    limit = t;
+                    best = Some((c, t, normal));
                 }
             }
         }
         best
     }
 
-    fn occluded(&self, point: DVec3, light: DVec3, max_toi: f32) -> bool {
+    /// Whether something that casts shadows lies between `point` and the light (`light_inv`
+    /// is `1 / light` per axis).
+    fn occluded(&self, point: DVec3, light: DVec3, light_inv: DVec3, max_toi: f64) -> bool {
         let cell = |j: usize| {
             let v = (point.dot(self.light_axes[j]) - self.light_min[j]) / self.light_cell[j];
             (v >= 0.0 && v < SHADOW_CELLS as f64).then_some(v as usize)
@@ -461,24 +483,34 @@ impl<'a> Binned<'a> {
         let (Some(cx), Some(cy)) = (cell(0), cell(1)) else {
             return false;
         };
-        let ray = Ray::new(to_vector(point), to_vector(light));
         let along = if light.z > 0.0 {
             point.z
         } else {
             point.dot(light)
         };
-        let inv = light.recip();
         self.cells[cy * SHADOW_CELLS + cx].iter().any(|&index| {
             if self.light_reach[index] <= along {
                 return false;
             }
-            if ray_box(point, inv, &self.boxes[index], f64::from(max_toi)).is_none() {
+            if ray_box(point, light_inv, &self.boxes[index], max_toi).is_none() {
                 return false;
             }
-            let c = self.colliders[index];
-            c.shape()
-                .cast_ray(c.position(), &ray, max_toi, true)
-                .is_some()
+            match &self.primitives[index] {
+                Some(p) => p
+                    .cast_local(p.local_origin(point), light, max_toi)
+                    .is_some(),
+                None => {
+                    let c = self.colliders[index];
+                    c.shape()
+                        .cast_ray(
+                            c.position(),
+                            &Ray::new(to_vector(point), to_vector(light)),
+                            max_toi as f32,
+                            true,
+                        )
+                        .is_some()
+                }
+            }
         })
     }
 }
