@@ -265,9 +265,10 @@ const SHADOW_CELLS: usize = 32;
 
 /// The scene's colliders binned by where they can appear: screen tiles for camera rays, and a
 /// grid across the light direction for shadow rays. A ray is then tested only against the few
-/// shapes its tile or cell lists (with parry's exact ray casts), instead of walking the whole
-/// tree for every pixel. Colliders are listed in handle order, and the nearest hit wins with
-/// ties going to the first listed, so the result does not depend on anything but the scene.
+/// shapes its tile or cell lists (closed-form casts, [`Primitive`]; parry's for other shapes),
+/// instead of walking the whole tree for every pixel. A tile lists its colliders nearest the
+/// eye first, and the nearest hit wins with ties going to the first in handle order, so the
+/// result does not depend on anything but the scene.
 struct Binned<'a> {
     colliders: Vec<&'a Collider>,
     /// Each collider's world box, grown by [`BOX_MARGIN`], for the shapes cast in closed form
@@ -281,7 +282,10 @@ struct Binned<'a> {
     /// ray starts there.
     eye_local: Vec<DVec3>,
     tiles_x: usize,
+    /// Per screen tile, the colliders whose box can appear in it, nearest the eye first.
     tiles: Vec<Vec<usize>>,
+    /// How far the eye is from each collider's box (0 without a box), metres.
+    eye_distance: Vec<f64>,
     /// Shadow grid: two axes across the light, the grid's extent along them, and the cells.
     light_axes: [DVec3; 2],
     light_min: [f64; 2],
@@ -356,6 +360,20 @@ impl<'a> Binned<'a> {
                 }
             }
         }
+        // Each tile's colliders nearest first, by how far the eye is from their box (no ray
+        // meets a shape before that distance): once a hit is nearer than the next one's
+        // distance, the rest cannot be hit first. Shapes without a box have distance 0.
+        let eye_distance: Vec<f64> = world_boxes
+            .iter()
+            .map(|b| {
+                b.map_or(0.0, |[lo, hi]: [DVec3; 2]| {
+                    (eye.clamp(lo, hi) - eye).length()
+                })
+            })
+            .collect();
+        for list in &mut tiles {
+            list.sort_by(|&a, &b| eye_distance[a].total_cmp(&eye_distance[b]).then(a.cmp(&b)));
+        }
         // Shadow grid: project every box onto the plane across the light.
         let a = light.any_orthonormal_vector();
         let light_axes = [a, light.cross(a)];
@@ -422,6 +440,7 @@ impl<'a> Binned<'a> {
             primitives,
             tiles_x,
             tiles,
+            eye_distance,
             light_axes,
             light_min,
             light_cell,
@@ -431,7 +450,7 @@ impl<'a> Binned<'a> {
     }
 
     /// The nearest collider the ray `origin + t dir` (unit `dir`) of pixel `(x, y)` hits
-    /// before `max_toi`, its distance and its normal; ties go to the first listed.
+    /// before `max_toi`, its distance and its normal; ties go to the first in handle order.
     fn first_hit(
         &self,
         x: usize,
@@ -444,7 +463,11 @@ impl<'a> Binned<'a> {
         let mut best: Option<(&'a Collider, f64, DVec3)> = None;
         let mut limit = max_toi;
         let inv = dir.recip();
+        let mut best_index = usize::MAX;
         for &index in list {
+            if self.eye_distance[index] > limit + BOX_MARGIN {
+                break;
+            }
             if ray_box(origin, inv, &self.boxes[index], limit + BOX_MARGIN).is_none() {
                 continue;
             }
@@ -464,8 +487,10 @@ impl<'a> Binned<'a> {
                     .map(|h| (f64::from(h.time_of_impact), h.normal.as_dvec3())),
             };
             if let Some((t, normal)) = hit {
-                if best.is_none() || t < limit {
+                // The nearest hit; at equal distance the collider first in handle order.
+                if best.is_none() || t < limit || (t == limit && index < best_index) {
                     limit = t;
+                    best_index = index;
                     best = Some((c, t, normal));
                 }
             }

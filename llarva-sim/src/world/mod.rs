@@ -85,7 +85,10 @@ pub struct PhysicsSettings {
     pub finger_stiffness_n_m: f64,
     /// Damping of the finger motors, N per m/s.
     pub finger_damping_n_s_m: f64,
-    /// Solver iterations per physics step.
+    /// Solver iterations per physics step (rapier's `num_solver_iterations`: in its solver
+    /// each is a substep that rebuilds the arm's multibody mass matrix, most of a step's
+    /// cost). 2, where rapier's default is 4: the scripted expert scores the same on every task
+    /// (docs/sim.md) at 1.8 times the speed.
     pub solver_iterations: usize,
     /// Largest force each finger squeezes with, newtons (at most the gripper's own limit).
     /// rapier's contacts are springs: the Franka's 70 N would sink the pads a centimetre into a
@@ -105,7 +108,7 @@ impl Default for PhysicsSettings {
             joint_damping: 200.0,
             finger_stiffness_n_m: 2000.0,
             finger_damping_n_s_m: 40.0,
-            solver_iterations: 4,
+            solver_iterations: 2,
             squeeze_force_n: 10.0,
             contact_frequency_hz: 60.0,
         }
