@@ -63,8 +63,8 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
     let default = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
     assert_eq!(default.trim(), "keyframe");
     let keyframe = dir.join("adapters/keyframe");
-    // An ensemble of three networks: the folder's own (which reads the first frame too),
-    // release4/ and seed1/, named by the manifest.
+    // An ensemble of three networks: the folder's own and weighted/ (which read the first
+    // frame too) and release4/, named by the manifest.
     for file in [
         "keyframe_config.json",
         "keyframe_model.safetensors",
@@ -74,9 +74,9 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
         "release4/keyframe_config.json",
         "release4/keyframe_model.safetensors",
         "release4/keyframe_training.json",
-        "seed1/keyframe_config.json",
-        "seed1/keyframe_model.safetensors",
-        "seed1/keyframe_training.json",
+        "weighted/keyframe_config.json",
+        "weighted/keyframe_model.safetensors",
+        "weighted/keyframe_training.json",
     ] {
         assert!(
             keyframe.join(file).is_file(),

@@ -1,8 +1,8 @@
-//! A deterministic CPU renderer: one ray per pixel cast against rapier's colliders (parry's exact
-//! ray casts, culled by screen tiles and by each collider's box), flat colours with Lambert
-//! shading and optional hard shadows, with depth and segmentation images alongside. Rows are
-//! rendered on rayon's global pool (`RAYON_NUM_THREADS` sets its size); the bytes do not depend
-//! on it.
+//! A deterministic CPU renderer: one ray per pixel cast against rapier's colliders (exact
+//! closed-form casts in f64 for the primitive shapes, culled by screen tiles, by each
+//! collider's box and by distance), flat colours with Lambert shading and optional hard
+//! shadows, with depth and segmentation images alongside. Rows are rendered on rayon's global
+//! pool (`RAYON_NUM_THREADS` sets its size); the bytes do not depend on it.
 //!
 //! No GPU, no meshes, no textures: what is seen is exactly what collides (plus marker shapes), in
 //! the colour the scene gave it. The same world and camera give the same bytes.
@@ -39,8 +39,9 @@ impl Default for RenderSettings {
             background: [24, 28, 36],
             light_direction: DVec3::new(0.5, 0.3, 1.0),
             ambient: 0.35,
-            // Off by default: shadow rays cost about half again a frame (360 instead of 540
-            // frames per second at 128 x 128 on the 2-core machine).
+            // Off by default: shadow rays cost two thirds again a frame (about 1,200 instead of
+            // 2,000 frames per second at 128 x 128 on the 2-core machine), and the models were
+            // trained without them.
             shadows: false,
             max_depth_m: 20.0,
         }
