@@ -604,23 +604,20 @@ mod tests {
             batch_size: 400,
             ..KeyframeTraining::default()
         };
-        let pushes = training
-            .batch(&data, 7)
-            .iter()
-            .filter(|e| e.description.as_ref() == Task::PushButtons.name())
-            .count();
-        // 3 in 4 expected: 300 of 400, binomial sd 8.7.
-        assert!((260..=340).contains(&pushes), "{pushes} of 400");
-        let uniform = KeyframeTraining {
+        let pushes = |t: &KeyframeTraining| {
+            t.batch(&data, 7)
+                .iter()
+                .filter(|e| e.description.as_ref() == Task::PushButtons.name())
+                .count()
+        };
+        // 3 in 4 expected: 300 of 400, binomial sd 8.7; uniformly 200.
+        let weighted = pushes(&training);
+        assert!((260..=340).contains(&weighted), "{weighted} of 400");
+        let uniform = pushes(&KeyframeTraining {
             task_weights: Vec::new(),
             ..training.clone()
-        };
-        let pushes = uniform
-            .batch(&data, 7)
-            .iter()
-            .filter(|e| e.description.as_ref() == Task::PushButtons.name())
-            .count();
-        assert!((160..=240).contains(&pushes), "{pushes} of 400");
+        });
+        assert!((160..=240).contains(&uniform), "{uniform} of 400");
         // Weights that do not fit are refused before any data is made.
         let dir = std::env::temp_dir().join("llarva-task-weights-refused");
         for bad in [vec![1.0], vec![1.0, 0.0], vec![1.0, f64::NAN]] {
