@@ -189,7 +189,7 @@ pub fn render(world: &World, camera: &Camera, settings: &RenderSettings) -> Fram
     let across: Vec<f64> = (0..width).map(|x| (x as f64 + 0.5 - k.cx) / k.fx).collect();
     let pixel = |x: usize, y: usize, down: DVec3| -> ([u8; 3], f32, u16) {
         let dir = (axes[0] * across[x] + down).normalize();
-        let Some((collider, toi, mut normal)) = scene.first_hit(x, y, eye, dir, max_toi) else {
+        let Some((collider, toi, mut normal)) = scene.camera_hit(x, y, dir, max_toi) else {
             return (settings.background, f32::INFINITY, SEGMENT_BACKGROUND);
         };
         let (colour, segment) = world
@@ -279,6 +279,8 @@ struct Binned<'a> {
     /// Each collider's shape in the world for closed-form casts ([`Primitive`]); `None` for a
     /// shape that keeps parry's cast.
     primitives: Vec<Option<Primitive>>,
+    /// The camera's eye, world frame.
+    eye: DVec3,
     /// The camera's eye in each primitive's frame ([`Primitive::local_origin`]): every camera
     /// ray starts there.
     eye_local: Vec<DVec3>,
@@ -434,6 +436,7 @@ impl<'a> Binned<'a> {
         Self {
             colliders,
             boxes: world_boxes,
+            eye,
             eye_local: primitives
                 .iter()
                 .map(|p| p.map_or(eye, |p| p.local_origin(eye)))
@@ -450,53 +453,54 @@ impl<'a> Binned<'a> {
         }
     }
 
-    /// The nearest collider the ray `origin + t dir` (unit `dir`) of pixel `(x, y)` hits
+    /// The nearest collider the camera ray `eye + t dir` (unit `dir`) of pixel `(x, y)` hits
     /// before `max_toi`, its distance and its normal; ties go to the first in handle order.
-    fn first_hit(
+    /// Only camera rays: the eye's place in each shape's frame and its distance to each box
+    /// are computed once, in [`Binned::new`].
+    fn camera_hit(
         &self,
         x: usize,
         y: usize,
-        origin: DVec3,
         dir: DVec3,
         max_toi: f64,
     ) -> Option<(&'a Collider, f64, DVec3)> {
         let list = self.tiles.get((y / TILE) * self.tiles_x + x / TILE)?;
-        let mut best: Option<(&'a Collider, f64, DVec3)> = None;
-        let mut limit = max_toi;
+        // The hit so far: collider index, distance, normal.
+        let mut best: Option<(usize, f64, DVec3)> = None;
         let inv = dir.recip();
-        let mut best_index = usize::MAX;
         for &index in list {
+            let limit = best.map_or(max_toi, |(_, t, _)| t);
             if self.eye_distance[index] > limit + BOX_MARGIN {
                 break;
             }
-            if ray_box(origin, inv, &self.boxes[index], limit + BOX_MARGIN).is_none() {
+            if ray_box(self.eye, inv, &self.boxes[index], limit + BOX_MARGIN).is_none() {
                 continue;
             }
-            let c = self.colliders[index];
             let hit = match &self.primitives[index] {
                 Some(p) => p
                     .cast_local(self.eye_local[index], dir, limit)
                     .map(|h| (h.t, h.normal)),
-                None => c
-                    .shape()
-                    .cast_ray_and_get_normal(
-                        c.position(),
-                        &Ray::new(to_vector(origin), to_vector(dir)),
-                        limit as f32,
-                        true,
-                    )
-                    .map(|h| (f64::from(h.time_of_impact), h.normal.as_dvec3())),
+                None => {
+                    let c = self.colliders[index];
+                    c.shape()
+                        .cast_ray_and_get_normal(
+                            c.position(),
+                            &Ray::new(to_vector(self.eye), to_vector(dir)),
+                            limit as f32,
+                            true,
+                        )
+                        .map(|h| (f64::from(h.time_of_impact), h.normal.as_dvec3()))
+                }
             };
             if let Some((t, normal)) = hit {
                 // The nearest hit; at equal distance the collider first in handle order.
-                if best.is_none() || t < limit || (t == limit && index < best_index) {
-                    limit = t;
-                    best_index = index;
-                    best = Some((c, t, normal));
+                let better = best.is_none_or(|(i, bt, _)| t < bt || (t == bt && index < i));
+                if better {
+                    best = Some((index, t, normal));
                 }
             }
         }
-        best
+        best.map(|(index, t, normal)| (self.colliders[index], t, normal))
     }
 
     /// Whether something that casts shadows lies between `point` and the light (`light_inv`
