@@ -359,7 +359,13 @@ mod tests {
             let ours = primitive.cast(origin, dir, 10.0);
             match (theirs, ours) {
                 (Some(h), Some(o)) => {
-                    prop_assert!((h.t - o.t).abs() < 1e-4, "distance {} against {}", h.t, o.t);
+                    // parry's f32 distance is off by ~1e-5 m head on, and by that over the
+                    // cosine of the incidence for a ray that grazes the surface.
+                    let grazing = o.normal.dot(dir).abs().max(0.01);
+                    prop_assert!(
+                        (h.t - o.t).abs() < 1e-4 / grazing,
+                        "distance {} against {} (incidence cosine {grazing})", h.t, o.t
+                    );
                     // The closed form's hit is on the surface.
                     let d = signed_distance(&primitive, origin + dir * o.t);
                     prop_assert!(d.abs() < 1e-9, "{d} m from the surface");
