@@ -13,7 +13,8 @@
 //! - [`Robot`]: robots as data (a kinematic table, limits, link radii, a gripper) with forward
 //!   kinematics, the Jacobian and damped-least-squares IK that respects the limits.
 //! - [`World`]: rapier's sets holding the arm (a multibody with position motors; the fingers
-//!   have force-based motors), the table and objects named by [`ObjectHandle`]s, built with
+//!   are colliders of its last link that slide until they meet something), the table and
+//!   objects named by [`ObjectHandle`]s, built with
 //!   [`ObjectBuilder`]; closing the gripper on a graspable object welds it to the hand.
 //! - [`render`]: colour, depth and segmentation through a [`Camera`] from `llarva-trace`.
 //! - [`Task`] and [`Scene`]: scenes from seeds, instructions, success conditions, keyframes.

@@ -1,17 +1,51 @@
-//! Building the arm: the robot's links and fingers as a rapier multibody with position motors,
-//! from the [`Robot`] table. It builds once; moving the arm is the stepping module's job.
+//! Building the arm: the robot's links as a rapier multibody with position motors, and the two
+//! fingers as colliders on the last link, from the [`Robot`] table. It builds once; moving the
+//! arm and the fingers is the stepping module's job.
+//!
+//! The fingers are not bodies of their own: a finger on a prismatic joint, whether in the
+//! multibody (9 dof) or on an impulse joint to it, made the solver carry its coupling to the
+//! whole arm every iteration, and that was most of a physics step (docs/sim.md). As colliders
+//! of the last link they push on the arm through their contacts as before, the multibody has
+//! the arm's 7 dof, and the world slides them along the gripper's y axis itself, stopping each
+//! where a cast of its box meets something.
 
 use super::*;
 
-/// The arm in rapier: body handles of the base, the links and the fingers, and the multibody
-/// link ids in joint order.
+/// The arm in rapier: body handles of the base and the links, the multibody link ids in joint
+/// order, and the fingers.
 #[derive(Debug, Clone)]
 pub(super) struct Arm {
     pub(super) bodies: Vec<RigidBodyHandle>,
-    /// Multibody link ids of the moving links, then the two fingers.
+    /// Multibody link ids of the moving links.
     pub(super) link_ids: Vec<usize>,
-    pub(super) finger_ids: [usize; 2],
     pub(super) multibody: MultibodyIndex,
+    /// The fingers along the gripper's +y and -y.
+    pub(super) fingers: [Finger; 2],
+}
+
+/// One finger: its collider on the last link and where it slides.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Finger {
+    pub(super) collider: ColliderHandle,
+    /// The finger's pose in the last link's frame at zero opening.
+    pub(super) frame: Pose,
+    /// +1 or -1: the finger opens along the frame's `side * y`.
+    pub(super) side: f64,
+    /// The finger box's centre in the finger's frame (its inner face is on the frame's origin).
+    pub(super) box_offset: DVec3,
+}
+
+impl Finger {
+    /// The collider's pose in the last link's frame at `opening_m`.
+    pub(super) fn collider_pose(&self, opening_m: f64) -> Pose {
+        self.frame
+            * Pose::from_translation(DVec3::new(0.0, self.side * opening_m, 0.0) + self.box_offset)
+    }
+
+    /// The direction the finger opens along, in the last link's frame.
+    pub(super) fn opening_axis(&self) -> DVec3 {
+        self.frame.transform_vector(DVec3::new(0.0, self.side, 0.0))
+    }
 }
 
 pub(super) fn build_arm(
@@ -100,50 +134,26 @@ pub(super) fn build_arm(
         joint_handles.push(handle);
     }
 
-    // Two fingers sliding along the gripper's +y and -y.
+    // Two fingers sliding along the gripper's +y and -y, open.
     let finger_frame = mount * Pose::from_translation(DVec3::new(0.0, 0.0, g.finger_base_z_m));
-    let last_world = *base * *frames.last().unwrap_or(&Pose::IDENTITY);
+    let fh = g.finger_half_extents_m;
     let mut fingers = Vec::with_capacity(2);
     for side in [1.0, -1.0] {
-        let x_to_side = Pose::new(
-            DVec3::ZERO,
-            DQuat::from_rotation_arc(DVec3::X, DVec3::new(0.0, side, 0.0)),
-        );
-        let open = g.finger_travel_m;
-        let start =
-            last_world * finger_frame * Pose::from_translation(DVec3::new(0.0, side * open, 0.0));
-        let body = physics.insert_body(
-            RigidBodyBuilder::dynamic()
-                .gravity_scale(0.0)
-                .can_sleep(false)
-                .pose(start.to_rapier()),
-        );
-        let fh = g.finger_half_extents_m;
+        let mut finger = Finger {
+            collider: ColliderHandle::invalid(),
+            frame: finger_frame,
+            side,
+            box_offset: DVec3::new(0.0, side * fh[1], fh[2]),
+        };
         let c = ColliderBuilder::cuboid(fh[0] as f32, fh[1] as f32, fh[2] as f32)
-            .translation(Vector::new(0.0, (side * fh[1]) as f32, fh[2] as f32))
+            .position(finger.collider_pose(g.finger_travel_m).to_rapier())
             .mass(g.finger_mass_kg as f32)
             .friction(1.0)
             .collision_groups(groups(GROUP_HAND))
             .user_data(colours.len() as u128);
         colours.push((FINGER_COLOUR, SEGMENT_ROBOT));
-        physics.insert_collider(c, Some(body));
-        let data = GenericJointBuilder::new(JointAxesMask::LOCKED_PRISMATIC_AXES)
-            .local_frame1((finger_frame * x_to_side).to_rapier())
-            .local_frame2(x_to_side.to_rapier())
-            .limits(JointAxis::LinX, [0.0, open as f32])
-            .motor_model(JointAxis::LinX, MotorModel::ForceBased)
-            .motor_position(
-                JointAxis::LinX,
-                open as f32,
-                s.finger_stiffness_n_m as f32,
-                s.finger_damping_n_s_m as f32,
-            )
-            .motor_max_force(JointAxis::LinX, g.max_force_n.min(s.squeeze_force_n) as f32)
-            .build();
-        physics
-            .insert_multibody_joint(last, body, data)
-            .ok_or(SimError::EpisodeState("rapier refused a finger joint"))?;
-        fingers.push(body);
+        finger.collider = physics.insert_collider(c, Some(last));
+        fingers.push(finger);
     }
     let link_of = |physics: &PhysicsWorld, body: RigidBodyHandle| {
         physics
@@ -159,14 +169,10 @@ pub(super) fn build_arm(
     for body in &bodies[1..] {
         link_ids.push(link_of(physics, *body)?.id);
     }
-    let finger_ids = [
-        link_of(physics, fingers[0])?.id,
-        link_of(physics, fingers[1])?.id,
-    ];
     Ok(Arm {
         bodies,
         link_ids,
-        finger_ids,
         multibody: first.multibody,
+        fingers: [fingers[0], fingers[1]],
     })
 }

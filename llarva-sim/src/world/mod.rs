@@ -81,19 +81,15 @@ pub struct PhysicsSettings {
     pub joint_stiffness: f64,
     /// Damping of the joint position motors, 1/s.
     pub joint_damping: f64,
-    /// Stiffness of the finger motors, N/m (force based).
-    pub finger_stiffness_n_m: f64,
-    /// Damping of the finger motors, N per m/s.
-    pub finger_damping_n_s_m: f64,
+    /// How fast each finger slides open or closed, m/s (0.8: the gripper opens or closes
+    /// fully within one 50 ms control period, as its force-driven fingers did before they
+    /// became colliders of the hand).
+    pub finger_speed_m_s: f64,
     /// Solver iterations per physics step (rapier's `num_solver_iterations`: in its solver
     /// each is a substep that rebuilds the arm's multibody mass matrix, most of a step's
     /// cost). 2, where rapier's default is 4: the scripted expert scores the same on every task
     /// (docs/sim.md) at 1.8 times the speed.
     pub solver_iterations: usize,
-    /// Largest force each finger squeezes with, newtons (at most the gripper's own limit).
-    /// rapier's contacts are springs: the Franka's 70 N would sink the pads a centimetre into a
-    /// 50 g cube, and the weld does the holding anyway.
-    pub squeeze_force_n: f64,
     /// Natural frequency of contacts between moving bodies, hertz (rapier's default is 30; 60,
     /// its default against fixed bodies, keeps pads and stacked blocks from sinking in).
     pub contact_frequency_hz: f64,
@@ -106,10 +102,8 @@ impl Default for PhysicsSettings {
             substeps: 10,
             joint_stiffness: 10000.0,
             joint_damping: 200.0,
-            finger_stiffness_n_m: 2000.0,
-            finger_damping_n_s_m: 40.0,
+            finger_speed_m_s: 0.8,
             solver_iterations: 2,
-            squeeze_force_n: 10.0,
             contact_frequency_hz: 60.0,
         }
     }
@@ -177,6 +171,8 @@ pub struct World {
     closed_ticks: usize,
     /// Finger positions frozen while an object is welded.
     held_fingers: Option<[f64; 2]>,
+    /// Each finger's opening, metres (the fingers are colliders the world slides).
+    finger_openings: [f64; 2],
 }
 
 impl std::fmt::Debug for World {
@@ -219,9 +215,7 @@ impl World {
         for (what, value) in [
             ("joint stiffness", s.joint_stiffness),
             ("joint damping", s.joint_damping),
-            ("finger stiffness (N/m)", s.finger_stiffness_n_m),
-            ("finger damping (N s/m)", s.finger_damping_n_s_m),
-            ("squeeze force (N)", s.squeeze_force_n),
+            ("finger speed (m/s)", s.finger_speed_m_s),
             ("contact frequency (Hz)", s.contact_frequency_hz),
         ] {
             if !(value.is_finite() && value >= 0.0) {
@@ -245,6 +239,11 @@ impl World {
         physics.gravity = Vector::new(0.0, 0.0, -9.81);
         physics.integration_parameters.dt = (s.control_dt_s / s.substeps as f64) as f32;
         physics.integration_parameters.num_solver_iterations = s.solver_iterations.max(1);
+        // rapier 0.36 keeps a contact pair's points while the pair has moved less than 5 cm
+        // since its last full update ("contact recycling"): a finger that came down beside a
+        // block kept the point found above it, and its stale normal pressed the block a
+        // centimetre into the table. Every pair is updated every step instead.
+        physics.integration_parameters.contact_recycling = false;
         if s.contact_frequency_hz > 0.0 {
             physics
                 .integration_parameters
@@ -277,6 +276,7 @@ impl World {
             physics.insert_collider(c, Some(ground));
         }
 
+        let robot_travel = robot.gripper.finger_travel_m;
         let arm = build_arm(&mut physics, &robot, &b.base, &joints, &s, &mut colours)?;
         let mut world = Self {
             physics,
@@ -294,6 +294,7 @@ impl World {
             stale: true,
             closed_ticks: 0,
             held_fingers: None,
+            finger_openings: [robot_travel; 2],
         };
         world.teleport_joints(&joints, true)?;
         world.settle(1);
@@ -367,13 +368,16 @@ impl World {
 
     /// The opening of each finger, metres (0 closed, `finger_travel_m` open).
     pub fn finger_positions_m(&self) -> [f64; 2] {
-        let Some(mb) = self.multibody() else {
-            return [0.0; 2];
-        };
-        self.arm.finger_ids.map(|id| {
-            mb.link(id)
-                .map_or(0.0, |l| f64::from(l.joint().coords()[0]))
-        })
+        self.finger_openings
+    }
+
+    /// The last link's pose in the world (the fingers are colliders of it).
+    pub(super) fn last_link_pose(&self) -> Pose {
+        self.arm
+            .bodies
+            .last()
+            .and_then(|&h| self.physics.bodies.get(h))
+            .map_or(Pose::IDENTITY, |b| Pose::from_rapier(b.position()))
     }
 
     /// Whether the last gripper command was "open".

@@ -5,6 +5,9 @@
 
 use super::*;
 
+/// How far a sliding finger stops short of what it meets, metres.
+const FINGER_SKIN_M: f64 = 0.0005;
+
 impl World {
     /// Sets joint position targets (radians), clamped into the joint limits. Non-finite values
     /// are an error and change nothing.
@@ -72,7 +75,6 @@ impl World {
             0.0
         };
         let link_ids = self.arm.link_ids.clone();
-        let finger_ids = self.arm.finger_ids;
         let Some(mb) = self
             .physics
             .multibody_joints
@@ -86,15 +88,15 @@ impl World {
                 link.joint.apply_displacement(&[target as f32 - current]);
             }
         }
-        for id in finger_ids {
-            if let Some(link) = mb.link_mut(id) {
-                let current = link.joint.coords()[0];
-                link.joint.apply_displacement(&[finger as f32 - current]);
-            }
-        }
         mb.generalized_velocity_mut().fill(0.0);
         mb.forward_kinematics(&self.physics.bodies, true);
         mb.update_rigid_bodies(&mut self.physics.bodies, true);
+        self.finger_openings = [finger; 2];
+        for (f, opening) in self.arm.fingers.into_iter().zip(self.finger_openings) {
+            if let Some(c) = self.physics.colliders.get_mut(f.collider) {
+                c.set_position_wrt_parent(f.collider_pose(opening).to_rapier());
+            }
+        }
         self.joint_targets = q;
         self.gripper_open = fingers_open;
         self.apply_motor_targets(&self.joint_targets.clone(), &vec![0.0; self.robot.dof()]);
@@ -121,20 +123,14 @@ impl World {
         let targets = self.joint_targets.clone();
         self.apply_motor_targets(&targets, &vec![0.0; targets.len()]);
         for _ in 0..physics_steps {
+            self.move_fingers();
             self.physics_step();
         }
     }
 
     fn apply_motor_targets(&mut self, targets: &[f64], velocities: &[f64]) {
         let s = self.settings;
-        let finger_targets = match self.held_fingers {
-            Some(held) => held,
-            None if self.gripper_open => [self.robot.gripper.finger_travel_m; 2],
-            None => [-0.01; 2],
-        };
         let link_ids = self.arm.link_ids.clone();
-        let finger_ids = self.arm.finger_ids;
-        let max_force = self.robot.gripper.max_force_n.min(s.squeeze_force_n) as f32;
         let Some(mb) = self
             .physics
             .multibody_joints
@@ -151,20 +147,6 @@ impl World {
                     s.joint_stiffness as f32,
                     s.joint_damping as f32,
                 );
-            }
-        }
-        for (id, finger_target) in finger_ids.into_iter().zip(finger_targets) {
-            if let Some(link) = mb.link_mut(id) {
-                link.joint
-                    .data
-                    .set_motor_model(JointAxis::LinX, MotorModel::ForceBased)
-                    .set_motor_position(
-                        JointAxis::LinX,
-                        finger_target as f32,
-                        s.finger_stiffness_n_m as f32,
-                        s.finger_damping_n_s_m as f32,
-                    )
-                    .set_motor_max_force(JointAxis::LinX, max_force);
             }
         }
     }
@@ -189,6 +171,7 @@ impl World {
                 .map(|(a, b)| a + (b - a) * s)
                 .collect();
             self.apply_motor_targets(&t, &velocities);
+            self.move_fingers();
             self.physics_step();
         }
         self.apply_motor_targets(&end, &vec![0.0; end.len()]);
@@ -199,6 +182,59 @@ impl World {
             // The fingers get a few ticks to close onto the object before it is welded.
             if self.weld.is_none() && self.closed_ticks >= 3 {
                 self.try_weld();
+            }
+        }
+    }
+
+    /// Slides each finger toward its target (open, closed, or where it held an object) by at
+    /// most `finger_speed_m_s` times one physics step, stopping short of the first collider a
+    /// cast of its box meets on the way (the table, furniture, an object not welded to the
+    /// hand). The fingers are colliders of the last link, so what they touch pushes on the arm.
+    fn move_fingers(&mut self) {
+        let travel_m = self.robot.gripper.finger_travel_m;
+        let targets = match self.held_fingers {
+            Some(held) => held,
+            None if self.gripper_open => [travel_m; 2],
+            None => [0.0; 2],
+        };
+        if targets == self.finger_openings {
+            return;
+        }
+        let step_m =
+            self.settings.finger_speed_m_s * f64::from(self.physics.integration_parameters.dt);
+        let last_body = self.arm.bodies[self.robot.dof()];
+        let last = self.last_link_pose();
+        let h = self.robot.gripper.finger_half_extents_m;
+        let shape = Cuboid::new(Vector::new(h[0] as f32, h[1] as f32, h[2] as f32));
+        for (i, f) in self.arm.fingers.into_iter().enumerate() {
+            let from = self.finger_openings[i];
+            let wanted = (targets[i] - from).clamp(-step_m, step_m);
+            if wanted == 0.0 {
+                continue;
+            }
+            let direction = last.transform_vector(f.opening_axis() * wanted.signum());
+            let filter = QueryFilter::new()
+                .groups(groups(GROUP_HAND))
+                .exclude_rigid_body(last_body);
+            let options = rapier3d::parry::query::ShapeCastOptions {
+                max_time_of_impact: 1.0,
+                target_distance: 0.0,
+                stop_at_penetration: false,
+                compute_impact_geometry_on_penetration: false,
+            };
+            let hit = self.physics.query_pipeline_with_filter(filter).cast_shape(
+                &(last * f.collider_pose(from)).to_rapier(),
+                to_vector(direction * wanted.abs()),
+                &shape,
+                options,
+            );
+            let moved = hit.map_or(wanted.abs(), |(_, hit)| {
+                (f64::from(hit.time_of_impact) * wanted.abs() - FINGER_SKIN_M).max(0.0)
+            });
+            let opening = (from + wanted.signum() * moved).clamp(0.0, travel_m);
+            self.finger_openings[i] = opening;
+            if let Some(c) = self.physics.colliders.get_mut(f.collider) {
+                c.set_position_wrt_parent(f.collider_pose(opening).to_rapier());
             }
         }
     }
