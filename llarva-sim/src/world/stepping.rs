@@ -206,6 +206,17 @@ impl World {
         let last = self.last_link_pose();
         let h = self.robot.gripper.finger_half_extents_m;
         let shape = Cuboid::new(Vector::new(h[0] as f32, h[1] as f32, h[2] as f32));
+        // What the hand touches, the hand itself aside; a cast that starts in contact and moves
+        // away is free to go.
+        let filter = QueryFilter::new()
+            .groups(groups(GROUP_HAND))
+            .exclude_rigid_body(last_body);
+        let options = rapier3d::parry::query::ShapeCastOptions {
+            max_time_of_impact: 1.0,
+            target_distance: 0.0,
+            stop_at_penetration: false,
+            compute_impact_geometry_on_penetration: false,
+        };
         for (i, f) in self.arm.fingers.into_iter().enumerate() {
             let from = self.finger_openings[i];
             let wanted = (targets[i] - from).clamp(-step_m, step_m);
@@ -213,15 +224,6 @@ impl World {
                 continue;
             }
             let direction = last.transform_vector(f.opening_axis() * wanted.signum());
-            let filter = QueryFilter::new()
-                .groups(groups(GROUP_HAND))
-                .exclude_rigid_body(last_body);
-            let options = rapier3d::parry::query::ShapeCastOptions {
-                max_time_of_impact: 1.0,
-                target_distance: 0.0,
-                stop_at_penetration: false,
-                compute_impact_geometry_on_penetration: false,
-            };
             let hit = self.physics.query_pipeline_with_filter(filter).cast_shape(
                 &(last * f.collider_pose(from)).to_rapier(),
                 to_vector(direction * wanted.abs()),
