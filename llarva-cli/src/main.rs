@@ -10,6 +10,11 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
+/// mimalloc keeps freed tensor buffers for reuse where glibc's malloc unmaps and remaps them
+/// every training step (see the manifest's note).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use cmd::{bench, data, demos, eval, image_bc, keyframe, predict, train};
 
 #[cfg(test)]
