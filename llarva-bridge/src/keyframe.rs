@@ -26,7 +26,7 @@ use llarva_model::{
 };
 use llarva_sim::{
     Action, Camera, ControlMode, Env, EnvConfig, ExpertPolicy, Observation, Policy, RobotKind,
-    SimError, Task, PALETTE,
+    SimError, Task, PALETTE, TABLE_TOP_Z_M,
 };
 use llarva_trace::Pixel;
 use serde::{Deserialize, Serialize};
@@ -83,6 +83,47 @@ pub fn sim_config() -> Result<KeyframeConfig, SimError> {
     ))
 }
 
+/// The camera's rays over a `map` x `map` grid of its image, as
+/// [`KeyframeQuery::ray_depths_m`](llarva_model::KeyframeQuery::ray_depths_m) reads them: for
+/// each cell (row-major) the depth along the optical axis at which the ray through the cell's
+/// centre meets the table's top (z = [`TABLE_TOP_Z_M`]), then for each cell the change of that
+/// depth per metre above the table. A ray that does not go down (above the horizon) reads
+/// `far_m` and 0.
+///
+/// ```
+/// # fn main() -> anyhow::Result<()> {
+/// let camera = llarva_sim::EnvConfig::default().camera.camera()?;
+/// let rays = llarva_bridge::keyframe::ray_depths(&camera, 64, 3.0);
+/// assert_eq!(rays.len(), 2 * 64 * 64);
+/// // The front camera looks down at the table: a point higher up on a ray is nearer.
+/// assert!(rays[32 * 64 + 32] > 0.5 && rays[64 * 64 + 32 * 64 + 32] < 0.0);
+/// # Ok(())
+/// # }
+/// ```
+pub fn ray_depths(camera: &Camera, map: usize, far_m: f64) -> Vec<f32> {
+    let intrinsics = camera.intrinsics();
+    let (sx, sy) = (
+        f64::from(intrinsics.width) / map as f64,
+        f64::from(intrinsics.height) / map as f64,
+    );
+    let eye_z = camera.eye()[2];
+    let cells = map * map;
+    let mut out = vec![0f32; 2 * cells];
+    for i in 0..cells {
+        let pixel = Pixel::new(sx * ((i % map) as f64 + 0.5), sy * ((i / map) as f64 + 0.5));
+        // World z gained per metre of depth along this ray (negative when it goes down).
+        let dz = camera.unproject(pixel, 1.0).map_or(0.0, |p| p[2] - eye_z);
+        let (plane, per_m) = if dz < -1e-3 {
+            ((TABLE_TOP_Z_M - eye_z) / dz, 1.0 / dz)
+        } else {
+            (far_m, 0.0)
+        };
+        out[i] = plane as f32;
+        out[cells + i] = per_m as f32;
+    }
+    out
+}
+
 /// What [`expert_examples`] made.
 #[derive(Debug, Default)]
 pub struct ExpertData {
@@ -113,12 +154,20 @@ pub fn expert_examples(
         ..config.clone()
     })?;
     let mut data = ExpertData::default();
+    // The default model's map and far depth (the vocabulary does not matter here).
+    let model = KeyframeConfig::new(Vec::new(), Vec::new(), Default::default());
+    let (map, far_m) = (model.map_size, model.depth_far_m);
+    let mut rays: Option<Arc<Vec<f32>>> = None;
     for seed in seeds {
         if keyframes.is_some_and(|n| data.examples.len() >= n) {
             break;
         }
         let mut obs = env.reset(task, seed)?;
         let camera = *env.camera();
+        // The camera is the configuration's, the same in every scene: its rays once.
+        let rays = rays
+            .get_or_insert_with(|| Arc::new(ray_depths(&camera, map, far_m)))
+            .clone();
         let mut expert = ExpertPolicy::new();
         expert.reset(&env)?;
         data.scenes += 1;
@@ -144,6 +193,7 @@ pub fn expert_examples(
                     description: description.clone(),
                     keyframe: obs.step,
                     first: first.clone(),
+                    ray_depths_m: Some(rays.clone()),
                     target,
                 });
                 obs = env.step(&action)?.observation;
@@ -232,6 +282,11 @@ pub struct KeyframeTraining {
     /// ([`KeyframeConfig::first_frame`]); off in runs saved before it existed.
     #[serde(default)]
     pub first_frame: bool,
+    /// Whether the depth map's absolute reading is a height above the table carried along
+    /// the camera's rays ([`KeyframeConfig::height_reading`]); off in runs saved before it
+    /// existed.
+    #[serde(default)]
+    pub height_reading: bool,
 }
 
 impl Default for KeyframeTraining {
@@ -247,6 +302,7 @@ impl Default for KeyframeTraining {
             seed: 0,
             checkpoint_every: 250,
             first_frame: false,
+            height_reading: false,
         }
     }
 }
@@ -367,6 +423,9 @@ impl KeyframeTraining {
             }
             let mut config = sim_config()?;
             config.first_frame = self.first_frame;
+            config.height_reading = self
+                .height_reading
+                .then(llarva_model::HeightReading::default);
             let net = KeyframeNet::new(config, self.seed, &device)?;
             let trainer = Trainer::new(&net, self.train_config(out))?;
             (net, trainer)
@@ -579,6 +638,39 @@ mod tests {
     }
 
     #[test]
+    fn a_height_along_a_ray_lifts_to_that_height_above_the_table() -> anyhow::Result<()> {
+        let camera = EnvConfig::default().camera.camera()?;
+        let map = 64;
+        let rays = ray_depths(&camera, map, 3.0);
+        let width = f64::from(camera.intrinsics().width);
+        for (cell, height) in [
+            (40 * map + 20, 0.0),
+            (50 * map + 32, 0.12),
+            (45 * map + 50, 0.3),
+        ] {
+            let depth = f64::from(rays[cell]) + f64::from(rays[map * map + cell]) * height;
+            let scale = width / map as f64;
+            let pixel = Pixel::new(
+                scale * ((cell % map) as f64 + 0.5),
+                scale * ((cell / map) as f64 + 0.5),
+            );
+            let p = camera.unproject(pixel, depth)?;
+            assert!(
+                (p[2] - (TABLE_TOP_Z_M + height)).abs() < 1e-4,
+                "cell {cell}: z {} for height {height}",
+                p[2]
+            );
+        }
+        // The expert's examples carry them.
+        let data = expert_examples(Task::ReachTarget, &EnvConfig::default(), 0..1, None)?;
+        assert_eq!(
+            data.examples[0].ray_depths_m.as_deref().map(Vec::as_slice),
+            Some(rays.as_slice())
+        );
+        Ok(())
+    }
+
+    #[test]
     fn task_weights_set_how_often_each_task_is_drawn() {
         let example = |task: Task| KeyframeExample {
             rgb: Arc::new(image::RgbImage::new(1, 1)),
@@ -586,6 +678,7 @@ mod tests {
             description: task.name().into(),
             keyframe: 0,
             first: None,
+            ray_depths_m: None,
             target: KeyframeTarget {
                 pixel: [0.0; 2],
                 depth_m: 1.0,

@@ -73,6 +73,9 @@ pub struct ModelPolicy {
     /// The episode's first frame, for a keyframe model that reads it
     /// ([`llarva_model::KeyframeConfig::first_frame`]).
     first_frame: Option<Arc<llarva_sim::Frame>>,
+    /// The camera's rays, for a keyframe model that reads heights along them
+    /// ([`crate::keyframe::ray_depths`]); made on the first prediction after a reset.
+    rays: Option<Arc<Vec<f32>>>,
     stats: ModelEpisodeStats,
 }
 
@@ -146,6 +149,7 @@ impl ModelPolicy {
             scene_seed: 0,
             camera: None,
             first_frame: None,
+            rays: None,
             stats: ModelEpisodeStats::default(),
         }
     }
@@ -284,6 +288,15 @@ impl ModelPolicy {
             self.first_frame = Some(Arc::new(frame.clone()));
         }
         let first = self.first_frame.clone();
+        if model.reads_rays() && self.rays.is_none() {
+            let c = model.config();
+            self.rays = Some(Arc::new(crate::keyframe::ray_depths(
+                &camera,
+                c.map_size,
+                c.depth_far_m,
+            )));
+        }
+        let rays = self.rays.clone();
         let query = KeyframeQuery {
             rgb: &frame.rgb,
             depth_m: Some(&frame.depth_m),
@@ -291,6 +304,7 @@ impl ModelPolicy {
             keyframe: observation.step,
             first_rgb: first.as_deref().map(|f| &f.rgb),
             first_depth_m: first.as_deref().map(|f| f.depth_m.as_slice()),
+            ray_depths_m: rays.as_deref().map(Vec::as_slice),
         };
         let started = Instant::now();
         let readout = model.predict(&query);
@@ -351,6 +365,7 @@ impl Policy for ModelPolicy {
         self.scene_seed = env.scene().map_or(0, |s| s.seed);
         self.camera = Some(*env.camera());
         self.first_frame = None;
+        self.rays = None;
         Ok(())
     }
 

@@ -91,7 +91,7 @@ pub use fused_layer::DecodeThreads;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
 pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX};
 pub use keyframe::{
-    colour_match, EnsembleManifest, EpisodeFrame, KeyframeConfig, KeyframeEnsemble,
+    colour_match, EnsembleManifest, EpisodeFrame, HeightReading, KeyframeConfig, KeyframeEnsemble,
     KeyframeExample, KeyframeNet, KeyframeQuery, KeyframeReadout, KeyframeTarget, KEYFRAME_CONFIG,
     KEYFRAME_ENSEMBLE, KEYFRAME_WEIGHTS,
 };

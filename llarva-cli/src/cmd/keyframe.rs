@@ -52,6 +52,11 @@ pub struct TrainKeyframesArgs {
     /// like before the arm moved in front of it).
     #[arg(long)]
     first_frame: bool,
+    /// Read the depth map's absolute part as a height above the table, carried along the
+    /// camera's rays to a depth: keyframes in mid-air sit at heights the task fixes, where
+    /// their depth changes with the scene.
+    #[arg(long)]
+    height_reading: bool,
     /// Continue from OUT's checkpoint (the settings must be the same).
     #[arg(long)]
     resume: bool,
@@ -80,6 +85,7 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
         seed: args.seed,
         checkpoint_every: args.checkpoint_every,
         first_frame: args.first_frame,
+        height_reading: args.height_reading,
     };
     let data_bar = progress(training.tasks.len() as u64, "keyframe data (tasks)", false);
     let mut step_bar: Option<indicatif::ProgressBar> = None;

@@ -161,6 +161,11 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         }
         None => (None, None),
     };
+    let camera = llarva_sim::EnvConfig::default().camera.camera()?;
+    let rays = net.reads_rays().then(|| {
+        let c = net.config();
+        llarva_bridge::keyframe::ray_depths(&camera, c.map_size, c.depth_far_m)
+    });
     let readout = net
         .predict(&llarva_model::KeyframeQuery {
             rgb: &image,
@@ -173,9 +178,9 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
             } else {
                 depth.as_deref()
             },
+            ray_depths_m: rays.as_deref(),
         })
         .context("prediction failed")?;
-    let camera = llarva_sim::EnvConfig::default().camera.camera()?;
     let action = llarva_bridge::keyframe::lift(&readout, now, &camera)?;
     let mut values = action.values.clone();
     values.push(action.gripper_open);

@@ -174,6 +174,14 @@ impl KeyframeEnsemble {
         self.members.iter().any(|m| m.config().first_frame)
     }
 
+    /// Whether a member reads heights along the camera's rays
+    /// ([`KeyframeConfig::height_reading`]), and so needs [`KeyframeQuery::ray_depths_m`].
+    pub fn reads_rays(&self) -> bool {
+        self.members
+            .iter()
+            .any(|m| m.config().height_reading.is_some())
+    }
+
     /// Reads out the next keyframe for each query from the members' mean maps.
     ///
     /// # Errors

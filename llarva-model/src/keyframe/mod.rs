@@ -103,6 +103,34 @@ pub struct KeyframeConfig {
     /// asked for). Off in models saved before it existed.
     #[serde(default)]
     pub first_frame: bool,
+    /// Whether the depth map's absolute reading is a height above the table, carried along the
+    /// cell's camera ray to a depth ([`KeyframeQuery::ray_depths_m`]), instead of a depth
+    /// itself. A keyframe in mid-air (8 cm above a block, in front of a drawer) sits at a
+    /// height that the task fixes, where its depth changes with the scene; the expert's
+    /// approach poses are a few such heights. `None` reads depths, as models saved before it
+    /// existed.
+    #[serde(default)]
+    pub height_reading: Option<HeightReading>,
+}
+
+/// How [`KeyframeConfig::height_reading`] scales the height map: `mid_m + scale_m * raw`,
+/// metres above the table.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HeightReading {
+    /// The height that a raw output of 0 reads as, metres.
+    pub mid_m: f64,
+    /// Metres per unit of raw output.
+    pub scale_m: f64,
+}
+
+impl Default for HeightReading {
+    /// 0.15 m ± 0.15 m per unit: the expert's keyframes lie 0 to 0.45 m above the table.
+    fn default() -> Self {
+        HeightReading {
+            mid_m: 0.15,
+            scale_m: 0.15,
+        }
+    }
 }
 
 impl KeyframeConfig {
@@ -136,6 +164,7 @@ impl KeyframeConfig {
             depth_residual: true,
             yaw_vector: true,
             first_frame: false,
+            height_reading: None,
         }
     }
 
@@ -209,6 +238,12 @@ impl KeyframeConfig {
         }
         if self.depth_residual && !self.depth_input {
             return bad("depth_residual needs depth_input".into());
+        }
+        if self
+            .height_reading
+            .is_some_and(|h| !(h.scale_m > 0.0 && h.mid_m.is_finite()))
+        {
+            return bad("height_reading's scale_m must be positive and mid_m finite".into());
         }
         if !self.image_size.is_multiple_of(self.map_size) {
             return bad(format!(
@@ -290,6 +325,13 @@ pub struct KeyframeQuery<'a> {
     pub first_rgb: Option<&'a RgbImage>,
     /// The first frame's depth image (needed when the model reads both).
     pub first_depth_m: Option<&'a [f32]>,
+    /// The camera's rays over the map (needed with [`KeyframeConfig::height_reading`]):
+    /// `2 * map_size²` values, first for each map cell (row-major) the depth along the optical
+    /// axis at which the ray through the cell's centre meets the table's plane, then for each
+    /// cell how much that depth changes per metre above the plane (negative: higher is
+    /// nearer a camera that looks down). llarva-bridge's `keyframe::ray_depths` makes them
+    /// from a camera.
+    pub ray_depths_m: Option<&'a [f32]>,
 }
 
 /// Where the next keyframe is, as the model reads it out.
@@ -344,6 +386,9 @@ pub struct KeyframeExample {
     pub keyframe: usize,
     /// The episode's first frame (read when [`KeyframeConfig::first_frame`]).
     pub first: Option<EpisodeFrame>,
+    /// The camera's rays over the map ([`KeyframeQuery::ray_depths_m`]; read with
+    /// [`KeyframeConfig::height_reading`]).
+    pub ray_depths_m: Option<Arc<Vec<f32>>>,
     /// What the model should answer.
     pub target: KeyframeTarget,
 }
@@ -360,6 +405,7 @@ impl KeyframeExample {
                 .first
                 .as_ref()
                 .and_then(|f| f.depth_m.as_deref().map(Vec::as_slice)),
+            ray_depths_m: self.ray_depths_m.as_deref().map(Vec::as_slice),
         }
     }
 }
@@ -643,6 +689,24 @@ impl KeyframeNet {
                 )));
             }
         }
+        if self.config.height_reading.is_some() {
+            let want = 2 * self.config.map_size * self.config.map_size;
+            match q.ray_depths_m {
+                None => return Err(ModelError::Data(
+                    "the keyframe model reads heights along the camera's rays, and no ray depths were given"
+                        .into(),
+                )),
+                Some(r) if r.len() != want => {
+                    return Err(ModelError::Data(format!(
+                        "the ray depths have {} values, the model's {} x {} map needs {want}",
+                        r.len(),
+                        self.config.map_size,
+                        self.config.map_size
+                    )))
+                }
+                Some(_) => {}
+            }
+        }
         Ok(())
     }
 
@@ -657,8 +721,12 @@ impl KeyframeNet {
         let mut cond = Vec::with_capacity(queries.len() * c.condition_len());
         let map = c.map_size;
         let mut observed = Vec::new();
+        let mut rays = Vec::new();
         for (b, q) in queries.iter().enumerate() {
             self.check(q)?;
+            if let (Some(_), Some(r)) = (c.height_reading, q.ray_depths_m) {
+                rays.extend_from_slice(r);
+            }
             if let (true, Some(depth)) = (c.depth_residual, q.depth_m) {
                 observed.extend(observed_depth(depth, size, map, c.depth_far_m));
             }
@@ -731,6 +799,15 @@ impl KeyframeNet {
             } else {
                 None
             },
+            rays: if c.height_reading.is_some() {
+                let r = Tensor::from_vec(rays, (n, 2, map * map), &self.device)?;
+                Some((
+                    r.narrow(1, 0, 1)?.squeeze(1)?,
+                    r.narrow(1, 1, 1)?.squeeze(1)?,
+                ))
+            } else {
+                None
+            },
         })
     }
 
@@ -772,7 +849,13 @@ impl KeyframeNet {
                 .reshape((b, map * map))
         };
         let c = &self.config;
-        let mut depth = ((to_map(1)? * c.depth_scale_m)? + c.depth_mid_m)?;
+        let mut depth = match (c.height_reading, &inputs.rays) {
+            (Some(h), Some((plane, per_m))) => {
+                let height = ((to_map(1)? * h.scale_m)? + h.mid_m)?;
+                (plane + (per_m * height)?)?
+            }
+            _ => ((to_map(1)? * c.depth_scale_m)? + c.depth_mid_m)?,
+        };
         if let Some(observed) = &inputs.observed {
             let near = (observed + (to_map(3)? * c.depth_scale_m)?)?;
             let gate = candle_nn::ops::sigmoid(&to_map(4)?)?;
@@ -949,11 +1032,13 @@ impl KeyframeNet {
 
 /// What the network reads: the frames `(b, grid, grid, patch * patch * channels)`, the
 /// conditioning `(b, condition_len)`, and with [`KeyframeConfig::depth_residual`] the observed
-/// depth per map cell `(b, map * map)`.
+/// depth per map cell `(b, map * map)`, and with [`KeyframeConfig::height_reading`] the rays'
+/// plane depths and depth change per metre of height, `(b, map * map)` each.
 struct Inputs {
     image: Tensor,
     cond: Tensor,
     observed: Option<Tensor>,
+    rays: Option<(Tensor, Tensor)>,
 }
 
 /// The nearest depth the image shows within each cell of a `map` x `map` grid over a `size`

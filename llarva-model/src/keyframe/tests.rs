@@ -49,6 +49,7 @@ fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
         description: "reach the red target".into(),
         keyframe,
         first: None,
+        ray_depths_m: None,
         target: KeyframeTarget {
             pixel: [f64::from(x) + 2.0, f64::from(y) + 2.0],
             depth_m: 1.1,
@@ -355,5 +356,68 @@ fn a_model_that_reads_the_first_frame_finds_what_only_that_frame_shows() -> Resu
     };
     let err = net.predict(&q).unwrap_err().to_string();
     assert!(err.contains("first frame is 16 x 16"), "{err}");
+    Ok(())
+}
+
+/// Rays whose plane depth is `plane` in every cell and which come `per_m` nearer per metre up.
+fn rays(c: &KeyframeConfig, plane: f32, per_m: f32) -> Arc<Vec<f32>> {
+    let cells = c.map_size * c.map_size;
+    let mut r = vec![plane; cells];
+    r.extend(std::iter::repeat_n(per_m, cells));
+    Arc::new(r)
+}
+
+#[test]
+fn a_height_reading_carries_a_fixed_height_to_each_scenes_depth() -> Result<()> {
+    // The keyframe is always 0.12 m above the table, but the table's depth along the ray
+    // changes from scene to scene, and nothing in the image shows it (the depth image is flat):
+    // only the reading along the rays can answer each scene's depth.
+    let mut c = config();
+    c.height_reading = Some(HeightReading::default());
+    let dev = Device::Cpu;
+    let net = KeyframeNet::new(c.clone(), 5, &dev)?;
+    let scene = |i: usize| {
+        let plane = 1.0 + 0.05 * (i % 17) as f32;
+        let mut e = example(4 + (i % 5) as u32 * 4, 8, 0);
+        e.ray_depths_m = Some(rays(&c, plane, -1.5));
+        e.target.depth_m = f64::from(plane) - 1.5 * 0.12;
+        e
+    };
+    let data: Vec<KeyframeExample> = (0..34).map(scene).collect();
+    let mut trainer = trainer_of(&net)?;
+    for step in 0..300 {
+        let idx = trainer.batch_indices(data.len(), step);
+        let batch: Vec<KeyframeExample> = idx.iter().map(|&i| data[i].clone()).collect();
+        trainer.step(&net, &batch)?;
+    }
+    for i in [40, 47, 53] {
+        let e = scene(i);
+        let r = net.predict(&e.query())?;
+        let err_cm = 100.0 * (r.depth_m - e.target.depth_m).abs();
+        assert!(
+            err_cm < 3.0,
+            "scene {i}: depth {} against {}",
+            r.depth_m,
+            e.target.depth_m
+        );
+    }
+    // Without the rays, or with rays of another map's size, the query is refused by name.
+    let e = scene(0);
+    let q = KeyframeQuery {
+        ray_depths_m: None,
+        ..e.query()
+    };
+    let err = net.predict(&q).unwrap_err().to_string();
+    assert!(err.contains("ray depths"), "{err}");
+    let short = vec![1.0f32; 10];
+    let q = KeyframeQuery {
+        ray_depths_m: Some(&short),
+        ..e.query()
+    };
+    let err = net.predict(&q).unwrap_err().to_string();
+    assert!(
+        err.contains("10 values") && err.contains("16 x 16"),
+        "{err}"
+    );
     Ok(())
 }
