@@ -27,7 +27,10 @@
 # skip the demos, step 0, step 1 and the LoRA adapters, and ship only the keyframe model;
 # default 1), KF_KEYFRAMES, KF_STEPS, KF_BATCH (the keyframe model's training keyframes per
 # task, steps and batch; by SCALE), KF_MEMBERS (keyframe models trained with seeds SEED,
-# SEED + 1, ... that answer as one ensemble; default 2, about 70 minutes each).
+# SEED + 1, ... that answer as one ensemble; default 2, about 70 minutes each), KF_HEIGHT (1:
+# the keyframe networks read mid-air keyframes as heights above the table along the camera's
+# rays, `--height-reading`; default 1), KF_WEIGHTS (their `--task-weights`; default none:
+# uniform draws).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -54,6 +57,8 @@ TASK_WORDS=${TASK_WORDS:-0}
 GROUNDING=${GROUNDING:-0}
 POINTING=${POINTING:-0}
 KF_MEMBERS=${KF_MEMBERS:-2}
+KF_HEIGHT=${KF_HEIGHT:-1}
+KF_WEIGHTS=${KF_WEIGHTS:-}
 
 case "$SCALE" in
   full)
@@ -194,6 +199,8 @@ if [[ " $ADAPTERS " == *" keyframe "* ]]; then
   # Member 0 in the folder itself (seed SEED), member i in seed<SEED+i>/ (seed SEED + i); with
   # more than one, keyframe_ensemble.json names them (docs/formats.md).
   members=(".")
+  if [[ "$KF_HEIGHT" == 1 ]]; then KF+=(--height-reading); fi
+  if [[ -n "$KF_WEIGHTS" ]]; then KF+=(--task-weights "$KF_WEIGHTS"); fi
   for (( i = 0; i < KF_MEMBERS; i++ )); do
     m="$out"; s=$(( SEED + i ))
     if (( i > 0 )); then m="$out/seed$s"; members+=("seed$s"); fi

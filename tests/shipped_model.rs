@@ -63,8 +63,9 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
     let default = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
     assert_eq!(default.trim(), "keyframe");
     let keyframe = dir.join("adapters/keyframe");
-    // An ensemble of three networks: the folder's own and weighted/ (which read the first
-    // frame too) and release4/, named by the manifest.
+    // An ensemble of four networks: the folder's own, weighted/ and height/ (which read the
+    // first frame too; height/ reads mid-air keyframes as heights along the camera's rays) and
+    // release4/, named by the manifest.
     for file in [
         "keyframe_config.json",
         "keyframe_model.safetensors",
@@ -77,6 +78,9 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
         "weighted/keyframe_config.json",
         "weighted/keyframe_model.safetensors",
         "weighted/keyframe_training.json",
+        "height/keyframe_config.json",
+        "height/keyframe_model.safetensors",
+        "height/keyframe_training.json",
     ] {
         assert!(
             keyframe.join(file).is_file(),
@@ -84,6 +88,19 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
             keyframe.display()
         );
     }
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(keyframe.join("keyframe_ensemble.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        manifest["members"],
+        serde_json::json!([".", "release4", "weighted", "height"])
+    );
+    let height: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(keyframe.join("height/keyframe_config.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(height["height_reading"].is_object(), "{height}");
     let rlbench = dir.join("adapters/rlbench");
     for file in [
         "adapter_config.json",
