@@ -83,24 +83,26 @@ pub fn sim_config() -> Result<KeyframeConfig, SimError> {
     ))
 }
 
-/// The camera's rays over a `map` x `map` grid of its image, as
+/// The camera's rays over the `config.map_size`² grid of its image, as
 /// [`KeyframeQuery::ray_depths_m`](llarva_model::KeyframeQuery::ray_depths_m) reads them: for
 /// each cell (row-major) the depth along the optical axis at which the ray through the cell's
 /// centre meets the table's top (z = [`TABLE_TOP_Z_M`]), then for each cell the change of that
 /// depth per metre above the table. A ray that does not go down (above the horizon) reads
-/// `far_m` and 0.
+/// `config.depth_far_m` and 0.
 ///
 /// ```
 /// # fn main() -> anyhow::Result<()> {
 /// let camera = llarva_sim::EnvConfig::default().camera.camera()?;
-/// let rays = llarva_bridge::keyframe::ray_depths(&camera, 64, 3.0);
+/// let config = llarva_bridge::keyframe::sim_config()?; // a 64 x 64 map
+/// let rays = llarva_bridge::keyframe::ray_depths(&camera, &config);
 /// assert_eq!(rays.len(), 2 * 64 * 64);
 /// // The front camera looks down at the table: a point higher up on a ray is nearer.
 /// assert!(rays[32 * 64 + 32] > 0.5 && rays[64 * 64 + 32 * 64 + 32] < 0.0);
 /// # Ok(())
 /// # }
 /// ```
-pub fn ray_depths(camera: &Camera, map: usize, far_m: f64) -> Vec<f32> {
+pub fn ray_depths(camera: &Camera, config: &KeyframeConfig) -> Vec<f32> {
+    let (map, far_m) = (config.map_size, config.depth_far_m);
     let intrinsics = camera.intrinsics();
     let (sx, sy) = (
         f64::from(intrinsics.width) / map as f64,
@@ -156,7 +158,6 @@ pub fn expert_examples(
     let mut data = ExpertData::default();
     // The default model's map and far depth (the vocabulary does not matter here).
     let model = KeyframeConfig::new(Vec::new(), Vec::new(), Default::default());
-    let (map, far_m) = (model.map_size, model.depth_far_m);
     let mut rays: Option<Arc<Vec<f32>>> = None;
     for seed in seeds {
         if keyframes.is_some_and(|n| data.examples.len() >= n) {
@@ -166,7 +167,7 @@ pub fn expert_examples(
         let camera = *env.camera();
         // The camera is the configuration's, the same in every scene: its rays once.
         let rays = rays
-            .get_or_insert_with(|| Arc::new(ray_depths(&camera, map, far_m)))
+            .get_or_insert_with(|| Arc::new(ray_depths(&camera, &model)))
             .clone();
         let mut expert = ExpertPolicy::new();
         expert.reset(&env)?;
@@ -640,8 +641,9 @@ mod tests {
     #[test]
     fn a_height_along_a_ray_lifts_to_that_height_above_the_table() -> anyhow::Result<()> {
         let camera = EnvConfig::default().camera.camera()?;
-        let map = 64;
-        let rays = ray_depths(&camera, map, 3.0);
+        let config = KeyframeConfig::new(Vec::new(), Vec::new(), Default::default());
+        let map = config.map_size;
+        let rays = ray_depths(&camera, &config);
         let width = f64::from(camera.intrinsics().width);
         for (cell, height) in [
             (40 * map + 20, 0.0),

@@ -289,11 +289,9 @@ impl ModelPolicy {
         }
         let first = self.first_frame.clone();
         if model.reads_rays() && self.rays.is_none() {
-            let c = model.config();
             self.rays = Some(Arc::new(crate::keyframe::ray_depths(
                 &camera,
-                c.map_size,
-                c.depth_far_m,
+                model.config(),
             )));
         }
         let rays = self.rays.clone();

@@ -162,10 +162,9 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         None => (None, None),
     };
     let camera = llarva_sim::EnvConfig::default().camera.camera()?;
-    let rays = net.reads_rays().then(|| {
-        let c = net.config();
-        llarva_bridge::keyframe::ray_depths(&camera, c.map_size, c.depth_far_m)
-    });
+    let rays = net
+        .reads_rays()
+        .then(|| llarva_bridge::keyframe::ray_depths(&camera, net.config()));
     let readout = net
         .predict(&llarva_model::KeyframeQuery {
             rgb: &image,
