@@ -5,8 +5,8 @@
 
 use llarva_sim::glam::DVec3;
 use llarva_sim::{
-    evaluate, keyframe_values, Action, ControlMode, Env, EnvConfig, ExpertPolicy, RobotKind,
-    SegmentEnd, Task, TABLE_TOP_Z_M,
+    evaluate, keyframe_values, Action, ControlMode, Env, EnvConfig, ExpertPolicy, Policy,
+    RobotKind, SegmentEnd, Task, TABLE_TOP_Z_M,
 };
 
 fn config(robot: RobotKind) -> EnvConfig {
@@ -134,5 +134,63 @@ fn the_expert_solves_tasks_in_a_few_keyframes_and_the_same_way_twice() {
                 |v: &[llarva_sim::EpisodeOutcome]| v.iter().map(|o| o.ticks).collect::<Vec<_>>();
             assert_eq!(ticks(&first), ticks(&again));
         }
+    }
+}
+
+#[test]
+fn the_expert_passes_every_stage_before_it_succeeds() {
+    for task in Task::ALL {
+        let mut env = Env::new(config(RobotKind::Franka)).unwrap();
+        let mut observation = env.reset(task, 4).unwrap();
+        assert_eq!(env.scene().unwrap().stages_reached(), 0, "{task}");
+        let mut expert = ExpertPolicy::new();
+        expert.reset(&env).unwrap();
+        let mut solved = false;
+        let mut before = 0;
+        'episode: while !solved && env.steps() < task.keyframe_limit() {
+            for action in expert.act(&observation).unwrap() {
+                let outcome = env.step(&action).unwrap();
+                observation = outcome.observation;
+                // The stages are counted on the ticks before success, not filled in by it.
+                let reached = env.scene().unwrap().stages_reached();
+                if outcome.success {
+                    assert_eq!(reached, task.stages().len(), "{task}");
+                    solved = true;
+                    break 'episode;
+                }
+                assert!(reached >= before, "{task}: stages are never lost");
+                before = reached;
+            }
+        }
+        assert!(solved, "{task}: the expert did not solve seed 4");
+    }
+    // An episode that does nothing reaches no stage, and says so.
+    let still = evaluate(
+        &mut Still,
+        &config(RobotKind::Franka),
+        Task::PutInDrawer,
+        &[4],
+    )
+    .unwrap();
+    assert_eq!(still[0].stages_reached, Some(0));
+}
+
+/// A policy that keeps the gripper where it is.
+struct Still;
+
+impl Policy for Still {
+    fn name(&self) -> &str {
+        "still"
+    }
+
+    fn act(
+        &mut self,
+        observation: &llarva_sim::Observation,
+    ) -> Result<Vec<Action>, llarva_sim::SimError> {
+        Ok(vec![Action::new(
+            ControlMode::EndEffectorKeyframe,
+            keyframe_values(&observation.tcp).to_vec(),
+            1.0,
+        )])
     }
 }

@@ -28,6 +28,10 @@ pub struct EpisodeOutcome {
     /// ([`SegmentEnd::is_short`](crate::SegmentEnd::is_short)); 0 outside keyframe control.
     #[serde(default)]
     pub short_keyframes: usize,
+    /// How many of the task's [stages](Task::stages) the episode reached, in order (all of
+    /// them when it succeeded); `None` in reports from before the field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stages_reached: Option<usize>,
     /// Wall time of the whole episode, seconds.
     #[serde(deserialize_with = "f64_or_null")]
     pub wall_time_s: f64,
@@ -145,6 +149,11 @@ pub fn play_episode<P: Policy + ?Sized>(
             }
         }
     }
+    let stages_reached = if success {
+        task.stages().len()
+    } else {
+        env.scene().map_or(0, crate::Scene::stages_reached)
+    };
     Ok(EpisodeOutcome {
         task,
         seed,
@@ -152,6 +161,7 @@ pub fn play_episode<P: Policy + ?Sized>(
         steps: env.steps(),
         ticks: env.ticks(),
         short_keyframes,
+        stages_reached: Some(stages_reached),
         wall_time_s: started.elapsed().as_secs_f64(),
         policy_time_s,
         render_time_s: env.render_seconds(),

@@ -60,6 +60,11 @@ pub struct TaskSummary {
     /// episodes; 0 outside keyframe control.
     #[serde(default)]
     pub short_keyframes: usize,
+    /// Per [stage](Task::stages) of the task, in order, the percentage of episodes that
+    /// reached it (a successful one reached them all), over the episodes that record their
+    /// stages; empty for a task without stages or for reports from before the field.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stages_pct: Vec<f64>,
     /// Median over episodes of the policy's time per control step, milliseconds.
     #[serde(deserialize_with = "super::episode::f64_or_null")]
     pub policy_ms_per_step_p50: f64,
@@ -213,6 +218,7 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 predictions: runs.iter().map(|r| r.predictions).sum(),
                 parse_failures: runs.iter().map(|r| r.parse_failures).sum(),
                 short_keyframes: runs.iter().map(|r| r.outcome.short_keyframes).sum(),
+                stages_pct: stages_pct(task, &runs),
                 policy_ms_per_step_p50: percentile(&per_step_ms, 0.5),
                 policy_ms_per_step_p95: percentile(&per_step_ms, 0.95),
                 env_steps_per_s: if env_time > 0.0 {
@@ -222,6 +228,20 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 },
             })
         })
+        .collect()
+}
+
+/// Per stage of `task`, the percentage of the runs that record their stages that reached it.
+fn stages_pct(task: Task, runs: &[&Run]) -> Vec<f64> {
+    let reached: Vec<usize> = runs
+        .iter()
+        .filter_map(|r| r.outcome.stages_reached)
+        .collect();
+    if reached.is_empty() {
+        return Vec::new();
+    }
+    (0..task.stages().len())
+        .map(|k| 100.0 * reached.iter().filter(|&&n| n > k).count() as f64 / reached.len() as f64)
         .collect()
 }
 
@@ -343,11 +363,35 @@ fn text_table(report: &EvalReport) -> String {
         text.push_str(&line(&row));
         text.push('\n');
     }
-    if let Some(note) = short_keyframes_note(report) {
+    for note in [short_keyframes_note(report), stages_note(report)]
+        .into_iter()
+        .flatten()
+    {
         text.push_str(&note);
         text.push('\n');
     }
     text
+}
+
+/// A line giving, per task with stages, how many episodes reached each (where failures
+/// stopped), when the runs record them.
+fn stages_note(report: &EvalReport) -> Option<String> {
+    let tasks: Vec<String> = report
+        .summary
+        .iter()
+        .filter(|r| !r.stages_pct.is_empty())
+        .map(|r| {
+            let stages: Vec<String> = r
+                .task
+                .stages()
+                .iter()
+                .zip(&r.stages_pct)
+                .map(|(name, pct)| format!("{name} {pct:.0}"))
+                .collect();
+            format!("{} {}", r.task.name(), stages.join(", "))
+        })
+        .collect();
+    (!tasks.is_empty()).then(|| format!("stages reached, % of episodes: {}", tasks.join("; ")))
 }
 
 /// A line naming, per task, the keyframes that stopped short of their pose, when any did.
@@ -389,7 +433,10 @@ fn markdown(report: &EvalReport, command: Option<&str>) -> String {
         let cells: Vec<String> = row.iter().map(|c| escape(c)).collect();
         text.push_str(&format!("| {} |\n", cells.join(" | ")));
     }
-    if let Some(note) = short_keyframes_note(report) {
+    for note in [short_keyframes_note(report), stages_note(report)]
+        .into_iter()
+        .flatten()
+    {
         text.push_str(&format!("\n{note}\n"));
     }
     text
@@ -559,6 +606,7 @@ mod tests {
                 steps: 10,
                 ticks: 10,
                 short_keyframes: usize::from(!success),
+                stages_reached: None,
                 wall_time_s: 1.0,
                 policy_time_s: policy_ms * 10.0 / 1e3,
                 render_time_s: 0.0,
@@ -627,6 +675,38 @@ mod tests {
         assert!(report.table().contains(
             "keyframes short of their pose (out of reach or blocked): reach_target 1 of 40"
         ));
+    }
+
+    #[test]
+    fn the_summary_counts_how_far_episodes_got() {
+        let staged = |episode: usize, success: bool, stages: Option<usize>| {
+            let mut r = run(0, episode, success, 1.0);
+            r.outcome.task = Task::PutInDrawer;
+            r.outcome.stages_reached = stages;
+            r
+        };
+        let staged_report = report(vec![
+            staged(0, true, Some(2)),
+            staged(1, false, Some(1)),
+            staged(2, false, Some(0)),
+            staged(3, false, Some(1)),
+            // From before the field: left out of the percentages.
+            staged(4, false, None),
+        ]);
+        assert_eq!(staged_report.summary[0].stages_pct, vec![75.0, 25.0]);
+        assert!(
+            staged_report.table().contains(
+                "stages reached, % of episodes: put_in_drawer drawer open 75, block held 25"
+            ),
+            "{}",
+            staged_report.table()
+        );
+        // Reports without stages say nothing of them, and read back without the field.
+        let old = report(vec![run(0, 0, true, 1.0)]);
+        assert!(old.summary[0].stages_pct.is_empty());
+        assert!(!old.table().contains("stages reached"));
+        let json = serde_json::to_string(&old).unwrap();
+        assert!(!json.contains("stages"), "{json}");
     }
 
     #[test]

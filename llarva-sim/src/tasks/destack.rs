@@ -65,4 +65,8 @@ impl TaskScene for Destack {
             && (flat(mid) - flat(bottom)).length() < 0.02
             && (mid.z - (T + 3.0 * CUBE_HALF)).abs() < 0.01)
     }
+
+    fn stage_holds(&self, _stage: usize, world: &World) -> Result<bool, SimError> {
+        Ok(world.grasped() == Some(self.stack[2]))
+    }
 }

@@ -148,6 +148,33 @@ impl Task {
         }
     }
 
+    /// The task's stages before success, in the order the expert passes them: what an
+    /// evaluation counts per episode ([`Scene::stages_reached`]) to say where a failed episode
+    /// stopped. Reach_target has none.
+    ///
+    /// ```
+    /// use llarva_sim::Task;
+    ///
+    /// assert_eq!(Task::PutInDrawer.stages(), ["drawer open", "block held"]);
+    /// assert!(Task::ReachTarget.stages().is_empty());
+    /// ```
+    pub fn stages(self) -> &'static [&'static str] {
+        match self {
+            Task::ReachTarget => &[],
+            Task::PickAndLift => &["block held"],
+            Task::PushButtons => &["first button first"],
+            Task::SlideBlock => &["block pushed 2 cm", "block within 8 cm"],
+            Task::StackBlocks => &[
+                "first block held",
+                "first block on platform",
+                "second block held",
+            ],
+            Task::Destack => &["top block held"],
+            Task::OpenDrawer => &["drawer out 3 cm"],
+            Task::PutInDrawer => &["drawer open", "block held"],
+        }
+    }
+
     /// Control steps before an episode counts as failed.
     pub fn step_limit(self) -> usize {
         match self {
@@ -292,6 +319,12 @@ trait TaskScene {
     /// Whether the task is done, by the condition documented on its [`Task`] variant.
     fn success(&self, world: &World) -> Result<bool, SimError>;
 
+    /// Whether stage `stage` of [`Task::stages`] holds now (asked only once the stages before
+    /// it were reached).
+    fn stage_holds(&self, _stage: usize, _world: &World) -> Result<bool, SimError> {
+        Ok(false)
+    }
+
     /// Buttons pressed so far, in order (push_buttons only).
     fn pressed(&self) -> &[usize] {
         &[]
@@ -357,6 +390,7 @@ pub struct Scene {
     pub step_limit: usize,
     kind: SceneKind,
     keyframes: Vec<Keyframe>,
+    stages_reached: usize,
 }
 
 const T: f64 = TABLE_TOP_Z_M;
@@ -434,6 +468,7 @@ impl Scene {
             step_limit: task.step_limit(),
             kind,
             keyframes: plan.frames,
+            stages_reached: 0,
         })
     }
 
@@ -452,9 +487,23 @@ impl Scene {
         self.kind.task().pressed()
     }
 
-    /// Records what happened this tick (button presses); [`crate::Env`] calls it every step.
+    /// Records what happened this tick (button presses, stages reached); [`crate::Env`] calls
+    /// it every step.
     pub fn update(&mut self, world: &World) -> Result<(), SimError> {
-        self.kind.task_mut().update(world)
+        self.kind.task_mut().update(world)?;
+        let stages = self.task.stages().len();
+        while self.stages_reached < stages
+            && self.kind.task().stage_holds(self.stages_reached, world)?
+        {
+            self.stages_reached += 1;
+        }
+        Ok(())
+    }
+
+    /// How many of [`Task::stages`] the episode has reached so far, in order: stage k counts
+    /// once it held at some tick after stages 0 to k - 1 had.
+    pub fn stages_reached(&self) -> usize {
+        self.stages_reached
     }
 
     /// Whether the task is done, by the condition documented on its [`Task`] variant.

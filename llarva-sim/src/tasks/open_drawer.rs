@@ -221,4 +221,8 @@ impl TaskScene for OpenDrawer {
     fn success(&self, world: &World) -> Result<bool, SimError> {
         Ok(world.slider_position(self.slider)? >= 0.12)
     }
+
+    fn stage_holds(&self, _stage: usize, world: &World) -> Result<bool, SimError> {
+        Ok(world.slider_position(self.slider)? >= 0.03)
+    }
 }

@@ -65,4 +65,8 @@ impl TaskScene for PickAndLift {
         let p = world.object_pose(self.block)?.translation;
         Ok(world.grasped() == Some(self.block) && (p - self.goal).length() < 0.05)
     }
+
+    fn stage_holds(&self, _stage: usize, world: &World) -> Result<bool, SimError> {
+        Ok(world.grasped() == Some(self.block))
+    }
 }

@@ -117,6 +117,13 @@ impl TaskScene for PushButtons {
         Ok(self.pressed.len() >= order.len() && self.pressed[..order.len()] == order[..])
     }
 
+    fn stage_holds(&self, _stage: usize, _world: &World) -> Result<bool, SimError> {
+        Ok(self
+            .pressed
+            .first()
+            .is_some_and(|b| self.order.first() == Some(b)))
+    }
+
     fn pressed(&self) -> &[usize] {
         &self.pressed
     }

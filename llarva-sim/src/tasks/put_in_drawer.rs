@@ -11,6 +11,7 @@ use super::*;
 #[derive(Debug, Clone)]
 pub(super) struct PutInDrawer {
     drawer: ObjectHandle,
+    slider: ObjectJointHandle,
     item: ObjectHandle,
 }
 
@@ -80,6 +81,7 @@ pub(super) fn build(
     Ok((
         SceneKind::PutInDrawer(PutInDrawer {
             drawer: chest.drawers[target],
+            slider: chest.sliders[target],
             item,
         }),
         target,
@@ -102,5 +104,13 @@ impl TaskScene for PutInDrawer {
             && p.y.abs() < DRAWER_WIDTH / 2.0
             && p.z > -DRAWER_HEIGHT / 2.0
             && p.z < DRAWER_HEIGHT / 2.0 + 0.01)
+    }
+
+    fn stage_holds(&self, stage: usize, world: &World) -> Result<bool, SimError> {
+        Ok(match stage {
+            // As open_drawer's success.
+            0 => world.slider_position(self.slider)? >= 0.12,
+            _ => world.grasped() == Some(self.item),
+        })
     }
 }

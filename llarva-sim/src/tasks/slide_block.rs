@@ -8,6 +8,8 @@ use super::*;
 pub(super) struct SlideBlock {
     block: ObjectHandle,
     target_xy: DVec3,
+    /// Where the block starts (z = 0).
+    start_xy: DVec3,
 }
 
 /// A block with four coloured squares around it, one per quadrant; the target is drawn among
@@ -111,6 +113,7 @@ pub(super) fn build(
         SceneKind::SlideBlock(SlideBlock {
             block,
             target_xy: goal,
+            start_xy: flat(block_at),
         }),
         colours[1 + target],
         vec![
@@ -125,5 +128,13 @@ impl TaskScene for SlideBlock {
     fn success(&self, world: &World) -> Result<bool, SimError> {
         let p = world.object_pose(self.block)?.translation;
         Ok((flat(p) - self.target_xy).length() < 0.04)
+    }
+
+    fn stage_holds(&self, stage: usize, world: &World) -> Result<bool, SimError> {
+        let p = flat(world.object_pose(self.block)?.translation);
+        Ok(match stage {
+            0 => (p - self.start_xy).length() >= 0.02,
+            _ => (p - self.target_xy).length() < 0.08,
+        })
     }
 }

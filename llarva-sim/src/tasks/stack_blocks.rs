@@ -89,4 +89,23 @@ impl TaskScene for StackBlocks {
         zs.sort_by(f64::total_cmp);
         Ok((zs[0] - CUBE_HALF).abs() < 0.012 && (zs[1] - 3.0 * CUBE_HALF).abs() < 0.015)
     }
+
+    fn stage_holds(&self, stage: usize, world: &World) -> Result<bool, SimError> {
+        let held = world.grasped();
+        let on_platform = |b: ObjectHandle| -> Result<bool, SimError> {
+            let p = world.object_pose(b)?.translation;
+            Ok(held != Some(b)
+                && (flat(p) - flat(self.platform)).length() <= 0.035
+                && (p.z - self.platform.z - CUBE_HALF).abs() < 0.012)
+        };
+        Ok(match stage {
+            0 => held.is_some_and(|h| self.blocks.contains(&h)),
+            1 => on_platform(self.blocks[0])? || on_platform(self.blocks[1])?,
+            // The one not on the platform.
+            _ => {
+                let [a, b] = self.blocks;
+                (held == Some(b) && on_platform(a)?) || (held == Some(a) && on_platform(b)?)
+            }
+        })
+    }
 }
