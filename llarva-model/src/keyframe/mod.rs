@@ -84,6 +84,14 @@ pub struct KeyframeConfig {
     pub head_weight: f64,
     /// The readout refines the heat map's peak by the softmax-weighted mean over a window of
     /// `2 r + 1` cells around it; this is r.
+    ///
+    /// It reads out only (training never uses it), so a saved model's can be changed. The
+    /// default, 4, is twice [`KeyframeConfig::sigma_cells`]: a window that cuts the map's
+    /// Gaussian closer in cuts it unevenly about its centre (the window is centred on the
+    /// peak cell, not on the Gaussian), which pulls the readout towards the peak cell's centre:
+    /// by 0.17 cells at radius 2 for a centre 0.3 cells off, 0.04 at radius 4. On held-out scenes radius 4 took
+    /// the shipped ensemble's median keyframe error from 1.03 to 0.95 cm (docs/results.md);
+    /// models saved before release 9 hold 2.
     pub readout_radius: usize,
     /// Whether the depth map mixes two readings per cell: the observed depth (the nearest
     /// surface the depth image shows within the cell) plus a learnt offset, and an absolute
@@ -160,7 +168,7 @@ impl KeyframeConfig {
             depth_sigma_cells: Some(0.75),
             yaw_weight: 2.0,
             head_weight: 1.0,
-            readout_radius: 2,
+            readout_radius: 4,
             depth_residual: true,
             yaw_vector: true,
             first_frame: false,

@@ -250,6 +250,27 @@ fn an_ensemble_of_one_answers_as_its_model_and_two_alike_as_either() -> Result<(
 }
 
 #[test]
+fn the_default_readout_finds_a_gaussian_between_cells() {
+    // A heat map shaped like the training target (a Gaussian of sigma_cells), centred 0.3 and
+    // 0.4 cells off its peak cell's centre: the default window reads its centre back to 0.04
+    // and 0.06 cells, a window of one sigma is pulled 0.18 and 0.23 cells towards the centre
+    // of the peak cell.
+    let c = KeyframeConfig::new(Vec::new(), Vec::new(), BTreeMap::new());
+    let (map, (cx, cy)) = (64, (20.8, 41.1));
+    let s2 = 2.0 * c.sigma_cells * c.sigma_cells;
+    let logits: Vec<f32> = (0..map * map)
+        .map(|i| {
+            let (x, y) = ((i % map) as f64 + 0.5, (i / map) as f64 + 0.5);
+            (-((x - cx).powi(2) + (y - cy).powi(2)) / s2) as f32
+        })
+        .collect();
+    let (x, y) = peak(&logits, map, c.readout_radius);
+    assert!((x - cx).abs() < 0.05 && (y - cy).abs() < 0.07, "{x},{y}");
+    let (x, y) = peak(&logits, map, 2);
+    assert!((x - cx).abs() > 0.15 && (y - cy).abs() > 0.2, "{x},{y}");
+}
+
+#[test]
 fn an_ensemble_takes_the_stronger_peak_of_its_mean_map() -> Result<()> {
     // Two models that disagree: the mean probability map is their average, and the readout
     // is that map's peak, not a point between their answers.
@@ -270,11 +291,12 @@ fn an_ensemble_takes_the_stronger_peak_of_its_mean_map() -> Result<()> {
         .unwrap_or(0);
     let r = ensemble.predict(&q.query())?;
     // The readout's cell (map 16 over a 32-pixel frame: 2 pixels a cell) is within the
-    // refinement window (radius 2 cells) of the mean map's peak.
+    // refinement window of the mean map's peak.
     let (cx, cy) = (r.pixel[0] / 2.0, r.pixel[1] / 2.0);
     let (px, py) = ((best % 16) as f64 + 0.5, (best / 16) as f64 + 0.5);
+    let radius = config().readout_radius as f64;
     assert!(
-        (cx - px).abs() <= 2.0 && (cy - py).abs() <= 2.0,
+        (cx - px).abs() <= radius && (cy - py).abs() <= radius,
         "{cx},{cy} vs {px},{py}"
     );
     Ok(())
