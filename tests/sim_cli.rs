@@ -269,6 +269,28 @@ fn keyframe_demos_write_one_record_per_keyframe_and_the_probe_measures_a_policy(
     };
     assert_eq!(probe("expert"), 0.0);
     assert!(probe("random") > 2.0);
+    // Displaced, the expert (which follows its plan wherever the gripper is) is still exact,
+    // and the report says how far the frames were displaced.
+    let displaced = llarva(&[
+        "eval",
+        "--sim",
+        "--probe",
+        "--probe-displace",
+        "2",
+        "--control",
+        "keyframe",
+        "--policy",
+        "expert",
+        "--task",
+        "destack",
+        "--episodes",
+        "1",
+        "--json",
+    ]);
+    assert!(displaced.status.success(), "{}", text(&displaced.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&displaced.stdout).unwrap();
+    assert_eq!(report["displace_m"].as_f64(), Some(0.02));
+    assert_eq!(report["summary"][0]["position_cm_p50"].as_f64(), Some(0.0));
     // Without keyframe control the probe has nothing to ask.
     let per_tick = llarva(&["eval", "--sim", "--probe", "--policy", "expert"]);
     assert!(!per_tick.status.success());

@@ -72,9 +72,9 @@ pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
 pub use error::{BoxError, SimError};
 pub use eval::{
     evaluate, evaluate_grid, evaluate_grid_with, merge, merge_with, play_episode, probe_keyframes,
-    success_rate, summarize, EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob, EvalOptions,
-    EvalReport, KeyframeError, MergeOptions, PlayedEpisode, ProbeReport, ProbeSummary, Run, Shard,
-    TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
+    probe_keyframes_with, success_rate, summarize, EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob,
+    EvalOptions, EvalReport, KeyframeError, MergeOptions, PlayedEpisode, ProbeOptions, ProbeReport,
+    ProbeSummary, Run, Shard, TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
 };
 pub use glam;
 pub use keyframe::{

@@ -77,6 +77,8 @@ impl<P: Policy + ?Sized> Policy for Box<P> {
 /// The scripted expert: follows the scene's keyframes, interpolated with smoothstep in position
 /// and slerp in orientation, solving IK each tick warm-started from the current joints, and
 /// writes the result in the environment's control mode.
+/// In keyframe control it answers the plan's keyframe numbered by the observation's step (the
+/// keyframes taken so far), wherever the gripper is.
 ///
 /// ```
 /// use llarva_sim::{evaluate, EnvConfig, ExpertPolicy, Task};
@@ -214,7 +216,10 @@ impl ExpertPolicy {
 
     /// In keyframe control: the next `chunk` keyframes of the plan as actions (after the last,
     /// the last again: hold there).
-    fn next_keyframes(&mut self) -> Vec<Action> {
+    /// The plan's keyframes from the one numbered `step` (the keyframes taken so far), as a
+    /// model policy numbers them, so that a replay asks the same question wherever it stands.
+    fn next_keyframes(&mut self, step: usize) -> Vec<Action> {
+        self.segment = step.min(self.keyframes.len());
         let mut chunk = Vec::with_capacity(self.chunk);
         for _ in 0..self.chunk {
             let Some(kf) = self
@@ -306,7 +311,7 @@ impl Policy for ExpertPolicy {
 
     fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
         if observation.control.is_keyframe() {
-            return Ok(self.next_keyframes());
+            return Ok(self.next_keyframes(observation.step));
         }
         let mut seed = observation.joint_positions.clone();
         // Velocity and delta commands are taken from the measured joints, so that a command the

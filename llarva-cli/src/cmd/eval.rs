@@ -13,9 +13,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use llarva_sim::{
-    evaluate_grid_with, probe_keyframes, ControlMode, Env, EnvConfig, EvalGrid, EvalOptions,
-    EvalReport, ExpertPolicy, PlayedEpisode, Policy, RandomPolicy, Shard, SimError, Task,
-    EVAL_SEED_BASE,
+    evaluate_grid_with, probe_keyframes_with, ControlMode, Env, EnvConfig, EvalGrid, EvalOptions,
+    EvalReport, ExpertPolicy, PlayedEpisode, Policy, ProbeOptions, RandomPolicy, Shard, SimError,
+    Task, EVAL_SEED_BASE,
 };
 
 use crate::cmd::media::{
@@ -99,6 +99,12 @@ pub struct EvalArgs {
     /// (degrees), median and p90, and how often the gripper command agrees. Says where a failure comes from, which success rates do not.
     #[arg(long)]
     probe: bool,
+    /// With --probe: ask each question after an episode's first on a frame where the previous
+    /// keyframe was executed displaced by Gaussian noise of this standard deviation per axis,
+    /// centimetres (a replay beside the expert's path), so that a policy that follows the
+    /// gripper instead of its target shows it. 0 asks on the expert's own frames.
+    #[arg(long, value_name = "CM", default_value_t = 0.0, requires = "probe")]
+    probe_displace: f64,
 }
 
 fn default_jobs() -> usize {
@@ -321,12 +327,16 @@ fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Res
     };
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress((tasks.len() * args.episodes) as u64, "probe", to_stdout);
-    let report = probe_keyframes(
+    let options = ProbeOptions {
+        displace_m: args.probe_displace / 100.0,
+    };
+    let report = probe_keyframes_with(
         &mut policy,
         config,
         tasks,
         args.episodes,
         args.first_seed,
+        &options,
         || bar.inc(1),
     )?;
     bar.finish_and_clear();

@@ -17,7 +17,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use episode::{evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome};
 pub use grid::{EvalGrid, EvalJob, Shard, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE};
-pub use probe::{probe_keyframes, KeyframeError, ProbeReport, ProbeSummary};
+pub use probe::{
+    probe_keyframes, probe_keyframes_with, KeyframeError, ProbeOptions, ProbeReport, ProbeSummary,
+};
 pub use report::{merge, merge_with, summarize, EvalReport, MergeOptions, Run, TaskSummary};
 
 use crate::{Env, EnvConfig, Observation, Policy, SimError};

@@ -10,6 +10,15 @@
 //! command agrees. The expert's keyframe is then executed, so every question is on the path.
 //! The position error is also split in the camera's frame: along its optical axis (depth,
 //! what a single image says least about) and across it (what the pixel says).
+//!
+//! The expert's frames show the gripper exactly where the previous keyframe put it, which a
+//! policy's own episodes do not: a policy that reads where to go next from where the gripper
+//! is (the next keyframe of a pick is straight below the pre-grasp) looks exact here and
+//! misses in closed loop. [`ProbeOptions::displace_m`] asks each question (after the first)
+//! on a frame where the previous keyframe was executed displaced by Gaussian noise, in a
+//! replay of the scene beside the expert's path; the answer is still compared with the
+//! expert's keyframe. A policy that sees its target keeps its error; one that follows the
+//! gripper inherits the displacement.
 
 use std::time::Instant;
 
@@ -17,7 +26,7 @@ use glam::DQuat;
 use serde::{Deserialize, Serialize};
 
 use super::report::percentile;
-use crate::{keyframe_pose, Env, EnvConfig, ExpertPolicy, Policy, SimError, Task};
+use crate::{keyframe_pose, Action, Env, EnvConfig, ExpertPolicy, Policy, SimError, SimRng, Task};
 
 /// One question of the probe: the policy's keyframe against the expert's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -83,6 +92,15 @@ pub struct ProbeSummary {
     pub policy_ms_p50: f64,
 }
 
+/// How [`probe_keyframes_with`] asks its questions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProbeOptions {
+    /// Standard deviation per axis, metres, of the displacement of the keyframe executed
+    /// before each question (every question but an episode's first); 0 asks on the expert's
+    /// own frames.
+    pub displace_m: f64,
+}
+
 /// What [`probe_keyframes`] measured: every question and the table computed from them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProbeReport {
@@ -94,6 +112,9 @@ pub struct ProbeReport {
     pub scenes: usize,
     /// The first scene's seed; scene e plays seed `first_seed + e`.
     pub first_seed: u64,
+    /// [`ProbeOptions::displace_m`] (0 in reports from before it).
+    #[serde(default)]
+    pub displace_m: f64,
     /// One row per task, in the order asked.
     pub summary: Vec<ProbeSummary>,
     /// Every question.
@@ -105,8 +126,19 @@ impl ProbeReport {
     /// mean row (of the per-task medians) when there are several tasks.
     pub fn table(&self) -> String {
         let mut text = format!(
-            "keyframe probe of policy {} on {}, {} scenes per task from seed {}\n",
-            self.policy, self.robot, self.scenes, self.first_seed
+            "keyframe probe of policy {} on {}, {} scenes per task from seed {}{}\n",
+            self.policy,
+            self.robot,
+            self.scenes,
+            self.first_seed,
+            if self.displace_m > 0.0 {
+                format!(
+                    ", each question after a keyframe displaced by {:.1} cm per axis",
+                    100.0 * self.displace_m
+                )
+            } else {
+                String::new()
+            }
         );
         text.push_str(&format!(
             "{:<15} {:>9} {:>17} {:>17} {:>10} {:>17} {:>10} {:>10}\n",
@@ -202,7 +234,7 @@ fn gripper_angle(a: DQuat, b: DQuat) -> f64 {
 
 /// Runs the probe: `scenes` scenes of each task from `first_seed`, the expert acting in
 /// keyframe control and `policy` asked before each of its keyframes. `on_scene` is called
-/// after each scene (for a progress bar).
+/// after each scene (for a progress bar). [`probe_keyframes_with`] with the default options.
 ///
 /// ```
 /// use llarva_sim::{probe_keyframes, ControlMode, EnvConfig, ExpertPolicy, Task};
@@ -223,6 +255,46 @@ pub fn probe_keyframes(
     tasks: &[Task],
     scenes: usize,
     first_seed: u64,
+    on_scene: impl FnMut(),
+) -> Result<ProbeReport, SimError> {
+    probe_keyframes_with(
+        policy,
+        config,
+        tasks,
+        scenes,
+        first_seed,
+        &ProbeOptions::default(),
+        on_scene,
+    )
+}
+
+/// [`probe_keyframes`] with its [options](ProbeOptions). With a displacement, each question
+/// after an episode's first is asked in a replay of the scene: the expert's keyframes up to
+/// the one before the question, that one displaced (the policy observing every step, as in
+/// an episode of its own), so the scene takes quadratically many keyframes in its length.
+///
+/// ```
+/// use llarva_sim::{probe_keyframes_with, ControlMode, EnvConfig, ExpertPolicy, ProbeOptions, Task};
+///
+/// let config = EnvConfig { control: ControlMode::EndEffectorKeyframe, render_images: false, ..EnvConfig::default() };
+/// // The expert follows its plan wherever the gripper is: its error stays 0.
+/// let options = ProbeOptions { displace_m: 0.02 };
+/// let report = probe_keyframes_with(&mut ExpertPolicy::new(), &config, &[Task::ReachTarget], 1, 0, &options, || {})?;
+/// assert_eq!(report.summary[0].position_cm_p90, 0.0);
+/// assert_eq!(report.displace_m, 0.02);
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+///
+/// # Errors
+/// As [`probe_keyframes`], and [`SimError::OutOfRange`] for a displacement that is negative
+/// or not finite.
+pub fn probe_keyframes_with(
+    policy: &mut dyn Policy,
+    config: &EnvConfig,
+    tasks: &[Task],
+    scenes: usize,
+    first_seed: u64,
+    options: &ProbeOptions,
     mut on_scene: impl FnMut(),
 ) -> Result<ProbeReport, SimError> {
     if !config.control.is_keyframe() {
@@ -231,45 +303,58 @@ pub fn probe_keyframes(
             found: config.control.name(),
         });
     }
+    let displace = options.displace_m;
+    if !(displace.is_finite() && displace >= 0.0) {
+        return Err(SimError::OutOfRange {
+            what: "the probe's displacement (m)",
+            range: "[0, inf)",
+            value: displace,
+        });
+    }
     let mut env = Env::new(config.clone())?;
+    let mut replay = Env::new(config.clone())?;
     let mut expert = ExpertPolicy::new();
     let mut errors = Vec::new();
     for &task in tasks {
         for e in 0..scenes {
             let seed = first_seed + e as u64;
+            let mut noise = SimRng::new(seed ^ 0x5EED_D15B);
             let mut observation = env.reset(task, seed)?;
             expert.reset(&env)?;
             policy.reset(&env)?;
+            let mut done: Vec<Action> = Vec::new();
             for keyframe in 0.. {
                 let truth = expert.act(&observation)?.remove(0);
-                let started = Instant::now();
-                let guess = policy.act(&observation)?;
-                let policy_time_s = started.elapsed().as_secs_f64();
-                let guess = guess
-                    .first()
-                    .ok_or_else(|| SimError::EmptyChunk(policy.name().to_owned()))?;
-                guess.validate(config.robot.robot().dof())?;
-                let (want, got) = (keyframe_pose(&truth.values), keyframe_pose(&guess.values));
-                let camera = env.camera();
-                let (a, b) = (
-                    camera.world_to_camera(want.translation.to_array()),
-                    camera.world_to_camera(got.translation.to_array()),
-                );
-                errors.push(KeyframeError {
-                    task,
-                    seed,
-                    keyframe,
-                    position_error_m: (want.translation - got.translation).length(),
-                    depth_error_m: (a[2] - b[2]).abs(),
-                    depth_signed_m: b[2] - a[2],
-                    lateral_error_m: (a[0] - b[0]).hypot(a[1] - b[1]),
-                    rotation_error_rad: gripper_angle(want.rotation, got.rotation),
-                    gripper_agrees: truth.opens_gripper() == guess.opens_gripper(),
-                    policy_time_s,
-                });
+                let asked = if displace > 0.0 && !done.is_empty() {
+                    let offset = [noise.normal(), noise.normal(), noise.normal()];
+                    displaced_observation(&mut replay, policy, task, seed, &done, offset, displace)?
+                } else {
+                    Some(observation.clone())
+                };
+                if let Some(asked) = asked {
+                    let started = Instant::now();
+                    let guess = policy.act(&asked)?;
+                    let policy_time_s = started.elapsed().as_secs_f64();
+                    let guess = guess
+                        .first()
+                        .ok_or_else(|| SimError::EmptyChunk(policy.name().to_owned()))?;
+                    guess.validate(config.robot.robot().dof())?;
+                    errors.push(keyframe_error(
+                        &env,
+                        task,
+                        seed,
+                        keyframe,
+                        &truth,
+                        guess,
+                        policy_time_s,
+                    ));
+                }
                 let out = env.step(&truth)?;
-                policy.observe(&out.observation);
+                if displace == 0.0 {
+                    policy.observe(&out.observation);
+                }
                 observation = out.observation;
+                done.push(truth);
                 if out.done {
                     break;
                 }
@@ -289,9 +374,75 @@ pub fn probe_keyframes(
         robot: config.robot.name().to_owned(),
         scenes,
         first_seed,
+        displace_m: displace,
         summary,
         errors,
     })
+}
+
+/// Replays `done` in `env` from the scene's start, the last keyframe displaced by `offset`
+/// times `scale` metres, with `policy` reset and shown the start (asked once, so that a
+/// policy that keeps the episode's first frame has it) and every step; the observation after
+/// the displaced keyframe, or `None` when the episode ended on the way.
+fn displaced_observation(
+    env: &mut Env,
+    policy: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+    done: &[Action],
+    offset: [f64; 3],
+    scale: f64,
+) -> Result<Option<crate::Observation>, SimError> {
+    let start = env.reset(task, seed)?;
+    policy.reset(env)?;
+    policy.act(&start)?;
+    let Some((last, before)) = done.split_last() else {
+        return Ok(Some(start));
+    };
+    for action in before {
+        let out = env.step(action)?;
+        policy.observe(&out.observation);
+        if out.done {
+            return Ok(None);
+        }
+    }
+    let mut moved = last.clone();
+    for (v, o) in moved.values.iter_mut().zip(offset) {
+        *v += scale * o;
+    }
+    let out = env.step(&moved)?;
+    policy.observe(&out.observation);
+    Ok((!out.done).then_some(out.observation))
+}
+
+/// The policy's keyframe `guess` against the expert's `truth`, in `env`'s camera.
+fn keyframe_error(
+    env: &Env,
+    task: Task,
+    seed: u64,
+    keyframe: usize,
+    truth: &Action,
+    guess: &Action,
+    policy_time_s: f64,
+) -> KeyframeError {
+    let (want, got) = (keyframe_pose(&truth.values), keyframe_pose(&guess.values));
+    let camera = env.camera();
+    let (a, b) = (
+        camera.world_to_camera(want.translation.to_array()),
+        camera.world_to_camera(got.translation.to_array()),
+    );
+    KeyframeError {
+        task,
+        seed,
+        keyframe,
+        position_error_m: (want.translation - got.translation).length(),
+        depth_error_m: (a[2] - b[2]).abs(),
+        depth_signed_m: b[2] - a[2],
+        lateral_error_m: (a[0] - b[0]).hypot(a[1] - b[1]),
+        rotation_error_rad: gripper_angle(want.rotation, got.rotation),
+        gripper_agrees: truth.opens_gripper() == guess.opens_gripper(),
+        policy_time_s,
+    }
 }
 
 #[cfg(test)]
@@ -341,6 +492,60 @@ mod tests {
             table.lines().count() == 5 && table.contains("destack"),
             "{table}"
         );
+    }
+
+    /// A policy that answers "stay where the gripper is": it follows the gripper entirely.
+    struct Stay;
+
+    impl Policy for Stay {
+        fn name(&self) -> &str {
+            "stay"
+        }
+
+        fn act(&mut self, observation: &crate::Observation) -> Result<Vec<Action>, SimError> {
+            Ok(vec![Action::new(
+                ControlMode::EndEffectorKeyframe,
+                crate::keyframe_values(&observation.tcp).to_vec(),
+                1.0,
+            )])
+        }
+    }
+
+    #[test]
+    fn a_displaced_probe_shows_a_policy_that_follows_the_gripper() {
+        let tasks = [Task::PickAndLift];
+        let run = |displace_m: f64| {
+            let options = ProbeOptions { displace_m };
+            probe_keyframes_with(&mut Stay, &config(), &tasks, 2, 3, &options, || {})
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (plain, moved) = (run(0.0), run(0.03));
+        assert_eq!(plain.errors.len(), moved.errors.len());
+        // On the expert's frames "stay" is exact at the grasp's close (a hold); after a
+        // displaced keyframe it is off by about the displacement.
+        let close = |r: &ProbeReport| -> Vec<f64> {
+            r.errors
+                .iter()
+                .filter(|e| e.keyframe == 2)
+                .map(|e| e.position_error_m)
+                .collect()
+        };
+        assert!(
+            close(&plain).iter().all(|&e| e < 0.005),
+            "{:?}",
+            close(&plain)
+        );
+        assert!(
+            close(&moved).iter().all(|&e| e > 0.01),
+            "{:?}",
+            close(&moved)
+        );
+        assert!(moved.table().contains("displaced by 3.0 cm per axis"));
+        let bad = ProbeOptions { displace_m: -0.01 };
+        let err = probe_keyframes_with(&mut Stay, &config(), &tasks, 1, 3, &bad, || {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("displacement"), "{err}");
     }
 
     #[test]
