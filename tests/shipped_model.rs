@@ -63,24 +63,18 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
     let default = std::fs::read_to_string(dir.join("default_adapter")).unwrap();
     assert_eq!(default.trim(), "keyframe");
     let keyframe = dir.join("adapters/keyframe");
-    // An ensemble of four networks: the folder's own, weighted/ and height/ (which read the
-    // first frame too; height/ reads mid-air keyframes as heights along the camera's rays) and
-    // release4/, named by the manifest.
+    // An ensemble of two networks (release 9), height/ and height3/: both read the first frame
+    // too and mid-air keyframes as heights along the camera's rays, and read out over a
+    // window of radius 4; named by the manifest.
     for file in [
-        "keyframe_config.json",
-        "keyframe_model.safetensors",
-        "keyframe_training.json",
         "llarva_prompt.json",
         "keyframe_ensemble.json",
-        "release4/keyframe_config.json",
-        "release4/keyframe_model.safetensors",
-        "release4/keyframe_training.json",
-        "weighted/keyframe_config.json",
-        "weighted/keyframe_model.safetensors",
-        "weighted/keyframe_training.json",
         "height/keyframe_config.json",
         "height/keyframe_model.safetensors",
         "height/keyframe_training.json",
+        "height3/keyframe_config.json",
+        "height3/keyframe_model.safetensors",
+        "height3/keyframe_training.json",
     ] {
         assert!(
             keyframe.join(file).is_file(),
@@ -94,13 +88,23 @@ fn the_shipped_model_is_complete_and_under_50_mb() {
     .unwrap();
     assert_eq!(
         manifest["members"],
-        serde_json::json!([".", "release4", "weighted", "height"])
+        serde_json::json!(["height", "height3"])
     );
-    let height: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(keyframe.join("height/keyframe_config.json")).unwrap(),
-    )
-    .unwrap();
-    assert!(height["height_reading"].is_object(), "{height}");
+    for (member, seed) in [("height", 2), ("height3", 3)] {
+        let read = |file: &str| -> serde_json::Value {
+            serde_json::from_str(
+                &std::fs::read_to_string(keyframe.join(member).join(file)).unwrap(),
+            )
+            .unwrap()
+        };
+        let config = read("keyframe_config.json");
+        assert!(config["height_reading"].is_object(), "{member}: {config}");
+        assert_eq!(config["readout_radius"], 4, "{member}");
+        assert_eq!(config["first_frame"], true, "{member}");
+        let training = read("keyframe_training.json");
+        assert_eq!(training["seed"], seed, "{member}: {training}");
+        assert_eq!(training["steps"], 5000, "{member}: {training}");
+    }
     let rlbench = dir.join("adapters/rlbench");
     for file in [
         "adapter_config.json",
