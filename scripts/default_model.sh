@@ -6,7 +6,7 @@
 #
 #   scripts/default_model.sh              # the full run (hours on 2 cores)
 #   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
-#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe models (about 70 min each)
+#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 75 min a network)
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
@@ -26,11 +26,12 @@
 # learns the patch where the trace ends; kept by the step-2 adapters; default 0), BASE (0:
 # skip the demos, step 0, step 1 and the LoRA adapters, and ship only the keyframe model;
 # default 1), KF_KEYFRAMES, KF_STEPS, KF_BATCH (the keyframe model's training keyframes per
-# task, steps and batch; by SCALE), KF_MEMBERS (keyframe models trained with seeds SEED,
-# SEED + 1, ... that answer as one ensemble; default 2, about 70 minutes each), KF_HEIGHT (1:
-# the keyframe networks read mid-air keyframes as heights above the table along the camera's
-# rays, `--height-reading`; default 1), KF_WEIGHTS (their `--task-weights`; default none:
-# uniform draws).
+# task, steps and batch; by SCALE: 6 000, 5 000 and 16 in full), KF_MEMBERS (keyframe networks
+# trained with seeds KF_SEED, KF_SEED + 1, ... that answer as one ensemble; default 2, about 75
+# minutes each), KF_SEED (default 2: the shipped release 9 is seeds 2 and 3), KF_HEIGHT (1: the
+# keyframe networks read mid-air keyframes as heights above the table along the camera's rays,
+# `--height-reading`; default 1), KF_WEIGHTS (their `--task-weights`; default release 9's:
+# reach_target and destack drawn at 0.5, push, slide, stack and put at 2, the others at 1).
 # Every step is skipped when its output exists, so an interrupted run continues where it
 # stopped (training steps resume from their checkpoints).
 set -euo pipefail
@@ -58,7 +59,9 @@ GROUNDING=${GROUNDING:-0}
 POINTING=${POINTING:-0}
 KF_MEMBERS=${KF_MEMBERS:-2}
 KF_HEIGHT=${KF_HEIGHT:-1}
-KF_WEIGHTS=${KF_WEIGHTS:-}
+KF_SEED=${KF_SEED:-2}
+# Release 9's draws (the smoke scale trains two tasks and draws them alike).
+KF_WEIGHTS_FULL=reach_target=0.5,destack=0.5,push_buttons=2,slide_block=2,stack_blocks=2,put_in_drawer=2
 
 case "$SCALE" in
   full)
@@ -78,7 +81,8 @@ case "$SCALE" in
     # The keyframe model: about 7 minutes of data on 2 threads, then about 0.7 s a step.
     # With the episode's first frame as a second input (`--first-frame`): what the arm hides
     # later (pick_and_lift's target sphere) is seen there.
-    KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-3000}" --steps "${KF_STEPS:-5000}"
+    KF_WEIGHTS=${KF_WEIGHTS-$KF_WEIGHTS_FULL}
+    KF=(--task all --keyframes-per-task "${KF_KEYFRAMES:-6000}" --steps "${KF_STEPS:-5000}"
         --batch-size "${KF_BATCH:-16}" --checkpoint-every 250 --first-frame)
     ;;
   smoke)
@@ -87,6 +91,7 @@ case "$SCALE" in
     PRE_EPOCHS=1; FT_EPOCHS=1; BATCH=8; EVERY=20
     PRE_LIMIT=(--max-steps 30); FT_LIMIT=(--max-steps 30)
     BC_BATCH=8; BC_LIMIT=(--max-steps 10 --trace-points 4)
+    KF_WEIGHTS=${KF_WEIGHTS-}
     KF=(--task reach_target,pick_and_lift --keyframes-per-task "${KF_KEYFRAMES:-12}"
         --steps "${KF_STEPS:-6}" --batch-size "${KF_BATCH:-4}" --checkpoint-every 3 --first-frame)
     SHIP=0
@@ -196,13 +201,13 @@ fi # BASE
 if [[ " $ADAPTERS " == *" keyframe "* ]]; then
   log "the keyframe model (end-effector keyframe control, the default adapter)"
   out="$WORK/adapters/keyframe"
-  # Member 0 in the folder itself (seed SEED), member i in seed<SEED+i>/ (seed SEED + i); with
+  # Member 0 in the folder itself (seed KF_SEED), member i in seed<KF_SEED+i>/; with
   # more than one, keyframe_ensemble.json names them (docs/formats.md).
   members=(".")
   if [[ "$KF_HEIGHT" == 1 ]]; then KF+=(--height-reading); fi
   if [[ -n "$KF_WEIGHTS" ]]; then KF+=(--task-weights "$KF_WEIGHTS"); fi
   for (( i = 0; i < KF_MEMBERS; i++ )); do
-    m="$out"; s=$(( SEED + i ))
+    m="$out"; s=$(( KF_SEED + i ))
     if (( i > 0 )); then m="$out/seed$s"; members+=("seed$s"); fi
     if [[ ! -f "$m/keyframe_model.safetensors" ]]; then
       resume=()
@@ -241,7 +246,7 @@ if [[ "$SHIP" == 1 ]]; then
         cp "$WORK/adapters/keyframe/$f" "$dest/adapters/keyframe/$f"
       done
       for (( i = 1; i < KF_MEMBERS; i++ )); do
-        m="seed$(( SEED + i ))"
+        m="seed$(( KF_SEED + i ))"
         mkdir -p "$dest/adapters/keyframe/$m"
         for f in keyframe_config.json keyframe_model.safetensors keyframe_training.json; do
           cp "$WORK/adapters/keyframe/$m/$f" "$dest/adapters/keyframe/$m/$f"
