@@ -325,15 +325,25 @@ pub fn probe_keyframes_with(
             let mut done: Vec<Action> = Vec::new();
             for keyframe in 0.. {
                 let truth = expert.act(&observation)?.remove(0);
+                let replayed;
                 let asked = if displace > 0.0 && !done.is_empty() {
                     let offset = [noise.normal(), noise.normal(), noise.normal()];
-                    displaced_observation(&mut replay, policy, task, seed, &done, offset, displace)?
+                    replayed = displaced_observation(
+                        &mut replay,
+                        policy,
+                        task,
+                        seed,
+                        &done,
+                        offset,
+                        displace,
+                    )?;
+                    replayed.as_ref()
                 } else {
-                    Some(observation.clone())
+                    Some(&observation)
                 };
                 if let Some(asked) = asked {
                     let started = Instant::now();
-                    let guess = policy.act(&asked)?;
+                    let guess = policy.act(asked)?;
                     let policy_time_s = started.elapsed().as_secs_f64();
                     let guess = guess
                         .first()
