@@ -20,10 +20,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use llarva_model::{
+use llarva_keyframe::{
     EpisodeFrame, KeyframeConfig, KeyframeExample, KeyframeNet, KeyframeReadout, KeyframeTarget,
-    LrSchedule, SplitMix64, TrainConfig, Trainer,
 };
+use llarva_model::{LrSchedule, SplitMix64, TrainConfig, Trainer};
 use llarva_sim::{
     Action, Camera, ControlMode, Env, EnvConfig, ExpertPolicy, Observation, Policy, RobotKind,
     SimError, Task, PALETTE, TABLE_TOP_Z_M,
@@ -84,7 +84,7 @@ pub fn sim_config() -> Result<KeyframeConfig, SimError> {
 }
 
 /// The camera's rays over the `config.map_size`² grid of its image, as
-/// [`KeyframeQuery::ray_depths_m`](llarva_model::KeyframeQuery::ray_depths_m) reads them: for
+/// [`KeyframeQuery::ray_depths_m`](llarva_keyframe::KeyframeQuery::ray_depths_m) reads them: for
 /// each cell (row-major) the depth along the optical axis at which the ray through the cell's
 /// centre meets the table's top (z = [`TABLE_TOP_Z_M`]), then for each cell the change of that
 /// depth per metre above the table. A ray that does not go down (above the horizon) reads
@@ -402,7 +402,7 @@ impl KeyframeTraining {
                 return Ok(KeyframeNet::load(out, false, &device)?);
             }
         }
-        llarva_model::internals::write_atomic(
+        llarva_nn::write_atomic(
             &settings_path,
             serde_json::to_string_pretty(self)?.as_bytes(),
         )?;
@@ -426,7 +426,7 @@ impl KeyframeTraining {
             config.first_frame = self.first_frame;
             config.height_reading = self
                 .height_reading
-                .then(llarva_model::HeightReading::default);
+                .then(llarva_keyframe::HeightReading::default);
             let net = KeyframeNet::new(config, self.seed, &device)?;
             let trainer = Trainer::new(&net, self.train_config(out))?;
             (net, trainer)

@@ -85,7 +85,7 @@ pub fn trained_control(
     })
 }
 
-/// The folder of the keyframe model ([`llarva_model::KeyframeNet`]) that `--model` and
+/// The folder of the keyframe model ([`llarva_keyframe::KeyframeNet`]) that `--model` and
 /// `--adapter` name, if they name one: the model folder itself, or its adapter (the default
 /// adapter of the shipped model is one).
 ///
@@ -96,11 +96,11 @@ pub fn keyframe_folder(
     adapter: Option<&Path>,
 ) -> anyhow::Result<Option<PathBuf>> {
     let dir = resolve(model)?;
-    if llarva_model::KeyframeEnsemble::is_saved_in(&dir) {
+    if llarva_keyframe::KeyframeEnsemble::is_saved_in(&dir) {
         return Ok(Some(dir));
     }
     Ok(
         llarva_model::resolve_adapter(&dir, &AdapterChoice::from_arg(adapter))?
-            .filter(|a| llarva_model::KeyframeEnsemble::is_saved_in(a)),
+            .filter(|a| llarva_keyframe::KeyframeEnsemble::is_saved_in(a)),
     )
 }

@@ -26,10 +26,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use image::RgbImage;
-use llarva_model::{
-    GenerationConfig, ImageBc, KeyframeEnsemble, KeyframeNet, KeyframeQuery, Llarva, ModelError,
-    ModelFolder, PromptSpec,
-};
+use llarva_keyframe::{KeyframeEnsemble, KeyframeNet, KeyframeQuery};
+use llarva_model::{GenerationConfig, ImageBc, Llarva, ModelError, ModelFolder, PromptSpec};
 use llarva_prompt::{Point, Response};
 use llarva_sim::{
     Action, BoxError, Camera, ControlMode, Env, EnvConfig, Observation, Policy, PolicyCounts,
@@ -71,7 +69,7 @@ pub struct ModelPolicy {
     /// The episode's camera (a keyframe model's pixels are lifted through it).
     camera: Option<Camera>,
     /// The episode's first frame, for a keyframe model that reads it
-    /// ([`llarva_model::KeyframeConfig::first_frame`]).
+    /// ([`llarva_keyframe::KeyframeConfig::first_frame`]).
     first_frame: Option<Arc<llarva_sim::Frame>>,
     /// The camera's rays, for a keyframe model that reads heights along them
     /// ([`crate::keyframe::ray_depths`]); made on the first prediction after a reset.

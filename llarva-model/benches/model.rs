@@ -8,9 +8,10 @@ use std::time::Duration;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_transformers::models::llama as stock;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use llarva_model::internals::{KvCache, Llama};
+use llarva_model::layers::{KvCache, Llama};
 use llarva_model::{
-    Config, DecodeThreads, Llarva, LrSchedule, Mode, ParamStore, Tokenizer, TrainConfig, Trainer,
+    Config, DecodeThreads, Llarva, LrSchedule, ParamStore, Tokenizer, TrainConfig, Trainer,
+    TrainingMode,
 };
 use llarva_prompt::{AnswerShape, ImageSize, Instruction, Point, Response};
 
@@ -206,7 +207,7 @@ fn against_stock(c: &mut Criterion) {
     let cfg = Config::llarva_tiny(tokenizer.vocab_size()).text_config;
     let dev = Device::Cpu;
     let store = ParamStore::random(1, false);
-    let ours = Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
+    let ours = Llama::new(&cfg, store.var_builder(&dev), None, TrainingMode::default()).unwrap();
     let (theirs, scfg) = llarva_model::bench::stock_llama(&cfg, &store).unwrap();
     let ids: Vec<u32> = (0..256u32)
         .map(|i| (i * 7) % cfg.vocab_size as u32)

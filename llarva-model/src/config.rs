@@ -5,7 +5,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::layers::Activation;
+use llarva_kernels::Activation;
 
 /// The Llama decoder's configuration, as Hugging Face's `LlamaConfig` names it.
 ///

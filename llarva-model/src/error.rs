@@ -26,14 +26,6 @@ pub enum ModelError {
     /// The tokenizer failed to load, encode or decode.
     #[error("tokenizer: {0}")]
     Tokenizer(String),
-    /// An image could not be read or decoded.
-    #[error("image {}: {source}", path.display())]
-    Image {
-        /// The file at fault (empty for an in-memory image).
-        path: PathBuf,
-        /// The underlying error.
-        source: image::ImageError,
-    },
     /// A configuration value is out of range or inconsistent.
     #[error("invalid configuration: {0}")]
     Config(String),
@@ -134,14 +126,6 @@ pub enum ModelError {
         /// The schedule's peak learning rate.
         peak_lr: f64,
     },
-    /// A checkpoint's `run_data.json` records other data than the run was given.
-    #[error("{message}")]
-    OtherData {
-        /// The checkpoint folder.
-        checkpoint: PathBuf,
-        /// What differs, naming the checkpoint and both data sets.
-        message: String,
-    },
     /// A training run's output folder holds files and was not to be resumed or overwritten.
     #[error("the output folder {} is not empty; resume its run, overwrite it, or choose another folder", out.display())]
     OutputOccupied {
@@ -153,44 +137,6 @@ pub enum ModelError {
     NoCheckpoint {
         /// The output folder.
         out: PathBuf,
-    },
-    /// An image file could not be opened or read.
-    #[error("cannot read image {}: {source}", path.display())]
-    ImageUnreadable {
-        /// The file.
-        path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
-    },
-    /// An image file has no bytes.
-    #[error("image {} is an empty file", path.display())]
-    ImageEmpty {
-        /// The file.
-        path: PathBuf,
-    },
-    /// An image file's bytes are not a format the crate decodes.
-    #[error("{} is not a PNG or JPEG image", path.display())]
-    ImageFormat {
-        /// The file.
-        path: PathBuf,
-    },
-    /// An image header claims a size beyond [`crate::MAX_IMAGE_SIDE_PX`].
-    #[error("image {} claims to be {width}x{height} pixels; the limit is {} on each side", path.display(), crate::MAX_IMAGE_SIDE_PX)]
-    ImageTooLarge {
-        /// The file.
-        path: PathBuf,
-        /// Claimed width in pixels.
-        width: u32,
-        /// Claimed height in pixels.
-        height: u32,
-    },
-    /// An image header or its pixel data is broken (a truncated file, say).
-    #[error("image {} cannot be decoded ({message}); is the file truncated or corrupt?", path.display())]
-    ImageCorrupt {
-        /// The file.
-        path: PathBuf,
-        /// The decoder's message.
-        message: String,
     },
     /// The encoder a run was to start its vision tower from does not load or fit.
     #[error("cannot start the vision tower from {}: {source}", path.display())]
@@ -208,6 +154,9 @@ pub enum ModelError {
         /// Why it failed.
         source: Box<ModelError>,
     },
+    /// An error of the layers, files or training loop (`llarva-nn`).
+    #[error(transparent)]
+    Nn(#[from] llarva_nn::NnError),
 }
 
 /// The crate's result type.

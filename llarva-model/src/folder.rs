@@ -22,10 +22,10 @@ use candle_core::Device;
 use llarva_prompt::{AnswerOrder, ControlPhrase, Instruction, Sample};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::write_atomic;
 use crate::error::{ModelError, Result};
 use crate::stats::NormStats;
 use crate::Llarva;
+use llarva_nn::write_atomic;
 
 /// The file in a model folder that names its default adapter: one line, the name of a folder
 /// under the model's `adapters/` (the shipped model's says `rlbench`).
@@ -130,7 +130,9 @@ pub fn load_with_adapter(
                 path: adapter.to_path_buf(),
             });
         }
-        if crate::KeyframeNet::is_saved_in(adapter) {
+        // The keyframe network's folder (llarva-keyframe's `KEYFRAME_CONFIG`), which this crate
+        // does not load: say so rather than fail on a missing adapter_config.json.
+        if adapter.join("keyframe_config.json").is_file() {
             return Err(ModelError::Config(format!(
                 "{} is a keyframe model (KeyframeNet), not a LoRA adapter of the base: load it \
                  with KeyframeNet::load, or choose a LoRA adapter (the shipped model's is \
@@ -341,7 +343,7 @@ impl PromptSpec {
             path: path.clone(),
             source,
         })?;
-        write_atomic(&path, text.as_bytes())
+        Ok(write_atomic(&path, text.as_bytes())?)
     }
 
     /// The instruction this spec asks for: `history` as given (h states, oldest first), n

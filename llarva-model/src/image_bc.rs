@@ -35,15 +35,15 @@ use image::RgbImage;
 use llarva_prompt::{Instruction, Point, Response};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, write_json};
 use crate::config::{Config, VisionConfig};
 use crate::error::{ModelError, Result};
-use crate::lora::Mode;
-use crate::preprocess::Augment;
 use crate::stats::NormStats;
-use crate::store::{ParamStore, SplitMix64};
-use crate::train::Trainable;
 use crate::vision::VisionTransformer;
+use llarva_nn::Augment;
+use llarva_nn::Trainable;
+use llarva_nn::TrainingMode;
+use llarva_nn::{read_safetensors, safetensors_bytes, write_atomic, write_json};
+use llarva_nn::{ParamStore, SplitMix64};
 
 /// The file that holds an [`ImageBc`]'s configuration.
 pub const IMAGE_BC_CONFIG: &str = "image_bc.json";
@@ -271,7 +271,7 @@ impl ImageBc {
             vc,
             vc.num_hidden_layers,
             vb.pp("vision_tower"),
-            &Mode::new(0),
+            &TrainingMode::new(0),
         )?;
         let head = vb.pp("head");
         let mut attention = None;
@@ -362,7 +362,10 @@ impl ImageBc {
             write_json(&dir.join("normalization.json"), stats)?;
         }
         let path = dir.join("model.safetensors");
-        write_atomic(&path, &safetensors_bytes(&self.store.tensors()?, &path)?)
+        Ok(write_atomic(
+            &path,
+            &safetensors_bytes(&self.store.tensors()?, &path)?,
+        )?)
     }
 
     /// The configuration.
@@ -394,13 +397,14 @@ impl ImageBc {
     /// # Errors
     /// [`ModelError::Data`] for an empty image.
     pub fn preprocess(&self, image: &RgbImage) -> Result<Tensor> {
-        crate::preprocess::preprocess(
+        llarva_nn::preprocess(
             image,
             self.config.vision_config.image_size as u32,
             self.config.image_mean,
             self.config.image_std,
             &self.device,
         )
+        .map_err(ModelError::from)
     }
 
     /// The head's outputs for `images` (`batch x 3 x size x size`) and the other inputs
@@ -748,7 +752,7 @@ impl Readout {
         // b x h x patches x 1 is laid out as b x h x 1 x patches.
         let scale = 1.0 / (READOUT_KEY_DIM as f64).sqrt();
         let scores = keys.matmul(&query)?.reshape((b, h, 1, patches))?;
-        let weights = crate::softmax::scaled_softmax(&scores, scale, false)?;
+        let weights = llarva_kernels::scaled_softmax(&scores, scale, false)?;
         let first = (scores.narrow(1, 0, 1)?.reshape((b, patches))? * scale)?;
         let read = weights.matmul(&values)?;
         let centres = self
@@ -788,8 +792,8 @@ impl Trainable for ImageBc {
         self.store.named_vars().into_iter().collect()
     }
 
-    fn loss(&self, batch: &[ImageBcExample]) -> Result<Tensor> {
-        self.loss_of(batch)
+    fn loss(&self, batch: &[ImageBcExample]) -> llarva_nn::Result<Tensor> {
+        self.loss_of(batch).map_err(llarva_nn::NnError::model)
     }
 
     fn augment(
@@ -797,11 +801,11 @@ impl Trainable for ImageBc {
         example: &ImageBcExample,
         augment: &Augment,
         rng: &mut SplitMix64,
-    ) -> Result<ImageBcExample> {
+    ) -> llarva_nn::Result<ImageBcExample> {
         let mut out = example.clone();
         if let Some(raw) = &example.source {
             let (image, (dx, dy)) = augment.apply_with_shift(raw, rng);
-            out.image = self.preprocess(&image)?;
+            out.image = self.preprocess(&image).map_err(llarva_nn::NnError::model)?;
             // The trace points (x, y in -1..1) move with the image; the action does not.
             let (w, h) = raw.dimensions();
             let (sx, sy) = (
@@ -816,8 +820,8 @@ impl Trainable for ImageBc {
         Ok(out)
     }
 
-    fn save_to(&self, dir: &Path) -> Result<()> {
-        self.save(dir)
+    fn save_to(&self, dir: &Path) -> llarva_nn::Result<()> {
+        self.save(dir).map_err(llarva_nn::NnError::model)
     }
 }
 

@@ -58,58 +58,45 @@ mod checkpoint;
 mod config;
 mod error;
 mod folder;
-mod fused;
-mod fused_layer;
 mod gguf;
 mod image_bc;
-mod image_file;
-pub mod internals;
-mod keyframe;
-mod layers;
+pub mod layers;
 mod llama;
 mod llava_original;
-mod lora;
 mod model;
-mod preprocess;
 pub mod run;
-mod softmax;
 mod stats;
-mod store;
 mod tokenizer;
 mod train;
 mod vision;
 
-pub use checkpoint::{read_safetensors, AdapterConfig, PeftLayout, Precision, TargetModules};
+pub use checkpoint::{AdapterConfig, PeftLayout, TargetModules, PEFT_PREFIX};
 pub use config::{Config, PromptTemplate, TextConfig, VisionConfig};
 pub use error::{ModelError, Result};
 pub use folder::{
     load_with_adapter, resolve_adapter, AdapterChoice, ModelFolder, PromptSpec,
     DEFAULT_ADAPTER_FILE, NORMALIZATION_FILE, NO_ADAPTER, PROMPT_SPEC_FILE,
 };
-pub use fused::Kernels;
-pub use fused_layer::DecodeThreads;
+pub use gguf::read_gguf_llama;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
-pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX};
-pub use keyframe::{
-    colour_match, EnsembleManifest, EpisodeFrame, HeightReading, KeyframeConfig, KeyframeEnsemble,
-    KeyframeExample, KeyframeNet, KeyframeQuery, KeyframeReadout, KeyframeTarget, KEYFRAME_CONFIG,
-    KEYFRAME_ENSEMBLE, KEYFRAME_WEIGHTS,
-};
-pub use layers::Activation;
-pub use lora::{LoraConfig, Mode};
+pub use llarva_kernels::Activation;
+pub use llarva_kernels::{DecodeThreads, Kernels};
+pub use llarva_nn::Augment;
+pub use llarva_nn::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+pub use llarva_nn::{image_dimensions, read_rgb, LoraConfig, TrainingMode, MAX_IMAGE_SIDE_PX};
+pub use llarva_nn::{read_safetensors, Precision};
+pub use llarva_nn::{ParamStore, SplitMix64};
 pub use model::{
     load_image, Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample,
     VISION_TOWER,
 };
-pub use preprocess::Augment;
 pub use stats::{Moments, NormStats, RobotStats};
-pub use store::{ParamStore, SplitMix64};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };
-pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+pub use train::resume_training;
 
-// Kept at the root until the `llarva` binary names it `internals::write_atomic` (its data,
+// Kept at the root until the `llarva` binary names it `llarva_nn::write_atomic` (its data,
 // eval, plot, spec, train and image-bc commands call it); not part of the library's surface.
 #[doc(hidden)]
-pub use checkpoint::write_atomic;
+pub use llarva_nn::write_atomic;

@@ -19,10 +19,10 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::checkpoint::{files_bytes, read_weights_in, Precision};
 use crate::config::Config;
 use crate::error::{ModelError, Result};
 use crate::tokenizer::{Tokenizer, IMAGE_TOKEN};
+use llarva_nn::{files_bytes, read_weights_in, Precision};
 
 /// Whether a `config.json` is in the original LLaVA layout (flat, with `mm_*` keys) rather
 /// than llava-hf's (`text_config`, `vision_config`).
@@ -196,7 +196,7 @@ pub(crate) fn load(
     let cache = hub_cache();
     // The decoder's weights: the folder's own, or those of the base an adapter names.
     let mut tensors = BTreeMap::new();
-    let own = crate::checkpoint::weight_files(dir);
+    let own = llarva_nn::weight_files(dir);
     let weights_dir = match own {
         Ok(_) => dir.to_path_buf(),
         Err(missing) => {
@@ -224,11 +224,11 @@ pub(crate) fn load(
                         ),
                     )
                 })?,
-                None => return Err(missing),
+                None => return Err(missing.into()),
             }
         }
     };
-    let files = crate::checkpoint::weight_files(&weights_dir)?;
+    let files = llarva_nn::weight_files(&weights_dir)?;
     let half = precision.half_for(files_bytes(&files)?, false);
     for path in files {
         for (name, t) in read_weights_in(&path, device, half)? {
@@ -274,7 +274,7 @@ pub(crate) fn load(
                 ),
             )
         })?;
-        for path in crate::checkpoint::weight_files(&tower)? {
+        for path in llarva_nn::weight_files(&tower)? {
             for (name, t) in read_weights_in(&path, device, half)? {
                 if let Some(name) = clip_name(&name) {
                     tensors.insert(name, t);

@@ -10,12 +10,13 @@ use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::{Config, VisionConfig};
-use crate::fused::Kernels;
-use crate::layers::{Activation, LayerNorm};
 use crate::llama::{child, LoraSource};
-use crate::lora::{Linear, Mode};
+use llarva_kernels::Activation;
+use llarva_kernels::Kernels;
+use llarva_nn::LayerNorm;
+use llarva_nn::{Linear, TrainingMode};
 
-fn lin(i: usize, o: usize, vb: VarBuilder, mode: &Mode) -> Result<Linear> {
+fn lin(i: usize, o: usize, vb: VarBuilder, mode: &TrainingMode) -> Result<Linear> {
     Linear::new(i, o, true, vb, None, mode.clone())
 }
 
@@ -26,7 +27,7 @@ fn adapted(
     vb: &VarBuilder,
     lora: Option<&LoraSource>,
     name: &str,
-    mode: &Mode,
+    mode: &TrainingMode,
 ) -> Result<Linear> {
     crate::llama::linear(i, o, true, vb, lora, name, mode)
 }
@@ -50,7 +51,7 @@ impl EncoderLayer {
         cfg: &VisionConfig,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<EncoderLayer> {
         let d = cfg.hidden_size;
         let attn = vb.pp("self_attn");
@@ -85,8 +86,12 @@ impl EncoderLayer {
         let v = split(self.v_proj.forward(&h)?)?;
         let scale = 1.0 / (hd as f64).sqrt();
         let y = match kernels {
-            Kernels::Fused | Kernels::Layer => crate::fused::attention(&q, &k, &v, scale, false)?,
-            Kernels::Reference => crate::fused::attention_reference(&q, &k, &v, scale, false)?,
+            Kernels::Fused | Kernels::Layer => {
+                llarva_kernels::fused::attention(&q, &k, &v, scale, false)?
+            }
+            Kernels::Reference => {
+                llarva_kernels::fused::attention_reference(&q, &k, &v, scale, false)?
+            }
         };
         let y = y.transpose(1, 2)?.reshape((b, t, d))?;
         let x = (x + self.out_proj.forward(&y)?)?;
@@ -100,7 +105,7 @@ impl EncoderLayer {
     }
 
     /// [`EncoderLayer::forward`] without a backward pass, as one function over the weights in
-    /// place ([`crate::fused_layer::encoder_layer_inference`]); layers with adapters or
+    /// place ([`llarva_kernels::layer::encoder_layer_inference`]); layers with adapters or
     /// without biases take the per-op path.
     fn forward_inference(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let linears = [
@@ -119,7 +124,7 @@ impl EncoderLayer {
             return self.forward(x, kernels);
         };
         let (b, t, d) = x.dims3()?;
-        let dims = crate::fused_layer::EncoderDims {
+        let dims = llarva_kernels::layer::EncoderDims {
             d,
             heads: self.heads,
             ffn: self.fc1.weight().dim(0)?,
@@ -145,7 +150,7 @@ impl EncoderLayer {
             bias[5],
         ];
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
-        let out = crate::fused_layer::encoder_layer_inference(&xs, t, &weights, &dims)?;
+        let out = llarva_kernels::layer::encoder_layer_inference(&xs, t, &weights, &dims)?;
         Tensor::from_vec(out, (b, t, d), x.device())
     }
 }
@@ -203,7 +208,7 @@ impl VisionTransformer {
         cfg: &VisionConfig,
         layers: usize,
         vb: VarBuilder,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<VisionTransformer> {
         VisionTransformer::with_lora(cfg, layers, vb, None, mode)
     }
@@ -218,7 +223,7 @@ impl VisionTransformer {
         layers: usize,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<VisionTransformer> {
         let vm = vb.pp("vision_model");
         let lora = child(lora, "vision_model");
@@ -353,7 +358,7 @@ impl Projector {
     ///
     /// # Errors
     /// When a weight is missing or has the wrong shape.
-    pub fn new(cfg: &Config, vb: VarBuilder, mode: &Mode) -> Result<Projector> {
+    pub fn new(cfg: &Config, vb: VarBuilder, mode: &TrainingMode) -> Result<Projector> {
         let (v, t) = (cfg.vision_config.hidden_size, cfg.text_config.hidden_size);
         Ok(Projector {
             linear_1: lin(v, t, vb.pp("linear_1"), mode)?,

@@ -102,7 +102,7 @@ fn scaled_softmax_matches_plain_ops_forward_and_backward() {
         let x = Var::from_tensor(&Tensor::randn(0f32, 2.0, (2, 3, t, kv), &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1.0, (2, 3, t, kv), &dev).unwrap();
         let scale = 0.37;
-        let fused = llarva_model::internals::scaled_softmax(x.as_tensor(), scale, causal).unwrap();
+        let fused = llarva_kernels::scaled_softmax(x.as_tensor(), scale, causal).unwrap();
         let past = kv - t;
         let mask: Vec<f32> = (0..t)
             .flat_map(|i| {

@@ -6,7 +6,7 @@
 mod common;
 
 use candle_core::{Device, Tensor, Var};
-use llarva_model::internals::fused;
+use llarva_kernels::fused;
 use llarva_model::Kernels;
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
@@ -311,10 +311,16 @@ fn decoder_layer_op_matches_reference_and_finite_differences() {
 }
 
 fn check_layer_op(cfg: &llarva_model::TextConfig, positions: usize, seed: u64) {
-    use llarva_model::internals::Llama;
-    use llarva_model::{Mode, ParamStore};
+    use llarva_model::layers::Llama;
+    use llarva_model::{ParamStore, TrainingMode};
     let store = ParamStore::random(7, true);
-    let llama = Llama::new(cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    let llama = Llama::new(
+        cfg,
+        store.var_builder(&Device::Cpu),
+        None,
+        TrainingMode::default(),
+    )
+    .unwrap();
     assert_eq!(llama.kernels(), Kernels::Layer);
     let mut reference = llama.clone();
     reference.set_kernels(Kernels::Reference);
@@ -432,7 +438,7 @@ fn adamw_step_matches_plain_ops() {
 /// uncached forward, and a clone continues independently of the original.
 #[test]
 fn kv_cache_grows_in_place_and_clones_are_independent() {
-    use llarva_model::internals::KvCache;
+    use llarva_model::layers::KvCache;
     let (llama, all, full) = cached_decoding_case(16, 4, 7, 90);
     let mut cache = KvCache::new();
     let prefill = all.narrow(1, 0, 10).unwrap();
@@ -464,7 +470,7 @@ fn kv_cache_grows_in_place_and_clones_are_independent() {
 /// path past it) match the uncached forward, each new token seeing the ones before it.
 #[test]
 fn multi_token_decoding_steps_match_the_uncached_forward() {
-    use llarva_model::internals::KvCache;
+    use llarva_model::layers::KvCache;
     let (llama, all, full) = cached_decoding_case(24, 6, 11, 80);
     let mut cache = KvCache::new();
     llama
@@ -494,7 +500,7 @@ fn multi_token_decoding_steps_match_the_uncached_forward() {
 /// its cache matches it at every later position.
 #[test]
 fn prefill_of_the_last_position_matches_the_uncached_forward() {
-    use llarva_model::internals::KvCache;
+    use llarva_model::layers::KvCache;
     let (llama, all, full) = cached_decoding_case(24, 6, 12, 60);
     for prompt in [1, 2, 40] {
         let mut cache = KvCache::new();
@@ -524,9 +530,9 @@ fn cached_decoding_case(
     heads: usize,
     seed: u64,
     len: u32,
-) -> (llarva_model::internals::Llama, Tensor, Tensor) {
-    use llarva_model::internals::Llama;
-    use llarva_model::{Mode, ParamStore, TextConfig};
+) -> (llarva_model::layers::Llama, Tensor, Tensor) {
+    use llarva_model::layers::Llama;
+    use llarva_model::{ParamStore, TextConfig, TrainingMode};
     let cfg = TextConfig {
         vocab_size: 50,
         hidden_size: width,
@@ -538,7 +544,13 @@ fn cached_decoding_case(
         ..TextConfig::default()
     };
     let store = ParamStore::random(seed, false);
-    let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default()).unwrap();
+    let llama = Llama::new(
+        &cfg,
+        store.var_builder(&Device::Cpu),
+        None,
+        TrainingMode::default(),
+    )
+    .unwrap();
     let ids: Vec<u32> = (0..len).map(|i| (i * 13 + 5) % 50).collect();
     let all = Tensor::new(ids.as_slice(), &Device::Cpu)
         .unwrap()

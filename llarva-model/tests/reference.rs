@@ -6,8 +6,8 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::VarBuilder;
 use candle_transformers::models::llama as stock;
-use llarva_model::internals::{KvCache, Llama};
-use llarva_model::{Mode, ParamStore, TextConfig};
+use llarva_model::layers::{KvCache, Llama};
+use llarva_model::{ParamStore, TextConfig, TrainingMode};
 
 fn text_config() -> TextConfig {
     TextConfig {
@@ -52,7 +52,7 @@ fn both() -> (Llama, stock::Llama, stock::Config) {
     let cfg = text_config();
     let dev = Device::Cpu;
     let store = ParamStore::random(11, false);
-    Llama::new(&cfg, store.var_builder(&dev), None, Mode::default()).unwrap();
+    Llama::new(&cfg, store.var_builder(&dev), None, TrainingMode::default()).unwrap();
     let mut tensors: HashMap<String, Tensor> = store.tensors().unwrap().into_iter().collect();
     for (name, t) in tensors.iter_mut() {
         if name.ends_with("norm.weight") {
@@ -63,7 +63,7 @@ fn both() -> (Llama, stock::Llama, stock::Config) {
         &cfg,
         ParamStore::from_tensors(tensors.clone().into_iter().collect(), false).var_builder(&dev),
         None,
-        Mode::default(),
+        TrainingMode::default(),
     )
     .unwrap();
     let scfg = stock_config(&cfg);
@@ -164,7 +164,7 @@ fn cached_and_uncached_forward_agree() {
 #[test]
 fn vision_features_match_candle_clip() {
     use candle_transformers::models::clip::{text_model::Activation as ClipAct, vision_model};
-    use llarva_model::internals::VisionTransformer;
+    use llarva_model::layers::VisionTransformer;
     use llarva_model::{Activation, VisionConfig};
     let dev = Device::Cpu;
     let cfg = VisionConfig {
@@ -183,7 +183,7 @@ fn vision_features_match_candle_clip() {
         &cfg,
         3,
         store.var_builder(&dev).pp("vision_tower"),
-        &Mode::default(),
+        &TrainingMode::default(),
     )
     .unwrap();
     let mut tensors: HashMap<String, Tensor> = store.tensors().unwrap().into_iter().collect();
@@ -208,7 +208,7 @@ fn vision_features_match_candle_clip() {
         ParamStore::from_tensors(tensors.clone().into_iter().collect(), false)
             .var_builder(&dev)
             .pp("vision_tower"),
-        &Mode::default(),
+        &TrainingMode::default(),
     )
     .unwrap();
     let stock_cfg = vision_model::ClipVisionConfig {

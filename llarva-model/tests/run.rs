@@ -167,7 +167,10 @@ fn stopped_and_resumed_runs_continue_the_same_curve() {
     let mut wrong = training(&fewer, &parts);
     wrong.config.resume = true;
     let err = wrong.run(&device, &mut |_| {}).unwrap_err();
-    assert!(matches!(err, ModelError::OtherData { .. }), "{err}");
+    assert!(
+        matches!(err, ModelError::Nn(llarva_nn::NnError::OtherData { .. })),
+        "{err}"
+    );
     assert!(err.to_string().contains("same data"), "{err}");
 }
 

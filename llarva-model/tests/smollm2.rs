@@ -10,8 +10,9 @@ use std::path::PathBuf;
 
 use candle_core::{Device, IndexOp, Tensor};
 use candle_transformers::models::quantized_llama;
-use llarva_model::internals::{read_gguf_llama, Llama};
-use llarva_model::{Mode, ParamStore};
+use llarva_model::layers::Llama;
+use llarva_model::read_gguf_llama;
+use llarva_model::{ParamStore, TrainingMode};
 
 /// The GGUF file that `LLARVA_SMOLLM2_GGUF` names, or why there is none.
 fn gguf_path() -> Result<PathBuf, String> {
@@ -38,7 +39,7 @@ fn smollm2_from_gguf_matches_quantized_llama_and_knows_paris() {
         &config,
         ParamStore::from_tensors(tensors, false).var_builder(&dev),
         None,
-        Mode::default(),
+        TrainingMode::default(),
     )
     .unwrap();
     // "The capital of France is", no BOS.

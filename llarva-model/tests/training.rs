@@ -158,7 +158,8 @@ fn resume_continues_the_same_loss_curve() {
     let first = trainer.fit(&model, &examples, 1).unwrap();
     assert_eq!(first, full[..2].to_vec());
     let (resumed, mut trainer) =
-        Trainer::resume(&part_dir.path().join("last"), &candle_core::Device::Cpu).unwrap();
+        llarva_model::resume_training(&part_dir.path().join("last"), &candle_core::Device::Cpu)
+            .unwrap();
     assert_eq!(trainer.steps(), 2);
     let rest = trainer.fit(&resumed, &examples_of(&resumed), 3).unwrap();
     assert_eq!(rest, full[2..].to_vec());

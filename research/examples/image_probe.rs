@@ -76,11 +76,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // The same for the encoder's own output, before the projector.
     let store = llarva_model::ParamStore::from_tensors(model.base_tensors()?, false);
     let config = model.config();
-    let vit = llarva_model::internals::VisionTransformer::new(
+    let vit = llarva_model::layers::VisionTransformer::new(
         &config.vision_config,
         config.vision_layers_used(),
         store.var_builder(&Device::Cpu).pp("vision_tower"),
-        &llarva_model::Mode::new(0),
+        &llarva_model::TrainingMode::new(0),
     )?;
     let raw = vit.forward(&images)?;
     let raw_across = raw.var_keepdim(0)?.mean_all()?.to_scalar::<f32>()?;

@@ -1,7 +1,7 @@
 //! Phases of one predict call of the bench's actions-first case, timed.
 #![allow(missing_docs, clippy::unwrap_used)]
 use candle_core::{Device, IndexOp, Tensor};
-use llarva_model::internals::KvCache;
+use llarva_model::layers::KvCache;
 use llarva_model::{Config, Llarva, Tokenizer};
 use std::time::Instant;
 

@@ -149,7 +149,7 @@ fn write_report(args: &BenchArgs, table: &str, json: &str) -> anyhow::Result<()>
             println!("{json}");
         }
         Some(path) => {
-            llarva_model::internals::write_atomic(path, format!("{json}\n").as_bytes())
+            llarva_nn::write_atomic(path, format!("{json}\n").as_bytes())
                 .with_context(|| format!("cannot write {}", path.display()))?;
             print!("{table}");
         }

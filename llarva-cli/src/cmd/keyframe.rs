@@ -1,4 +1,4 @@
-//! `llarva train-keyframes`: trains the keyframe model ([`llarva_model::KeyframeNet`]) on the
+//! `llarva train-keyframes`: trains the keyframe model ([`llarva_keyframe::KeyframeNet`]) on the
 //! scripted expert's keyframes, rendered in the simulator
 //! ([`llarva_bridge::keyframe::KeyframeTraining`]).
 //!

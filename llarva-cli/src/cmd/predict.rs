@@ -121,7 +121,7 @@ fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result
 /// `llarva predict` with a keyframe model: the next keyframe, lifted through the simulator's
 /// default camera, written as a LLARVA answer (its trace is the keyframe's pixel).
 fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()> {
-    let net = llarva_model::KeyframeEnsemble::load(dir, &candle_core::Device::Cpu)
+    let net = llarva_keyframe::KeyframeEnsemble::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
     let image = read_rgb(&args.image)?;
     let depth = match &args.depth {
@@ -166,7 +166,7 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         .reads_rays()
         .then(|| llarva_bridge::keyframe::ray_depths(&camera, net.config()));
     let readout = net
-        .predict(&llarva_model::KeyframeQuery {
+        .predict(&llarva_keyframe::KeyframeQuery {
             rgb: &image,
             depth_m: depth.as_deref(),
             description: &args.task,

@@ -22,12 +22,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::error::Result;
-use crate::fused::Kernels;
 use crate::llama::Llama;
-use crate::lora::Mode;
 use crate::model::Llarva;
-use crate::store::ParamStore;
 use crate::tokenizer::Tokenizer;
+use llarva_kernels::Kernels;
+use llarva_nn::ParamStore;
+use llarva_nn::TrainingMode;
 
 mod predict;
 mod table;
@@ -342,7 +342,12 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
     let decoder_parameters = {
         let cfg = Config::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
         let store = ParamStore::random(config.seed, true);
-        Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+        Llama::new(
+            &cfg,
+            store.var_builder(&Device::Cpu),
+            None,
+            TrainingMode::default(),
+        )?;
         store.vars().iter().map(|v| v.elem_count()).sum()
     };
     let cases = [

@@ -13,11 +13,11 @@ use super::{
     DecoderFigure, PredictFigure,
 };
 use crate::error::Result;
-use crate::fused_layer::DecodeThreads;
 use crate::llama::{KvCache, Llama};
-use crate::lora::Mode;
 use crate::model::Llarva;
-use crate::store::ParamStore;
+use llarva_kernels::layer::DecodeThreads;
+use llarva_nn::ParamStore;
+use llarva_nn::TrainingMode;
 
 /// Latency of the full predict path (preprocess, prompt, vision, prefill, constrained decode,
 /// parse) for an answer of `steps` actions, with or without trace, in `order`. With random
@@ -183,7 +183,7 @@ pub fn decoder(config: &BenchConfig) -> Result<DecoderFigure> {
 
     let cfg = model.config().text_config.clone();
     let store = ParamStore::random(config.seed ^ 1, false);
-    let ours = Llama::new(&cfg, store.var_builder(&dev), None, Mode::default())?;
+    let ours = Llama::new(&cfg, store.var_builder(&dev), None, TrainingMode::default())?;
     let (theirs, scfg) = stock_llama(&cfg, &store)?;
     let stock_positions = 256.min(cfg.max_position_embeddings);
     let ids: Vec<u32> = (0..stock_positions as u32)

@@ -5,14 +5,14 @@ use llarva_prompt::AnswerOrder;
 
 use super::{instruction, model, response, time_ms, BenchConfig, TrainingFigure};
 use crate::config::Config;
-use crate::error::Result;
-use crate::fused::Kernels;
+use crate::error::{ModelError, Result};
 use crate::llama::Llama;
-use crate::lora::Mode;
 use crate::model::{Llarva, TrainExample};
-use crate::store::ParamStore;
 use crate::tokenizer::{Tokenizer, BOS_ID, IMAGE_ID};
-use crate::train::{LrSchedule, TrainConfig, Trainer};
+use llarva_kernels::Kernels;
+use llarva_nn::ParamStore;
+use llarva_nn::TrainingMode;
+use llarva_nn::{LrSchedule, TrainConfig, Trainer};
 
 /// A batch of `batch` training sequences of exactly `positions` positions: the predict
 /// prompt's tokens (repeated or cut to length) around the image, then a trace-first answer.
@@ -88,7 +88,12 @@ pub fn training(
     let steps = config.iterations(8);
     for _ in 0..steps {
         for (_, model, batch, trainer, times) in runs.iter_mut() {
-            times.extend(time_ms(1, || trainer.step(model, batch).map(|_| ()))?);
+            times.extend(time_ms(1, || {
+                trainer
+                    .step(model, batch)
+                    .map(|_| ())
+                    .map_err(ModelError::from)
+            })?);
         }
     }
     Ok(runs
@@ -124,14 +129,9 @@ pub const DECODER_SUPERVISED: usize = 60;
 /// Image-embedding positions per sequence of the decoder-only figure.
 const DECODER_IMAGE_POSITIONS: usize = 64;
 
-impl crate::train::Trainable for DecoderOnly {
-    type Example = Vec<u32>;
-
-    fn named_trainable_vars(&self) -> Vec<(String, candle_core::Var)> {
-        self.store.named_vars().into_iter().collect()
-    }
-
-    fn loss(&self, batch: &[Vec<u32>]) -> Result<Tensor> {
+impl DecoderOnly {
+    /// The decoder's next-token loss on the last supervised positions of `batch`.
+    fn decoder_loss(&self, batch: &[Vec<u32>]) -> Result<Tensor> {
         let b = batch.len();
         let text_len = batch.first().map_or(0, Vec::len);
         let flat: Vec<u32> = batch.iter().flatten().copied().collect();
@@ -150,9 +150,21 @@ impl crate::train::Trainable for DecoderOnly {
             .flatten_all()?;
         Ok(candle_nn::loss::cross_entropy(&logits, &targets)?)
     }
+}
 
-    fn save_to(&self, dir: &std::path::Path) -> Result<()> {
-        Err(crate::ModelError::Config(format!(
+impl llarva_nn::Trainable for DecoderOnly {
+    type Example = Vec<u32>;
+
+    fn named_trainable_vars(&self) -> Vec<(String, candle_core::Var)> {
+        self.store.named_vars().into_iter().collect()
+    }
+
+    fn loss(&self, batch: &[Vec<u32>]) -> llarva_nn::Result<Tensor> {
+        self.decoder_loss(batch).map_err(llarva_nn::NnError::model)
+    }
+
+    fn save_to(&self, dir: &std::path::Path) -> llarva_nn::Result<()> {
+        Err(llarva_nn::NnError::Config(format!(
             "the bench's decoder is not saved (asked for {})",
             dir.display()
         )))
@@ -183,7 +195,7 @@ pub fn decoder_training(
             ))
         })?;
     let vocab = cfg.vocab_size as u64;
-    let mut rng = crate::store::SplitMix64::new(config.seed);
+    let mut rng = llarva_nn::SplitMix64::new(config.seed);
     let batch: Vec<Vec<u32>> = (0..config.train_batch)
         .map(|_| {
             (0..text_len)
@@ -194,7 +206,12 @@ pub fn decoder_training(
     let mut runs = Vec::new();
     for &k in kernels {
         let store = ParamStore::random(config.seed, true);
-        let mut llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+        let mut llama = Llama::new(
+            &cfg,
+            store.var_builder(&Device::Cpu),
+            None,
+            TrainingMode::default(),
+        )?;
         llama.set_kernels(k);
         let image = Tensor::randn(
             0f32,
@@ -214,7 +231,12 @@ pub fn decoder_training(
     let steps = config.iterations(8);
     for _ in 0..steps {
         for (_, model, trainer, times) in runs.iter_mut() {
-            times.extend(time_ms(1, || trainer.step(model, &batch).map(|_| ()))?);
+            times.extend(time_ms(1, || {
+                trainer
+                    .step(model, &batch)
+                    .map(|_| ())
+                    .map_err(ModelError::from)
+            })?);
         }
     }
     let (d, hd) = (cfg.hidden_size, cfg.head_dim());

@@ -9,10 +9,10 @@ use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::TextConfig;
-use crate::fused::Kernels;
-use crate::fused_layer::{DecodeHelper, DecodeThreads};
-use crate::layers::RmsNorm;
-use crate::lora::{Linear, LoraConfig, Mode};
+use llarva_kernels::layer::{DecodeHelper, DecodeThreads};
+use llarva_kernels::{KernelPath, Kernels};
+use llarva_nn::RmsNorm;
+use llarva_nn::{Linear, LoraConfig, TrainingMode};
 
 mod cache;
 
@@ -36,7 +36,7 @@ pub(crate) fn linear(
     vb: &VarBuilder,
     lora: Option<&LoraSource>,
     name: &str,
-    mode: &Mode,
+    mode: &TrainingMode,
 ) -> Result<Linear> {
     let adapter = lora
         .map(|l| (l.config, l.vb.pp(name)))
@@ -49,16 +49,6 @@ pub(crate) fn child<'a>(lora: Option<&LoraSource<'a>>, name: &str) -> Option<Lor
         config: l.config,
         vb: l.vb.pp(name),
     })
-}
-
-/// How a forward pass computes norms, rotations and attention.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Path {
-    /// Differentiable, with the given kernels.
-    Train(Kernels),
-    /// The fastest kernels for generation: the whole-layer op where the layer allows, else
-    /// candle's fused RMSNorm and RoPE (no backward) and the fused attention.
-    Inference,
 }
 
 /// The cos/sin tables of rotary position embeddings.
@@ -113,16 +103,20 @@ impl Rotary {
     }
 
     /// Rotates `x` (`batch x heads x seq x head_dim`) for positions `offset..offset + seq`.
-    fn apply(&self, x: &Tensor, offset: usize, path: Path) -> Result<Tensor> {
+    fn apply(&self, x: &Tensor, offset: usize, path: KernelPath) -> Result<Tensor> {
         let (cos, sin) = self.tables(offset, x.dim(2)?)?;
         match path {
-            Path::Inference => candle_nn::rotary_emb::rope(
+            KernelPath::Inference => candle_nn::rotary_emb::rope(
                 &x.contiguous()?,
                 &cos.contiguous()?,
                 &sin.contiguous()?,
             ),
-            Path::Train(Kernels::Fused | Kernels::Layer) => crate::fused::rope(x, &cos, &sin),
-            Path::Train(Kernels::Reference) => candle_nn::rotary_emb::rope_slow(x, &cos, &sin),
+            KernelPath::Train(Kernels::Fused | Kernels::Layer) => {
+                llarva_kernels::fused::rope(x, &cos, &sin)
+            }
+            KernelPath::Train(Kernels::Reference) => {
+                candle_nn::rotary_emb::rope_slow(x, &cos, &sin)
+            }
         }
     }
 }
@@ -148,7 +142,7 @@ impl Attention {
         cfg: &TextConfig,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<Attention> {
         let d = cfg.hidden_size;
         let hd = cfg.head_dim();
@@ -181,7 +175,7 @@ impl Attention {
             rotary,
             offset,
             cache.map(CacheSlot::Pairs),
-            Path::Train(Kernels::Fused),
+            KernelPath::Train(Kernels::Fused),
         )
     }
 
@@ -191,7 +185,7 @@ impl Attention {
         rotary: &Rotary,
         offset: usize,
         cache: Option<CacheSlot>,
-        path: Path,
+        path: KernelPath,
     ) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let shape = |y: Tensor, heads: usize| {
@@ -221,10 +215,10 @@ impl Attention {
         // j*rep + r uses key head j); scale, causal mask, softmax and product in one op.
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let y = match path {
-            Path::Train(Kernels::Reference) => {
-                crate::fused::attention_reference(&q, &k, &v, scale, true)?
+            KernelPath::Train(Kernels::Reference) => {
+                llarva_kernels::fused::attention_reference(&q, &k, &v, scale, true)?
             }
-            _ => crate::fused::attention(&q, &k, &v, scale, true)?,
+            _ => llarva_kernels::fused::attention(&q, &k, &v, scale, true)?,
         };
         let y = y
             .transpose(1, 2)?
@@ -250,7 +244,7 @@ impl Mlp {
         cfg: &TextConfig,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<Mlp> {
         let (d, f) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Mlp {
@@ -265,14 +259,14 @@ impl Mlp {
     /// # Errors
     /// On shape mismatches.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_path(x, Path::Inference)
+        self.forward_path(x, KernelPath::Inference)
     }
 
-    fn forward_path(&self, x: &Tensor, path: Path) -> Result<Tensor> {
+    fn forward_path(&self, x: &Tensor, path: KernelPath) -> Result<Tensor> {
         let (gate, up) = (self.gate_proj.forward(x)?, self.up_proj.forward(x)?);
         let h = match path {
-            Path::Train(Kernels::Reference) => (gate.silu()? * up)?,
-            _ => crate::fused::swiglu(&gate, &up)?,
+            KernelPath::Train(Kernels::Reference) => (gate.silu()? * up)?,
+            _ => llarva_kernels::fused::swiglu(&gate, &up)?,
         };
         self.down_proj.forward(&h)
     }
@@ -296,7 +290,7 @@ impl DecoderLayer {
         cfg: &TextConfig,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: &Mode,
+        mode: &TrainingMode,
     ) -> Result<DecoderLayer> {
         let d = cfg.hidden_size;
         Ok(DecoderLayer {
@@ -316,7 +310,7 @@ impl DecoderLayer {
         })
     }
 
-    /// The layer's weights packed for [`crate::fused_layer::decoder_layer`] (for a layer that
+    /// The layer's weights packed for [`llarva_kernels::layer::decoder_layer`] (for a layer that
     /// [`DecoderLayer::packed_ready`] accepts).
     fn packed(&self) -> Result<Tensor> {
         let parts = self
@@ -345,9 +339,9 @@ impl DecoderLayer {
         .all(|l| l.is_plain_f32())
     }
 
-    fn dims(&self) -> Result<crate::fused_layer::LayerDims> {
+    fn dims(&self) -> Result<llarva_kernels::layer::LayerDims> {
         let a = &self.self_attn;
-        Ok(crate::fused_layer::LayerDims {
+        Ok(llarva_kernels::layer::LayerDims {
             d: a.q_proj.weight().dim(1)?,
             heads: a.heads,
             kv_heads: a.kv_heads,
@@ -358,7 +352,7 @@ impl DecoderLayer {
     }
 
     /// The nine weights the whole-layer op reads, in its order.
-    fn weight_tensors(&self) -> crate::fused_layer::LayerTensors<'_> {
+    fn weight_tensors(&self) -> llarva_kernels::layer::LayerTensors<'_> {
         let a = &self.self_attn;
         let m = &self.mlp;
         [
@@ -384,13 +378,13 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
         let (out, k, v) =
-            crate::fused_layer::prefill(x, &self.weight_tensors(), self.dims()?, &cos, &sin)?;
+            llarva_kernels::layer::prefill(x, &self.weight_tensors(), self.dims()?, &cos, &sin)?;
         LayerCache::append(slot, &k, &v)?;
         Ok(out)
     }
 
     /// A prompt's last position through the layer (`1 x 1 x d`), the keys and values of every
-    /// position written to the empty cache ([`crate::fused_layer::prefill_keys`], then the
+    /// position written to the empty cache ([`llarva_kernels::layer::prefill_keys`], then the
     /// decoding step's second half for the last position).
     fn prefill_last(
         &self,
@@ -402,11 +396,11 @@ impl DecoderLayer {
         let (_, t, d) = x.dims3()?;
         let (cos, sin) = rotary.tables(0, t)?;
         let (dims, weights) = (self.dims()?, self.weight_tensors());
-        let (q, k, v) = crate::fused_layer::prefill_keys(x, &weights, dims, &cos, &sin, helper)?;
+        let (q, k, v) = llarva_kernels::layer::prefill_keys(x, &weights, dims, &cos, &sin, helper)?;
         let (keys, values) = LayerCache::append(slot, &k, &v)?;
         let last = x.narrow(1, t - 1, 1)?.flatten_all()?.to_vec1::<f32>()?;
         let out =
-            crate::fused_layer::decode_rest(&last, &q, &weights, &dims, &keys, &values, helper)?;
+            llarva_kernels::layer::decode_rest(&last, &q, &weights, &dims, &keys, &values, helper)?;
         Tensor::from_vec(out, (1, 1, d), x.device())
     }
 
@@ -427,13 +421,13 @@ impl DecoderLayer {
             return self.prefill_last(x, rotary, slot, helper);
         }
         let cache = Some(CacheSlot::Buffers(slot));
-        self.forward(x, rotary, offset, cache, Path::Inference, helper)?
+        self.forward(x, rotary, offset, cache, KernelPath::Inference, helper)?
             .narrow(1, t.saturating_sub(1), 1)
     }
 
-    /// A few new tokens (`1 x t x d`, `t` at most [`crate::fused_layer::DECODE_MAX_TOKENS`])
+    /// A few new tokens (`1 x t x d`, `t` at most [`llarva_kernels::layer::DECODE_MAX_TOKENS`])
     /// through the layer with the weights read in place, once for all `t`
-    /// ([`crate::fused_layer::decode_qkv`] and `decode_rest`), their keys and values appended
+    /// ([`llarva_kernels::layer::decode_qkv`] and `decode_rest`), their keys and values appended
     /// to the cache.
     fn decode_step(
         &self,
@@ -449,7 +443,7 @@ impl DecoderLayer {
         let (cos, sin) = rotary.values(offset, t)?;
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let (q, k, v) =
-            crate::fused_layer::decode_qkv(&xs, t, &weights, &dims, &cos, &sin, helper)?;
+            llarva_kernels::layer::decode_qkv(&xs, t, &weights, &dims, &cos, &sin, helper)?;
         // Token-major rows to the cache's `1 x kv_heads x t x head_dim`.
         let heads_first = |values: Vec<f32>| {
             Tensor::from_vec(values, (1, t, dims.kv_heads, dims.head_dim), x.device())?
@@ -457,7 +451,7 @@ impl DecoderLayer {
         };
         let (keys, values) = LayerCache::append(slot, &heads_first(k)?, &heads_first(v)?)?;
         let out =
-            crate::fused_layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values, helper)?;
+            llarva_kernels::layer::decode_rest(&xs, &q, &weights, &dims, &keys, &values, helper)?;
         Tensor::from_vec(out, x.shape(), x.device())
     }
 
@@ -469,7 +463,7 @@ impl DecoderLayer {
         rotary: &Rotary,
         offset: usize,
         cache: Option<CacheSlot>,
-        path: Path,
+        path: KernelPath,
         helper: Option<&DecodeHelper>,
     ) -> Result<Tensor> {
         // The whole-layer op, where the layer allows it: training passes and uncached
@@ -477,10 +471,10 @@ impl DecoderLayer {
         // decoding steps of a few tokens after it. Everything else takes the per-op kernels.
         let whole = self.packed_ready();
         match (cache, path) {
-            (Some(CacheSlot::Buffers(slot)), Path::Inference) if whole => {
+            (Some(CacheSlot::Buffers(slot)), KernelPath::Inference) if whole => {
                 let cached = slot.as_ref().map_or(0, |c| c.len);
                 let (b, t, _) = x.dims3()?;
-                if cached > 0 && b == 1 && t <= crate::fused_layer::DECODE_MAX_TOKENS {
+                if cached > 0 && b == 1 && t <= llarva_kernels::layer::DECODE_MAX_TOKENS {
                     self.decode_step(x, rotary, offset, slot, helper)
                 } else if cached == 0 && offset == 0 {
                     self.prefill(x, rotary, slot)
@@ -488,9 +482,11 @@ impl DecoderLayer {
                     self.forward_ops(x, rotary, offset, Some(CacheSlot::Buffers(slot)), path)
                 }
             }
-            (None, Path::Train(Kernels::Layer) | Path::Inference) if whole && offset == 0 => {
+            (None, KernelPath::Train(Kernels::Layer) | KernelPath::Inference)
+                if whole && offset == 0 =>
+            {
                 let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
-                crate::fused_layer::decoder_layer(x, &self.packed()?, self.dims()?, &cos, &sin)
+                llarva_kernels::layer::decoder_layer(x, &self.packed()?, self.dims()?, &cos, &sin)
             }
             (cache, path) => self.forward_ops(x, rotary, offset, cache, path),
         }
@@ -503,7 +499,7 @@ impl DecoderLayer {
         rotary: &Rotary,
         offset: usize,
         cache: Option<CacheSlot>,
-        path: Path,
+        path: KernelPath,
     ) -> Result<Tensor> {
         let norm = |n: &RmsNorm, x: &Tensor| n.forward_path(x, path);
         let attended = self.self_attn.forward_path(
@@ -525,13 +521,13 @@ impl DecoderLayer {
 /// ```
 /// use candle_core::{Device, Tensor};
 /// use llarva_model::internals::Llama;
-/// use llarva_model::{Mode, ParamStore, TextConfig};
+/// use llarva_model::{TrainingMode, ParamStore, TextConfig};
 ///
 /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
 ///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
 ///     max_position_embeddings: 64, ..TextConfig::default() };
 /// let store = ParamStore::random(0, false);
-/// let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, Mode::default())?;
+/// let llama = Llama::new(&cfg, store.var_builder(&Device::Cpu), None, TrainingMode::default())?;
 /// let ids = Tensor::new(&[[1u32, 5, 7]], &Device::Cpu)?;
 /// let hidden = llama.forward_embeds(&llama.embed(&ids)?, None)?;
 /// let logits = llama.logits(&hidden)?;
@@ -561,7 +557,7 @@ impl Llama {
         cfg: &TextConfig,
         vb: VarBuilder,
         lora: Option<&LoraSource>,
-        mode: Mode,
+        mode: TrainingMode,
     ) -> Result<Llama> {
         let model = vb.pp("model");
         let lora_model = child(lora, "model");
@@ -637,7 +633,7 @@ impl Llama {
     /// # Errors
     /// On shape mismatches or past `max_position_embeddings`.
     pub fn forward_embeds(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        self.run(x, cache, Path::Train(self.kernels))
+        self.run(x, cache, KernelPath::Train(self.kernels))
     }
 
     /// [`Llama::forward_embeds`] on the fastest path whatever [`Llama::kernels`] says: the
@@ -649,7 +645,7 @@ impl Llama {
     /// # Errors
     /// As [`Llama::forward_embeds`].
     pub fn forward_embeds_fused(&self, x: &Tensor, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        self.run(x, cache, Path::Inference)
+        self.run(x, cache, KernelPath::Inference)
     }
 
     /// [`Llama::forward_embeds_fused`] through a cache, returning the final-normed hidden
@@ -660,13 +656,13 @@ impl Llama {
     /// ```
     /// use candle_core::{Device, IndexOp, Tensor};
     /// use llarva_model::internals::{KvCache, Llama};
-    /// use llarva_model::{Mode, ParamStore, TextConfig};
+    /// use llarva_model::{TrainingMode, ParamStore, TextConfig};
     ///
     /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
     ///     num_hidden_layers: 2, num_attention_heads: 4, num_key_value_heads: Some(2),
     ///     max_position_embeddings: 64, ..TextConfig::default() };
     /// let llama = Llama::new(&cfg, ParamStore::random(0, false).var_builder(&Device::Cpu),
-    ///     None, Mode::default())?;
+    ///     None, TrainingMode::default())?;
     /// let x = llama.embed(&Tensor::new(&[[1u32, 5, 7, 9]], &Device::Cpu)?)?;
     /// let all = llama.forward_embeds_fused(&x, Some(&mut KvCache::new()))?;
     /// let mut cache = KvCache::new();
@@ -694,7 +690,7 @@ impl Llama {
                     &self.rotary,
                     offset,
                     Some(CacheSlot::Buffers(slot)),
-                    Path::Inference,
+                    KernelPath::Inference,
                     helper,
                 )?
             };
@@ -703,7 +699,7 @@ impl Llama {
             let t = x.dim(1)?;
             x = x.narrow(1, t.saturating_sub(1), 1)?;
         }
-        self.norm.forward_path(&x, Path::Inference)
+        self.norm.forward_path(&x, KernelPath::Inference)
     }
 
     /// The kernels the differentiable forward pass uses.
@@ -748,7 +744,7 @@ impl Llama {
         self.decode_helper = other.decode_helper.clone();
     }
 
-    fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, path: Path) -> Result<Tensor> {
+    fn run(&self, x: &Tensor, cache: Option<&mut KvCache>, path: KernelPath) -> Result<Tensor> {
         let mut x = x.clone();
         match cache {
             Some(cache) => {
@@ -794,7 +790,7 @@ impl Llama {
             return self.logits(&hidden.flatten_all()?)?.to_vec1();
         }
         let x: Vec<f32> = hidden.detach().flatten_all()?.to_vec1()?;
-        crate::fused_layer::linear_rows_in_place(
+        llarva_kernels::layer::linear_rows_in_place(
             head.weight(),
             &x,
             1,

@@ -9,8 +9,8 @@ use llarva_prompt::{AnswerShape, ResponsePrefix};
 use super::Llarva;
 use crate::error::{ModelError, Result};
 use crate::llama::KvCache;
-use crate::store::SplitMix64;
 use crate::tokenizer::Tokenizer;
+use llarva_nn::SplitMix64;
 
 /// How to choose each token.
 #[derive(Debug, Clone, Copy, PartialEq)]

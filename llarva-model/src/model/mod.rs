@@ -16,13 +16,13 @@ use candle_core::{Device, Tensor, Var};
 
 use crate::config::Config;
 use crate::error::{ModelError, Result};
-use crate::fused_layer::DecodeThreads;
 use crate::llama::{Llama, LoraSource};
-use crate::lora::{LoraConfig, Mode};
 use crate::stats::NormStats;
-use crate::store::ParamStore;
 use crate::tokenizer::Tokenizer;
 use crate::vision::{Projector, VisionTransformer};
+use llarva_kernels::layer::DecodeThreads;
+use llarva_nn::ParamStore;
+use llarva_nn::{LoraConfig, TrainingMode};
 
 mod examples;
 mod generate;
@@ -83,7 +83,7 @@ pub struct Llarva {
     base: ParamStore,
     adapter: Option<Adapter>,
     stats: Option<NormStats>,
-    mode: Mode,
+    mode: TrainingMode,
     /// Whether training leaves the vision tower as it is ([`Trainable::set_frozen`]): its
     /// output is then detached, so the backward pass stops at the projector.
     vision_frozen: Arc<AtomicBool>,
@@ -127,7 +127,7 @@ impl Llarva {
                 config.text_config.vocab_size
             )));
         }
-        let mode = Mode::new(0x5eed);
+        let mode = TrainingMode::new(0x5eed);
         let vb = base.var_builder(device);
         // The vision tower gets adapters only where an adapter read from a file has weights
         // for them ([`LoraConfig::modules`]); a fresh adapter's names mean the decoder's.
@@ -273,14 +273,14 @@ impl Llarva {
     }
 
     /// The kernels of the differentiable forward pass (training and [`Llarva::loss`]).
-    pub fn kernels(&self) -> crate::fused::Kernels {
+    pub fn kernels(&self) -> llarva_kernels::fused::Kernels {
         self.language_model.kernels()
     }
 
     /// Switches the kernels of the vision encoder's attention and the decoder's differentiable
     /// pass: [`Kernels::Fused`](crate::Kernels::Fused) (the default) or the plain-op
     /// reference.
-    pub fn set_kernels(&mut self, kernels: crate::fused::Kernels) {
+    pub fn set_kernels(&mut self, kernels: llarva_kernels::fused::Kernels) {
         self.vision.set_kernels(kernels);
         self.language_model.set_kernels(kernels);
     }
@@ -356,7 +356,7 @@ impl Llarva {
     }
 
     /// The training-mode switch shared by the model's layers (dropout).
-    pub fn mode(&self) -> &Mode {
+    pub fn mode(&self) -> &TrainingMode {
         &self.mode
     }
 

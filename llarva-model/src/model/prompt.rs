@@ -17,13 +17,14 @@ impl Llarva {
     /// # Errors
     /// Only on backend failure.
     pub fn preprocess(&self, image: &RgbImage) -> Result<Tensor> {
-        crate::preprocess::preprocess(
+        llarva_nn::preprocess(
             image,
             self.config.vision_config.image_size as u32,
             self.config.image_mean,
             self.config.image_std,
             &self.device,
         )
+        .map_err(ModelError::from)
     }
 
     /// Image embeddings at the decoder's width: `batch x patches x hidden` for `images`
@@ -117,10 +118,11 @@ impl Llarva {
 pub fn load_image(path: &std::path::Path) -> Result<RgbImage> {
     image::open(path)
         .map(|i| i.to_rgb8())
-        .map_err(|source| ModelError::Image {
+        .map_err(|source| llarva_nn::NnError::Image {
             path: path.to_path_buf(),
             source,
         })
+        .map_err(ModelError::from)
 }
 
 #[cfg(test)]

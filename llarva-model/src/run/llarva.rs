@@ -17,16 +17,16 @@ use super::{
     extend_stats, read_grounding_items, read_items, split_by_episode, GroundingItem, RunConfig,
     RunEvent, RunModel, RunOutcome, TrainingItem, TrainingRun,
 };
-use crate::checkpoint::{read_safetensors, write_atomic};
 use crate::config::Config;
 use crate::error::{ModelError, Result};
 use crate::folder::{PromptSpec, NORMALIZATION_FILE};
-use crate::lora::LoraConfig;
-use crate::preprocess::Augment;
 use crate::tokenizer::Tokenizer;
-use crate::train::{TrainConfig, Trainer};
 use crate::{ImageBc, ImageBcExample};
 use crate::{Llarva, TrainExample, VISION_TOWER};
+use llarva_nn::Augment;
+use llarva_nn::LoraConfig;
+use llarva_nn::{read_safetensors, write_atomic};
+use llarva_nn::{TrainConfig, Trainer};
 
 impl RunModel for Llarva {
     /// The record's example, refused when prompt, image and answer exceed the context.
@@ -152,7 +152,7 @@ impl LlarvaTraining {
         let ckpt = config.checkpoint_dir();
         let (model, mut trainer) = if config.resumes() {
             run.run_data().check_resume(&ckpt)?;
-            let (model, trainer) = Trainer::resume(&ckpt, device)
+            let (model, trainer) = crate::resume_training(&ckpt, device)
                 .map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?;
             config.check_resumed(trainer.config())?;
             (model, trainer)
@@ -248,7 +248,7 @@ impl LlarvaTraining {
                         path: file.clone(),
                         source: Box::new(e),
                     };
-                    let tensors = read_safetensors(&file, device).map_err(context)?;
+                    let tensors = read_safetensors(&file, device).map_err(|e| context(e.into()))?;
                     let copied = model.init_vision_tower(&tensors).map_err(context)?;
                     tracing::info!(copied, from = %file.display(), "vision tower initialised");
                 }

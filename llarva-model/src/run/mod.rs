@@ -14,7 +14,6 @@
 
 mod data;
 mod llarva;
-mod logs;
 mod split;
 
 use std::path::{Path, PathBuf};
@@ -25,13 +24,13 @@ use serde::Serialize;
 
 use crate::config::Config;
 use crate::error::{ModelError, Result};
-use crate::image_file::read_rgb;
 use crate::stats::NormStats;
-use crate::train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+use llarva_nn::read_rgb;
+use llarva_nn::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 
 pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
 pub use llarva::{LlarvaStart, LlarvaTraining};
-pub use logs::{
+pub use llarva_nn::{
     append_json_line, read_points, repair_log, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
 };
 pub use split::split_by_episode;
@@ -129,7 +128,7 @@ impl RunConfig {
     /// `prepare_out` too.
     pub fn has_checkpoint(&self) -> bool {
         let dir = self.checkpoint_dir();
-        dir.is_dir() || crate::checkpoint::sibling(&dir, "old").is_dir()
+        dir.is_dir() || llarva_nn::sibling(&dir, "old").is_dir()
     }
 
     /// Whether this run continues a checkpoint: [`RunConfig::resume`] is set and the output
@@ -196,7 +195,7 @@ impl RunConfig {
         let out = &self.out;
         if self.resume {
             let ckpt = self.checkpoint_dir();
-            if crate::checkpoint::recover_checkpoint(&ckpt)? {
+            if llarva_nn::recover_checkpoint(&ckpt)? {
                 tracing::warn!(
                     "{}: the last checkpoint commit was interrupted; resuming from the one before",
                     ckpt.display()

@@ -7,7 +7,7 @@
 use std::collections::HashSet;
 
 use crate::run::data::TrainingItem;
-use crate::store::SplitMix64;
+use llarva_nn::SplitMix64;
 
 /// Mixed into the seed of the split, so that it differs from the batch shuffle of one seed.
 const SPLIT_SEED: u64 = 0x5EED_5A17;

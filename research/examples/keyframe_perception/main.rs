@@ -301,9 +301,9 @@ impl Inputs {
 }
 
 /// How well a rendered pixel matches a palette colour under some shading
-/// ([`llarva_model::colour_match`]).
+/// ([`llarva_keyframe::colour_match`]).
 fn colour_match(pixel: &[u8], colour: [u8; 3]) -> f32 {
-    llarva_model::colour_match([pixel[0], pixel[1], pixel[2]], colour)
+    llarva_keyframe::colour_match([pixel[0], pixel[1], pixel[2]], colour)
 }
 
 struct Batch {

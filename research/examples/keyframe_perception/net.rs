@@ -1,13 +1,13 @@
 //! The network of the keyframe perception probe: a small U-Net over 4 x 4 patches with FiLM,
 //! whose convolutions and BatchNorm are built from plain candle ops (see the probe's header for
 //! why), writing a 64 x 64 heat map and a 64 x 64 depth map. The shipped keyframe model
-//! (`llarva_model::KeyframeNet`) is this network with a yaw map and hold and gripper heads.
+//! (`llarva_keyframe::KeyframeNet`) is this network with a yaw map and hold and gripper heads.
 
 use super::*;
-// The layers are the library's (`llarva_model::internals`): the shifted-view 3 x 3
+// The layers are the library's (`llarva_keyframe::layers`): the shifted-view 3 x 3
 // convolution, BatchNorm from plain ops, the block, the 1 x 1 convolution and the upsampling,
 // which `KeyframeNet` grew out of this probe with.
-pub(crate) use llarva_model::internals::{
+pub(crate) use llarva_keyframe::layers::{
     pointwise, upsample2 as up2, BatchNormNhwc as Bn, ConvBlock as Block,
 };
 

@@ -1,4 +1,13 @@
-use super::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::Device;
+use image::RgbImage;
+use llarva_nn::{NnError, Result, Trainable};
+
+use crate::readout::{observed_depth, peak};
+use crate::*;
 
 fn config() -> KeyframeConfig {
     let mut colours = BTreeMap::new();
@@ -17,11 +26,11 @@ fn config() -> KeyframeConfig {
 }
 
 /// The trainer of the training tests: 600 steps of 8 at a peak learning rate of 5e-3.
-fn trainer_of(net: &KeyframeNet) -> Result<crate::Trainer> {
-    crate::Trainer::new(
+fn trainer_of(net: &KeyframeNet) -> Result<llarva_nn::Trainer> {
+    llarva_nn::Trainer::new(
         net,
-        crate::TrainConfig {
-            schedule: crate::LrSchedule {
+        llarva_nn::TrainConfig {
+            schedule: llarva_nn::LrSchedule {
                 peak: 5e-3,
                 warmup_steps: 5,
                 total_steps: 600,
@@ -30,7 +39,7 @@ fn trainer_of(net: &KeyframeNet) -> Result<crate::Trainer> {
             max_grad_norm: None,
             batch_size: 8,
             augment: None,
-            ..crate::TrainConfig::default()
+            ..llarva_nn::TrainConfig::default()
         },
     )
 }
@@ -144,7 +153,7 @@ fn training_finds_the_red_square_and_a_saved_model_answers_the_same() -> Result<
     assert!((r.depth_m - 1.1).abs() < 0.1, "depth {}", r.depth_m);
     assert!(r.gripper_open > 0.5);
 
-    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    let dir = tempfile::tempdir().map_err(|e| NnError::io(Path::new("tempdir"), e))?;
     net.save(dir.path())?;
     assert!(KeyframeNet::is_saved_in(dir.path()));
     let back = KeyframeNet::load(dir.path(), false, &dev)?;
@@ -167,14 +176,14 @@ fn the_observed_depth_is_the_nearest_surface_in_each_cell() {
 #[test]
 fn a_configuration_saved_before_the_residual_depth_and_yaw_vector_reads_as_the_old_layout(
 ) -> Result<()> {
-    let mut old = serde_json::to_value(config()).map_err(|e| ModelError::Data(e.to_string()))?;
+    let mut old = serde_json::to_value(config()).map_err(|e| NnError::Data(e.to_string()))?;
     let fields = old.as_object_mut().expect("an object");
     fields.remove("depth_residual");
     fields.remove("yaw_vector");
     fields.remove("depth_sigma_cells");
     fields.remove("first_frame");
     let read: KeyframeConfig =
-        serde_json::from_value(old).map_err(|e| ModelError::Data(e.to_string()))?;
+        serde_json::from_value(old).map_err(|e| NnError::Data(e.to_string()))?;
     assert!(!read.depth_residual && !read.yaw_vector && !read.first_frame);
     assert_eq!(read.depth_sigma_cells, None);
     assert_eq!(read.maps(), 3);
@@ -227,7 +236,7 @@ fn an_ensemble_of_one_answers_as_its_model_and_two_alike_as_either() -> Result<(
     let q = example(9, 13, 0);
     let net = KeyframeNet::new(config(), 5, &dev)?;
     let want = net.predict(&q.query())?;
-    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    let dir = tempfile::tempdir().map_err(|e| NnError::io(Path::new("tempdir"), e))?;
     net.save(dir.path())?;
     // A folder with one model loads as an ensemble of one.
     let one = KeyframeEnsemble::load(dir.path(), &dev)?;
@@ -319,7 +328,7 @@ fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
         err.contains("member 1") && err.contains("map 8 / 16"),
         "{err}"
     );
-    let dir = tempfile::tempdir().map_err(|e| ModelError::io(Path::new("tempdir"), e))?;
+    let dir = tempfile::tempdir().map_err(|e| NnError::io(Path::new("tempdir"), e))?;
     let manifest = dir.path().join(KEYFRAME_ENSEMBLE);
     for (text, want) in [
         (r#"{"members": ["../elsewhere"]}"#, "not a folder inside"),
@@ -327,7 +336,7 @@ fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
         (r#"{"members": []}"#, "names no members"),
         (r#"{"members": "a"}"#, KEYFRAME_ENSEMBLE),
     ] {
-        std::fs::write(&manifest, text).map_err(|e| ModelError::io(&manifest, e))?;
+        std::fs::write(&manifest, text).map_err(|e| NnError::io(&manifest, e))?;
         let err = KeyframeEnsemble::load(dir.path(), &dev)
             .unwrap_err()
             .to_string();

@@ -10,7 +10,7 @@ use super::with_slices;
 
 /// The sizes of a CLIP-style encoder layer ([`encoder_layer_inference`]).
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct EncoderDims {
+pub struct EncoderDims {
     /// Width.
     pub d: usize,
     /// Attention heads (`d / heads` wide).
@@ -20,12 +20,12 @@ pub(crate) struct EncoderDims {
     /// LayerNorm epsilon.
     pub eps: f32,
     /// The MLP's activation.
-    pub act: crate::layers::Activation,
+    pub act: crate::Activation,
 }
 
 /// An encoder layer's weights, in this order: layer norm 1 weight and bias, q, k, v and out
 /// projections (weight, bias each), layer norm 2 weight and bias, fc1 and fc2 (weight, bias).
-pub(crate) type EncoderTensors<'a> = [&'a Tensor; 16];
+pub type EncoderTensors<'a> = [&'a Tensor; 16];
 
 /// LayerNorm of each row of `x` (width `d`) with weight `w` and bias `b`.
 pub(super) fn layer_norm(x: &[f32], w: &[f32], b: &[f32], d: usize, eps: f32) -> Vec<f32> {
@@ -68,7 +68,7 @@ pub(super) fn linear_rows(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], accu
 /// A pre-norm encoder layer (`x + attn(ln1(x))`, then `x + mlp(ln2(x))`, full attention) over
 /// `batch` sequences of `t` positions (`x`: `batch * t x d`), without a backward pass, its
 /// weights read in place: the same values as the per-op forward of the vision encoder.
-pub(crate) fn encoder_layer_inference(
+pub fn encoder_layer_inference(
     x: &[f32],
     t: usize,
     weights: &EncoderTensors,

@@ -15,7 +15,7 @@ use super::{check, with_slices, LayerDims, LayerTensors, Weights};
 /// [`decoder_layer`](super::decoder_layer) without a backward pass, for a prompt's first pass through a KV cache,
 /// its weights read in place: the output and the layer's rotated keys and values (`batch x
 /// kv_heads x t x head_dim` each).
-pub(crate) fn prefill(
+pub fn prefill(
     x: &Tensor,
     weights: &LayerTensors,
     dims: LayerDims,
@@ -71,7 +71,7 @@ pub(super) fn heads_first(
 /// position's rotated query (`heads x head_dim` values) for [`decode_rest`]. Nothing else of
 /// the other positions is used after the last layer, and that layer is a quarter of a
 /// 4-layer model's prefill.
-pub(crate) fn prefill_keys(
+pub fn prefill_keys(
     x: &Tensor,
     weights: &LayerTensors,
     dims: LayerDims,
@@ -114,7 +114,7 @@ pub(crate) fn prefill_keys(
 /// `x Wᵀ` for the rows of `x` (`t x in`) and a weight tensor `W` (`out x in`) read in place:
 /// the `t x out` product, by [`matvecs`](super::kernels::matvecs) (a decoding step's language-model head: `gemm` would
 /// pack the whole weight for one row).
-pub(crate) fn linear_rows_in_place(
+pub fn linear_rows_in_place(
     weight: &Tensor,
     x: &[f32],
     t: usize,
@@ -135,14 +135,14 @@ pub(crate) fn linear_rows_in_place(
 
 /// The most new tokens a decoding step takes ([`decode_qkv`], [`decode_rest`]); longer
 /// chunks are products that `gemm` does better.
-pub(crate) const DECODE_MAX_TOKENS: usize = 8;
+pub const DECODE_MAX_TOKENS: usize = 8;
 
 /// The first half of a layer's decoding step for `t` new tokens `x` (`t x d` values) at
 /// positions `offset..offset + t`, whose rotary tables (`t x head_dim / 2`) are `cos` and
 /// `sin`: the rotated queries (`t x heads x head_dim`), and the rotated keys and values
 /// (`t x kv_heads x head_dim` each) to append to the cache. With a `helper`, it computes half
 /// the rows of each product.
-pub(crate) fn decode_qkv(
+pub fn decode_qkv(
     x: &[f32],
     t: usize,
     weights: &LayerTensors,
@@ -175,7 +175,7 @@ pub(crate) fn decode_qkv(
 /// positions are the new tokens'; each token sees the cache and the new tokens up to itself),
 /// then the output projection, the MLP and both residuals. Returns the layer's output
 /// (`t x d` values).
-pub(crate) fn decode_rest(
+pub fn decode_rest(
     x: &[f32],
     q: &[f32],
     weights: &LayerTensors,

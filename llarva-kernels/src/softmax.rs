@@ -33,11 +33,7 @@ pub fn scaled_softmax(x: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
 
 /// [`scaled_softmax`] where the rows of the second-to-last dimension cycle through `queries`
 /// query positions (several query heads stacked against one key head); `None` is not causal.
-pub(crate) fn scaled_softmax_rows(
-    x: &Tensor,
-    scale: f64,
-    queries: Option<usize>,
-) -> Result<Tensor> {
+pub fn scaled_softmax_rows(x: &Tensor, scale: f64, queries: Option<usize>) -> Result<Tensor> {
     if queries == Some(0) {
         candle_core::bail!("scaled_softmax needs at least one query");
     }
@@ -54,11 +50,7 @@ struct ScaledSoftmax {
     queries: Option<usize>,
 }
 
-pub(crate) fn f32_slice<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    op: &str,
-) -> Result<&'a [f32]> {
+pub fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op} supports f32 only");
     };
@@ -108,7 +100,7 @@ impl CustomOp1 for ScaledSoftmax {
 
 /// `scale * y * (dy - sum(dy * y))` per row, for `(y, dy)`.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct SoftmaxBackward {
+pub struct SoftmaxBackward {
     pub(crate) scale: f32,
 }
 

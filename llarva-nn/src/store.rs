@@ -65,7 +65,7 @@ fn name_seed(seed: u64, name: &str) -> u64 {
 }
 
 /// Draws a tensor of `shape` as `init` asks, from a generator seeded by `seed` and `name`.
-pub(crate) fn seeded_init(
+pub fn seeded_init(
     seed: u64,
     name: &str,
     shape: &Shape,

@@ -27,7 +27,7 @@ mod attention;
 mod norm;
 mod rotary;
 
-pub(crate) use activation::activate;
+pub use activation::activate;
 pub use activation::{activation, swiglu};
 pub use adamw::{adamw_step, AdamWStep};
 pub use attention::{attention, attention_reference};

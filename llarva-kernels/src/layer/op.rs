@@ -424,7 +424,7 @@ pub(super) fn backward(
 /// One decoder layer over `x` (`batch x t x d`, positions `0..t`) with its weights packed in
 /// the order of [`LayerDims::sizes`]; `cos` and `sin` are the rotary tables of those positions
 /// (`t x head_dim / 2`). Differentiable in `x` and in `packed`.
-pub(crate) fn decoder_layer(
+pub fn decoder_layer(
     x: &Tensor,
     packed: &Tensor,
     dims: LayerDims,

@@ -114,20 +114,20 @@ impl LoraConfig {
 /// Training-time switches shared by every layer of one model: whether dropout is on, and the
 /// generator that draws its masks (so a seeded run is reproducible).
 #[derive(Debug, Clone)]
-pub struct Mode {
+pub struct TrainingMode {
     inner: Arc<Mutex<(bool, SplitMix64)>>,
 }
 
-impl Default for Mode {
+impl Default for TrainingMode {
     fn default() -> Self {
-        Mode::new(0)
+        TrainingMode::new(0)
     }
 }
 
-impl Mode {
+impl TrainingMode {
     /// Inference mode, with a dropout generator seeded by `seed`.
-    pub fn new(seed: u64) -> Mode {
-        Mode {
+    pub fn new(seed: u64) -> TrainingMode {
+        TrainingMode {
             inner: Arc::new(Mutex::new((false, SplitMix64::new(seed)))),
         }
     }
@@ -191,13 +191,13 @@ pub struct LoraAdapter {
 /// ```
 /// use candle_core::{Device, Tensor};
 /// use llarva_model::internals::Linear;
-/// use llarva_model::{LoraConfig, Mode, ParamStore};
+/// use llarva_model::{LoraConfig, TrainingMode, ParamStore};
 ///
 /// let base = ParamStore::random(1, false);
 /// let lora = ParamStore::random(2, true);
 /// let dev = Device::Cpu;
 /// let layer = Linear::new(4, 3, true, base.var_builder(&dev).pp("q_proj"),
-///     Some((&LoraConfig::new(2, 4.0), lora.var_builder(&dev).pp("q_proj"))), Mode::default())?;
+///     Some((&LoraConfig::new(2, 4.0), lora.var_builder(&dev).pp("q_proj"))), TrainingMode::default())?;
 /// let y = layer.forward(&Tensor::ones((2, 5, 4), candle_core::DType::F32, &dev)?)?;
 /// assert_eq!(y.dims(), &[2, 5, 3]);
 /// // B starts at zero, so merging changes nothing.
@@ -210,7 +210,7 @@ pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
     lora: Option<LoraAdapter>,
-    mode: Mode,
+    mode: TrainingMode,
 }
 
 impl Linear {
@@ -225,7 +225,7 @@ impl Linear {
         bias: bool,
         vb: VarBuilder,
         lora: Option<(&LoraConfig, VarBuilder)>,
-        mode: Mode,
+        mode: TrainingMode,
     ) -> candle_core::Result<Linear> {
         let weight = vb.get_with_hints(
             (out_dim, in_dim),
@@ -275,7 +275,7 @@ impl Linear {
             weight,
             bias,
             lora: None,
-            mode: Mode::default(),
+            mode: TrainingMode::default(),
         }
     }
 

@@ -158,7 +158,7 @@ struct Mailbox {
 /// A helper thread for the decoding step's products ([`DecodeThreads::Two`]), owned: dropping
 /// it stops the thread and joins it.
 #[derive(Debug)]
-pub(crate) struct DecodeHelper {
+pub struct DecodeHelper {
     mailbox: Arc<Mailbox>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -168,7 +168,7 @@ impl DecodeHelper {
     ///
     /// # Errors
     /// When the operating system refuses a new thread.
-    pub(crate) fn start() -> std::io::Result<DecodeHelper> {
+    pub fn start() -> std::io::Result<DecodeHelper> {
         let mailbox = Arc::new(Mailbox {
             turn: Mutex::new(()),
             job: Mutex::new(None),

@@ -2,8 +2,8 @@
 //! their backward passes ([`activation`], [`swiglu`]), split over the rayon pool when large.
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use crate::layers::Activation;
 use crate::softmax::f32_slice;
+use crate::Activation;
 
 /// Inputs up to this many elements run on the calling thread; larger ones are split over the
 /// rayon pool (the one candle's matmuls use).
@@ -47,7 +47,7 @@ fn normal_cdf(x: f32) -> f32 {
 }
 
 /// `act` at `x`.
-pub(crate) fn activate(act: Activation, x: f32) -> f32 {
+pub fn activate(act: Activation, x: f32) -> f32 {
     match act {
         Activation::Silu => x * sigmoid(x),
         Activation::QuickGelu => x * sigmoid(1.702 * x),

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use image::{ImageReader, Limits, RgbImage};
 
-use crate::error::{ModelError, Result};
+use crate::error::{NnError, Result};
 
 /// The largest image side accepted, in pixels. A camera frame is far smaller; a header
 /// claiming more is either broken or hostile.
@@ -26,13 +26,13 @@ fn one_line(message: &str) -> String {
 }
 
 fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>> {
-    let io = |source| ModelError::ImageUnreadable {
+    let io = |source| NnError::ImageUnreadable {
         path: path.to_path_buf(),
         source,
     };
     let metadata = std::fs::metadata(path).map_err(io)?;
     if metadata.len() == 0 {
-        return Err(ModelError::ImageEmpty {
+        return Err(NnError::ImageEmpty {
             path: path.to_path_buf(),
         });
     }
@@ -43,7 +43,7 @@ fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>>
     let format = match image::guess_format(&magic[..read]) {
         Ok(format @ (image::ImageFormat::Png | image::ImageFormat::Jpeg)) => format,
         _ => {
-            return Err(ModelError::ImageFormat {
+            return Err(NnError::ImageFormat {
                 path: path.to_path_buf(),
             })
         }
@@ -58,7 +58,7 @@ fn reader(path: &Path) -> Result<ImageReader<std::io::BufReader<std::fs::File>>>
 /// # Errors
 /// As [`read_rgb`], without decoding the pixels.
 pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
-    let corrupt = |message: String| ModelError::ImageCorrupt {
+    let corrupt = |message: String| NnError::ImageCorrupt {
         path: path.to_path_buf(),
         message,
     };
@@ -66,7 +66,7 @@ pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
         .into_dimensions()
         .map_err(|e| corrupt(one_line(&e.to_string())))?;
     if width > MAX_IMAGE_SIDE_PX || height > MAX_IMAGE_SIDE_PX {
-        return Err(ModelError::ImageTooLarge {
+        return Err(NnError::ImageTooLarge {
             path: path.to_path_buf(),
             width,
             height,
@@ -76,7 +76,7 @@ pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
         return Err(corrupt(format!("{width}x{height} pixels")));
     }
     let bytes = std::fs::metadata(path)
-        .map_err(|source| ModelError::ImageUnreadable {
+        .map_err(|source| NnError::ImageUnreadable {
             path: path.to_path_buf(),
             source,
         })?
@@ -92,8 +92,8 @@ pub fn image_dimensions(path: &Path) -> Result<(u32, u32)> {
 /// Reads the image in `path` as 8-bit RGB (alpha dropped, grey replicated, 16-bit scaled).
 ///
 /// # Errors
-/// [`ModelError::ImageUnreadable`], [`ModelError::ImageEmpty`], [`ModelError::ImageFormat`],
-/// [`ModelError::ImageTooLarge`] or [`ModelError::ImageCorrupt`], each naming the file.
+/// [`NnError::ImageUnreadable`], [`NnError::ImageEmpty`], [`NnError::ImageFormat`],
+/// [`NnError::ImageTooLarge`] or [`NnError::ImageCorrupt`], each naming the file.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     // The header first, so that an absurd size is named as such before any allocation.
     image_dimensions(path)?;
@@ -102,14 +102,14 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     limits.max_image_width = Some(MAX_IMAGE_SIDE_PX);
     limits.max_image_height = Some(MAX_IMAGE_SIDE_PX);
     reader.limits(limits);
-    let corrupt = |message: String| ModelError::ImageCorrupt {
+    let corrupt = |message: String| NnError::ImageCorrupt {
         path: path.to_path_buf(),
         message,
     };
     if reader.format() == Some(image::ImageFormat::Jpeg) {
         // The JPEG decoder fills a cut-off scan with grey and says nothing: the data must end
         // with its end-of-image marker (after the scan), or the file is short.
-        let bytes = std::fs::read(path).map_err(|source| ModelError::ImageUnreadable {
+        let bytes = std::fs::read(path).map_err(|source| NnError::ImageUnreadable {
             path: path.to_path_buf(),
             source,
         })?;
@@ -145,9 +145,9 @@ mod tests {
 
     #[test]
     fn reads_rgba_grey_16_bit_and_jpeg() -> Result<()> {
-        let dir = tempfile::tempdir().map_err(|e| ModelError::io("tempdir", e))?;
+        let dir = tempfile::tempdir().map_err(|e| NnError::io("tempdir", e))?;
         let rgba = dir.path().join("rgba.png");
-        std::fs::write(&rgba, png_bytes(7, 5)).map_err(|e| ModelError::io(&rgba, e))?;
+        std::fs::write(&rgba, png_bytes(7, 5)).map_err(|e| NnError::io(&rgba, e))?;
         let img = read_rgb(&rgba)?;
         assert_eq!(img.dimensions(), (7, 5));
         assert_eq!(img.get_pixel(0, 0).0, [10, 20, 30]);
@@ -174,10 +174,7 @@ mod tests {
             path
         };
         let empty = write("empty.png", b"");
-        assert!(matches!(
-            read_rgb(&empty),
-            Err(ModelError::ImageEmpty { .. })
-        ));
+        assert!(matches!(read_rgb(&empty), Err(NnError::ImageEmpty { .. })));
 
         let text = write("notes.png", b"just some text, not a picture");
         let err = read_rgb(&text)
@@ -193,7 +190,7 @@ mod tests {
         let truncated = write("truncated.png", &bytes[..bytes.len() / 2]);
         assert!(matches!(
             read_rgb(&truncated),
-            Err(ModelError::ImageCorrupt { .. })
+            Err(NnError::ImageCorrupt { .. })
         ));
 
         // A JPEG cut short decodes to grey without a word from the decoder: refused.
@@ -231,7 +228,7 @@ mod tests {
         let missing = dir.path().join("missing.png");
         assert!(matches!(
             read_rgb(&missing),
-            Err(ModelError::ImageUnreadable { .. })
+            Err(NnError::ImageUnreadable { .. })
         ));
     }
 }

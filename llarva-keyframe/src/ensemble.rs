@@ -5,12 +5,10 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::{
-    read_out, KeyframeConfig, KeyframeNet, KeyframeQuery, KeyframeReadout, QueryMaps,
-    KEYFRAME_CONFIG,
-};
-use crate::checkpoint::write_json;
-use crate::error::{ModelError, Result};
+use llarva_nn::{write_json, NnError, Result};
+
+use crate::readout::{read_out, QueryMaps};
+use crate::{KeyframeConfig, KeyframeNet, KeyframeQuery, KeyframeReadout, KEYFRAME_CONFIG};
 
 /// The file that makes a folder a [`KeyframeEnsemble`]: the member folders, relative to it.
 pub const KEYFRAME_ENSEMBLE: &str = "keyframe_ensemble.json";
@@ -42,10 +40,10 @@ impl KeyframeEnsemble {
     /// form).
     ///
     /// # Errors
-    /// [`ModelError::Config`] for no members, or members whose readouts differ in shape.
+    /// [`NnError::Config`] for no members, or members whose readouts differ in shape.
     pub fn new(members: Vec<KeyframeNet>) -> Result<KeyframeEnsemble> {
         let Some(first) = members.first() else {
-            return Err(ModelError::Config(
+            return Err(NnError::Config(
                 "a keyframe ensemble needs at least one member".into(),
             ));
         };
@@ -55,7 +53,7 @@ impl KeyframeEnsemble {
             let same = (a.image_size, a.map_size, a.readout_radius, a.yaw_vector)
                 == (b.image_size, b.map_size, b.readout_radius, b.yaw_vector);
             if !same {
-                return Err(ModelError::Config(format!(
+                return Err(NnError::Config(format!(
                     "keyframe ensemble member {i} reads out differently from member 0 (image {} / {}, map {} / {}, readout radius {} / {}, yaw vector {} / {})",
                     b.image_size, a.image_size, b.map_size, a.map_size, b.readout_radius,
                     a.readout_radius, b.yaw_vector, a.yaw_vector
@@ -73,21 +71,21 @@ impl KeyframeEnsemble {
     /// The member folders of the ensemble saved in `dir` (`[dir]` for a folder with one model).
     ///
     /// # Errors
-    /// [`ModelError::Io`] or [`ModelError::Json`] naming [`KEYFRAME_ENSEMBLE`]; a member that
-    /// leaves the folder or holds no model, as [`ModelError::Config`] naming it.
+    /// [`NnError::Io`] or [`NnError::Json`] naming [`KEYFRAME_ENSEMBLE`]; a member that
+    /// leaves the folder or holds no model, as [`NnError::Config`] naming it.
     pub fn member_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
         let path = dir.join(KEYFRAME_ENSEMBLE);
         if !path.is_file() {
             return Ok(vec![dir.to_path_buf()]);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::io(&path, e))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
         let manifest: EnsembleManifest =
-            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+            serde_json::from_str(&text).map_err(|source| NnError::Json {
                 path: path.clone(),
                 source,
             })?;
         if manifest.members.is_empty() {
-            return Err(ModelError::Config(format!(
+            return Err(NnError::Config(format!(
                 "{}: the ensemble names no members",
                 path.display()
             )));
@@ -104,14 +102,14 @@ impl KeyframeEnsemble {
                     )
                 });
                 if !inside {
-                    return Err(ModelError::Config(format!(
+                    return Err(NnError::Config(format!(
                         "{}: member {name:?} is not a folder inside the ensemble's",
                         path.display()
                     )));
                 }
                 let member = dir.join(relative);
                 if !member.join(KEYFRAME_CONFIG).is_file() {
-                    return Err(ModelError::Config(format!(
+                    return Err(NnError::Config(format!(
                         "{}: member {name:?} holds no keyframe model ({} has no {KEYFRAME_CONFIG})",
                         path.display(),
                         member.display()
@@ -236,7 +234,7 @@ impl KeyframeEnsemble {
     /// # Errors
     /// As [`KeyframeNet::predict_many`].
     pub fn predict(&self, query: &KeyframeQuery<'_>) -> Result<KeyframeReadout> {
-        super::only(self.predict_many(std::slice::from_ref(query))?)
+        crate::readout::only(self.predict_many(std::slice::from_ref(query))?)
     }
 
     /// The members' mean heat map of one query, as probabilities over the `map_size`² cells,

@@ -40,11 +40,11 @@ pub fn expand_to_square(image: &RgbImage, mean: [f32; 3]) -> RgbImage {
 /// assert_eq!(t.dims(), &[3, 8, 8]);
 /// let red = t.get(0)?.get(4)?.get(4)?.to_scalar::<f32>()?;
 /// assert!((red - 1.0).abs() < 1e-6);
-/// # Ok::<(), llarva_model::ModelError>(())
+/// # Ok::<(), llarva_model::NnError>(())
 /// ```
 ///
 /// # Errors
-/// [`ModelError::Data`](crate::ModelError::Data) for an empty image.
+/// [`NnError::Data`](crate::NnError::Data) for an empty image.
 pub fn preprocess(
     image: &RgbImage,
     size: u32,
@@ -53,7 +53,7 @@ pub fn preprocess(
     device: &Device,
 ) -> Result<Tensor> {
     if image.width() == 0 || image.height() == 0 || size == 0 {
-        return Err(crate::error::ModelError::Data(format!(
+        return Err(crate::error::NnError::Data(format!(
             "cannot preprocess a {}x{} image to {size}x{size}",
             image.width(),
             image.height()

@@ -52,17 +52,17 @@ mod kernels;
 mod op;
 mod scratch;
 
-pub(crate) use clip::{encoder_layer_inference, EncoderDims};
-pub(crate) use decode::{
+pub use clip::{encoder_layer_inference, EncoderDims};
+pub use decode::{
     decode_qkv, decode_rest, linear_rows_in_place, prefill, prefill_keys, DECODE_MAX_TOKENS,
 };
-pub(crate) use helper::DecodeHelper;
+pub use helper::DecodeHelper;
 pub use helper::DecodeThreads;
-pub(crate) use op::decoder_layer;
+pub use op::decoder_layer;
 
 /// The dimensions of one decoder layer.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct LayerDims {
+pub struct LayerDims {
     /// Model width.
     pub d: usize,
     /// Query heads.
@@ -194,7 +194,7 @@ fn check(dims: &LayerDims, t: usize, d: usize, cos: &Tensor, sin: &Tensor) -> Re
 
 /// A decoder layer's weights, read in place during a decoding step (input norm, q, k, v, o,
 /// post-attention norm, gate, up, down).
-pub(crate) type LayerTensors<'a> = [&'a Tensor; 9];
+pub type LayerTensors<'a> = [&'a Tensor; 9];
 
 /// The slices of `tensors` (each contiguous f32 on the CPU) while their read guards live.
 fn with_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> Result<R>) -> Result<R> {

@@ -1,0 +1,46 @@
+//! The building blocks of llarva-rs's models, on candle: what the LLaVA-style model
+//! (`llarva-model`) and the keyframe network (`llarva-keyframe`) share, and nothing that only
+//! one of them needs.
+//!
+//! - [`ParamStore`]: seeded, named parameters (frozen tensors or trainable variables), and
+//!   [`SplitMix64`], the generator every seeded draw of the models uses;
+//! - [`Linear`] with an optional [`LoraAdapter`] ([`LoraConfig`]), [`TrainingMode`] (dropout),
+//!   [`RmsNorm`] and [`LayerNorm`] from differentiable ops;
+//! - checkpoint files: [`write_atomic`], checkpoint folders committed in one rename and
+//!   recovered after a kill ([`recover_checkpoint`]), [`read_safetensors`] one tensor at a time;
+//! - images: [`read_rgb`] (sizes checked from the header before any pixel is decoded),
+//!   [`preprocess`] and [`Augment`];
+//! - training: [`Trainable`], the [`Trainer`] (AdamW, warmup and cosine decay, clipping,
+//!   checkpoints with the optimizer's moments), [`batch_indices`] (the one seeded shuffle), and
+//!   the JSON Lines logs ([`append_json_line`]).
+//!
+//! It promises: a fixed seed gives the same parameters and the same batches; a checkpoint is
+//! either wholly the old one or wholly the new one after any kill; no file is left
+//! half-written. Its kernels are `llarva-kernels`'.
+#![warn(missing_docs)]
+
+mod checkpoint;
+mod error;
+mod image_file;
+mod layers;
+mod logs;
+mod lora;
+mod preprocess;
+mod run_data;
+mod store;
+mod train;
+
+pub use checkpoint::{
+    commit_dir, crash_point, files_bytes, read_safetensors, read_weights, read_weights_in,
+    recover_checkpoint, safetensors_bytes, sibling, weight_files, write_atomic, write_json,
+    Precision,
+};
+pub use error::{NnError, Result};
+pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX, MAX_PIXELS_PER_FILE_BYTE};
+pub use layers::{LayerNorm, RmsNorm};
+pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, VAL_LOG};
+pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode};
+pub use preprocess::{expand_to_square, preprocess, Augment};
+pub use run_data::{RunData, RUN_DATA_FILE};
+pub use store::{seeded_init, ParamStore, SplitMix64};
+pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};

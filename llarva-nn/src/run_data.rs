@@ -1,0 +1,120 @@
+//! What a checkpoint records of the data it was trained on ([`RunData`]), so that a resume on
+//! other data is refused, and the checkpoint that carries it.
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::train::{Trainable, Trainer};
+
+/// The file, in a checkpoint, that records the data it was trained on.
+pub const RUN_DATA_FILE: &str = "run_data.json";
+
+/// What the data file of a checkpoint records, to refuse resuming on other data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunData {
+    /// The dataset files given.
+    pub datasets: Vec<PathBuf>,
+    /// Records trained on.
+    pub train_records: usize,
+    /// Records held out for validation.
+    pub val_records: usize,
+    /// Grounding questions co-trained on.
+    #[serde(default)]
+    pub grounding_records: usize,
+}
+
+impl RunData {
+    /// Refuses to resume the checkpoint `ckpt` on other data than it was trained on.
+    ///
+    /// # Errors
+    /// [`NnError::OtherData`] naming the checkpoint and both counts; [`NnError::Io`] or
+    /// [`NnError::Json`] when the checkpoint's record cannot be read.
+    pub fn check_resume(&self, ckpt: &Path) -> Result<()> {
+        let path = ckpt.join(RUN_DATA_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
+        let saved: RunData = serde_json::from_str(&text).map_err(|source| NnError::Json {
+            path: path.clone(),
+            source,
+        })?;
+        let counts = |d: &RunData| (d.train_records, d.val_records, d.grounding_records);
+        if counts(&saved) != counts(self) {
+            let names: Vec<String> = saved
+                .datasets
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect();
+            return Err(NnError::OtherData {
+                checkpoint: ckpt.to_path_buf(),
+                message: format!(
+                    "the checkpoint in {} was trained on {} + {} records ({}), but the data given holds {} + {}; resume with the same data",
+                    ckpt.display(),
+                    saved.train_records,
+                    saved.val_records,
+                    names.join(", "),
+                    self.train_records,
+                    self.val_records
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes the checkpoint of `model` and `trainer` to `ckpt`, with this record inside it,
+    /// committed in one step ([`Trainer::save_checkpoint_with`]).
+    ///
+    /// # Errors
+    /// [`NnError::Context`] naming the checkpoint; [`NnError::Io`].
+    pub fn save_checkpoint(
+        &self,
+        trainer: &Trainer,
+        model: &impl Trainable,
+        ckpt: &Path,
+    ) -> Result<()> {
+        let path = ckpt.join(RUN_DATA_FILE);
+        let text = serde_json::to_string_pretty(self).map_err(|source| NnError::Json {
+            path: path.clone(),
+            source,
+        })?;
+        trainer
+            .save_checkpoint_with(model, ckpt, &[(RUN_DATA_FILE, text.as_bytes())])
+            .map_err(|e| e.context(format!("cannot write the checkpoint {}", ckpt.display())))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(train: usize) -> RunData {
+        RunData {
+            datasets: vec![PathBuf::from("records.json")],
+            train_records: train,
+            val_records: 2,
+            grounding_records: 0,
+        }
+    }
+
+    #[test]
+    fn resuming_on_other_data_is_refused() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let text = serde_json::to_string(&data(10)).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::write(dir.path().join(RUN_DATA_FILE), text).unwrap_or_else(|e| panic!("{e}"));
+        assert!(data(10).check_resume(dir.path()).is_ok());
+        let refused = data(11)
+            .check_resume(dir.path())
+            .err()
+            .map(|e| e.to_string());
+        assert!(
+            refused.as_deref().is_some_and(|m| m.contains("same data")
+                && m.contains("10 + 2")
+                && m.contains("11 + 2")),
+            "{refused:?}"
+        );
+        let grounded = RunData {
+            grounding_records: 3,
+            ..data(10)
+        };
+        assert!(grounded.check_resume(dir.path()).is_err());
+    }
+}
