@@ -321,14 +321,33 @@ mod tests {
         });
     }
 
-    /// Dropping a helper stops its thread, asleep or spinning: the drop returns (it joins).
+    /// Dropping a helper stops its thread, asleep or spinning: the drop returns within 10 s
+    /// (it joins), and the thread has ended (its share of the mailbox is gone).
     #[test]
     fn a_dropped_helper_stops_its_thread() {
-        let spinning = DecodeHelper::start().unwrap();
-        drop(spinning);
-        let asleep = DecodeHelper::start().unwrap();
-        // Past its spin, the helper parks (if the machine let it run meanwhile).
-        std::thread::sleep(HELPER_SPIN * 5);
-        drop(asleep);
+        for asleep in [false, true] {
+            let helper = DecodeHelper::start().unwrap();
+            let mailbox = Arc::downgrade(&helper.mailbox);
+            if asleep {
+                // Past its spin, the helper parks (if the machine let it run meanwhile).
+                std::thread::sleep(HELPER_SPIN * 5);
+            }
+            // Dropped on another thread, so that a drop that never returns fails the test.
+            let (dropped, done) = std::sync::mpsc::channel();
+            std::thread::spawn(move || {
+                drop(helper);
+                let _ = dropped.send(());
+            });
+            let waited = done.recv_timeout(Duration::from_secs(10));
+            assert!(
+                waited.is_ok(),
+                "asleep {asleep}: the drop did not return in 10 s"
+            );
+            // The helper's thread owned the other reference: it is gone once the thread ended.
+            assert!(
+                mailbox.upgrade().is_none(),
+                "asleep {asleep}: the helper's thread still holds the mailbox"
+            );
+        }
     }
 }
