@@ -181,30 +181,47 @@ mod fuzz {
     use proptest::prelude::*;
 
     fn value() -> impl Strategy<Value = f64> {
+        // Non-finite values rare enough that most actions are finite (and are stepped).
         prop_oneof![
-            -10.0f64..10.0,
-            Just(f64::NAN),
-            Just(f64::INFINITY),
-            Just(f64::NEG_INFINITY),
-            Just(1e300),
+            20 => -10.0f64..10.0,
+            // Within the arm's reach: keyframes the segment planner can follow.
+            20 => -1.0f64..1.5,
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => Just(f64::NEG_INFINITY),
+            1 => Just(1e300),
         ]
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(24))]
+        #![proptest_config(ProptestConfig::with_cases(64))]
 
-        /// Whatever a policy sends, the environment answers with a step or an error, never a
-        /// panic, and the joints stay finite and inside their limits.
+        /// Whatever a policy sends, in any control mode, the environment answers with a step or
+        /// an error, never a panic; a step keeps the joints finite and inside their limits
+        /// (and a keyframe within its tick budget), an error leaves the world untouched.
+        /// Most actions have their mode's length (so that the keyframe mode's 6 + 1 values are
+        /// drawn as often as the joints' 7 + 1), the others a length from 4 to 8.
         #[test]
         fn any_command_is_a_step_or_an_error(
-            mode in 0usize..4,
-            commands in prop::collection::vec(prop::collection::vec(value(), 5..9), 1..6),
+            mode in 0..ControlMode::ALL.len(),
+            commands in prop::collection::vec(
+                (prop::option::weighted(0.25, 5usize..9), prop::collection::vec(value(), 8)),
+                1..6,
+            ),
         ) {
             let control = ControlMode::ALL[mode];
-            let mut env = Env::new(EnvConfig { render_images: false, control, ..EnvConfig::default() }).unwrap();
+            let config = EnvConfig { render_images: false, control, ..EnvConfig::default() };
+            let max_ticks = config.keyframe.max_ticks;
+            let mut env = Env::new(config).unwrap();
             env.reset(Task::ReachTarget, 0).unwrap();
-            for values in commands {
+            let dof = env.world().unwrap().robot().dof();
+            for (wrong_len, mut values) in commands {
+                if env.is_done() {
+                    break;
+                }
+                values.truncate(wrong_len.unwrap_or_else(|| control.action_len(dof)));
                 let steps = env.steps();
+                let physics_steps = env.world().unwrap().physics_steps();
                 let (arm, gripper) = values.split_at(values.len() - 1);
                 let action = Action::new(control, arm.to_vec(), gripper[0]);
                 match env.step(&action) {
@@ -214,8 +231,17 @@ mod fuzz {
                             prop_assert!(q.is_finite());
                             prop_assert!(*q >= j.lower_rad - 0.02 && *q <= j.upper_rad + 0.02);
                         }
+                        if control.is_keyframe() {
+                            prop_assert!(out.ticks <= max_ticks, "{} ticks", out.ticks);
+                        } else {
+                            prop_assert_eq!(out.ticks, 1);
+                        }
+                        prop_assert_eq!(env.steps(), steps + 1);
                     }
-                    Err(_) => prop_assert_eq!(env.steps(), steps),
+                    Err(_) => {
+                        prop_assert_eq!(env.steps(), steps);
+                        prop_assert_eq!(env.world().unwrap().physics_steps(), physics_steps);
+                    }
                 }
             }
         }
