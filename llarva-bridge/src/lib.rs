@@ -5,12 +5,16 @@
 //! Rust program can use them the same way.
 //!
 //! ```no_run
+//! use std::path::Path;
+//!
 //! use llarva_bridge::load_model_policy;
 //! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
 //!
 //! let config = EnvConfig::default();
-//! // The shipped default model with its default adapter, as `llarva eval --sim` loads it.
-//! let (policy, _, _) = load_model_policy(false, None, None, false, &config)?;
+//! // The shipped default model (run from a checkout's root) with its default adapter, as
+//! // `llarva eval --sim` loads it.
+//! let model = Path::new("models/llarva-tiny");
+//! let (policy, _, _) = load_model_policy(false, Some(model), None, false, &config)?;
 //! let grid = EvalGrid {
 //!     episodes: 2,
 //!     seeds: 1,

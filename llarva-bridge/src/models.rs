@@ -1,13 +1,17 @@
-//! Which model folder a command uses: `--model`, else `$LLARVA_MODEL`, else the checkout's
-//! `models/llarva-tiny`. Opening the folder (its default adapter, the adapter's
-//! normalisation, the prompt settings) is the model crate's [`llarva_model::ModelFolder`].
+//! What a model folder and its adapter hold, as the commands that take `--model` and
+//! `--adapter` need it: the model opened for prediction, the control mode it was trained
+//! for, whether it is a keyframe model. Opening the folder (its default adapter, the
+//! adapter's normalisation, the prompt settings) is the model crate's
+//! [`llarva_model::ModelFolder`]; which folder is the default is the `llarva` binary's choice
+//! (`--model`, else `$LLARVA_MODEL`, else its checkout's `models/llarva-tiny`), made before it
+//! calls here.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::bail;
 use llarva_model::{AdapterChoice, DecodeThreads, ModelFolder};
 
-/// Opens the model folder `--model` names (see [`resolve`]) with the adapter `--adapter`
+/// Opens the model folder `model` (see [`resolve`]) with the adapter `adapter`
 /// names (a folder, the name of one under the model's `adapters/`, `none`, or by default the
 /// one its `default_adapter` file names).
 ///
@@ -25,37 +29,22 @@ pub fn open(model: Option<&Path>, adapter: Option<&Path>) -> anyhow::Result<Mode
     Ok(folder)
 }
 
-/// The environment variable that names the default model folder.
-pub const MODEL_ENV: &str = "LLARVA_MODEL";
-
-/// Where the default model is looked for in a checkout of the repository.
-pub fn checkout_model_dir() -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny");
-    // `/repo/models/llarva-tiny` rather than `/repo/llarva-cli/../models/...` in
-    // messages and reports, where the folder exists.
-    std::fs::canonicalize(&dir).unwrap_or(dir)
-}
-
-/// The model folder to use: `--model` when given, else `$LLARVA_MODEL`, else the repository's
-/// `models/llarva-tiny`.
+/// The model folder `model` names.
+///
+/// The library has no default model: where the default lives (an environment variable, a
+/// checkout's `models/`) is the binary's to say, and it passes the folder it chose. The
+/// functions of this module take an `Option` so that their callers can forward a missing
+/// `--model` and get this error.
 ///
 /// # Errors
-/// When none of them names a model folder, saying where it looked.
+/// When `model` is `None`.
 pub fn resolve(model: Option<&Path>) -> anyhow::Result<PathBuf> {
-    if let Some(dir) = model {
-        return Ok(dir.to_path_buf());
+    match model {
+        Some(dir) => Ok(dir.to_path_buf()),
+        None => bail!(
+            "no model folder given: pass a folder with config.json, model.safetensors and tokenizer.json"
+        ),
     }
-    if let Some(dir) = std::env::var_os(MODEL_ENV) {
-        return Ok(dir.into());
-    }
-    let shipped = checkout_model_dir();
-    if shipped.join("config.json").is_file() {
-        return Ok(shipped);
-    }
-    bail!(
-        "no model given and no default model found (${MODEL_ENV} is not set and {} holds none); pass --model DIR, a folder with config.json, model.safetensors and tokenizer.json",
-        shipped.display()
-    )
 }
 
 /// The control mode the model `--model` and `--adapter` name was trained for, when it was

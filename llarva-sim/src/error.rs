@@ -181,6 +181,16 @@ pub enum SimError {
         /// What the image codec said.
         source: image::ImageError,
     },
+    /// A depth image is not the size of the frame it belongs to.
+    #[error("the depth image {path} is {} x {}, the frame {} x {}", found.0, found.1, expected.0, expected.1)]
+    DepthSize {
+        /// The depth image's file.
+        path: PathBuf,
+        /// Its width and height, pixels.
+        found: (u32, u32),
+        /// The frame's.
+        expected: (u32, u32),
+    },
     /// An episode file is not valid JSON of the expected shape.
     #[error("episode file {path} is malformed: {source}")]
     Json {

@@ -16,7 +16,8 @@
 //!   are colliders of its last link that slide until they meet something), the table and
 //!   objects named by [`ObjectHandle`]s, built with
 //!   [`ObjectBuilder`]; closing the gripper on a graspable object welds it to the hand.
-//! - [`render`]: colour, depth and segmentation through a [`Camera`] from `llarva-trace`.
+//! - [`render`]: colour, depth and segmentation through a [`Camera`] from `llarva-trace`;
+//!   [`write_depth_png`] and [`read_depth_png`] keep a depth image as a 16-bit PNG in mm.
 //! - [`Task`] and [`Scene`]: scenes from seeds, instructions, success conditions, keyframes.
 //! - [`Env`]: a world, a scene, a camera and a [`ControlMode`], stepped by [`Action`]s at 20 Hz
 //!   with physics substeps; in keyframe control ([`ControlMode::EndEffectorKeyframe`]) an
@@ -53,6 +54,7 @@
 
 pub mod bench;
 mod control;
+mod depth_png;
 mod env;
 mod error;
 mod eval;
@@ -68,6 +70,7 @@ mod tasks;
 mod world;
 
 pub use control::{Action, ControlMode};
+pub use depth_png::{depth_to_png, read_depth_png, write_depth_png, DepthPng};
 pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
 pub use error::{BoxError, SimError};
 pub use eval::{

@@ -21,22 +21,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if sample != frame.rgb {
         return Err("the rendered frame is not samples/open_drawer.png any more".into());
     }
-    let mm: Vec<u16> = frame
-        .depth_m
-        .iter()
-        .map(|d| {
-            if d.is_finite() {
-                (d * 1000.0).round().clamp(1.0, 65535.0) as u16
-            } else {
-                0
-            }
-        })
-        .collect();
-    let depth =
-        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(frame.width(), frame.height(), mm)
-            .ok_or("depth size")?;
     let out = samples.join("open_drawer_depth.png");
-    depth.save(&out)?;
+    llarva_sim::write_depth_png(&out, frame.width(), frame.height(), &frame.depth_m)?;
     println!("wrote {}", out.display());
     Ok(())
 }

@@ -111,6 +111,15 @@ fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
 
+/// The model folder of `--policy model`: `--model`, else the binary's default
+/// ([`crate::cmd::model_dir::resolve`]); `--model` as given for the others.
+fn model_dir(args: &EvalArgs) -> anyhow::Result<Option<PathBuf>> {
+    match args.policy {
+        PolicyKind::Model => crate::cmd::model_dir::resolve(args.model.as_deref()).map(Some),
+        _ => Ok(args.model.clone()),
+    }
+}
+
 /// A scripted policy; the model policy is built once by [`load_model_policy`] and duplicated.
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
@@ -205,8 +214,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         anyhow::bail!("--model and --adapter are read only with --policy model or image-bc");
     }
     let control = if args.policy == PolicyKind::Model && args.scene.control.is_none() {
+        let model = model_dir(&args)?;
         let trained =
-            llarva_bridge::models::trained_control(args.model.as_deref(), args.adapter.as_deref())?;
+            llarva_bridge::models::trained_control(model.as_deref(), args.adapter.as_deref())?;
         args.scene
             .control_or(trained.unwrap_or(ControlMode::JointVelocity))?
     } else {
@@ -267,7 +277,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let mut report = if is_model {
         let (policy, model_dir, adapter_dir) = load_model_policy(
             args.policy == PolicyKind::ImageBc,
-            args.model.as_deref(),
+            model_dir(&args)?.as_deref(),
             args.adapter.as_deref(),
             args.save_episodes.is_some(),
             &config,
@@ -316,7 +326,7 @@ fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Res
         PolicyKind::Model | PolicyKind::ImageBc => Box::new(
             load_model_policy(
                 args.policy == PolicyKind::ImageBc,
-                args.model.as_deref(),
+                model_dir(args)?.as_deref(),
                 args.adapter.as_deref(),
                 false,
                 config,

@@ -92,34 +92,19 @@ fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Ve
     })
 }
 
-/// Reads a 16-bit depth PNG in millimetres as metres (0 is nothing hit: infinitely far).
+/// Reads a depth PNG (`--depth`, `--first-depth`) for a frame of `width x height`.
 fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result<Vec<f32>> {
-    let depth = image::open(path)
-        .with_context(|| format!("cannot read the depth image {}", path.display()))?
-        .into_luma16();
-    if depth.dimensions() != (width, height) {
-        anyhow::bail!(
-            "the depth image {} is {} x {}, the frame {width} x {height}",
-            path.display(),
-            depth.width(),
-            depth.height()
-        );
-    }
-    Ok(depth
-        .into_raw()
-        .into_iter()
-        .map(|mm| {
-            if mm == 0 {
-                f32::INFINITY
-            } else {
-                f32::from(mm) / 1000.0
-            }
-        })
-        .collect())
+    llarva_sim::read_depth_png(path, width, height).map_err(|err| match err {
+        // The size error names the file already; a decoding error is said as before.
+        llarva_sim::SimError::DepthSize { .. } => err.into(),
+        other => anyhow::Error::new(other)
+            .context(format!("cannot read the depth image {}", path.display())),
+    })
 }
 
 /// `llarva predict` with a keyframe model: the next keyframe, lifted through the simulator's
-/// default camera, written as a LLARVA answer (its trace is the keyframe's pixel).
+/// default camera ([`llarva_bridge::keyframe::answer`]), written as a LLARVA answer (its trace
+/// is the keyframe's pixel).
 fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()> {
     let net = llarva_model::KeyframeEnsemble::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
@@ -136,14 +121,7 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         (None, None) => None,
         _ => Some(read_history(args, 1)?),
     };
-    // The last state of a keyframe history is the gripper's pose (x, y, z, roll, pitch, yaw,
-    // gripper); a hold keeps it.
-    let now = history
-        .as_ref()
-        .and_then(|h| h.last())
-        .filter(|s| s.len() >= 6)
-        .map(|s| [s[0], s[1], s[2], s[3], s[4], s[5]]);
-    let (first_image, first_depth) = match &args.first_image {
+    let first = match &args.first_image {
         Some(path) => {
             let first = read_rgb(path)?;
             let depth = match &args.first_depth {
@@ -154,54 +132,37 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
                 ),
                 None => None,
             };
-            (Some(first), depth)
+            Some((first, depth))
         }
         None if args.first_depth.is_some() => {
             anyhow::bail!("--first-depth needs --first-image")
         }
-        None => (None, None),
+        None => None,
     };
     let camera = llarva_sim::EnvConfig::default().camera.camera()?;
-    let rays = net
-        .reads_rays()
-        .then(|| llarva_bridge::keyframe::ray_depths(&camera, net.config()));
-    let readout = net
-        .predict(&llarva_model::KeyframeQuery {
-            rgb: &image,
-            depth_m: depth.as_deref(),
-            description: &args.task,
-            keyframe: args.keyframe,
-            first_rgb: Some(first_image.as_ref().unwrap_or(&image)),
-            first_depth_m: if first_image.is_some() {
-                first_depth.as_deref()
-            } else {
-                depth.as_deref()
-            },
-            ray_depths_m: rays.as_deref(),
-        })
-        .context("prediction failed")?;
-    let action = llarva_bridge::keyframe::lift(&readout, now, &camera)?;
-    let mut values = action.values.clone();
-    values.push(action.gripper_open);
-    let point = llarva_prompt::Point {
-        x: readout.pixel[0].floor() as i32,
-        y: readout.pixel[1].floor() as i32,
+    let question = llarva_bridge::keyframe::KeyframeQuestion {
+        rgb: &image,
+        depth_m: depth.as_deref(),
+        task: &args.task,
+        keyframe: args.keyframe,
+        first: first.as_ref().map(|(rgb, depth)| (rgb, depth.as_deref())),
+        now: history
+            .as_deref()
+            .and_then(llarva_bridge::keyframe::pose_of_history),
     };
-    let response = Response {
-        trace: (!args.no_trace).then(|| vec![point]),
-        actions: vec![values],
-    };
-    emit(args, &image, &response)
+    let answer = llarva_bridge::keyframe::answer(&net, &question, &camera)?;
+    emit(args, &image, &answer.response(!args.no_trace))
 }
 
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
+    let model = crate::cmd::model_dir::resolve(args.model.as_deref())?;
     if let Some(dir) =
-        llarva_bridge::models::keyframe_folder(args.model.as_deref(), args.adapter.as_deref())?
+        llarva_bridge::models::keyframe_folder(Some(&model), args.adapter.as_deref())?
     {
         return run_keyframe(&args, &dir);
     }
-    let folder = llarva_bridge::models::open(args.model.as_deref(), args.adapter.as_deref())?;
+    let folder = llarva_bridge::models::open(Some(&model), args.adapter.as_deref())?;
     let spec = &folder.spec;
     let steps = args.steps.unwrap_or(spec.steps);
     if steps == 0 {
