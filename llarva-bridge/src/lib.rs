@@ -1,6 +1,7 @@
 //! The bridges between the llarva-rs libraries that no library can hold alone, since each
 //! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
-//! episodes written as LLaVA records ([`records`]), and the control mode as the simulator runs
+//! episodes written as LLaVA records ([`records`]) and whole demonstration datasets
+//! ([`demos`]) and their validation ([`dataset`]), and the control mode as the simulator runs
 //! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
 //! Rust program can use them the same way.
 //!
@@ -30,6 +31,8 @@
 #![warn(missing_docs)]
 
 pub mod control;
+pub mod dataset;
+pub mod demos;
 pub mod keyframe;
 pub mod models;
 mod policy;

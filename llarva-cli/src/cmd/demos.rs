@@ -1,17 +1,17 @@
-//! `llarva demos`: scripted-expert episodes and the LLaVA dataset made from them.
+//! `llarva demos`: scripted-expert episodes and the LLaVA dataset made from them
+//! ([`llarva_bridge::demos::write_demos`]); this module parses the flags, shows progress and
+//! prints the summary.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use llarva_prompt::{write_dataset, AnswerOrder, Format, Layout};
-use llarva_sim::{
-    frame_name, record_episode_with, ActionNoise, CameraSpec, Env, EnvConfig, ExpertPolicy,
-};
-use serde::Serialize;
+use llarva_bridge::demos::{write_demos, DemoEvent, DemoOptions};
+use llarva_bridge::records::RecordOptions;
+use llarva_prompt::{AnswerOrder, Format};
+use llarva_sim::{ActionNoise, CameraSpec, EnvConfig};
 
 use crate::cmd::sim_args::{progress, SceneArgs};
-use llarva_bridge::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
 
 /// Record expert demonstrations and write them as a LLaVA-format dataset.
 ///
@@ -76,18 +76,6 @@ pub struct DemosArgs {
     json: bool,
 }
 
-#[derive(Debug, Serialize)]
-struct Summary {
-    out: PathBuf,
-    annotations: PathBuf,
-    grounding: PathBuf,
-    episodes_kept: usize,
-    episodes_dropped: usize,
-    records: usize,
-    frames_skipped_short_tail: usize,
-    frames_skipped_no_trace: usize,
-}
-
 /// Runs `llarva demos`.
 pub fn run(args: DemosArgs) -> anyhow::Result<()> {
     let tasks = args.scene.tasks()?;
@@ -110,7 +98,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         camera: CameraSpec::front().with_size(args.image_size, args.image_size),
         ..EnvConfig::default()
     };
-    let options = RecordOptions {
+    let records = RecordOptions {
         history: args.history,
         steps: args.steps,
         trace: !args.no_trace,
@@ -124,66 +112,26 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
             },
         },
     };
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
-    let mut env = Env::new(config)?;
-    let bar = progress(tasks.len() as u64 * args.episodes, "demos", args.json);
-    let mut records = Vec::new();
-    let mut grounding = Vec::new();
-    let mut totals = RecordCounts::default();
-    let (mut kept, mut dropped) = (0, 0);
-    for &task in &tasks {
-        for e in 0..args.episodes {
-            let seed = args.seed + e;
-            bar.set_message(format!("{task} seed {seed}"));
-            let mut expert = ExpertPolicy::new();
-            if args.feedback_expert {
-                expert = expert.with_feedback();
-            }
-            let (episode, outcome) = record_episode_with(&mut env, &mut expert, task, seed, noise)
-                .with_context(|| format!("recording {task} with seed {seed}"))?;
-            bar.inc(1);
-            if !outcome.success {
-                dropped += 1;
-                tracing::warn!(%task, seed, "the expert failed; demo dropped");
-                continue;
-            }
-            let folder = format!("episodes/{task}/{seed:06}");
-            episode.save(args.out.join(&folder))?;
-            let (mut new, counts) =
-                episode_records(&episode, &folder, &format!("{task}_{seed}"), &options)?;
-            records.append(&mut new);
-            grounding.extend(
-                episode
-                    .steps
-                    .iter()
-                    .enumerate()
-                    .map(|(i, step)| GroundingFrame {
-                        image: format!("{folder}/front_rgb/{}", frame_name(i)),
-                        objects: step.objects.clone(),
-                    }),
-            );
-            totals.records += counts.records;
-            totals.short_tail += counts.short_tail;
-            totals.no_trace += counts.no_trace;
-            kept += 1;
-        }
-    }
-    bar.finish_and_clear();
-    let annotations = args.out.join("annotations.json");
-    write_dataset(&annotations, &records, Layout::Array)?;
-    let grounding_path = args.out.join("grounding.json");
-    llarva_bridge::records::write_grounding(&grounding_path, &grounding)?;
-    let summary = Summary {
-        out: args.out.clone(),
-        annotations,
-        grounding: grounding_path,
-        episodes_kept: kept,
-        episodes_dropped: dropped,
-        records: totals.records,
-        frames_skipped_short_tail: totals.short_tail,
-        frames_skipped_no_trace: totals.no_trace,
+    let options = DemoOptions {
+        tasks,
+        episodes: args.episodes,
+        first_seed: args.seed,
+        config,
+        records,
+        noise,
+        feedback_expert: args.feedback_expert,
     };
+    let bar = progress(
+        options.tasks.len() as u64 * args.episodes,
+        "demos",
+        args.json,
+    );
+    let summary = write_demos(&args.out, &options, |event| match event {
+        DemoEvent::Started { task, seed } => bar.set_message(format!("{task} seed {seed}")),
+        DemoEvent::Recorded { .. } => bar.inc(1),
+    });
+    bar.finish_and_clear();
+    let summary = summary?;
     crate::cmd::output::print(|out| {
         if args.json {
             serde_json::to_writer_pretty(&mut *out, &summary)?;

@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+// With fsync before the rename: a report is never half written, even after a crash.
+use llarva_model::write_atomic;
 use llarva_sim::{
     evaluate_grid_with, probe_keyframes_with, ControlMode, Env, EnvConfig, EvalGrid, EvalOptions,
     EvalReport, ExpertPolicy, PlayedEpisode, Policy, ProbeOptions, RandomPolicy, Shard, SimError,
@@ -305,7 +307,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     // The report names the shard as given on the command line.
     report.shards = args.shard.iter().cloned().collect();
     if let Some(path) = &args.report {
-        write_atomic(path, report.markdown(Some(&command_line())).as_bytes())?;
+        write_atomic(path, report.markdown(Some(&command_line())).as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("table written to {}", path.display());
     }
     if let Some(root) = &args.save_episodes {
@@ -353,7 +356,8 @@ fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Res
     let table = report.table();
     match &args.json {
         Some(Some(path)) => {
-            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())
+                .with_context(|| format!("cannot write {}", path.display()))?;
             crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?;
             eprintln!("probe report written to {}", path.display());
         }
@@ -371,7 +375,8 @@ fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()
     match json {
         Some(Some(path)) => {
             let text = serde_json::to_string_pretty(report)?;
-            write_atomic(&path, text.as_bytes())?;
+            write_atomic(&path, text.as_bytes())
+                .with_context(|| format!("cannot write {}", path.display()))?;
             print_table(report)?;
             eprintln!("report written to {}", path.display());
         }
@@ -382,15 +387,6 @@ fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()
         None => print_table(report)?,
     }
     Ok(())
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let name = path
-        .file_name()
-        .map_or_else(|| "report".into(), |n| n.to_string_lossy().into_owned());
-    let temp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&temp, bytes).with_context(|| format!("cannot write {}", temp.display()))?;
-    std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn print_table(report: &EvalReport) -> anyhow::Result<()> {

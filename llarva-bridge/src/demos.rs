@@ -1,0 +1,163 @@
+//! A LLaVA dataset of scripted-expert demonstrations, as `llarva demos` writes it.
+//!
+//! Layout under the output folder: `episodes/<task>/<seed:06>/` for each episode the expert
+//! solved (its frames and `episode.json`, [`llarva_sim::Episode::save`]), `annotations.json`
+//! (the records of [`crate::records::episode_records`], a JSON array; images are named
+//! relative to the output folder) and `grounding.json` (where every named object is seen in
+//! each frame, [`crate::records::write_grounding`]). Episodes the expert fails are dropped.
+//! llarva-model's training run reads this layout back (the episode of a record is its
+//! `episodes/<task>/<seed>` folder, which keeps the validation split by whole episodes).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use llarva_prompt::{write_dataset, Layout};
+use llarva_sim::{
+    frame_name, record_episode_with, ActionNoise, Env, EnvConfig, ExpertPolicy, Task,
+};
+use serde::Serialize;
+
+use crate::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
+
+/// What [`write_demos`] records.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The tasks, in this order.
+    pub tasks: Vec<Task>,
+    /// Episodes per task.
+    pub episodes: u64,
+    /// The first scene seed; episode e plays seed `first_seed + e`.
+    pub first_seed: u64,
+    /// The simulator: robot, control mode, camera (it must render images).
+    pub config: EnvConfig,
+    /// How episodes become records.
+    pub records: RecordOptions,
+    /// Noise on the expert's executed arm commands (DART); the clean commands are recorded.
+    pub noise: Option<ActionNoise>,
+    /// Record the expert that servoes from the measured pose
+    /// ([`ExpertPolicy::with_feedback`]) instead of following its plan's clock.
+    pub feedback_expert: bool,
+}
+
+/// One event of [`write_demos`], for a progress display.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DemoEvent {
+    /// Recording of `task` with scene `seed` begins.
+    Started {
+        /// The task.
+        task: Task,
+        /// The scene seed.
+        seed: u64,
+    },
+    /// The episode is recorded; `kept` is false when the expert failed and it was dropped.
+    Recorded {
+        /// The task.
+        task: Task,
+        /// The scene seed.
+        seed: u64,
+        /// Whether the episode is in the dataset.
+        kept: bool,
+    },
+}
+
+/// What [`write_demos`] wrote (`llarva demos --json` prints it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct DemoSummary {
+    /// The output folder.
+    pub out: PathBuf,
+    /// The records file, `OUT/annotations.json`.
+    pub annotations: PathBuf,
+    /// The grounding file, `OUT/grounding.json`.
+    pub grounding: PathBuf,
+    /// Episodes the expert solved, in the dataset.
+    pub episodes_kept: usize,
+    /// Episodes the expert failed, left out.
+    pub episodes_dropped: usize,
+    /// Records written.
+    pub records: usize,
+    /// Frames with fewer than n actions after them, which make no record.
+    pub frames_skipped_short_tail: usize,
+    /// Frames left out because the tool centre point was out of view for the rest of the
+    /// episode.
+    pub frames_skipped_no_trace: usize,
+}
+
+/// Records `options.episodes` expert episodes of each task and writes them under `out` as
+/// the module's layout says, calling `progress` before and after each episode.
+///
+/// # Errors
+/// When the simulator cannot be built or an episode fails to play (naming its task and
+/// seed), or a file cannot be written.
+pub fn write_demos(
+    out: &Path,
+    options: &DemoOptions,
+    mut progress: impl FnMut(DemoEvent),
+) -> anyhow::Result<DemoSummary> {
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create the output folder {}", out.display()))?;
+    let mut env = Env::new(options.config.clone())?;
+    let mut records = Vec::new();
+    let mut grounding = Vec::new();
+    let mut totals = RecordCounts::default();
+    let (mut kept, mut dropped) = (0, 0);
+    for &task in &options.tasks {
+        for e in 0..options.episodes {
+            let seed = options.first_seed + e;
+            progress(DemoEvent::Started { task, seed });
+            let mut expert = ExpertPolicy::new();
+            if options.feedback_expert {
+                expert = expert.with_feedback();
+            }
+            let (episode, outcome) =
+                record_episode_with(&mut env, &mut expert, task, seed, options.noise)
+                    .with_context(|| format!("recording {task} with seed {seed}"))?;
+            progress(DemoEvent::Recorded {
+                task,
+                seed,
+                kept: outcome.success,
+            });
+            if !outcome.success {
+                dropped += 1;
+                tracing::warn!(%task, seed, "the expert failed; demo dropped");
+                continue;
+            }
+            let folder = format!("episodes/{task}/{seed:06}");
+            episode.save(out.join(&folder))?;
+            let (mut new, counts) = episode_records(
+                &episode,
+                &folder,
+                &format!("{task}_{seed}"),
+                &options.records,
+            )?;
+            records.append(&mut new);
+            grounding.extend(
+                episode
+                    .steps
+                    .iter()
+                    .enumerate()
+                    .map(|(i, step)| GroundingFrame {
+                        image: format!("{folder}/front_rgb/{}", frame_name(i)),
+                        objects: step.objects.clone(),
+                    }),
+            );
+            totals.records += counts.records;
+            totals.short_tail += counts.short_tail;
+            totals.no_trace += counts.no_trace;
+            kept += 1;
+        }
+    }
+    let annotations = out.join("annotations.json");
+    write_dataset(&annotations, &records, Layout::Array)?;
+    let grounding_path = out.join("grounding.json");
+    crate::records::write_grounding(&grounding_path, &grounding)?;
+    Ok(DemoSummary {
+        out: out.to_path_buf(),
+        annotations,
+        grounding: grounding_path,
+        episodes_kept: kept,
+        episodes_dropped: dropped,
+        records: totals.records,
+        frames_skipped_short_tail: totals.short_tail,
+        frames_skipped_no_trace: totals.no_trace,
+    })
+}
