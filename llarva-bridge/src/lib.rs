@@ -1,7 +1,8 @@
 //! The bridges between the llarva-rs libraries that no library can hold alone, since each
 //! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
 //! episodes written as LLaVA records ([`records`]) and whole demonstration datasets
-//! ([`demos`]) and their validation ([`dataset`]), and the control mode as the simulator runs
+//! ([`demos`]) and their validation ([`dataset`]), the media of played
+//! episodes ([`media`]) and the loss curves of training runs ([`plot`]), and the control mode as the simulator runs
 //! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
 //! Rust program can use them the same way.
 //!
@@ -34,7 +35,9 @@ pub mod control;
 pub mod dataset;
 pub mod demos;
 pub mod keyframe;
+pub mod media;
 pub mod models;
+pub mod plot;
 mod policy;
 pub mod records;
 

@@ -5,10 +5,10 @@
 //! `--first-seed + 10 000 s + e`), the shards, the workers, the episode loop and the report
 //! with its tables are `llarva_sim::{EvalGrid, evaluate_grid_with, EvalReport, merge}`. This
 //! module parses the arguments, builds the policy (a scripted one per seed index, or the model
-//! loaded once and duplicated per episode, its weights shared), shows progress, writes the
-//! episode media, and prints or writes the report.
+//! loaded once and duplicated per episode, its weights shared), shows progress, has the
+//! episode media written (`llarva_bridge::media`), and prints or writes the report.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
@@ -20,11 +20,8 @@ use llarva_sim::{
     Task, EVAL_SEED_BASE,
 };
 
-use crate::cmd::media::{
-    executed_trace, media_paths, predicted_trace, save_gif, save_trace_png, GIF_FPS, GIF_SCALE,
-    TRACE_SCALE,
-};
 use crate::cmd::sim_args::{progress, SceneArgs};
+use llarva_bridge::media::save_episode_media;
 use llarva_bridge::{load_model_policy, ModelEpisodeStats};
 
 /// Which policy acts.
@@ -132,34 +129,6 @@ fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     }
 }
 
-/// Writes the GIF and the trace PNG of one played episode.
-fn save_media(
-    root: &Path,
-    camera: &llarva_sim::Camera,
-    played: &PlayedEpisode,
-    stats: Option<&ModelEpisodeStats>,
-) -> anyhow::Result<()> {
-    let job = &played.job;
-    let paths = media_paths(root, job.task.name(), job.seed_index, job.episode);
-    save_gif(&played.frames, &paths.gif, GIF_SCALE, GIF_FPS)?;
-    let Some(first) = played.frames.first() else {
-        return Ok(());
-    };
-    let executed = executed_trace(camera, &played.tcp_positions_m)?;
-    let predicted = stats
-        .and_then(|s| s.first_trace.as_deref())
-        .map(predicted_trace);
-    save_trace_png(
-        first,
-        &executed,
-        predicted.as_ref(),
-        &paths.trace_png,
-        TRACE_SCALE,
-    )?;
-    tracing::debug!("episode media written to {}", paths.gif.display());
-    Ok(())
-}
-
 /// What the command does after each episode, on the worker that played it: log it, write its
 /// media when asked for, and count it on the progress bar.
 fn finish_episode(
@@ -178,13 +147,16 @@ fn finish_episode(
         "episode done"
     );
     if let Some(root) = &args.save_episodes {
-        save_media(root, env.camera(), played, stats).map_err(|err| SimError::Callback {
-            what: format!(
-                "writing the media of {} seed {} episode {}",
-                job.task, job.seed_index, job.episode
-            ),
-            source: err.into(),
+        let media = save_episode_media(root, env.camera(), played, stats).map_err(|err| {
+            SimError::Callback {
+                what: format!(
+                    "writing the media of {} seed {} episode {}",
+                    job.task, job.seed_index, job.episode
+                ),
+                source: err.into(),
+            }
         })?;
+        tracing::debug!("episode media written to {}", media.gif.display());
     }
     bar.set_message(format!(
         "{} seed {} episode {}",

@@ -125,17 +125,9 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
     if let Some(bar) = step_bar {
         bar.finish_and_clear();
     }
-    let curve = args.out.join("loss_curve.png");
-    let points = llarva_model::run::read_points(&args.out.join("keyframe_log.jsonl"), 1)?;
-    crate::cmd::plot::loss_curve(
-        &curve,
+    let curve = llarva_bridge::plot::draw_keyframe_loss_curve(
+        &args.out,
         &format!("llarva train-keyframes: {}", args.out.display()),
-        "loss (heat-map cross-entropy + weighted depth, yaw, heads)",
-        &[crate::cmd::plot::Curve {
-            name: "train",
-            points,
-            smooth: true,
-        }],
     )?;
     eprintln!("loss curve {}", curve.display());
     eprintln!(

@@ -1,5 +1,5 @@
 //! One module per command of the `llarva` binary, and the pieces they share (scene flags and
-//! progress bars, loss-curve pictures, episode media, JSON output, the default model folder).
+//! progress bars, JSON output, the default model folder).
 
 pub mod bench;
 pub mod data;
@@ -7,10 +7,8 @@ pub mod demos;
 pub mod eval;
 pub mod image_bc;
 pub mod keyframe;
-pub mod media;
 pub mod model_dir;
 pub mod output;
-pub mod plot;
 pub mod predict;
 pub mod sim_args;
 pub mod train;

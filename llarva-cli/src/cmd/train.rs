@@ -13,14 +13,12 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::Args;
 use indicatif::ProgressBar;
+use llarva_bridge::plot::draw_run_loss_curve;
 use llarva_model::run::{
-    named_config, read_points, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
-    TRAIN_LOG, VAL_LOG,
+    named_config, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
 };
 use llarva_model::{LoraConfig, ModelError};
 use serde::Serialize;
-
-use crate::cmd::plot::{self, Curve};
 
 /// Options shared by both training steps.
 #[derive(Debug, Clone, Args)]
@@ -319,7 +317,11 @@ pub(crate) fn report(
         datasets: &common.data,
         trace_only,
         outcome,
-        loss_curve: draw_loss_curve(out, command, y_desc)?,
+        loss_curve: draw_run_loss_curve(
+            out,
+            &format!("llarva {command}: {}", out.display()),
+            y_desc,
+        )?,
     };
     let text = serde_json::to_string_pretty(&summary)?;
     llarva_model::write_atomic(&out.join("training.json"), text.as_bytes())?;
@@ -344,32 +346,6 @@ pub(crate) fn report(
         writeln!(w, "saved {what} in {}; loss curve {curve}", out.display())
     })?;
     Ok(())
-}
-
-/// Draws `OUT/loss_curve.png` from `OUT/train_log.jsonl` and `OUT/val_log.jsonl`.
-pub(crate) fn draw_loss_curve(out: &Path, command: &str, y_desc: &str) -> anyhow::Result<PathBuf> {
-    let curve_path = out.join("loss_curve.png");
-    let train_curve = read_points(&out.join(TRAIN_LOG), 1)?;
-    let val_curve = read_points(&out.join(VAL_LOG), 0)?;
-    plot::loss_curve(
-        &curve_path,
-        &format!("llarva {command}: {}", out.display()),
-        y_desc,
-        &[
-            Curve {
-                name: "train",
-                points: train_curve,
-                smooth: true,
-            },
-            Curve {
-                name: "validation",
-                points: val_curve,
-                smooth: false,
-            },
-        ],
-    )
-    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
-    Ok(curve_path)
 }
 
 /// Runs one training step of the paper with a progress bar, then reports it.

@@ -1,7 +1,11 @@
-//! Loss curves as PNG, drawn with plotters' bitmap backend and a font shipped inside a crate,
-//! so that no system font is needed.
+//! Loss curves of training runs as PNG (`OUT/loss_curve.png`, as `llarva pretrain`,
+//! `fine-tune`, `image-bc` and `train-keyframes` draw them), drawn with plotters' bitmap
+//! backend and a font shipped inside a crate, so that no system font is needed. The curves are
+//! read from the runs' logs: llarva-model's `train_log.jsonl` and `val_log.jsonl`
+//! ([`draw_run_loss_curve`]), or the keyframe training's `keyframe_log.jsonl`
+//! ([`draw_keyframe_loss_curve`]), which is this crate's.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Once;
 
 use anyhow::Context;
@@ -101,6 +105,59 @@ pub fn loss_curve(path: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> a
         .context("cannot encode the plot")?;
     llarva_model::write_atomic(path, &bytes)?;
     Ok(())
+}
+
+/// Draws `OUT/loss_curve.png` from a training run's `OUT/train_log.jsonl` (smoothed) and
+/// `OUT/val_log.jsonl` ([`llarva_model::run::TrainingRun`]'s logs), the loss named `y_desc`,
+/// and returns its path.
+///
+/// # Errors
+/// A log that does not parse, or a plot that cannot be drawn or written (naming the file).
+pub fn draw_run_loss_curve(out: &Path, title: &str, y_desc: &str) -> anyhow::Result<PathBuf> {
+    use llarva_model::run::{read_points, TRAIN_LOG, VAL_LOG};
+    let curve_path = out.join("loss_curve.png");
+    let train_curve = read_points(&out.join(TRAIN_LOG), 1)?;
+    let val_curve = read_points(&out.join(VAL_LOG), 0)?;
+    loss_curve(
+        &curve_path,
+        title,
+        y_desc,
+        &[
+            Curve {
+                name: "train",
+                points: train_curve,
+                smooth: true,
+            },
+            Curve {
+                name: "validation",
+                points: val_curve,
+                smooth: false,
+            },
+        ],
+    )
+    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
+    Ok(curve_path)
+}
+
+/// Draws `OUT/loss_curve.png` from the keyframe training's `OUT/keyframe_log.jsonl`
+/// ([`crate::keyframe::KeyframeTraining::run`]) and returns its path.
+///
+/// # Errors
+/// A log that does not parse, or a plot that cannot be drawn or written.
+pub fn draw_keyframe_loss_curve(out: &Path, title: &str) -> anyhow::Result<PathBuf> {
+    let curve = out.join("loss_curve.png");
+    let points = llarva_model::run::read_points(&out.join("keyframe_log.jsonl"), 1)?;
+    loss_curve(
+        &curve,
+        title,
+        "loss (heat-map cross-entropy + weighted depth, yaw, heads)",
+        &[Curve {
+            name: "train",
+            points,
+            smooth: true,
+        }],
+    )?;
+    Ok(curve)
 }
 
 fn builder<'a, 'b>(

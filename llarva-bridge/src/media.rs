@@ -1,6 +1,8 @@
-//! Episode media for `llarva eval --save-episodes DIR`: per episode an animated GIF of the
-//! camera frames and a PNG of the first frame with the executed trace (ground truth, solid)
-//! against the model's first predicted trace (dashed).
+//! Episode media, as `llarva eval --save-episodes DIR` writes them: per played episode an
+//! animated GIF of the camera frames and a PNG of the first frame with the executed trace
+//! (ground truth, solid) against the model's first predicted trace (dashed). A played episode
+//! is llarva-sim's and the predicted trace a model policy's ([`ModelEpisodeStats`]), so the
+//! two meet here.
 //!
 //! Layout: `DIR/<task>/seed<s>_ep<e>.gif` and `DIR/<task>/seed<s>_ep<e>_trace.png`. Both are
 //! written to a temporary sibling and renamed, so a reader never sees half a file. Drawing is
@@ -14,9 +16,11 @@ use anyhow::Context;
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, DynamicImage, RgbImage};
 use llarva_prompt::Point;
-use llarva_sim::Camera;
+use llarva_sim::{Camera, PlayedEpisode};
 use llarva_trace::draw::{overlay, upscale, OverlayStyle};
 use llarva_trace::{IntPixel, Trace};
+
+use crate::ModelEpisodeStats;
 
 /// Output pixels per camera pixel in the GIF (a 128x128 frame becomes 256x256).
 pub const GIF_SCALE: u32 = 2;
@@ -135,6 +139,38 @@ pub fn save_trace_png(
         return Err(err);
     }
     std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes the GIF and the trace PNG of one played episode under `root` ([`media_paths`]),
+/// the predicted trace from `stats` where a model policy played it. An episode played without
+/// frames (`EvalOptions::keep_media` off) is an error, as [`save_gif`] says.
+///
+/// # Errors
+/// When a file cannot be written or the trace cannot be projected; the message names the file.
+pub fn save_episode_media(
+    root: &Path,
+    camera: &Camera,
+    played: &PlayedEpisode,
+    stats: Option<&ModelEpisodeStats>,
+) -> anyhow::Result<EpisodeMedia> {
+    let job = &played.job;
+    let paths = media_paths(root, job.task.name(), job.seed_index, job.episode);
+    save_gif(&played.frames, &paths.gif, GIF_SCALE, GIF_FPS)?;
+    let Some(first) = played.frames.first() else {
+        return Ok(paths);
+    };
+    let executed = executed_trace(camera, &played.tcp_positions_m)?;
+    let predicted = stats
+        .and_then(|s| s.first_trace.as_deref())
+        .map(predicted_trace);
+    save_trace_png(
+        first,
+        &executed,
+        predicted.as_ref(),
+        &paths.trace_png,
+        TRACE_SCALE,
+    )?;
+    Ok(paths)
 }
 
 #[cfg(test)]
