@@ -258,6 +258,49 @@ pub fn lift(
     ))
 }
 
+/// [`KeyframeTraining::task_weights`] from a list of `name=weight` items, comma-separated, as
+/// `llarva train-keyframes --task-weights` takes it (`reach_target=0.5,push_buttons=1.5`):
+/// one weight per task of `tasks`, in its order, 1 for those not named.
+///
+/// # Errors
+/// An item that is not `task=weight`, a weight that is not a positive number, or a name that
+/// is not one of `tasks`, each said with the item (the messages name `--task-weights`).
+pub fn task_weights(list: &str, tasks: &[Task]) -> anyhow::Result<Vec<f64>> {
+    let mut weights = vec![1.0; tasks.len()];
+    for item in list.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+        let (name, weight) = item
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--task-weights: `{item}` is not `task=weight`"))?;
+        let weight: f64 = weight
+            .trim()
+            .parse()
+            .ok()
+            .filter(|w: &f64| w.is_finite() && *w > 0.0)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--task-weights: the weight of `{name}` must be a positive number, not `{}`",
+                    weight.trim()
+                )
+            })?;
+        let i = tasks
+            .iter()
+            .position(|t| t.name() == name.trim())
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--task-weights: `{}` is not one of this run's tasks ({})",
+                    name.trim(),
+                    tasks
+                        .iter()
+                        .map(|t| t.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })?;
+        weights[i] = weight;
+    }
+    Ok(weights)
+}
+
 /// One question to a keyframe model outside the simulator, as `llarva predict` asks it: a
 /// frame (with its depth where the model reads depth), the task, and where the episode is.
 #[derive(Debug, Clone, Copy)]
@@ -826,6 +869,25 @@ mod tests {
         }
         assert_eq!(c.slot_words.len(), PALETTE.len() + 3);
         assert_eq!(c.word_colours.len(), PALETTE.len());
+        Ok(())
+    }
+
+    #[test]
+    fn task_weights_are_read_in_the_runs_task_order() -> anyhow::Result<()> {
+        let tasks = [Task::ReachTarget, Task::PushButtons, Task::Destack];
+        assert_eq!(
+            task_weights("destack=0.5, reach_target=2", &tasks)?,
+            vec![2.0, 1.0, 0.5]
+        );
+        for (bad, says) in [
+            ("slide_block=2", "not one of this run's tasks"),
+            ("destack", "not `task=weight`"),
+            ("destack=-1", "positive number"),
+            ("destack=many", "positive number"),
+        ] {
+            let err = task_weights(bad, &tasks).unwrap_err().to_string();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
         Ok(())
     }
 }

@@ -2,8 +2,10 @@
 //! without shadows, and control steps with and without rendering ([`run_bench`]; `llarva bench
 //! --sim` prints it). Medians of repeated timings, so that one slow moment does not decide the
 //! figure; quote them beside a peer measured in the same run (MuJoCo, see `llarva bench
-//! --help`), as these machines drift.
+//! --help`), as these machines drift: [`MujocoFigure::measure`] runs the peer's script and
+//! [`SimBenchReport`] holds both.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -238,4 +240,101 @@ pub fn run_bench(
         control_with_render_per_s,
         control_physics_only_per_s,
     })
+}
+
+/// MuJoCo's physics rate, measured by a peer script run beside [`run_bench`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MujocoFigure {
+    /// The script that measured it.
+    pub script: PathBuf,
+    /// What the script printed.
+    pub line: String,
+    /// MuJoCo's physics steps per second.
+    pub steps_per_s: f64,
+    /// The simulator's median physics rate over its task scenes, as a share of MuJoCo's.
+    pub ratio: f64,
+}
+
+impl MujocoFigure {
+    /// Runs `python script`, reads "N physics steps/s" from what it prints (the project's
+    /// peer is `../shared/bench/mujoco_panda_speed.py`), and compares `sim`'s median rate to it.
+    ///
+    /// # Errors
+    /// [`SimError::Peer`], naming the script: it cannot be run, fails, or prints no rate.
+    pub fn measure(python: &Path, script: &Path, sim: &BenchReport) -> Result<Self, SimError> {
+        let out = std::process::Command::new(python)
+            .arg(script)
+            .output()
+            .map_err(|e| {
+                SimError::Peer(format!(
+                    "cannot run {} {}: {e}",
+                    python.display(),
+                    script.display()
+                ))
+            })?;
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        if !out.status.success() {
+            return Err(SimError::Peer(format!(
+                "{} {} failed ({}): {}{}; MuJoCo needs `pip install mujoco`",
+                python.display(),
+                script.display(),
+                out.status,
+                text.trim(),
+                String::from_utf8_lossy(&out.stderr).trim()
+            )));
+        }
+        let line = text
+            .lines()
+            .find(|l| l.contains("steps/s"))
+            .ok_or_else(|| {
+                SimError::Peer(format!(
+                    "{} printed no \"steps/s\" line: {text}",
+                    script.display()
+                ))
+            })?;
+        let words: Vec<&str> = line.split_whitespace().collect();
+        let steps_per_s = words
+            .windows(3)
+            .find(|w| w[1] == "physics" && w[2] == "steps/s")
+            .and_then(|w| w[0].parse::<f64>().ok())
+            .ok_or_else(|| {
+                SimError::Peer(format!(
+                    "{}: no \"N physics steps/s\" in {line:?}",
+                    script.display()
+                ))
+            })?;
+        Ok(MujocoFigure {
+            script: script.to_path_buf(),
+            line: line.trim().to_string(),
+            steps_per_s,
+            ratio: sim.physics_steps_per_s_median / steps_per_s,
+        })
+    }
+}
+
+/// The report of `llarva bench --sim`: the simulator's figures and, where measured, MuJoCo's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimBenchReport {
+    /// The simulator's figures.
+    #[serde(flatten)]
+    pub sim: BenchReport,
+    /// MuJoCo's, run in the same session.
+    pub mujoco: Option<MujocoFigure>,
+}
+
+impl SimBenchReport {
+    /// The simulator's table, then a line with MuJoCo's rate and the ratio (or how to get it).
+    pub fn table(&self) -> String {
+        let mut table = self.sim.table();
+        match &self.mujoco {
+            Some(m) => table.push_str(&format!(
+                "MuJoCo, same session: {:.0} physics steps/s ({}); llarva-sim's median is {:.2}x it\n",
+                m.steps_per_s, m.line, m.ratio
+            )),
+            None => table.push_str(
+                "for the ratio to MuJoCo in the same run: pip install mujoco, then add --mujoco ../shared/bench/mujoco_panda_speed.py\n",
+            ),
+        }
+        table
+    }
 }

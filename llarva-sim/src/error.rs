@@ -181,6 +181,9 @@ pub enum SimError {
         /// What the image codec said.
         source: image::ImageError,
     },
+    /// A peer benchmark (MuJoCo's script) could not be run or read; the message names it.
+    #[error("{0}")]
+    Peer(String),
     /// A depth image is not the size of the frame it belongs to.
     #[error("the depth image {path} is {} x {}, the frame {} x {}", found.0, found.1, expected.0, expected.1)]
     DepthSize {

@@ -42,59 +42,6 @@ pub struct BenchArgs {
     pub python: PathBuf,
 }
 
-/// MuJoCo's figure, run beside the simulator's.
-#[derive(Debug, serde::Serialize)]
-struct MujocoFigure {
-    script: PathBuf,
-    /// What the script printed.
-    line: String,
-    steps_per_s: f64,
-    /// The simulator's median physics rate over its task scenes, as a share of MuJoCo's.
-    ratio: f64,
-}
-
-/// The report of `llarva bench --sim`.
-#[derive(Debug, serde::Serialize)]
-struct SimReport {
-    #[serde(flatten)]
-    sim: llarva_sim::bench::BenchReport,
-    mujoco: Option<MujocoFigure>,
-}
-
-/// Runs `python script` and reads "N physics steps/s" from what it prints.
-fn mujoco_rate(
-    python: &std::path::Path,
-    script: &std::path::Path,
-) -> anyhow::Result<(String, f64)> {
-    use anyhow::Context;
-    let out = std::process::Command::new(python)
-        .arg(script)
-        .output()
-        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
-    let text = String::from_utf8_lossy(&out.stdout).into_owned();
-    if !out.status.success() {
-        anyhow::bail!(
-            "{} {} failed ({}): {}{}; MuJoCo needs `pip install mujoco`",
-            python.display(),
-            script.display(),
-            out.status,
-            text.trim(),
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-    }
-    let line = text
-        .lines()
-        .find(|l| l.contains("steps/s"))
-        .with_context(|| format!("{} printed no \"steps/s\" line: {text}", script.display()))?;
-    let words: Vec<&str> = line.split_whitespace().collect();
-    let rate = words
-        .windows(3)
-        .find(|w| w[1] == "physics" && w[2] == "steps/s")
-        .and_then(|w| w[0].parse::<f64>().ok())
-        .with_context(|| format!("{}: no \"N physics steps/s\" in {line:?}", script.display()))?;
-    Ok((line.trim().to_string(), rate))
-}
-
 /// `llarva bench --sim`.
 fn run_sim(args: &BenchArgs) -> anyhow::Result<()> {
     use anyhow::Context;
@@ -116,28 +63,20 @@ fn run_sim(args: &BenchArgs) -> anyhow::Result<()> {
                 args.python.display(),
                 script.display()
             );
-            let (line, steps_per_s) = mujoco_rate(&args.python, script)?;
-            Some(MujocoFigure {
-                script: script.clone(),
-                line,
-                steps_per_s,
-                ratio: sim.physics_steps_per_s_median / steps_per_s,
-            })
+            Some(llarva_sim::bench::MujocoFigure::measure(
+                &args.python,
+                script,
+                &sim,
+            )?)
         }
         None => None,
     };
-    let mut table = sim.table();
-    match &mujoco {
-        Some(m) => table.push_str(&format!(
-            "MuJoCo, same session: {:.0} physics steps/s ({}); llarva-sim's median is {:.2}x it\n",
-            m.steps_per_s, m.line, m.ratio
-        )),
-        None => table.push_str(
-            "for the ratio to MuJoCo in the same run: pip install mujoco, then add --mujoco ../shared/bench/mujoco_panda_speed.py\n",
-        ),
-    }
-    let report = SimReport { sim, mujoco };
-    write_report(args, &table, &serde_json::to_string_pretty(&report)?)
+    let report = llarva_sim::bench::SimBenchReport { sim, mujoco };
+    write_report(
+        args,
+        &report.table(),
+        &serde_json::to_string_pretty(&report)?,
+    )
 }
 
 /// Prints the table, and the JSON where `--json` asks.

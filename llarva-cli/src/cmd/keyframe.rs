@@ -71,7 +71,7 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
     };
     let tasks = scene.tasks()?;
     let task_weights = match &args.task_weights {
-        Some(list) => task_weights(list, &tasks)?,
+        Some(list) => llarva_bridge::keyframe::task_weights(list, &tasks)?,
         None => Vec::new(),
     };
     let training = KeyframeTraining {
@@ -137,43 +137,6 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--task-weights`: one weight per task of the run, in its order, 1 for those not named.
-fn task_weights(list: &str, tasks: &[llarva_sim::Task]) -> anyhow::Result<Vec<f64>> {
-    let mut weights = vec![1.0; tasks.len()];
-    for item in list.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-        let (name, weight) = item
-            .split_once('=')
-            .ok_or_else(|| anyhow::anyhow!("--task-weights: `{item}` is not `task=weight`"))?;
-        let weight: f64 = weight
-            .trim()
-            .parse()
-            .ok()
-            .filter(|w: &f64| w.is_finite() && *w > 0.0)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--task-weights: the weight of `{name}` must be a positive number, not `{}`",
-                    weight.trim()
-                )
-            })?;
-        let i = tasks
-            .iter()
-            .position(|t| t.name() == name.trim())
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--task-weights: `{}` is not one of this run's tasks ({})",
-                    name.trim(),
-                    tasks
-                        .iter()
-                        .map(|t| t.name())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )
-            })?;
-        weights[i] = weight;
-    }
-    Ok(weights)
-}
-
 /// A line above the bar, or on stderr when the bar is hidden (not a terminal), so that a log
 /// file of the run still has it.
 fn say(bar: &indicatif::ProgressBar, line: String) {
@@ -181,30 +144,5 @@ fn say(bar: &indicatif::ProgressBar, line: String) {
         eprintln!("{line}");
     } else {
         bar.println(line);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use llarva_sim::Task;
-
-    #[test]
-    fn task_weights_are_read_in_the_runs_task_order() -> anyhow::Result<()> {
-        let tasks = [Task::ReachTarget, Task::PushButtons, Task::Destack];
-        assert_eq!(
-            task_weights("destack=0.5, reach_target=2", &tasks)?,
-            vec![2.0, 1.0, 0.5]
-        );
-        for (bad, says) in [
-            ("slide_block=2", "not one of this run's tasks"),
-            ("destack", "not `task=weight`"),
-            ("destack=-1", "positive number"),
-            ("destack=many", "positive number"),
-        ] {
-            let err = task_weights(bad, &tasks).unwrap_err().to_string();
-            assert!(err.contains(says), "{bad}: {err}");
-        }
-        Ok(())
     }
 }
