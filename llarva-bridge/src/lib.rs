@@ -2,7 +2,8 @@
 //! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
 //! episodes written as LLaVA records ([`records`]) and whole demonstration datasets
 //! ([`demos`]) and their validation ([`dataset`]), the media of played
-//! episodes ([`media`]) and the loss curves of training runs ([`plot`]), and the control mode as the simulator runs
+//! episodes ([`media`]) and the loss curves and summaries of training runs ([`plot`],
+//! [`runs`]), and the control mode as the simulator runs
 //! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
 //! Rust program can use them the same way.
 //!
@@ -40,5 +41,6 @@ pub mod models;
 pub mod plot;
 mod policy;
 pub mod records;
+pub mod runs;
 
 pub use policy::{hold_action, load_model_policy, ModelEpisodeStats, ModelPolicy};

@@ -7,18 +7,17 @@
 //! `OUT/val_log.jsonl`) is the model crate's [`llarva_model::run::LlarvaTraining`]; this module
 //! parses the flags, shows progress, draws `OUT/loss_curve.png` and prints the summary.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::Args;
 use indicatif::ProgressBar;
-use llarva_bridge::plot::draw_run_loss_curve;
+use llarva_bridge::runs::TrainingSummary;
 use llarva_model::run::{
     named_config, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
 };
 use llarva_model::{LoraConfig, ModelError};
-use serde::Serialize;
 
 /// Options shared by both training steps.
 #[derive(Debug, Clone, Args)]
@@ -268,21 +267,6 @@ impl Progress {
     }
 }
 
-/// What a training run did (`OUT/training.json`, and `--json`).
-#[derive(Debug, Clone, Serialize)]
-struct Summary<'a> {
-    command: &'static str,
-    out: &'a Path,
-    base: Option<PathBuf>,
-    datasets: &'a [PathBuf],
-    /// `image-bc` only: whether the run regressed the trace alone (vision pre-training).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    trace_only: Option<bool>,
-    #[serde(flatten)]
-    outcome: &'a RunOutcome,
-    loss_curve: PathBuf,
-}
-
 /// Reports a run's end: the stop message when it stopped early, else the loss curve,
 /// `OUT/training.json` and the summary (as JSON with `--json`).
 pub(crate) fn report(
@@ -310,21 +294,16 @@ pub(crate) fn report(
     } else {
         "the model"
     };
-    let summary = Summary {
+    let mut summary = TrainingSummary {
         command,
         out,
         base,
         datasets: &common.data,
         trace_only,
         outcome,
-        loss_curve: draw_run_loss_curve(
-            out,
-            &format!("llarva {command}: {}", out.display()),
-            y_desc,
-        )?,
+        loss_curve: PathBuf::new(),
     };
-    let text = serde_json::to_string_pretty(&summary)?;
-    llarva_model::write_atomic(&out.join("training.json"), text.as_bytes())?;
+    let text = summary.write(y_desc)?;
     let o = outcome;
     crate::cmd::output::print(|w| {
         if common.json {
