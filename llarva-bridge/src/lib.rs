@@ -1,16 +1,23 @@
 //! The bridges between the llarva-rs libraries that no library can hold alone, since each
 //! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
-//! episodes written as LLaVA records ([`records`]), and the control mode as the simulator runs
+//! episodes written as LLaVA records ([`records`]) and whole demonstration datasets
+//! ([`demos`]) and their validation ([`dataset`]), the media of played
+//! episodes ([`media`]) and the loss curves and summaries of training runs ([`plot`],
+//! [`runs`]), and the control mode as the simulator runs
 //! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
 //! Rust program can use them the same way.
 //!
 //! ```no_run
+//! use std::path::Path;
+//!
 //! use llarva_bridge::load_model_policy;
 //! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
 //!
 //! let config = EnvConfig::default();
-//! // The shipped default model with its default adapter, as `llarva eval --sim` loads it.
-//! let (policy, _, _) = load_model_policy(false, None, None, false, &config)?;
+//! // The shipped default model (run from a checkout's root) with its default adapter, as
+//! // `llarva eval --sim` loads it.
+//! let model = Path::new("models/llarva-tiny");
+//! let (policy, _, _) = load_model_policy(false, Some(model), None, false, &config)?;
 //! let grid = EvalGrid {
 //!     episodes: 2,
 //!     seeds: 1,
@@ -26,9 +33,14 @@
 #![warn(missing_docs)]
 
 pub mod control;
+pub mod dataset;
+pub mod demos;
 pub mod keyframe;
+pub mod media;
 pub mod models;
+pub mod plot;
 mod policy;
 pub mod records;
+pub mod runs;
 
 pub use policy::{hold_action, load_model_policy, ModelEpisodeStats, ModelPolicy};

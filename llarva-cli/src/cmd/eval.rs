@@ -5,24 +5,23 @@
 //! `--first-seed + 10 000 s + e`), the shards, the workers, the episode loop and the report
 //! with its tables are `llarva_sim::{EvalGrid, evaluate_grid_with, EvalReport, merge}`. This
 //! module parses the arguments, builds the policy (a scripted one per seed index, or the model
-//! loaded once and duplicated per episode, its weights shared), shows progress, writes the
-//! episode media, and prints or writes the report.
+//! loaded once and duplicated per episode, its weights shared), shows progress, has the
+//! episode media written (`llarva_bridge::media`), and prints or writes the report.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+// With fsync before the rename: a report is never half written, even after a crash.
+use llarva_model::write_atomic;
 use llarva_sim::{
     evaluate_grid_with, probe_keyframes_with, ControlMode, Env, EnvConfig, EvalGrid, EvalOptions,
     EvalReport, ExpertPolicy, PlayedEpisode, Policy, ProbeOptions, RandomPolicy, Shard, SimError,
     Task, EVAL_SEED_BASE,
 };
 
-use crate::cmd::media::{
-    executed_trace, media_paths, predicted_trace, save_gif, save_trace_png, GIF_FPS, GIF_SCALE,
-    TRACE_SCALE,
-};
 use crate::cmd::sim_args::{progress, SceneArgs};
+use llarva_bridge::media::save_episode_media;
 use llarva_bridge::{load_model_policy, ModelEpisodeStats};
 
 /// Which policy acts.
@@ -111,6 +110,15 @@ fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
 
+/// The model folder of `--policy model`: `--model`, else the binary's default
+/// ([`crate::cmd::model_dir::resolve`]); `--model` as given for the others.
+fn model_dir(args: &EvalArgs) -> anyhow::Result<Option<PathBuf>> {
+    match args.policy {
+        PolicyKind::Model => crate::cmd::model_dir::resolve(args.model.as_deref()).map(Some),
+        _ => Ok(args.model.clone()),
+    }
+}
+
 /// A scripted policy; the model policy is built once by [`load_model_policy`] and duplicated.
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
@@ -119,34 +127,6 @@ fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
             Box::new(ExpertPolicy::new())
         }
     }
-}
-
-/// Writes the GIF and the trace PNG of one played episode.
-fn save_media(
-    root: &Path,
-    camera: &llarva_sim::Camera,
-    played: &PlayedEpisode,
-    stats: Option<&ModelEpisodeStats>,
-) -> anyhow::Result<()> {
-    let job = &played.job;
-    let paths = media_paths(root, job.task.name(), job.seed_index, job.episode);
-    save_gif(&played.frames, &paths.gif, GIF_SCALE, GIF_FPS)?;
-    let Some(first) = played.frames.first() else {
-        return Ok(());
-    };
-    let executed = executed_trace(camera, &played.tcp_positions_m)?;
-    let predicted = stats
-        .and_then(|s| s.first_trace.as_deref())
-        .map(predicted_trace);
-    save_trace_png(
-        first,
-        &executed,
-        predicted.as_ref(),
-        &paths.trace_png,
-        TRACE_SCALE,
-    )?;
-    tracing::debug!("episode media written to {}", paths.gif.display());
-    Ok(())
 }
 
 /// What the command does after each episode, on the worker that played it: log it, write its
@@ -167,13 +147,16 @@ fn finish_episode(
         "episode done"
     );
     if let Some(root) = &args.save_episodes {
-        save_media(root, env.camera(), played, stats).map_err(|err| SimError::Callback {
-            what: format!(
-                "writing the media of {} seed {} episode {}",
-                job.task, job.seed_index, job.episode
-            ),
-            source: err.into(),
+        let media = save_episode_media(root, env.camera(), played, stats).map_err(|err| {
+            SimError::Callback {
+                what: format!(
+                    "writing the media of {} seed {} episode {}",
+                    job.task, job.seed_index, job.episode
+                ),
+                source: err.into(),
+            }
         })?;
+        tracing::debug!("episode media written to {}", media.gif.display());
     }
     bar.set_message(format!(
         "{} seed {} episode {}",
@@ -205,8 +188,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         anyhow::bail!("--model and --adapter are read only with --policy model or image-bc");
     }
     let control = if args.policy == PolicyKind::Model && args.scene.control.is_none() {
+        let model = model_dir(&args)?;
         let trained =
-            llarva_bridge::models::trained_control(args.model.as_deref(), args.adapter.as_deref())?;
+            llarva_bridge::models::trained_control(model.as_deref(), args.adapter.as_deref())?;
         args.scene
             .control_or(trained.unwrap_or(ControlMode::JointVelocity))?
     } else {
@@ -267,7 +251,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let mut report = if is_model {
         let (policy, model_dir, adapter_dir) = load_model_policy(
             args.policy == PolicyKind::ImageBc,
-            args.model.as_deref(),
+            model_dir(&args)?.as_deref(),
             args.adapter.as_deref(),
             args.save_episodes.is_some(),
             &config,
@@ -295,7 +279,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     // The report names the shard as given on the command line.
     report.shards = args.shard.iter().cloned().collect();
     if let Some(path) = &args.report {
-        write_atomic(path, report.markdown(Some(&command_line())).as_bytes())?;
+        write_atomic(path, report.markdown(Some(&command_line())).as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("table written to {}", path.display());
     }
     if let Some(root) = &args.save_episodes {
@@ -316,7 +301,7 @@ fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Res
         PolicyKind::Model | PolicyKind::ImageBc => Box::new(
             load_model_policy(
                 args.policy == PolicyKind::ImageBc,
-                args.model.as_deref(),
+                model_dir(args)?.as_deref(),
                 args.adapter.as_deref(),
                 false,
                 config,
@@ -343,7 +328,8 @@ fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Res
     let table = report.table();
     match &args.json {
         Some(Some(path)) => {
-            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())
+                .with_context(|| format!("cannot write {}", path.display()))?;
             crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?;
             eprintln!("probe report written to {}", path.display());
         }
@@ -361,7 +347,8 @@ fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()
     match json {
         Some(Some(path)) => {
             let text = serde_json::to_string_pretty(report)?;
-            write_atomic(&path, text.as_bytes())?;
+            write_atomic(&path, text.as_bytes())
+                .with_context(|| format!("cannot write {}", path.display()))?;
             print_table(report)?;
             eprintln!("report written to {}", path.display());
         }
@@ -372,15 +359,6 @@ fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()
         None => print_table(report)?,
     }
     Ok(())
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let name = path
-        .file_name()
-        .map_or_else(|| "report".into(), |n| n.to_string_lossy().into_owned());
-    let temp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&temp, bytes).with_context(|| format!("cannot write {}", temp.display()))?;
-    std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn print_table(report: &EvalReport) -> anyhow::Result<()> {

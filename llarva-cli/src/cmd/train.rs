@@ -7,20 +7,17 @@
 //! `OUT/val_log.jsonl`) is the model crate's [`llarva_model::run::LlarvaTraining`]; this module
 //! parses the flags, shows progress, draws `OUT/loss_curve.png` and prints the summary.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::Args;
 use indicatif::ProgressBar;
+use llarva_bridge::runs::TrainingSummary;
 use llarva_model::run::{
-    named_config, read_points, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
-    TRAIN_LOG, VAL_LOG,
+    named_config, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
 };
 use llarva_model::{LoraConfig, ModelError};
-use serde::Serialize;
-
-use crate::cmd::plot::{self, Curve};
 
 /// Options shared by both training steps.
 #[derive(Debug, Clone, Args)]
@@ -270,21 +267,6 @@ impl Progress {
     }
 }
 
-/// What a training run did (`OUT/training.json`, and `--json`).
-#[derive(Debug, Clone, Serialize)]
-struct Summary<'a> {
-    command: &'static str,
-    out: &'a Path,
-    base: Option<PathBuf>,
-    datasets: &'a [PathBuf],
-    /// `image-bc` only: whether the run regressed the trace alone (vision pre-training).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    trace_only: Option<bool>,
-    #[serde(flatten)]
-    outcome: &'a RunOutcome,
-    loss_curve: PathBuf,
-}
-
 /// Reports a run's end: the stop message when it stopped early, else the loss curve,
 /// `OUT/training.json` and the summary (as JSON with `--json`).
 pub(crate) fn report(
@@ -312,17 +294,16 @@ pub(crate) fn report(
     } else {
         "the model"
     };
-    let summary = Summary {
+    let mut summary = TrainingSummary {
         command,
         out,
         base,
         datasets: &common.data,
         trace_only,
         outcome,
-        loss_curve: draw_loss_curve(out, command, y_desc)?,
+        loss_curve: PathBuf::new(),
     };
-    let text = serde_json::to_string_pretty(&summary)?;
-    llarva_model::write_atomic(&out.join("training.json"), text.as_bytes())?;
+    let text = summary.write(y_desc)?;
     let o = outcome;
     crate::cmd::output::print(|w| {
         if common.json {
@@ -344,32 +325,6 @@ pub(crate) fn report(
         writeln!(w, "saved {what} in {}; loss curve {curve}", out.display())
     })?;
     Ok(())
-}
-
-/// Draws `OUT/loss_curve.png` from `OUT/train_log.jsonl` and `OUT/val_log.jsonl`.
-pub(crate) fn draw_loss_curve(out: &Path, command: &str, y_desc: &str) -> anyhow::Result<PathBuf> {
-    let curve_path = out.join("loss_curve.png");
-    let train_curve = read_points(&out.join(TRAIN_LOG), 1)?;
-    let val_curve = read_points(&out.join(VAL_LOG), 0)?;
-    plot::loss_curve(
-        &curve_path,
-        &format!("llarva {command}: {}", out.display()),
-        y_desc,
-        &[
-            Curve {
-                name: "train",
-                points: train_curve,
-                smooth: true,
-            },
-            Curve {
-                name: "validation",
-                points: val_curve,
-                smooth: false,
-            },
-        ],
-    )
-    .with_context(|| format!("cannot draw {}", curve_path.display()))?;
-    Ok(curve_path)
 }
 
 /// Runs one training step of the paper with a progress bar, then reports it.
