@@ -1,16 +1,23 @@
 //! The bridges between the llarva-rs libraries that no library can hold alone, since each
-//! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
-//! episodes written as LLaVA records ([`records`]), and the control mode as the simulator runs
-//! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
-//! Rust program can use them the same way.
+//! needs two of them: a learned model acting in the simulator (one policy type per kind of
+//! model, [`LlarvaPolicy`], [`ImageBcPolicy`] and [`KeyframePolicy`], and [`ModelSource`],
+//! which reads a model folder once and loads the policy it holds), simulated episodes written
+//! as LLaVA records ([`records`]), and the control mode as the simulator runs it and as an
+//! instruction writes it ([`control`]). The `llarva` binary is built on them; a Rust program can
+//! use them the same way.
 //!
 //! ```no_run
-//! use llarva_bridge::load_model_policy;
-//! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
+//! use llarva_bridge::{ModelSource, PolicyChoice};
+//! use llarva_sim::{evaluate_grid, ControlMode, EnvConfig, EvalGrid, EvalOptions, Task};
 //!
-//! let config = EnvConfig::default();
-//! // The shipped default model with its default adapter, as `llarva eval --sim` loads it.
-//! let (policy, _, _) = load_model_policy(false, None, None, false, &config)?;
+//! // The shipped default model with its default adapter, in the control mode it was trained
+//! // for, as `llarva eval --sim` loads it.
+//! let source = ModelSource::resolve(PolicyChoice::Model, None, None)?;
+//! let config = EnvConfig {
+//!     control: source.trained_control().unwrap_or(ControlMode::JointVelocity),
+//!     ..EnvConfig::default()
+//! };
+//! let policy = source.load(&config)?;
 //! let grid = EvalGrid {
 //!     episodes: 2,
 //!     seeds: 1,
@@ -31,4 +38,7 @@ pub mod models;
 mod policy;
 pub mod records;
 
-pub use policy::{hold_action, load_model_policy, ModelEpisodeStats, ModelPolicy};
+pub use policy::{
+    hold_action, ImageBcPolicy, KeyframePolicy, LlarvaPolicy, LoadedPolicy, ModelEpisodeStats,
+    ModelKind, ModelSource, PolicyChoice,
+};

@@ -23,7 +23,7 @@ use crate::cmd::media::{
     TRACE_SCALE,
 };
 use crate::cmd::sim_args::{progress, SceneArgs};
-use llarva_bridge::{load_model_policy, ModelEpisodeStats};
+use llarva_bridge::{ModelEpisodeStats, ModelSource, PolicyChoice};
 
 /// Which policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -111,7 +111,7 @@ fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
 
-/// A scripted policy; the model policy is built once by [`load_model_policy`] and duplicated.
+/// A scripted policy; the model policy is loaded once by [`ModelSource::load`] and duplicated.
 fn make_policy(kind: PolicyKind, seed_index: usize) -> Box<dyn Policy> {
     match kind {
         PolicyKind::Random => Box::new(RandomPolicy::new(seed_index as u64, 0.5)),
@@ -204,9 +204,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if !is_model && (args.model.is_some() || args.adapter.is_some()) {
         anyhow::bail!("--model and --adapter are read only with --policy model or image-bc");
     }
+    let source = match args.policy {
+        PolicyKind::Model => Some(PolicyChoice::Model),
+        PolicyKind::ImageBc => Some(PolicyChoice::ImageBc),
+        PolicyKind::Expert | PolicyKind::Random => None,
+    }
+    .map(|choice| ModelSource::resolve(choice, args.model.as_deref(), args.adapter.as_deref()))
+    .transpose()?;
     let control = if args.policy == PolicyKind::Model && args.scene.control.is_none() {
-        let trained =
-            llarva_bridge::models::trained_control(args.model.as_deref(), args.adapter.as_deref())?;
+        let trained = source.as_ref().and_then(ModelSource::trained_control);
         args.scene
             .control_or(trained.unwrap_or(ControlMode::JointVelocity))?
     } else {
@@ -221,7 +227,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         ..EnvConfig::default()
     };
     if args.probe {
-        return run_probe(&args, &tasks, &config);
+        return run_probe(&args, &tasks, &config, source.as_ref());
     }
     if let Some(max) = args.max_steps {
         let limit = |t: &Task| {
@@ -264,14 +270,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress(episodes as u64, "eval", to_stdout);
-    let mut report = if is_model {
-        let (policy, model_dir, adapter_dir) = load_model_policy(
-            args.policy == PolicyKind::ImageBc,
-            args.model.as_deref(),
-            args.adapter.as_deref(),
-            args.save_episodes.is_some(),
-            &config,
-        )?;
+    let mut report = if let Some(source) = &source {
+        let mut policy = source.load(&config)?;
+        policy.keep_traces(args.save_episodes.is_some());
         let mut report = evaluate_grid_with(
             &grid,
             &config,
@@ -279,8 +280,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             &options,
             |played, policy, env| finish_episode(&args, played, Some(policy.stats()), env, &bar),
         )?;
-        report.model = Some(model_dir.display().to_string());
-        report.adapter = adapter_dir.map(|a| a.display().to_string());
+        report.model = Some(source.dir.display().to_string());
+        report.adapter = source.adapter.as_ref().map(|a| a.display().to_string());
         report
     } else {
         evaluate_grid_with(
@@ -305,25 +306,21 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// `llarva eval --sim --probe`: the keyframe probe over the tasks, printed or as JSON.
-fn run_probe(args: &EvalArgs, tasks: &[Task], config: &EnvConfig) -> anyhow::Result<()> {
+fn run_probe(
+    args: &EvalArgs,
+    tasks: &[Task],
+    config: &EnvConfig,
+    source: Option<&ModelSource>,
+) -> anyhow::Result<()> {
     if !config.control.is_keyframe() {
         anyhow::bail!("--probe asks for keyframes: add --control keyframe");
     }
     if args.shard.is_some() || args.save_episodes.is_some() || args.report.is_some() {
         anyhow::bail!("--probe runs in one process and writes only its table or --json");
     }
-    let mut policy: Box<dyn Policy> = match args.policy {
-        PolicyKind::Model | PolicyKind::ImageBc => Box::new(
-            load_model_policy(
-                args.policy == PolicyKind::ImageBc,
-                args.model.as_deref(),
-                args.adapter.as_deref(),
-                false,
-                config,
-            )?
-            .0,
-        ),
-        kind => make_policy(kind, 0),
+    let mut policy: Box<dyn Policy> = match source {
+        Some(source) => Box::new(source.load(config)?),
+        None => make_policy(args.policy, 0),
     };
     let to_stdout = matches!(args.json, Some(None));
     let bar = progress((tasks.len() * args.episodes) as u64, "probe", to_stdout);
