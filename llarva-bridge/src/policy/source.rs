@@ -105,6 +105,8 @@ impl ModelSource {
                 kind: ModelKind::KeyframeEnsemble,
             });
         }
+        // Said here rather than at the load: a missing folder would otherwise pass for one with
+        // the default prompt settings, and eval would pick its control mode from them.
         if !dir.is_dir() {
             return Err(llarva_model::ModelError::MissingFolder {
                 what: "model",
