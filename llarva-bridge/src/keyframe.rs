@@ -22,7 +22,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 use image::RgbImage;
-use llarva_keyframe::{EpisodeFrame, KeyframeConfig, KeyframeEnsemble, KeyframeExample, KeyframeNet, KeyframeQuery, KeyframeReadout, KeyframeTarget};
+use llarva_keyframe::{
+    EpisodeFrame, KeyframeConfig, KeyframeEnsemble, KeyframeExample, KeyframeNet, KeyframeQuery,
+    KeyframeReadout, KeyframeTarget,
+};
 use llarva_model::{LrSchedule, SplitMix64, TrainConfig, Trainer};
 use llarva_prompt::{Point, Response};
 use llarva_sim::{

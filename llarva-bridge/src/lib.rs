@@ -1,23 +1,28 @@
 //! The bridges between the llarva-rs libraries that no library can hold alone, since each
-//! needs two of them: a LLARVA model acting in the simulator ([`ModelPolicy`]), simulated
-//! episodes written as LLaVA records ([`records`]) and whole demonstration datasets
-//! ([`demos`]) and their validation ([`dataset`]), the media of played
-//! episodes ([`media`]) and the loss curves and summaries of training runs ([`plot`],
-//! [`runs`]), and the control mode as the simulator runs
-//! it and as an instruction writes it ([`control`]). The `llarva` binary is built on them; a
-//! Rust program can use them the same way.
+//! needs two of them: a learned model acting in the simulator (one policy type per kind of
+//! model, [`LlarvaPolicy`], [`ImageBcPolicy`] and [`KeyframePolicy`], and [`ModelSource`],
+//! which reads a model folder once and loads the policy it holds), simulated episodes written
+//! as LLaVA records ([`records`]) and whole demonstration datasets ([`demos`]) and their
+//! validation ([`dataset`]), the media of played episodes ([`media`]), the loss curves and
+//! summaries of training runs ([`plot`], [`runs`]), and the control mode as the simulator runs it and as an
+//! instruction writes it ([`control`]). The `llarva` binary is built on them; a Rust program can
+//! use them the same way.
 //!
 //! ```no_run
 //! use std::path::Path;
 //!
-//! use llarva_bridge::load_model_policy;
-//! use llarva_sim::{evaluate_grid, EnvConfig, EvalGrid, EvalOptions, Task};
+//! use llarva_bridge::{ModelSource, PolicyChoice};
+//! use llarva_sim::{evaluate_grid, ControlMode, EnvConfig, EvalGrid, EvalOptions, Task};
 //!
-//! let config = EnvConfig::default();
-//! // The shipped default model (run from a checkout's root) with its default adapter, as
-//! // `llarva eval --sim` loads it.
+//! // The shipped default model (run from a checkout's root) with its default adapter, in the
+//! // control mode it was trained for, as `llarva eval --sim` loads it.
 //! let model = Path::new("models/llarva-tiny");
-//! let (policy, _, _) = load_model_policy(false, Some(model), None, false, &config)?;
+//! let source = ModelSource::resolve(PolicyChoice::Model, Some(model), None)?;
+//! let config = EnvConfig {
+//!     control: source.trained_control().unwrap_or(ControlMode::JointVelocity),
+//!     ..EnvConfig::default()
+//! };
+//! let policy = source.load(&config)?;
 //! let grid = EvalGrid {
 //!     episodes: 2,
 //!     seeds: 1,
@@ -43,4 +48,7 @@ mod policy;
 pub mod records;
 pub mod runs;
 
-pub use policy::{hold_action, load_model_policy, ModelEpisodeStats, ModelPolicy};
+pub use policy::{
+    hold_action, ImageBcPolicy, KeyframePolicy, LlarvaPolicy, LoadedPolicy, ModelEpisodeStats,
+    ModelKind, ModelSource, PolicyChoice,
+};

@@ -157,10 +157,13 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
 /// Runs `llarva predict`.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let model = crate::cmd::model_dir::resolve(args.model.as_deref())?;
-    if let Some(dir) =
-        llarva_bridge::models::keyframe_folder(Some(&model), args.adapter.as_deref())?
-    {
-        return run_keyframe(&args, &dir);
+    let source = llarva_bridge::ModelSource::resolve(
+        llarva_bridge::PolicyChoice::Model,
+        Some(&model),
+        args.adapter.as_deref(),
+    )?;
+    if source.kind == llarva_bridge::ModelKind::KeyframeEnsemble {
+        return run_keyframe(&args, source.weights_dir());
     }
     let folder = llarva_bridge::models::open(Some(&model), args.adapter.as_deref())?;
     let spec = &folder.spec;
