@@ -4,7 +4,7 @@
 //! solved (its frames and `episode.json`, [`llarva_sim::Episode::save`]), `annotations.json`
 //! (the records of [`crate::records::episode_records`], a JSON array; images are named
 //! relative to the output folder) and `grounding.json` (where every named object is seen in
-//! each frame, [`crate::records::write_grounding`]). Episodes the expert fails are dropped.
+//! each frame, [`llarva_model::run::write_grounding`]). Episodes the expert fails are dropped.
 //! llarva-model's training run reads this layout back (the episode of a record is its
 //! `episodes/<task>/<seed>` folder, which keeps the validation split by whole episodes).
 
@@ -17,7 +17,8 @@ use llarva_sim::{
 };
 use serde::Serialize;
 
-use crate::records::{episode_records, GroundingFrame, RecordCounts, RecordOptions};
+use crate::records::{episode_records, RecordCounts, RecordOptions};
+use llarva_model::run::{GroundingFrame, SeenObject};
 
 /// What [`write_demos`] records.
 #[derive(Debug, Clone)]
@@ -130,16 +131,21 @@ pub fn write_demos(
                 &options.records,
             )?;
             records.append(&mut new);
-            grounding.extend(
-                episode
-                    .steps
-                    .iter()
-                    .enumerate()
-                    .map(|(i, step)| GroundingFrame {
-                        image: format!("{folder}/front_rgb/{}", frame_name(i)),
-                        objects: step.objects.clone(),
-                    }),
-            );
+            grounding.extend(episode.steps.iter().enumerate().map(|(i, step)| {
+                GroundingFrame {
+                    image: format!("{folder}/front_rgb/{}", frame_name(i)),
+                    objects: step
+                        .objects
+                        .iter()
+                        .map(|o| SeenObject {
+                            name: o.name.clone(),
+                            x: o.x,
+                            y: o.y,
+                            pixels: o.pixels,
+                        })
+                        .collect(),
+                }
+            }));
             totals.records += counts.records;
             totals.short_tail += counts.short_tail;
             totals.no_trace += counts.no_trace;
@@ -149,7 +155,8 @@ pub fn write_demos(
     let annotations = out.join("annotations.json");
     write_dataset(&annotations, &records, Layout::Array)?;
     let grounding_path = out.join("grounding.json");
-    crate::records::write_grounding(&grounding_path, &grounding)?;
+    llarva_model::run::write_grounding(&grounding_path, &grounding)
+        .with_context(|| format!("cannot write {}", grounding_path.display()))?;
     Ok(DemoSummary {
         out: out.to_path_buf(),
         annotations,

@@ -235,22 +235,3 @@ mod tests {
         assert_eq!(last.control, ControlPhrase::JointVelocity);
     }
 }
-
-/// One frame's entry in a demos folder's `grounding.json`: the image (relative to the file, as
-/// in the records) and where each named object is seen in it. Training reads these files with
-/// [`llarva_model::run::read_grounding_items`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct GroundingFrame {
-    /// The frame, relative to the folder of `grounding.json`.
-    pub image: String,
-    /// The named objects the frame shows, each at the centre of its visible pixels.
-    pub objects: Vec<llarva_sim::VisibleObject>,
-}
-
-/// Writes `frames` as a JSON array to `path`, atomically (a reader never sees half a file).
-pub fn write_grounding(path: &std::path::Path, frames: &[GroundingFrame]) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let bytes = serde_json::to_vec(frames).context("serialising the grounding labels")?;
-    llarva_model::write_atomic(path, &bytes)
-        .with_context(|| format!("cannot write {}", path.display()))
-}

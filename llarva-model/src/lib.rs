@@ -87,8 +87,7 @@ pub use llarva_nn::{image_dimensions, read_rgb, LoraConfig, TrainingMode, MAX_IM
 pub use llarva_nn::{read_safetensors, Precision};
 pub use llarva_nn::{ParamStore, SplitMix64};
 pub use model::{
-    load_image, Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample,
-    VISION_TOWER,
+    Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample, VISION_TOWER,
 };
 pub use stats::{Moments, NormStats, RobotStats};
 pub use tokenizer::{

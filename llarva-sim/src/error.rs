@@ -194,6 +194,22 @@ pub enum SimError {
         /// The frame's.
         expected: (u32, u32),
     },
+    /// A file given as an evaluation report is not one.
+    #[error("{path} is not an eval report: {source}")]
+    ReportFile {
+        /// The file.
+        path: PathBuf,
+        /// What serde said.
+        source: serde_json::Error,
+    },
+    /// A shard report does not fit the others; the source says how.
+    #[error("cannot merge {path}")]
+    MergeFile {
+        /// The shard's file.
+        path: PathBuf,
+        /// The mismatch ([`SimError::ReportMismatch`]).
+        source: Box<SimError>,
+    },
     /// An episode file is not valid JSON of the expected shape.
     #[error("episode file {path} is malformed: {source}")]
     Json {

@@ -74,10 +74,11 @@ pub use depth_png::{depth_to_png, read_depth_png, write_depth_png, DepthPng};
 pub use env::{CameraSpec, Env, EnvConfig, Observation, StepOutcome};
 pub use error::{BoxError, SimError};
 pub use eval::{
-    evaluate, evaluate_grid, evaluate_grid_with, merge, merge_with, play_episode, probe_keyframes,
-    probe_keyframes_with, success_rate, summarize, EpisodeEvent, EpisodeOutcome, EvalGrid, EvalJob,
-    EvalOptions, EvalReport, KeyframeError, MergeOptions, PlayedEpisode, ProbeOptions, ProbeReport,
-    ProbeSummary, Run, Shard, TaskSummary, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
+    evaluate, evaluate_grid, evaluate_grid_with, merge, merge_files, merge_with, play_episode,
+    probe_keyframes, probe_keyframes_with, read_report, success_rate, summarize, EpisodeEvent,
+    EpisodeOutcome, EvalGrid, EvalJob, EvalOptions, EvalReport, KeyframeError, MergeOptions,
+    PlayedEpisode, ProbeOptions, ProbeReport, ProbeSummary, Run, Shard, TaskSummary,
+    EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
 };
 pub use glam;
 pub use keyframe::{

@@ -327,45 +327,12 @@ fn run_probe(
         || bar.inc(1),
     )?;
     bar.finish_and_clear();
-    let table = report.table();
-    match &args.json {
-        Some(Some(path)) => {
-            write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())
-                .with_context(|| format!("cannot write {}", path.display()))?;
-            crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?;
-            eprintln!("probe report written to {}", path.display());
-        }
-        Some(None) => crate::cmd::output::print(|out| {
-            serde_json::to_writer_pretty(&mut *out, &report)?;
-            writeln!(out)
-        })?,
-        None => crate::cmd::output::print(|out| out.write_all(table.as_bytes()))?,
-    }
-    Ok(())
+    crate::cmd::output::emit(&report, &report.table(), args.json.clone(), "probe report")
 }
 
 /// Prints the table, or the JSON report to stdout or a file.
 fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()> {
-    match json {
-        Some(Some(path)) => {
-            let text = serde_json::to_string_pretty(report)?;
-            write_atomic(&path, text.as_bytes())
-                .with_context(|| format!("cannot write {}", path.display()))?;
-            print_table(report)?;
-            eprintln!("report written to {}", path.display());
-        }
-        Some(None) => crate::cmd::output::print(|out| {
-            serde_json::to_writer_pretty(&mut *out, report)?;
-            writeln!(out)
-        })?,
-        None => print_table(report)?,
-    }
-    Ok(())
-}
-
-fn print_table(report: &EvalReport) -> anyhow::Result<()> {
-    crate::cmd::output::print(|out| out.write_all(report.table().as_bytes()))
-        .context("writing the table")
+    crate::cmd::output::emit(report, &report.table(), json, "report")
 }
 
 /// The command line of this process, shell-quoted where needed, the program as `llarva`.
@@ -404,28 +371,9 @@ pub struct MergeArgs {
 
 /// Runs `llarva report merge`.
 pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
-    let mut reports = Vec::with_capacity(args.reports.len());
-    for path in &args.reports {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read report {}", path.display()))?;
-        let report: EvalReport = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not an eval report", path.display()))?;
-        reports.push(report);
-    }
     let options = llarva_sim::MergeOptions {
         allow_partial: args.allow_partial,
     };
-    let report = llarva_sim::merge_with(reports, options).map_err(|err| {
-        let culprit = match &err {
-            SimError::ReportMismatch { index, .. } => args.reports.get(*index),
-            _ => None,
-        };
-        let message = culprit.map(|path| format!("cannot merge {}", path.display()));
-        let err = anyhow::Error::new(err);
-        match message {
-            Some(message) => err.context(message),
-            None => err,
-        }
-    })?;
+    let report = llarva_sim::merge_files(&args.reports, options)?;
     emit(&report, args.json)
 }

@@ -5,7 +5,7 @@ use candle_core::Tensor;
 use image::RgbImage;
 use llarva_prompt::{Grounding, Instruction, Point, Response};
 
-use super::{load_image, Llarva};
+use super::Llarva;
 use crate::error::{ModelError, Result};
 
 /// One training example, tokenised: the preprocessed image, the prompt ids (with one image
@@ -169,7 +169,7 @@ impl Llarva {
             };
             let path = llarva_prompt::resolve_image(image_root, relative)
                 .map_err(|e| ModelError::Data(format!("record {:?}: {e}", sample.id)))?;
-            let image = load_image(&path)?;
+            let image = llarva_nn::read_rgb(&path)?;
             out.push(self.example_from_image(image, &sample.instruction, response)?);
         }
         Ok(out)

@@ -34,7 +34,6 @@ pub use examples::{Pointing, TrainExample};
 use generate::ConstrainedVocab;
 pub use generate::{Generation, GenerationConfig, Sampling};
 use loss::{PointingHead, POINTING_WIDTH};
-pub use prompt::load_image;
 
 /// A LoRA adapter: its hyper-parameters and its trainable store (A/B of every targeted
 /// Linear, and the projector, which LLaVA trains fully).

@@ -111,20 +111,6 @@ impl Llarva {
     }
 }
 
-/// Reads an image file as RGB.
-///
-/// # Errors
-/// [`ModelError::Image`] naming the file.
-pub fn load_image(path: &std::path::Path) -> Result<RgbImage> {
-    image::open(path)
-        .map(|i| i.to_rgb8())
-        .map_err(|source| llarva_nn::NnError::Image {
-            path: path.to_path_buf(),
-            source,
-        })
-        .map_err(ModelError::from)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

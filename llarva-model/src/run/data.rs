@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use llarva_prompt::{read_dataset, Instruction, Point, Response};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 
@@ -123,20 +123,40 @@ pub fn read_items(paths: &[PathBuf]) -> Result<Vec<TrainingItem>> {
     Ok(items)
 }
 
-/// A frame's entry in `grounding.json`, as far as training reads it.
-#[derive(Debug, Deserialize)]
-struct GroundingFrame {
-    image: String,
-    objects: Vec<SeenObject>,
+/// One frame's entry in a demos folder's `grounding.json` (a JSON array of them): the image
+/// (relative to the file, as in the records) and where each named object is seen in it.
+/// `llarva demos` writes it ([`write_grounding`]); [`read_grounding_items`] reads it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundingFrame {
+    /// The frame, relative to the folder of `grounding.json`.
+    pub image: String,
+    /// The named objects the frame shows.
+    pub objects: Vec<SeenObject>,
 }
 
 /// A named object of a frame: where the centre of its visible pixels is, and how many.
-#[derive(Debug, Deserialize)]
-struct SeenObject {
-    name: String,
-    x: f64,
-    y: f64,
-    pixels: u32,
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeenObject {
+    /// The object's name in the scene ("purple sphere").
+    pub name: String,
+    /// Column of the centre of its visible pixels.
+    pub x: f64,
+    /// Row of the centre of its visible pixels.
+    pub y: f64,
+    /// How many pixels show it.
+    pub pixels: u32,
+}
+
+/// Writes `frames` as `grounding.json` to `path`, atomically (a reader never sees half a file).
+///
+/// # Errors
+/// [`ModelError::Nn`] naming the file.
+pub fn write_grounding(path: &Path, frames: &[GroundingFrame]) -> Result<()> {
+    let bytes = serde_json::to_vec(frames).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(llarva_nn::write_atomic(path, &bytes)?)
 }
 
 /// The objects of `grounding.json` files (as `llarva demos` writes them) seen by at least

@@ -28,7 +28,10 @@ use crate::stats::NormStats;
 use llarva_nn::read_rgb;
 use llarva_nn::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
 
-pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
+pub use data::{
+    episode_key, read_grounding_items, read_items, write_grounding, GroundingFrame, GroundingItem,
+    SeenObject, TrainingItem,
+};
 pub use llarva::{LlarvaStart, LlarvaTraining};
 pub use llarva_nn::{
     append_json_line, read_points, repair_log, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,

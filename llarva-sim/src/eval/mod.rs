@@ -10,6 +10,7 @@
 
 mod episode;
 mod grid;
+mod merge;
 mod probe;
 mod report;
 
@@ -17,10 +18,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use episode::{evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome};
 pub use grid::{EvalGrid, EvalJob, Shard, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE};
+pub use merge::{merge, merge_files, merge_with, read_report, MergeOptions};
 pub use probe::{
     probe_keyframes, probe_keyframes_with, KeyframeError, ProbeOptions, ProbeReport, ProbeSummary,
 };
-pub use report::{merge, merge_with, summarize, EvalReport, MergeOptions, Run, TaskSummary};
+pub use report::{summarize, EvalReport, Run, TaskSummary};
 
 use crate::{Env, EnvConfig, Observation, Policy, SimError};
 
