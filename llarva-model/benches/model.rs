@@ -10,14 +10,14 @@ use candle_transformers::models::llama as stock;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use llarva_model::layers::{KvCache, Llama};
 use llarva_model::{
-    Config, DecodeThreads, Llarva, LrSchedule, ParamStore, Tokenizer, TrainConfig, Trainer,
+    DecodeThreads, Llarva, LlarvaConfig, LrSchedule, ParamStore, Tokenizer, TrainConfig, Trainer,
     TrainingMode,
 };
 use llarva_prompt::{AnswerShape, ImageSize, Instruction, Point, Response};
 
 fn tiny(trainable: bool) -> Llarva {
     let tokenizer = Tokenizer::grammar().unwrap();
-    let config = Config::llarva_tiny(tokenizer.vocab_size());
+    let config = LlarvaConfig::llarva_tiny(tokenizer.vocab_size());
     Llarva::random(config, tokenizer, 0, trainable, &Device::Cpu).unwrap()
 }
 
@@ -204,7 +204,7 @@ fn training(c: &mut Criterion) {
 
 fn against_stock(c: &mut Criterion) {
     let tokenizer = Tokenizer::grammar().unwrap();
-    let cfg = Config::llarva_tiny(tokenizer.vocab_size()).text_config;
+    let cfg = LlarvaConfig::llarva_tiny(tokenizer.vocab_size()).text_config;
     let dev = Device::Cpu;
     let store = ParamStore::random(1, false);
     let ours = Llama::new(&cfg, store.var_builder(&dev), None, TrainingMode::default()).unwrap();

@@ -13,7 +13,7 @@ use llarva_nn::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::model::{Adapter, Llarva, PROJECTOR};
 use crate::stats::NormStats;
@@ -395,7 +395,7 @@ impl Llarva {
                 (original.config, original.tokenizer, original.tensors)
             }
             Layout::LlavaHf => {
-                let config = Config::from_file(&config_path)?;
+                let config = LlarvaConfig::from_file(&config_path)?;
                 let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
                 let mut tensors = BTreeMap::new();
                 let files = llarva_nn::weight_files(dir)?;

@@ -350,19 +350,19 @@ fn default_std() -> [f32; 3] {
 /// The whole model's `config.json`: llava-hf's keys plus LLARVA's prompt and preprocessing.
 ///
 /// ```
-/// use llarva_model::Config;
-/// let tiny = Config::llarva_tiny(1400);
+/// use llarva_model::LlarvaConfig;
+/// let tiny = LlarvaConfig::llarva_tiny(1400);
 /// assert_eq!(tiny.vision_config.num_patches(), 64);
 /// let json = serde_json::to_string(&tiny).unwrap();
-/// assert_eq!(serde_json::from_str::<Config>(&json).unwrap(), tiny);
+/// assert_eq!(serde_json::from_str::<LlarvaConfig>(&json).unwrap(), tiny);
 ///
 /// // A llava-hf config.json with most keys left to their defaults.
-/// let hf: Config = serde_json::from_str(r#"{"model_type": "llava", "text_config": {"model_type": "llama"},
+/// let hf: LlarvaConfig = serde_json::from_str(r#"{"model_type": "llava", "text_config": {"model_type": "llama"},
 ///     "vision_config": {"model_type": "clip_vision_model"}}"#).unwrap();
-/// assert_eq!(hf, Config::llava_1_5_7b());
+/// assert_eq!(hf, LlarvaConfig::llava_1_5_7b());
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Config {
+pub struct LlarvaConfig {
     /// The decoder.
     pub text_config: TextConfig,
     /// The vision encoder.
@@ -424,12 +424,12 @@ fn default_action_dim() -> usize {
     8
 }
 
-impl Config {
+impl LlarvaConfig {
     /// The default model: a ViT (width 192, 4 layers, patch 16 on 128x128, 64 image tokens),
     /// and a Llama decoder of width 256, 4 layers, 8 query and 4 key/value heads, MLP 704,
     /// over a vocabulary of `vocab_size` tokens (the project's grammar tokenizer).
-    pub fn llarva_tiny(vocab_size: usize) -> Config {
-        Config {
+    pub fn llarva_tiny(vocab_size: usize) -> LlarvaConfig {
+        LlarvaConfig {
             text_config: TextConfig {
                 vocab_size,
                 hidden_size: 256,
@@ -475,18 +475,18 @@ impl Config {
     }
 
     /// A very small model for tests and smoke runs, seconds to train: the decoder of
-    /// [`Config::llarva_tiny`] at width 32 with 2 layers and 4 query / 2 key-value heads (and
+    /// [`LlarvaConfig::llarva_tiny`] at width 32 with 2 layers and 4 query / 2 key-value heads (and
     /// 2048 positions), and
     /// a 1-layer ViT of width 32 with patch 16 on 32x32 images (4 image tokens).
     ///
     /// ```
-    /// let c = llarva_model::Config::llarva_micro(llarva_model::grammar_vocab_size());
+    /// let c = llarva_model::LlarvaConfig::llarva_micro(llarva_model::grammar_vocab_size());
     /// assert_eq!(c.vision_config.num_patches(), 4);
     /// c.validate()?;
     /// # Ok::<(), llarva_model::ModelError>(())
     /// ```
-    pub fn llarva_micro(vocab_size: usize) -> Config {
-        let mut c = Config::llarva_tiny(vocab_size);
+    pub fn llarva_micro(vocab_size: usize) -> LlarvaConfig {
+        let mut c = LlarvaConfig::llarva_tiny(vocab_size);
         c.text_config.hidden_size = 32;
         c.text_config.intermediate_size = 64;
         c.text_config.num_hidden_layers = 2;
@@ -503,8 +503,8 @@ impl Config {
     }
 
     /// LLaVA-1.5-7B: CLIP ViT-L/14-336 (layer -2), `mlp2x_gelu`, Vicuna-7B, as llava-hf writes it.
-    pub fn llava_1_5_7b() -> Config {
-        Config {
+    pub fn llava_1_5_7b() -> LlarvaConfig {
+        LlarvaConfig {
             text_config: TextConfig::default(),
             vision_config: VisionConfig::default(),
             image_token_index: 32000,
@@ -526,11 +526,15 @@ impl Config {
     ///
     /// # Errors
     /// [`ModelError::Config`] for an unknown name.
-    pub fn preset(name: &str) -> Result<Config> {
+    pub fn preset(name: &str) -> Result<LlarvaConfig> {
         match name {
-            "llarva-tiny" => Ok(Config::llarva_tiny(crate::tokenizer::grammar_vocab_size())),
-            "llarva-micro" => Ok(Config::llarva_micro(crate::tokenizer::grammar_vocab_size())),
-            "llava-1.5-7b" => Ok(Config::llava_1_5_7b()),
+            "llarva-tiny" => Ok(LlarvaConfig::llarva_tiny(
+                crate::tokenizer::grammar_vocab_size(),
+            )),
+            "llarva-micro" => Ok(LlarvaConfig::llarva_micro(
+                crate::tokenizer::grammar_vocab_size(),
+            )),
+            "llava-1.5-7b" => Ok(LlarvaConfig::llava_1_5_7b()),
             other => Err(ModelError::Config(format!(
                 "unknown preset {other:?}; known: llarva-tiny, llarva-micro, llava-1.5-7b"
             ))),
@@ -542,13 +546,14 @@ impl Config {
     /// # Errors
     /// [`ModelError::Io`], [`ModelError::Json`], or [`ModelError::Config`] when the
     /// dimensions do not fit together.
-    pub fn from_file(path: impl AsRef<Path>) -> Result<Config> {
+    pub fn from_file(path: impl AsRef<Path>) -> Result<LlarvaConfig> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-        let config: Config = serde_json::from_str(&text).map_err(|source| ModelError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let config: LlarvaConfig =
+            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+                path: path.to_path_buf(),
+                source,
+            })?;
         config.validate()?;
         Ok(config)
     }
@@ -665,11 +670,12 @@ mod tests {
                 "multimodal_projector_bias false",
             ),
         ] {
-            let c: Config = serde_json::from_str(json).unwrap_or_else(|e| panic!("{json}: {e}"));
+            let c: LlarvaConfig =
+                serde_json::from_str(json).unwrap_or_else(|e| panic!("{json}: {e}"));
             let err = c.validate().expect_err(json).to_string();
             assert!(err.contains(names), "{json}: {err}");
         }
-        let fine: Config = serde_json::from_str(
+        let fine: LlarvaConfig = serde_json::from_str(
             r#"{"text_config": {}, "vision_config": {}, "vision_feature_select_strategy": "default", "multimodal_projector_bias": true}"#,
         )
         .unwrap_or_else(|e| panic!("{e}"));

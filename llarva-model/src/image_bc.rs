@@ -35,7 +35,7 @@ use image::RgbImage;
 use llarva_prompt::{Instruction, Point, Response};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, VisionConfig};
+use crate::config::{LlarvaConfig, VisionConfig};
 use crate::error::{ModelError, Result};
 use crate::stats::NormStats;
 use crate::vision::VisionTransformer;
@@ -107,7 +107,7 @@ pub struct ImageBcConfig {
 impl ImageBcConfig {
     /// Vision pre-training for `model`'s encoder: `trace_points` trace points from the image
     /// alone.
-    pub fn trace_only(model: &Config, trace_points: usize) -> ImageBcConfig {
+    pub fn trace_only(model: &LlarvaConfig, trace_points: usize) -> ImageBcConfig {
         ImageBcConfig {
             vision_config: model.vision_config.clone(),
             image_mean: model.image_mean,
@@ -129,7 +129,7 @@ impl ImageBcConfig {
     /// current state in, `trace_points` trace points (an auxiliary target; 0 for none) and
     /// the action out.
     pub fn baseline(
-        model: &Config,
+        model: &LlarvaConfig,
         trace_points: usize,
         action_dim: usize,
         state_dim: usize,
@@ -234,10 +234,10 @@ pub struct ImageBcExample {
 /// reads states.
 ///
 /// ```
-/// use llarva_model::{Config, ImageBc, ImageBcConfig};
+/// use llarva_model::{LlarvaConfig, ImageBc, ImageBcConfig};
 /// use llarva_prompt::{Instruction, Response};
 ///
-/// let mut model_config = Config::llarva_micro(64);
+/// let mut model_config = LlarvaConfig::llarva_micro(64);
 /// model_config.vision_config.image_size = 32;
 /// let model = ImageBc::random(ImageBcConfig::trace_only(&model_config, 4), 7, true)?;
 /// let image = image::RgbImage::new(48, 32);

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::tokenizer::{Tokenizer, IMAGE_TOKEN};
 use llarva_nn::{files_bytes, read_weights_in, Precision};
@@ -35,7 +35,7 @@ pub(crate) fn is_original(config: &Value) -> bool {
 /// What an original folder loads as: the crate's config and tokenizer, and the base weights
 /// under the crate's names.
 pub(crate) struct Original {
-    pub config: Config,
+    pub config: LlarvaConfig,
     pub tokenizer: Tokenizer,
     pub tensors: BTreeMap<String, Tensor>,
 }
@@ -302,7 +302,7 @@ pub(crate) fn load(
         "projector_hidden_act": "gelu",
         "vision_feature_layer": json.get("mm_vision_select_layer").cloned().unwrap_or(Value::from(-1)),
     });
-    let config: Config = serde_json::from_value(hf).map_err(|source| ModelError::Json {
+    let config: LlarvaConfig = serde_json::from_value(hf).map_err(|source| ModelError::Json {
         path: config_path.clone(),
         source,
     })?;

@@ -9,7 +9,7 @@
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::config::{Config, VisionConfig};
+use crate::config::{LlarvaConfig, VisionConfig};
 use crate::llama::{child, LoraSource};
 use llarva_kernels::Activation;
 use llarva_kernels::Kernels;
@@ -358,7 +358,7 @@ impl Projector {
     ///
     /// # Errors
     /// When a weight is missing or has the wrong shape.
-    pub fn new(cfg: &Config, vb: VarBuilder, mode: &TrainingMode) -> Result<Projector> {
+    pub fn new(cfg: &LlarvaConfig, vb: VarBuilder, mode: &TrainingMode) -> Result<Projector> {
         let (v, t) = (cfg.vision_config.hidden_size, cfg.text_config.hidden_size);
         Ok(Projector {
             linear_1: lin(v, t, vb.pp("linear_1"), mode)?,

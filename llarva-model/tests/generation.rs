@@ -224,7 +224,7 @@ fn the_model_can_be_shared_across_threads() {
 #[test]
 fn two_decoding_threads_write_the_answer_of_one() {
     let tokenizer = llarva_model::Tokenizer::grammar().unwrap();
-    let config = llarva_model::Config::llarva_tiny(tokenizer.vocab_size());
+    let config = llarva_model::LlarvaConfig::llarva_tiny(tokenizer.vocab_size());
     let mut model =
         llarva_model::Llarva::random(config, tokenizer, 7, false, &candle_core::Device::Cpu)
             .unwrap();

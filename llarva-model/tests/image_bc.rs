@@ -5,12 +5,12 @@
 mod common;
 
 use llarva_model::{
-    Config, ImageBc, ImageBcConfig, ImageBcExample, LrSchedule, NormStats, Tokenizer, TrainConfig,
-    Trainable, Trainer,
+    ImageBc, ImageBcConfig, ImageBcExample, LlarvaConfig, LrSchedule, NormStats, Tokenizer,
+    TrainConfig, Trainable, Trainer,
 };
 use llarva_prompt::{Point, Response};
 
-fn micro() -> Config {
+fn micro() -> LlarvaConfig {
     common::micro_config(&Tokenizer::grammar().unwrap())
 }
 

@@ -247,7 +247,7 @@ fn pointing_error(
 fn with_the_pointing_loss_grounding_questions_teach_the_decoder_to_find_the_named_square() {
     use llarva_prompt::{Grounding, Point};
     let tokenizer = llarva_model::Tokenizer::grammar().unwrap();
-    let mut model_config = llarva_model::Config::llarva_micro(tokenizer.vocab_size());
+    let mut model_config = llarva_model::LlarvaConfig::llarva_micro(tokenizer.vocab_size());
     model_config.pointing_weight = 1.0;
     let model =
         llarva_model::Llarva::random(model_config, tokenizer, 8, true, &candle_core::Device::Cpu)

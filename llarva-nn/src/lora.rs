@@ -11,7 +11,7 @@ use candle_core::{Module, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::store::SplitMix64;
+use crate::params::SplitMix64;
 
 /// A LoRA adapter's hyper-parameters, as PEFT's `adapter_config.json` writes them.
 ///

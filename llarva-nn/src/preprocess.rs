@@ -4,7 +4,7 @@ use candle_core::{Device, Tensor};
 use image::{imageops::FilterType, Rgb, RgbImage};
 
 use crate::error::Result;
-use crate::store::SplitMix64;
+use crate::params::SplitMix64;
 
 /// Pads `image` to a square with `mean` (0-1 per channel) as the fill, centred as LLaVA's
 /// `expand2square`.

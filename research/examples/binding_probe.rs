@@ -39,7 +39,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let pointing = arg(4, 0.0)?;
     let only_red = std::env::var_os("ONLY_RED").is_some();
     let tokenizer = llarva_model::Tokenizer::grammar()?;
-    let mut config = llarva_model::Config::llarva_micro(tokenizer.vocab_size());
+    let mut config = llarva_model::LlarvaConfig::llarva_micro(tokenizer.vocab_size());
     config.text_config.hidden_size = width;
     config.text_config.intermediate_size = width * 11 / 4;
     config.text_config.num_hidden_layers = layers;

@@ -2,12 +2,12 @@
 #![allow(missing_docs, clippy::unwrap_used)]
 use candle_core::{Device, IndexOp, Tensor};
 use llarva_model::layers::KvCache;
-use llarva_model::{Config, Llarva, Tokenizer};
+use llarva_model::{Llarva, LlarvaConfig, Tokenizer};
 use std::time::Instant;
 
 fn main() {
     let tokenizer = Tokenizer::grammar().unwrap();
-    let config = Config::llarva_tiny(tokenizer.vocab_size());
+    let config = LlarvaConfig::llarva_tiny(tokenizer.vocab_size());
     let model = Llarva::random(config, tokenizer, 0, false, &Device::Cpu).unwrap();
     let image = image::RgbImage::from_pixel(128, 128, image::Rgb([120, 90, 60]));
     let mut instruction = llarva_prompt::Instruction::example();

@@ -3,12 +3,12 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use llarva_model::{Config, Llarva, Tokenizer, TrainExample};
+use llarva_model::{Llarva, LlarvaConfig, Tokenizer, TrainExample};
 
 fn main() {
     let tokenizer = Tokenizer::grammar().unwrap();
     let vocab = tokenizer.vocab_size();
-    let config = Config::llarva_tiny(vocab);
+    let config = LlarvaConfig::llarva_tiny(vocab);
     let mut model = Llarva::random(config, tokenizer, 0, true, &Device::Cpu).unwrap();
     if std::env::var("REF").is_ok() {
         model.set_kernels(llarva_model::Kernels::Reference);

@@ -4,13 +4,13 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use llarva_model::{Config, Llarva, Tokenizer};
+use llarva_model::{Llarva, LlarvaConfig, Tokenizer};
 
 /// A random `llarva-micro` model (decoder width `width`, 2 layers; a 1-layer ViT on 32x32)
 /// saved in `dir`.
 pub fn write_micro_model(dir: &Path, width: usize, seed: u64) -> Llarva {
     let tokenizer = Tokenizer::grammar().unwrap();
-    let mut c = Config::llarva_micro(tokenizer.vocab_size());
+    let mut c = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
     c.text_config.hidden_size = width;
     c.text_config.intermediate_size = 2 * width;
     let model = Llarva::random(c, tokenizer, seed, false, &candle_core::Device::Cpu).unwrap();

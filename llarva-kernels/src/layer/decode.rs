@@ -2,7 +2,7 @@
 //! last layer when only the last position's output is wanted) and the decoding step of a few
 //! new tokens ([`decode_qkv`], then [`decode_rest`] once their keys and values are cached),
 //! with the weights read in place. No backward pass; the cache itself is
-//! [`KvCache`](crate::internals::KvCache)'s.
+//! [`KvCache`](crate::layers::KvCache)'s.
 use candle_core::{Result, Tensor};
 
 use super::gemm::{matmul, threads, Mat};
@@ -112,7 +112,7 @@ pub fn prefill_keys(
 }
 
 /// `x Wᵀ` for the rows of `x` (`t x in`) and a weight tensor `W` (`out x in`) read in place:
-/// the `t x out` product, by [`matvecs`](super::kernels::matvecs) (a decoding step's language-model head: `gemm` would
+/// the `t x out` product, by `matvecs` (a decoding step's language-model head: `gemm` would
 /// pack the whole weight for one row).
 pub fn linear_rows_in_place(
     weight: &Tensor,

@@ -20,7 +20,7 @@ use candle_core::{Device, Tensor};
 use llarva_prompt::{AnswerOrder, Instruction, Point, Response};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::Result;
 use crate::llama::Llama;
 use crate::model::Llarva;
@@ -290,7 +290,7 @@ fn response(steps: usize, trace: bool) -> Response {
 /// A model with random weights, of `config`, with its answers in `order`.
 fn model(seed: u64, trainable: bool, order: AnswerOrder) -> Result<Llarva> {
     let tokenizer = Tokenizer::grammar()?;
-    let mut config = Config::llarva_tiny(tokenizer.vocab_size());
+    let mut config = LlarvaConfig::llarva_tiny(tokenizer.vocab_size());
     config.answer_format.order = order;
     Llarva::random(config, tokenizer, seed, trainable, &Device::Cpu)
 }
@@ -340,7 +340,7 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
     let decoder_training =
         decoder_training(config, &[Kernels::Layer, Kernels::Reference], matmul.gflops)?;
     let decoder_parameters = {
-        let cfg = Config::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
+        let cfg = LlarvaConfig::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
         let store = ParamStore::random(config.seed, true);
         Llama::new(
             &cfg,

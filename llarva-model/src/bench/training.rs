@@ -4,7 +4,7 @@ use candle_core::{Device, Tensor};
 use llarva_prompt::AnswerOrder;
 
 use super::{instruction, model, response, time_ms, BenchConfig, TrainingFigure};
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::llama::Llama;
 use crate::model::{Llarva, TrainExample};
@@ -44,7 +44,7 @@ fn training_batch(model: &Llarva, positions: usize, batch: usize) -> Result<Vec<
 }
 
 /// Linear FLOPs of one training step on `batch` (see the module documentation).
-fn training_flops(config: &Config, batch: &[TrainExample]) -> f64 {
+fn training_flops(config: &LlarvaConfig, batch: &[TrainExample]) -> f64 {
     let t = &config.text_config;
     let v = &config.vision_config;
     let (d, hd) = (t.hidden_size, t.head_dim());
@@ -182,7 +182,7 @@ pub fn decoder_training(
     peak: f64,
 ) -> Result<Vec<TrainingFigure>> {
     let tokenizer = Tokenizer::grammar()?;
-    let cfg = Config::llarva_tiny(tokenizer.vocab_size()).text_config;
+    let cfg = LlarvaConfig::llarva_tiny(tokenizer.vocab_size()).text_config;
     let text_len = config
         .train_positions
         .checked_sub(DECODER_IMAGE_POSITIONS)

@@ -21,13 +21,13 @@ pub struct TrainExample {
     /// The camera image before preprocessing, kept for augmentation (`None`: never augmented).
     pub source: Option<std::sync::Arc<RgbImage>>,
     /// Where the answer points, for the decoder's pointing loss
-    /// ([`Config::pointing_weight`](crate::Config::pointing_weight);
+    /// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight);
     /// `None`: no pointing target).
     pub pointing: Option<Pointing>,
 }
 
 /// Where an example's answer points: the target of the decoder's pointing loss
-/// ([`Config::pointing_weight`](crate::Config::pointing_weight)).
+/// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight)).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Pointing {
     /// The answer token (index into [`TrainExample::answer`]) whose predicting state points:
@@ -45,10 +45,10 @@ impl Llarva {
     /// short sequence and a dense target.
     ///
     /// ```
-    /// use llarva_model::{Config, Llarva, Tokenizer};
+    /// use llarva_model::{LlarvaConfig, Llarva, Tokenizer};
     /// use llarva_prompt::{Grounding, Point};
     /// let tokenizer = Tokenizer::grammar()?;
-    /// let model = Llarva::random(Config::llarva_micro(tokenizer.vocab_size()), tokenizer, 0, true, &candle_core::Device::Cpu)?;
+    /// let model = Llarva::random(LlarvaConfig::llarva_micro(tokenizer.vocab_size()), tokenizer, 0, true, &candle_core::Device::Cpu)?;
     /// let image = image::RgbImage::new(32, 32);
     /// let example = model.grounding_example(image, &Grounding::new("red sphere"), Point { x: 3, y: 20 })?;
     /// assert_eq!(model.tokenizer().decode(&example.answer)?, "[3, 20]</s>");
@@ -150,7 +150,7 @@ impl Llarva {
     ///
     /// # Errors
     /// [`ModelError::Data`] for a record without image or whose image path leaves the root,
-    /// [`ModelError::Image`] naming an image that does not load.
+    /// As [`llarva_nn::read_rgb`] for an image that does not load.
     pub fn examples_from_samples(
         &self,
         samples: &[llarva_prompt::Sample],

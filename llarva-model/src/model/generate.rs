@@ -480,7 +480,7 @@ fn choose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{Config, Tokenizer};
+    use crate::{LlarvaConfig, Tokenizer};
     use candle_core::{Device, IndexOp};
     use image::RgbImage;
     use llarva_prompt::{ImageSize, Instruction};
@@ -490,7 +490,7 @@ mod tests {
     #[test]
     fn skipping_forced_tokens_matches_one_forward_per_token() -> Result<()> {
         let tokenizer = Tokenizer::grammar()?;
-        let config = Config::llarva_micro(tokenizer.vocab_size());
+        let config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
         let model = Llarva::random(config, tokenizer, 3, false, &Device::Cpu)?;
         let image = RgbImage::from_fn(32, 32, |x, y| {
             image::Rgb([(x * 8) as u8, (y * 8) as u8, 90])

@@ -1,5 +1,5 @@
 //! The training loss: next-token cross-entropy on the answer tokens, plus the pointing head's
-//! loss where an example points ([`crate::Config::pointing_weight`]), and the logits of a whole
+//! loss where an example points ([`crate::LlarvaConfig::pointing_weight`]), and the logits of a whole
 //! sequence. The optimizer and its schedule are the trainer's.
 use candle_core::{DType, Tensor};
 

@@ -14,7 +14,7 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor, Var};
 
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::llama::{Llama, LoraSource};
 use crate::stats::NormStats;
@@ -49,11 +49,11 @@ pub struct Adapter {
 ///
 /// ```
 /// use candle_core::Device;
-/// use llarva_model::{Config, Llarva, Tokenizer};
+/// use llarva_model::{LlarvaConfig, Llarva, Tokenizer};
 /// use llarva_prompt::Instruction;
 ///
 /// let tokenizer = Tokenizer::grammar()?;
-/// let mut config = Config::llarva_tiny(tokenizer.vocab_size());
+/// let mut config = LlarvaConfig::llarva_tiny(tokenizer.vocab_size());
 /// // Smaller still, for a fast example.
 /// config.text_config.hidden_size = 32;
 /// config.text_config.intermediate_size = 64;
@@ -74,7 +74,7 @@ pub struct Adapter {
 /// ```
 #[derive(Debug, Clone)]
 pub struct Llarva {
-    config: Config,
+    config: LlarvaConfig,
     tokenizer: Tokenizer,
     vision: VisionTransformer,
     projector: Projector,
@@ -107,7 +107,7 @@ impl Llarva {
     /// [`ModelError::Config`] on inconsistent dimensions, [`ModelError::Candle`] naming a
     /// missing or misshapen weight.
     pub fn new(
-        config: Config,
+        config: LlarvaConfig,
         tokenizer: Tokenizer,
         base: ParamStore,
         adapter: Option<Adapter>,
@@ -202,7 +202,7 @@ impl Llarva {
     /// # Errors
     /// As [`Llarva::new`].
     pub fn random(
-        config: Config,
+        config: LlarvaConfig,
         tokenizer: Tokenizer,
         seed: u64,
         trainable: bool,
@@ -257,7 +257,7 @@ impl Llarva {
     }
 
     /// The model's configuration.
-    pub fn config(&self) -> &Config {
+    pub fn config(&self) -> &LlarvaConfig {
         &self.config
     }
 
@@ -310,9 +310,9 @@ impl Llarva {
     /// warning is logged); [`Llarva::decode_threads`] says which is in effect.
     ///
     /// ```
-    /// use llarva_model::{Config, DecodeThreads, Llarva, Tokenizer};
+    /// use llarva_model::{LlarvaConfig, DecodeThreads, Llarva, Tokenizer};
     /// let tokenizer = Tokenizer::grammar()?;
-    /// let config = Config::llarva_micro(tokenizer.vocab_size());
+    /// let config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
     /// let mut model = Llarva::random(config, tokenizer, 0, false, &candle_core::Device::Cpu)?;
     /// assert_eq!(model.decode_threads(), DecodeThreads::One);
     /// model.set_decode_threads(DecodeThreads::for_machine());
@@ -485,7 +485,7 @@ impl Llarva {
     }
 
     pub(crate) fn from_parts(
-        config: Config,
+        config: LlarvaConfig,
         tokenizer: Tokenizer,
         base: ParamStore,
         adapter: Option<Adapter>,

@@ -114,7 +114,7 @@ impl Llarva {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{Config, Tokenizer};
+    use crate::{LlarvaConfig, Tokenizer};
     use candle_core::Device;
 
     /// The vision encoder's inference path matches its per-op forward, over a batch of two,
@@ -122,7 +122,7 @@ mod tests {
     #[test]
     fn vision_inference_path_matches_the_per_op_forward() -> Result<()> {
         let tokenizer = Tokenizer::grammar()?;
-        let mut config = Config::llarva_micro(tokenizer.vocab_size());
+        let mut config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
         let v = &mut config.vision_config;
         (v.hidden_size, v.intermediate_size, v.num_hidden_layers) = (48, 80, 2);
         (v.num_attention_heads, v.image_size) = (3, 48);

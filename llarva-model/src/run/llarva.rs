@@ -17,7 +17,7 @@ use super::{
     extend_stats, read_grounding_items, read_items, split_by_episode, GroundingItem, RunConfig,
     RunEvent, RunModel, RunOutcome, TrainingItem, TrainingRun,
 };
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::folder::{PromptSpec, NORMALIZATION_FILE};
 use crate::tokenizer::Tokenizer;
@@ -62,7 +62,7 @@ pub enum LlarvaStart {
     /// Step 1: every weight of a new model trains.
     Pretrain {
         /// The architecture (may be `None` only when resuming).
-        config: Option<Box<Config>>,
+        config: Option<Box<LlarvaConfig>>,
         /// Start the vision tower from this encoder: a model folder or a `.safetensors` file
         /// with the same `vision_config`'s `vision_tower.*` weights.
         vision_init: Option<PathBuf>,

@@ -22,7 +22,7 @@ use std::time::Instant;
 use image::RgbImage;
 use serde::Serialize;
 
-use crate::config::Config;
+use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
 use crate::stats::NormStats;
 use llarva_nn::read_rgb;
@@ -260,16 +260,16 @@ impl RunConfig {
 ///
 /// # Errors
 /// [`ModelError::Context`] naming the file or name.
-pub fn named_config(name: &str) -> Result<Config> {
+pub fn named_config(name: &str) -> Result<LlarvaConfig> {
     let preset = match name {
         "tiny" => "llarva-tiny",
         "micro" => "llarva-micro",
         other => other,
     };
     if Path::new(preset).is_file() {
-        return Config::from_file(preset).map_err(|e| e.context(preset.to_string()));
+        return LlarvaConfig::from_file(preset).map_err(|e| e.context(preset.to_string()));
     }
-    Config::preset(preset).map_err(|e| e.context(format!("{name:?}: not a preset or a file")))
+    LlarvaConfig::preset(preset).map_err(|e| e.context(format!("{name:?}: not a preset or a file")))
 }
 
 /// `known` statistics, with those of the pairs of robot and control mode in `items` that it

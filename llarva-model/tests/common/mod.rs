@@ -2,13 +2,13 @@
 #![allow(dead_code, clippy::unwrap_used)]
 
 use candle_core::Device;
-use llarva_model::{Config, Llarva, Tokenizer, TrainExample};
+use llarva_model::{Llarva, LlarvaConfig, Tokenizer, TrainExample};
 use llarva_prompt::{ControlPhrase, Instruction, Point, Response};
 
 /// Width 32, 2 layers, 4 query / 2 key-value heads; a 1-layer ViT with patch 16 on 32x32
 /// (4 image tokens).
-pub fn micro_config(tokenizer: &Tokenizer) -> Config {
-    let mut c = Config::llarva_micro(tokenizer.vocab_size());
+pub fn micro_config(tokenizer: &Tokenizer) -> LlarvaConfig {
+    let mut c = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
     c.text_config.max_position_embeddings = 512;
     c.vision_config.num_hidden_layers = 2;
     c

@@ -77,7 +77,7 @@ pub struct TaskSummary {
 }
 
 /// The report of an evaluation: what was evaluated, every episode, and the table computed
-/// from them. `llarva eval --sim --json` writes it; [`merge`] joins shards of one.
+/// from them. `llarva eval --sim --json` writes it; [`merge`](crate::merge) joins shards of one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     /// The policy's name.
@@ -109,7 +109,7 @@ pub struct EvalReport {
     /// tasks its runs hold).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tasks: Vec<Task>,
-    /// Whether this is a merge of some of the grid's shards only ([`MergeOptions`]).
+    /// Whether this is a merge of some of the grid's shards only ([`MergeOptions`](crate::MergeOptions)).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub partial: bool,
     /// Every episode.
@@ -132,7 +132,7 @@ impl EvalReport {
     }
 
     /// The table computed from [`EvalReport::runs`]: what [`EvalReport::summary`] holds after
-    /// [`crate::evaluate_grid`] or [`merge`].
+    /// [`crate::evaluate_grid`] or [`merge`](crate::merge).
     pub fn summarize(&self) -> Vec<TaskSummary> {
         summarize(&self.runs)
     }
