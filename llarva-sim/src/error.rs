@@ -194,6 +194,9 @@ pub enum SimError {
         /// The frame's.
         expected: (u32, u32),
     },
+    /// A list of tasks names one twice.
+    #[error("the task {0} is named twice")]
+    DuplicateTask(&'static str),
     /// A file given as an evaluation report is not one.
     #[error("{path} is not an eval report: {source}")]
     ReportFile {

@@ -24,17 +24,7 @@ pub struct SceneArgs {
 impl SceneArgs {
     /// The tasks asked for, in suite order for `all`.
     pub fn tasks(&self) -> anyhow::Result<Vec<Task>> {
-        if self.task == "all" {
-            return Ok(Task::ALL.to_vec());
-        }
-        self.task
-            .split(',')
-            .map(|name| {
-                name.trim()
-                    .parse::<Task>()
-                    .with_context(|| format!("--task {:?}", self.task))
-            })
-            .collect()
+        Task::parse_list(&self.task).with_context(|| format!("--task {:?}", self.task))
     }
 
     /// The robot asked for.

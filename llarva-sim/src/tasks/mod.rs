@@ -187,6 +187,37 @@ impl Task {
     }
 }
 
+impl Task {
+    /// The tasks a command line names: `all` (every task, in suite order), or a
+    /// comma-separated list of names.
+    ///
+    /// ```
+    /// use llarva_sim::Task;
+    /// assert_eq!(Task::parse_list("all")?, Task::ALL.to_vec());
+    /// assert_eq!(Task::parse_list("destack, open_drawer")?, [Task::Destack, Task::OpenDrawer]);
+    /// assert!(Task::parse_list("destack,destack").is_err());
+    /// # Ok::<(), llarva_sim::SimError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// [`SimError::UnknownName`] for a name that is no task; [`SimError::DuplicateTask`] for a
+    /// task named twice (it would count its scenes twice).
+    pub fn parse_list(list: &str) -> Result<Vec<Task>, SimError> {
+        if list.trim() == "all" {
+            return Ok(Task::ALL.to_vec());
+        }
+        let mut tasks: Vec<Task> = Vec::new();
+        for name in list.split(',') {
+            let task: Task = name.trim().parse()?;
+            if tasks.contains(&task) {
+                return Err(SimError::DuplicateTask(task.name()));
+            }
+            tasks.push(task);
+        }
+        Ok(tasks)
+    }
+}
+
 impl std::fmt::Display for Task {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
