@@ -80,7 +80,7 @@ fn slope(act: Activation, x: f32) -> f32 {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::Activation;
+/// use llarva_kernels::Activation;
 /// let x = Tensor::new(&[-1f32, 0.0, 2.0], &Device::Cpu)?;
 /// let fused = llarva_kernels::fused::activation(&x, Activation::Silu)?.to_vec1::<f32>()?;
 /// let plain = x.silu()?.to_vec1::<f32>()?;
