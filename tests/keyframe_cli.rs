@@ -235,3 +235,48 @@ fn a_first_frame_model_and_an_ensemble_run_in_eval_and_predict() {
     .unwrap();
     assert_clear_error(&predict(&[]), "elsewhere");
 }
+
+#[test]
+fn a_keyframe_run_killed_after_a_checkpoint_resumes_to_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let straight = dir.path().join("straight");
+    let run = train(&straight, "4", &[]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    // Killed (as by `kill -9`) right after the first checkpoint, at step 2 of 4.
+    let killed = dir.path().join("killed");
+    let mut args = vec![
+        "train-keyframes",
+        "--out",
+        s(&killed),
+        "--task",
+        "reach_target",
+        "--keyframes-per-task",
+        "6",
+        "--steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
+    let run = common::llarva_env(
+        &args,
+        &[(
+            "LLARVA_TEST_ABORT_AT",
+            Path::new("checkpoint-old-removed:1"),
+        )],
+    );
+    assert!(!run.status.success(), "the crash hook did not stop the run");
+    assert!(!killed.join("keyframe_model.safetensors").exists());
+    args.push("--resume");
+    let run = llarva(&args);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let weights = |out: &Path| std::fs::read(out.join("keyframe_model.safetensors")).unwrap();
+    assert!(
+        weights(&straight) == weights(&killed),
+        "the resumed run trained other weights"
+    );
+    let log = std::fs::read_to_string(killed.join("keyframe_log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+    assert!(killed.join("checkpoints/last/run_data.json").is_file());
+}

@@ -7,7 +7,7 @@ use image::RgbImage;
 /// What the model is asked about: one frame, the task's words and the keyframe's index.
 #[derive(Debug, Clone, Copy)]
 pub struct KeyframeQuery<'a> {
-    /// The camera frame, [`KeyframeConfig::image_size`] square.
+    /// The camera frame, [`crate::KeyframeConfig::image_size`] square.
     pub rgb: &'a RgbImage,
     /// The rendered depth image, metres, row-major (needed when the model reads depth).
     pub depth_m: Option<&'a [f32]>,
@@ -15,12 +15,12 @@ pub struct KeyframeQuery<'a> {
     pub description: &'a str,
     /// Keyframes taken so far in the episode.
     pub keyframe: usize,
-    /// The episode's first frame (needed when [`KeyframeConfig::first_frame`]; at the first
+    /// The episode's first frame (needed when [`crate::KeyframeConfig::first_frame`]; at the first
     /// keyframe it is `rgb` itself).
     pub first_rgb: Option<&'a RgbImage>,
     /// The first frame's depth image (needed when the model reads both).
     pub first_depth_m: Option<&'a [f32]>,
-    /// The camera's rays over the map (needed with [`KeyframeConfig::height_reading`]):
+    /// The camera's rays over the map (needed with [`crate::KeyframeConfig::height_reading`]):
     /// `2 * map_size²` values, first for each map cell (row-major) the depth along the optical
     /// axis at which the ray through the cell's centre meets the table's plane, then for each
     /// cell how much that depth changes per metre above the plane (negative: higher is
@@ -79,10 +79,10 @@ pub struct KeyframeExample {
     pub description: Arc<str>,
     /// The keyframe's index in its episode.
     pub keyframe: usize,
-    /// The episode's first frame (read when [`KeyframeConfig::first_frame`]).
+    /// The episode's first frame (read when [`crate::KeyframeConfig::first_frame`]).
     pub first: Option<EpisodeFrame>,
     /// The camera's rays over the map ([`KeyframeQuery::ray_depths_m`]; read with
-    /// [`KeyframeConfig::height_reading`]).
+    /// [`crate::KeyframeConfig::height_reading`]).
     pub ray_depths_m: Option<Arc<Vec<f32>>>,
     /// What the model should answer.
     pub target: KeyframeTarget,

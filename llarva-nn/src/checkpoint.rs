@@ -95,7 +95,7 @@ pub fn sibling(dir: &Path, suffix: &str) -> PathBuf {
 
 /// Puts the previous checkpoint back where a commit interrupted between its two renames
 /// left none: when `dir` is missing and its `.<name>.old` sibling is there, that sibling is
-/// renamed to `dir`. Returns whether it did. [`crate::Trainer::resume`] and every commit
+/// renamed to `dir`. Returns whether it did. [`crate::Trainer::resume_for`] and every commit
 /// call it first.
 ///
 /// # Errors

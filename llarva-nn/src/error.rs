@@ -84,6 +84,16 @@ pub enum NnError {
         /// The decoder's message.
         message: String,
     },
+    /// The training loss stopped being a finite number.
+    #[error("the loss became {loss} at step {step}; lower the learning rate (now {peak_lr}) and resume from the last checkpoint")]
+    Diverged {
+        /// The step whose loss is not finite.
+        step: usize,
+        /// The loss.
+        loss: f32,
+        /// The schedule's peak learning rate.
+        peak_lr: f64,
+    },
     /// An error of the model being trained or loaded (its loss, its own files), passed
     /// through a [`Trainable`](crate::Trainable) method.
     #[error(transparent)]

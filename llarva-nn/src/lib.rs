@@ -12,7 +12,8 @@
 //!   [`preprocess`] and [`Augment`];
 //! - training: [`Trainable`], the [`Trainer`] (AdamW, warmup and cosine decay, clipping,
 //!   checkpoints with the optimizer's moments), [`batch_indices`] (the one seeded shuffle), and
-//!   the JSON Lines logs ([`append_json_line`]).
+//!   the JSON Lines logs ([`append_json_line`]), and the one training loop of every run
+//!   ([`run_steps`] over a [`Batches`] source, with its [`RunEvent`]s).
 //!
 //! It promises: a fixed seed gives the same parameters and the same batches; a checkpoint is
 //! either wholly the old one or wholly the new one after any kill; no file is left
@@ -27,6 +28,7 @@ mod logs;
 mod lora;
 mod preprocess;
 mod run_data;
+mod run_loop;
 mod store;
 mod train;
 
@@ -42,5 +44,6 @@ pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, V
 pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode};
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use run_data::{RunData, RUN_DATA_FILE};
+pub use run_loop::{check_resume, run_steps, Batches, LoopOutcome, LoopSettings, RunEvent};
 pub use store::{seeded_init, ParamStore, SplitMix64};
 pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};

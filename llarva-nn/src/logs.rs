@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 
-/// The per-step log in a run's output folder (written by the [`Trainer`]).
+/// The per-step log in a run's output folder (written by the [`Trainer`](crate::Trainer)).
 pub const TRAIN_LOG: &str = "train_log.jsonl";
 /// The validation log in a run's output folder.
 pub const VAL_LOG: &str = "val_log.jsonl";

@@ -23,7 +23,7 @@ use crate::preprocess::Augment;
 use crate::store::SplitMix64;
 
 /// What a [`Trainer`] trains: named variables, a loss over a batch of examples, and a way to
-/// save the current weights. [`Llarva`] is one; [`crate::ImageBc`] (the vision pre-training
+/// save the current weights. `llarva_model::Llarva` is one; `llarva_model::ImageBc` (the vision pre-training
 /// and the image-only baseline) is another.
 pub trait Trainable {
     /// One training example.
@@ -243,7 +243,7 @@ impl AdamW {
 /// The indices of the examples of step `step` among `len`, `batch_size` at a time: every
 /// epoch is a fresh seeded permutation of all `len`, cut into batches, so each example comes
 /// once per epoch (the last batch of an epoch may be smaller). The one shuffle of the crate:
-/// [`Trainer::fit`] and [`crate::run::TrainingRun`] both draw their batches from it.
+/// [`Trainer::fit`] and [`crate::run_steps`] (through `llarva_model::run::TrainingRun`) both draw their batches from it.
 ///
 /// ```
 /// let mut seen: Vec<usize> = (0..3).flat_map(|s| llarva_model::batch_indices(10, 4, 7, s)).collect();
@@ -461,7 +461,7 @@ impl Trainer {
     }
 
     /// Trains until `epochs` passes over `examples` are done (continuing from the trainer's
-    /// step after [`Trainer::resume`]), shuffled with the config's seed, in batches of
+    /// step after [`Trainer::resume_for`]), shuffled with the config's seed, in batches of
     /// `batch_size`. Writes checkpoints as configured. Returns the loss of each step taken.
     ///
     /// # Errors

@@ -8,17 +8,13 @@
 //! `llarva eval --policy image-bc --model OUT` runs.
 //!
 //! The run writes what `pretrain` writes: `OUT/checkpoints/last` every N steps (`--resume`),
-//! `train_log.jsonl`, `val_log.jsonl`, `loss_curve.png` and `training.json`; the loop, the split
-//! and the shuffle are the model crate's [`llarva_model::run::TrainingRun`], as for `pretrain`.
+//! `train_log.jsonl`, `val_log.jsonl`, `loss_curve.png` and `training.json`; the run is the model
+//! crate's [`llarva_model::run::ImageBcTraining`] (the loop, the split and the shuffle those of
+//! `pretrain`). This module parses the flags and shows progress.
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use clap::Args;
-use llarva_model::run::{
-    named_config, read_grounding_items, read_items, split_by_episode, TrainingItem, TrainingRun,
-    TRAIN_LOG,
-};
-use llarva_model::{Augment, ImageBc, ImageBcConfig, NormStats, TrainConfig, Trainer};
-use llarva_prompt::{ControlPhrase, Instruction, Response};
+use llarva_model::run::{named_config, ImageBcTraining};
 
 use crate::cmd::train::{cli_error, report, CommonArgs, Progress};
 
@@ -70,137 +66,24 @@ pub struct ImageBcArgs {
     min_pixels: u32,
 }
 
-/// The items of `grounding.json` files: one per frame and object seen by at least
-/// `min_pixels` pixels, whose task is the object's name and whose trace is the one point where
-/// it is seen (the rest of the instruction is not read by a trace-only model).
-fn grounding_items(
-    paths: &[std::path::PathBuf],
-    min_pixels: u32,
-) -> anyhow::Result<Vec<TrainingItem>> {
-    Ok(read_grounding_items(paths, min_pixels)?
-        .into_iter()
-        .map(|g| TrainingItem {
-            image: g.image,
-            episode: g.episode,
-            instruction: Instruction {
-                robot: String::new(),
-                control: ControlPhrase::JointVelocity,
-                task: g.object,
-                history: Vec::new(),
-                horizon: None,
-                ask_trace: true,
-            },
-            response: Response {
-                trace: Some(vec![g.at]),
-                actions: Vec::new(),
-            },
-        })
-        .collect())
-}
-
-/// The model of a fresh run, its sizes read off the first training record.
-fn fresh_model(args: &ImageBcArgs, train: &[TrainingItem]) -> anyhow::Result<ImageBc> {
-    let model_config = named_config(&args.config).with_context(|| "--config")?;
-    let config = if args.grounding {
-        ImageBcConfig::trace_only(&model_config, 1)
-    } else if args.trace_only {
-        if args.trace_points == 0 {
-            bail!("--trace-only needs --trace-points above 0");
-        }
-        ImageBcConfig::trace_only(&model_config, args.trace_points)
-    } else {
-        let first = &train[0];
-        let action_dim = first.response.actions.first().map_or(0, Vec::len);
-        let state_dim = first.instruction.history.last().map_or(0, Vec::len);
-        if action_dim == 0 {
-            bail!(
-                "the record of {} has no action to learn",
-                first.image.display()
-            );
-        }
-        ImageBcConfig::baseline(&model_config, args.trace_points, action_dim, state_dim)
-    };
-    let task_words = if args.task_words || args.grounding {
-        ImageBcConfig::task_vocabulary(train.iter().map(|i| i.instruction.task.as_str()))
-    } else {
-        Vec::new()
-    };
-    let config = ImageBcConfig {
-        pooled: args.pooled,
-        attention_heads: args.attention_heads,
-        pointing_weight: args.pointing_weight,
-        task_words,
-        ..config
-    };
-    let mut model = ImageBc::random(config, args.common.seed, true)?;
-    if !args.trace_only && !args.grounding {
-        model.set_stats(Some(NormStats::from_samples(
-            train.iter().map(|i| (&i.instruction, &i.response)),
-        )));
-    }
-    Ok(model)
-}
-
 /// Runs `llarva image-bc`.
 pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
     let common = &args.common;
-    let config = common.run_config()?;
-    config.prepare_out().map_err(cli_error)?;
-    let items = if args.grounding {
-        grounding_items(&common.data, args.min_pixels)?
-    } else {
-        read_items(&common.data)?
-    };
-    let (train, val) = split_by_episode(items, common.val_fraction, common.seed);
-    if train.is_empty() {
-        bail!("no training records are left after the validation split");
-    }
-    let run = TrainingRun {
-        config: &config,
-        train: &train,
-        val: &val,
-        grounding: &[],
-        grounding_share: 0.0,
-        validate_at_stop: true,
-    };
-    let ckpt = config.checkpoint_dir();
-    let (model, mut trainer) = if config.resumes() {
-        run.run_data().check_resume(&ckpt)?;
-        let model = ImageBc::load(&ckpt, true)
-            .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
-        let trainer = Trainer::resume_for(&model, &ckpt, &candle_core::Device::Cpu)
-            .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
-        config.check_resumed(trainer.config())?;
-        (model, trainer)
-    } else {
-        let model = fresh_model(&args, &train)?;
-        let total = config.total_steps(train.len());
-        let trainer_config = TrainConfig {
-            schedule: config.schedule(total, 5e-4),
-            batch_size: common.batch_size,
-            seed: common.seed,
-            // Colour jitter only. Shifts would move the trace targets with the image
-            // (`ImageBc` does), but on grounding they did no better at 600 steps
-            // (docs/training.md).
-            augment: config.augment.then_some(Augment {
-                max_shift_px: 0,
-                ..Augment::default()
-            }),
-            log: Some(common.out.join(TRAIN_LOG)),
-            ..TrainConfig::default()
-        };
-        let trainer = Trainer::new(&model, trainer_config)?;
-        (model, trainer)
+    let training = ImageBcTraining {
+        config: common.run_config()?,
+        architecture: Box::new(named_config(&args.config).with_context(|| "--config")?),
+        trace_points: args.trace_points,
+        trace_only: args.trace_only,
+        pooled: args.pooled,
+        attention_heads: args.attention_heads,
+        pointing_weight: args.pointing_weight,
+        task_words: args.task_words,
+        grounding: args.grounding.then_some(args.min_pixels),
     };
     let mut progress = Progress::new("image-bc", common.json);
-    let outcome = run.run(&mut trainer, &model, &mut |event| progress.observe(event));
+    let done = training.run(&mut |event| progress.observe(event));
     progress.finish();
-    let outcome = outcome.map_err(cli_error)?;
-    if !outcome.stopped_early {
-        model
-            .save(&common.out)
-            .with_context(|| format!("cannot save the model in {}", common.out.display()))?;
-    }
+    let (model, outcome) = done.map_err(cli_error)?;
     report(
         "image-bc",
         common,

@@ -10,9 +10,10 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use llarva_bridge::keyframe::{KeyframeProgress, KeyframeTraining};
+use llarva_bridge::keyframe::{task_weights, KeyframeProgress, KeyframeTraining};
 
 use crate::cmd::sim_args::{progress, SceneArgs};
+use crate::cmd::train::Progress;
 
 /// Train the keyframe model on the expert's keyframes in the simulator.
 #[derive(Debug, Args)]
@@ -70,13 +71,11 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
         control: Some("keyframe".into()),
     };
     let tasks = scene.tasks()?;
-    let task_weights = match &args.task_weights {
-        Some(list) => llarva_bridge::keyframe::task_weights(list, &tasks)?,
-        None => Vec::new(),
-    };
+    let weights = args.task_weights.as_deref();
+    let task_weights = weights.map(|w| task_weights(w, &tasks)).transpose()?;
     let training = KeyframeTraining {
         tasks,
-        task_weights,
+        task_weights: task_weights.unwrap_or_default(),
         robot: scene.robot()?,
         keyframes_per_task: args.keyframes_per_task,
         steps: args.steps,
@@ -88,43 +87,26 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
         height_reading: args.height_reading,
     };
     let data_bar = progress(training.tasks.len() as u64, "keyframe data (tasks)", false);
-    let mut step_bar: Option<indicatif::ProgressBar> = None;
-    let tasks = training.tasks.clone();
-    let steps = training.steps as u64;
-    training.run(&args.out, args.resume, |event| match event {
+    let mut bar = Progress::new("train", false);
+    let done = training.run(&args.out, args.resume, |event| match event {
         KeyframeProgress::Data(i, keyframes, scenes) => {
             data_bar.inc(1);
-            say(
-                &data_bar,
-                format!(
-                    "{}: {keyframes} keyframes from {scenes} scenes",
-                    tasks[i].name()
-                ),
-            );
+            let task = training.tasks[i].name();
+            let line = format!("{task}: {keyframes} keyframes from {scenes} scenes");
+            say(&data_bar, line);
         }
-        KeyframeProgress::Step(step, loss, parts) => {
-            let bar = step_bar.get_or_insert_with(|| {
-                data_bar.finish_and_clear();
-                let bar = progress(steps, "train", false);
-                bar.set_position(step as u64);
-                bar
-            });
-            bar.inc(1);
-            bar.set_message(format!("loss {loss:.3}"));
-            if parts.iter().all(|p| p.is_finite()) && step % 500 == 0 {
-                say(
-                    bar,
-                    format!(
-                        "step {step}: loss {loss:.3} (heat map {:.3}, depth {:.2} cm, yaw {:.3} rad, heads {:.3})",
-                        parts[0], parts[1], parts[2], parts[3]
-                    ),
-                );
-            }
+        KeyframeProgress::Run(event) => {
+            data_bar.finish_and_clear();
+            bar.observe(&event);
         }
-    })?;
-    if let Some(bar) = step_bar {
-        bar.finish_and_clear();
-    }
+        KeyframeProgress::Parts(step, parts) if step % 500 == 0 => bar.say(format!(
+            "step {step}: heat map {:.3}, depth {:.2} cm, yaw {:.3} rad, heads {:.3}",
+            parts[0], parts[1], parts[2], parts[3]
+        )),
+        KeyframeProgress::Parts(..) => {}
+    });
+    bar.finish();
+    done?;
     let curve = llarva_bridge::plot::draw_keyframe_loss_curve(
         &args.out,
         &format!("llarva train-keyframes: {}", args.out.display()),
@@ -139,7 +121,7 @@ pub fn run(args: TrainKeyframesArgs) -> anyhow::Result<()> {
 
 /// A line above the bar, or on stderr when the bar is hidden (not a terminal), so that a log
 /// file of the run still has it.
-fn say(bar: &indicatif::ProgressBar, line: String) {
+pub(crate) fn say(bar: &indicatif::ProgressBar, line: String) {
     if bar.is_hidden() {
         eprintln!("{line}");
     } else {

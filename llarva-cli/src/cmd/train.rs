@@ -259,6 +259,13 @@ impl Progress {
         }
     }
 
+    /// A line above the bar (on stderr when it is hidden); none before the run starts.
+    pub(crate) fn say(&self, line: String) {
+        self.bar
+            .iter()
+            .for_each(|bar| crate::cmd::keyframe::say(bar, line.clone()));
+    }
+
     /// Clears the bar.
     pub(crate) fn finish(&self) {
         if let Some(bar) = &self.bar {

@@ -4,20 +4,23 @@
 //! and a checkpoint every N steps, JSON Lines logs, and a resume that continues the same loss
 //! curve and refuses other data.
 //!
-//! [`TrainingRun::run`] is the loop for any [`RunModel`] (the LLARVA model and
-//! [`crate::ImageBc`]); [`LlarvaTraining`] is the whole of step 1 (pre-training) or step 2
+//! [`TrainingRun::run`] trains any [`RunModel`] (the LLARVA model and [`crate::ImageBc`]) in
+//! llarva-nn's one loop of every run ([`llarva_nn::run_steps`], which the keyframe model's
+//! run goes through too), its records and grounding steps the loop's
+//! [`llarva_nn::Batches`]. [`LlarvaTraining`] is the whole of step 1 (pre-training) or step 2
 //! (LoRA fine-tuning): it builds or resumes the model, runs, and saves the model or adapter
-//! with its normalisation and [`crate::PromptSpec`].
+//! with its normalisation and [`crate::PromptSpec`]; [`ImageBcTraining`] is the whole of
+//! `llarva image-bc`.
 //!
 //! It shows no progress and prints nothing: callers get [`RunEvent`]s through a callback,
 //! and draw the loss curve from the logs themselves.
 
 mod data;
+mod image_bc;
 mod llarva;
 mod split;
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use image::RgbImage;
 use serde::Serialize;
@@ -26,12 +29,17 @@ use crate::config::Config;
 use crate::error::{ModelError, Result};
 use crate::stats::NormStats;
 use llarva_nn::read_rgb;
-use llarva_nn::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+use llarva_nn::{
+    batch_indices, run_steps, Batches, LoopSettings, LrSchedule, NnError, TrainConfig, Trainable,
+    Trainer,
+};
 
 pub use data::{episode_key, read_grounding_items, read_items, GroundingItem, TrainingItem};
+pub use image_bc::{grounding_items, ImageBcTraining};
 pub use llarva::{LlarvaStart, LlarvaTraining};
 pub use llarva_nn::{
-    append_json_line, read_points, repair_log, LogPoint, RunData, RUN_DATA_FILE, TRAIN_LOG, VAL_LOG,
+    append_json_line, read_points, repair_log, LogPoint, RunData, RunEvent, RUN_DATA_FILE,
+    TRAIN_LOG, VAL_LOG,
 };
 pub use split::split_by_episode;
 
@@ -376,27 +384,6 @@ pub fn grounding_step(step: usize, share: f64) -> Option<usize> {
     (share > 0.0 && grounding_steps(step + 1, share) > k).then_some(k)
 }
 
-/// What a run reports as it goes, for a progress display.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum RunEvent {
-    /// Before the first step of this invocation.
-    Started {
-        /// The step it starts from (above 0 when resumed).
-        first_step: usize,
-        /// The step it ends at.
-        total_steps: usize,
-    },
-    /// An optimizer step is done.
-    Step(StepReport),
-    /// A validation loss after `step` steps.
-    Validation {
-        /// Steps done.
-        step: usize,
-        /// The mean loss over the validation records.
-        loss: f32,
-    },
-}
-
 /// What a run did (serialised, it is the record a run summary holds).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunOutcome {
@@ -470,9 +457,10 @@ impl TrainingRun<'_> {
     }
 
     /// Trains `model` with `trainer` from its step to the schedule's end (or
-    /// [`RunConfig::stop_after`] steps), telling `observe` of each step and validation.
-    /// Every [`RunConfig::checkpoint_every`] steps and at the end: the validation loss
-    /// (appended to `val_log.jsonl`) and a checkpoint with its [`RunData`].
+    /// [`RunConfig::stop_after`] steps), telling `observe` of each step and validation, in
+    /// the one loop of every run ([`llarva_nn::run_steps`]). Every
+    /// [`RunConfig::checkpoint_every`] steps and at the end: the validation loss (appended to
+    /// `val_log.jsonl`) and a checkpoint with its [`RunData`].
     ///
     /// # Errors
     /// [`ModelError::Diverged`] when the loss is not finite; [`ModelError::Context`] naming
@@ -484,110 +472,118 @@ impl TrainingRun<'_> {
         observe: &mut dyn FnMut(&RunEvent),
     ) -> Result<RunOutcome> {
         let config = self.config;
-        let total = trainer.config().schedule.total_steps;
-        let (batch_size, seed) = (trainer.config().batch_size, trainer.config().seed);
-        let peak_lr = trainer.config().schedule.peak;
-        let share = if self.grounding.is_empty() {
-            0.0
-        } else {
-            self.grounding_share
+        let settings = LoopSettings {
+            checkpoint_dir: config.checkpoint_dir(),
+            val_log: Some(config.out.join(VAL_LOG)),
+            checkpoint_every: config.checkpoint_every,
+            stop_after: config.stop_after,
+            validate_at_stop: self.validate_at_stop,
         };
-        let data = self.run_data();
-        let (ckpt, val_log) = (config.checkpoint_dir(), config.out.join(VAL_LOG));
-        let first_step = trainer.steps();
-        tracing::info!(
-            train = self.train.len(),
-            val = self.val.len(),
-            total,
-            trainable = trainer.parameter_count(),
-            "training"
-        );
-        observe(&RunEvent::Started {
-            first_step,
-            total_steps: total,
-        });
-        let started = Instant::now();
-        let mut outcome = RunOutcome {
+        let batches = RecordBatches {
+            run: self,
+            batch_size: trainer.config().batch_size,
+            seed: trainer.config().seed,
+        };
+        let done = run_steps(trainer, model, &batches, &settings, observe).map_err(from_loop)?;
+        Ok(RunOutcome {
             train_records: self.train.len(),
             val_records: self.val.len(),
             grounding_records: self.grounding.len(),
             trainable_parameters: trainer.parameter_count(),
-            first_step,
-            steps: first_step,
-            total_steps: total,
-            batch_size,
+            first_step: done.first_step,
+            steps: done.steps,
+            total_steps: done.total_steps,
+            batch_size: trainer.config().batch_size,
+            peak_lr: trainer.config().schedule.peak,
+            final_train_loss: done.final_train_loss,
+            final_val_loss: done.final_val_loss,
+            wall_time_s: done.wall_time_s,
+            samples_per_s: done.samples_per_s,
+            resumed_from_step: config.resumes().then_some(done.first_step),
+            stopped_early: done.stopped_early,
+        })
+    }
+}
+
+/// The loop's error as the crate's: a divergence is [`ModelError::Diverged`], and a
+/// [`ModelError`] the batches passed through the loop is itself again.
+fn from_loop(e: NnError) -> ModelError {
+    match e {
+        NnError::Diverged {
+            step,
+            loss,
             peak_lr,
-            final_train_loss: None,
-            final_val_loss: None,
-            wall_time_s: 0.0,
-            samples_per_s: 0.0,
-            resumed_from_step: config.resumes().then_some(first_step),
-            stopped_early: false,
+        } => ModelError::Diverged {
+            step,
+            loss,
+            peak_lr,
+        },
+        NnError::Model(inner) => match inner.downcast::<ModelError>() {
+            Ok(model) => *model,
+            Err(other) => ModelError::Nn(NnError::Model(other)),
+        },
+        other => other.into(),
+    }
+}
+
+/// A [`TrainingRun`]'s data as the loop draws it: record batches from the one seeded shuffle,
+/// with the grounding steps interleaved at their share.
+struct RecordBatches<'r, 'a> {
+    run: &'r TrainingRun<'a>,
+    batch_size: usize,
+    seed: u64,
+}
+
+impl<M: RunModel> Batches<M> for RecordBatches<'_, '_> {
+    fn train_len(&self) -> usize {
+        self.run.train.len()
+    }
+
+    fn batch(&self, model: &M, step: usize) -> llarva_nn::Result<Vec<M::Example>> {
+        let run = self.run;
+        let share = if run.grounding.is_empty() {
+            0.0
+        } else {
+            run.grounding_share
         };
-        while trainer.steps() < total {
-            let step = trainer.steps();
-            let batch = match grounding_step(step, share) {
-                Some(index) => {
-                    let chosen: Vec<&GroundingItem> = batch_indices(
-                        self.grounding.len(),
-                        batch_size,
-                        seed ^ GROUNDING_SEED,
-                        index,
-                    )
-                    .into_iter()
-                    .map(|i| &self.grounding[i])
-                    .collect();
-                    grounding_examples(model, &chosen)?
-                }
-                None => {
-                    let record_step = step - grounding_steps(step, share);
-                    let chosen: Vec<&TrainingItem> =
-                        batch_indices(self.train.len(), batch_size, seed, record_step)
-                            .into_iter()
-                            .map(|i| &self.train[i])
-                            .collect();
-                    record_examples(model, &chosen)?
-                }
-            };
-            let report = trainer
-                .step(model, &batch)
-                .map_err(|e| e.context(format!("training step {step}")))?;
-            if !report.loss.is_finite() {
-                return Err(ModelError::Diverged {
-                    step,
-                    loss: report.loss,
-                    peak_lr,
-                });
+        let made = match grounding_step(step, share) {
+            Some(index) => {
+                let chosen: Vec<&GroundingItem> = batch_indices(
+                    run.grounding.len(),
+                    self.batch_size,
+                    self.seed ^ GROUNDING_SEED,
+                    index,
+                )
+                .into_iter()
+                .map(|i| &run.grounding[i])
+                .collect();
+                grounding_examples(model, &chosen)
             }
-            outcome.final_train_loss = Some(report.loss);
-            observe(&RunEvent::Step(report));
-            let done = trainer.steps();
-            let stop = config.stop_after == Some(done - first_step) && done < total;
-            if done.is_multiple_of(config.checkpoint_every)
-                || done == total
-                || (stop && self.validate_at_stop)
-            {
-                if let Some(loss) =
-                    validation_loss(model, self.val, config.val_records, batch_size)?
-                {
-                    append_json_line(&val_log, &LogPoint { step: done, loss })?;
-                    outcome.final_val_loss = Some(loss);
-                    observe(&RunEvent::Validation { step: done, loss });
-                }
-                data.save_checkpoint(trainer, model, &ckpt)?;
-            } else if stop {
-                data.save_checkpoint(trainer, model, &ckpt)?;
+            None => {
+                let record_step = step - grounding_steps(step, share);
+                let chosen: Vec<&TrainingItem> =
+                    batch_indices(run.train.len(), self.batch_size, self.seed, record_step)
+                        .into_iter()
+                        .map(|i| &run.train[i])
+                        .collect();
+                record_examples(model, &chosen)
             }
-            if stop {
-                outcome.stopped_early = true;
-                break;
-            }
-        }
-        outcome.steps = trainer.steps();
-        outcome.wall_time_s = started.elapsed().as_secs_f64();
-        outcome.samples_per_s =
-            ((outcome.steps - first_step) * batch_size) as f64 / outcome.wall_time_s.max(1e-9);
-        Ok(outcome)
+        };
+        made.map_err(NnError::model)
+    }
+
+    fn validation_loss(&self, model: &M) -> llarva_nn::Result<Option<f32>> {
+        validation_loss(
+            model,
+            self.run.val,
+            self.run.config.val_records,
+            self.batch_size,
+        )
+        .map_err(NnError::model)
+    }
+
+    fn record(&self) -> RunData {
+        self.run.run_data()
     }
 }
 
