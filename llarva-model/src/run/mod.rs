@@ -484,6 +484,8 @@ impl TrainingRun<'_> {
             batch_size: trainer.config().batch_size,
             seed: trainer.config().seed,
         };
+        // Whether it resumes, before the loop writes a checkpoint.
+        let resumed = config.resumes();
         let done = run_steps(trainer, model, &batches, &settings, observe).map_err(from_loop)?;
         Ok(RunOutcome {
             train_records: self.train.len(),
@@ -499,7 +501,7 @@ impl TrainingRun<'_> {
             final_val_loss: done.final_val_loss,
             wall_time_s: done.wall_time_s,
             samples_per_s: done.samples_per_s,
-            resumed_from_step: config.resumes().then_some(done.first_step),
+            resumed_from_step: resumed.then_some(done.first_step),
             stopped_early: done.stopped_early,
         })
     }
