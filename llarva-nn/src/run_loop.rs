@@ -187,3 +187,172 @@ pub fn run_steps<M: Trainable>(
         ((outcome.steps - first_step) * batch_size) as f64 / outcome.wall_time_s.max(1e-9);
     Ok(outcome)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::{LrSchedule, TrainConfig};
+    use candle_core::{Device, Tensor, Var};
+
+    /// One number pulled towards the targets.
+    struct Toy {
+        w: Var,
+    }
+
+    impl Toy {
+        fn new(w: f32) -> Toy {
+            let w = Var::new(&[w], &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+            Toy { w }
+        }
+
+        fn value(&self) -> f32 {
+            self.w
+                .as_tensor()
+                .to_vec1::<f32>()
+                .unwrap_or_else(|e| panic!("{e}"))[0]
+        }
+    }
+
+    impl Trainable for Toy {
+        type Example = f32;
+
+        fn named_trainable_vars(&self) -> Vec<(String, Var)> {
+            vec![("w".into(), self.w.clone())]
+        }
+
+        fn loss(&self, batch: &[f32]) -> Result<Tensor> {
+            let targets = Tensor::new(batch, &Device::Cpu)?;
+            Ok(self
+                .w
+                .as_tensor()
+                .broadcast_sub(&targets)?
+                .sqr()?
+                .mean_all()?)
+        }
+
+        fn save_to(&self, dir: &Path) -> Result<()> {
+            std::fs::create_dir_all(dir).map_err(|e| NnError::io(dir, e))?;
+            let path = dir.join("w.txt");
+            std::fs::write(&path, self.value().to_bits().to_string())
+                .map_err(|e| NnError::io(&path, e))
+        }
+    }
+
+    struct Targets {
+        values: Vec<f32>,
+        diverge_at: Option<usize>,
+    }
+
+    impl Batches<Toy> for Targets {
+        fn train_len(&self) -> usize {
+            self.values.len()
+        }
+
+        fn batch(&self, _model: &Toy, step: usize) -> Result<Vec<f32>> {
+            if self.diverge_at == Some(step) {
+                return Ok(vec![f32::NAN]);
+            }
+            Ok(vec![self.values[step % self.values.len()]])
+        }
+
+        fn validation_loss(&self, model: &Toy) -> Result<Option<f32>> {
+            Ok(Some(model.loss(&[0.0])?.to_scalar::<f32>()?))
+        }
+
+        fn record(&self) -> RunData {
+            RunData {
+                datasets: Vec::new(),
+                train_records: self.values.len(),
+                val_records: 1,
+                grounding_records: 0,
+            }
+        }
+    }
+
+    fn trainer(model: &Toy) -> Trainer {
+        let config = TrainConfig {
+            schedule: LrSchedule {
+                peak: 0.1,
+                warmup_steps: 1,
+                total_steps: 6,
+                min_ratio: 0.1,
+            },
+            batch_size: 1,
+            ..TrainConfig::default()
+        };
+        Trainer::new(model, config).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn a_run_stopped_and_resumed_is_the_run_in_one_go() -> Result<()> {
+        let dir = tempfile::tempdir().map_err(|e| NnError::io("tempdir", e))?;
+        let data = Targets {
+            values: vec![1.0, 2.0, 3.0],
+            diverge_at: None,
+        };
+        let settings = |name: &str, stop_after| LoopSettings {
+            checkpoint_dir: dir.path().join(name).join("checkpoints/last"),
+            val_log: Some(dir.path().join(format!("{name}_val_log.jsonl"))),
+            checkpoint_every: 4,
+            stop_after,
+            validate_at_stop: false,
+        };
+        let whole = Toy::new(0.0);
+        let mut events = Vec::new();
+        let done = run_steps(
+            &mut trainer(&whole),
+            &whole,
+            &data,
+            &settings("whole", None),
+            &mut |e| events.push(*e),
+        )?;
+        assert_eq!((done.steps, done.stopped_early), (6, false));
+        // Started, six steps, and a validation at steps 4 and 6.
+        assert_eq!(events.len(), 9);
+        let val_log = std::fs::read_to_string(dir.path().join("whole_val_log.jsonl"))
+            .map_err(|e| NnError::io("val_log", e))?;
+        assert_eq!(val_log.lines().count(), 2);
+
+        let part = Toy::new(0.0);
+        let stopped = settings("part", Some(2));
+        let done = run_steps(&mut trainer(&part), &part, &data, &stopped, &mut |_| {})?;
+        assert_eq!((done.steps, done.stopped_early), (2, true));
+        let ckpt = &stopped.checkpoint_dir;
+        check_resume(&data, ckpt)?;
+        let other = Targets {
+            values: vec![1.0],
+            diverge_at: None,
+        };
+        assert!(check_resume(&other, ckpt).is_err());
+        let bits = std::fs::read_to_string(ckpt.join("w.txt")).map_err(|e| NnError::io(ckpt, e))?;
+        let resumed = Toy::new(f32::from_bits(bits.parse().unwrap_or_default()));
+        let mut again = Trainer::resume_for(&resumed, ckpt, &Device::Cpu)?;
+        let rest = settings("part", None);
+        let done = run_steps(&mut again, &resumed, &data, &rest, &mut |_| {})?;
+        assert_eq!((done.first_step, done.steps), (2, 6));
+        assert_eq!(resumed.value().to_bits(), whole.value().to_bits());
+        Ok(())
+    }
+
+    #[test]
+    fn a_loss_that_is_not_finite_stops_the_run() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let data = Targets {
+            values: vec![1.0],
+            diverge_at: Some(3),
+        };
+        let settings = LoopSettings {
+            checkpoint_dir: dir.path().join("checkpoints/last"),
+            val_log: None,
+            checkpoint_every: 2,
+            stop_after: None,
+            validate_at_stop: false,
+        };
+        let model = Toy::new(0.0);
+        let err = run_steps(&mut trainer(&model), &model, &data, &settings, &mut |_| {});
+        assert!(
+            matches!(err, Err(NnError::Diverged { step: 3, .. })),
+            "{err:?}"
+        );
+    }
+}
