@@ -1,9 +1,9 @@
 //! The LLARVA vision-action model (Niu et al., CoRL 2024, "Vision-Action Instruction Tuning
 //! Enhances Robot Learning") on candle.
 //!
-//! A LLaVA-style model: a vision encoder ([`VisionTransformer`](internals::VisionTransformer),
-//! CLIP layout), the `mlp2x_gelu` [`Projector`](internals::Projector), and a Llama decoder
-//! ([`Llama`](internals::Llama)) written from differentiable ops
+//! A LLaVA-style model: a vision encoder ([`VisionTransformer`](layers::VisionTransformer),
+//! CLIP layout), the `mlp2x_gelu` [`Projector`](layers::Projector), and a Llama decoder
+//! ([`Llama`](layers::Llama)) written from differentiable ops
 //! so that it trains, with LoRA adapters on its Linears. It reads one camera image and a
 //! structured [`llarva_prompt::Instruction`], and answers with the end-effector's 2-D visual
 //! trace and the next actions. Generation is constrained by
@@ -22,7 +22,7 @@
 //! 3. [`Llarva::prompt_ids`]: the template around the instruction, tokenised, one image token.
 //! 4. [`Llarva::image_features`] and [`Llarva::embed_sequence`]: ViT, projector, image
 //!    embeddings spliced in at the image token.
-//! 5. [`Llarva::generate`]: prefill with a [`KvCache`](internals::KvCache), then one token at a
+//! 5. [`Llarva::generate`]: prefill with a [`KvCache`](layers::KvCache), then one token at a
 //!    time (on one thread, or two: [`DecodeThreads`]), masked by
 //!    [`llarva_prompt::ResponsePrefix`], until the answer is complete.
 //! 6. [`llarva_prompt::Response::parse`] and [`NormStats::denormalize`]: back to pixels and the
@@ -35,8 +35,9 @@
 //!
 //! The crate root re-exports what a user calls: the model, its configuration, loading and
 //! adapters, generation, training and the image behaviour-cloning baseline, the statistics,
-//! the tokenizer and the error type. The layers, kernels and file helpers under them are in
-//! [`internals`], for the crate's tests, benchmarks and research probes. With the `bench`
+//! the tokenizer and the error type. The layers are in [`layers`], for the crate's tests,
+//! benchmarks and research probes; the kernels under them are llarva-kernels' and the file
+//! helpers llarva-nn's. With the `bench`
 //! feature, `bench` measures this machine (it needs `candle-transformers`, a reference the
 //! library does not otherwise build).
 //!

@@ -112,7 +112,7 @@ pub fn prefill_keys(
 }
 
 /// `x Wᵀ` for the rows of `x` (`t x in`) and a weight tensor `W` (`out x in`) read in place:
-/// the `t x out` product, by [`matvecs`](super::kernels::matvecs) (a decoding step's language-model head: `gemm` would
+/// the `t x out` product, by `matvecs` (a decoding step's language-model head: `gemm` would
 /// pack the whole weight for one row).
 pub fn linear_rows_in_place(
     weight: &Tensor,

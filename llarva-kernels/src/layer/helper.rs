@@ -18,7 +18,7 @@ use super::with_slices;
 /// alone (the default), or the calling thread and a helper thread that the model owns.
 ///
 /// With [`DecodeThreads::Two`] the model starts one helper thread
-/// ([`Llarva::set_decode_threads`](crate::Llarva::set_decode_threads)). A decoding step is bound
+/// (`llarva_model::Llarva::set_decode_threads`). A decoding step is bound
 /// by how fast one core reads the weights (about 13 MB a token for llarva-tiny): for each
 /// product of a decoding step (the q, k, v and output projections, the MLP, the
 /// language-model head) the caller posts the second half of the weight's rows to the helper

@@ -36,8 +36,8 @@
 //! - `helper`: the decoding step's optional second thread ([`DecodeThreads`]);
 //! - `clip`: a vision encoder layer for inference.
 //!
-//! This module holds no weights and no cache (those are [`Llama`](crate::internals::Llama)'s
-//! and [`KvCache`](crate::internals::KvCache)'s), and it never decides on its own how many
+//! This module holds no weights and no cache (those are `llarva_model::layers::Llama`'s
+//! and `llarva_model::layers::KvCache`'s), and it never decides on its own how many
 //! threads to use: the matmuls follow candle's thread count, the decoding helper the caller's
 //! [`DecodeThreads`].
 use candle_core::{Result, Tensor};

@@ -254,7 +254,7 @@ impl Mlp {
         })
     }
 
-    /// Applies the MLP, the gate fused ([`crate::internals::fused::swiglu`]).
+    /// Applies the MLP, the gate fused ([`llarva_kernels::fused::swiglu`]).
     ///
     /// # Errors
     /// On shape mismatches.

@@ -150,7 +150,7 @@ impl Llarva {
     ///
     /// # Errors
     /// [`ModelError::Data`] for a record without image or whose image path leaves the root,
-    /// [`ModelError::Image`] naming an image that does not load.
+    /// [`llarva_nn::NnError::Image`] naming an image that does not load.
     pub fn examples_from_samples(
         &self,
         samples: &[llarva_prompt::Sample],

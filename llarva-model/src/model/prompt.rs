@@ -114,7 +114,7 @@ impl Llarva {
 /// Reads an image file as RGB.
 ///
 /// # Errors
-/// [`ModelError::Image`] naming the file.
+/// [`llarva_nn::NnError::Image`] naming the file.
 pub fn load_image(path: &std::path::Path) -> Result<RgbImage> {
     image::open(path)
         .map(|i| i.to_rgb8())
