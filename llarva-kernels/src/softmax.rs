@@ -15,7 +15,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 /// ```
 /// use candle_core::{Device, Tensor};
 /// let x = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &Device::Cpu)?;
-/// let y = llarva_model::internals::scaled_softmax(&x, 1.0, true)?;
+/// let y = llarva_kernels::scaled_softmax(&x, 1.0, true)?;
 /// assert_eq!(y.to_vec2::<f32>()?[0], vec![1.0, 0.0]); // row 0 sees key 0 only
 /// # Ok::<(), candle_core::Error>(())
 /// ```

@@ -16,7 +16,7 @@ use crate::error::{NnError, Result};
 /// ```
 /// let dir = tempfile::tempdir()?;
 /// let path = dir.path().join("a.txt");
-/// llarva_model::internals::write_atomic(&path, b"hello")?;
+/// llarva_nn::write_atomic(&path, b"hello")?;
 /// assert_eq!(std::fs::read(&path)?, b"hello");
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
@@ -172,7 +172,7 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
 /// The precision a loaded model holds its weight matrices in.
 ///
 /// ```
-/// use llarva_model::Precision;
+/// use llarva_nn::Precision;
 /// // A model whose weight files take 14 GB (a 7B model in f16) keeps its matrices in f16.
 /// assert_eq!(Precision::Auto.half_for(14_000_000_000, false), true);
 /// assert_eq!(Precision::Auto.half_for(23_000_000, false), false);

@@ -16,7 +16,7 @@ use crate::store::SplitMix64;
 /// A LoRA adapter's hyper-parameters, as PEFT's `adapter_config.json` writes them.
 ///
 /// ```
-/// use llarva_model::LoraConfig;
+/// use llarva_nn::LoraConfig;
 /// let lora = LoraConfig::paper();
 /// assert_eq!((lora.r, lora.lora_alpha), (128, 256.0));
 /// assert!(lora.targets("q_proj"));
@@ -84,7 +84,7 @@ impl LoraConfig {
     /// Whether the Linear at `path` (this crate's module path) carries an adapter.
     ///
     /// ```
-    /// use llarva_model::LoraConfig;
+    /// use llarva_nn::LoraConfig;
     /// let mut lora = LoraConfig::new(4, 8.0);
     /// assert!(lora.targets_path("language_model.model.layers.1.self_attn.q_proj"));
     /// lora.target_modules = vec!["layers.0.self_attn.q_proj".into()];
@@ -190,8 +190,8 @@ pub struct LoraAdapter {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::internals::Linear;
-/// use llarva_model::{LoraConfig, TrainingMode, ParamStore};
+/// use llarva_nn::Linear;
+/// use llarva_nn::{LoraConfig, TrainingMode, ParamStore};
 ///
 /// let base = ParamStore::random(1, false);
 /// let lora = ParamStore::random(2, true);

@@ -11,7 +11,7 @@ use crate::store::SplitMix64;
 ///
 /// ```
 /// use image::RgbImage;
-/// let square = llarva_model::internals::expand_to_square(&RgbImage::new(4, 2), [0.5, 0.5, 0.5]);
+/// let square = llarva_nn::expand_to_square(&RgbImage::new(4, 2), [0.5, 0.5, 0.5]);
 /// assert_eq!(square.dimensions(), (4, 4));
 /// assert_eq!(square.get_pixel(0, 0).0, [128, 128, 128]);
 /// assert_eq!(square.get_pixel(0, 1).0, [0, 0, 0]);
@@ -36,11 +36,11 @@ pub fn expand_to_square(image: &RgbImage, mean: [f32; 3]) -> RgbImage {
 /// ```
 /// use candle_core::Device;
 /// let image = image::RgbImage::from_pixel(20, 10, image::Rgb([255, 0, 0]));
-/// let t = llarva_model::internals::preprocess(&image, 8, [0.5; 3], [0.5; 3], &Device::Cpu)?;
+/// let t = llarva_nn::preprocess(&image, 8, [0.5; 3], [0.5; 3], &Device::Cpu)?;
 /// assert_eq!(t.dims(), &[3, 8, 8]);
 /// let red = t.get(0)?.get(4)?.get(4)?.to_scalar::<f32>()?;
 /// assert!((red - 1.0).abs() < 1e-6);
-/// # Ok::<(), llarva_model::NnError>(())
+/// # Ok::<(), llarva_nn::NnError>(())
 /// ```
 ///
 /// # Errors
@@ -110,7 +110,7 @@ impl Augment {
     /// An augmented copy of `image`, drawn from `rng`.
     ///
     /// ```
-    /// use llarva_model::{Augment, SplitMix64};
+    /// use llarva_nn::{Augment, SplitMix64};
     /// let image = image::RgbImage::from_pixel(16, 16, image::Rgb([100, 100, 100]));
     /// let out = Augment::default().apply(&image, &mut SplitMix64::new(3));
     /// assert_eq!(out.dimensions(), (16, 16));
@@ -124,7 +124,7 @@ impl Augment {
     /// trace, can move with the image.
     ///
     /// ```
-    /// use llarva_model::{Augment, SplitMix64};
+    /// use llarva_nn::{Augment, SplitMix64};
     /// let mut image = image::RgbImage::new(16, 16);
     /// image.put_pixel(8, 8, image::Rgb([255, 255, 255]));
     /// let shift_only = Augment { max_shift_px: 3, jitter: 0.0 };

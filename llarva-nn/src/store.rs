@@ -15,7 +15,7 @@ use candle_nn::{Init, VarBuilder};
 /// A small deterministic generator (SplitMix64), for initialisation, dropout and sampling.
 ///
 /// ```
-/// use llarva_model::SplitMix64;
+/// use llarva_nn::SplitMix64;
 /// let mut a = SplitMix64::new(7);
 /// let mut b = SplitMix64::new(7);
 /// assert_eq!(a.next_u64(), b.next_u64());
@@ -120,7 +120,7 @@ struct StoreInner {
 ///
 /// ```
 /// use candle_core::Device;
-/// use llarva_model::ParamStore;
+/// use llarva_nn::ParamStore;
 ///
 /// let store = ParamStore::random(42, true);
 /// let vb = store.var_builder(&Device::Cpu);

@@ -70,7 +70,7 @@ pub trait Trainable {
 /// `peak * min_ratio` at `total_steps`.
 ///
 /// ```
-/// use llarva_model::LrSchedule;
+/// use llarva_nn::LrSchedule;
 /// let s = LrSchedule { peak: 1e-3, warmup_steps: 10, total_steps: 110, min_ratio: 0.0 };
 /// assert_eq!(s.at(0), 1e-4);
 /// assert_eq!(s.at(9), 1e-3);
@@ -246,7 +246,7 @@ impl AdamW {
 /// [`Trainer::fit`] and [`crate::run_steps`] (through `llarva_model::run::TrainingRun`) both draw their batches from it.
 ///
 /// ```
-/// let mut seen: Vec<usize> = (0..3).flat_map(|s| llarva_model::batch_indices(10, 4, 7, s)).collect();
+/// let mut seen: Vec<usize> = (0..3).flat_map(|s| llarva_nn::batch_indices(10, 4, 7, s)).collect();
 /// seen.sort();
 /// assert_eq!(seen, (0..10).collect::<Vec<_>>());
 /// ```
@@ -270,8 +270,8 @@ pub fn batch_indices(len: usize, batch_size: usize, seed: u64, step: usize) -> V
 /// An optimizer over a model's trainable variables.
 ///
 /// ```no_run
-/// # fn run(model: &llarva_model::Llarva, examples: &[llarva_model::TrainExample]) -> llarva_model::Result<()> {
-/// use llarva_model::{TrainConfig, Trainer};
+/// # fn run<M: llarva_nn::Trainable>(model: &M, examples: &[M::Example]) -> llarva_nn::Result<()> {
+/// use llarva_nn::{TrainConfig, Trainer};
 /// let mut trainer = Trainer::new(model, TrainConfig::default())?;
 /// let losses = trainer.fit(model, examples, 3)?;
 /// println!("{} steps, last loss {:?}", losses.len(), losses.last());

@@ -80,9 +80,9 @@ fn slope(act: Activation, x: f32) -> f32 {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::Activation;
+/// use llarva_kernels::Activation;
 /// let x = Tensor::new(&[-1f32, 0.0, 2.0], &Device::Cpu)?;
-/// let fused = llarva_model::internals::fused::activation(&x, Activation::Silu)?.to_vec1::<f32>()?;
+/// let fused = llarva_kernels::fused::activation(&x, Activation::Silu)?.to_vec1::<f32>()?;
 /// let plain = x.silu()?.to_vec1::<f32>()?;
 /// assert!(fused.iter().zip(&plain).all(|(a, b)| (a - b).abs() < 1e-6));
 /// # Ok::<(), candle_core::Error>(())
@@ -163,7 +163,7 @@ impl CustomOp2 for ActivationBackward {
 /// use candle_core::{Device, Tensor};
 /// let gate = Tensor::new(&[[-1f32, 0.5, 2.0]], &Device::Cpu)?;
 /// let up = Tensor::new(&[[3f32, -2.0, 0.25]], &Device::Cpu)?;
-/// let fused = llarva_model::internals::fused::swiglu(&gate, &up)?.to_vec2::<f32>()?;
+/// let fused = llarva_kernels::fused::swiglu(&gate, &up)?.to_vec2::<f32>()?;
 /// let plain = (gate.silu()? * &up)?.to_vec2::<f32>()?;
 /// assert!(fused[0].iter().zip(&plain[0]).all(|(a, b)| (a - b).abs() < 1e-6));
 /// # Ok::<(), candle_core::Error>(())

@@ -15,9 +15,9 @@ use crate::softmax::f32_slice;
 /// let p = Tensor::new(&[1f32, -1.0], &dev)?;
 /// let (m, v) = (p.zeros_like()?, p.zeros_like()?);
 /// let g = Tensor::new(&[0.5f32, -2.0], &dev)?;
-/// let hyper = llarva_model::internals::fused::AdamWStep { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8,
+/// let hyper = llarva_kernels::fused::AdamWStep { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8,
 ///     weight_decay: 0.0, t: 1, grad_scale: 1.0 };
-/// llarva_model::internals::fused::adamw_step(&p, &m, &v, &g, &hyper)?;
+/// llarva_kernels::fused::adamw_step(&p, &m, &v, &g, &hyper)?;
 /// // The first step moves each weight by lr against its gradient's sign.
 /// let p = p.to_vec1::<f32>()?;
 /// assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 0.9).abs() < 1e-6);

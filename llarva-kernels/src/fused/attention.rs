@@ -25,7 +25,7 @@ use crate::softmax::{f32_slice, SoftmaxBackward};
 /// let q = Tensor::randn(0f32, 1.0, (1, 2, 3, 4), &dev)?;
 /// let k = Tensor::randn(0f32, 1.0, (1, 1, 3, 4), &dev)?;
 /// let v = Tensor::randn(0f32, 1.0, (1, 1, 3, 4), &dev)?;
-/// let y = llarva_model::internals::fused::attention(&q, &k, &v, 0.5, true)?;
+/// let y = llarva_kernels::fused::attention(&q, &k, &v, 0.5, true)?;
 /// assert_eq!(y.dims(), &[1, 2, 3, 4]);
 /// // The first query sees the first key only: its output is v's first row.
 /// let first = y.get(0)?.get(0)?.get(0)?.to_vec1::<f32>()?;

@@ -10,7 +10,7 @@ use crate::softmax::f32_slice;
 /// use candle_core::{Device, Tensor};
 /// let x = Tensor::new(&[[3f32, 4.0]], &Device::Cpu)?;
 /// let w = Tensor::new(&[1f32, 2.0], &Device::Cpu)?;
-/// let y = llarva_model::internals::fused::rms_norm(&x, &w, 0.0)?.to_vec2::<f32>()?;
+/// let y = llarva_kernels::fused::rms_norm(&x, &w, 0.0)?.to_vec2::<f32>()?;
 /// let r = (12.5f32).sqrt();
 /// assert!((y[0][0] - 3.0 / r).abs() < 1e-6 && (y[0][1] - 8.0 / r).abs() < 1e-6);
 /// # Ok::<(), candle_core::Error>(())

@@ -1,5 +1,5 @@
 //! Rotary position embeddings in Llama's half-split layout as one op ([`rope`]); its backward
-//! pass is the rotation by minus the angle. The tables themselves are [`crate::internals::Rotary`]'s.
+//! pass is the rotation by minus the angle. The tables themselves are `llarva_model::layers::Rotary`'s.
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use crate::softmax::f32_slice;

@@ -2,7 +2,7 @@
 //! last layer when only the last position's output is wanted) and the decoding step of a few
 //! new tokens ([`decode_qkv`], then [`decode_rest`] once their keys and values are cached),
 //! with the weights read in place. No backward pass; the cache itself is
-//! [`KvCache`](crate::internals::KvCache)'s.
+//! `llarva_model::layers::KvCache`'s.
 use candle_core::{Result, Tensor};
 
 use super::gemm::{matmul, threads, Mat};

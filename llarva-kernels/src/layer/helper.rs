@@ -39,7 +39,7 @@ use super::with_slices;
 /// either way: both threads run the same kernel on disjoint rows.
 ///
 /// ```
-/// use llarva_model::DecodeThreads;
+/// use llarva_kernels::DecodeThreads;
 /// assert_eq!(DecodeThreads::default(), DecodeThreads::One);
 /// let threads = DecodeThreads::for_machine();
 /// assert!(matches!(threads, DecodeThreads::One | DecodeThreads::Two));

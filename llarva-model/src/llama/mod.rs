@@ -520,7 +520,7 @@ impl DecoderLayer {
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
-/// use llarva_model::internals::Llama;
+/// use llarva_model::layers::Llama;
 /// use llarva_model::{TrainingMode, ParamStore, TextConfig};
 ///
 /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
@@ -655,7 +655,7 @@ impl Llama {
     ///
     /// ```
     /// use candle_core::{Device, IndexOp, Tensor};
-    /// use llarva_model::internals::{KvCache, Llama};
+    /// use llarva_model::layers::{KvCache, Llama};
     /// use llarva_model::{TrainingMode, ParamStore, TextConfig};
     ///
     /// let cfg = TextConfig { vocab_size: 50, hidden_size: 32, intermediate_size: 64,
