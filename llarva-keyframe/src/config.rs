@@ -275,7 +275,7 @@ impl KeyframeConfig {
 /// of the RGB distance d that remains.
 ///
 /// ```
-/// use llarva_model::colour_match;
+/// use llarva_keyframe::colour_match;
 /// assert!(colour_match([200, 40, 40], [250, 50, 50]) > 0.9); // red in shade
 /// assert!(colour_match([40, 40, 200], [250, 50, 50]) < 0.01); // blue
 /// ```
