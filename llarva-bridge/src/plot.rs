@@ -146,7 +146,7 @@ pub fn draw_run_loss_curve(out: &Path, title: &str, y_desc: &str) -> anyhow::Res
 /// A log that does not parse, or a plot that cannot be drawn or written.
 pub fn draw_keyframe_loss_curve(out: &Path, title: &str) -> anyhow::Result<PathBuf> {
     let curve = out.join("loss_curve.png");
-    let points = llarva_model::run::read_points(&out.join("keyframe_log.jsonl"), 1)?;
+    let points = llarva_model::run::read_points(&out.join(crate::keyframe::KEYFRAME_LOG), 1)?;
     loss_curve(
         &curve,
         title,
