@@ -63,7 +63,7 @@ pub struct PhysicsRate {
 
 /// What [`run_bench`] measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BenchReport {
+pub struct PhysicsFigures {
     /// Seconds of simulated time per physics step.
     pub physics_dt_s: f64,
     /// Physics steps per second, per task scene.
@@ -83,7 +83,7 @@ pub struct BenchReport {
     pub control_physics_only_per_s: f64,
 }
 
-impl BenchReport {
+impl PhysicsFigures {
     /// The report as aligned plain text.
     pub fn table(&self) -> String {
         let mut t = format!(
@@ -155,7 +155,7 @@ fn median_rate(
 pub fn run_bench(
     settings: &BenchSettings,
     mut progress: impl FnMut(&str),
-) -> Result<BenchReport, SimError> {
+) -> Result<PhysicsFigures, SimError> {
     let scene = |task: Task| -> Result<World, SimError> {
         let mut world = World::builder().build()?;
         Scene::build(task, &mut world, 0)?;
@@ -230,7 +230,7 @@ pub fn run_bench(
     };
     let control_with_render_per_s = control_rate(true)?;
     let control_physics_only_per_s = control_rate(false)?;
-    Ok(BenchReport {
+    Ok(PhysicsFigures {
         physics_dt_s,
         physics,
         physics_steps_per_s_median,
@@ -261,7 +261,7 @@ impl MujocoFigure {
     ///
     /// # Errors
     /// [`SimError::Peer`], naming the script: it cannot be run, fails, or prints no rate.
-    pub fn measure(python: &Path, script: &Path, sim: &BenchReport) -> Result<Self, SimError> {
+    pub fn measure(python: &Path, script: &Path, sim: &PhysicsFigures) -> Result<Self, SimError> {
         let out = std::process::Command::new(python)
             .arg(script)
             .output()
@@ -317,7 +317,7 @@ impl MujocoFigure {
 pub struct SimBenchReport {
     /// The simulator's figures.
     #[serde(flatten)]
-    pub sim: BenchReport,
+    pub sim: PhysicsFigures,
     /// MuJoCo's, run in the same session.
     pub mujoco: Option<MujocoFigure>,
 }

@@ -193,7 +193,7 @@ pub struct DecoderFigure {
 
 /// Everything `llarva bench` measures.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BenchReport {
+pub struct ModelBenchReport {
     /// The settings.
     pub config: BenchConfig,
     /// Threads of candle's matmuls (`RAYON_NUM_THREADS` or the physical cores).
@@ -318,7 +318,7 @@ pub fn matmul_peak(size: usize, iterations: usize) -> Result<MatmulPeak> {
 ///
 /// # Errors
 /// Tensor errors.
-pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<BenchReport> {
+pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<ModelBenchReport> {
     progress("matmul peak (1024 x 1024 x 1024 f32)");
     let matmul = matmul_peak(1024, config.iterations(10))?;
     let parameters = model(config.seed, true, AnswerOrder::TraceFirst)?
@@ -377,7 +377,7 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Bench
     }
     progress("prefill, decode and candle's stock llama");
     let decoder = decoder(config)?;
-    Ok(BenchReport {
+    Ok(ModelBenchReport {
         config: *config,
         threads: candle_core::utils::get_num_threads(),
         candle_num_threads: std::env::var("CANDLE_NUM_THREADS").ok(),

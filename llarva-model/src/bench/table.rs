@@ -1,7 +1,7 @@
-//! The benchmark report as a plain-text table ([`BenchReport::table`]).
-use super::{BenchReport, TrainingFigure, DECODER_SUPERVISED};
+//! The benchmark report as a plain-text table ([`ModelBenchReport::table`]).
+use super::{ModelBenchReport, TrainingFigure, DECODER_SUPERVISED};
 
-impl BenchReport {
+impl ModelBenchReport {
     /// The report as a plain-text table.
     pub fn table(&self) -> String {
         use std::fmt::Write;
