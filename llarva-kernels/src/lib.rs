@@ -7,6 +7,8 @@
 //!   with its plain-op reference ([`Kernels::Reference`]);
 //! - [`layer`]: a whole Llama decoder layer as one op with a hand-written backward pass, the
 //!   same layer for prefill and decoding, and a CLIP encoder layer for inference;
+//! - [`conv`]: the keyframe U-Net's 3 x 3 convolution, BatchNorm + ReLU + FiLM and
+//!   upsampling with its skip sum, each one op with its own backward pass;
 //! - [`scaled_softmax`]: the softmax the attention ops share.
 //!
 //! It promises: every op gives the values of its reference to float rounding, and every
@@ -16,6 +18,7 @@
 #![warn(missing_docs)]
 
 mod activation;
+pub mod conv;
 pub mod fused;
 pub mod layer;
 mod softmax;

@@ -1,6 +1,10 @@
 //! The layers of the [`KeyframeNet`](super::KeyframeNet), on channels-last tensors
-//! `(batch, height, width, channels)` and built from plain candle ops.
+//! `(batch, height, width, channels)`: each runs either llarva-kernels' fused ops
+//! ([`ConvKernels::Fused`], the default: one op with its own backward pass per convolution,
+//! per BatchNorm + ReLU + FiLM and per upsampling with its skip sum) or the same maths from
+//! plain candle ops ([`ConvKernels::Reference`], which the fused path is tested against).
 //!
+//! The reference path:
 //! candle's `conv2d` has a backward pass, but on the CPU it goes through `conv_transpose2d`
 //! and a convolution whose kernel is the whole gradient map: ten times the forward's time at
 //! these sizes (3.5 s against 0.32 s for a batch of 8). Nine shifted views, one concatenation
@@ -11,6 +15,18 @@ use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{linear, Linear, VarBuilder};
+use llarva_kernels::conv::{batch_norm_relu, conv3x3, upsample2_add, BnStatistics};
+
+/// Which implementation the layers run. Both are differentiable and give the same values to
+/// float rounding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ConvKernels {
+    /// llarva-kernels' fused ops ([`llarva_kernels::conv`]).
+    #[default]
+    Fused,
+    /// Plain candle ops: nine shifted views and a Linear, BatchNorm as elementwise ops.
+    Reference,
+}
 
 /// A 3 x 3 convolution with padding 1 and stride 1 or 2, as a matrix product over the nine
 /// shifted views of its input.
@@ -43,7 +59,14 @@ impl Conv3x3 {
     ///
     /// # Errors
     /// A shape that does not fit.
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, kernels: ConvKernels) -> candle_core::Result<Tensor> {
+        if kernels == ConvKernels::Fused {
+            let bias = match self.lin.bias() {
+                Some(b) => b.clone(),
+                None => Tensor::zeros(self.cout, DType::F32, x.device())?,
+            };
+            return conv3x3(x, self.lin.weight(), &bias, self.stride);
+        }
         let (b, h, w, c) = x.dims4()?;
         let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let (oh, ow) = (h / self.stride, w / self.stride);
@@ -84,7 +107,8 @@ pub struct BatchNormNhwc {
 
 /// Momentum of the running statistics.
 const BN_MOMENTUM: f64 = 0.1;
-const BN_EPS: f64 = 1e-5;
+/// BatchNorm's epsilon, as the fused op's.
+const BN_EPS: f64 = llarva_kernels::conv::BN_EPS as f64;
 
 impl BatchNormNhwc {
     /// BatchNorm over `c` channels: weight 1, bias 0, running mean 0 and variance 1.
@@ -122,12 +146,7 @@ impl BatchNormNhwc {
             let mean = flat.mean_keepdim(0)?;
             let centred = flat.broadcast_sub(&mean)?;
             let var = centred.sqr()?.mean_keepdim(0)?;
-            let mut running = self.running();
-            let m =
-                ((&running.0 * (1.0 - BN_MOMENTUM))? + (mean.detach().squeeze(0)? * BN_MOMENTUM)?)?;
-            let v =
-                ((&running.1 * (1.0 - BN_MOMENTUM))? + (var.detach().squeeze(0)? * BN_MOMENTUM)?)?;
-            *running = (m, v);
+            self.update_running(&mean.detach().squeeze(0)?, &var.detach().squeeze(0)?)?;
             centred.broadcast_div(&(var + BN_EPS)?.sqrt()?)?
         } else {
             let running = self.running();
@@ -138,6 +157,63 @@ impl BatchNormNhwc {
             .broadcast_mul(&self.weight)?
             .broadcast_add(&self.bias)?
             .reshape(shape)
+    }
+
+    /// The running statistics' update by a batch's mean and biased variance.
+    fn update_running(&self, mean: &Tensor, var: &Tensor) -> candle_core::Result<()> {
+        let mut running = self.running();
+        let m = ((&running.0 * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
+        let v = ((&running.1 * (1.0 - BN_MOMENTUM))? + (var * BN_MOMENTUM)?)?;
+        *running = (m, v);
+        Ok(())
+    }
+
+    /// BatchNorm, ReLU and, with `film` `(b, 2c)` (each image's scale minus one, then its
+    /// shift), FiLM: `relu(bn(x)) * (1 + scale) + shift`.
+    ///
+    /// # Errors
+    /// A shape that does not fit.
+    pub fn forward_relu(
+        &self,
+        x: &Tensor,
+        train: bool,
+        film: Option<&Tensor>,
+        kernels: ConvKernels,
+    ) -> candle_core::Result<Tensor> {
+        if kernels == ConvKernels::Reference {
+            let y = self.forward(x, train)?.relu()?;
+            return match film {
+                Some(f) => {
+                    let (b, c) = f.dims2()?;
+                    let gamma = (f.narrow(1, 0, c / 2)?.reshape((b, 1, 1, c / 2))? + 1.0)?;
+                    let beta = f.narrow(1, c / 2, c / 2)?.reshape((b, 1, 1, c / 2))?;
+                    y.broadcast_mul(&gamma)?.broadcast_add(&beta)
+                }
+                None => Ok(y),
+            };
+        }
+        let wb = Tensor::cat(&[&self.weight, &self.bias], 0)?;
+        if train {
+            let (y, stats) = batch_norm_relu(x, &wb, film, BnStatistics::Batch)?;
+            if let Some((mean, var)) = stats {
+                let c = mean.len();
+                self.update_running(
+                    &Tensor::from_vec(mean, c, x.device())?,
+                    &Tensor::from_vec(var, c, x.device())?,
+                )?;
+            }
+            Ok(y)
+        } else {
+            let (mean, var) = {
+                let running = self.running();
+                (running.0.to_vec1::<f32>()?, running.1.to_vec1::<f32>()?)
+            };
+            let stats = BnStatistics::Running {
+                mean: &mean,
+                var: &var,
+            };
+            Ok(batch_norm_relu(x, &wb, film, stats)?.0)
+        }
     }
 }
 
@@ -169,12 +245,20 @@ impl ConvBlock {
         })
     }
 
-    /// Convolution, BatchNorm (batch statistics when `train`), ReLU.
+    /// Convolution, BatchNorm (batch statistics when `train`), ReLU and, with `film`, FiLM
+    /// (as [`BatchNormNhwc::forward_relu`]).
     ///
     /// # Errors
     /// A shape that does not fit.
-    pub fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        self.bn.forward(&self.conv.forward(x)?, train)?.relu()
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        train: bool,
+        film: Option<&Tensor>,
+        kernels: ConvKernels,
+    ) -> candle_core::Result<Tensor> {
+        self.bn
+            .forward_relu(&self.conv.forward(x, kernels)?, train, film, kernels)
     }
 }
 
@@ -187,6 +271,21 @@ pub fn pointwise(lin: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
     let y = lin.forward(&x.reshape((b * h * w, c))?)?;
     let cout = y.dim(1)?;
     y.reshape((b, h, w, cout))
+}
+
+/// Nearest-neighbour upsampling of `x` by 2 plus `skip` (the U-Net's skip sum).
+///
+/// # Errors
+/// Shapes that do not fit.
+pub fn upsample2_plus(
+    x: &Tensor,
+    skip: &Tensor,
+    kernels: ConvKernels,
+) -> candle_core::Result<Tensor> {
+    match kernels {
+        ConvKernels::Fused => upsample2_add(x, skip),
+        ConvKernels::Reference => upsample2(x)? + skip,
+    }
 }
 
 /// Nearest-neighbour upsampling by 2.
@@ -215,7 +314,7 @@ mod tests {
         for stride in [1, 2] {
             let conv = Conv3x3::new(vb.pp(format!("s{stride}")), cin, cout, stride)?;
             let x = Tensor::randn(0f32, 1.0, (2, 8, 8, cin), &dev)?;
-            let ours = conv.forward(&x)?;
+            let ours = conv.forward(&x, ConvKernels::Reference)?;
             // The linear's weight (cout, 9 cin) is ordered (dy, dx, c): as a conv kernel
             // (cout, cin, 3, 3).
             let kernel = conv

@@ -36,4 +36,6 @@ pub use example::{EpisodeFrame, KeyframeExample, KeyframeQuery, KeyframeReadout,
 pub use net::KeyframeNet;
 
 #[cfg(test)]
+mod kernel_tests;
+#[cfg(test)]
 mod tests;

@@ -11,7 +11,7 @@ use llarva_nn::{
 };
 use llarva_nn::{NnError, Result};
 
-use crate::layers::{pointwise, upsample2, BatchNormNhwc, ConvBlock};
+use crate::layers::{pointwise, upsample2_plus, BatchNormNhwc, ConvBlock, ConvKernels};
 use crate::readout::{observed_depth, only, read_out, sigmoid, Inputs, QueryMaps};
 use crate::*;
 
@@ -71,6 +71,8 @@ pub struct KeyframeNet {
     store: ParamStore,
     device: Device,
     training: AtomicBool,
+    /// Whether the layers run the plain-op reference ([`ConvKernels::Reference`]).
+    reference: AtomicBool,
     embed: Linear,
     embed_bn: BatchNormNhwc,
     e2: ConvBlock,
@@ -125,12 +127,28 @@ impl KeyframeNet {
             store,
             device: device.clone(),
             training: AtomicBool::new(false),
+            reference: AtomicBool::new(false),
         })
     }
 
     /// The configuration.
     pub fn config(&self) -> &KeyframeConfig {
         &self.config
+    }
+
+    /// Which implementation the layers run (the fused ops unless set otherwise).
+    pub fn kernels(&self) -> ConvKernels {
+        if self.reference.load(Ordering::Relaxed) {
+            ConvKernels::Reference
+        } else {
+            ConvKernels::Fused
+        }
+    }
+
+    /// Makes the layers run `kernels` from the next forward pass on.
+    pub fn set_kernels(&self, kernels: ConvKernels) {
+        self.reference
+            .store(kernels == ConvKernels::Reference, Ordering::Relaxed);
     }
 
     /// Trainable parameters.
@@ -427,24 +445,23 @@ impl KeyframeNet {
         let hidden = self.film1.forward(cond)?.relu()?;
         let f = self.film2.forward(&hidden)?;
         let heads = self.cond_head.forward(&hidden)?;
-        let mut offset = 0;
-        let mut film = |x: Tensor| -> candle_core::Result<Tensor> {
-            let gamma = (f.narrow(1, offset, w)?.reshape((b, 1, 1, w))? + 1.0)?;
-            let beta = f.narrow(1, offset + w, w)?.reshape((b, 1, 1, w))?;
-            offset += 2 * w;
-            x.broadcast_mul(&gamma)?.broadcast_add(&beta)
-        };
-        let h = self
-            .embed_bn
-            .forward(&pointwise(&self.embed, x)?, train)?
-            .relu()?;
-        let h = film(h)?;
-        let h32 = film(self.e2.forward(&h, train)?)?;
-        let h16 = film(self.d2.forward(&h32, train)?)?;
-        let h8 = self.d3.forward(&h16, train)?;
-        let h8 = film(self.d4.forward(&h8, train)?)?;
-        let u = self.u16.forward(&(upsample2(&h8)? + &h16)?, train)?;
-        let u = film(self.u32.forward(&(upsample2(&u)? + &h32)?, train)?)?;
+        let k = self.kernels();
+        // Each FiLMed block's (scale - 1, shift), `(b, 2w)`, in the order the blocks run.
+        let films: Vec<Tensor> = (0..FILMED)
+            .map(|i| f.narrow(1, 2 * w * i, 2 * w))
+            .collect::<candle_core::Result<_>>()?;
+        let e = pointwise(&self.embed, x)?;
+        let h = self.embed_bn.forward_relu(&e, train, Some(&films[0]), k)?;
+        let h32 = self.e2.forward(&h, train, Some(&films[1]), k)?;
+        let h16 = self.d2.forward(&h32, train, Some(&films[2]), k)?;
+        let h8 = self.d3.forward(&h16, train, None, k)?;
+        let h8 = self.d4.forward(&h8, train, Some(&films[3]), k)?;
+        let u = self
+            .u16
+            .forward(&upsample2_plus(&h8, &h16, k)?, train, None, k)?;
+        let u = self
+            .u32
+            .forward(&upsample2_plus(&u, &h32, k)?, train, Some(&films[4]), k)?;
         let out = pointwise(&self.head, &u)?;
         let (grid, map) = (self.config.grid(), self.config.map_size);
         let sub = map / grid;

@@ -9,7 +9,7 @@ use llarva_nn::{NnError, Result, Trainable};
 use crate::readout::{observed_depth, peak};
 use crate::*;
 
-fn config() -> KeyframeConfig {
+pub(crate) fn config() -> KeyframeConfig {
     let mut colours = BTreeMap::new();
     colours.insert("red".to_string(), [250, 50, 50]);
     colours.insert("blue".to_string(), [50, 50, 250]);
@@ -26,7 +26,7 @@ fn config() -> KeyframeConfig {
 }
 
 /// The trainer of the training tests: 600 steps of 8 at a peak learning rate of 5e-3.
-fn trainer_of(net: &KeyframeNet) -> Result<llarva_nn::Trainer> {
+pub(crate) fn trainer_of(net: &KeyframeNet) -> Result<llarva_nn::Trainer> {
     llarva_nn::Trainer::new(
         net,
         llarva_nn::TrainConfig {
@@ -45,7 +45,7 @@ fn trainer_of(net: &KeyframeNet) -> Result<llarva_nn::Trainer> {
 }
 
 /// A frame with a red square at `(x, y)` (its top-left corner), the rest grey, and a flat depth.
-fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
+pub(crate) fn example(x: u32, y: u32, keyframe: usize) -> KeyframeExample {
     let mut rgb = RgbImage::from_pixel(32, 32, image::Rgb([120, 120, 120]));
     for dy in 0..4 {
         for dx in 0..4 {

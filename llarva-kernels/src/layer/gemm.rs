@@ -5,17 +5,17 @@ use gemm::Parallelism;
 
 /// A strided view of a matrix: element `(i, j)` is `data[i * rs + j * cs]`.
 #[derive(Clone, Copy)]
-pub(super) struct Mat<'a> {
-    pub(super) data: &'a [f32],
-    pub(super) rows: usize,
-    pub(super) cols: usize,
-    pub(super) rs: usize,
-    pub(super) cs: usize,
+pub(crate) struct Mat<'a> {
+    pub(crate) data: &'a [f32],
+    pub(crate) rows: usize,
+    pub(crate) cols: usize,
+    pub(crate) rs: usize,
+    pub(crate) cs: usize,
 }
 
 impl<'a> Mat<'a> {
     /// A row-major `rows x cols` matrix.
-    pub(super) fn rows(data: &'a [f32], rows: usize, cols: usize) -> Mat<'a> {
+    pub(crate) fn rows(data: &'a [f32], rows: usize, cols: usize) -> Mat<'a> {
         Mat {
             data,
             rows,
@@ -26,7 +26,7 @@ impl<'a> Mat<'a> {
     }
 
     /// A `rows x cols` block of a row-major matrix of row stride `rs`, from `data`'s start.
-    pub(super) fn block(data: &'a [f32], rows: usize, cols: usize, rs: usize) -> Mat<'a> {
+    pub(crate) fn block(data: &'a [f32], rows: usize, cols: usize, rs: usize) -> Mat<'a> {
         Mat {
             data,
             rows,
@@ -37,7 +37,7 @@ impl<'a> Mat<'a> {
     }
 
     /// The transpose (no copy).
-    pub(super) fn t(self) -> Mat<'a> {
+    pub(crate) fn t(self) -> Mat<'a> {
         Mat {
             rows: self.cols,
             cols: self.rows,
@@ -47,7 +47,7 @@ impl<'a> Mat<'a> {
         }
     }
 
-    pub(super) fn fits(&self) -> bool {
+    pub(crate) fn fits(&self) -> bool {
         self.rows == 0
             || self.cols == 0
             || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
@@ -60,7 +60,7 @@ impl<'a> Mat<'a> {
 /// read transposed and strided operands in place; the shapes are checked against the slices
 /// first, and a mismatch panics (a bug of this module, never of the input).
 #[allow(unsafe_code)]
-pub(super) fn matmul(
+pub(crate) fn matmul(
     dst: &mut [f32],
     dst_rs: usize,
     a: Mat,
@@ -119,7 +119,7 @@ pub(super) fn matmul(
     }
 }
 
-pub(super) fn threads() -> Parallelism {
+pub(crate) fn threads() -> Parallelism {
     match candle_core::utils::get_num_threads() {
         0 | 1 => Parallelism::None,
         n => Parallelism::Rayon(n),

@@ -46,11 +46,11 @@ use crate::softmax::f32_slice;
 
 mod clip;
 mod decode;
-mod gemm;
+pub(crate) mod gemm;
 mod helper;
 mod kernels;
 mod op;
-mod scratch;
+pub(crate) mod scratch;
 
 pub use clip::{encoder_layer_inference, EncoderDims};
 pub use decode::{

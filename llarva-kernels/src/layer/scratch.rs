@@ -9,17 +9,17 @@ thread_local! {
 }
 
 /// Buffers smaller than this many values are allocated afresh: zeroing them costs little.
-pub(super) const SPARE_MIN: usize = 1 << 12;
+pub(crate) const SPARE_MIN: usize = 1 << 12;
 
 /// The most values the spare buffers of one thread hold (256 MiB, more than a training step
 /// of llarva-tiny at 256 positions and batch 8 leaves); beyond it the smallest go.
-pub(super) const SPARE_MAX: usize = 1 << 26;
+pub(crate) const SPARE_MAX: usize = 1 << 26;
 
 /// A buffer of `n` values whose contents are unspecified: a spare buffer's old values (or
 /// zeros), so the caller writes every value before it reads any. A training step's large
 /// buffers recur with the same sizes at every step; reusing them saves zeroing fresh memory
 /// (calloc's memset, or the kernel's page faults), about a tenth of a step.
-pub(super) fn take(n: usize) -> Vec<f32> {
+pub(crate) fn take(n: usize) -> Vec<f32> {
     if n < SPARE_MIN {
         return vec![0f32; n];
     }
@@ -53,7 +53,7 @@ pub(super) fn take(n: usize) -> Vec<f32> {
 }
 
 /// Hands `v` back for a later [`take`] on this thread.
-pub(super) fn give(v: Vec<f32>) {
+pub(crate) fn give(v: Vec<f32>) {
     if v.capacity() < SPARE_MIN {
         return;
     }

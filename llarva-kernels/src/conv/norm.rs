@@ -1,0 +1,377 @@
+//! BatchNorm over the channels of a channels-last tensor, ReLU, and optionally FiLM's
+//! per-image scale and shift, as one op each way.
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::with_values;
+use crate::fused::Kept;
+use crate::layer::scratch::take;
+use crate::softmax::f32_slice;
+
+/// BatchNorm's epsilon (PyTorch's default, as the reference layer).
+pub const BN_EPS: f32 = 1e-5;
+
+/// A batch's per-channel mean and biased variance, as [`batch_norm_relu`] returns them.
+pub type BatchStatistics = (Vec<f32>, Vec<f32>);
+
+/// Which statistics [`batch_norm_relu`] normalises by.
+#[derive(Debug, Clone, Copy)]
+pub enum BnStatistics<'a> {
+    /// The batch's own mean and biased variance (training mode).
+    Batch,
+    /// Given running statistics, one per channel (evaluation mode).
+    Running {
+        /// The running mean.
+        mean: &'a [f32],
+        /// The running (biased) variance.
+        var: &'a [f32],
+    },
+}
+
+/// The per-channel mean and 1 / std of a forward pass, and the batch's variance.
+struct Norm {
+    mean: Vec<f32>,
+    rstd: Vec<f32>,
+    /// Kept for the caller's running statistics.
+    var: Vec<f32>,
+}
+
+struct BnOp {
+    /// Images, pixels per image, channels.
+    b: usize,
+    pixels: usize,
+    c: usize,
+    /// Running statistics (evaluation mode), or `None` for the batch's.
+    running: Option<(Vec<f32>, Vec<f32>)>,
+    norm: Arc<Kept<Norm>>,
+}
+
+/// Per-channel sums over rows of `c` values, per image in parallel and combined in f64:
+/// `f(value, channel)` summed.
+fn channel_sums(
+    x: &[f32],
+    per_image: usize,
+    c: usize,
+    f: impl Fn(f32, usize) -> f32 + Sync,
+) -> Vec<f64> {
+    let partial: Vec<Vec<f32>> = x
+        .par_chunks(per_image)
+        .map(|img| {
+            let mut s = vec![0f32; c];
+            for px in img.chunks_exact(c) {
+                for (ch, (s, &v)) in s.iter_mut().zip(px).enumerate() {
+                    *s += f(v, ch);
+                }
+            }
+            s
+        })
+        .collect();
+    let mut total = vec![0f64; c];
+    for p in partial {
+        total
+            .iter_mut()
+            .zip(p)
+            .for_each(|(t, v)| *t += f64::from(v));
+    }
+    total
+}
+
+impl BnOp {
+    fn forward(&self, x: &[f32], wb: &[f32], film: Option<&[f32]>) -> Result<Vec<f32>> {
+        let (c, per_image) = (self.c, self.pixels * self.c);
+        let n = (self.b * self.pixels) as f64;
+        let (mean, var) = match &self.running {
+            Some((m, v)) => (m.clone(), v.clone()),
+            None => {
+                let mean: Vec<f32> = channel_sums(x, per_image, c, |v, _| v)
+                    .into_iter()
+                    .map(|s| (s / n) as f32)
+                    .collect();
+                let var = channel_sums(x, per_image, c, |v, ch| (v - mean[ch]).powi(2))
+                    .into_iter()
+                    .map(|s| (s / n) as f32)
+                    .collect();
+                (mean, var)
+            }
+        };
+        let rstd: Vec<f32> = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
+        let (w, bias) = wb.split_at(c);
+        let mut out = take(x.len());
+        out.par_chunks_mut(per_image)
+            .zip(x.par_chunks(per_image))
+            .enumerate()
+            .for_each(|(img, (o, xi))| {
+                let f = film.map(|f| f[img * 2 * c..(img + 1) * 2 * c].split_at(c));
+                for (op, xp) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)) {
+                    for ch in 0..c {
+                        let r = ((xp[ch] - mean[ch]) * rstd[ch] * w[ch] + bias[ch]).max(0.0);
+                        op[ch] = match f {
+                            Some((g, s)) => r * (g[ch] + 1.0) + s[ch],
+                            None => r,
+                        };
+                    }
+                }
+            });
+        self.norm.keep(Norm { mean, rstd, var });
+        Ok(out)
+    }
+
+    /// The gradients of `x`, of the packed weight and bias, and of the FiLM input.
+    fn backward(
+        &self,
+        x: &[f32],
+        wb: &[f32],
+        film: Option<&[f32]>,
+        dout: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let norm = self.norm.get("fused-batch-norm-relu")?;
+        let (c, per_image) = (self.c, self.pixels * self.c);
+        let (w, bias) = wb.split_at(c);
+        let (mean, rstd) = (&norm.mean, &norm.rstd);
+        // The gradient at the BatchNorm's output (before ReLU): `dp`, with `xhat`.
+        let grad_pre = |img: usize, xp: &[f32], gp: &[f32], ch: usize| -> (f32, f32, f32, f32) {
+            let xhat = (xp[ch] - mean[ch]) * rstd[ch];
+            let pre = xhat * w[ch] + bias[ch];
+            let r = pre.max(0.0);
+            let d = match film {
+                Some(f) => gp[ch] * (f[img * 2 * c + ch] + 1.0),
+                None => gp[ch],
+            };
+            (if pre > 0.0 { d } else { 0.0 }, xhat, r, gp[ch])
+        };
+        // Pass 1, per image: Σ dp and Σ dp xhat per channel, and FiLM's gradients (Σ dout r
+        // for the scale, Σ dout for the shift), side by side in rows of 4c.
+        let mut partial = vec![0f32; self.b * 4 * c];
+        partial
+            .par_chunks_mut(4 * c)
+            .zip(x.par_chunks(per_image).zip(dout.par_chunks(per_image)))
+            .enumerate()
+            .for_each(|(img, (part, (xi, gi)))| {
+                let (sp, rest) = part.split_at_mut(c);
+                let (spx, rest) = rest.split_at_mut(c);
+                let (dg, ds) = rest.split_at_mut(c);
+                for (xp, gp) in xi.chunks_exact(c).zip(gi.chunks_exact(c)) {
+                    for ch in 0..c {
+                        let (dp, xhat, r, g) = grad_pre(img, xp, gp, ch);
+                        sp[ch] += dp;
+                        spx[ch] += dp * xhat;
+                        dg[ch] += g * r;
+                        ds[ch] += g;
+                    }
+                }
+            });
+        let mut sums = vec![0f64; 2 * c];
+        for part in partial.chunks_exact(4 * c) {
+            sums.iter_mut()
+                .zip(&part[..2 * c])
+                .for_each(|(s, v)| *s += f64::from(*v));
+        }
+        let dfilm: Vec<f32> = if film.is_some() {
+            partial
+                .chunks_exact(4 * c)
+                .flat_map(|part| part[2 * c..].iter().copied())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let n = (self.b * self.pixels) as f64;
+        // dw = Σ dp xhat, db = Σ dp; packed as the weights are.
+        let mut dwb = vec![0f32; 2 * c];
+        for ch in 0..c {
+            dwb[ch] = sums[c + ch] as f32;
+            dwb[c + ch] = sums[ch] as f32;
+        }
+        let mean_dp: Vec<f32> = (0..c).map(|ch| (sums[ch] / n) as f32).collect();
+        let mean_dpx: Vec<f32> = (0..c).map(|ch| (sums[c + ch] / n) as f32).collect();
+        let batch = self.running.is_none();
+        // Pass 2: with batch statistics the mean and variance depend on every input, hence
+        // the two mean terms; with running ones the normalisation is a fixed affine map.
+        let mut dx = take(x.len());
+        dx.par_chunks_mut(per_image)
+            .zip(x.par_chunks(per_image).zip(dout.par_chunks(per_image)))
+            .enumerate()
+            .for_each(|(img, (di, (xi, gi)))| {
+                for (dp_, (xp, gp)) in di
+                    .chunks_exact_mut(c)
+                    .zip(xi.chunks_exact(c).zip(gi.chunks_exact(c)))
+                {
+                    for ch in 0..c {
+                        let (dp, xhat, _, _) = grad_pre(img, xp, gp, ch);
+                        let coef = w[ch] * rstd[ch];
+                        dp_[ch] = if batch {
+                            coef * (dp - mean_dp[ch] - xhat * mean_dpx[ch])
+                        } else {
+                            coef * dp
+                        };
+                    }
+                }
+            });
+        Ok((dx, dwb, dfilm))
+    }
+}
+
+fn grads(
+    op: &BnOp,
+    x: &Tensor,
+    wb: &Tensor,
+    film: Option<&Tensor>,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    let name = "fused-batch-norm-relu";
+    let (dx, dwb, dfilm) = with_values(x, name, |xs| {
+        with_values(wb, name, |wbs| {
+            with_values(grad, name, |g| match film {
+                Some(f) => with_values(f, name, |fs| op.backward(xs, wbs, Some(fs), g)),
+                None => op.backward(xs, wbs, None, g),
+            })
+        })
+    })?;
+    let dfilm = match film {
+        Some(f) => Some(Tensor::from_vec(dfilm, f.shape(), f.device())?),
+        None => None,
+    };
+    Ok((
+        Tensor::from_vec(dx, x.shape(), x.device())?,
+        Tensor::from_vec(dwb, wb.shape(), wb.device())?,
+        dfilm,
+    ))
+}
+
+/// The op without FiLM.
+struct Plain(BnOp);
+/// The op with FiLM.
+struct Filmed(BnOp);
+
+impl CustomOp2 for Plain {
+    fn name(&self) -> &'static str {
+        "fused-batch-norm-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let wb = f32_slice(s2, l2, self.name())?;
+        Ok((
+            CpuStorage::F32(self.0.forward(x, wb, None)?),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dwb, _) = grads(&self.0, x, wb, None, grad)?;
+        Ok((Some(dx), Some(dwb)))
+    }
+}
+
+impl CustomOp3 for Filmed {
+    fn name(&self) -> &'static str {
+        "fused-batch-norm-relu-film"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let wb = f32_slice(s2, l2, self.name())?;
+        let film = f32_slice(s3, l3, self.name())?;
+        Ok((
+            CpuStorage::F32(self.0.forward(x, wb, Some(film))?),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        film: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dwb, dfilm) = grads(&self.0, x, wb, Some(film), grad)?;
+        Ok((Some(dx), Some(dwb), dfilm))
+    }
+}
+
+/// BatchNorm, ReLU and optionally FiLM over `x` `(b, h, w, c)`:
+/// `relu((x - mean) / sqrt(var + eps) * weight + bias)`, then with `film` `(b, 2c)` (each
+/// image's scale minus one, then its shift, as FiLM's MLP writes them) times `1 + scale` plus
+/// `shift`. `weight_bias` is the BatchNorm's weight and bias side by side `(2c)`. With
+/// [`BnStatistics::Batch`] it also returns the batch's mean and biased variance, for the
+/// caller's running statistics. Differentiable in `x`, `weight_bias` and `film`.
+///
+/// # Errors
+/// Shapes that do not fit, a tensor that is not f32 on the CPU.
+pub fn batch_norm_relu(
+    x: &Tensor,
+    weight_bias: &Tensor,
+    film: Option<&Tensor>,
+    statistics: BnStatistics<'_>,
+) -> Result<(Tensor, Option<BatchStatistics>)> {
+    let (b, h, w, c) = x.dims4()?;
+    if weight_bias.dims() != [2 * c] {
+        candle_core::bail!(
+            "batch_norm_relu: weight and bias {:?} do not fit {c} channels",
+            weight_bias.dims()
+        );
+    }
+    if let Some(f) = film {
+        if f.dims() != [b, 2 * c] {
+            candle_core::bail!(
+                "batch_norm_relu: FiLM {:?} is not ({b}, {})",
+                f.dims(),
+                2 * c
+            );
+        }
+    }
+    let running = match statistics {
+        BnStatistics::Batch => None,
+        BnStatistics::Running { mean, var } => {
+            if mean.len() != c || var.len() != c {
+                candle_core::bail!("batch_norm_relu: running statistics are not {c} wide");
+            }
+            Some((mean.to_vec(), var.to_vec()))
+        }
+    };
+    let batch = running.is_none();
+    // The op moves into the graph; the caller reads the batch statistics through this handle.
+    let norm = Arc::new(Kept::new());
+    let op = BnOp {
+        b,
+        pixels: h * w,
+        c,
+        running,
+        norm: norm.clone(),
+    };
+    let (x, wb) = (x.contiguous()?, weight_bias.contiguous()?);
+    let y = match film {
+        Some(f) => x.apply_op3(&wb, &f.contiguous()?, Filmed(op))?,
+        None => x.apply_op2(&wb, Plain(op))?,
+    };
+    let stats = if batch {
+        let kept = norm.get("fused-batch-norm-relu")?;
+        Some((kept.mean.clone(), kept.var.clone()))
+    } else {
+        None
+    };
+    Ok((y, stats))
+}

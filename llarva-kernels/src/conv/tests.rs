@@ -1,0 +1,226 @@
+//! The fused ops against plain candle ops (values and autograd's gradients) and against
+//! finite differences.
+use candle_core::{Device, Result, Tensor, Var};
+
+use super::*;
+
+/// `Σ f(inputs) · r` for a fixed random `r`: its gradients check every output element.
+fn loss_and_grads(
+    inputs: &[Var],
+    r: &Tensor,
+    f: impl Fn(&[Tensor]) -> Result<Tensor>,
+) -> Result<(Tensor, f32, Vec<Tensor>)> {
+    let ts: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
+    let y = f(&ts)?;
+    let loss = (&y * r)?.sum_all()?;
+    let grads = loss.backward()?;
+    let g = inputs
+        .iter()
+        .map(|v| {
+            grads
+                .get(v.as_tensor())
+                .cloned()
+                .ok_or_else(|| candle_core::Error::Msg("no gradient".into()))
+        })
+        .collect::<Result<_>>()?;
+    Ok((y, loss.to_scalar()?, g))
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+    (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar()
+}
+
+fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f32) -> Result<()> {
+    let d = max_diff(a, b)?;
+    assert!(d < tol, "{what}: differs by {d}");
+    Ok(())
+}
+
+/// The reference convolution: candle's `conv2d` (NCHW) on the same weights.
+fn conv_reference(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+    let (cout, k) = w.dims2()?;
+    let cin = k / 9;
+    let kernel = w.reshape((cout, 3, 3, cin))?.permute((0, 3, 1, 2))?;
+    let y = x
+        .permute((0, 3, 1, 2))?
+        .conv2d(&kernel.contiguous()?, 1, stride, 1, 1)?
+        .broadcast_add(&b.reshape((1, cout, 1, 1))?)?;
+    y.permute((0, 2, 3, 1))
+}
+
+fn vars(dev: &Device, shapes: &[&[usize]], seed: f64) -> Result<Vec<Var>> {
+    shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let t = Tensor::randn(0f32, 1.0, *s, dev)?;
+            Var::from_tensor(&((t * (0.5 + 0.1 * (i as f64 + seed)))?))
+        })
+        .collect()
+}
+
+#[test]
+fn the_convolution_matches_candles_conv2d_with_its_gradients() -> Result<()> {
+    let dev = Device::Cpu;
+    for stride in [1, 2] {
+        let (b, h, w, cin, cout) = (2, 6, 4, 3, 5);
+        let v = vars(&dev, &[&[b, h, w, cin], &[cout, 9 * cin], &[cout]], 0.0)?;
+        let r = Tensor::randn(0f32, 1.0, (b, h / stride, w / stride, cout), &dev)?;
+        let (ours, _, g1) = loss_and_grads(&v, &r, |t| conv3x3(&t[0], &t[1], &t[2], stride))?;
+        let (theirs, _, g2) =
+            loss_and_grads(&v, &r, |t| conv_reference(&t[0], &t[1], &t[2], stride))?;
+        assert_close("conv values", &ours, &theirs, 1e-4)?;
+        for (i, (a, b)) in g1.iter().zip(&g2).enumerate() {
+            assert_close(&format!("stride {stride}, gradient {i}"), a, b, 1e-3)?;
+        }
+    }
+    Ok(())
+}
+
+/// The reference BatchNorm + ReLU + FiLM from plain ops; `None` statistics: the batch's.
+fn bn_reference(
+    x: &Tensor,
+    wb: &Tensor,
+    film: Option<&Tensor>,
+    running: Option<(&Tensor, &Tensor)>,
+) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let flat = x.reshape((b * h * w, c))?;
+    let (mean, var) = match running {
+        Some((m, v)) => (m.reshape((1, c))?, v.reshape((1, c))?),
+        None => {
+            let mean = flat.mean_keepdim(0)?;
+            let var = flat.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
+            (mean, var)
+        }
+    };
+    let normed = flat
+        .broadcast_sub(&mean)?
+        .broadcast_div(&(var + f64::from(BN_EPS))?.sqrt()?)?
+        .broadcast_mul(&wb.narrow(0, 0, c)?)?
+        .broadcast_add(&wb.narrow(0, c, c)?)?
+        .relu()?
+        .reshape((b, h, w, c))?;
+    match film {
+        Some(f) => {
+            let g = (f.narrow(1, 0, c)?.reshape((b, 1, 1, c))? + 1.0)?;
+            let s = f.narrow(1, c, c)?.reshape((b, 1, 1, c))?;
+            normed.broadcast_mul(&g)?.broadcast_add(&s)
+        }
+        None => Ok(normed),
+    }
+}
+
+#[test]
+fn batch_norm_relu_and_film_match_plain_ops_with_their_gradients() -> Result<()> {
+    let dev = Device::Cpu;
+    let (b, h, w, c) = (3, 4, 5, 6);
+    let rm = (Tensor::randn(0f32, 1.0, c, &dev)? * 0.3)?;
+    let rv = Tensor::rand(0.5f32, 2.0, c, &dev)?;
+    let (rmv, rvv): (Vec<f32>, Vec<f32>) = (rm.to_vec1()?, rv.to_vec1()?);
+    for filmed in [false, true] {
+        for batch in [true, false] {
+            let v = vars(&dev, &[&[b, h, w, c], &[2 * c], &[b, 2 * c]], 1.0)?;
+            // Shift the input off zero so that the mean terms matter.
+            let r = Tensor::randn(0f32, 1.0, (b, h, w, c), &dev)?;
+            let stats = if batch {
+                BnStatistics::Batch
+            } else {
+                BnStatistics::Running {
+                    mean: &rmv,
+                    var: &rvv,
+                }
+            };
+            let v = &v[..if filmed { 3 } else { 2 }];
+            let (ours, _, g1) = loss_and_grads(v, &r, |t| {
+                let film = t.get(2);
+                let x = (&t[0] + 0.7)?;
+                let (y, s) = batch_norm_relu(&x, &t[1], film, stats)?;
+                if let Some((mean, var)) = s {
+                    let flat = x.reshape(((), c))?;
+                    let m = flat.mean(0)?;
+                    let vr = flat.broadcast_sub(&m)?.sqr()?.mean(0)?;
+                    assert_close("mean", &Tensor::new(mean, &dev)?, &m, 1e-5)?;
+                    assert_close("var", &Tensor::new(var, &dev)?, &vr, 1e-5)?;
+                }
+                Ok(y)
+            })?;
+            let (theirs, _, g2) = loss_and_grads(v, &r, |t| {
+                let running = (!batch).then_some((&rm, &rv));
+                bn_reference(&(&t[0] + 0.7)?, &t[1], t.get(2), running)
+            })?;
+            let what = format!("film {filmed}, batch {batch}");
+            assert_close(&what, &ours, &theirs, 1e-4)?;
+            for (i, (a, b)) in g1.iter().zip(&g2).enumerate() {
+                assert_close(&format!("{what}, gradient {i}"), a, b, 1e-3)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn upsampling_with_the_skip_sum_matches_plain_ops() -> Result<()> {
+    let dev = Device::Cpu;
+    let (b, h, w, c) = (2, 3, 2, 4);
+    let v = vars(&dev, &[&[b, h, w, c], &[b, 2 * h, 2 * w, c]], 0.0)?;
+    let r = Tensor::randn(0f32, 1.0, (b, 2 * h, 2 * w, c), &dev)?;
+    let (ours, _, g1) = loss_and_grads(&v, &r, |t| upsample2_add(&t[0], &t[1]))?;
+    let (theirs, _, g2) = loss_and_grads(&v, &r, |t| {
+        t[0].reshape((b, h, 1, w, 1, c))?
+            .broadcast_as((b, h, 2, w, 2, c))?
+            .reshape((b, 2 * h, 2 * w, c))?
+            + &t[1]
+    })?;
+    assert_close("values", &ours, &theirs, 1e-6)?;
+    for (a, b) in g1.iter().zip(&g2) {
+        assert_close("gradient", a, b, 1e-5)?;
+    }
+    Ok(())
+}
+
+/// Central differences of `Σ f · r` along a few coordinates of each input, against the op's
+/// own gradient.
+fn check_finite_differences(
+    v: &[Var],
+    r: &Tensor,
+    f: impl Fn(&[Tensor]) -> Result<Tensor> + Copy,
+) -> Result<()> {
+    let (_, _, grads) = loss_and_grads(v, r, f)?;
+    let eps = 1e-2f32;
+    for (i, var) in v.iter().enumerate() {
+        let base: Vec<f32> = var.flatten_all()?.to_vec1()?;
+        let g: Vec<f32> = grads[i].flatten_all()?.to_vec1()?;
+        for j in [0, base.len() / 3, base.len() - 1] {
+            let at = |d: f32| -> Result<f32> {
+                let mut p = base.clone();
+                p[j] += d;
+                let t = Tensor::from_vec(p, var.shape(), var.device())?;
+                let mut ts: Vec<Tensor> = v.iter().map(|v| v.as_tensor().detach()).collect();
+                ts[i] = t;
+                (f(&ts)? * r)?.sum_all()?.to_scalar::<f32>()
+            };
+            let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
+            let tol = 2e-2 * (1.0 + fd.abs());
+            assert!(
+                (fd - g[j]).abs() < tol,
+                "input {i}[{j}]: {fd} by differences, {} by the op",
+                g[j]
+            );
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn the_gradients_match_finite_differences() -> Result<()> {
+    let dev = Device::Cpu;
+    let v = vars(&dev, &[&[2, 4, 4, 3], &[4, 27], &[4]], 0.0)?;
+    let r = Tensor::randn(0f32, 1.0, (2, 2, 2, 4), &dev)?;
+    check_finite_differences(&v, &r, |t| conv3x3(&t[0], &t[1], &t[2], 2))?;
+    let v = vars(&dev, &[&[2, 3, 3, 4], &[8], &[2, 8]], 2.0)?;
+    let r = Tensor::randn(0f32, 1.0, (2, 3, 3, 4), &dev)?;
+    check_finite_differences(&v, &r, |t| {
+        Ok(batch_norm_relu(&t[0], &t[1], Some(&t[2]), BnStatistics::Batch)?.0)
+    })
+}
