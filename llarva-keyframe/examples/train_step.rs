@@ -3,8 +3,9 @@
 //! lr 2e-3, the median of `STEPS` steps after two untimed ones. The project's measure of issue
 //! 40's convolutional path; `/work/shared/bench/torch_keyframe_train.py` is its PyTorch peer.
 //!
-//! `cargo run --release -p llarva-keyframe --example train_step [steps] [reference]`: the
-//! second argument `reference` times the plain-op layers instead of the fused kernels.
+//! `cargo run --release -p llarva-keyframe --example train_step [steps] [reference|layers]`:
+//! the second argument times the plain-op layers or the per-layer fused ops instead of the
+//! whole-trunk op.
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
@@ -78,17 +79,17 @@ fn examples(c: &KeyframeConfig, n: usize) -> Vec<KeyframeExample> {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let steps: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
-    let reference = args.next().is_some_and(|a| a == "reference");
+    let kernels = match args.next().as_deref() {
+        Some("reference") => ConvKernels::Reference,
+        Some("layers") => ConvKernels::Layers,
+        _ => ConvKernels::Fused,
+    };
     let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../models/llarva-tiny/adapters/keyframe/height/keyframe_config.json");
     let config: KeyframeConfig = serde_json::from_str(&std::fs::read_to_string(dir)?)?;
     let dev = Device::Cpu;
     let net = KeyframeNet::new(config.clone(), 0, &dev)?;
-    net.set_kernels(if reference {
-        ConvKernels::Reference
-    } else {
-        ConvKernels::Fused
-    });
+    net.set_kernels(kernels);
     let batch = examples(&config, 16);
     let mut trainer = llarva_nn::Trainer::new(
         &net,
@@ -140,9 +141,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let median = times[times.len() / 2];
     println!(
-        "{} kernels, {} parameters, {} threads: {steps} steps of 16, median {:.1} ms \
+        "{kernels:?} kernels, {} parameters, {} threads: {steps} steps of 16, median {:.1} ms \
          (min {:.1}, max {:.1}), {:.1} samples/s, loss {loss:.4}",
-        if reference { "reference" } else { "fused" },
         net.parameter_count(),
         candle_core::utils::get_num_threads(),
         median * 1e3,

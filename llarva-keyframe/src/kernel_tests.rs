@@ -93,7 +93,11 @@ fn a_loss_has_the_reference_layers_gradients() -> Result<()> {
     net.set_training(0, true);
     let vars = net.named_trainable_vars();
     let mut grads = Vec::new();
-    for kernels in [ConvKernels::Fused, ConvKernels::Reference] {
+    for kernels in [
+        ConvKernels::Reference,
+        ConvKernels::Fused,
+        ConvKernels::Layers,
+    ] {
         net.set_kernels(kernels);
         let (loss, _) = net.loss_parts(&batch())?;
         let g = loss.backward()?;
@@ -132,7 +136,12 @@ fn training_with_the_fused_layers_follows_the_reference() -> Result<()> {
     let data = batch();
     let mut losses = Vec::new();
     let mut running = Vec::new();
-    for kernels in [ConvKernels::Fused, ConvKernels::Reference] {
+    let all = [
+        ConvKernels::Reference,
+        ConvKernels::Fused,
+        ConvKernels::Layers,
+    ];
+    for kernels in all {
         let net = KeyframeNet::new(config(), 9, &dev)?;
         net.set_kernels(kernels);
         let mut trainer = trainer_of(&net)?;

@@ -21,9 +21,13 @@ use llarva_kernels::conv::{batch_norm_relu, conv3x3, upsample2_add, BnStatistics
 /// float rounding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ConvKernels {
-    /// llarva-kernels' fused ops ([`llarva_kernels::conv`]).
+    /// The whole trunk (embedding, blocks, head) as llarva-kernels' one op
+    /// ([`llarva_kernels::conv::keyframe_unet`]).
     #[default]
     Fused,
+    /// llarva-kernels' fused op per layer ([`llarva_kernels::conv::conv3x3`],
+    /// [`batch_norm_relu`], [`upsample2_add`]), joined by candle's autograd.
+    Layers,
     /// Plain candle ops: nine shifted views and a Linear, BatchNorm as elementwise ops.
     Reference,
 }
@@ -60,7 +64,7 @@ impl Conv3x3 {
     /// # Errors
     /// A shape that does not fit.
     pub fn forward(&self, x: &Tensor, kernels: ConvKernels) -> candle_core::Result<Tensor> {
-        if kernels == ConvKernels::Fused {
+        if kernels != ConvKernels::Reference {
             let bias = match self.lin.bias() {
                 Some(b) => b.clone(),
                 None => Tensor::zeros(self.cout, DType::F32, x.device())?,
@@ -125,6 +129,30 @@ impl BatchNormNhwc {
                 Tensor::ones(c, DType::F32, &dev)?,
             )),
         })
+    }
+
+    /// The weight and the bias.
+    pub(crate) fn affine(&self) -> [&Tensor; 2] {
+        [&self.weight, &self.bias]
+    }
+
+    /// The running statistics as vectors (for the fused ops).
+    pub(crate) fn running_values(&self) -> candle_core::Result<(Vec<f32>, Vec<f32>)> {
+        let running = self.running();
+        Ok((running.0.to_vec1()?, running.1.to_vec1()?))
+    }
+
+    /// The running statistics' update by a batch's mean and biased variance, as vectors.
+    pub(crate) fn update_running_from(
+        &self,
+        mean: Vec<f32>,
+        var: Vec<f32>,
+    ) -> candle_core::Result<()> {
+        let (dev, c) = (self.weight.device(), mean.len());
+        self.update_running(
+            &Tensor::from_vec(mean, c, dev)?,
+            &Tensor::from_vec(var, c, dev)?,
+        )
     }
 
     /// The running mean and variance (updated by every training-mode forward).
@@ -196,18 +224,11 @@ impl BatchNormNhwc {
         if train {
             let (y, stats) = batch_norm_relu(x, &wb, film, BnStatistics::Batch)?;
             if let Some((mean, var)) = stats {
-                let c = mean.len();
-                self.update_running(
-                    &Tensor::from_vec(mean, c, x.device())?,
-                    &Tensor::from_vec(var, c, x.device())?,
-                )?;
+                self.update_running_from(mean, var)?;
             }
             Ok(y)
         } else {
-            let (mean, var) = {
-                let running = self.running();
-                (running.0.to_vec1::<f32>()?, running.1.to_vec1::<f32>()?)
-            };
+            let (mean, var) = self.running_values()?;
             let stats = BnStatistics::Running {
                 mean: &mean,
                 var: &var,
@@ -227,6 +248,23 @@ impl ConvBlock {
     /// The block's BatchNorm.
     pub fn batch_norm(&self) -> &BatchNormNhwc {
         &self.bn
+    }
+
+    /// The convolution's weight `(cout, 9 cin)` and bias and the BatchNorm's weight and bias,
+    /// flattened, in the order of [`llarva_kernels::conv::UnetDims::sizes`].
+    pub(crate) fn parameters(&self) -> candle_core::Result<Vec<Tensor>> {
+        let lin = &self.conv.lin;
+        let bias = match lin.bias() {
+            Some(b) => b.clone(),
+            None => Tensor::zeros(self.conv.cout, DType::F32, lin.weight().device())?,
+        };
+        let [w, b] = self.bn.affine();
+        Ok(vec![
+            lin.weight().flatten_all()?,
+            bias,
+            w.clone(),
+            b.clone(),
+        ])
     }
 
     /// A block from `cin` to `cout` channels (`conv.*` and `bn.*` under `vb`).
@@ -283,8 +321,8 @@ pub fn upsample2_plus(
     kernels: ConvKernels,
 ) -> candle_core::Result<Tensor> {
     match kernels {
-        ConvKernels::Fused => upsample2_add(x, skip),
         ConvKernels::Reference => upsample2(x)? + skip,
+        ConvKernels::Fused | ConvKernels::Layers => upsample2_add(x, skip),
     }
 }
 

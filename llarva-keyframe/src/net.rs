@@ -11,6 +11,8 @@ use llarva_nn::{
 };
 use llarva_nn::{NnError, Result};
 
+use llarva_kernels::conv::{keyframe_unet, UnetDims};
+
 use crate::layers::{pointwise, upsample2_plus, BatchNormNhwc, ConvBlock, ConvKernels};
 use crate::readout::{observed_depth, only, read_out, sigmoid, Inputs, QueryMaps};
 use crate::*;
@@ -437,15 +439,44 @@ impl KeyframeNet {
         })
     }
 
-    pub(crate) fn forward(&self, inputs: &Inputs) -> Result<Outputs> {
-        let (x, cond) = (&inputs.image, &inputs.cond);
-        let train = self.training.load(Ordering::Relaxed);
-        let b = x.dim(0)?;
+    /// The trunk (embedding to head) as one fused op: `(b, grid, grid, head outputs)`.
+    fn trunk_fused(&self, x: &Tensor, f: &Tensor, train: bool) -> Result<Tensor> {
+        let mut params = vec![self.embed.weight().flatten_all()?];
+        params.extend(self.embed.bias().cloned());
+        params.extend(self.embed_bn.affine().into_iter().cloned());
+        for block in [&self.e2, &self.d2, &self.d3, &self.d4, &self.u16, &self.u32] {
+            params.extend(block.parameters()?);
+        }
+        params.push(self.head.weight().flatten_all()?);
+        params.extend(self.head.bias().cloned());
+        let packed = Tensor::cat(&params, 0)?;
+        let dims = UnetDims {
+            grid: self.config.grid(),
+            inputs: x.dim(3)?,
+            width: self.config.width,
+            outputs: self.head.weight().dim(0)?,
+        };
+        let norms = self.batch_norms();
+        let running = if train {
+            None
+        } else {
+            Some(
+                norms
+                    .iter()
+                    .map(|(_, bn)| bn.running_values())
+                    .collect::<candle_core::Result<Vec<_>>>()?,
+            )
+        };
+        let (out, stats) = keyframe_unet(x, &packed, f, dims, running.as_deref())?;
+        for ((_, bn), (mean, var)) in norms.iter().zip(stats.into_iter().flatten()) {
+            bn.update_running_from(mean, var)?;
+        }
+        Ok(out)
+    }
+
+    /// The trunk layer by layer ([`ConvKernels::Layers`] or [`ConvKernels::Reference`]).
+    fn trunk_layers(&self, x: &Tensor, f: &Tensor, train: bool, k: ConvKernels) -> Result<Tensor> {
         let w = self.config.width;
-        let hidden = self.film1.forward(cond)?.relu()?;
-        let f = self.film2.forward(&hidden)?;
-        let heads = self.cond_head.forward(&hidden)?;
-        let k = self.kernels();
         // Each FiLMed block's (scale - 1, shift), `(b, 2w)`, in the order the blocks run.
         let films: Vec<Tensor> = (0..FILMED)
             .map(|i| f.narrow(1, 2 * w * i, 2 * w))
@@ -462,7 +493,22 @@ impl KeyframeNet {
         let u = self
             .u32
             .forward(&upsample2_plus(&u, &h32, k)?, train, Some(&films[4]), k)?;
-        let out = pointwise(&self.head, &u)?;
+        Ok(pointwise(&self.head, &u)?)
+    }
+
+    pub(crate) fn forward(&self, inputs: &Inputs) -> Result<Outputs> {
+        let (x, cond) = (&inputs.image, &inputs.cond);
+        let train = self.training.load(Ordering::Relaxed);
+        let b = x.dim(0)?;
+        let hidden = self.film1.forward(cond)?.relu()?;
+        let f = self.film2.forward(&hidden)?;
+        let heads = self.cond_head.forward(&hidden)?;
+        let k = self.kernels();
+        let out = if k == ConvKernels::Fused {
+            self.trunk_fused(x, &f, train)?
+        } else {
+            self.trunk_layers(x, &f, train, k)?
+        };
         let (grid, map) = (self.config.grid(), self.config.map_size);
         let sub = map / grid;
         // Depth to space: cell (i, j)'s sub-cell (a, c) is map cell (sub i + a, sub j + c).

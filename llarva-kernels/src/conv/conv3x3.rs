@@ -10,28 +10,28 @@ use crate::softmax::f32_slice;
 
 /// The sizes of one convolution.
 #[derive(Debug, Clone, Copy)]
-struct Geom {
-    b: usize,
-    h: usize,
-    w: usize,
-    c: usize,
-    cout: usize,
-    stride: usize,
+pub(super) struct Geom {
+    pub(super) b: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) c: usize,
+    pub(super) cout: usize,
+    pub(super) stride: usize,
 }
 
 impl Geom {
-    fn oh(&self) -> usize {
+    pub(super) fn oh(&self) -> usize {
         self.h / self.stride
     }
-    fn ow(&self) -> usize {
+    pub(super) fn ow(&self) -> usize {
         self.w / self.stride
     }
     /// Output pixels of the batch: the rows of the matrix product.
-    fn rows(&self) -> usize {
+    pub(super) fn rows(&self) -> usize {
         self.b * self.oh() * self.ow()
     }
     /// Inputs of one output pixel: the product's inner size, ordered (dy, dx, channel).
-    fn k(&self) -> usize {
+    pub(super) fn k(&self) -> usize {
         9 * self.c
     }
     /// The input pixel that tap `d` (0..3) of output `o` reads along an axis of `n`, if inside.
@@ -88,6 +88,58 @@ fn col2im(dcols: &[f32], g: Geom, dx: &mut [f32]) {
         });
 }
 
+/// The convolution's forward pass: the output (`rows x cout`, from the spare pool) and the
+/// patch matrix, which the weights' gradient reads.
+pub(super) fn conv_forward(x: &[f32], wt: &[f32], bias: &[f32], g: Geom) -> (Vec<f32>, Vec<f32>) {
+    let (n, k) = (g.rows(), g.k());
+    let mut cols = take(n * k);
+    im2col(x, g, &mut cols);
+    // The bias first, then the product added onto it.
+    let mut y = take(n * g.cout);
+    y.chunks_exact_mut(g.cout)
+        .for_each(|row| row.copy_from_slice(bias));
+    matmul(
+        &mut y,
+        g.cout,
+        Mat::rows(&cols, n, k),
+        Mat::rows(wt, g.cout, k).t(),
+        true,
+        threads(),
+    );
+    (y, cols)
+}
+
+/// Column sums of a row-major matrix of `cols` columns (a bias's gradient).
+pub(super) fn column_sums(m: &[f32], cols: usize, out: &mut [f32]) {
+    out.fill(0.0);
+    for row in m.chunks_exact(cols) {
+        out.iter_mut().zip(row).for_each(|(d, v)| *d += v);
+    }
+}
+
+/// The convolution's backward pass: writes the weights' gradient into `dw` (`cout x 9c`) and
+/// the bias's into `db`, and returns the input's (from the spare pool).
+pub(super) fn conv_backward(
+    cols: &[f32],
+    wt: &[f32],
+    g: Geom,
+    dy: &[f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+) -> Vec<f32> {
+    let (n, k, cout) = (g.rows(), g.k(), g.cout);
+    let par = threads();
+    column_sums(dy, cout, db);
+    let dym = Mat::rows(dy, n, cout);
+    matmul(dw, k, dym.t(), Mat::rows(cols, n, k), false, par);
+    let mut dcols = take(n * k);
+    matmul(&mut dcols, k, dym, Mat::rows(wt, cout, k), false, par);
+    let mut dx = take(g.b * g.h * g.w * g.c);
+    col2im(&dcols, g, &mut dx);
+    give(dcols);
+    dx
+}
+
 /// The patch matrix of a forward pass, kept for the weights' gradient (back to the spare
 /// pool when the graph is dropped).
 struct Cols(Vec<f32>);
@@ -121,21 +173,7 @@ impl CustomOp3 for Conv3x3Op {
         let x = f32_slice(s1, l1, self.name())?;
         let wt = f32_slice(s2, l2, self.name())?;
         let bias = f32_slice(s3, l3, self.name())?;
-        let (n, k) = (g.rows(), g.k());
-        let mut cols = take(n * k);
-        im2col(x, g, &mut cols);
-        // The bias first, then the product added onto it.
-        let mut y = take(n * g.cout);
-        y.chunks_exact_mut(g.cout)
-            .for_each(|row| row.copy_from_slice(bias));
-        matmul(
-            &mut y,
-            g.cout,
-            Mat::rows(&cols, n, k),
-            Mat::rows(wt, g.cout, k).t(),
-            true,
-            threads(),
-        );
+        let (y, cols) = conv_forward(x, wt, bias, g);
         self.cols.keep(Cols(cols));
         Ok((
             CpuStorage::F32(y),
@@ -153,22 +191,12 @@ impl CustomOp3 for Conv3x3Op {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = self.g;
         let cols = self.cols.get(self.name())?;
-        let (n, k, cout) = (g.rows(), g.k(), g.cout);
-        let par = threads();
+        let (k, cout) = (g.k(), g.cout);
         let (dx, dw, db) = with_values(grad, self.name(), |dy| {
             with_values(weight, self.name(), |wt| {
                 let mut db = vec![0f32; cout];
-                for row in dy.chunks_exact(cout) {
-                    db.iter_mut().zip(row).for_each(|(d, v)| *d += v);
-                }
-                let dym = Mat::rows(dy, n, cout);
                 let mut dw = vec![0f32; cout * k];
-                matmul(&mut dw, k, dym.t(), Mat::rows(&cols.0, n, k), false, par);
-                let mut dcols = take(n * k);
-                matmul(&mut dcols, k, dym, Mat::rows(wt, cout, k), false, par);
-                let mut dx = take(g.b * g.h * g.w * g.c);
-                col2im(&dcols, g, &mut dx);
-                give(dcols);
+                let dx = conv_backward(&cols.0, wt, g, dy, &mut dw, &mut db);
                 Ok((dx, dw, db))
             })
         })?;
@@ -198,7 +226,7 @@ pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: &Tensor, stride: usize) -> Res
             bias.dims()
         );
     }
-    if !(stride == 1 || stride == 2 && h % 2 == 0 && w % 2 == 0) {
+    if !(stride == 1 || stride == 2 && h.is_multiple_of(2) && w.is_multiple_of(2)) {
         candle_core::bail!("conv3x3: stride {stride} over {h} x {w}");
     }
     let op = Conv3x3Op {

@@ -11,7 +11,11 @@
 //!   `dW = colsᵀ dY`, `db = Σ dY`, `dX = col2im(dY W)`;
 //! - [`batch_norm_relu`]: BatchNorm (batch or running statistics), ReLU and optionally FiLM's
 //!   per-image scale and shift, one op each way;
-//! - [`upsample2_add`]: nearest-neighbour upsampling by 2 plus a skip input.
+//! - [`upsample2_add`]: nearest-neighbour upsampling by 2 plus a skip input;
+//! - [`keyframe_unet`]: the whole trunk of the keyframe U-Net (patch embedding, the six
+//!   blocks with their FiLMs and skip sums, the head) as one op, so that candle's autograd,
+//!   which zeroes and adds a fresh gradient tensor for every op's every input, sees only the
+//!   packed weights and the FiLM input.
 //!
 //! Each gives the values of its plain-op reference (in `llarva_keyframe::layers`) to float
 //! rounding and the gradients of that reference's autograd; the tests here check them against
@@ -19,17 +23,19 @@
 //! caller owns both (the op returns the batch statistics for the caller's running update).
 //!
 //! One concept per module: `conv3x3` (the convolution), `norm` (BatchNorm + ReLU + FiLM),
-//! `upsample` (upsampling with the skip sum).
+//! `upsample` (upsampling with the skip sum), `unet` (the whole trunk, from the three).
 use candle_core::{Result, Storage, Tensor};
 
 use crate::softmax::f32_slice;
 
 mod conv3x3;
 mod norm;
+mod unet;
 mod upsample;
 
 pub use conv3x3::conv3x3;
 pub use norm::{batch_norm_relu, BatchStatistics, BnStatistics, BN_EPS};
+pub use unet::{keyframe_unet, UnetDims, UNET_FILMS, UNET_NORMS};
 pub use upsample::upsample2_add;
 
 /// Calls `f` with the f32 values of `t` (row-major), without a copy when `t` is contiguous.

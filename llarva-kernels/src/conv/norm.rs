@@ -31,21 +31,25 @@ pub enum BnStatistics<'a> {
 }
 
 /// The per-channel mean and 1 / std of a forward pass, and the batch's variance.
-struct Norm {
-    mean: Vec<f32>,
+pub(super) struct Norm {
+    pub(super) mean: Vec<f32>,
     rstd: Vec<f32>,
     /// Kept for the caller's running statistics.
-    var: Vec<f32>,
+    pub(super) var: Vec<f32>,
 }
 
-struct BnOp {
-    /// Images, pixels per image, channels.
-    b: usize,
-    pixels: usize,
-    c: usize,
+/// One BatchNorm (+ ReLU + FiLM) over `b` images of `pixels` pixels of `c` channels.
+pub(super) struct BnOp {
+    pub(super) b: usize,
+    pub(super) pixels: usize,
+    pub(super) c: usize,
     /// Running statistics (evaluation mode), or `None` for the batch's.
-    running: Option<(Vec<f32>, Vec<f32>)>,
-    norm: Arc<Kept<Norm>>,
+    pub(super) running: Option<(Vec<f32>, Vec<f32>)>,
+    /// Image `i`'s FiLM (scale - 1, shift) starts at `i * film_stride + film_at` of the FiLM
+    /// input (the whole U-Net's op reads every block's from one tensor).
+    pub(super) film_stride: usize,
+    pub(super) film_at: usize,
+    pub(super) norm: Arc<Kept<Norm>>,
 }
 
 /// Per-channel sums over rows of `c` values, per image in parallel and combined in f64:
@@ -79,7 +83,7 @@ fn channel_sums(
 }
 
 impl BnOp {
-    fn forward(&self, x: &[f32], wb: &[f32], film: Option<&[f32]>) -> Result<Vec<f32>> {
+    pub(super) fn forward(&self, x: &[f32], wb: &[f32], film: Option<&[f32]>) -> Result<Vec<f32>> {
         let (c, per_image) = (self.c, self.pixels * self.c);
         let n = (self.b * self.pixels) as f64;
         let (mean, var) = match &self.running {
@@ -103,7 +107,8 @@ impl BnOp {
             .zip(x.par_chunks(per_image))
             .enumerate()
             .for_each(|(img, (o, xi))| {
-                let f = film.map(|f| f[img * 2 * c..(img + 1) * 2 * c].split_at(c));
+                let at = img * self.film_stride + self.film_at;
+                let f = film.map(|f| f[at..at + 2 * c].split_at(c));
                 for (op, xp) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)) {
                     for ch in 0..c {
                         let r = ((xp[ch] - mean[ch]) * rstd[ch] * w[ch] + bias[ch]).max(0.0);
@@ -118,8 +123,9 @@ impl BnOp {
         Ok(out)
     }
 
-    /// The gradients of `x`, of the packed weight and bias, and of the FiLM input.
-    fn backward(
+    /// The gradients of `x`, of the packed weight and bias, and of each image's FiLM (scale,
+    /// shift) side by side, `b x 2c`.
+    pub(super) fn backward(
         &self,
         x: &[f32],
         wb: &[f32],
@@ -136,7 +142,7 @@ impl BnOp {
             let pre = xhat * w[ch] + bias[ch];
             let r = pre.max(0.0);
             let d = match film {
-                Some(f) => gp[ch] * (f[img * 2 * c + ch] + 1.0),
+                Some(f) => gp[ch] * (f[img * self.film_stride + self.film_at + ch] + 1.0),
                 None => gp[ch],
             };
             (if pre > 0.0 { d } else { 0.0 }, xhat, r, gp[ch])
@@ -360,6 +366,8 @@ pub fn batch_norm_relu(
         pixels: h * w,
         c,
         running,
+        film_stride: 2 * c,
+        film_at: 0,
         norm: norm.clone(),
     };
     let (x, wb) = (x.contiguous()?, weight_bias.contiguous()?);
