@@ -5,6 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::{Device, Module, Tensor, Var, D};
 use candle_nn::{linear, Linear};
+use rayon::prelude::*;
 
 use llarva_nn::{
     read_safetensors, safetensors_bytes, write_atomic, write_json, ParamStore, Trainable,
@@ -350,7 +351,8 @@ impl KeyframeNet {
         let map = c.map_size;
         let mut observed = Vec::new();
         let mut rays = Vec::new();
-        for (b, q) in queries.iter().enumerate() {
+        let mut slot_colours = Vec::with_capacity(queries.len());
+        for q in queries {
             self.check(q)?;
             if let (Some(_), Some(r)) = (c.height_reading, q.ray_depths_m) {
                 rays.extend_from_slice(r);
@@ -369,51 +371,58 @@ impl KeyframeNet {
                     })
                     .collect()
             };
-            let base = b * channels * plane;
-            // Each frame: its image and depth, where its RGB goes and where its depth and colour
-            // matches follow. The current frame's RGB is followed by x and y; the first
-            // frame's channels come after all of the current frame's.
-            let mut frames = vec![(q.rgb, q.depth_m, 0, BASE_CHANNELS)];
-            if c.first_frame {
-                if let Some(first) = q.first_rgb {
-                    let at = BASE_CHANNELS - 3 + c.frame_channels();
-                    frames.push((first, q.first_depth_m, at, at + 3));
+            cond.extend(c.condition(q.description, q.keyframe));
+            slot_colours.push(colours);
+        }
+        // Each image's channels are its own: filled in parallel (the colour matches' exp
+        // per pixel and slot made this a single-threaded tenth of a training step).
+        images
+            .par_chunks_mut(channels * plane)
+            .zip(queries.par_iter().zip(slot_colours.par_iter()))
+            .for_each(|(images, (q, colours))| {
+                // Each frame: its image and depth, where its RGB goes and where its depth and colour
+                // matches follow. The current frame's RGB is followed by x and y; the first
+                // frame's channels come after all of the current frame's.
+                let mut frames = vec![(q.rgb, q.depth_m, 0, BASE_CHANNELS)];
+                if c.first_frame {
+                    if let Some(first) = q.first_rgb {
+                        let at = BASE_CHANNELS - 3 + c.frame_channels();
+                        frames.push((first, q.first_depth_m, at, at + 3));
+                    }
                 }
-            }
-            for (rgb_image, depth_m, rgb_at, rest_at) in frames {
-                let raw = rgb_image.as_raw();
-                for y in 0..size {
-                    for x in 0..size {
-                        let src = y * size + x;
-                        let cell = (y / patch) * grid + x / patch;
-                        let within = (y % patch) * patch + x % patch;
-                        let o = base + (cell * patch * patch + within) * channels;
-                        let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
-                        for (k, v) in rgb.iter().enumerate() {
-                            images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
-                        }
-                        if rgb_at == 0 {
-                            images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
-                            images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
-                        }
-                        let mut next = rest_at;
-                        if let (true, Some(depth)) = (c.depth_input, depth_m) {
-                            let d = f64::from(depth[src]);
-                            let d = if d.is_finite() { d } else { c.depth_far_m };
-                            let d = d.clamp(0.0, c.depth_far_m);
-                            images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
-                            next += 1;
-                        }
-                        for (s, colour) in colours.iter().enumerate() {
-                            if let Some(colour) = colour {
-                                images[o + next + s] = colour_match(rgb, *colour);
+                for (rgb_image, depth_m, rgb_at, rest_at) in frames {
+                    let raw = rgb_image.as_raw();
+                    for y in 0..size {
+                        for x in 0..size {
+                            let src = y * size + x;
+                            let cell = (y / patch) * grid + x / patch;
+                            let within = (y % patch) * patch + x % patch;
+                            let o = (cell * patch * patch + within) * channels;
+                            let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
+                            for (k, v) in rgb.iter().enumerate() {
+                                images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
+                            }
+                            if rgb_at == 0 {
+                                images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
+                                images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
+                            }
+                            let mut next = rest_at;
+                            if let (true, Some(depth)) = (c.depth_input, depth_m) {
+                                let d = f64::from(depth[src]);
+                                let d = if d.is_finite() { d } else { c.depth_far_m };
+                                let d = d.clamp(0.0, c.depth_far_m);
+                                images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
+                                next += 1;
+                            }
+                            for (s, colour) in colours.iter().enumerate() {
+                                if let Some(colour) = colour {
+                                    images[o + next + s] = colour_match(rgb, *colour);
+                                }
                             }
                         }
                     }
                 }
-            }
-            cond.extend(c.condition(q.description, q.keyframe));
-        }
+            });
         let n = queries.len();
         Ok(Inputs {
             image: Tensor::from_vec(

@@ -83,6 +83,19 @@ fn channel_sums(
 }
 
 impl BnOp {
+    /// Image `img`'s FiLM as `1 + scale` and `shift` per channel (ones and zeros without).
+    fn film_of(&self, film: Option<&[f32]>, img: usize) -> (Vec<f32>, Vec<f32>) {
+        let c = self.c;
+        match film {
+            Some(f) => {
+                let at = img * self.film_stride + self.film_at;
+                let g1 = f[at..at + c].iter().map(|g| g + 1.0).collect();
+                (g1, f[at + c..at + 2 * c].to_vec())
+            }
+            None => (vec![1.0; c], vec![0.0; c]),
+        }
+    }
+
     pub(super) fn forward(&self, x: &[f32], wb: &[f32], film: Option<&[f32]>) -> Result<Vec<f32>> {
         let (c, per_image) = (self.c, self.pixels * self.c);
         let n = (self.b * self.pixels) as f64;
@@ -102,20 +115,20 @@ impl BnOp {
         };
         let rstd: Vec<f32> = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
         let (w, bias) = wb.split_at(c);
+        let scale: Vec<f32> = rstd.iter().zip(w).map(|(r, w)| r * w).collect();
         let mut out = take(x.len());
         out.par_chunks_mut(per_image)
             .zip(x.par_chunks(per_image))
             .enumerate()
             .for_each(|(img, (o, xi))| {
-                let at = img * self.film_stride + self.film_at;
-                let f = film.map(|f| f[at..at + 2 * c].split_at(c));
+                // Slices of exactly `c` let the channel loops vectorise.
+                let (m, sc, bi) = (&mean[..c], &scale[..c], &bias[..c]);
+                let (g1, sh) = self.film_of(film, img);
                 for (op, xp) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)) {
+                    let (op, xp) = (&mut op[..c], &xp[..c]);
                     for ch in 0..c {
-                        let r = ((xp[ch] - mean[ch]) * rstd[ch] * w[ch] + bias[ch]).max(0.0);
-                        op[ch] = match f {
-                            Some((g, s)) => r * (g[ch] + 1.0) + s[ch],
-                            None => r,
-                        };
+                        let r = ((xp[ch] - m[ch]) * sc[ch] + bi[ch]).max(0.0);
+                        op[ch] = r * g1[ch] + sh[ch];
                     }
                 }
             });
@@ -136,19 +149,9 @@ impl BnOp {
         let (c, per_image) = (self.c, self.pixels * self.c);
         let (w, bias) = wb.split_at(c);
         let (mean, rstd) = (&norm.mean, &norm.rstd);
-        // The gradient at the BatchNorm's output (before ReLU): `dp`, with `xhat`.
-        let grad_pre = |img: usize, xp: &[f32], gp: &[f32], ch: usize| -> (f32, f32, f32, f32) {
-            let xhat = (xp[ch] - mean[ch]) * rstd[ch];
-            let pre = xhat * w[ch] + bias[ch];
-            let r = pre.max(0.0);
-            let d = match film {
-                Some(f) => gp[ch] * (f[img * self.film_stride + self.film_at + ch] + 1.0),
-                None => gp[ch],
-            };
-            (if pre > 0.0 { d } else { 0.0 }, xhat, r, gp[ch])
-        };
-        // Pass 1, per image: Σ dp and Σ dp xhat per channel, and FiLM's gradients (Σ dout r
-        // for the scale, Σ dout for the shift), side by side in rows of 4c.
+        // Pass 1, per image: Σ dp and Σ dp xhat per channel (dp: the gradient at the
+        // BatchNorm's output, zero where the ReLU was off), and FiLM's gradients (Σ dout r for
+        // the scale, Σ dout for the shift), side by side in rows of 4c.
         let mut partial = vec![0f32; self.b * 4 * c];
         partial
             .par_chunks_mut(4 * c)
@@ -158,13 +161,19 @@ impl BnOp {
                 let (sp, rest) = part.split_at_mut(c);
                 let (spx, rest) = rest.split_at_mut(c);
                 let (dg, ds) = rest.split_at_mut(c);
+                let (m, rs, wc, bc) = (&mean[..c], &rstd[..c], &w[..c], &bias[..c]);
+                let (g1, _) = self.film_of(film, img);
+                let g1 = &g1[..c];
                 for (xp, gp) in xi.chunks_exact(c).zip(gi.chunks_exact(c)) {
+                    let (xp, gp) = (&xp[..c], &gp[..c]);
                     for ch in 0..c {
-                        let (dp, xhat, r, g) = grad_pre(img, xp, gp, ch);
+                        let xhat = (xp[ch] - m[ch]) * rs[ch];
+                        let pre = xhat * wc[ch] + bc[ch];
+                        let dp = if pre > 0.0 { gp[ch] * g1[ch] } else { 0.0 };
                         sp[ch] += dp;
                         spx[ch] += dp * xhat;
-                        dg[ch] += g * r;
-                        ds[ch] += g;
+                        dg[ch] += gp[ch] * pre.max(0.0);
+                        ds[ch] += gp[ch];
                     }
                 }
             });
@@ -193,24 +202,33 @@ impl BnOp {
         let mean_dpx: Vec<f32> = (0..c).map(|ch| (sums[c + ch] / n) as f32).collect();
         let batch = self.running.is_none();
         // Pass 2: with batch statistics the mean and variance depend on every input, hence
-        // the two mean terms; with running ones the normalisation is a fixed affine map.
+        // the two mean terms.
+        let coef: Vec<f32> = w.iter().zip(rstd.iter()).map(|(w, r)| w * r).collect();
+        // With running statistics the normalisation is a fixed affine map: no mean terms.
+        let (mean_dp, mean_dpx) = if batch {
+            (mean_dp, mean_dpx)
+        } else {
+            (vec![0f32; c], vec![0f32; c])
+        };
         let mut dx = take(x.len());
         dx.par_chunks_mut(per_image)
             .zip(x.par_chunks(per_image).zip(dout.par_chunks(per_image)))
             .enumerate()
             .for_each(|(img, (di, (xi, gi)))| {
+                let (m, rs, wc, bc) = (&mean[..c], &rstd[..c], &w[..c], &bias[..c]);
+                let (co, mdp, mdpx) = (&coef[..c], &mean_dp[..c], &mean_dpx[..c]);
+                let (g1, _) = self.film_of(film, img);
+                let g1 = &g1[..c];
                 for (dp_, (xp, gp)) in di
                     .chunks_exact_mut(c)
                     .zip(xi.chunks_exact(c).zip(gi.chunks_exact(c)))
                 {
+                    let (dp_, xp, gp) = (&mut dp_[..c], &xp[..c], &gp[..c]);
                     for ch in 0..c {
-                        let (dp, xhat, _, _) = grad_pre(img, xp, gp, ch);
-                        let coef = w[ch] * rstd[ch];
-                        dp_[ch] = if batch {
-                            coef * (dp - mean_dp[ch] - xhat * mean_dpx[ch])
-                        } else {
-                            coef * dp
-                        };
+                        let xhat = (xp[ch] - m[ch]) * rs[ch];
+                        let pre = xhat * wc[ch] + bc[ch];
+                        let dp = if pre > 0.0 { gp[ch] * g1[ch] } else { 0.0 };
+                        dp_[ch] = co[ch] * (dp - mdp[ch] - xhat * mdpx[ch]);
                     }
                 }
             });
