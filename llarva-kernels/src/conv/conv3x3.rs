@@ -5,6 +5,7 @@ use rayon::prelude::*;
 use super::with_values;
 use crate::fused::Kept;
 use crate::layer::gemm::{matmul, threads, Mat};
+use crate::layer::kernels::simd;
 use crate::layer::scratch::{give, take};
 use crate::softmax::f32_slice;
 
@@ -35,6 +36,7 @@ impl Geom {
         9 * self.c
     }
     /// The input pixel that tap `d` (0..3) of output `o` reads along an axis of `n`, if inside.
+    #[inline(always)]
     fn tap(&self, o: usize, d: usize, n: usize) -> Option<usize> {
         (o * self.stride + d).checked_sub(1).filter(|&i| i < n)
     }
@@ -69,23 +71,40 @@ fn col2im(dcols: &[f32], g: Geom, dx: &mut [f32]) {
     let (k, c, ow) = (g.k(), g.c, g.ow());
     dx.par_chunks_mut(g.h * g.w * c)
         .zip(dcols.par_chunks(g.oh() * ow * k))
-        .for_each(|(xb, cb)| {
-            xb.fill(0.0);
-            for (p, row) in cb.chunks_exact(k).enumerate() {
-                let (i, j) = (p / ow, p % ow);
-                for dy in 0..3 {
-                    let Some(y) = g.tap(i, dy, g.h) else { continue };
-                    for dx in 0..3 {
-                        let Some(xx) = g.tap(j, dx, g.w) else {
-                            continue;
-                        };
-                        let src = &row[(dy * 3 + dx) * c..(dy * 3 + dx + 1) * c];
-                        let dst = &mut xb[(y * g.w + xx) * c..(y * g.w + xx + 1) * c];
-                        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-                    }
+        .for_each(|(xb, cb)| simd(ColToIm { xb, cb, g }));
+}
+
+/// One image of [`col2im`], a `pulp::WithSimd` so that its additions use the machine's
+/// widest vectors.
+struct ColToIm<'a> {
+    xb: &'a mut [f32],
+    cb: &'a [f32],
+    g: Geom,
+}
+
+impl pulp::WithSimd for ColToIm<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let ColToIm { xb, cb, g } = self;
+        let (k, c, ow) = (g.k(), g.c, g.ow());
+        xb.fill(0.0);
+        for (p, row) in cb.chunks_exact(k).enumerate() {
+            let (i, j) = (p / ow, p % ow);
+            for dy in 0..3 {
+                let Some(y) = g.tap(i, dy, g.h) else { continue };
+                for dx in 0..3 {
+                    let Some(xx) = g.tap(j, dx, g.w) else {
+                        continue;
+                    };
+                    let src = &row[(dy * 3 + dx) * c..(dy * 3 + dx + 1) * c];
+                    let dst = &mut xb[(y * g.w + xx) * c..(y * g.w + xx + 1) * c];
+                    dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
                 }
             }
-        });
+        }
+    }
 }
 
 /// The convolution's forward pass: the output (`rows x cout`, from the spare pool) and the

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 
 use super::with_values;
 use crate::fused::Kept;
+use crate::layer::kernels::simd;
 use crate::layer::scratch::take;
 use crate::softmax::f32_slice;
 
@@ -82,6 +83,101 @@ fn channel_sums(
     total
 }
 
+/// One image's forward loop: `o = relu((x - mean) scale + bias) g1 + shift`, with `ch` the
+/// per-channel mean, scale, bias, 1 + FiLM scale and FiLM shift. As the layer's kernels, a
+/// `pulp::WithSimd` so that the loop is compiled for the machine's widest vectors.
+struct ForwardImage<'a> {
+    o: &'a mut [f32],
+    x: &'a [f32],
+    ch: [&'a [f32]; 5],
+}
+
+impl pulp::WithSimd for ForwardImage<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let [m, sc, bi, g1, sh] = self.ch;
+        let c = m.len();
+        let (sc, bi, g1, sh) = (&sc[..c], &bi[..c], &g1[..c], &sh[..c]);
+        for (op, xp) in self.o.chunks_exact_mut(c).zip(self.x.chunks_exact(c)) {
+            let (op, xp) = (&mut op[..c], &xp[..c]);
+            for k in 0..c {
+                let r = ((xp[k] - m[k]) * sc[k] + bi[k]).max(0.0);
+                op[k] = r * g1[k] + sh[k];
+            }
+        }
+    }
+}
+
+/// One image's first backward loop: per channel Σ dp, Σ dp xhat, Σ dout r and Σ dout into
+/// `sums`, with `ch` the mean, 1 / std, weight, bias and 1 + FiLM scale.
+struct BackSums<'a> {
+    sums: [&'a mut [f32]; 4],
+    x: &'a [f32],
+    g: &'a [f32],
+    ch: [&'a [f32]; 5],
+}
+
+impl pulp::WithSimd for BackSums<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let [m, rs, wc, bc, g1] = self.ch;
+        let c = m.len();
+        let (rs, wc, bc, g1) = (&rs[..c], &wc[..c], &bc[..c], &g1[..c]);
+        let [sp, spx, dg, ds] = self.sums;
+        let (sp, spx, dg, ds) = (&mut sp[..c], &mut spx[..c], &mut dg[..c], &mut ds[..c]);
+        for (xp, gp) in self.x.chunks_exact(c).zip(self.g.chunks_exact(c)) {
+            let (xp, gp) = (&xp[..c], &gp[..c]);
+            for k in 0..c {
+                let xhat = (xp[k] - m[k]) * rs[k];
+                let pre = xhat * wc[k] + bc[k];
+                let dp = if pre > 0.0 { gp[k] * g1[k] } else { 0.0 };
+                sp[k] += dp;
+                spx[k] += dp * xhat;
+                dg[k] += gp[k] * pre.max(0.0);
+                ds[k] += gp[k];
+            }
+        }
+    }
+}
+
+/// One image's input gradient: `dx = coef (dp - mean dp - xhat mean(dp xhat))`, with `ch` the
+/// mean, 1 / std, weight, bias, 1 + FiLM scale, coef, mean dp and mean dp xhat.
+struct BackDx<'a> {
+    dx: &'a mut [f32],
+    x: &'a [f32],
+    g: &'a [f32],
+    ch: [&'a [f32]; 8],
+}
+
+impl pulp::WithSimd for BackDx<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let [m, rs, wc, bc, g1, co, mdp, mdpx] = self.ch;
+        let c = m.len();
+        let (rs, wc, bc, g1) = (&rs[..c], &wc[..c], &bc[..c], &g1[..c]);
+        let (co, mdp, mdpx) = (&co[..c], &mdp[..c], &mdpx[..c]);
+        for (dp_, (xp, gp)) in self
+            .dx
+            .chunks_exact_mut(c)
+            .zip(self.x.chunks_exact(c).zip(self.g.chunks_exact(c)))
+        {
+            let (dp_, xp, gp) = (&mut dp_[..c], &xp[..c], &gp[..c]);
+            for k in 0..c {
+                let xhat = (xp[k] - m[k]) * rs[k];
+                let pre = xhat * wc[k] + bc[k];
+                let dp = if pre > 0.0 { gp[k] * g1[k] } else { 0.0 };
+                dp_[k] = co[k] * (dp - mdp[k] - xhat * mdpx[k]);
+            }
+        }
+    }
+}
+
 impl BnOp {
     /// Image `img`'s FiLM as `1 + scale` and `shift` per channel (ones and zeros without).
     fn film_of(&self, film: Option<&[f32]>, img: usize) -> (Vec<f32>, Vec<f32>) {
@@ -124,13 +220,11 @@ impl BnOp {
                 // Slices of exactly `c` let the channel loops vectorise.
                 let (m, sc, bi) = (&mean[..c], &scale[..c], &bias[..c]);
                 let (g1, sh) = self.film_of(film, img);
-                for (op, xp) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)) {
-                    let (op, xp) = (&mut op[..c], &xp[..c]);
-                    for ch in 0..c {
-                        let r = ((xp[ch] - m[ch]) * sc[ch] + bi[ch]).max(0.0);
-                        op[ch] = r * g1[ch] + sh[ch];
-                    }
-                }
+                simd(ForwardImage {
+                    o,
+                    x: xi,
+                    ch: [m, sc, bi, &g1[..c], &sh[..c]],
+                });
             });
         self.norm.keep(Norm { mean, rstd, var });
         Ok(out)
@@ -163,19 +257,12 @@ impl BnOp {
                 let (dg, ds) = rest.split_at_mut(c);
                 let (m, rs, wc, bc) = (&mean[..c], &rstd[..c], &w[..c], &bias[..c]);
                 let (g1, _) = self.film_of(film, img);
-                let g1 = &g1[..c];
-                for (xp, gp) in xi.chunks_exact(c).zip(gi.chunks_exact(c)) {
-                    let (xp, gp) = (&xp[..c], &gp[..c]);
-                    for ch in 0..c {
-                        let xhat = (xp[ch] - m[ch]) * rs[ch];
-                        let pre = xhat * wc[ch] + bc[ch];
-                        let dp = if pre > 0.0 { gp[ch] * g1[ch] } else { 0.0 };
-                        sp[ch] += dp;
-                        spx[ch] += dp * xhat;
-                        dg[ch] += gp[ch] * pre.max(0.0);
-                        ds[ch] += gp[ch];
-                    }
-                }
+                simd(BackSums {
+                    sums: [sp, spx, dg, ds],
+                    x: xi,
+                    g: gi,
+                    ch: [m, rs, wc, bc, &g1[..c]],
+                });
             });
         let mut sums = vec![0f64; 2 * c];
         for part in partial.chunks_exact(4 * c) {
@@ -218,19 +305,12 @@ impl BnOp {
                 let (m, rs, wc, bc) = (&mean[..c], &rstd[..c], &w[..c], &bias[..c]);
                 let (co, mdp, mdpx) = (&coef[..c], &mean_dp[..c], &mean_dpx[..c]);
                 let (g1, _) = self.film_of(film, img);
-                let g1 = &g1[..c];
-                for (dp_, (xp, gp)) in di
-                    .chunks_exact_mut(c)
-                    .zip(xi.chunks_exact(c).zip(gi.chunks_exact(c)))
-                {
-                    let (dp_, xp, gp) = (&mut dp_[..c], &xp[..c], &gp[..c]);
-                    for ch in 0..c {
-                        let xhat = (xp[ch] - m[ch]) * rs[ch];
-                        let pre = xhat * wc[ch] + bc[ch];
-                        let dp = if pre > 0.0 { gp[ch] * g1[ch] } else { 0.0 };
-                        dp_[ch] = co[ch] * (dp - mdp[ch] - xhat * mdpx[ch]);
-                    }
-                }
+                simd(BackDx {
+                    dx: di,
+                    x: xi,
+                    g: gi,
+                    ch: [m, rs, wc, bc, &g1[..c], co, mdp, mdpx],
+                });
             });
         Ok((dx, dwb, dfilm))
     }

@@ -182,7 +182,7 @@ pub(super) fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
 /// each copy (a closure would not be: it stays a function of its own, compiled for the
 /// baseline). None of them uses fused multiply-adds, so every copy computes the same values.
 #[inline(always)]
-pub(super) fn simd<Op: pulp::WithSimd>(op: Op) -> Op::Output {
+pub(crate) fn simd<Op: pulp::WithSimd>(op: Op) -> Op::Output {
     pulp::Arch::new().dispatch(op)
 }
 

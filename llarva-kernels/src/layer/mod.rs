@@ -48,7 +48,7 @@ mod clip;
 mod decode;
 pub(crate) mod gemm;
 mod helper;
-mod kernels;
+pub(crate) mod kernels;
 mod op;
 pub(crate) mod scratch;
 
