@@ -289,5 +289,13 @@ pub fn colour_match(pixel: [u8; 3], colour: [u8; 3]) -> f32 {
         .zip(&c)
         .map(|(a, b)| (a - k * b).powi(2))
         .sum::<f32>();
-    (-d2 / 400.0).exp()
+    let x = -d2 / 400.0;
+    // Below -110 the f32 exponential is 0 (under half the least subnormal), and libm's `expf`
+    // reaches it by a slow path for underflow: most pixels are far from a slot's colour, and
+    // that path was a fifth of the time a training batch's inputs took.
+    if x < -110.0 {
+        0.0
+    } else {
+        x.exp()
+    }
 }
