@@ -8,7 +8,7 @@ use super::*;
 fn loss_and_grads(
     inputs: &[Var],
     r: &Tensor,
-    f: impl Fn(&[Tensor]) -> Result<Tensor>,
+    f: impl FnOnce(&[Tensor]) -> Result<Tensor>,
 ) -> Result<(Tensor, f32, Vec<Tensor>)> {
     let ts: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
     let y = f(&ts)?;
@@ -223,4 +223,129 @@ fn the_gradients_match_finite_differences() -> Result<()> {
     check_finite_differences(&v, &r, |t| {
         Ok(batch_norm_relu(&t[0], &t[1], Some(&t[2]), BnStatistics::Batch)?.0)
     })
+}
+
+/// The U-Net trunk from the per-layer ops and candle's matmuls, reading `packed` as
+/// [`UnetDims::sizes`] lays it out.
+fn unet_from_layers(
+    x: &Tensor,
+    packed: &Tensor,
+    film: &Tensor,
+    dims: UnetDims,
+    running: Option<&[BatchStatistics]>,
+) -> Result<(Tensor, Vec<BatchStatistics>)> {
+    let (b, g, _, inputs) = x.dims4()?;
+    let w = dims.width;
+    let mut parts = Vec::new();
+    let mut at = 0;
+    for s in dims.sizes() {
+        parts.push(packed.narrow(0, at, s)?);
+        at += s;
+    }
+    let mut stats = Vec::new();
+    let mut norm = |t: &Tensor, wb: Tensor, f: Option<usize>, k: usize| -> Result<Tensor> {
+        let f = match f {
+            Some(i) => Some(film.narrow(1, 2 * w * i, 2 * w)?),
+            None => None,
+        };
+        let st = match running {
+            Some(r) => BnStatistics::Running {
+                mean: &r[k].0,
+                var: &r[k].1,
+            },
+            None => BnStatistics::Batch,
+        };
+        let (y, s) = batch_norm_relu(t, &wb, f.as_ref(), st)?;
+        stats.extend(s);
+        Ok(y)
+    };
+    let e = x
+        .reshape((b * g * g, inputs))?
+        .matmul(&parts[0].reshape((w, inputs))?.t()?)?
+        .broadcast_add(&parts[1])?
+        .reshape((b, g, g, w))?;
+    let cat = |i: usize, j: usize| Tensor::cat(&[&parts[i], &parts[j]], 0);
+    let h0 = norm(&e, cat(2, 3)?, Some(0), 0)?;
+    let block = |k: usize, t: &Tensor, stride: usize| -> Result<Tensor> {
+        let at = 4 + 4 * k;
+        conv3x3(t, &parts[at].reshape((w, 9 * w))?, &parts[at + 1], stride)
+    };
+    let h32 = norm(&block(0, &h0, 1)?, cat(6, 7)?, Some(1), 1)?;
+    let h16 = norm(&block(1, &h32, 2)?, cat(10, 11)?, Some(2), 2)?;
+    let h8 = norm(&block(2, &h16, 2)?, cat(14, 15)?, None, 3)?;
+    let h8 = norm(&block(3, &h8, 1)?, cat(18, 19)?, Some(3), 4)?;
+    let u = norm(
+        &block(4, &upsample2_add(&h8, &h16)?, 1)?,
+        cat(22, 23)?,
+        None,
+        5,
+    )?;
+    let u = norm(
+        &block(5, &upsample2_add(&u, &h32)?, 1)?,
+        cat(26, 27)?,
+        Some(4),
+        6,
+    )?;
+    let out = u
+        .reshape((b * g * g, w))?
+        .matmul(&parts[28].reshape((dims.outputs, w))?.t()?)?
+        .broadcast_add(&parts[29])?
+        .reshape((b, g, g, dims.outputs))?;
+    Ok((out, stats))
+}
+
+#[test]
+fn the_whole_unet_op_matches_its_layers_with_their_gradients() -> Result<()> {
+    let dev = Device::Cpu;
+    let dims = UnetDims {
+        grid: 8,
+        inputs: 6,
+        width: 4,
+        outputs: 3,
+    };
+    let b = 2;
+    let total: usize = dims.sizes().iter().sum();
+    let x = Tensor::randn(0f32, 1.0, (b, 8, 8, 6), &dev)?;
+    let v = vars(&dev, &[&[total], &[b, UNET_FILMS * 2 * dims.width]], 0.0)?;
+    let r = Tensor::randn(0f32, 1.0, (b, 8, 8, 3), &dev)?;
+    let running: Vec<BatchStatistics> = (0..UNET_NORMS)
+        .map(|k| {
+            let m = (0..4).map(|i| 0.1 * (i + k) as f32 - 0.2).collect();
+            let s = (0..4).map(|i| 0.5 + 0.1 * (i * k) as f32).collect();
+            (m, s)
+        })
+        .collect();
+    for running in [None, Some(running.as_slice())] {
+        let mut ours_stats = None;
+        let (ours, _, g1) = loss_and_grads(&v, &r, |t| {
+            let (y, s) = keyframe_unet(&x, &t[0], &t[1], dims, running)?;
+            ours_stats = s;
+            Ok(y)
+        })?;
+        let mut their_stats = Vec::new();
+        let (theirs, _, g2) = loss_and_grads(&v, &r, |t| {
+            let (y, s) = unet_from_layers(&x, &t[0], &t[1], dims, running)?;
+            their_stats = s;
+            Ok(y)
+        })?;
+        let what = if running.is_some() {
+            "running"
+        } else {
+            "batch"
+        };
+        assert_close(what, &ours, &theirs, 1e-4)?;
+        assert_close(&format!("{what}: packed gradient"), &g1[0], &g2[0], 1e-3)?;
+        assert_close(&format!("{what}: FiLM gradient"), &g1[1], &g2[1], 1e-3)?;
+        match ours_stats {
+            Some(s) => {
+                assert_eq!(s.len(), UNET_NORMS);
+                for ((m1, v1), (m2, v2)) in s.iter().zip(&their_stats) {
+                    let d = m1.iter().chain(v1).zip(m2.iter().chain(v2));
+                    assert!(d.map(|(a, b)| (a - b).abs()).fold(0.0, f32::max) < 1e-5);
+                }
+            }
+            None => assert!(running.is_some() && their_stats.is_empty()),
+        }
+    }
+    Ok(())
 }
