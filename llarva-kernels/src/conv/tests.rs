@@ -4,6 +4,31 @@ use candle_core::{Device, Result, Tensor, Var};
 
 use super::*;
 
+thread_local! {
+    /// Each test's own sequence of draws (tests run on threads of their own).
+    static DRAWS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// Deterministic values in about [-1.7, 1.7] (candle's CPU generator cannot be seeded, and a
+/// random draw that puts a ReLU's kink inside a finite difference's step fails the test).
+fn noise(shape: impl Into<candle_core::Shape>, dev: &Device) -> Result<Tensor> {
+    let shape = shape.into();
+    let seed = DRAWS.with(|d| {
+        d.set(d.get() + 1);
+        d.get()
+    });
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let v: Vec<f32> = (0..shape.elem_count())
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 3.4
+        })
+        .collect();
+    Tensor::from_vec(v, shape, dev)
+}
+
 /// `Σ f(inputs) · r` for a fixed random `r`: its gradients check every output element.
 fn loss_and_grads(
     inputs: &[Var],
@@ -53,7 +78,7 @@ fn vars(dev: &Device, shapes: &[&[usize]], seed: f64) -> Result<Vec<Var>> {
         .iter()
         .enumerate()
         .map(|(i, s)| {
-            let t = Tensor::randn(0f32, 1.0, *s, dev)?;
+            let t = noise(*s, dev)?;
             Var::from_tensor(&((t * (0.5 + 0.1 * (i as f64 + seed)))?))
         })
         .collect()
@@ -65,7 +90,7 @@ fn the_convolution_matches_candles_conv2d_with_its_gradients() -> Result<()> {
     for stride in [1, 2] {
         let (b, h, w, cin, cout) = (2, 6, 4, 3, 5);
         let v = vars(&dev, &[&[b, h, w, cin], &[cout, 9 * cin], &[cout]], 0.0)?;
-        let r = Tensor::randn(0f32, 1.0, (b, h / stride, w / stride, cout), &dev)?;
+        let r = noise((b, h / stride, w / stride, cout), &dev)?;
         let (ours, _, g1) = loss_and_grads(&v, &r, |t| conv3x3(&t[0], &t[1], &t[2], stride))?;
         let (theirs, _, g2) =
             loss_and_grads(&v, &r, |t| conv_reference(&t[0], &t[1], &t[2], stride))?;
@@ -115,14 +140,14 @@ fn bn_reference(
 fn batch_norm_relu_and_film_match_plain_ops_with_their_gradients() -> Result<()> {
     let dev = Device::Cpu;
     let (b, h, w, c) = (3, 4, 5, 6);
-    let rm = (Tensor::randn(0f32, 1.0, c, &dev)? * 0.3)?;
-    let rv = Tensor::rand(0.5f32, 2.0, c, &dev)?;
+    let rm = (noise(c, &dev)? * 0.3)?;
+    let rv = (noise(c, &dev)?.abs()? + 0.5)?;
     let (rmv, rvv): (Vec<f32>, Vec<f32>) = (rm.to_vec1()?, rv.to_vec1()?);
     for filmed in [false, true] {
         for batch in [true, false] {
             let v = vars(&dev, &[&[b, h, w, c], &[2 * c], &[b, 2 * c]], 1.0)?;
             // Shift the input off zero so that the mean terms matter.
-            let r = Tensor::randn(0f32, 1.0, (b, h, w, c), &dev)?;
+            let r = noise((b, h, w, c), &dev)?;
             let stats = if batch {
                 BnStatistics::Batch
             } else {
@@ -164,7 +189,7 @@ fn upsampling_with_the_skip_sum_matches_plain_ops() -> Result<()> {
     let dev = Device::Cpu;
     let (b, h, w, c) = (2, 3, 2, 4);
     let v = vars(&dev, &[&[b, h, w, c], &[b, 2 * h, 2 * w, c]], 0.0)?;
-    let r = Tensor::randn(0f32, 1.0, (b, 2 * h, 2 * w, c), &dev)?;
+    let r = noise((b, 2 * h, 2 * w, c), &dev)?;
     let (ours, _, g1) = loss_and_grads(&v, &r, |t| upsample2_add(&t[0], &t[1]))?;
     let (theirs, _, g2) = loss_and_grads(&v, &r, |t| {
         t[0].reshape((b, h, 1, w, 1, c))?
@@ -216,10 +241,10 @@ fn check_finite_differences(
 fn the_gradients_match_finite_differences() -> Result<()> {
     let dev = Device::Cpu;
     let v = vars(&dev, &[&[2, 4, 4, 3], &[4, 27], &[4]], 0.0)?;
-    let r = Tensor::randn(0f32, 1.0, (2, 2, 2, 4), &dev)?;
+    let r = noise((2, 2, 2, 4), &dev)?;
     check_finite_differences(&v, &r, |t| conv3x3(&t[0], &t[1], &t[2], 2))?;
     let v = vars(&dev, &[&[2, 3, 3, 4], &[8], &[2, 8]], 2.0)?;
-    let r = Tensor::randn(0f32, 1.0, (2, 3, 3, 4), &dev)?;
+    let r = noise((2, 3, 3, 4), &dev)?;
     check_finite_differences(&v, &r, |t| {
         Ok(batch_norm_relu(&t[0], &t[1], Some(&t[2]), BnStatistics::Batch)?.0)
     })
@@ -305,9 +330,9 @@ fn the_whole_unet_op_matches_its_layers_with_their_gradients() -> Result<()> {
     };
     let b = 2;
     let total: usize = dims.sizes().iter().sum();
-    let x = Tensor::randn(0f32, 1.0, (b, 8, 8, 6), &dev)?;
+    let x = noise((b, 8, 8, 6), &dev)?;
     let v = vars(&dev, &[&[total], &[b, UNET_FILMS * 2 * dims.width]], 0.0)?;
-    let r = Tensor::randn(0f32, 1.0, (b, 8, 8, 3), &dev)?;
+    let r = noise((b, 8, 8, 3), &dev)?;
     let running: Vec<BatchStatistics> = (0..UNET_NORMS)
         .map(|k| {
             let m = (0..4).map(|i| 0.1 * (i + k) as f32 - 0.2).collect();
