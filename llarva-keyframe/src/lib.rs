@@ -9,7 +9,8 @@
 //! model is a folder ([`KEYFRAME_CONFIG`], [`KEYFRAME_WEIGHTS`]), several of them an ensemble
 //! ([`KEYFRAME_ENSEMBLE`]).
 //!
-//! It depends on `llarva-nn` (parameters, files, the trainer) and never on the Llama decoder.
+//! It depends on `llarva-nn` (parameters, files, the trainer) and `llarva-kernels` (its layers'
+//! fused ops, [`layers::ConvKernels`]) and never on the Llama decoder.
 
 mod config;
 mod ensemble;
