@@ -8,7 +8,7 @@ use super::*;
 // convolution, BatchNorm from plain ops, the block, the 1 x 1 convolution and the upsampling,
 // which `KeyframeNet` grew out of this probe with.
 pub(crate) use llarva_keyframe::layers::{
-    pointwise, upsample2 as up2, BatchNormNhwc as Bn, ConvBlock as Block,
+    pointwise, upsample2 as up2, BatchNormNhwc as Bn, ConvBlock as Block, ConvKernels,
 };
 
 /// Channels of the FiLM'd blocks, in order.
@@ -73,12 +73,27 @@ impl Net {
             .forward(&pointwise(&self.e1, x)?, train)?
             .relu()?;
         let h = film(h, FILM[0])?;
-        let h32 = film(self.e2.forward(&h, train)?, FILM[1])?;
-        let h16 = film(self.d2.forward(&h32, train)?, FILM[2])?;
-        let h8 = self.d3.forward(&h16, train)?;
-        let h8 = film(self.d4.forward(&h8, train)?, FILM[3])?;
-        let u = self.u16.forward(&(up2(&h8)? + &h16)?, train)?;
-        let u = film(self.u32.forward(&(up2(&u)? + &h32)?, train)?, FILM[4])?;
+        let h32 = film(
+            self.e2.forward(&h, train, None, ConvKernels::Layers)?,
+            FILM[1],
+        )?;
+        let h16 = film(
+            self.d2.forward(&h32, train, None, ConvKernels::Layers)?,
+            FILM[2],
+        )?;
+        let h8 = self.d3.forward(&h16, train, None, ConvKernels::Layers)?;
+        let h8 = film(
+            self.d4.forward(&h8, train, None, ConvKernels::Layers)?,
+            FILM[3],
+        )?;
+        let u = self
+            .u16
+            .forward(&(up2(&h8)? + &h16)?, train, None, ConvKernels::Layers)?;
+        let u = film(
+            self.u32
+                .forward(&(up2(&u)? + &h32)?, train, None, ConvKernels::Layers)?,
+            FILM[4],
+        )?;
         let out = pointwise(&self.head, &u)?;
         // Depth to space: cell (i, j)'s sub-cell (a, c) is map cell (sub i + a, sub j + c).
         let sub = MAP / GRID;
