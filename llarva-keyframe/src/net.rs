@@ -5,13 +5,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::{Device, Module, Tensor, Var, D};
 use candle_nn::{linear, Linear};
+use rayon::prelude::*;
 
 use llarva_nn::{
     read_safetensors, safetensors_bytes, write_atomic, write_json, ParamStore, Trainable,
 };
 use llarva_nn::{NnError, Result};
 
-use crate::layers::{pointwise, upsample2, BatchNormNhwc, ConvBlock};
+use llarva_kernels::conv::{keyframe_unet, UnetDims};
+
+use crate::layers::{pointwise, upsample2_plus, BatchNormNhwc, ConvBlock, ConvKernels};
 use crate::readout::{observed_depth, only, read_out, sigmoid, Inputs, QueryMaps};
 use crate::*;
 
@@ -71,6 +74,8 @@ pub struct KeyframeNet {
     store: ParamStore,
     device: Device,
     training: AtomicBool,
+    /// Whether the layers run the plain-op reference ([`ConvKernels::Reference`]).
+    reference: AtomicBool,
     embed: Linear,
     embed_bn: BatchNormNhwc,
     e2: ConvBlock,
@@ -125,12 +130,28 @@ impl KeyframeNet {
             store,
             device: device.clone(),
             training: AtomicBool::new(false),
+            reference: AtomicBool::new(false),
         })
     }
 
     /// The configuration.
     pub fn config(&self) -> &KeyframeConfig {
         &self.config
+    }
+
+    /// Which implementation the layers run (the fused ops unless set otherwise).
+    pub fn kernels(&self) -> ConvKernels {
+        if self.reference.load(Ordering::Relaxed) {
+            ConvKernels::Reference
+        } else {
+            ConvKernels::Fused
+        }
+    }
+
+    /// Makes the layers run `kernels` from the next forward pass on.
+    pub fn set_kernels(&self, kernels: ConvKernels) {
+        self.reference
+            .store(kernels == ConvKernels::Reference, Ordering::Relaxed);
     }
 
     /// Trainable parameters.
@@ -330,7 +351,8 @@ impl KeyframeNet {
         let map = c.map_size;
         let mut observed = Vec::new();
         let mut rays = Vec::new();
-        for (b, q) in queries.iter().enumerate() {
+        let mut slot_colours = Vec::with_capacity(queries.len());
+        for q in queries {
             self.check(q)?;
             if let (Some(_), Some(r)) = (c.height_reading, q.ray_depths_m) {
                 rays.extend_from_slice(r);
@@ -349,51 +371,58 @@ impl KeyframeNet {
                     })
                     .collect()
             };
-            let base = b * channels * plane;
-            // Each frame: its image and depth, where its RGB goes and where its depth and colour
-            // matches follow. The current frame's RGB is followed by x and y; the first
-            // frame's channels come after all of the current frame's.
-            let mut frames = vec![(q.rgb, q.depth_m, 0, BASE_CHANNELS)];
-            if c.first_frame {
-                if let Some(first) = q.first_rgb {
-                    let at = BASE_CHANNELS - 3 + c.frame_channels();
-                    frames.push((first, q.first_depth_m, at, at + 3));
+            cond.extend(c.condition(q.description, q.keyframe));
+            slot_colours.push(colours);
+        }
+        // Each image's channels are its own: filled in parallel (the colour matches' exp
+        // per pixel and slot made this a single-threaded tenth of a training step).
+        images
+            .par_chunks_mut(channels * plane)
+            .zip(queries.par_iter().zip(slot_colours.par_iter()))
+            .for_each(|(images, (q, colours))| {
+                // Each frame: its image and depth, where its RGB goes and where its depth and colour
+                // matches follow. The current frame's RGB is followed by x and y; the first
+                // frame's channels come after all of the current frame's.
+                let mut frames = vec![(q.rgb, q.depth_m, 0, BASE_CHANNELS)];
+                if c.first_frame {
+                    if let Some(first) = q.first_rgb {
+                        let at = BASE_CHANNELS - 3 + c.frame_channels();
+                        frames.push((first, q.first_depth_m, at, at + 3));
+                    }
                 }
-            }
-            for (rgb_image, depth_m, rgb_at, rest_at) in frames {
-                let raw = rgb_image.as_raw();
-                for y in 0..size {
-                    for x in 0..size {
-                        let src = y * size + x;
-                        let cell = (y / patch) * grid + x / patch;
-                        let within = (y % patch) * patch + x % patch;
-                        let o = base + (cell * patch * patch + within) * channels;
-                        let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
-                        for (k, v) in rgb.iter().enumerate() {
-                            images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
-                        }
-                        if rgb_at == 0 {
-                            images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
-                            images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
-                        }
-                        let mut next = rest_at;
-                        if let (true, Some(depth)) = (c.depth_input, depth_m) {
-                            let d = f64::from(depth[src]);
-                            let d = if d.is_finite() { d } else { c.depth_far_m };
-                            let d = d.clamp(0.0, c.depth_far_m);
-                            images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
-                            next += 1;
-                        }
-                        for (s, colour) in colours.iter().enumerate() {
-                            if let Some(colour) = colour {
-                                images[o + next + s] = colour_match(rgb, *colour);
+                for (rgb_image, depth_m, rgb_at, rest_at) in frames {
+                    let raw = rgb_image.as_raw();
+                    for y in 0..size {
+                        for x in 0..size {
+                            let src = y * size + x;
+                            let cell = (y / patch) * grid + x / patch;
+                            let within = (y % patch) * patch + x % patch;
+                            let o = (cell * patch * patch + within) * channels;
+                            let rgb = [raw[3 * src], raw[3 * src + 1], raw[3 * src + 2]];
+                            for (k, v) in rgb.iter().enumerate() {
+                                images[o + rgb_at + k] = f32::from(*v) / 255.0 - 0.5;
+                            }
+                            if rgb_at == 0 {
+                                images[o + 3] = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
+                                images[o + 4] = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
+                            }
+                            let mut next = rest_at;
+                            if let (true, Some(depth)) = (c.depth_input, depth_m) {
+                                let d = f64::from(depth[src]);
+                                let d = if d.is_finite() { d } else { c.depth_far_m };
+                                let d = d.clamp(0.0, c.depth_far_m);
+                                images[o + next] = ((d - c.depth_mid_m) / c.depth_scale_m) as f32;
+                                next += 1;
+                            }
+                            for (s, colour) in colours.iter().enumerate() {
+                                if let Some(colour) = colour {
+                                    images[o + next + s] = colour_match(rgb, *colour);
+                                }
                             }
                         }
                     }
                 }
-            }
-            cond.extend(c.condition(q.description, q.keyframe));
-        }
+            });
         let n = queries.len();
         Ok(Inputs {
             image: Tensor::from_vec(
@@ -419,33 +448,76 @@ impl KeyframeNet {
         })
     }
 
+    /// The trunk (embedding to head) as one fused op: `(b, grid, grid, head outputs)`.
+    fn trunk_fused(&self, x: &Tensor, f: &Tensor, train: bool) -> Result<Tensor> {
+        let mut params = vec![self.embed.weight().flatten_all()?];
+        params.extend(self.embed.bias().cloned());
+        params.extend(self.embed_bn.affine().into_iter().cloned());
+        for block in [&self.e2, &self.d2, &self.d3, &self.d4, &self.u16, &self.u32] {
+            params.extend(block.parameters()?);
+        }
+        params.push(self.head.weight().flatten_all()?);
+        params.extend(self.head.bias().cloned());
+        let packed = Tensor::cat(&params, 0)?;
+        let dims = UnetDims {
+            grid: self.config.grid(),
+            inputs: x.dim(3)?,
+            width: self.config.width,
+            outputs: self.head.weight().dim(0)?,
+        };
+        let norms = self.batch_norms();
+        let running = if train {
+            None
+        } else {
+            Some(
+                norms
+                    .iter()
+                    .map(|(_, bn)| bn.running_values())
+                    .collect::<candle_core::Result<Vec<_>>>()?,
+            )
+        };
+        let (out, stats) = keyframe_unet(x, &packed, f, dims, running.as_deref())?;
+        for ((_, bn), (mean, var)) in norms.iter().zip(stats.into_iter().flatten()) {
+            bn.update_running_from(mean, var)?;
+        }
+        Ok(out)
+    }
+
+    /// The trunk layer by layer ([`ConvKernels::Layers`] or [`ConvKernels::Reference`]).
+    fn trunk_layers(&self, x: &Tensor, f: &Tensor, train: bool, k: ConvKernels) -> Result<Tensor> {
+        let w = self.config.width;
+        // Each FiLMed block's (scale - 1, shift), `(b, 2w)`, in the order the blocks run.
+        let films: Vec<Tensor> = (0..FILMED)
+            .map(|i| f.narrow(1, 2 * w * i, 2 * w))
+            .collect::<candle_core::Result<_>>()?;
+        let e = pointwise(&self.embed, x)?;
+        let h = self.embed_bn.forward_relu(&e, train, Some(&films[0]), k)?;
+        let h32 = self.e2.forward(&h, train, Some(&films[1]), k)?;
+        let h16 = self.d2.forward(&h32, train, Some(&films[2]), k)?;
+        let h8 = self.d3.forward(&h16, train, None, k)?;
+        let h8 = self.d4.forward(&h8, train, Some(&films[3]), k)?;
+        let u = self
+            .u16
+            .forward(&upsample2_plus(&h8, &h16, k)?, train, None, k)?;
+        let u = self
+            .u32
+            .forward(&upsample2_plus(&u, &h32, k)?, train, Some(&films[4]), k)?;
+        Ok(pointwise(&self.head, &u)?)
+    }
+
     pub(crate) fn forward(&self, inputs: &Inputs) -> Result<Outputs> {
         let (x, cond) = (&inputs.image, &inputs.cond);
         let train = self.training.load(Ordering::Relaxed);
         let b = x.dim(0)?;
-        let w = self.config.width;
         let hidden = self.film1.forward(cond)?.relu()?;
         let f = self.film2.forward(&hidden)?;
         let heads = self.cond_head.forward(&hidden)?;
-        let mut offset = 0;
-        let mut film = |x: Tensor| -> candle_core::Result<Tensor> {
-            let gamma = (f.narrow(1, offset, w)?.reshape((b, 1, 1, w))? + 1.0)?;
-            let beta = f.narrow(1, offset + w, w)?.reshape((b, 1, 1, w))?;
-            offset += 2 * w;
-            x.broadcast_mul(&gamma)?.broadcast_add(&beta)
+        let k = self.kernels();
+        let out = if k == ConvKernels::Fused {
+            self.trunk_fused(x, &f, train)?
+        } else {
+            self.trunk_layers(x, &f, train, k)?
         };
-        let h = self
-            .embed_bn
-            .forward(&pointwise(&self.embed, x)?, train)?
-            .relu()?;
-        let h = film(h)?;
-        let h32 = film(self.e2.forward(&h, train)?)?;
-        let h16 = film(self.d2.forward(&h32, train)?)?;
-        let h8 = self.d3.forward(&h16, train)?;
-        let h8 = film(self.d4.forward(&h8, train)?)?;
-        let u = self.u16.forward(&(upsample2(&h8)? + &h16)?, train)?;
-        let u = film(self.u32.forward(&(upsample2(&u)? + &h32)?, train)?)?;
-        let out = pointwise(&self.head, &u)?;
         let (grid, map) = (self.config.grid(), self.config.map_size);
         let sub = map / grid;
         // Depth to space: cell (i, j)'s sub-cell (a, c) is map cell (sub i + a, sub j + c).
