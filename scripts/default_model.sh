@@ -6,7 +6,7 @@
 #
 #   scripts/default_model.sh              # the full run (hours on 2 cores)
 #   SCALE=smoke scripts/default_model.sh  # the same pipeline at a toy size, in minutes
-#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 75 min a network)
+#   BASE=0 ADAPTERS=keyframe scripts/default_model.sh  # only the keyframe model (about 8 min a network)
 #
 # Environment: SCALE (full | smoke), SEED (0 to 9; demo scenes stay below the evaluation
 # seeds, which start at 1 000 000), WORK (target/default-model), SHIP (1: copy into
@@ -27,8 +27,8 @@
 # skip the demos, step 0, step 1 and the LoRA adapters, and ship only the keyframe model;
 # default 1), KF_KEYFRAMES, KF_STEPS, KF_BATCH (the keyframe model's training keyframes per
 # task, steps and batch; by SCALE: 6 000, 5 000 and 16 in full), KF_MEMBERS (keyframe networks
-# trained with seeds KF_SEED, KF_SEED + 1, ... that answer as one ensemble; default 2, about 75
-# minutes each), KF_SEED (default 2: the shipped release 9 is seeds 2 and 3), KF_HEIGHT (1: the
+# trained with seeds KF_SEED, KF_SEED + 1, ... that answer as one ensemble; default 2, about 8
+# minutes each on 2 cores), KF_SEED (default 2: the shipped release 9 is seeds 2 and 3), KF_HEIGHT (1: the
 # keyframe networks read mid-air keyframes as heights above the table along the camera's rays,
 # `--height-reading`; default 1), KF_WEIGHTS (their `--task-weights`; default release 9's:
 # reach_target and destack drawn at 0.5, push, slide, stack and put at 2, the others at 1).
