@@ -491,7 +491,9 @@ impl KeyframeNet {
             .map(|i| f.narrow(1, 2 * w * i, 2 * w))
             .collect::<candle_core::Result<_>>()?;
         let e = pointwise(&self.embed, x)?;
-        let h = self.embed_bn.forward_relu(&e, train, Some(&films[0]), k)?;
+        let h =
+            self.embed_bn
+                .forward_relu(&e, train, Some(&films[0]), k != ConvKernels::Reference)?;
         let h32 = self.e2.forward(&h, train, Some(&films[1]), k)?;
         let h16 = self.d2.forward(&h32, train, Some(&films[2]), k)?;
         let h8 = self.d3.forward(&h16, train, None, k)?;

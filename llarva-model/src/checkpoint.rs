@@ -461,7 +461,7 @@ impl Llarva {
 /// - the composite layout of 4.52 and later (`model.vision_tower.*`,
 ///   `model.multi_modal_projector.*`, `model.language_model.*`, `lm_head.*`);
 /// - a vision tower without its `vision_model.` level (`vision_tower.embeddings.*`, as 5.x
-///   writes it).
+///   writes it); the convolutional tower's `vision_tower.conv.*` keep their names.
 ///
 /// Other names pass through unchanged (a missing weight is then named when it is read).
 pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String, T> {
@@ -479,7 +479,8 @@ pub(crate) fn llava_hf_names<T>(tensors: BTreeMap<String, T>) -> BTreeMap<String
                 .find_map(|(from, to)| name.strip_prefix(from).map(|rest| format!("{to}{rest}")))
                 .unwrap_or(name);
             let name = match name.strip_prefix("vision_tower.") {
-                Some(rest) if !rest.starts_with("vision_model.") => {
+                // The convolutional tower's weights (`vision_tower.conv.*`) are llarva-rs's own.
+                Some(rest) if !rest.starts_with("vision_model.") && !rest.starts_with("conv.") => {
                     format!("vision_tower.vision_model.{rest}")
                 }
                 _ => name,

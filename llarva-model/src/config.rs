@@ -410,6 +410,34 @@ pub struct LlarvaConfig {
     /// LLaVA's, is implemented.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub multimodal_projector_bias: Option<bool>,
+    /// The convolutional vision tower (a llarva-rs extension; `None`, the default: the ViT of
+    /// `vision_config`). With it the image tokens are the cells of the tower's last map
+    /// ([`LlarvaConfig::image_tokens_per_side`]); of `vision_config` only `image_size` counts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conv_tower: Option<crate::ConvTowerConfig>,
+    /// The pointing target's spread, in image pixels (a llarva-rs extension): above 0 the
+    /// pointing loss is the cross-entropy against a Gaussian of this standard deviation at the
+    /// target pixel, spread over the image tokens' centres; 0, the default, against the one
+    /// token that holds the pixel.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pointing_sigma_px: f64,
+    /// Whether the pointing head writes the answer's points (a llarva-rs extension; `false`,
+    /// the default: the decoder writes their digits, and pointing is a training-only loss at
+    /// the trace's end). With it, at each trace point and at a grounding answer the state
+    /// after the point's `[` scores the image tokens, the point is read from the scores
+    /// (the peak token refined by its neighbours), its digits are written without the
+    /// language-model head, and the pointed token's image embedding is added to the
+    /// embedding of the point's first token, so that what follows is conditioned on where it
+    /// pointed. Training points at every trace point and leaves the points' tokens out of the
+    /// next-token loss.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub pointing_writes: bool,
+    /// Label smoothing of the number tokens (a llarva-rs extension; 0, the default: none):
+    /// the next-token target of a three-digit token (an action value's fraction) is a
+    /// Gaussian of this standard deviation, in units of its last digit, over the three-digit
+    /// tokens, so that a near miss costs less than a far one.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub number_smoothing: f64,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -471,7 +499,34 @@ impl LlarvaConfig {
             pointing_weight: 0.0,
             vision_feature_select_strategy: None,
             multimodal_projector_bias: None,
+            conv_tower: None,
+            pointing_sigma_px: 0.0,
+            pointing_writes: false,
+            number_smoothing: 0.0,
         }
+    }
+
+    /// [`LlarvaConfig::llarva_tiny`]'s decoder reading the convolutional tower
+    /// ([`crate::ConvTowerConfig::default`]: 16 x 16 image tokens of 8 x 8 pixels, 128 wide)
+    /// and pointing at them: the pointing head, with weight 1 and a Gaussian target of 6 px,
+    /// writes the answer's points ([`LlarvaConfig::pointing_writes`]), and the action values'
+    /// digits train with label smoothing of 8 ([`LlarvaConfig::number_smoothing`]).
+    /// The tower the keyframe model reads.
+    ///
+    /// ```
+    /// let c = llarva_model::LlarvaConfig::llarva_tiny_conv(llarva_model::grammar_vocab_size());
+    /// assert_eq!((c.image_tokens(), c.vision_width()), (256, 128));
+    /// c.validate()?;
+    /// # Ok::<(), llarva_model::ModelError>(())
+    /// ```
+    pub fn llarva_tiny_conv(vocab_size: usize) -> LlarvaConfig {
+        let mut c = LlarvaConfig::llarva_tiny(vocab_size);
+        c.conv_tower = Some(crate::ConvTowerConfig::default());
+        c.pointing_weight = 1.0;
+        c.pointing_sigma_px = 6.0;
+        c.pointing_writes = true;
+        c.number_smoothing = 8.0;
+        c
     }
 
     /// A very small model for tests and smoke runs, seconds to train: the decoder of
@@ -518,6 +573,10 @@ impl LlarvaConfig {
             pointing_weight: 0.0,
             vision_feature_select_strategy: None,
             multimodal_projector_bias: None,
+            conv_tower: None,
+            pointing_sigma_px: 0.0,
+            pointing_writes: false,
+            number_smoothing: 0.0,
         }
     }
 
@@ -534,9 +593,13 @@ impl LlarvaConfig {
             "llarva-micro" => Ok(LlarvaConfig::llarva_micro(
                 crate::tokenizer::grammar_vocab_size(),
             )),
+            "llarva-tiny-conv" => Ok(LlarvaConfig::llarva_tiny_conv(
+                crate::tokenizer::grammar_vocab_size(),
+            )),
             "llava-1.5-7b" => Ok(LlarvaConfig::llava_1_5_7b()),
             other => Err(ModelError::Config(format!(
-                "unknown preset {other:?}; known: llarva-tiny, llarva-micro, llava-1.5-7b"
+                "unknown preset {other:?}; known: llarva-tiny, llarva-tiny-conv, llarva-micro, \
+                 llava-1.5-7b"
             ))),
         }
     }
@@ -579,6 +642,28 @@ impl LlarvaConfig {
                 "multimodal_projector_bias false is not implemented: the projector's linears have biases".into(),
             ));
         }
+        if let Some(tower) = &self.conv_tower {
+            tower
+                .check(self.vision_config.image_size)
+                .map_err(ModelError::Config)?;
+        }
+        if self.pointing_writes && self.pointing_weight <= 0.0 {
+            return Err(ModelError::Config(
+                "pointing_writes needs the pointing head: a pointing_weight above 0".into(),
+            ));
+        }
+        if !(self.number_smoothing.is_finite() && self.number_smoothing >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "number_smoothing {} must be a number >= 0",
+                self.number_smoothing
+            )));
+        }
+        if !(self.pointing_sigma_px.is_finite() && self.pointing_sigma_px >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "pointing_sigma_px {} must be a number >= 0",
+                self.pointing_sigma_px
+            )));
+        }
         if !(self.pointing_weight.is_finite() && self.pointing_weight >= 0.0) {
             return Err(ModelError::Config(format!(
                 "pointing_weight {} must be a number >= 0",
@@ -599,6 +684,31 @@ impl LlarvaConfig {
             )));
         }
         Ok(())
+    }
+
+    /// Image tokens per side: the convolutional tower's last map's
+    /// ([`ConvTowerConfig::tokens_per_side`](crate::ConvTowerConfig::tokens_per_side)), or the
+    /// ViT's patches per side.
+    pub fn image_tokens_per_side(&self) -> usize {
+        match &self.conv_tower {
+            Some(t) => t.tokens_per_side(self.vision_config.image_size),
+            None => self.vision_config.patches_per_side(),
+        }
+    }
+
+    /// Image tokens in the decoder's sequence (the square of
+    /// [`LlarvaConfig::image_tokens_per_side`]).
+    pub fn image_tokens(&self) -> usize {
+        self.image_tokens_per_side().pow(2)
+    }
+
+    /// The width of an image token before the projector: the convolutional tower's last
+    /// channels, or the ViT's width.
+    pub fn vision_width(&self) -> usize {
+        match &self.conv_tower {
+            Some(t) => t.width(),
+            None => self.vision_config.hidden_size,
+        }
     }
 
     /// How many encoder layers run: all of them for -1, one fewer for -2, k for k > 0.

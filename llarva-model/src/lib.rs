@@ -58,6 +58,7 @@
 pub mod bench;
 mod checkpoint;
 mod config;
+mod conv_tower;
 mod error;
 mod folder;
 mod gguf;
@@ -74,6 +75,7 @@ mod vision;
 
 pub use checkpoint::{AdapterConfig, PeftLayout, TargetModules, PEFT_PREFIX};
 pub use config::{LlarvaConfig, PromptTemplate, TextConfig, VisionConfig};
+pub use conv_tower::{is_running_statistic, ConvTower, ConvTowerConfig};
 pub use error::{ModelError, Result};
 pub use folder::{
     load_with_adapter, resolve_adapter, AdapterChoice, ModelFolder, PromptSpec,

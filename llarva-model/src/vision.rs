@@ -359,7 +359,7 @@ impl Projector {
     /// # Errors
     /// When a weight is missing or has the wrong shape.
     pub fn new(cfg: &LlarvaConfig, vb: VarBuilder, mode: &TrainingMode) -> Result<Projector> {
-        let (v, t) = (cfg.vision_config.hidden_size, cfg.text_config.hidden_size);
+        let (v, t) = (cfg.vision_width(), cfg.text_config.hidden_size);
         Ok(Projector {
             linear_1: lin(v, t, vb.pp("linear_1"), mode)?,
             linear_2: lin(t, t, vb.pp("linear_2"), mode)?,

@@ -273,10 +273,12 @@ fn with_the_pointing_loss_grounding_questions_teach_the_decoder_to_find_the_name
     // square's patch (2x2 patches of 16 px).
     let answer = model.tokenizer().decode(&examples[0].answer).unwrap();
     assert_eq!(answer, format!("[{}, {}]</s>", cases[0].2.x, cases[0].2.y));
-    let pointing = examples[0].pointing.unwrap();
-    assert_eq!(pointing.answer_token, 1);
-    let (x, y) = (cases[0].2.x as u32 / 16, cases[0].2.y as u32 / 16);
-    assert_eq!(pointing.patch, y * 2 + x);
+    let pointing = examples[0].pointing[0];
+    assert_eq!((examples[0].pointing.len(), pointing.answer_token), (1, 1));
+    let (x, y) = (cases[0].2.x as usize / 16, cases[0].2.y as usize / 16);
+    assert_eq!(pointing.token(2), y * 2 + x);
+    // A training-only target: the decoder writes the digits.
+    assert_eq!(pointing.writes, 0);
 
     let before = pointing_error(&model, &cases);
     // Without the pointing loss this stays at chance for thousands of steps

@@ -5,7 +5,7 @@
 //! - [`ParamStore`]: seeded, named parameters (frozen tensors or trainable variables), and
 //!   [`SplitMix64`], the generator every seeded draw of the models uses;
 //! - [`Linear`] with an optional [`LoraAdapter`] ([`LoraConfig`]), [`TrainingMode`] (dropout),
-//!   [`RmsNorm`] and [`LayerNorm`] from differentiable ops;
+//!   [`RmsNorm`] and [`LayerNorm`] from differentiable ops, [`BatchNormNhwc`] on the fused kernels;
 //! - checkpoint files: [`write_atomic`], checkpoint folders committed in one rename and
 //!   recovered after a kill ([`recover_checkpoint`]), [`read_safetensors`] one tensor at a time;
 //! - images: [`read_rgb`] (sizes checked from the header before any pixel is decoded),
@@ -20,6 +20,7 @@
 //! half-written. Its kernels are `llarva-kernels`'.
 #![warn(missing_docs)]
 
+mod batch_norm;
 mod checkpoint;
 mod error;
 mod image_file;
@@ -32,6 +33,7 @@ mod run_data;
 mod run_loop;
 mod train;
 
+pub use batch_norm::BatchNormNhwc;
 pub use checkpoint::{
     commit_dir, crash_point, files_bytes, read_safetensors, read_weights, read_weights_in,
     recover_checkpoint, safetensors_bytes, sibling, weight_files, write_atomic, write_json,

@@ -385,6 +385,37 @@ impl ResponsePrefix {
         self.consumed
     }
 
+    /// Whether the next character starts a trace point's x coordinate (the point's `[` is
+    /// written): where a model that points at its image tokens writes the point.
+    ///
+    /// ```
+    /// use llarva_prompt::{AnswerShape, ImageSize, ResponsePrefix};
+    /// let shape = AnswerShape::new(1, 1).with_trace(2, ImageSize { width: 128, height: 128 });
+    /// let mut prefix = ResponsePrefix::new(shape).unwrap();
+    /// prefix.push_str("The trajectory: [").unwrap();
+    /// assert!(!prefix.at_point_start());
+    /// prefix.push('[');
+    /// assert!(prefix.at_point_start());
+    /// prefix.push_str("12, 40], [").unwrap();
+    /// assert!(prefix.at_point_start());
+    /// assert_eq!(prefix.points(), 1);
+    /// ```
+    pub fn at_point_start(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::Coord {
+                axis: 0,
+                digits: 0,
+                ..
+            }
+        )
+    }
+
+    /// Trace points completed so far.
+    pub fn points(&self) -> usize {
+        usize::from(self.points)
+    }
+
     /// Whether the text so far is a complete answer. Then nothing more may follow, and a
     /// decoder should stop (emit its end-of-sequence token).
     pub fn is_complete(&self) -> bool {

@@ -129,6 +129,49 @@ impl Response {
         out
     }
 
+    /// Where each trace point's coordinates are in [`Response::to_text`]'s text: for each
+    /// point, the byte ranges of its x and of its y digits.
+    ///
+    /// ```
+    /// use llarva_prompt::{Format, Point, Response};
+    /// let response = Response {
+    ///     trace: Some(vec![Point { x: 63, y: 14 }, Point { x: 7, y: 120 }]),
+    ///     actions: vec![vec![0.5]],
+    /// };
+    /// let format = Format::default();
+    /// let text = response.to_text(&format);
+    /// let spans = response.trace_spans(&format);
+    /// assert_eq!(&text[spans[0][0].clone()], "63");
+    /// assert_eq!(&text[spans[1][1].clone()], "120");
+    /// ```
+    pub fn trace_spans(&self, format: &Format) -> Vec<[std::ops::Range<usize>; 2]> {
+        let Some(points) = &self.trace else {
+            return Vec::new();
+        };
+        let mut at = match format.order {
+            AnswerOrder::TraceFirst => 0,
+            AnswerOrder::ActionsFirst => {
+                let mut before = String::from(ACTION_LABEL);
+                // Writing to a String cannot fail.
+                let _ = self.write_actions(&mut before, format);
+                before.len() + 2
+            }
+        } + TRACE_LABEL.len()
+            + 1;
+        let mut spans = Vec::with_capacity(points.len());
+        for (i, p) in points.iter().enumerate() {
+            if i > 0 {
+                at += 2;
+            }
+            let (x, y) = (p.x.to_string(), p.y.to_string());
+            let x_at = at + 1;
+            let y_at = x_at + x.len() + 2;
+            spans.push([x_at..x_at + x.len(), y_at..y_at + y.len()]);
+            at = y_at + y.len() + 1;
+        }
+        spans
+    }
+
     /// Writes the canonical text in `format`'s order.
     pub fn write<W: Write>(&self, out: &mut W, format: &Format) -> fmt::Result {
         match (format.order, &self.trace) {

@@ -158,6 +158,27 @@ proptest! {
     }
 
     #[test]
+    fn trace_spans_hold_the_points_and_start_where_the_automaton_points(
+        (shape, response) in shaped_response()
+    ) {
+        let text = response.to_text(&shape.format);
+        let spans = response.trace_spans(&shape.format);
+        let points = response.trace.clone().unwrap_or_default();
+        prop_assert_eq!(spans.len(), points.len());
+        for (span, p) in spans.iter().zip(&points) {
+            prop_assert_eq!(&text[span[0].clone()], p.x.to_string());
+            prop_assert_eq!(&text[span[1].clone()], p.y.to_string());
+        }
+        // The automaton is at a point's start exactly where a span of x begins.
+        let starts: Vec<usize> = spans.iter().map(|s| s[0].start).collect();
+        let mut prefix = ResponsePrefix::new(shape).unwrap();
+        for (i, c) in text.char_indices() {
+            prop_assert_eq!(prefix.at_point_start(), starts.contains(&i), "at {} in {}", i, text);
+            prop_assert!(prefix.push(c));
+        }
+    }
+
+    #[test]
     fn forced_text_is_what_every_valid_answer_writes_next((shape, response) in shaped_response()) {
         let text = response.to_text(&shape.format);
         let mut prefix = ResponsePrefix::new(shape).unwrap();

@@ -49,6 +49,10 @@ pub struct PolicyCounts {
     pub predictions: usize,
     /// Answers that did not parse or had the wrong shape (each replaced by some fallback).
     pub parse_failures: usize,
+    /// Answers decoded from text, which can fail to parse: all of them for a model that
+    /// writes its answer, none for one whose readout is printed (the keyframe network).
+    #[serde(default)]
+    pub decoded: usize,
 }
 
 /// A boxed policy is a policy, so that a caller can pick one at run time.

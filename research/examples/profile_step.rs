@@ -23,7 +23,7 @@ fn main() {
         prompt,
         answer,
         source: None,
-        pointing: None,
+        pointing: Vec::new(),
     };
     let batch: Vec<_> = (0..8).map(|_| ex.clone()).collect();
     let vars = model.trainable_vars();

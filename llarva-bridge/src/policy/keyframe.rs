@@ -145,7 +145,11 @@ impl Policy for KeyframePolicy {
         self.episode.settle("model", observation, predicted)
     }
 
+    /// Its answers are printed from the readout, never decoded: none of them counts as text.
     fn counts(&self) -> PolicyCounts {
-        self.episode.counts()
+        PolicyCounts {
+            decoded: 0,
+            ..self.episode.counts()
+        }
     }
 }

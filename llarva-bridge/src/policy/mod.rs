@@ -110,6 +110,7 @@ impl Episode {
         PolicyCounts {
             predictions: self.stats.predictions,
             parse_failures: self.stats.parse_failures,
+            decoded: self.stats.predictions,
         }
     }
 

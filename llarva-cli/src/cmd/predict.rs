@@ -22,9 +22,10 @@ pub struct PredictArgs {
     /// The robot's name, as the instruction writes it.
     #[arg(long, default_value = "Franka")]
     robot: String,
-    /// The control mode, as the instruction writes it.
-    #[arg(long, default_value = "joint velocity")]
-    control: String,
+    /// The control mode, as the instruction writes it (default: the one the model was
+    /// trained for, when it names one, else "joint velocity").
+    #[arg(long)]
+    control: Option<String>,
     /// The previous joint states, oldest first, as a JSON list of lists (default: h states of
     /// 7 zeros, the start of an episode, with h as the model was trained, else 5).
     #[arg(long, conflicts_with = "history_file")]
@@ -174,7 +175,11 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let history = read_history(&args, spec.history)?;
     let instruction = Instruction {
         robot: args.robot.clone(),
-        control: ControlPhrase::from_text(&args.control),
+        control: match (&args.control, source.trained_control()) {
+            (Some(text), _) => ControlPhrase::from_text(text),
+            (None, Some(mode)) => llarva_bridge::control::phrase(mode),
+            (None, None) => ControlPhrase::JointVelocity,
+        },
         task: args.task.clone(),
         history,
         horizon: Some(steps),

@@ -48,7 +48,7 @@ pub fn predict(
     let answer = response(steps, trace).to_text(&model.config().answer_format);
     let answer_tokens = model.tokenizer().encode(&answer)?.len();
     let prompt_positions =
-        model.prompt_ids(&instruction)?.len() - 1 + model.config().vision_config.num_patches();
+        model.prompt_ids(&instruction)?.len() - 1 + model.config().image_tokens();
     let calls = config.iterations(30);
     let mut every_token = model.clone();
     every_token.set_jump_forward(false);

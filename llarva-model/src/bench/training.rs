@@ -17,7 +17,7 @@ use llarva_nn::{LrSchedule, TrainConfig, Trainer};
 /// A batch of `batch` training sequences of exactly `positions` positions: the predict
 /// prompt's tokens (repeated or cut to length) around the image, then a trace-first answer.
 fn training_batch(model: &Llarva, positions: usize, batch: usize) -> Result<Vec<TrainExample>> {
-    let patches = model.config().vision_config.num_patches();
+    let patches = model.config().image_tokens();
     let pixels = model.preprocess(&image::RgbImage::from_pixel(
         128,
         128,

@@ -22,20 +22,48 @@ pub struct TrainExample {
     pub source: Option<std::sync::Arc<RgbImage>>,
     /// Where the answer points, for the decoder's pointing loss
     /// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight);
-    /// `None`: no pointing target).
-    pub pointing: Option<Pointing>,
+    /// empty: no pointing target).
+    pub pointing: Vec<Pointing>,
 }
 
 /// Where an example's answer points: the target of the decoder's pointing loss
 /// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight)).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pointing {
     /// The answer token (index into [`TrainExample::answer`]) whose predicting state points:
     /// the state one position before it (for token 0, the prompt's last), which must know
     /// where the answer goes.
     pub answer_token: usize,
-    /// The image token the answer is about (patch index, row-major).
-    pub patch: u32,
+    /// Where the answer points, as fractions of the image's width and height (the pixel's
+    /// centre: `(x + 0.5) / width`); the image token that holds it is the hard target, a
+    /// Gaussian around it the soft one
+    /// ([`LlarvaConfig::pointing_sigma_px`](crate::LlarvaConfig::pointing_sigma_px)).
+    pub at: [f32; 2],
+    /// How many answer tokens from `answer_token` on the pointing head writes (the point's
+    /// digits and the separator between them;
+    /// [`LlarvaConfig::pointing_writes`](crate::LlarvaConfig::pointing_writes)): they are left
+    /// out of the next-token loss, and the pointed token's image embedding is added to the
+    /// first one's. 0 for a training-only target.
+    pub writes: usize,
+}
+
+impl Pointing {
+    /// The pointing target at pixel `at` of an image of `(width, height)`.
+    pub fn at_pixel(answer_token: usize, at: Point, (width, height): (u32, u32)) -> Pointing {
+        let frac =
+            |v: i32, extent: u32| ((f64::from(v.max(0)) + 0.5) / f64::from(extent.max(1))) as f32;
+        Pointing {
+            answer_token,
+            at: [frac(at.x, width), frac(at.y, height)],
+            writes: 0,
+        }
+    }
+
+    /// The image token (row-major) that holds the point, on a `side x side` grid.
+    pub fn token(&self, side: usize) -> usize {
+        let cell = |f: f32| ((f.clamp(0.0, 1.0) * side as f32) as usize).min(side - 1);
+        cell(self.at[1]) * side + cell(self.at[0])
+    }
 }
 
 impl Llarva {
@@ -67,27 +95,56 @@ impl Llarva {
         let mut answer = self.tokenizer.encode(&Grounding::answer_text(at))?;
         answer.extend(self.config.text_config.eos_token_id);
         // The state after `[` writes x: it is the one that must know where the object is.
-        let pointing = Pointing {
-            answer_token: self.tokenizer.encode("[")?.len(),
-            patch: self.patch_of(at, image.dimensions()),
-        };
+        let text = Grounding::answer_text(at);
+        let mut pointing =
+            Pointing::at_pixel(self.tokenizer.encode("[")?.len(), at, image.dimensions());
+        if self.config.pointing_writes {
+            // "[x, y]": the point's x starts after the bracket and its y ends before the last.
+            let x = 1..1 + at.x.to_string().len();
+            let y = text.len() - 1 - at.y.to_string().len()..text.len() - 1;
+            pointing = self.written_point(&answer, [x, y], at, image.dimensions())?;
+        }
         Ok(TrainExample {
             image: self.preprocess(&image)?,
             prompt,
             answer,
             source: Some(std::sync::Arc::new(image)),
-            pointing: Some(pointing),
+            pointing: vec![pointing],
         })
     }
 
-    /// The image token (row-major patch index) that shows pixel `at` of an image of `size`.
-    pub(super) fn patch_of(&self, at: Point, (width, height): (u32, u32)) -> u32 {
-        let side = self.config.vision_config.patches_per_side();
-        let cell = |v: i32, extent: u32| {
-            let v = (f64::from(v.max(0)) + 0.5) / f64::from(extent.max(1)) * side as f64;
-            (v as usize).min(side - 1)
-        };
-        (cell(at.y, height) * side + cell(at.x, width)) as u32
+    /// The pointing target of a point that the pointing head writes: the answer token that
+    /// starts at the x digits' byte range `span[0]` and the tokens up to the end of the y
+    /// digits' `span[1]`, in the text of `answer`'s tokens.
+    fn written_point(
+        &self,
+        answer: &[u32],
+        span: [std::ops::Range<usize>; 2],
+        at: Point,
+        size: (u32, u32),
+    ) -> Result<Pointing> {
+        let surfaces = self.tokenizer.surfaces();
+        let mut start = 0;
+        let (mut first, mut last) = (None, None);
+        for (i, id) in answer.iter().enumerate() {
+            if start == span[0].start {
+                first = Some(i);
+            }
+            start += surfaces.get(*id as usize).map_or(0, String::len);
+            if start == span[1].end {
+                last = Some(i);
+            }
+        }
+        match (first, last) {
+            (Some(first), Some(last)) if last >= first => Ok(Pointing {
+                writes: last + 1 - first,
+                ..Pointing::at_pixel(first, at, size)
+            }),
+            _ => Err(ModelError::Tokenizer(format!(
+                "the tokenizer does not start a token at the point {at:?}'s digits, so the \
+                 pointing head cannot write them"
+            ))),
+        }
     }
 
     /// Tokenises one example: the instruction and answer normalised with the model's
@@ -115,7 +172,7 @@ impl Llarva {
             prompt,
             answer,
             source: None,
-            pointing: None,
+            pointing: Vec::new(),
         })
     }
 
@@ -130,13 +187,24 @@ impl Llarva {
         response: &Response,
     ) -> Result<TrainExample> {
         let mut example = self.example(self.preprocess(&image)?, instruction, response)?;
-        // Before it writes anything, the answer's first state should know where the episode
-        // ends: the trace's last point.
-        if let Some(end) = response.trace.as_ref().and_then(|t| t.last()) {
-            example.pointing = Some(Pointing {
-                answer_token: 0,
-                patch: self.patch_of(*end, image.dimensions()),
-            });
+        let size = image.dimensions();
+        let points = response.trace.as_deref().unwrap_or_default();
+        if self.config.pointing_writes {
+            // Every trace point is pointed at, where the answer's text (normalised, as
+            // `example` wrote it) has it.
+            let written = match &self.stats {
+                Some(stats) => stats.normalize(instruction, response)?.1,
+                None => response.clone(),
+            };
+            let spans = written.trace_spans(&self.config.answer_format);
+            for (span, at) in spans.into_iter().zip(points) {
+                let p = self.written_point(&example.answer, span, *at, size)?;
+                example.pointing.push(p);
+            }
+        } else if let Some(end) = points.last() {
+            // Before it writes anything, the answer's first state should know where the
+            // episode ends: the trace's last point.
+            example.pointing.push(Pointing::at_pixel(0, *end, size));
         }
         example.source = Some(std::sync::Arc::new(image));
         Ok(example)

@@ -6,6 +6,7 @@
 use candle_core::Tensor;
 use llarva_prompt::{AnswerShape, ResponsePrefix};
 
+use super::loss::read_point;
 use super::Llarva;
 use crate::error::{ModelError, Result};
 use crate::llama::KvCache;
@@ -96,10 +97,15 @@ impl Generation {
     }
 }
 
-/// Tokens grouped by their first character, for fast masking.
+/// Tokens grouped by their first character, for fast masking, and the three-digit number
+/// tokens (for label smoothing).
 #[derive(Debug, Clone)]
 pub(super) struct ConstrainedVocab {
     by_first: Vec<Vec<(u32, String)>>,
+    /// The ids of `000` to `999`, when the tokenizer has every one.
+    three_digits: Option<Vec<u32>>,
+    /// Each token's value when it is one of them.
+    digit_value: Vec<Option<u16>>,
 }
 
 impl ConstrainedVocab {
@@ -116,7 +122,36 @@ impl ConstrainedVocab {
                 by_first[first as usize].push((id as u32, surface.clone()));
             }
         }
-        ConstrainedVocab { by_first }
+        let surfaces = tokenizer.surfaces();
+        let mut digit_value = vec![None; surfaces.len()];
+        let mut three = vec![None; 1000];
+        for (id, surface) in surfaces.iter().enumerate() {
+            if surface.len() == 3 && surface.bytes().all(|b| b.is_ascii_digit()) {
+                if let Ok(v) = surface.parse::<u16>() {
+                    three[v as usize] = Some(id as u32);
+                    digit_value[id] = Some(v);
+                }
+            }
+        }
+        let three_digits: Option<Vec<u32>> = three.into_iter().collect();
+        if three_digits.is_none() {
+            digit_value.iter_mut().for_each(|v| *v = None);
+        }
+        ConstrainedVocab {
+            by_first,
+            three_digits,
+            digit_value,
+        }
+    }
+
+    /// The ids of the tokens `000` to `999`, in order, when the tokenizer has all of them.
+    pub(super) fn three_digit_tokens(&self) -> Option<&[u32]> {
+        self.three_digits.as_deref()
+    }
+
+    /// The value of a three-digit token (`None` for any other).
+    pub(super) fn three_digit_value(&self, id: u32) -> Option<u16> {
+        self.digit_value.get(id as usize).copied().flatten()
     }
 
     /// Every token that keeps `prefix` a valid prefix, with the state after it. At the start
@@ -189,7 +224,8 @@ impl Llarva {
     ///
     /// # Errors
     /// [`ModelError::Generation`] when `answer` is not a complete answer of `shape` in this
-    /// tokenizer's greedy segmentation.
+    /// tokenizer's greedy segmentation, or when the model's pointing head writes its points
+    /// ([`crate::LlarvaConfig::pointing_writes`]).
     pub fn score_answer(
         &self,
         image: &Tensor,
@@ -208,6 +244,13 @@ impl Llarva {
         shape: AnswerShape,
         answer: &str,
     ) -> Result<(f64, Generation)> {
+        if self.config.pointing_writes {
+            return Err(ModelError::Generation(
+                "this model's pointing head writes its points, which have no token \
+                 probabilities to score"
+                    .into(),
+            ));
+        }
         let ids = self.tokenizer.encode(answer)?;
         let mut log_prob = 0f64;
         let generation = self.decode_loop(
@@ -290,6 +333,20 @@ impl Llarva {
         let mut text = String::new();
         let mut first_tokens = std::collections::HashMap::new();
         let mut forwards = 0;
+        // A model whose pointing head writes the points: the image tokens' final states
+        // (from the prefill; the answer cannot change them), and the pointed tokens whose
+        // image embeddings join the first token of their point (index into `unseen`).
+        let pointer = self
+            .pointing_head
+            .as_ref()
+            .filter(|_| self.config.pointing_writes);
+        let image_at = prompt
+            .iter()
+            .position(|t| *t == self.config.image_token_index)
+            .unwrap_or(0);
+        let patches = features.dim(1)?;
+        let mut image_states: Option<Tensor> = None;
+        let mut fed: Vec<(u32, u32)> = Vec::new();
         'answer: while !prefix.is_complete() {
             let forced = prefix.forced();
             let run = match forced.is_empty() || !self.jump_forward {
@@ -346,21 +403,81 @@ impl Llarva {
                         "no token of the vocabulary can follow {text:?}"
                     )));
                 }
-                let index = if candidates.len() == 1 && self.jump_forward {
-                    pick(None, &candidates, tokens.len())?
-                } else {
-                    let mut parts = Vec::with_capacity(2);
-                    parts.extend(unseen_prompt.take());
-                    if !unseen.is_empty() {
-                        parts.push(self.embed_ids(&unseen)?);
-                        unseen.clear();
+                let pointing = pointer.is_some() && step.is_none() && prefix.at_point_start();
+                let needs_state = pointing || !(candidates.len() == 1 && self.jump_forward);
+                let state = match needs_state {
+                    false => None,
+                    true => {
+                        let mut parts = Vec::with_capacity(2);
+                        parts.extend(unseen_prompt.take());
+                        if !unseen.is_empty() {
+                            let mut embeds = self.embed_ids(&unseen)?;
+                            if !fed.is_empty() {
+                                let (at, image): (Vec<u32>, Vec<u32>) = fed.drain(..).unzip();
+                                let rows = features
+                                    .get(0)?
+                                    .index_select(&Tensor::new(image, &self.device)?, 0)?;
+                                embeds =
+                                    embeds.index_add(&Tensor::new(at, &self.device)?, &rows, 0)?;
+                            }
+                            parts.push(embeds);
+                            unseen.clear();
+                        }
+                        let x = Tensor::cat(&parts, 0)?.unsqueeze(0)?;
+                        forwards += 1;
+                        Some(match (pointer, &image_states) {
+                            (Some(_), None) => {
+                                // The prefill: every position's state, the image tokens' kept.
+                                let all = self
+                                    .language_model
+                                    .forward_embeds_fused(&x, Some(&mut cache))?;
+                                image_states = Some(all.get(0)?.narrow(0, image_at, patches)?);
+                                let n = all.dim(1)?;
+                                all.narrow(1, n - 1, 1)?
+                            }
+                            _ => self.language_model.forward_embeds_last(&x, &mut cache)?,
+                        })
                     }
-                    let x = Tensor::cat(&parts, 0)?.unsqueeze(0)?;
-                    let state = self.language_model.forward_embeds_last(&x, &mut cache)?;
-                    forwards += 1;
-                    let scores = self.language_model.step_logits(&state)?;
+                };
+                if let (true, Some(head), Some(state), Some(image)) =
+                    (pointing, pointer, &state, &image_states)
+                {
+                    // The pointing head writes the point's digits.
                     prefill_s.get_or_insert_with(|| start.elapsed().as_secs_f64());
-                    pick(Some(&scores), &candidates, tokens.len())?
+                    let scores = head.scores(&state.reshape((1, ()))?, &image.unsqueeze(0)?)?;
+                    let side = self.config.image_tokens_per_side();
+                    let [fx, fy] = read_point(&scores.flatten_all()?.to_vec1::<f32>()?, side);
+                    let (width, height) = shape_size(&shape);
+                    let pixel = |f: f64, extent: u32| {
+                        ((f * f64::from(extent)).floor() as i32).clamp(0, extent as i32 - 1)
+                    };
+                    let point = llarva_prompt::Point {
+                        x: pixel(fx, width),
+                        y: pixel(fy, height),
+                    };
+                    let token = super::Pointing::at_pixel(0, point, (width, height)).token(side);
+                    let written = format!("{}, {}", point.x, point.y);
+                    fed.push((unseen.len() as u32, token as u32));
+                    for id in self.tokenizer.encode(&written)? {
+                        let surface = &self.tokenizer.surfaces()[id as usize];
+                        if prefix.push_str(surface).is_err() {
+                            return Err(ModelError::Generation(format!(
+                                "the pointed point {written:?} does not follow {text:?}"
+                            )));
+                        }
+                        tokens.push(id);
+                        unseen.push(id);
+                        text.push_str(surface);
+                    }
+                    continue 'answer;
+                }
+                let index = match state {
+                    None => pick(None, &candidates, tokens.len())?,
+                    Some(state) => {
+                        let scores = self.language_model.step_logits(&state)?;
+                        prefill_s.get_or_insert_with(|| start.elapsed().as_secs_f64());
+                        pick(Some(&scores), &candidates, tokens.len())?
+                    }
                 };
                 let (token, next) = candidates[index.min(candidates.len() - 1)];
                 prefix = next;
@@ -387,6 +504,11 @@ impl Llarva {
             total_s,
         })
     }
+}
+
+/// The image size the trace points of `shape` lie in.
+fn shape_size(shape: &AnswerShape) -> (u32, u32) {
+    (shape.image.width, shape.image.height)
 }
 
 /// What may follow `forced` after `prefix`, up to the next choice: each allowed character

@@ -15,6 +15,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor, Var};
 
 use crate::config::LlarvaConfig;
+use crate::conv_tower::{is_running_statistic, ConvTower};
 use crate::error::{ModelError, Result};
 use crate::llama::{Llama, LoraSource};
 use crate::stats::NormStats;
@@ -76,7 +77,7 @@ pub struct Adapter {
 pub struct Llarva {
     config: LlarvaConfig,
     tokenizer: Tokenizer,
-    vision: VisionTransformer,
+    vision: Tower,
     projector: Projector,
     language_model: Llama,
     base: ParamStore,
@@ -91,6 +92,37 @@ pub struct Llarva {
     pointing_head: Option<PointingHead>,
     /// Whether decoding appends grammar-forced text without logits ([`Llarva::set_jump_forward`]).
     jump_forward: bool,
+}
+
+/// The vision tower: the ViT of `vision_config`, or the convolutional tower.
+#[derive(Debug, Clone)]
+enum Tower {
+    Vit(VisionTransformer),
+    Conv(ConvTower),
+}
+
+impl Tower {
+    /// The image tokens' features; `train` is the convolutional tower's BatchNorm mode.
+    fn forward(&self, images: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        match self {
+            Tower::Vit(v) => v.forward(images),
+            Tower::Conv(c) => c.forward(images, train),
+        }
+    }
+
+    /// [`Tower::forward`] without a backward pass (the ViT's layers as one function each).
+    fn forward_inference(&self, images: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Tower::Vit(v) => v.forward_inference(images),
+            Tower::Conv(c) => c.forward(images, false),
+        }
+    }
+
+    fn set_kernels(&mut self, kernels: llarva_kernels::fused::Kernels) {
+        if let Tower::Vit(v) = self {
+            v.set_kernels(kernels);
+        }
+    }
 }
 
 /// The projector's weight names in a checkpoint.
@@ -137,13 +169,21 @@ impl Llarva {
                 config: &a.config,
                 vb: a.store.var_builder(device).pp("vision_tower"),
             });
-        let vision = VisionTransformer::with_lora(
-            &config.vision_config,
-            config.vision_layers_used(),
-            vb.pp("vision_tower"),
-            vision_lora.as_ref(),
-            &mode,
-        )?;
+        let vision = match &config.conv_tower {
+            Some(tower) => Tower::Conv(ConvTower::new(
+                tower,
+                config.vision_config.image_size,
+                vb.pp("vision_tower"),
+                "vision_tower",
+            )?),
+            None => Tower::Vit(VisionTransformer::with_lora(
+                &config.vision_config,
+                config.vision_layers_used(),
+                vb.pp("vision_tower"),
+                vision_lora.as_ref(),
+                &mode,
+            )?),
+        };
         let projector_vb = match &adapter {
             Some(a) => a.store.var_builder(device),
             None => vb.clone(),
@@ -378,7 +418,13 @@ impl Llarva {
 
     /// The trainable variables by name (adapter names as in the model, not PEFT's).
     pub fn named_trainable_vars(&self) -> Vec<(String, Var)> {
-        let mut vars: Vec<(String, Var)> = self.base.named_vars().into_iter().collect();
+        // BatchNorms' running statistics are variables of a trainable store, never trained.
+        let mut vars: Vec<(String, Var)> = self
+            .base
+            .named_vars()
+            .into_iter()
+            .filter(|(name, _)| !is_running_statistic(name))
+            .collect();
         if let Some(a) = &self.adapter {
             vars.extend(a.store.named_vars());
         }
@@ -424,6 +470,9 @@ impl Llarva {
             }
             var.set(&tensor.to_dtype(var.dtype())?)?;
         }
+        if let Tower::Conv(tower) = &self.vision {
+            tower.load_running(tensors)?;
+        }
         Ok(vars.len())
     }
 
@@ -432,7 +481,12 @@ impl Llarva {
     /// # Errors
     /// Only on backend failure while copying trainable weights.
     pub fn base_tensors(&self) -> Result<std::collections::BTreeMap<String, Tensor>> {
-        Ok(self.base.tensors()?)
+        let mut tensors = self.base.tensors()?;
+        if let Tower::Conv(tower) = &self.vision {
+            // The running statistics move outside the store: their current values.
+            tensors.extend(tower.running_tensors()?);
+        }
+        Ok(tensors)
     }
 
     /// The bytes the base weights take in memory ([`crate::Precision`]: 2 a value for f16

@@ -4,6 +4,7 @@ use candle_core::Tensor;
 use image::RgbImage;
 use llarva_prompt::{AnswerShape, Grounding, ImageSize, Instruction, Point, Response};
 
+use super::loss::{read_point, PointingHead};
 use super::{GenerationConfig, Llarva};
 use crate::error::{ModelError, Result};
 
@@ -58,10 +59,13 @@ impl Llarva {
         }
     }
 
-    /// Answers a grounding question: the most likely x among the integer tokens inside the
-    /// image's width after `[`, then the most likely y inside its height after `x, ` (two
-    /// forward passes). What a model co-trained on [`Llarva::grounding_example`]s has learnt
-    /// to find.
+    /// Answers a grounding question. A model whose pointing head writes its points
+    /// ([`LlarvaConfig::pointing_writes`](crate::LlarvaConfig::pointing_writes)) points: the
+    /// state after `[` scores the image tokens, and the point is the peak token refined by its
+    /// neighbours' scores (one forward pass). Otherwise the most likely x among the integer
+    /// tokens inside the image's width after `[`, then the most likely y inside its height
+    /// after `x, ` (two forward passes). What a model co-trained on
+    /// [`Llarva::grounding_example`]s has learnt to find.
     ///
     /// # Errors
     /// [`ModelError::Generation`] when the tokenizer has no integer tokens for the image's
@@ -71,10 +75,67 @@ impl Llarva {
         let (width, height) = image.dimensions();
         let mut ids = self.question_ids(&question.to_text())?;
         ids.extend(self.tokenizer.encode("[")?);
+        if let Some(head) = self
+            .pointing_head
+            .as_ref()
+            .filter(|_| self.config.pointing_writes)
+        {
+            let scores = self.pointing_scores(head, &pixels, &ids)?;
+            let [fx, fy] = read_point(&scores, self.config.image_tokens_per_side());
+            let pixel = |f: f64, extent: u32| {
+                ((f * f64::from(extent)).floor() as i32).clamp(0, extent as i32 - 1)
+            };
+            return Ok(Point {
+                x: pixel(fx, width),
+                y: pixel(fy, height),
+            });
+        }
         let x = self.likeliest_integer(&pixels, &ids, width)?;
         ids.extend(self.tokenizer.encode(&format!("{x}, "))?);
         let y = self.likeliest_integer(&pixels, &ids, height)?;
         Ok(Point { x, y })
+    }
+
+    /// The pointing head's scores over the image tokens (row-major over the
+    /// [`LlarvaConfig::image_tokens_per_side`](crate::LlarvaConfig::image_tokens_per_side)
+    /// grid) for a grounding question: where the model looks for the object, which
+    /// [`Llarva::point_at`] reads its point from. Their softmax is the pointing distribution.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] for a model without a pointing head; backend failures.
+    pub fn grounding_scores(&self, image: &RgbImage, question: &Grounding) -> Result<Vec<f32>> {
+        let head = self.pointing_head.as_ref().ok_or_else(|| {
+            ModelError::Config("the model has no pointing head (pointing_weight is 0)".into())
+        })?;
+        let mut ids = self.question_ids(&question.to_text())?;
+        ids.extend(self.tokenizer.encode("[")?);
+        self.pointing_scores(head, &self.preprocess(image)?, &ids)
+    }
+
+    /// The pointing scores of the state at the end of `ids` over the image tokens.
+    fn pointing_scores(
+        &self,
+        head: &PointingHead,
+        image: &Tensor,
+        ids: &[u32],
+    ) -> Result<Vec<f32>> {
+        let features = self.image_features_inference(&image.unsqueeze(0)?)?;
+        let patches = features.dim(1)?;
+        let x = self.embed_sequence(ids, &features.get(0)?)?.unsqueeze(0)?;
+        let states = self.language_model.forward_embeds_fused(&x, None)?.get(0)?;
+        let image_at = ids
+            .iter()
+            .position(|t| *t == self.config.image_token_index)
+            .ok_or(ModelError::ImageToken {
+                token: self.config.image_token_index,
+                found: 0,
+            })?;
+        let last = states.dim(0)? - 1;
+        let scores = head.scores(
+            &states.narrow(0, last, 1)?,
+            &states.narrow(0, image_at, patches)?.unsqueeze(0)?,
+        )?;
+        Ok(scores.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// The integer token below `bound` (canonical digits, one token) the model ranks first

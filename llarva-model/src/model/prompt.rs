@@ -33,8 +33,12 @@ impl Llarva {
     /// # Errors
     /// When the images have the wrong size.
     pub fn image_features(&self, images: &Tensor) -> Result<Tensor> {
-        let mut features = self.vision.forward(images)?;
-        if self.vision_frozen.load(Ordering::Relaxed) {
+        let frozen = self.vision_frozen.load(Ordering::Relaxed);
+        // A frozen tower's BatchNorms keep their running statistics.
+        let mut features = self
+            .vision
+            .forward(images, self.mode.is_training() && !frozen)?;
+        if frozen {
             // No gradient flows into a tower the optimizer skips: its backward pass is saved.
             features = features.detach();
         }
@@ -128,7 +132,7 @@ mod tests {
         (v.num_attention_heads, v.image_size) = (3, 48);
         let model = Llarva::random(config, tokenizer, 5, false, &Device::Cpu)?;
         let images = Tensor::randn(0f32, 1.0, (2, 3, 48, 48), &Device::Cpu)?;
-        let want = model.vision.forward(&images)?;
+        let want = model.vision.forward(&images, false)?;
         let got = model.vision.forward_inference(&images)?;
         assert_eq!(got.dims(), want.dims());
         let err = (&got - &want)?.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt();

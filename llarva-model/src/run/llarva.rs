@@ -33,8 +33,7 @@ impl RunModel for Llarva {
     fn example_of_record(&self, item: &TrainingItem, image: RgbImage) -> Result<TrainExample> {
         let example = self.example_from_image(image, &item.instruction, &item.response)?;
         let config = self.config();
-        let positions =
-            example.prompt.len() + example.answer.len() - 1 + config.vision_config.num_patches();
+        let positions = example.prompt.len() + example.answer.len() - 1 + config.image_tokens();
         let context = config.text_config.max_position_embeddings;
         if positions > context {
             return Err(ModelError::Data(format!(

@@ -256,6 +256,7 @@ where
                 outcome,
                 predictions: counts.predictions,
                 parse_failures: counts.parse_failures,
+                decoded: Some(counts.decoded),
             },
             frames,
             tcp_positions_m,

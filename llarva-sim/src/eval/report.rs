@@ -32,6 +32,10 @@ pub struct Run {
     /// Answers that did not parse or had the wrong shape, each replaced by a hold action.
     #[serde(default)]
     pub parse_failures: usize,
+    /// Answers decoded from text ([`PolicyCounts::decoded`](crate::PolicyCounts::decoded));
+    /// `None` in reports from before the field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoded: Option<usize>,
 }
 
 /// One row of the table.
@@ -55,6 +59,10 @@ pub struct TaskSummary {
     /// Answers that did not parse or had the wrong shape, over all episodes (must be 0).
     #[serde(default)]
     pub parse_failures: usize,
+    /// Answers decoded from text over all episodes, out of which `parse_failures` failed;
+    /// `None` in reports from before the field (then every prediction counts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoded: Option<usize>,
     /// Keyframes that stopped short of their pose (out of reach or blocked), over all
     /// episodes; 0 outside keyframe control.
     #[serde(default)]
@@ -216,6 +224,7 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 mean_steps: steps as f64 / runs.len() as f64,
                 predictions: runs.iter().map(|r| r.predictions).sum(),
                 parse_failures: runs.iter().map(|r| r.parse_failures).sum(),
+                decoded: runs.iter().map(|r| r.decoded).sum(),
                 short_keyframes: runs.iter().map(|r| r.outcome.short_keyframes).sum(),
                 stages_pct: stages_pct(task, &runs),
                 policy_ms_per_step_p50: percentile(&per_step_ms, 0.5),
@@ -302,10 +311,10 @@ fn table_rows(report: &EvalReport) -> Vec<[String; 7]> {
                 format!("{:.1} ± {:.1}", row.success_mean_pct, row.success_std_pct),
                 row.episodes.to_string(),
                 format!("{:.1}", row.mean_steps),
-                if row.predictions == 0 && row.parse_failures == 0 {
-                    "-".to_string()
-                } else {
-                    format!("{}/{}", row.parse_failures, row.predictions)
+                match row.decoded.unwrap_or(row.predictions) {
+                    // No answer was text: there was nothing to parse.
+                    0 if row.parse_failures == 0 => "-".to_string(),
+                    decoded => format!("{}/{decoded}", row.parse_failures),
                 },
                 format!(
                     "{:.3} / {:.3}",
@@ -332,11 +341,11 @@ fn table_rows(report: &EvalReport) -> Vec<[String; 7]> {
             .map(|r| r.episodes)
             .sum::<usize>()
             .to_string();
-        let (fails, predictions) = report.summary.iter().fold((0, 0), |(f, p), r| {
-            (f + r.parse_failures, p + r.predictions)
+        let (fails, decoded) = report.summary.iter().fold((0, 0), |(f, p), r| {
+            (f + r.parse_failures, p + r.decoded.unwrap_or(r.predictions))
         });
-        if predictions > 0 || fails > 0 {
-            last[4] = format!("{fails}/{predictions}");
+        if decoded > 0 || fails > 0 {
+            last[4] = format!("{fails}/{decoded}");
         }
         rows.push(last);
     }
@@ -465,6 +474,7 @@ mod tests {
             },
             predictions: 10,
             parse_failures: usize::from(!success),
+            decoded: Some(10),
         }
     }
 
@@ -527,6 +537,18 @@ mod tests {
         assert!(report.table().contains(
             "keyframes short of their pose (out of reach or blocked): reach_target 1 of 40"
         ));
+        assert_eq!(row.decoded, Some(40));
+        assert!(report.table().contains("1/40"));
+        // A policy whose answers are never text (the keyframe network) has nothing to parse.
+        let printed: Vec<Run> = (0..2)
+            .map(|e| Run {
+                parse_failures: 0,
+                decoded: Some(0),
+                ..run(0, e, true, 1.0)
+            })
+            .collect();
+        let table = super::tests::report(printed).table();
+        assert!(!table.contains("0/20"), "{table}");
     }
 
     #[test]
