@@ -75,6 +75,7 @@ fn training(data: &Path, out: &Path) -> LlarvaTraining {
         },
         start: LlarvaStart::Pretrain {
             config: Some(Box::new(named_config("micro").unwrap())),
+            init: None,
             vision_init: None,
             freeze_vision: false,
             grounding: Vec::new(),
@@ -284,4 +285,35 @@ fn a_resume_with_other_settings_is_refused_not_ignored() {
         rest.run(&device, &mut |_| {}).unwrap().resumed_from_step,
         Some(2)
     );
+}
+
+#[test]
+fn a_run_started_from_a_model_continues_from_its_weights_and_architecture() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 4);
+    let first = dir.path().join("first");
+    let mut run = training(&data, &first);
+    run.config.max_steps = Some(12);
+    run.run(&candle_core::Device::Cpu, &mut |_| {}).unwrap();
+    // Starting from `first`: its config, and its trained weights (so a lower first loss than
+    // the random start's).
+    let second = dir.path().join("second");
+    let mut from = training(&data, &second);
+    if let LlarvaStart::Pretrain { config, init, .. } = &mut from.start {
+        *config = None;
+        *init = Some(first.clone());
+    }
+    from.run(&candle_core::Device::Cpu, &mut |_| {}).unwrap();
+    let read = |d: &Path| std::fs::read_to_string(d.join("config.json")).unwrap();
+    assert_eq!(read(&first), read(&second));
+    let (a, b) = (losses(&first), losses(&second));
+    assert!(b[0] < a[0], "first losses {} (random) and {} (started from it)", a[0], b[0]);
+    // A config beside the model is refused, not ignored.
+    let third = dir.path().join("third");
+    let mut both = training(&data, &third);
+    if let LlarvaStart::Pretrain { init, .. } = &mut both.start {
+        *init = Some(first.clone());
+    }
+    let err = both.run(&candle_core::Device::Cpu, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("give no config"), "{err}");
 }

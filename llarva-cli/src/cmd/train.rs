@@ -88,6 +88,10 @@ pub struct PretrainArgs {
     /// (plans before acting, the paper's order) or the actions (inference can stop after them).
     #[arg(long, value_enum)]
     answer_order: Option<OrderArg>,
+    /// Start every weight from this model folder, its architecture included (a model trained
+    /// on grounding questions, say, then trained on the mix).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "answer_order", "pointing_weight"])]
+    init: Option<PathBuf>,
     /// Start the vision tower from a pre-trained encoder: a folder written by
     /// `llarva image-bc --trace-only` (or any model folder, or `.safetensors` file, with the
     /// same `vision_config`'s `vision_tower.*` weights).
@@ -368,7 +372,9 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     // A resumed run continues its checkpoint's architecture (a resume with no checkpoint yet
     // starts from the beginning, with the given one).
     let has_checkpoint = args.common.run_config()?.has_checkpoint();
-    let config = if args.common.resume && has_checkpoint {
+    let config = if args.init.is_some() {
+        None
+    } else if args.common.resume && has_checkpoint {
         if args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some() {
             bail!(
                 "--resume continues the checkpoint's architecture; leave out --config, \
@@ -395,6 +401,7 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
         &args.common,
         LlarvaStart::Pretrain {
             config,
+            init: args.init,
             vision_init: args.vision_init,
             freeze_vision: args.freeze_vision,
             grounding: args.grounding,

@@ -60,8 +60,11 @@ impl RunModel for ImageBc {
 pub enum LlarvaStart {
     /// Step 1: every weight of a new model trains.
     Pretrain {
-        /// The architecture (may be `None` only when resuming).
+        /// The architecture (may be `None` only when resuming or with `init`).
         config: Option<Box<LlarvaConfig>>,
+        /// Start every weight from this model folder, whose config is then the architecture
+        /// (a model pre-trained on grounding questions, say, continuing on the mix).
+        init: Option<PathBuf>,
         /// Start the vision tower from this encoder: a model folder or a `.safetensors` file
         /// with the same `vision_config`'s `vision_tower.*` weights.
         vision_init: Option<PathBuf>,
@@ -225,18 +228,34 @@ impl LlarvaTraining {
             LlarvaStart::Pretrain {
                 config: architecture,
                 vision_init,
+                init,
                 ..
             } => {
-                let architecture = architecture.as_deref().cloned().ok_or_else(|| {
-                    ModelError::Config("a fresh pre-training run needs a model config".into())
-                })?;
-                let model = Llarva::random(
-                    architecture,
-                    Tokenizer::grammar()?,
-                    config.seed,
-                    true,
-                    device,
-                )?;
+                let model =
+                    match (init, architecture.as_deref()) {
+                        (Some(dir), None) => Llarva::load_trainable(dir, device).map_err(|e| {
+                            e.context(format!(
+                                "cannot load the model to start from in {}",
+                                dir.display()
+                            ))
+                        })?,
+                        (None, Some(architecture)) => Llarva::random(
+                            architecture.clone(),
+                            Tokenizer::grammar()?,
+                            config.seed,
+                            true,
+                            device,
+                        )?,
+                        (Some(_), Some(_)) => return Err(ModelError::Config(
+                            "a run that starts from a model takes its architecture: give no config"
+                                .into(),
+                        )),
+                        (None, None) => {
+                            return Err(ModelError::Config(
+                                "a fresh pre-training run needs a model config".into(),
+                            ))
+                        }
+                    };
                 if let Some(path) = vision_init {
                     let file = if path.is_dir() {
                         path.join("model.safetensors")

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The LLaVA-style keyframe model that points (issue 39's first slice): llarva-tiny's decoder
+# over the convolutional tower (`--config llarva-tiny-conv`), pre-trained on reach_target's
+# keyframe demos and grounding questions about every sphere of their frames, from the RGB frame
+# and the instruction alone. Then the binding check (grounding questions on held-out scenes)
+# and the simulator's score.
+#
+#   scripts/pointing_model.sh               # the measured run (about 45 minutes on 2 cores)
+#   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
+#
+# Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
+# when unset), STEPS (training steps of 32; 2 000 in full), SHARE (the share of steps whose
+# batch is grounding questions; 0.5). Each stage is skipped when its output exists; training
+# resumes from its checkpoint.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SCALE=${SCALE:-full}
+WORK=${WORK:-target/pointing-model}
+SHARE=${SHARE:-0.5}
+case "$SCALE" in
+  full) EPISODES=1500; HELD_OUT=200; STEPS=${STEPS:-2000}; BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
+  smoke) EPISODES=12; HELD_OUT=4; STEPS=${STEPS:-4}; BATCH=4; EVAL="--episodes 2 --seeds 1" ;;
+  *) echo "SCALE must be full or smoke" >&2; exit 2 ;;
+esac
+if [ -z "${LLARVA:-}" ]; then
+  cargo build --release -p llarva-cli
+  LLARVA=target/release/llarva
+fi
+mkdir -p "$WORK"
+
+# Training scenes from seed 400 000; held-out scenes from 2 000 000 (the evaluation's start at
+# 1 000 000).
+[ -f "$WORK/reach_train/grounding.json" ] ||
+  "$LLARVA" demos --task reach_target --control keyframe --episodes "$EPISODES" --seed 400000 \
+    --out "$WORK/reach_train"
+[ -f "$WORK/reach_heldout/grounding.json" ] ||
+  "$LLARVA" demos --task reach_target --control keyframe --episodes "$HELD_OUT" --seed 2000000 \
+    --out "$WORK/reach_heldout"
+
+# Step 1: every weight trains; no augmentation (each frame is seen about twice).
+[ -f "$WORK/model/model.safetensors" ] ||
+  "$LLARVA" pretrain --config llarva-tiny-conv --data "$WORK/reach_train/annotations.json" \
+    --grounding "$WORK/reach_train/grounding.json" --grounding-share "$SHARE" \
+    --batch-size "$BATCH" --max-steps "$STEPS" --checkpoint-every 250 --no-augment --resume \
+    --out "$WORK/model"
+
+# Binding: where does it point for each named sphere of the held-out frames?
+cargo run --release -q -p llarva-research --example bc_probe -- "$WORK/model" \
+  "$WORK/reach_heldout/grounding.json" "$HELD_OUT"
+# The simulator's score in keyframe control, on the evaluation scenes.
+# shellcheck disable=SC2086
+"$LLARVA" eval --sim --model "$WORK/model" --adapter none --task reach_target $EVAL --jobs 2 \
+  --json "$WORK/eval_reach_target.json"
