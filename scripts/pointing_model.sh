@@ -5,12 +5,12 @@
 # and the instruction alone. Then the binding check (grounding questions on held-out scenes)
 # and the simulator's score.
 #
-#   scripts/pointing_model.sh               # the measured run (about 45 minutes on 2 cores)
+#   scripts/pointing_model.sh               # the measured run (about 50 minutes on 2 cores)
 #   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
-# when unset), STEPS (training steps of 32; 2 000 in full), SHARE (the share of steps whose
-# batch is grounding questions; 0.5). Each stage is skipped when its output exists; training
+# when unset), GROUND_STEPS (steps of 32 of the grounding part; 1 000 in full), STEPS (steps of
+# the mixed part; 1 200), SHARE (the mixed part's share of grounding steps; 0.5). Each stage is skipped when its output exists; training
 # resumes from its checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,8 +19,10 @@ SCALE=${SCALE:-full}
 WORK=${WORK:-target/pointing-model}
 SHARE=${SHARE:-0.5}
 case "$SCALE" in
-  full) EPISODES=1500; HELD_OUT=200; STEPS=${STEPS:-2000}; BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
-  smoke) EPISODES=12; HELD_OUT=4; STEPS=${STEPS:-4}; BATCH=4; EVAL="--episodes 2 --seeds 1" ;;
+  full) EPISODES=1500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-1200}
+    BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
+  smoke) EPISODES=12; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}; BATCH=4
+    EVAL="--episodes 2 --seeds 1" ;;
   *) echo "SCALE must be full or smoke" >&2; exit 2 ;;
 esac
 if [ -z "${LLARVA:-}" ]; then
@@ -38,12 +40,20 @@ mkdir -p "$WORK"
   "$LLARVA" demos --task reach_target --control keyframe --episodes "$HELD_OUT" --seed 2000000 \
     --out "$WORK/reach_heldout"
 
-# Step 1: every weight trains; no augmentation (each frame is seen about twice).
-[ -f "$WORK/model/model.safetensors" ] ||
+# Step 1 in two parts, every weight training, no augmentation. First mostly grounding
+# questions, where the decoder learns to point at the named sphere (with the mix from the
+# start it stays at pointing at any sphere: docs/training.md); then, from that model, the
+# keyframe records and the questions half and half.
+[ -f "$WORK/grounded/model.safetensors" ] ||
   "$LLARVA" pretrain --config llarva-tiny-conv --data "$WORK/reach_train/annotations.json" \
+    --grounding "$WORK/reach_train/grounding.json" --grounding-share 0.95 \
+    --batch-size "$BATCH" --max-steps "$GROUND_STEPS" --warmup 20 --checkpoint-every 125 \
+    --no-augment --resume --out "$WORK/grounded"
+[ -f "$WORK/model/model.safetensors" ] ||
+  "$LLARVA" pretrain --init "$WORK/grounded" --data "$WORK/reach_train/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" --grounding-share "$SHARE" \
-    --batch-size "$BATCH" --max-steps "$STEPS" --checkpoint-every 250 --no-augment --resume \
-    --out "$WORK/model"
+    --batch-size "$BATCH" --max-steps "$STEPS" --lr 5e-4 --warmup 20 --checkpoint-every 200 \
+    --no-augment --resume --out "$WORK/model"
 
 # Binding: where does it point for each named sphere of the held-out frames?
 cargo run --release -q -p llarva-research --example bc_probe -- "$WORK/model" \

@@ -307,13 +307,20 @@ fn a_run_started_from_a_model_continues_from_its_weights_and_architecture() {
     let read = |d: &Path| std::fs::read_to_string(d.join("config.json")).unwrap();
     assert_eq!(read(&first), read(&second));
     let (a, b) = (losses(&first), losses(&second));
-    assert!(b[0] < a[0], "first losses {} (random) and {} (started from it)", a[0], b[0]);
+    assert!(
+        b[0] < a[0],
+        "first losses {} (random) and {} (started from it)",
+        a[0],
+        b[0]
+    );
     // A config beside the model is refused, not ignored.
     let third = dir.path().join("third");
     let mut both = training(&data, &third);
     if let LlarvaStart::Pretrain { init, .. } = &mut both.start {
         *init = Some(first.clone());
     }
-    let err = both.run(&candle_core::Device::Cpu, &mut |_| {}).unwrap_err();
+    let err = both
+        .run(&candle_core::Device::Cpu, &mut |_| {})
+        .unwrap_err();
     assert!(err.to_string().contains("give no config"), "{err}");
 }
