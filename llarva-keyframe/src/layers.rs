@@ -25,7 +25,7 @@ pub enum ConvKernels {
     #[default]
     Fused,
     /// llarva-kernels' fused op per layer ([`llarva_kernels::conv::conv3x3`],
-    /// [`batch_norm_relu`], [`upsample2_add`]), joined by candle's autograd.
+    /// [`batch_norm_relu`](llarva_kernels::conv::batch_norm_relu), [`upsample2_add`]), joined by candle's autograd.
     Layers,
     /// Plain candle ops: nine shifted views and a Linear, BatchNorm as elementwise ops.
     Reference,

@@ -101,7 +101,11 @@ struct ConvNorm {
     name: String,
 }
 
-/// The convolutional vision tower (see the [module](self) documentation).
+/// The convolutional vision tower: the image with two coordinate channels, through stages that
+/// each halve it (a 3 x 3 convolution of stride 2 and one of stride 1, each with BatchNorm and
+/// ReLU, on llarva-kernels' fused ops), to one image token per cell of the last map. The
+/// BatchNorms normalise by the batch's statistics in training and by their running statistics
+/// otherwise; those are saved beside the weights and never trained.
 pub struct ConvTower {
     layers: Vec<ConvNorm>,
     config: ConvTowerConfig,
