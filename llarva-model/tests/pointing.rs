@@ -1,6 +1,7 @@
 //! The pointing head writing an answer's points ([`LlarvaConfig::pointing_writes`]) over the
 //! convolutional tower's image tokens: the examples it trains on, and what it writes after
-//! training on the two-squares toy (only the word says which square is meant).
+//! training on the two-squares toy (only the word says which square is meant); and the label
+//! smoothing of the number tokens ([`LlarvaConfig::number_smoothing`]).
 #![allow(clippy::unwrap_used)]
 mod common;
 
@@ -124,4 +125,90 @@ fn the_pointing_head_writes_the_named_squares_point_in_grounding_and_instruction
     // Chance between the two squares is 24 px.
     assert!(grounding_error < 2.0, "grounding {grounding_error} px");
     assert!(trace_error < 2.0, "trace {trace_error} px");
+}
+
+/// The smoothed loss of a three-digit token is the expected negative log-probability under a
+/// Gaussian over the 1 000 three-digit tokens; every other token's is its cross-entropy.
+#[test]
+fn number_smoothing_spreads_a_three_digit_target_over_its_neighbours() {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
+    config.number_smoothing = 4.0;
+    let model = Llarva::random(config, tokenizer, 2, true, &Device::Cpu).unwrap();
+    let image = model
+        .preprocess(&image::RgbImage::from_pixel(
+            32,
+            32,
+            image::Rgb([90, 120, 60]),
+        ))
+        .unwrap();
+    let mut instruction = common::short_instruction([0.0, 0.0], false);
+    instruction.task = "reach".into();
+    let response = Response {
+        trace: None,
+        actions: vec![vec![0.437, -0.5, 0.25, 0.0, 0.0, 0.0, 0.0, 1.0]],
+    };
+    let example = model
+        .example(image.clone(), &instruction, &response)
+        .unwrap();
+    let loss = model
+        .loss(std::slice::from_ref(&example))
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+
+    // The same from the model's logits.
+    let surfaces = model.tokenizer().surfaces();
+    let digits: Vec<usize> = (0..1000)
+        .map(|v| {
+            surfaces
+                .iter()
+                .position(|s| *s == format!("{v:03}"))
+                .unwrap()
+        })
+        .collect();
+    let ids: Vec<u32> = example
+        .prompt
+        .iter()
+        .chain(&example.answer)
+        .copied()
+        .collect();
+    let logits = model.logits(&image, &ids).unwrap();
+    let patches = model.config().image_tokens();
+    let first = example.prompt.len() - 1 + patches;
+    let mut total = 0.0;
+    let mut smoothed = 0;
+    for (j, token) in example.answer.iter().enumerate() {
+        let row: Vec<f64> = logits
+            .get(first + j - 1)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(f64::from)
+            .collect();
+        let top = row.iter().copied().fold(f64::MIN, f64::max);
+        let log_z = top + row.iter().map(|v| (v - top).exp()).sum::<f64>().ln();
+        let surface = &surfaces[*token as usize];
+        total += match surface.parse::<u32>() {
+            Ok(value) if surface.len() == 3 => {
+                smoothed += 1;
+                let w: Vec<f64> = (0..1000)
+                    .map(|v| (-(f64::from(v) - f64::from(value)).powi(2) / 32.0).exp())
+                    .collect();
+                let sum: f64 = w.iter().sum();
+                -(0..1000)
+                    .map(|v| w[v] / sum * (row[digits[v]] - log_z))
+                    .sum::<f64>()
+            }
+            _ => -(row[*token as usize] - log_z),
+        };
+    }
+    // "437" is one three-digit token ("25" of 0.25 has two digits).
+    assert!(smoothed >= 1);
+    let want = total / example.answer.len() as f64;
+    assert!(
+        (f64::from(loss) - want).abs() < 1e-3 * want.abs().max(1.0),
+        "loss {loss} against {want}"
+    );
 }

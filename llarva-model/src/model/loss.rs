@@ -206,25 +206,30 @@ impl Llarva {
             return Ok(candle_nn::loss::cross_entropy(logits, &hard)?);
         }
         let digits = digits.unwrap_or_default();
-        let vocab = logits.dim(1)?;
         let log_p = candle_nn::ops::log_softmax(logits, 1)?;
-        // Each row's target distribution: one-hot, or the Gaussian over the 1 000 tokens.
-        let mut q = vec![0f32; targets.len() * vocab];
-        for (row, t) in targets.iter().enumerate() {
-            q[row * vocab + *t as usize] = 1.0;
-        }
+        // The plain rows' log-probability of their token (the smoothed rows masked out), and
+        // the smoothed rows' expected log-probability under the Gaussian over the 1 000
+        // three-digit tokens: no dense target over the whole vocabulary.
+        let mut plain = vec![1f32; targets.len()];
+        let mut q = Vec::with_capacity(smoothed.len() * 1000);
         for &(row, value) in &smoothed {
+            plain[row] = 0.0;
             let weights: Vec<f64> = (0..1000)
                 .map(|v| (-(f64::from(v) - f64::from(value)).powi(2) / (2.0 * sigma * sigma)).exp())
                 .collect();
             let total: f64 = weights.iter().sum();
-            q[row * vocab + targets[row] as usize] = 0.0;
-            for (v, w) in weights.iter().enumerate() {
-                q[row * vocab + digits[v] as usize] = (w / total) as f32;
-            }
+            q.extend(weights.iter().map(|w| (w / total) as f32));
         }
-        let q = Tensor::from_vec(q, (targets.len(), vocab), &self.device)?;
-        Ok((q * log_p)?.sum(1)?.mean(0)?.neg()?)
+        let n = targets.len();
+        let picked = log_p.gather(&hard.unsqueeze(1)?, 1)?.squeeze(1)?;
+        let plain = (picked * Tensor::from_vec(plain, n, &self.device)?)?.sum_all()?;
+        let rows: Vec<u32> = smoothed.iter().map(|(row, _)| *row as u32).collect();
+        let soft_log_p = log_p
+            .index_select(&Tensor::new(rows, &self.device)?, 0)?
+            .index_select(&Tensor::new(digits, &self.device)?, 1)?;
+        let q = Tensor::from_vec(q, (smoothed.len(), 1000), &self.device)?;
+        let soft = (q * soft_log_p)?.sum_all()?;
+        Ok(((plain + soft)? / n as f64)?.neg()?)
     }
 
     /// The pointing loss of the examples in `batch` that have a target: each one's answer
