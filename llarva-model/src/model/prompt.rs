@@ -34,10 +34,10 @@ impl Llarva {
     /// When the images have the wrong size.
     pub fn image_features(&self, images: &Tensor) -> Result<Tensor> {
         let frozen = self.vision_frozen.load(Ordering::Relaxed);
-        // A frozen tower's BatchNorms keep their running statistics.
-        let mut features = self
-            .vision
-            .forward(images, self.mode.is_training() && !frozen)?;
+        // A tower that does not train (frozen, or a frozen base under a LoRA adapter) keeps
+        // its BatchNorms' running statistics and normalises by them.
+        let trains = self.mode.is_training() && !frozen && self.base.is_trainable();
+        let mut features = self.vision.forward(images, trains)?;
         if frozen {
             // No gradient flows into a tower the optimizer skips: its backward pass is saved.
             features = features.detach();
