@@ -1,25 +1,26 @@
 #!/usr/bin/env bash
-# The LLaVA-style keyframe model that points (issue 39's first slice): llarva-tiny's decoder
-# over the convolutional tower (`--config llarva-tiny-conv`), pre-trained on reach_target's
-# keyframe demos and grounding questions about every sphere of their frames, from the RGB frame
-# and the instruction alone. Then the binding check (grounding questions on held-out scenes)
-# and the simulator's score.
+# The LLaVA-style keyframe model that points (issue 39): llarva-tiny's decoder over the
+# convolutional tower (`--config llarva-tiny-conv`), pre-trained on reach_target's keyframe
+# demos and grounding questions about every sphere of their frames, from the RGB frame and the
+# instruction alone. The pointing head writes the trace's points; the keyframe's x and y are
+# where the ray through its point meets the height the decoder writes. Then the binding check
+# (grounding questions on held-out scenes) and the simulator's score.
 #
 #   scripts/pointing_model.sh               # the measured run (about 50 minutes on 2 cores)
 #   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
 # when unset), GROUND_STEPS (steps of 32 of the grounding part; 1 000 in full), STEPS (steps of
-# the mixed part; 1 200), SHARE (the mixed part's share of grounding steps; 0.5). Each stage is skipped when its output exists; training
+# the mixed part; 800), SHARE (the mixed part's share of grounding steps; 0.4). Each stage is skipped when its output exists; training
 # resumes from its checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 SCALE=${SCALE:-full}
 WORK=${WORK:-target/pointing-model}
-SHARE=${SHARE:-0.5}
+SHARE=${SHARE:-0.4}
 case "$SCALE" in
-  full) EPISODES=1500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-1200}
+  full) EPISODES=1500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-800}
     BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
   smoke) EPISODES=12; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}; BATCH=4
     EVAL="--episodes 2 --seeds 1" ;;
@@ -43,7 +44,7 @@ mkdir -p "$WORK"
 # Step 1 in two parts, every weight training, no augmentation. First mostly grounding
 # questions, where the decoder learns to point at the named sphere (with the mix from the
 # start it stays at pointing at any sphere: docs/training.md); then, from that model, the
-# keyframe records and the questions half and half.
+# keyframe records (60 %) and the questions (40 %).
 [ -f "$WORK/grounded/model.safetensors" ] ||
   "$LLARVA" pretrain --config llarva-tiny-conv --data "$WORK/reach_train/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" --grounding-share 0.95 \
@@ -52,7 +53,7 @@ mkdir -p "$WORK"
 [ -f "$WORK/model/model.safetensors" ] ||
   "$LLARVA" pretrain --init "$WORK/grounded" --data "$WORK/reach_train/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" --grounding-share "$SHARE" \
-    --batch-size "$BATCH" --max-steps "$STEPS" --lr 5e-4 --warmup 20 --checkpoint-every 200 \
+    --batch-size "$BATCH" --max-steps "$STEPS" --lr 3e-4 --warmup 20 --checkpoint-every 100 \
     --no-augment --resume --out "$WORK/model"
 
 # Binding: where does it point for each named sphere of the held-out frames?

@@ -9,8 +9,10 @@
 //! control modes (the release's convention), and the measured gripper pose in keyframe
 //! control, written as a keyframe action is (position, roll, pitch, yaw, then the gripper).
 //! In keyframe control a frame is the start of a segment, so an episode of a few keyframes
-//! gives a few records, each answering with the next keyframe(s), and the trace runs through
-//! the keyframes reached.
+//! gives a few records, each answering with the next keyframe(s), and the trace runs from the
+//! gripper now through the keyframes commanded: point k + 1 is where action k sends the tool
+//! centre point (the pose reached lies a few centimetres short of it, so the pixels of the
+//! reached poses would not name the action's position).
 
 use llarva_prompt::{Format, Instruction, Point, Record, RecordId, Response};
 use llarva_sim::glam::{DQuat, DVec3};
@@ -154,7 +156,29 @@ pub fn episode_records(
             counts.short_tail += 1;
             continue;
         }
+        let keyframe = trace.is_some() && episode.control == SimControl::EndEffectorKeyframe;
         let points = match &trace {
+            Some(_) if keyframe => {
+                // The gripper now, then every keyframe commanded from here on, all in view.
+                let mut positions = vec![episode.steps[t].tcp_position_m];
+                positions.extend(
+                    actions[t..]
+                        .iter()
+                        .filter_map(|a| Some([*a.first()?, *a.get(1)?, *a.get(2)?])),
+                );
+                let points = llarva_trace::Trace::from_positions(&episode.camera, &positions)?;
+                if points.len() != positions.len() || positions.len() != actions.len() - t + 1 {
+                    counts.no_trace += 1;
+                    continue;
+                }
+                Some(
+                    points
+                        .to_int()
+                        .into_iter()
+                        .map(|p| Point { x: p.x, y: p.y })
+                        .collect(),
+                )
+            }
             Some(trace) => {
                 let points: Vec<Point> = trace
                     .from(t)
@@ -203,6 +227,54 @@ pub fn episode_records(
 mod tests {
     use super::*;
     use llarva_prompt::ControlPhrase;
+
+    #[test]
+    fn a_keyframe_records_trace_runs_from_the_gripper_through_the_commanded_keyframes(
+    ) -> anyhow::Result<()> {
+        use llarva_sim::{record_episode, Env, EnvConfig, ExpertPolicy, Task};
+        let mut env = Env::new(EnvConfig {
+            control: SimControl::EndEffectorKeyframe,
+            ..EnvConfig::default()
+        })?;
+        let (episode, _) = record_episode(&mut env, &mut ExpertPolicy::new(), Task::Destack, 3)?;
+        let options = RecordOptions {
+            steps: 2,
+            ..RecordOptions::default()
+        };
+        let (records, counts) = episode_records(&episode, "e", "e", &options)?;
+        assert!(counts.records >= 2, "{counts:?}");
+        let actions: Vec<&Vec<f64>> = episode
+            .steps
+            .iter()
+            .filter_map(|s| s.action.as_ref())
+            .collect();
+        for (t, record) in records.iter().enumerate() {
+            let sample = record.to_sample()?;
+            let response = sample.response.expect("an answer");
+            let points = response.trace.expect("a trace");
+            // The gripper now, then one point per keyframe to the episode's end.
+            assert_eq!(points.len(), actions.len() - t + 1);
+            let now = episode
+                .camera
+                .project(episode.steps[t].tcp_position_m)
+                .unwrap()
+                .to_int();
+            assert_eq!((points[0].x, points[0].y), (now.x, now.y));
+            for (k, action) in response.actions.iter().enumerate() {
+                let at = episode
+                    .camera
+                    .project([action[0], action[1], action[2]])
+                    .unwrap()
+                    .to_int();
+                assert_eq!(
+                    (points[k + 1].x, points[k + 1].y),
+                    (at.x, at.y),
+                    "record {t}, action {k}"
+                );
+            }
+        }
+        Ok(())
+    }
 
     #[test]
     fn history_is_zero_padded_at_the_start() {

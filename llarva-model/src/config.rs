@@ -438,6 +438,36 @@ pub struct LlarvaConfig {
     /// tokens, so that a near miss costs less than a far one.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub number_smoothing: f64,
+    /// How answer actions are normalised before they become text (a llarva-rs extension;
+    /// [`crate::ActionScale::Standard`], the default: mean 0, standard deviation 1). With
+    /// [`crate::ActionScale::UnitRange`] each value is `0.` and one three-digit token.
+    #[serde(default, skip_serializing_if = "is_standard")]
+    pub action_scale: crate::ActionScale,
+    /// Whether each keyframe action's position lies at a trace point (a llarva-rs extension,
+    /// with [`LlarvaConfig::pointing_writes`]; `false`, the default: the action's digits are
+    /// all the decoder's). With it, action k of an answer sits at trace point k + 1 (point 0
+    /// is where the gripper is now): the embedding of the image token pointed at there is
+    /// added to every token of action k, so that the values it writes (the height above all)
+    /// are conditioned on where it pointed, and the answer holds at least `steps + 1` points.
+    /// A robot-side reader puts the action's x and y where the ray through that point meets
+    /// the height the decoder wrote (`llarva_bridge::keyframe::answer_at_points`). Training data must
+    /// have the trace's points at the keyframes (`llarva demos` writes them so in keyframe
+    /// control).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub actions_at_points: bool,
+    /// Ordered number rows (a llarva-rs extension; 0, the default: none). Above 0, a randomly
+    /// initialised model's language-model head scores the three-digit tokens as a parabola in
+    /// their value: token v's row is `A (u d0 - u² d1)` with `u = v / 1000 - 0.5`, `A` this
+    /// scale and `d0`, `d1` two orthonormal directions drawn from the seed. A state with a
+    /// component `c > 0` along `d1` and `2 c s` along `d0` then scores the values as a bell
+    /// around `s`, so writing a value is a linear readout of the state (the rows train from
+    /// there). Models loaded from files keep their rows.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ordinal_number_scale: f64,
+}
+
+fn is_standard(scale: &crate::ActionScale) -> bool {
+    *scale == crate::ActionScale::Standard
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -503,15 +533,20 @@ impl LlarvaConfig {
             pointing_sigma_px: 0.0,
             pointing_writes: false,
             number_smoothing: 0.0,
+            action_scale: crate::ActionScale::Standard,
+            actions_at_points: false,
+            ordinal_number_scale: 0.0,
         }
     }
 
     /// [`LlarvaConfig::llarva_tiny`]'s decoder reading the convolutional tower
     /// ([`crate::ConvTowerConfig::default`]: 16 x 16 image tokens of 8 x 8 pixels, 128 wide)
     /// and pointing at them: the pointing head, with weight 1 and a Gaussian target of 6 px,
-    /// writes the answer's points ([`LlarvaConfig::pointing_writes`]), and the action values'
-    /// digits train with label smoothing of 8 ([`LlarvaConfig::number_smoothing`]).
-    /// The tower the keyframe model reads.
+    /// writes the answer's points ([`LlarvaConfig::pointing_writes`]), each keyframe action
+    /// sits at a trace point ([`LlarvaConfig::actions_at_points`]), and the action values,
+    /// mapped onto `[0.05, 0.95]` ([`crate::ActionScale::UnitRange`]), train with label
+    /// smoothing of 30 ([`LlarvaConfig::number_smoothing`]) on ordered number rows of scale 100
+    /// ([`LlarvaConfig::ordinal_number_scale`]).
     ///
     /// ```
     /// let c = llarva_model::LlarvaConfig::llarva_tiny_conv(llarva_model::grammar_vocab_size());
@@ -525,7 +560,10 @@ impl LlarvaConfig {
         c.pointing_weight = 1.0;
         c.pointing_sigma_px = 6.0;
         c.pointing_writes = true;
-        c.number_smoothing = 8.0;
+        c.number_smoothing = 30.0;
+        c.action_scale = crate::ActionScale::UnitRange;
+        c.actions_at_points = true;
+        c.ordinal_number_scale = 100.0;
         c
     }
 
@@ -577,6 +615,9 @@ impl LlarvaConfig {
             pointing_sigma_px: 0.0,
             pointing_writes: false,
             number_smoothing: 0.0,
+            action_scale: crate::ActionScale::Standard,
+            actions_at_points: false,
+            ordinal_number_scale: 0.0,
         }
     }
 
@@ -652,10 +693,28 @@ impl LlarvaConfig {
                 "pointing_writes needs the pointing head: a pointing_weight above 0".into(),
             ));
         }
+        if self.actions_at_points && !self.pointing_writes {
+            return Err(ModelError::Config(
+                "actions_at_points needs pointing_writes: the actions sit at written points".into(),
+            ));
+        }
+        if self.actions_at_points
+            && self.answer_format.order != llarva_prompt::AnswerOrder::TraceFirst
+        {
+            return Err(ModelError::Config(
+                "actions_at_points needs the trace first: the actions sit at its points".into(),
+            ));
+        }
         if !(self.number_smoothing.is_finite() && self.number_smoothing >= 0.0) {
             return Err(ModelError::Config(format!(
                 "number_smoothing {} must be a number >= 0",
                 self.number_smoothing
+            )));
+        }
+        if !(self.ordinal_number_scale.is_finite() && self.ordinal_number_scale >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "ordinal_number_scale {} must be a number >= 0",
+                self.ordinal_number_scale
             )));
         }
         if !(self.pointing_sigma_px.is_finite() && self.pointing_sigma_px >= 0.0) {

@@ -93,7 +93,7 @@ pub use llarva_nn::{ParamStore, SplitMix64};
 pub use model::{
     Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample, VISION_TOWER,
 };
-pub use stats::{Moments, NormStats, RobotStats};
+pub use stats::{ActionScale, Moments, NormStats, RobotStats};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };

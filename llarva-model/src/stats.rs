@@ -3,7 +3,9 @@
 //! Statistics are computed at training time and saved with the checkpoint
 //! (`normalization.json`). Instruction histories and answer actions are normalised before
 //! numbers become text and un-normalised after parsing, so that numbers land on the
-//! tokenizer's grid whatever their units (radians, metres).
+//! tokenizer's grid whatever their units (radians, metres). Actions are standardised (mean
+//! 0, standard deviation 1) by default, or mapped onto `[0.05, 0.95]` ([`ActionScale`]), where
+//! every value is `0.` and one three-digit token: one choice among 1 000 ordered values.
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -12,14 +14,32 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 
-/// Mean and standard deviation per dimension.
+/// How answer actions are normalised ([`LlarvaConfig::action_scale`](crate::LlarvaConfig::action_scale)).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionScale {
+    /// Mean 0 and standard deviation 1 per dimension ([`Moments::of`]).
+    #[default]
+    Standard,
+    /// The training range of each dimension onto `[0.05, 0.95]` ([`Moments::unit_range`]): a
+    /// value is `0.` and one three-digit token, so that the number is a single choice among
+    /// 1 000 ordered values, which [`LlarvaConfig::number_smoothing`](crate::LlarvaConfig::number_smoothing) smooths.
+    UnitRange,
+}
+
+/// The affine map of each dimension, `(value - mean) / std`: by default the data's mean and
+/// standard deviation ([`Moments::of`]); with [`ActionScale::UnitRange`] an offset and a scale
+/// that put the data's range onto `[0.05, 0.95]` ([`Moments::unit_range`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Moments {
-    /// Per-dimension mean.
+    /// Per-dimension mean (the offset).
     pub mean: Vec<f64>,
-    /// Per-dimension standard deviation (at least a small floor, so constant dimensions such
-    /// as a gripper that never moved do not blow up).
+    /// Per-dimension standard deviation (the scale; at least a small floor, so constant
+    /// dimensions such as a gripper that never moved do not blow up).
     pub std: Vec<f64>,
+    /// What `mean` and `std` are: the data's moments, or the map of its range.
+    #[serde(default)]
+    pub scale: ActionScale,
 }
 
 impl Moments {
@@ -43,7 +63,43 @@ impl Moments {
             }
         }
         let std = var.iter().map(|v| v.sqrt().max(Moments::MIN_STD)).collect();
-        Some(Moments { mean, std })
+        Some(Moments {
+            mean,
+            std,
+            scale: ActionScale::Standard,
+        })
+    }
+
+    /// The map that puts each dimension's range over `rows` onto `[0.05, 0.95]` (a constant
+    /// dimension reads 0.05). `None` when there are no rows.
+    ///
+    /// ```
+    /// let m = llarva_model::Moments::unit_range(&[&[1.0, 5.0], &[3.0, 5.0]]).unwrap();
+    /// assert_eq!(m.scale, llarva_model::ActionScale::UnitRange);
+    /// assert!(((1.0 - m.mean[0]) / m.std[0] - 0.05).abs() < 1e-12);
+    /// assert!(((3.0 - m.mean[0]) / m.std[0] - 0.95).abs() < 1e-12);
+    /// ```
+    pub fn unit_range(rows: &[&[f64]]) -> Option<Moments> {
+        let dim = rows.first()?.len();
+        let mut lo = vec![f64::INFINITY; dim];
+        let mut hi = vec![f64::NEG_INFINITY; dim];
+        for row in rows {
+            for (i, v) in row.iter().enumerate().take(dim) {
+                lo[i] = lo[i].min(*v);
+                hi[i] = hi[i].max(*v);
+            }
+        }
+        let std: Vec<f64> = lo
+            .iter()
+            .zip(&hi)
+            .map(|(l, h)| ((h - l) / 0.9).max(Moments::MIN_STD))
+            .collect();
+        let mean = lo.iter().zip(&std).map(|(l, s)| l - 0.05 * s).collect();
+        Some(Moments {
+            mean,
+            std,
+            scale: ActionScale::UnitRange,
+        })
     }
 
     fn apply(&self, row: &[f64]) -> Vec<f64> {
@@ -104,9 +160,19 @@ fn key(instruction: &Instruction) -> String {
 }
 
 impl NormStats {
-    /// Statistics of the actions and states of `samples`, per robot and control mode.
+    /// Statistics of the actions and states of `samples`, per robot and control mode, both
+    /// standardised.
     pub fn from_samples<'a>(
         samples: impl IntoIterator<Item = (&'a Instruction, &'a Response)>,
+    ) -> NormStats {
+        NormStats::from_samples_scaled(samples, ActionScale::Standard)
+    }
+
+    /// [`NormStats::from_samples`] with the actions normalised as `scale` says (the states
+    /// always standardised).
+    pub fn from_samples_scaled<'a>(
+        samples: impl IntoIterator<Item = (&'a Instruction, &'a Response)>,
+        scale: ActionScale,
     ) -> NormStats {
         let mut actions: BTreeMap<String, Vec<&[f64]>> = BTreeMap::new();
         let mut states: BTreeMap<String, Vec<&[f64]>> = BTreeMap::new();
@@ -124,7 +190,10 @@ impl NormStats {
         let robots = actions
             .into_iter()
             .filter_map(|(k, rows)| {
-                let actions = Moments::of(&rows)?;
+                let actions = match scale {
+                    ActionScale::Standard => Moments::of(&rows)?,
+                    ActionScale::UnitRange => Moments::unit_range(&rows)?,
+                };
                 let states = states.get(&k).and_then(|s| Moments::of(s));
                 Some((k, RobotStats { actions, states }))
             })

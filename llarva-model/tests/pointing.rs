@@ -212,3 +212,125 @@ fn number_smoothing_spreads_a_three_digit_target_over_its_neighbours() {
         "loss {loss} against {want}"
     );
 }
+
+/// A keyframe action that sits at its trace point ([`LlarvaConfig::actions_at_points`]): its
+/// tokens take the pointed token's image embedding, the answer holds the gripper's point and
+/// the action's, and the value the decoder writes follows the square it pointed at (each of
+/// the four spots has its own height), which only the image says.
+#[test]
+fn an_action_at_a_point_writes_the_value_of_where_it_pointed() {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut model = pointing_micro(5);
+    let mut config = model.config().clone();
+    config.actions_at_points = true;
+    config.validate().unwrap();
+    model = Llarva::random(config, tokenizer, 5, true, &Device::Cpu).unwrap();
+    let spots = [(0u32, 0u32), (24, 0), (0, 24), (24, 24)];
+    let heights = [0.125, 0.375, 0.625, 0.875];
+    let gripper = Point { x: 15, y: 15 };
+    let mut cases = Vec::new();
+    for (s, &red) in spots.iter().enumerate() {
+        for &blue in spots.iter().filter(|b| **b != red) {
+            let mut instruction = common::short_instruction([0.0, 0.0], true);
+            instruction.control = llarva_prompt::ControlPhrase::EndEffectorKeyframe;
+            instruction.task = "reach the red square".into();
+            let at = Point {
+                x: red.0 as i32 + 4,
+                y: red.1 as i32 + 4,
+            };
+            let response = Response {
+                trace: Some(vec![gripper, at]),
+                actions: vec![vec![heights[s]; 8]],
+            };
+            cases.push((common::two_squares(red, blue), instruction, response));
+        }
+    }
+    let examples: Vec<_> = cases
+        .iter()
+        .map(|(image, instruction, response)| {
+            model
+                .example_from_image(image.clone(), instruction, response)
+                .unwrap()
+        })
+        .collect();
+    // The action's tokens, from its first value to its last, take point 1's embedding.
+    let example = &examples[0];
+    assert_eq!(example.pointing.len(), 2);
+    let (point, tokens) = example.fed_actions[0].clone();
+    assert_eq!(point, 1);
+    let text: String = example.answer[tokens]
+        .iter()
+        .map(|t| model.tokenizer().surfaces()[*t as usize].clone())
+        .collect();
+    assert_eq!(text, ["0.125"; 8].join(", "));
+
+    let train = TrainConfig {
+        schedule: LrSchedule {
+            peak: 3e-3,
+            warmup_steps: 20,
+            total_steps: 240,
+            min_ratio: 0.1,
+        },
+        batch_size: 6,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(&model, train).unwrap();
+    // 12 examples in batches of 6: 120 epochs are the schedule's 240 steps.
+    trainer.fit(&model, &examples, 120).unwrap();
+    llarva_model::Trainable::set_training(&model, 0, false);
+    let mut worst: f64 = 0.0;
+    for (image, instruction, response) in &cases {
+        let answer = model
+            .predict_with(image, instruction, &GenerationConfig::default())
+            .unwrap();
+        // The gripper's point and the action's: the trace cannot end before point 1.
+        let trace = answer.trace.unwrap();
+        assert!(trace.len() >= 2, "{trace:?}");
+        worst = worst.max((answer.actions[0][2] - response.actions[0][2]).abs());
+    }
+    eprintln!("actions at points: worst height error {worst:.3}");
+    // Neighbouring spots' heights are 0.25 apart.
+    assert!(worst < 0.1, "worst height error {worst}");
+}
+
+/// Ordered number rows ([`LlarvaConfig::ordinal_number_scale`]): the random head's
+/// three-digit rows are a parabola in their value, so a state made of the two directions
+/// scores the value it encodes highest.
+#[test]
+fn ordered_number_rows_score_the_value_a_state_encodes() {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
+    config.ordinal_number_scale = 100.0;
+    config.validate().unwrap();
+    let model = Llarva::random(config, tokenizer, 9, true, &Device::Cpu).unwrap();
+    let head = model.base_tensors().unwrap()["language_model.lm_head.weight"]
+        .to_vec2::<f32>()
+        .unwrap();
+    let surfaces = model.tokenizer().surfaces();
+    let row = |v: u32| -> Vec<f64> {
+        let id = surfaces
+            .iter()
+            .position(|s| *s == format!("{v:03}"))
+            .unwrap();
+        head[id].iter().map(|w| f64::from(*w)).collect()
+    };
+    // Rows at u = -0.1 and u = 0.1 give the two directions back.
+    let (low, high) = (row(400), row(600));
+    let d0: Vec<f64> = low.iter().zip(&high).map(|(a, b)| (b - a) / 20.0).collect();
+    let d1: Vec<f64> = low.iter().zip(&high).map(|(a, b)| -(a + b) / 2.0).collect();
+    assert!(
+        row(500).iter().all(|w| w.abs() < 1e-5),
+        "u = 0 is the zero row"
+    );
+    for s in [-0.3, 0.0, 0.2] {
+        let state: Vec<f64> = d0.iter().zip(&d1).map(|(a, b)| 2.0 * s * a + b).collect();
+        let best = (0..1000u32)
+            .max_by(|a, b| {
+                let score = |v: u32| row(v).iter().zip(&state).map(|(w, h)| w * h).sum::<f64>();
+                score(*a).total_cmp(&score(*b))
+            })
+            .unwrap();
+        let want = ((s + 0.5) * 1000.0).round() as u32;
+        assert!(best.abs_diff(want) <= 1, "s {s}: best {best}, want {want}");
+    }
+}

@@ -39,6 +39,9 @@ pub struct AnswerShape {
     pub trace: bool,
     /// The most trace points allowed (at least 1 when `trace`).
     pub max_trace_points: usize,
+    /// The fewest trace points allowed (0 or 1: any trace; at most `max_trace_points`). A
+    /// keyframe answer whose action k lies at trace point k + 1 needs `steps + 1`.
+    pub min_trace_points: usize,
     /// The image the trace points must lie in.
     pub image: ImageSize,
     /// Decimals and order of the answer.
@@ -62,6 +65,7 @@ impl AnswerShape {
             action_dim,
             trace: false,
             max_trace_points: 0,
+            min_trace_points: 0,
             image: ImageSize {
                 width: 0,
                 height: 0,
@@ -82,6 +86,23 @@ impl AnswerShape {
         self.trace = true;
         self.max_trace_points = max_points;
         self.image = image;
+        self
+    }
+
+    /// The same shape with at least `min_points` trace points.
+    ///
+    /// ```
+    /// use llarva_prompt::{AnswerShape, ImageSize, ResponsePrefix};
+    /// let shape = AnswerShape::new(1, 1)
+    ///     .with_trace(5, ImageSize { width: 128, height: 128 })
+    ///     .with_min_trace_points(2);
+    /// let mut prefix = ResponsePrefix::new(shape).unwrap();
+    /// prefix.push_str("The trajectory: [[3, 4]").unwrap();
+    /// // One point is too few: the trace cannot close yet.
+    /// assert_eq!(prefix.forced(), ", [");
+    /// ```
+    pub fn with_min_trace_points(mut self, min_points: usize) -> AnswerShape {
+        self.min_trace_points = min_points;
         self
     }
 
@@ -145,6 +166,8 @@ impl AnswerShape {
             Some("max_trace_points must be at least 1 when the trace is on")
         } else if self.trace && self.max_trace_points > usize::from(u16::MAX) {
             Some("max_trace_points must be at most 65535")
+        } else if self.trace && self.min_trace_points > self.max_trace_points {
+            Some("min_trace_points must be at most max_trace_points")
         } else if self.trace && (self.image.width == 0 || self.image.height == 0) {
             Some("the image must be at least 1x1 when the trace is on")
         } else {
@@ -411,6 +434,24 @@ impl ResponsePrefix {
         )
     }
 
+    /// The action (0 for the first) whose values the automaton is inside: after its `[`, up
+    /// to and with its `]` next. `None` elsewhere.
+    ///
+    /// ```
+    /// use llarva_prompt::{AnswerShape, ResponsePrefix};
+    /// let mut prefix = ResponsePrefix::new(AnswerShape::new(2, 2)).unwrap();
+    /// prefix.push_str("The next action step: [[").unwrap();
+    /// assert_eq!(prefix.in_action(), Some(0));
+    /// prefix.push_str("0.5, 0.25], [0.75").unwrap();
+    /// assert_eq!(prefix.in_action(), Some(1));
+    /// prefix.push_str(", 0.5]").unwrap();
+    /// assert_eq!(prefix.in_action(), None);
+    /// ```
+    pub fn in_action(&self) -> Option<usize> {
+        matches!(self.phase, Phase::Number(_) | Phase::NumberSpace)
+            .then_some(usize::from(self.actions))
+    }
+
     /// Trace points completed so far.
     pub fn points(&self) -> usize {
         usize::from(self.points)
@@ -619,7 +660,7 @@ impl ResponsePrefix {
                 ',' if usize::from(self.points) < shape.max_trace_points => {
                     Some(s.with(Phase::PointSpace))
                 }
-                ']' => Some(s.finish_part()),
+                ']' if usize::from(self.points) >= shape.min_trace_points => Some(s.finish_part()),
                 _ => None,
             },
             Phase::PointSpace => (c == ' ').then(|| s.with(Phase::PointOpen)),

@@ -172,6 +172,54 @@ impl Response {
         spans
     }
 
+    /// Where each action's values are in [`Response::to_text`]'s text: for each action, the
+    /// byte range from its first value to its last (inside its brackets).
+    ///
+    /// ```
+    /// use llarva_prompt::{Format, Point, Response};
+    /// let response = Response {
+    ///     trace: Some(vec![Point { x: 63, y: 14 }]),
+    ///     actions: vec![vec![0.5, -1.0], vec![0.25, 2.0]],
+    /// };
+    /// let format = Format::default();
+    /// let text = response.to_text(&format);
+    /// let spans = response.action_spans(&format);
+    /// assert_eq!(&text[spans[0].clone()], "0.5, -1.0");
+    /// assert_eq!(&text[spans[1].clone()], "0.25, 2.0");
+    /// ```
+    pub fn action_spans(&self, format: &Format) -> Vec<std::ops::Range<usize>> {
+        let text = self.to_text(format);
+        let start = match format.order {
+            AnswerOrder::TraceFirst => text.rfind(ACTION_LABEL),
+            AnswerOrder::ActionsFirst => text.find(ACTION_LABEL),
+        }
+        .map_or(0, |at| at + ACTION_LABEL.len());
+        let inner = usize::from(self.actions.len() > 1) + 1;
+        let mut spans = Vec::with_capacity(self.actions.len());
+        let (mut depth, mut open) = (0usize, 0usize);
+        for (i, c) in text.bytes().enumerate().skip(start) {
+            match c {
+                b'[' => {
+                    depth += 1;
+                    if depth == inner {
+                        open = i + 1;
+                    }
+                }
+                b']' => {
+                    if depth == inner {
+                        spans.push(open..i);
+                    }
+                    depth = depth.saturating_sub(1);
+                    if depth == 0 {
+                        break;
+                    }
+                }
+                _ => {}
+            }
+        }
+        spans
+    }
+
     /// Writes the canonical text in `format`'s order.
     pub fn write<W: Write>(&self, out: &mut W, format: &Format) -> fmt::Result {
         match (format.order, &self.trace) {

@@ -179,6 +179,23 @@ proptest! {
     }
 
     #[test]
+    fn action_spans_are_where_the_automaton_is_inside_each_action(
+        (shape, response) in shaped_response()
+    ) {
+        let text = response.to_text(&shape.format);
+        let spans = response.action_spans(&shape.format);
+        prop_assert_eq!(spans.len(), response.actions.len());
+        let mut prefix = ResponsePrefix::new(shape).unwrap();
+        for (i, c) in text.char_indices() {
+            let inside = spans.iter().position(|s| s.contains(&i));
+            // Before an action's closing `]` the automaton is still inside it.
+            let action = prefix.in_action().filter(|_| c != ']');
+            prop_assert_eq!(action, inside, "at {} in {}", i, text);
+            prop_assert!(prefix.push(c));
+        }
+    }
+
+    #[test]
     fn forced_text_is_what_every_valid_answer_writes_next((shape, response) in shaped_response()) {
         let text = response.to_text(&shape.format);
         let mut prefix = ResponsePrefix::new(shape).unwrap();

@@ -24,6 +24,7 @@ fn main() {
         answer,
         source: None,
         pointing: Vec::new(),
+        fed_actions: Vec::new(),
     };
     let batch: Vec<_> = (0..8).map(|_| ex.clone()).collect();
     let vars = model.trainable_vars();

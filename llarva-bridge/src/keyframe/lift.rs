@@ -77,6 +77,81 @@ pub fn lift(
     ))
 }
 
+/// A keyframe answer whose actions sit at its trace points
+/// ([`LlarvaConfig::actions_at_points`](llarva_model::LlarvaConfig::actions_at_points)), in the
+/// robot's units: action k's x and y become the point where the ray through trace point
+/// k + 1 (the pixel's centre, in an image of `image` pixels seen by `camera`) meets the
+/// height z the action holds. The rest of each action is kept as written.
+///
+/// ```
+/// # fn main() -> anyhow::Result<()> {
+/// use llarva_prompt::{Point, Response};
+/// let camera = llarva_sim::EnvConfig::default().camera.camera()?;
+/// let target = [0.45, 0.1, 1.0];
+/// let pixel = camera.project(target).unwrap().to_int();
+/// let answer = Response {
+///     trace: Some(vec![Point { x: 64, y: 14 }, Point { x: pixel.x, y: pixel.y }]),
+///     actions: vec![vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]],
+/// };
+/// let lifted = llarva_bridge::keyframe::answer_at_points(&answer, &camera, (128, 128))?;
+/// // Within the pixel's footprint (about 6 mm here) of the target, at the height written.
+/// let a = &lifted.actions[0];
+/// assert!((a[0] - target[0]).abs() < 0.01 && (a[1] - target[1]).abs() < 0.01);
+/// assert_eq!(a[2], 1.0);
+/// # Ok(())
+/// # }
+/// ```
+///
+/// # Errors
+/// An answer with fewer than `actions + 1` trace points, an action of fewer than 3 values, or
+/// a ray that does not meet the height in front of the camera.
+pub fn answer_at_points(
+    response: &llarva_prompt::Response,
+    camera: &Camera,
+    image: (u32, u32),
+) -> anyhow::Result<llarva_prompt::Response> {
+    let points = response.trace.as_deref().unwrap_or_default();
+    if points.len() < response.actions.len() + 1 {
+        anyhow::bail!(
+            "{} actions sit at trace points 1 to {}, and the answer has {} points",
+            response.actions.len(),
+            response.actions.len(),
+            points.len()
+        );
+    }
+    let intrinsics = camera.intrinsics();
+    let (sx, sy) = (
+        f64::from(intrinsics.width) / f64::from(image.0.max(1)),
+        f64::from(intrinsics.height) / f64::from(image.1.max(1)),
+    );
+    let mut out = response.clone();
+    for (k, action) in out.actions.iter_mut().enumerate() {
+        let point = points[k + 1];
+        let Some(&z) = action.get(2) else {
+            anyhow::bail!(
+                "action {k} has {} values: no height to lift to",
+                action.len()
+            );
+        };
+        let ray = camera.ray(Pixel::new(
+            sx * (f64::from(point.x) + 0.5),
+            sy * (f64::from(point.y) + 0.5),
+        ));
+        let t = (z - ray.origin[2]) / ray.direction[2];
+        if !(t.is_finite() && t > 0.0) {
+            anyhow::bail!(
+                "the ray through trace point {} ({}, {}) does not reach height {z} m in front of the camera",
+                k + 1,
+                point.x,
+                point.y
+            );
+        }
+        action[0] = ray.origin[0] + t * ray.direction[0];
+        action[1] = ray.origin[1] + t * ray.direction[1];
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::data::target_of;

@@ -25,7 +25,7 @@ use llarva_sim::{Env, EnvConfig, SimError, Task, PALETTE};
 
 pub use answer::{answer, pose_of_history, KeyframeAnswer, KeyframeQuestion};
 pub use data::{expert_examples, ExpertData};
-pub use lift::{lift, ray_depths};
+pub use lift::{answer_at_points, lift, ray_depths};
 pub use training::{task_weights, KeyframeProgress, KeyframeTraining, KEYFRAME_LOG, TRAINING_FILE};
 
 /// Words of the drawer tasks read into slots, like the colours.

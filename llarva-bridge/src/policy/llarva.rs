@@ -2,10 +2,13 @@
 //! [`PromptSpec`] (h previous states, n actions, the trace on or off), predicts greedily (a
 //! model that writes the actions first stops after them, unless the episode pictures need its
 //! trace), and returns all n actions of the chunk, which the evaluation loop executes in order
-//! before asking again.
+//! before asking again. A model whose keyframe actions sit at its trace points
+//! ([`llarva_model::LlarvaConfig::actions_at_points`]) has each action's x and y lifted from its
+//! point through the episode's camera ([`crate::keyframe::answer_at_points`]).
 
+use llarva_model::ModelError;
 use llarva_model::{GenerationConfig, Llarva, PromptSpec};
-use llarva_sim::{Action, Env, Observation, Policy, PolicyCounts, SimError};
+use llarva_sim::{Action, Camera, Env, Observation, Policy, PolicyCounts, SimError};
 
 use super::prompted::Prompted;
 use super::ModelEpisodeStats;
@@ -15,6 +18,8 @@ pub struct LlarvaPolicy {
     model: Llarva,
     generation: GenerationConfig,
     prompted: Prompted,
+    /// The episode's camera (from [`Policy::reset`]), which lifts actions at points.
+    camera: Option<Camera>,
 }
 
 impl std::fmt::Debug for LlarvaPolicy {
@@ -39,6 +44,7 @@ impl LlarvaPolicy {
                 ..GenerationConfig::default()
             },
             prompted: Prompted::new(spec),
+            camera: None,
         }
     }
 
@@ -49,6 +55,7 @@ impl LlarvaPolicy {
             model: self.model.clone(),
             generation: self.generation,
             prompted: self.prompted.fresh(),
+            camera: None,
         }
     }
 
@@ -76,14 +83,22 @@ impl Policy for LlarvaPolicy {
 
     fn reset(&mut self, env: &Env) -> Result<(), SimError> {
         self.prompted.reset(env);
+        self.camera = Some(*env.camera());
         Ok(())
     }
 
     fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
-        let (model, generation) = (&self.model, &self.generation);
+        let (model, generation, camera) = (&self.model, &self.generation, self.camera);
         self.prompted
             .act("model", observation, |image, instruction| {
-                model.predict_with(image, instruction, generation)
+                let answer = model.predict_with(image, instruction, generation)?;
+                match (model.actions_sit_at_points(instruction), camera) {
+                    (true, Some(camera)) => {
+                        crate::keyframe::answer_at_points(&answer, &camera, image.dimensions())
+                            .map_err(|e| ModelError::Generation(format!("{e:#}")))
+                    }
+                    _ => Ok(answer),
+                }
             })
     }
 

@@ -193,6 +193,14 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         .model
         .predict(&image, &instruction)
         .context("prediction failed")?;
+    let response = match folder.model.actions_sit_at_points(&instruction) {
+        true => llarva_bridge::keyframe::answer_at_points(
+            &response,
+            &llarva_sim::EnvConfig::default().camera.camera()?,
+            image.dimensions(),
+        )?,
+        false => response,
+    };
     emit(&args, &image, &response)
 }
 

@@ -24,6 +24,10 @@ pub struct TrainExample {
     /// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight);
     /// empty: no pointing target).
     pub pointing: Vec<Pointing>,
+    /// Answer tokens that also take a pointed token's image embedding: the index into
+    /// [`TrainExample::pointing`] and the answer tokens (each keyframe action's, from the
+    /// point it sits at: [`LlarvaConfig::actions_at_points`](crate::LlarvaConfig::actions_at_points)).
+    pub fed_actions: Vec<(usize, std::ops::Range<usize>)>,
 }
 
 /// Where an example's answer points: the target of the decoder's pointing loss
@@ -110,6 +114,7 @@ impl Llarva {
             answer,
             source: Some(std::sync::Arc::new(image)),
             pointing: vec![pointing],
+            fed_actions: Vec::new(),
         })
     }
 
@@ -147,6 +152,31 @@ impl Llarva {
         }
     }
 
+    /// The answer tokens that cover the byte range `span` of `answer`'s text (each token that
+    /// overlaps it).
+    fn token_range(
+        &self,
+        answer: &[u32],
+        span: std::ops::Range<usize>,
+    ) -> Result<std::ops::Range<usize>> {
+        let surfaces = self.tokenizer.surfaces();
+        let (mut start, mut first, mut last) = (0, None, None);
+        for (i, id) in answer.iter().enumerate() {
+            let end = start + surfaces.get(*id as usize).map_or(0, String::len);
+            if end > span.start && start < span.end {
+                first.get_or_insert(i);
+                last = Some(i);
+            }
+            start = end;
+        }
+        match (first, last) {
+            (Some(first), Some(last)) => Ok(first..last + 1),
+            _ => Err(ModelError::Tokenizer(format!(
+                "no answer token covers bytes {span:?} of the answer"
+            ))),
+        }
+    }
+
     /// Tokenises one example: the instruction and answer normalised with the model's
     /// statistics (when it has some) and written in the model's answer format.
     ///
@@ -173,6 +203,7 @@ impl Llarva {
             answer,
             source: None,
             pointing: Vec::new(),
+            fed_actions: Vec::new(),
         })
     }
 
@@ -200,6 +231,23 @@ impl Llarva {
             for (span, at) in spans.into_iter().zip(points) {
                 let p = self.written_point(&example.answer, span, *at, size)?;
                 example.pointing.push(p);
+            }
+            if self.actions_sit_at_points(instruction) {
+                // Action k's tokens take the embedding of trace point k + 1's token.
+                let spans = written.action_spans(&self.config.answer_format);
+                if spans.len() + 1 > example.pointing.len() {
+                    return Err(ModelError::Data(format!(
+                        "{} actions need {} trace points to sit at (point 0 is the gripper \
+                         now), and the answer has {}",
+                        spans.len(),
+                        spans.len() + 1,
+                        example.pointing.len()
+                    )));
+                }
+                for (k, span) in spans.into_iter().enumerate() {
+                    let tokens = self.token_range(&example.answer, span)?;
+                    example.fed_actions.push((k + 1, tokens));
+                }
             }
         } else if let Some(end) = points.last() {
             // Before it writes anything, the answer's first state should know where the

@@ -205,6 +205,8 @@ impl Llarva {
     ) -> Result<Generation> {
         let mut rng = SplitMix64::new(generation.seed);
         let sampling = generation.sampling;
+        let sigma = self.config.number_smoothing;
+        let vocab = &self.vocab;
         self.decode_loop(
             image,
             prompt,
@@ -212,7 +214,13 @@ impl Llarva {
             generation.max_new_tokens,
             generation.stop_after_actions,
             |scores, candidates, _| {
-                Ok(scores.map_or(0, |s| choose(s, candidates, sampling, &mut rng)))
+                Ok(scores.map_or(0, |s| {
+                    match (sampling, sigma > 0.0) {
+                        (Sampling::Greedy, true) => choose_number(s, candidates, vocab, sigma),
+                        _ => None,
+                    }
+                    .unwrap_or_else(|| choose(s, candidates, sampling, &mut rng))
+                }))
             },
         )
     }
@@ -347,6 +355,10 @@ impl Llarva {
         let patches = features.dim(1)?;
         let mut image_states: Option<Tensor> = None;
         let mut fed: Vec<(u32, u32)> = Vec::new();
+        // The token pointed at for each trace point so far; where actions sit at points
+        // (`actions_at`), action k's tokens take point k + 1's embedding.
+        let mut pointed: Vec<u32> = Vec::new();
+        let actions_at = pointer.is_some() && self.config.actions_at_points && shape.trace;
         'answer: while !prefix.is_complete() {
             let forced = prefix.forced();
             let run = match forced.is_empty() || !self.jump_forward {
@@ -458,6 +470,7 @@ impl Llarva {
                     let token = super::Pointing::at_pixel(0, point, (width, height)).token(side);
                     let written = format!("{}, {}", point.x, point.y);
                     fed.push((unseen.len() as u32, token as u32));
+                    pointed.push(token as u32);
                     for id in self.tokenizer.encode(&written)? {
                         let surface = &self.tokenizer.surfaces()[id as usize];
                         if prefix.push_str(surface).is_err() {
@@ -480,10 +493,16 @@ impl Llarva {
                     }
                 };
                 let (token, next) = candidates[index.min(candidates.len() - 1)];
+                let surface = &self.tokenizer.surfaces()[token as usize];
+                if let (true, Some(k)) = (actions_at, prefix.in_action()) {
+                    // A token of action k's values (its closing `]` is not one).
+                    if let (false, Some(&image)) = (surface.starts_with(']'), pointed.get(k + 1)) {
+                        fed.push((unseen.len() as u32, image));
+                    }
+                }
                 prefix = next;
                 tokens.push(token);
                 unseen.push(token);
-                let surface = &self.tokenizer.surfaces()[token as usize];
                 text.push_str(if text.is_empty() {
                     surface.strip_prefix(' ').unwrap_or(surface)
                 } else {
@@ -541,6 +560,76 @@ fn actions_done(prefix: &ResponsePrefix, text: &str) -> bool {
             let mut probe = *prefix;
             probe.push_str(". The trajectory: [").is_ok()
         }
+}
+
+/// Greedy decoding matched to number smoothing ([`crate::LlarvaConfig::number_smoothing`]),
+/// where at least two three-digit tokens are allowed: a model trained on Gaussian targets
+/// spreads a value's probability over neighbouring tokens, so the single most likely token
+/// can be another kind of token (the two-digit `05` of a constant dimension) although most
+/// of the mass says "a three-digit value near v". The three-digit tokens are taken as one
+/// choice against each other token by their total probability, and within them the value
+/// whose neighbourhood (the same Gaussian) holds the most. `None` where fewer than two
+/// three-digit tokens are allowed.
+fn choose_number(
+    scores: &[f32],
+    candidates: &[(u32, ResponsePrefix)],
+    vocab: &ConstrainedVocab,
+    sigma: f64,
+) -> Option<usize> {
+    let logit = |i: usize| {
+        f64::from(
+            scores
+                .get(candidates[i].0 as usize)
+                .copied()
+                .unwrap_or(f32::NEG_INFINITY),
+        )
+    };
+    let digits: Vec<(usize, f64)> = (0..candidates.len())
+        .filter_map(|i| {
+            vocab
+                .three_digit_value(candidates[i].0)
+                .map(|v| (i, f64::from(v)))
+        })
+        .collect();
+    if digits.len() < 2 {
+        return None;
+    }
+    let max = (0..candidates.len())
+        .map(logit)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let p = |i: usize| (logit(i) - max).exp();
+    let number_mass: f64 = digits.iter().map(|&(i, _)| p(i)).sum();
+    let other = (0..candidates.len())
+        .filter(|i| vocab.three_digit_value(candidates[*i].0).is_none())
+        .max_by(|a, b| p(*a).total_cmp(&p(*b)));
+    if let Some(other) = other {
+        if p(other) > number_mass {
+            return Some(other);
+        }
+    }
+    // The allowed values' probabilities on the 0..1000 line, blurred within 4 sigma.
+    let mut line = [0f64; 1000];
+    for &(i, v) in &digits {
+        line[v as usize] += p(i);
+    }
+    let reach = (4.0 * sigma).ceil() as i64;
+    let kernel: Vec<f64> = (-reach..=reach)
+        .map(|d| (-((d * d) as f64) / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let blurred = |v: f64| -> f64 {
+        let v = v as i64;
+        (-reach..=reach)
+            .filter_map(|d| {
+                let u = usize::try_from(v + d).ok().filter(|u| *u < 1000)?;
+                Some(line[u] * kernel[(d + reach) as usize])
+            })
+            .sum()
+    };
+    digits
+        .iter()
+        .map(|&(i, v)| (i, blurred(v)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| i)
 }
 
 /// Picks an index into `candidates` from `scores` (logits by token id).
@@ -606,6 +695,51 @@ mod tests {
     use candle_core::{Device, IndexOp};
     use image::RgbImage;
     use llarva_prompt::{ImageSize, Instruction};
+
+    /// Where a spread of three-digit values outweighs the single most likely token, greedy
+    /// number decoding writes the middle of the spread; where one other token holds more than
+    /// all of them, that token.
+    #[test]
+    fn number_decoding_takes_the_three_digit_values_as_one_choice() -> Result<()> {
+        let tokenizer = Tokenizer::grammar()?;
+        let vocab = ConstrainedVocab::new(&tokenizer);
+        let id = |s: &str| -> u32 {
+            tokenizer
+                .surfaces()
+                .iter()
+                .position(|t| t == s)
+                .map(|i| i as u32)
+                .unwrap_or(u32::MAX)
+        };
+        let prefix = ResponsePrefix::new(AnswerShape::new(1, 1))?;
+        let mut candidates: Vec<(u32, ResponsePrefix)> = (0..1000)
+            .map(|v| (id(&format!("{v:03}")), prefix))
+            .collect();
+        candidates.push((id("05"), prefix));
+        let mut scores = vec![f32::NEG_INFINITY; tokenizer.vocab_size()];
+        // A Gaussian of 30 values around 600 over the three-digit tokens, each below `05`.
+        for v in 0..1000 {
+            let d = (f64::from(v) - 600.0) / 30.0;
+            scores[candidates[v as usize].0 as usize] = (-0.5 * d * d) as f32;
+        }
+        scores[id("05") as usize] = 2.0;
+        let greedy = choose(
+            &scores,
+            &candidates,
+            Sampling::Greedy,
+            &mut SplitMix64::new(0),
+        );
+        assert_eq!(candidates[greedy].0, id("05"));
+        let pick = choose_number(&scores, &candidates, &vocab, 30.0).unwrap();
+        assert_eq!(vocab.three_digit_value(candidates[pick].0), Some(600));
+        // e^6 outweighs the Gaussian's mass (about 75).
+        scores[id("05") as usize] = 6.0;
+        let pick = choose_number(&scores, &candidates, &vocab, 30.0).unwrap();
+        assert_eq!(candidates[pick].0, id("05"));
+        // Fewer than two three-digit tokens: no number choice.
+        assert!(choose_number(&scores, &candidates[999..], &vocab, 30.0).is_none());
+        Ok(())
+    }
 
     /// Jump-forward decoding through the KV cache writes the answer that uncached forwards
     /// write, and scores it with the same log-probability.

@@ -123,16 +123,27 @@ impl Llarva {
             let mut seq = self.embed_sequence(&ids, &image)?;
             // Where the pointing head writes a point, the pointed token's image embedding
             // joins the point's first token (teacher forcing: the target's token).
-            let fed: Vec<&super::Pointing> =
-                example.pointing.iter().filter(|p| p.writes > 0).collect();
+            // Where an action sits at a point, the same embedding joins each of its tokens.
+            let side = self.config.image_tokens_per_side();
+            let first = example.prompt.len() - 1 + patches;
+            let mut fed: Vec<(u32, u32)> = example
+                .pointing
+                .iter()
+                .filter(|p| p.writes > 0)
+                .map(|p| ((first + p.answer_token) as u32, p.token(side) as u32))
+                .collect();
+            for (point, answer_tokens) in &example.fed_actions {
+                let p = example.pointing.get(*point).ok_or_else(|| {
+                    ModelError::Data(format!(
+                        "example {i} feeds its actions from point {point} of {}",
+                        example.pointing.len()
+                    ))
+                })?;
+                let token = p.token(side) as u32;
+                fed.extend(answer_tokens.clone().map(|j| ((first + j) as u32, token)));
+            }
             if !fed.is_empty() {
-                let side = self.config.image_tokens_per_side();
-                let first = example.prompt.len() - 1 + patches;
-                let at: Vec<u32> = fed
-                    .iter()
-                    .map(|p| (first + p.answer_token) as u32)
-                    .collect();
-                let tokens: Vec<u32> = fed.iter().map(|p| p.token(side) as u32).collect();
+                let (at, tokens): (Vec<u32>, Vec<u32>) = fed.into_iter().unzip();
                 let rows = image.index_select(&Tensor::new(tokens, &self.device)?, 0)?;
                 seq = seq.index_add(&Tensor::new(at, &self.device)?, &rows, 0)?;
             }

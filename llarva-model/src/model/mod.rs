@@ -248,13 +248,62 @@ impl Llarva {
         trainable: bool,
         device: &Device,
     ) -> Result<Llarva> {
-        Llarva::new(
+        let scale = config.ordinal_number_scale;
+        let model = Llarva::new(
             config,
             tokenizer,
             ParamStore::random(seed, trainable),
             None,
             device,
-        )
+        )?;
+        if scale <= 0.0 {
+            return Ok(model);
+        }
+        // Ordered number rows (`LlarvaConfig::ordinal_number_scale`) in the random head.
+        let Some(digits) = model.vocab.three_digit_tokens().map(<[u32]>::to_vec) else {
+            return Ok(model);
+        };
+        let mut tensors = model.base_tensors()?;
+        let key = "language_model.lm_head.weight";
+        let head = tensors
+            .get(key)
+            .ok_or_else(|| ModelError::Config(format!("the model has no {key}")))?;
+        let (vocab, hidden) = head.dims2()?;
+        let mut rows: Vec<f32> = head.flatten_all()?.to_vec1()?;
+        let mut rng = llarva_nn::SplitMix64::new(seed ^ 0x6f72_6469_6e61_6c00);
+        let mut draw = || -> Vec<f64> { (0..hidden).map(|_| rng.next_normal()).collect() };
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        let d0: Vec<f64> = {
+            let v = draw();
+            let n = norm(&v);
+            v.iter().map(|x| x / n).collect()
+        };
+        let d1: Vec<f64> = {
+            // Gram-Schmidt against d0.
+            let v = draw();
+            let along: f64 = v.iter().zip(&d0).map(|(a, b)| a * b).sum();
+            let v: Vec<f64> = v.iter().zip(&d0).map(|(a, b)| a - along * b).collect();
+            let n = norm(&v);
+            v.iter().map(|x| x / n).collect()
+        };
+        for (value, id) in digits.iter().enumerate() {
+            let u = value as f64 / 1000.0 - 0.5;
+            let row = &mut rows[*id as usize * hidden..(*id as usize + 1) * hidden];
+            for (k, w) in row.iter_mut().enumerate() {
+                *w = (scale * (u * d0[k] - u * u * d1[k])) as f32;
+            }
+        }
+        let head = Tensor::from_vec(rows, (vocab, hidden), head.device())?;
+        tensors.insert(key.to_string(), head);
+        let mut ordered = Llarva::new(
+            model.config.clone(),
+            model.tokenizer.clone(),
+            ParamStore::from_tensors(tensors, trainable),
+            None,
+            device,
+        )?;
+        ordered.set_kernels(model.kernels());
+        Ok(ordered)
     }
 
     /// The same model with its base frozen and a fresh LoRA adapter (B = 0, so the outputs do

@@ -18,8 +18,26 @@ impl Llarva {
             Some(stats) => stats.action_dim(instruction)?,
             None => self.config.default_action_dim,
         };
-        Ok(AnswerShape::for_instruction(instruction, action_dim, size)
-            .with_format(self.config.answer_format))
+        let mut shape = AnswerShape::for_instruction(instruction, action_dim, size)
+            .with_format(self.config.answer_format);
+        if self.config.action_scale == crate::ActionScale::UnitRange {
+            // Values mapped onto [0.05, 0.95] need one integer digit, even a little outside.
+            shape.max_integer_digits = 1;
+        }
+        Ok(
+            match self.actions_sit_at_points(instruction) && shape.trace {
+                // Point 0 is the gripper now; action k sits at point k + 1.
+                true => shape.with_min_trace_points((shape.steps + 1).min(shape.max_trace_points)),
+                false => shape,
+            },
+        )
+    }
+
+    /// Whether `instruction`'s actions sit at its answer's trace points
+    /// ([`crate::LlarvaConfig::actions_at_points`]: keyframe control only).
+    pub fn actions_sit_at_points(&self, instruction: &Instruction) -> bool {
+        self.config.actions_at_points
+            && instruction.control == llarva_prompt::ControlPhrase::EndEffectorKeyframe
     }
 
     /// Predicts the trace (in pixels of `image`) and the next actions (in the robot's units),

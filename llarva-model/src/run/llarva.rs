@@ -288,7 +288,7 @@ impl LlarvaTraining {
         // Through JSON and back, as a resumed run reads them from the checkpoint: serde_json
         // may parse a number one unit in the last place off, which can change a rounded digit
         // of a normalised value in the text, and a resumed run would then train on other tokens.
-        let stats = extend_stats(model.stats(), train);
+        let stats = extend_stats(model.stats(), train, model.config().action_scale);
         let text = serde_json::to_string(&stats).map_err(|e| ModelError::Data(e.to_string()))?;
         let stats = serde_json::from_str(&text).map_err(|e| ModelError::Data(e.to_string()))?;
         model.set_stats(Some(stats));

@@ -281,9 +281,14 @@ pub fn named_config(name: &str) -> Result<LlarvaConfig> {
 }
 
 /// `known` statistics, with those of the pairs of robot and control mode in `items` that it
-/// lacks (fine-tuning on a robot the base never saw).
-pub fn extend_stats(known: Option<&NormStats>, items: &[TrainingItem]) -> NormStats {
-    let fresh = NormStats::from_samples(items.iter().map(|i| (&i.instruction, &i.response)));
+/// lacks (fine-tuning on a robot the base never saw), their actions normalised as `scale` says.
+pub fn extend_stats(
+    known: Option<&NormStats>,
+    items: &[TrainingItem],
+    scale: crate::ActionScale,
+) -> NormStats {
+    let fresh =
+        NormStats::from_samples_scaled(items.iter().map(|i| (&i.instruction, &i.response)), scale);
     let mut stats = known.cloned().unwrap_or_default();
     for (key, value) in fresh.robots {
         stats.robots.entry(key).or_insert(value);
