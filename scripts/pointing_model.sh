@@ -6,23 +6,28 @@
 # where the ray through its point meets the height the decoder writes. Then the binding check
 # (grounding questions on held-out scenes) and the simulator's score.
 #
-#   scripts/pointing_model.sh               # the measured run (about 50 minutes on 2 cores)
+# The model measured in docs/training.md reached its weights by a longer path, as the design
+# changed under it: this script's grounding part with the earlier preset, then 500 steps of the
+# mixed part on 1 500 scenes, its number rows set to the parabola, 500 more, then 1 500 steps
+# on all 6 000. This script runs the settled recipe in one go; it has run at smoke scale.
+#
+#   scripts/pointing_model.sh               # the full recipe (about 90 minutes on 2 cores)
 #   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
 # when unset), GROUND_STEPS (steps of 32 of the grounding part; 1 000 in full), STEPS (steps of
-# the mixed part; 800), SHARE (the mixed part's share of grounding steps; 0.4). Each stage is skipped when its output exists; training
+# the mixed part; 2 500), SHARE (the mixed part's share of grounding steps; 0.2). Each stage is skipped when its output exists; training
 # resumes from its checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 SCALE=${SCALE:-full}
 WORK=${WORK:-target/pointing-model}
-SHARE=${SHARE:-0.4}
+SHARE=${SHARE:-0.2}
 case "$SCALE" in
-  full) EPISODES=1500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-800}
+  full) EPISODES=1500; MORE=4500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-2500}
     BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
-  smoke) EPISODES=12; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}; BATCH=4
+  smoke) EPISODES=12; MORE=12; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}; BATCH=4
     EVAL="--episodes 2 --seeds 1" ;;
   *) echo "SCALE must be full or smoke" >&2; exit 2 ;;
 esac
@@ -37,6 +42,9 @@ mkdir -p "$WORK"
 [ -f "$WORK/reach_train/grounding.json" ] ||
   "$LLARVA" demos --task reach_target --control keyframe --episodes "$EPISODES" --seed 400000 \
     --out "$WORK/reach_train"
+[ -f "$WORK/reach_more/grounding.json" ] ||
+  "$LLARVA" demos --task reach_target --control keyframe --episodes "$MORE" --seed 500000 \
+    --out "$WORK/reach_more"
 [ -f "$WORK/reach_heldout/grounding.json" ] ||
   "$LLARVA" demos --task reach_target --control keyframe --episodes "$HELD_OUT" --seed 2000000 \
     --out "$WORK/reach_heldout"
@@ -44,16 +52,18 @@ mkdir -p "$WORK"
 # Step 1 in two parts, every weight training, no augmentation. First mostly grounding
 # questions, where the decoder learns to point at the named sphere (with the mix from the
 # start it stays at pointing at any sphere: docs/training.md); then, from that model, the
-# keyframe records (60 %) and the questions (40 %).
+# keyframe records of all 6 000 training scenes (80 %) and the questions (20 %).
 [ -f "$WORK/grounded/model.safetensors" ] ||
   "$LLARVA" pretrain --config llarva-tiny-conv --data "$WORK/reach_train/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" --grounding-share 0.95 \
     --batch-size "$BATCH" --max-steps "$GROUND_STEPS" --warmup 20 --checkpoint-every 125 \
     --no-augment --resume --out "$WORK/grounded"
 [ -f "$WORK/model/model.safetensors" ] ||
-  "$LLARVA" pretrain --init "$WORK/grounded" --data "$WORK/reach_train/annotations.json" \
-    --grounding "$WORK/reach_train/grounding.json" --grounding-share "$SHARE" \
-    --batch-size "$BATCH" --max-steps "$STEPS" --lr 3e-4 --warmup 20 --checkpoint-every 100 \
+  "$LLARVA" pretrain --init "$WORK/grounded" \
+    --data "$WORK/reach_train/annotations.json" "$WORK/reach_more/annotations.json" \
+    --grounding "$WORK/reach_train/grounding.json" "$WORK/reach_more/grounding.json" \
+    --grounding-share "$SHARE" \
+    --batch-size "$BATCH" --max-steps "$STEPS" --lr 3e-4 --warmup 20 --checkpoint-every 250 \
     --no-augment --resume --out "$WORK/model"
 
 # Binding: where does it point for each named sphere of the held-out frames?

@@ -144,7 +144,9 @@ pub fn episode_records(
         .iter()
         .filter_map(|s| s.action.as_ref())
         .collect();
-    let trace = if options.trace {
+    // In keyframe control each record's trace is made from its own keyframes, below.
+    let keyframe = options.trace && episode.control == SimControl::EndEffectorKeyframe;
+    let trace = if options.trace && !keyframe {
         Some(episode.trace()?)
     } else {
         None
@@ -156,9 +158,8 @@ pub fn episode_records(
             counts.short_tail += 1;
             continue;
         }
-        let keyframe = trace.is_some() && episode.control == SimControl::EndEffectorKeyframe;
         let points = match &trace {
-            Some(_) if keyframe => {
+            None if keyframe => {
                 // The gripper now, then every keyframe commanded from here on, all in view.
                 let mut positions = vec![episode.steps[t].tcp_position_m];
                 positions.extend(

@@ -270,22 +270,7 @@ impl Llarva {
             .ok_or_else(|| ModelError::Config(format!("the model has no {key}")))?;
         let (vocab, hidden) = head.dims2()?;
         let mut rows: Vec<f32> = head.flatten_all()?.to_vec1()?;
-        let mut rng = llarva_nn::SplitMix64::new(seed ^ 0x6f72_6469_6e61_6c00);
-        let mut draw = || -> Vec<f64> { (0..hidden).map(|_| rng.next_normal()).collect() };
-        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
-        let d0: Vec<f64> = {
-            let v = draw();
-            let n = norm(&v);
-            v.iter().map(|x| x / n).collect()
-        };
-        let d1: Vec<f64> = {
-            // Gram-Schmidt against d0.
-            let v = draw();
-            let along: f64 = v.iter().zip(&d0).map(|(a, b)| a * b).sum();
-            let v: Vec<f64> = v.iter().zip(&d0).map(|(a, b)| a - along * b).collect();
-            let n = norm(&v);
-            v.iter().map(|x| x / n).collect()
-        };
+        let [d0, d1] = orthonormal_pair(hidden, seed);
         for (value, id) in digits.iter().enumerate() {
             let u = value as f64 / 1000.0 - 0.5;
             let row = &mut rows[*id as usize * hidden..(*id as usize + 1) * hidden];
@@ -599,4 +584,23 @@ impl Llarva {
         model.stats = stats;
         Ok(model)
     }
+}
+
+/// Two orthonormal directions of `dim` values drawn from `seed` (Gram-Schmidt on two normal
+/// draws): the axes of the ordered number rows.
+fn orthonormal_pair(dim: usize, seed: u64) -> [Vec<f64>; 2] {
+    let mut rng = llarva_nn::SplitMix64::new(seed ^ 0x6f72_6469_6e61_6c00);
+    let mut unit = |against: Option<&[f64]>| -> Vec<f64> {
+        let mut v: Vec<f64> = (0..dim).map(|_| rng.next_normal()).collect();
+        if let Some(a) = against {
+            let along: f64 = v.iter().zip(a).map(|(x, y)| x * y).sum();
+            v.iter_mut().zip(a).for_each(|(x, y)| *x -= along * y);
+        }
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= n);
+        v
+    };
+    let d0 = unit(None);
+    let d1 = unit(Some(&d0));
+    [d0, d1]
 }
