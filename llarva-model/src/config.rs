@@ -705,29 +705,17 @@ impl LlarvaConfig {
                 "actions_at_points needs the trace first: the actions sit at its points".into(),
             ));
         }
-        if !(self.number_smoothing.is_finite() && self.number_smoothing >= 0.0) {
-            return Err(ModelError::Config(format!(
-                "number_smoothing {} must be a number >= 0",
-                self.number_smoothing
-            )));
-        }
-        if !(self.ordinal_number_scale.is_finite() && self.ordinal_number_scale >= 0.0) {
-            return Err(ModelError::Config(format!(
-                "ordinal_number_scale {} must be a number >= 0",
-                self.ordinal_number_scale
-            )));
-        }
-        if !(self.pointing_sigma_px.is_finite() && self.pointing_sigma_px >= 0.0) {
-            return Err(ModelError::Config(format!(
-                "pointing_sigma_px {} must be a number >= 0",
-                self.pointing_sigma_px
-            )));
-        }
-        if !(self.pointing_weight.is_finite() && self.pointing_weight >= 0.0) {
-            return Err(ModelError::Config(format!(
-                "pointing_weight {} must be a number >= 0",
-                self.pointing_weight
-            )));
+        for (name, value) in [
+            ("number_smoothing", self.number_smoothing),
+            ("ordinal_number_scale", self.ordinal_number_scale),
+            ("pointing_sigma_px", self.pointing_sigma_px),
+            ("pointing_weight", self.pointing_weight),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ModelError::Config(format!(
+                    "{name} {value} must be a number >= 0"
+                )));
+            }
         }
         let layers = self.vision_config.num_hidden_layers as i64;
         if self.vision_feature_layer == 0 || self.vision_feature_layer.abs() > layers {
