@@ -6,17 +6,19 @@
 # where the ray through its point meets the height the decoder writes. Then the binding check
 # (grounding questions on held-out scenes) and the simulator's score.
 #
-# The model measured in docs/training.md reached its weights by a longer path, as the design
-# changed under it: this script's grounding part with the earlier preset, then 500 steps of the
-# mixed part on 1 500 scenes, its number rows set to the parabola, 500 more, then 1 500 steps
-# on all 6 000. This script runs the settled recipe in one go; it has run at smoke scale.
+# The model measured in docs/training.md (p6) reached its weights by a longer path, as the
+# design changed under it: this script's grounding part with the earlier preset, then 500 steps
+# of the mixed part on 1 500 scenes, its number rows set to the parabola, 500 more, 1 500 steps
+# on all 6 000, then 250 and 600 steps with the noisy demos too. This script runs the settled
+# recipe in one go; it has run at smoke scale.
 #
-#   scripts/pointing_model.sh               # the full recipe (about 90 minutes on 2 cores)
+#   scripts/pointing_model.sh               # the full recipe (about 2 hours on 2 cores)
 #   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
 # when unset), GROUND_STEPS (steps of 32 of the grounding part; 1 000 in full), STEPS (steps of
-# the mixed part; 2 500), SHARE (the mixed part's share of grounding steps; 0.2). Each stage is skipped when its output exists; training
+# the mixed part; 2 500), NOISY_STEPS (steps of the part with the noisy demos; 850), SHARE (the
+# mixed parts' share of grounding steps; 0.2). Each stage is skipped when its output exists; training
 # resumes from its checkpoint.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,10 +27,10 @@ SCALE=${SCALE:-full}
 WORK=${WORK:-target/pointing-model}
 SHARE=${SHARE:-0.2}
 case "$SCALE" in
-  full) EPISODES=1500; MORE=4500; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}; STEPS=${STEPS:-2500}
-    BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
-  smoke) EPISODES=12; MORE=12; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}; BATCH=4
-    EVAL="--episodes 2 --seeds 1" ;;
+  full) EPISODES=1500; MORE=4500; NOISY=3000; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}
+    STEPS=${STEPS:-2500}; NOISY_STEPS=${NOISY_STEPS:-850}; BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
+  smoke) EPISODES=12; MORE=12; NOISY=4; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}
+    NOISY_STEPS=${NOISY_STEPS:-4}; BATCH=4; EVAL="--episodes 2 --seeds 1" ;;
   *) echo "SCALE must be full or smoke" >&2; exit 2 ;;
 esac
 if [ -z "${LLARVA:-}" ]; then
@@ -45,25 +47,39 @@ mkdir -p "$WORK"
 [ -f "$WORK/reach_more/grounding.json" ] ||
   "$LLARVA" demos --task reach_target --control keyframe --episodes "$MORE" --seed 500000 \
     --out "$WORK/reach_more"
+# The expert executed with noise (DART): records of getting back on track, as a policy must
+# after a keyframe that lands short.
+[ -f "$WORK/reach_noisy/grounding.json" ] ||
+  "$LLARVA" demos --task reach_target --control keyframe --episodes "$NOISY" --seed 600000 \
+    --noise 0.5 --out "$WORK/reach_noisy"
 [ -f "$WORK/reach_heldout/grounding.json" ] ||
   "$LLARVA" demos --task reach_target --control keyframe --episodes "$HELD_OUT" --seed 2000000 \
     --out "$WORK/reach_heldout"
 
-# Step 1 in two parts, every weight training, no augmentation. First mostly grounding
+# Step 1 in three parts, every weight training, no augmentation. First mostly grounding
 # questions, where the decoder learns to point at the named sphere (with the mix from the
 # start it stays at pointing at any sphere: docs/training.md); then, from that model, the
-# keyframe records of all 6 000 training scenes (80 %) and the questions (20 %).
+# keyframe records of all 6 000 training scenes (80 %) and the questions (20 %); then the same
+# with the noisy demos' records too, at a lower learning rate.
 [ -f "$WORK/grounded/model.safetensors" ] ||
   "$LLARVA" pretrain --config llarva-tiny-conv --data "$WORK/reach_train/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" --grounding-share 0.95 \
     --batch-size "$BATCH" --max-steps "$GROUND_STEPS" --warmup 20 --checkpoint-every 125 \
     --no-augment --resume --out "$WORK/grounded"
-[ -f "$WORK/model/model.safetensors" ] ||
+[ -f "$WORK/mixed/model.safetensors" ] ||
   "$LLARVA" pretrain --init "$WORK/grounded" \
     --data "$WORK/reach_train/annotations.json" "$WORK/reach_more/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" "$WORK/reach_more/grounding.json" \
     --grounding-share "$SHARE" \
     --batch-size "$BATCH" --max-steps "$STEPS" --lr 3e-4 --warmup 20 --checkpoint-every 250 \
+    --no-augment --resume --out "$WORK/mixed"
+[ -f "$WORK/model/model.safetensors" ] ||
+  "$LLARVA" pretrain --init "$WORK/mixed" \
+    --data "$WORK/reach_train/annotations.json" "$WORK/reach_more/annotations.json" \
+    "$WORK/reach_noisy/annotations.json" \
+    --grounding "$WORK/reach_train/grounding.json" "$WORK/reach_more/grounding.json" \
+    --grounding-share "$SHARE" \
+    --batch-size "$BATCH" --max-steps "$NOISY_STEPS" --lr 2e-4 --warmup 20 --checkpoint-every 100 \
     --no-augment --resume --out "$WORK/model"
 
 # Binding: where does it point for each named sphere of the held-out frames?

@@ -464,6 +464,16 @@ pub struct LlarvaConfig {
     /// there). Models loaded from files keep their rows.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub ordinal_number_scale: f64,
+    /// Weight of the fed-value loss (a llarva-rs extension, with
+    /// [`LlarvaConfig::actions_at_points`]; 0, the default: none). Above 0 the image embedding
+    /// each action is fed must say that action's values (as the answer writes them,
+    /// normalised) along `default_action_dim` fixed orthonormal directions
+    /// ([`crate::Llarva::fed_values_at`] reads them), and the squared error (summed over the
+    /// values, averaged over the actions), times this weight, joins the loss. The image tokens then carry what the action at them must write
+    /// (the target's height, say) in a form the decoder can read off the fed embedding; the
+    /// decoder still writes every digit, and the directions are used in training only.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub fed_value_weight: f64,
 }
 
 fn is_standard(scale: &crate::ActionScale) -> bool {
@@ -536,6 +546,7 @@ impl LlarvaConfig {
             action_scale: crate::ActionScale::Standard,
             actions_at_points: false,
             ordinal_number_scale: 0.0,
+            fed_value_weight: 0.0,
         }
     }
 
@@ -618,6 +629,7 @@ impl LlarvaConfig {
             action_scale: crate::ActionScale::Standard,
             actions_at_points: false,
             ordinal_number_scale: 0.0,
+            fed_value_weight: 0.0,
         }
     }
 
@@ -705,7 +717,15 @@ impl LlarvaConfig {
                 "actions_at_points needs the trace first: the actions sit at its points".into(),
             ));
         }
+        if self.fed_value_weight > 0.0 && !self.actions_at_points {
+            return Err(ModelError::Config(
+                "fed_value_weight needs actions_at_points: the values are of actions fed a \
+                 pointed token"
+                    .into(),
+            ));
+        }
         for (name, value) in [
+            ("fed_value_weight", self.fed_value_weight),
             ("number_smoothing", self.number_smoothing),
             ("ordinal_number_scale", self.ordinal_number_scale),
             ("pointing_sigma_px", self.pointing_sigma_px),

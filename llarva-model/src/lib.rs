@@ -91,7 +91,8 @@ pub use llarva_nn::{image_dimensions, read_rgb, LoraConfig, TrainingMode, MAX_IM
 pub use llarva_nn::{read_safetensors, Precision};
 pub use llarva_nn::{ParamStore, SplitMix64};
 pub use model::{
-    Adapter, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample, VISION_TOWER,
+    Adapter, FedAction, Generation, GenerationConfig, Llarva, Pointing, Sampling, TrainExample,
+    VISION_TOWER,
 };
 pub use stats::{ActionScale, Moments, NormStats, RobotStats};
 pub use tokenizer::{

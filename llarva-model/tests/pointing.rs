@@ -256,9 +256,9 @@ fn an_action_at_a_point_writes_the_value_of_where_it_pointed() {
     // The action's tokens, from its first value to its last, take point 1's embedding.
     let example = &examples[0];
     assert_eq!(example.pointing.len(), 2);
-    let (point, tokens) = example.fed_actions[0].clone();
-    assert_eq!(point, 1);
-    let text: String = example.answer[tokens]
+    let fed = example.fed_actions[0].clone();
+    assert_eq!(fed.point, 1);
+    let text: String = example.answer[fed.tokens]
         .iter()
         .map(|t| model.tokenizer().surfaces()[*t as usize].clone())
         .collect();
@@ -333,4 +333,54 @@ fn ordered_number_rows_score_the_value_a_state_encodes() {
         let want = ((s + 0.5) * 1000.0).round() as u32;
         assert!(best.abs_diff(want) <= 1, "s {s}: best {best}, want {want}");
     }
+}
+
+/// The fed-value loss ([`LlarvaConfig::fed_value_weight`]): each fed action carries its
+/// values, the loss grows by the weight times the squared error of what the fixed directions
+/// read at its point ([`Llarva::fed_values_at`]), and without actions at points
+/// the config is refused.
+#[test]
+fn the_fed_value_loss_joins_at_its_weight() {
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut config = pointing_micro(6).config().clone();
+    config.actions_at_points = true;
+    let plain = Llarva::random(config.clone(), tokenizer.clone(), 6, false, &Device::Cpu).unwrap();
+    let mut fed = config.clone();
+    fed.fed_value_weight = 2.5;
+    let model = Llarva::random(fed.clone(), tokenizer, 6, false, &Device::Cpu).unwrap();
+
+    let mut instruction = common::short_instruction([0.0, 0.0], true);
+    instruction.control = llarva_prompt::ControlPhrase::EndEffectorKeyframe;
+    let values = [0.125, 0.375, 0.625, 0.875, 0.125, 0.375, 0.625, 0.875];
+    let at = Point { x: 4, y: 28 };
+    let response = Response {
+        trace: Some(vec![Point { x: 15, y: 15 }, at]),
+        actions: vec![values.to_vec()],
+    };
+    let image = common::two_squares((0, 24), (24, 0));
+    let example = model
+        .example_from_image(image.clone(), &instruction, &response)
+        .unwrap();
+    let want: Vec<f32> = values.iter().map(|v| *v as f32).collect();
+    assert_eq!(example.fed_actions[0].values, want);
+    let read = model.fed_values_at(&image, at).unwrap().unwrap();
+    assert_eq!(plain.fed_values_at(&image, at).unwrap(), None);
+    let squared = read
+        .iter()
+        .zip(&values)
+        .map(|(r, v)| (f64::from(*r) - v).powi(2))
+        .sum::<f64>();
+    let batch = [example];
+    let without = plain.loss(&batch).unwrap().to_scalar::<f32>().unwrap();
+    let with = model.loss(&batch).unwrap().to_scalar::<f32>().unwrap();
+    let added = f64::from(with - without);
+    assert!(
+        squared > 0.0 && (added - 2.5 * squared).abs() < 1e-4 * added.abs().max(1.0),
+        "the loss grew by {added}, not {}",
+        2.5 * squared
+    );
+
+    fed.actions_at_points = false;
+    let refused = fed.validate().unwrap_err().to_string();
+    assert!(refused.contains("fed_value_weight"), "{refused}");
 }

@@ -24,10 +24,24 @@ pub struct TrainExample {
     /// ([`LlarvaConfig::pointing_weight`](crate::LlarvaConfig::pointing_weight);
     /// empty: no pointing target).
     pub pointing: Vec<Pointing>,
-    /// Answer tokens that also take a pointed token's image embedding: the index into
-    /// [`TrainExample::pointing`] and the answer tokens (each keyframe action's, from the
-    /// point it sits at: [`LlarvaConfig::actions_at_points`](crate::LlarvaConfig::actions_at_points)).
-    pub fed_actions: Vec<(usize, std::ops::Range<usize>)>,
+    /// Answer tokens that also take a pointed token's image embedding: each keyframe
+    /// action's, from the point it sits at
+    /// ([`LlarvaConfig::actions_at_points`](crate::LlarvaConfig::actions_at_points)).
+    pub fed_actions: Vec<FedAction>,
+}
+
+/// One action of an answer that sits at a trace point
+/// ([`LlarvaConfig::actions_at_points`](crate::LlarvaConfig::actions_at_points)): its tokens
+/// take the image embedding of the token that point's pointing target holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FedAction {
+    /// The point, an index into [`TrainExample::pointing`].
+    pub point: usize,
+    /// The action's answer tokens.
+    pub tokens: std::ops::Range<usize>,
+    /// The action's values as the answer writes them (normalised): the fed-value head's
+    /// target ([`LlarvaConfig::fed_value_weight`](crate::LlarvaConfig::fed_value_weight)).
+    pub values: Vec<f32>,
 }
 
 /// Where an example's answer points: the target of the decoder's pointing loss
@@ -244,9 +258,12 @@ impl Llarva {
                         example.pointing.len()
                     )));
                 }
-                for (k, span) in spans.into_iter().enumerate() {
-                    let tokens = self.token_range(&example.answer, span)?;
-                    example.fed_actions.push((k + 1, tokens));
+                for (k, (span, values)) in spans.into_iter().zip(&written.actions).enumerate() {
+                    example.fed_actions.push(FedAction {
+                        point: k + 1,
+                        tokens: self.token_range(&example.answer, span)?,
+                        values: values.iter().map(|v| *v as f32).collect(),
+                    });
                 }
             }
         } else if let Some(end) = points.last() {

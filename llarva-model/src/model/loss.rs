@@ -17,6 +17,41 @@ pub(super) struct PointingHead {
 /// Width of the pointing head's queries and keys.
 pub(super) const POINTING_WIDTH: usize = 64;
 
+/// The seed of the fed-value head's directions: the same in every model.
+const FED_VALUE_SEED: u64 = 0xfed0_a1e5;
+
+/// The fed-value head ([`crate::LlarvaConfig::fed_value_weight`]): `default_action_dim`
+/// fixed orthonormal directions of the image embedding, whose components are the values of
+/// the action fed it. Fixed, so the whole gradient goes into the tower and the projector,
+/// which learn to write the values there (a learnt head from zero moves at the learning
+/// rate, far too slowly).
+#[derive(Debug, Clone)]
+pub(super) struct FedValueHead {
+    /// `default_action_dim x hidden`.
+    directions: Tensor,
+}
+
+impl FedValueHead {
+    /// The head of `config`'s widths.
+    pub(super) fn new(config: &crate::LlarvaConfig, device: &candle_core::Device) -> Result<Self> {
+        let hidden = config.text_config.hidden_size;
+        let out = config.default_action_dim;
+        let values: Vec<f32> = super::orthonormal(hidden, out, FED_VALUE_SEED)
+            .into_iter()
+            .flatten()
+            .map(|v| v as f32)
+            .collect();
+        Ok(FedValueHead {
+            directions: Tensor::from_vec(values, (out, hidden), device)?,
+        })
+    }
+
+    /// The values the head reads from `embeddings` (`n x hidden`): `n x default_action_dim`.
+    pub(super) fn read(&self, embeddings: &Tensor) -> candle_core::Result<Tensor> {
+        embeddings.matmul(&self.directions.t()?)
+    }
+}
+
 impl PointingHead {
     /// The scores of `image` (`n x tokens x hidden`, the decoder's states at the image
     /// tokens) from `answer` (`n x hidden`, the pointing states): `n x tokens`, the scaled
@@ -33,6 +68,24 @@ impl PointingHead {
         (query.matmul(&keys.transpose(1, 2)?)? / (POINTING_WIDTH as f64).sqrt())?
             .reshape((n, tokens))
     }
+}
+
+/// The image token (row-major) whose embedding `action` of example `i` is fed: the token
+/// its point's target holds.
+fn fed_token(
+    example: &TrainExample,
+    action: &super::FedAction,
+    side: usize,
+    i: usize,
+) -> Result<u32> {
+    let p = example.pointing.get(action.point).ok_or_else(|| {
+        ModelError::Data(format!(
+            "example {i} feeds an action from point {} of {}",
+            action.point,
+            example.pointing.len()
+        ))
+    })?;
+    Ok(p.token(side) as u32)
 }
 
 /// A Gaussian of standard deviation `sigma` (a fraction of the image's side) at `at`
@@ -132,15 +185,9 @@ impl Llarva {
                 .filter(|p| p.writes > 0)
                 .map(|p| ((first + p.answer_token) as u32, p.token(side) as u32))
                 .collect();
-            for (point, answer_tokens) in &example.fed_actions {
-                let p = example.pointing.get(*point).ok_or_else(|| {
-                    ModelError::Data(format!(
-                        "example {i} feeds its actions from point {point} of {}",
-                        example.pointing.len()
-                    ))
-                })?;
-                let token = p.token(side) as u32;
-                fed.extend(answer_tokens.clone().map(|j| ((first + j) as u32, token)));
+            for action in &example.fed_actions {
+                let token = fed_token(example, action, side, i)?;
+                fed.extend(action.tokens.clone().map(|j| ((first + j) as u32, token)));
             }
             if !fed.is_empty() {
                 let (at, tokens): (Vec<u32>, Vec<u32>) = fed.into_iter().unzip();
@@ -184,7 +231,12 @@ impl Llarva {
         let logits = self
             .language_model
             .logits(&states.index_select(&positions, 0)?)?;
-        let loss = self.token_loss(&logits, &targets)?;
+        let mut loss = self.token_loss(&logits, &targets)?;
+        if let Some(head) = &self.fed_value_head {
+            if let Some(fed) = self.fed_value_loss(head, batch, &features)? {
+                loss = (loss + (fed * self.config.fed_value_weight)?)?;
+            }
+        }
         match &self.pointing_head {
             Some(head) => match self.pointing_loss(head, batch, &states, max_len, patches)? {
                 Some(pointing) => Ok((loss + (pointing * self.config.pointing_weight)?)?),
@@ -192,6 +244,44 @@ impl Llarva {
             },
             None => Ok(loss),
         }
+    }
+
+    /// The fed-value loss of `batch`: the squared error of what the fed-value head reads from
+    /// the image embedding (from `features`, `batch x tokens x hidden`) each action is fed,
+    /// against the action's values (at most `default_action_dim`), summed over the values and
+    /// averaged over the actions: a sum, so that the one value that varies (the height, where
+    /// the others are constant) is not diluted by those that do not. `None` when no example
+    /// feeds an action.
+    fn fed_value_loss(
+        &self,
+        head: &FedValueHead,
+        batch: &[TrainExample],
+        features: &Tensor,
+    ) -> Result<Option<Tensor>> {
+        let side = self.config.image_tokens_per_side();
+        let (_, patches, hidden) = features.dims3()?;
+        let width = head.directions.dim(0)?;
+        let (mut rows, mut target, mut mask) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, example) in batch.iter().enumerate() {
+            for action in &example.fed_actions {
+                let token = fed_token(example, action, side, i)?;
+                rows.push((i * patches) as u32 + token);
+                target.extend((0..width).map(|d| action.values.get(d).copied().unwrap_or(0.0)));
+                mask.extend((0..width).map(|d| f32::from(u8::from(d < action.values.len()))));
+            }
+        }
+        if rows.is_empty() {
+            return Ok(None);
+        }
+        let n = rows.len();
+        let embeddings = features
+            .reshape((batch.len() * patches, hidden))?
+            .index_select(&Tensor::new(rows, &self.device)?, 0)?;
+        let predicted = head.read(&embeddings)?;
+        let target = Tensor::from_vec(target, (n, width), &self.device)?;
+        let mask = Tensor::from_vec(mask, (n, width), &self.device)?;
+        let squared = ((predicted - target)?.sqr()? * mask)?.sum_all()?;
+        Ok(Some((squared / n as f64)?))
     }
 
     /// The next-token cross-entropy of `logits` (`positions x vocab`) against `targets`,
@@ -299,6 +389,27 @@ impl Llarva {
         let hard: Vec<u32> = targets.iter().map(|p| p.token(side) as u32).collect();
         let hard = Tensor::new(hard, &self.device)?;
         Ok(Some(candle_nn::loss::cross_entropy(&scores, &hard)?))
+    }
+
+    /// What the fed-value directions read from the image embedding of the token that holds
+    /// pixel `at` of `image` ([`crate::LlarvaConfig::fed_value_weight`]): after training, the
+    /// normalised values of an action sitting there. `None` for a model without them.
+    ///
+    /// # Errors
+    /// Backend failures of the preprocessing and the vision tower.
+    pub fn fed_values_at(
+        &self,
+        image: &image::RgbImage,
+        at: llarva_prompt::Point,
+    ) -> Result<Option<Vec<f32>>> {
+        let Some(head) = &self.fed_value_head else {
+            return Ok(None);
+        };
+        let features = self.image_features(&self.preprocess(image)?.unsqueeze(0)?)?;
+        let side = self.config.image_tokens_per_side();
+        let token = super::Pointing::at_pixel(0, at, image.dimensions()).token(side);
+        let embedding = features.get(0)?.get(token)?.unsqueeze(0)?;
+        Ok(Some(head.read(&embedding)?.squeeze(0)?.to_vec1()?))
     }
 
     /// Logits at every position of the sequence `ids` with `image` (`3 x size x size`) at the

@@ -31,7 +31,7 @@ mod loss;
 mod predict;
 mod prompt;
 
-pub use examples::{Pointing, TrainExample};
+pub use examples::{FedAction, Pointing, TrainExample};
 use generate::ConstrainedVocab;
 pub use generate::{Generation, GenerationConfig, Sampling};
 use loss::{PointingHead, POINTING_WIDTH};
@@ -90,6 +90,8 @@ pub struct Llarva {
     device: Device,
     vocab: ConstrainedVocab,
     pointing_head: Option<PointingHead>,
+    /// The fed-value head ([`LlarvaConfig::fed_value_weight`]), training-only.
+    fed_value_head: Option<loss::FedValueHead>,
     /// Whether decoding appends grammar-forced text without logits ([`Llarva::set_jump_forward`]).
     jump_forward: bool,
 }
@@ -218,6 +220,11 @@ impl Llarva {
         } else {
             None
         };
+        let fed_value_head = if config.fed_value_weight > 0.0 {
+            Some(loss::FedValueHead::new(&config, device)?)
+        } else {
+            None
+        };
         Ok(Llarva {
             config,
             tokenizer,
@@ -232,6 +239,7 @@ impl Llarva {
             device: device.clone(),
             vocab,
             pointing_head,
+            fed_value_head,
             jump_forward: true,
         })
     }
@@ -586,21 +594,29 @@ impl Llarva {
     }
 }
 
-/// Two orthonormal directions of `dim` values drawn from `seed` (Gram-Schmidt on two normal
-/// draws): the axes of the ordered number rows.
+/// Two orthonormal directions of `dim` values drawn from `seed`: the axes of the ordered
+/// number rows ([`orthonormal`]'s first two).
 fn orthonormal_pair(dim: usize, seed: u64) -> [Vec<f64>; 2] {
+    let mut axes = orthonormal(dim, 2, seed).into_iter();
+    let d0 = axes.next().unwrap_or_default();
+    let d1 = axes.next().unwrap_or_default();
+    [d0, d1]
+}
+
+/// `count` orthonormal directions of `dim` values drawn from `seed` (Gram-Schmidt on normal
+/// draws, each against those before it).
+pub(crate) fn orthonormal(dim: usize, count: usize, seed: u64) -> Vec<Vec<f64>> {
     let mut rng = llarva_nn::SplitMix64::new(seed ^ 0x6f72_6469_6e61_6c00);
-    let mut unit = |against: Option<&[f64]>| -> Vec<f64> {
+    let mut axes: Vec<Vec<f64>> = Vec::with_capacity(count);
+    for _ in 0..count {
         let mut v: Vec<f64> = (0..dim).map(|_| rng.next_normal()).collect();
-        if let Some(a) = against {
+        for a in &axes {
             let along: f64 = v.iter().zip(a).map(|(x, y)| x * y).sum();
             v.iter_mut().zip(a).for_each(|(x, y)| *x -= along * y);
         }
         let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
         v.iter_mut().for_each(|x| *x /= n);
-        v
-    };
-    let d0 = unit(None);
-    let d1 = unit(Some(&d0));
-    [d0, d1]
+        axes.push(v);
+    }
+    axes
 }
