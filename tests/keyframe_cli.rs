@@ -237,7 +237,7 @@ fn a_first_frame_model_and_an_ensemble_run_in_eval_and_predict() {
 }
 
 #[test]
-fn a_keyframe_run_killed_after_a_checkpoint_resumes_to_the_same_weights() {
+fn a_keyframe_run_killed_after_a_checkpoint_and_moved_resumes_to_the_same_weights() {
     let dir = tempfile::tempdir().unwrap();
     let straight = dir.path().join("straight");
     let run = train(&straight, "4", &[]);
@@ -268,15 +268,24 @@ fn a_keyframe_run_killed_after_a_checkpoint_resumes_to_the_same_weights() {
     );
     assert!(!run.status.success(), "the crash hook did not stop the run");
     assert!(!killed.join("keyframe_model.safetensors").exists());
+    // The run folder moved before the resume (issue 42): the run continues there and writes
+    // nothing where it used to be.
+    let moved = dir.path().join("moved");
+    std::fs::rename(&killed, &moved).unwrap();
+    args[2] = s(&moved);
     args.push("--resume");
     let run = llarva(&args);
     assert!(run.status.success(), "{}", text(&run.stderr));
+    assert!(
+        !killed.exists(),
+        "the resumed run wrote into its old folder"
+    );
     let weights = |out: &Path| std::fs::read(out.join("keyframe_model.safetensors")).unwrap();
     assert!(
-        weights(&straight) == weights(&killed),
+        weights(&straight) == weights(&moved),
         "the resumed run trained other weights"
     );
-    let log = std::fs::read_to_string(killed.join("keyframe_log.jsonl")).unwrap();
+    let log = std::fs::read_to_string(moved.join("keyframe_log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 4, "{log}");
-    assert!(killed.join("checkpoints/last/run_data.json").is_file());
+    assert!(moved.join("checkpoints/last/run_data.json").is_file());
 }

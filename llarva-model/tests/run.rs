@@ -324,3 +324,55 @@ fn a_run_started_from_a_model_continues_from_its_weights_and_architecture() {
         .unwrap_err();
     assert!(err.to_string().contains("give no config"), "{err}");
 }
+
+/// A run folder is self-contained (issue 42): stopped, moved elsewhere and resumed there, a
+/// run continues its log in the new folder and writes nothing where it used to be; a copy
+/// resumes on its own, leaving the original's log as it was.
+#[test]
+fn a_moved_or_copied_run_resumes_and_writes_only_inside_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 4);
+    let device = candle_core::Device::Cpu;
+    let before = dir.path().join("before");
+    let mut first = training(&data, &before);
+    first.config.stop_after = Some(3);
+    assert!(first.run(&device, &mut |_| {}).unwrap().stopped_early);
+
+    let copy = dir.path().join("copy");
+    copy_dir(&before, &copy);
+    let moved = dir.path().join("moved");
+    std::fs::rename(&before, &moved).unwrap();
+    let mut rest = training(&data, &moved);
+    rest.config.resume = true;
+    rest.run(&device, &mut |_| {}).unwrap();
+    assert!(
+        !before.exists(),
+        "the resumed run wrote into its old folder"
+    );
+    assert_eq!(losses(&moved).len(), 5);
+
+    let mut again = training(&data, &copy);
+    again.config.resume = true;
+    again.run(&device, &mut |_| {}).unwrap();
+    assert_eq!(losses(&copy).len(), 5);
+    assert_eq!(
+        losses(&moved).len(),
+        5,
+        "the copy appended to the original's log"
+    );
+    assert!(!before.exists());
+}
+
+/// Copies the folder `from` to `to`, recursively.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}

@@ -355,6 +355,13 @@ impl Trainer {
         &self.config
     }
 
+    /// Where each step's line is appended from now on ([`TrainConfig::log`]; `None`: nowhere).
+    /// A resumed run points it into its own folder: the path its checkpoint recorded is where
+    /// the log was when the run started, which a moved or copied run folder no longer is.
+    pub fn set_log(&mut self, log: Option<std::path::PathBuf>) {
+        self.config.log = log;
+    }
+
     /// One optimizer step on `batch`: augmented, split into `grad_accum` micro-batches whose
     /// gradients are summed (each loss weighted by its share of the batch), clipped, applied.
     ///

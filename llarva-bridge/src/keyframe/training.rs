@@ -225,7 +225,9 @@ impl KeyframeTraining {
             training: self,
             data: &data,
         };
-        let (net, mut trainer) = if let Some((net, trainer)) = resumed {
+        let (net, mut trainer) = if let Some((net, mut trainer)) = resumed {
+            // The log is this run's, wherever the folder was when the checkpoint was written.
+            trainer.set_log(Some(out.join(KEYFRAME_LOG)));
             // Checkpoints written before the one loop carry no data record.
             if checkpoint.join(llarva_nn::RUN_DATA_FILE).is_file() {
                 check_resume(&batches, &checkpoint)?;

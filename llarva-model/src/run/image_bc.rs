@@ -83,9 +83,9 @@ impl ImageBcTraining {
                 let trainer = Trainer::resume_for(&model, &ckpt, &Device::Cpu)?;
                 Ok((model, trainer))
             });
-            let (model, trainer) =
+            let (model, mut trainer) =
                 resumed.map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?;
-            config.check_resumed(trainer.config())?;
+            config.continue_in_out(&mut trainer)?;
             (model, trainer)
         } else {
             let model = self.fresh_model(&train)?;

@@ -154,9 +154,9 @@ impl LlarvaTraining {
         let ckpt = config.checkpoint_dir();
         let (model, mut trainer) = if config.resumes() {
             run.run_data().check_resume(&ckpt)?;
-            let (model, trainer) = crate::resume_training(&ckpt, device)
+            let (model, mut trainer) = crate::resume_training(&ckpt, device)
                 .map_err(|e| e.context(format!("cannot resume from {}", ckpt.display())))?;
-            config.check_resumed(trainer.config())?;
+            config.continue_in_out(&mut trainer)?;
             (model, trainer)
         } else {
             self.fresh(&train, device)?

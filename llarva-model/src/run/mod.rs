@@ -149,6 +149,19 @@ impl RunConfig {
         self.resume && self.checkpoint_dir().is_dir()
     }
 
+    /// Takes over a trainer resumed from this run's checkpoint: its settings are checked
+    /// ([`RunConfig::check_resumed`]) and its log is this run's, `OUT/train_log.jsonl`, wherever
+    /// the run folder was when the checkpoint was written. A run folder can then be moved or
+    /// copied and resumed, from any working directory, and writes only inside `out`.
+    ///
+    /// # Errors
+    /// As [`RunConfig::check_resumed`].
+    pub fn continue_in_out(&self, trainer: &mut llarva_nn::Trainer) -> Result<()> {
+        self.check_resumed(trainer.config())?;
+        trainer.set_log(Some(self.out.join(TRAIN_LOG)));
+        Ok(())
+    }
+
     /// Checks the settings of a resumed run against its checkpoint's trainer: a schedule or
     /// batch setting given for the resume (`max_steps`, `lr`, `warmup`, `batch_size`, `seed`)
     /// must be the checkpoint's, since the run continues the checkpoint's schedule and
