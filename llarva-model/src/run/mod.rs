@@ -119,6 +119,21 @@ impl RunConfig {
                 "checkpoint_every must be at least 1".into(),
             ));
         }
+        // Zero steps would still run one (the schedule's minimum), or be ignored.
+        for (name, value) in [
+            ("epochs", Some(self.epochs)),
+            ("max_steps", self.max_steps),
+            ("stop_after", self.stop_after),
+        ] {
+            if value == Some(0) {
+                return Err(ModelError::Config(format!("{name} must be at least 1")));
+            }
+        }
+        if let Some(lr) = self.lr.filter(|lr| !(lr.is_finite() && *lr > 0.0)) {
+            return Err(ModelError::Config(format!(
+                "lr {lr} must be a finite number above 0"
+            )));
+        }
         if !(0.0..1.0).contains(&self.val_fraction) {
             return Err(ModelError::Config(format!(
                 "val_fraction {} must be in [0, 1)",
@@ -684,5 +699,49 @@ mod tests {
         }
         .validate()
         .is_err());
+    }
+
+    /// Zero steps and learning rates that are not a positive number are refused by name
+    /// (issue 42): `max_steps` 0 ran one step, `stop_after` 0 was ignored, a negative `lr`
+    /// trained.
+    #[test]
+    fn zero_steps_and_bad_learning_rates_are_refused_by_name() {
+        let refused = |config: RunConfig, name: &str| {
+            let err = config.validate().unwrap_err().to_string();
+            assert!(err.contains(name), "{err}");
+        };
+        let run = RunConfig::default;
+        refused(RunConfig { epochs: 0, ..run() }, "epochs");
+        refused(
+            RunConfig {
+                max_steps: Some(0),
+                ..run()
+            },
+            "max_steps",
+        );
+        refused(
+            RunConfig {
+                stop_after: Some(0),
+                ..run()
+            },
+            "stop_after",
+        );
+        for lr in [-1.0, 0.0, f64::NAN, f64::INFINITY] {
+            refused(
+                RunConfig {
+                    lr: Some(lr),
+                    ..run()
+                },
+                "lr",
+            );
+        }
+        assert!(RunConfig {
+            max_steps: Some(1),
+            stop_after: Some(1),
+            lr: Some(1e-4),
+            ..run()
+        }
+        .validate()
+        .is_ok());
     }
 }
