@@ -469,9 +469,10 @@ pub struct LlarvaConfig {
     /// each action is fed must say that action's values (as the answer writes them,
     /// normalised) along `default_action_dim` fixed orthonormal directions
     /// ([`crate::Llarva::fed_values_at`] reads them), and the squared error (summed over the
-    /// values, averaged over the actions), times this weight, joins the loss. The image tokens then carry what the action at them must write
-    /// (the target's height, say) in a form the decoder can read off the fed embedding; the
-    /// decoder still writes every digit, and the directions are used in training only.
+    /// values, averaged over the actions), times this weight, joins the loss. The image tokens
+    /// then carry what the action at them must write (the target's height, say) in a form the
+    /// decoder can read off the fed embedding; the decoder still writes every digit, and the
+    /// directions are used in training only.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub fed_value_weight: f64,
 }
