@@ -400,3 +400,57 @@ fn pretrain_with_the_pointing_loss_and_grounding_questions() {
     assert!(stderr.contains("--pointing-weight -1"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
+
+/// Issue 42: the same `pretrain` command again with `--resume` added continues the run; a
+/// resume whose `--config` differs from the checkpoint's is refused, naming a setting that
+/// differs. Before, any `--config` on a resume was refused, the run's own too.
+#[test]
+fn the_same_command_with_resume_added_continues_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let demos = root.join("demos");
+    let episodes = ["--task", "reach_target", "--episodes", "1"];
+    ok(&[
+        &["demos"],
+        &episodes[..],
+        &["--image-size", "32", "--out", s(&demos)],
+    ]
+    .concat());
+    let data = demos.join("annotations.json");
+    let out = root.join("run");
+    let command = [
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&out),
+        "--config",
+        "micro",
+        "--max-steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--checkpoint-every",
+        "2",
+        "--val-fraction",
+        "0",
+    ];
+    let stopped = ok(&[&command[..], &["--stop-after", "2"]].concat());
+    assert!(stopped.contains("--resume"), "{stopped}");
+
+    let mut other = command.to_vec();
+    other[6] = "tiny";
+    let run = llarva(&[&other[..], &["--resume"]].concat());
+    let stderr = text(&run.stderr);
+    assert_ne!(run.status.code(), Some(0), "{stderr}");
+    assert!(
+        stderr.contains("checkpoint's architecture") && stderr.contains("text_config."),
+        "{stderr}"
+    );
+
+    ok(&[&command[..], &["--resume"]].concat());
+    let summary = json(&out.join("training.json"));
+    assert_eq!(summary["steps"], 4, "{summary}");
+    assert_eq!(summary["resumed_from_step"], 2, "{summary}");
+    assert_eq!(losses(&out.join("train_log.jsonl")).len(), 4);
+}

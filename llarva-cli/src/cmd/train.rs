@@ -369,22 +369,20 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     if !args.grounding.is_empty() && !in_range {
         bail!("--grounding-share {share} must be between 0 and 1 (exclusive)");
     }
-    // A resumed run continues its checkpoint's architecture (a resume with no checkpoint yet
-    // starts from the beginning, with the given one).
-    let has_checkpoint = args.common.run_config()?.has_checkpoint();
-    let config = if args.init.is_some() {
-        None
-    } else if args.common.resume && has_checkpoint {
-        if args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some() {
-            bail!(
-                "--resume continues the checkpoint's architecture; leave out --config, \
-                 --answer-order and --pointing-weight (or start a new run with --overwrite)"
-            );
-        }
+    // A resumed run continues its checkpoint's architecture; one given for it (the same
+    // command with --resume added) must be the checkpoint's. A resume with no checkpoint yet
+    // starts from the beginning, with the given one.
+    let run = args.common.run_config()?;
+    let resumes = args.common.resume && run.has_checkpoint();
+    let given =
+        args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some();
+    let config = if args.init.is_some() || (resumes && !given) {
         None
     } else {
-        let name = args.config.as_deref().unwrap_or("tiny");
-        let mut config = named_config(name).with_context(|| "--config")?;
+        let mut config = match args.config.as_deref() {
+            None if resumes => run.checkpoint_config()?,
+            name => named_config(name.unwrap_or("tiny")).with_context(|| "--config")?,
+        };
         if let Some(order) = args.answer_order {
             config.answer_format.order = order.into();
         }
@@ -394,7 +392,10 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
                 .validate()
                 .with_context(|| format!("--pointing-weight {weight}"))?;
         }
-        Some(Box::new(config))
+        if resumes {
+            run.check_resumed_architecture(&config)?;
+        }
+        (!resumes).then(|| Box::new(config))
     };
     train(
         "pretrain",

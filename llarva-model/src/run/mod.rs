@@ -157,6 +157,41 @@ impl RunConfig {
         dir.is_dir() || llarva_nn::sibling(&dir, "old").is_dir()
     }
 
+    /// The architecture of the checkpoint this run would resume (its `config.json`, or that of
+    /// the previous checkpoint an interrupted commit left beside it).
+    ///
+    /// # Errors
+    /// As [`LlarvaConfig::from_file`], naming the file.
+    pub fn checkpoint_config(&self) -> Result<LlarvaConfig> {
+        let dir = self.checkpoint_dir();
+        let dir = if dir.is_dir() {
+            dir
+        } else {
+            llarva_nn::sibling(&dir, "old")
+        };
+        LlarvaConfig::from_file(dir.join("config.json"))
+    }
+
+    /// Checks the architecture given for a resumed run (`--config` and the flags that change
+    /// it) against the checkpoint's: the same command again with `--resume` added continues
+    /// the run, and one whose architecture differs is refused.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the first setting that differs and both values; as
+    /// [`RunConfig::checkpoint_config`].
+    pub fn check_resumed_architecture(&self, given: &LlarvaConfig) -> Result<()> {
+        let saved = self.checkpoint_config()?;
+        let json = |c: &LlarvaConfig| serde_json::to_value(c).unwrap_or_default();
+        match first_difference(&json(given), &json(&saved), String::new()) {
+            None => Ok(()),
+            Some((field, given, kept)) => Err(ModelError::Config(format!(
+                "--resume continues the checkpoint's architecture, but the given one has \
+                 {field} {given} where the checkpoint's is {kept}; give the run's own --config \
+                 (or leave it out), or start a new run"
+            ))),
+        }
+    }
+
     /// Whether this run continues a checkpoint: [`RunConfig::resume`] is set and the output
     /// folder holds one (after [`RunConfig::prepare_out`], which puts back a checkpoint that
     /// an interrupted commit left aside).
@@ -288,6 +323,42 @@ impl RunConfig {
             total_steps: total,
             min_ratio: 0.1,
         }
+    }
+}
+
+/// The first setting (a dotted path) whose value differs between `a` and `b`, with both
+/// values as JSON; `None` when they are the same.
+fn first_difference(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    at: String,
+) -> Option<(String, String, String)> {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter().find_map(|k| {
+                let path = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                let none = Value::Null;
+                first_difference(x.get(k).unwrap_or(&none), y.get(k).unwrap_or(&none), path)
+            })
+        }
+        // serde_json may parse a number one unit in the last place off.
+        (Value::Number(x), Value::Number(y))
+            if x.as_f64()
+                .zip(y.as_f64())
+                .is_some_and(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0)) =>
+        {
+            None
+        }
+        _ if a == b => None,
+        _ => Some((at, a.to_string(), b.to_string())),
     }
 }
 
