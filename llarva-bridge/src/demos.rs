@@ -142,6 +142,7 @@ pub fn write_demos(
                             x: o.x,
                             y: o.y,
                             pixels: o.pixels,
+                            position: o.position,
                         })
                         .collect(),
                 }

@@ -102,7 +102,7 @@ impl Moments {
         })
     }
 
-    fn apply(&self, row: &[f64]) -> Vec<f64> {
+    pub(crate) fn apply(&self, row: &[f64]) -> Vec<f64> {
         row.iter()
             .enumerate()
             .map(|(i, v)| match (self.mean.get(i), self.std.get(i)) {

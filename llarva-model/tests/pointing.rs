@@ -384,3 +384,77 @@ fn the_fed_value_loss_joins_at_its_weight() {
     let refused = fed.validate().unwrap_err().to_string();
     assert!(refused.contains("fed_value_weight"), "{refused}");
 }
+
+/// Issue 39: a grounding question about an object whose 3-D position the file gives trains
+/// the fed-value head at the object's token, on the position normalised as a keyframe
+/// action's first three values: a dense height target for every object of every frame.
+#[test]
+fn a_grounding_object_with_a_position_is_a_fed_value_target() {
+    use llarva_model::run::{GroundingItem, RunModel};
+    let tokenizer = Tokenizer::grammar().unwrap();
+    let mut config = pointing_micro(7).config().clone();
+    config.actions_at_points = true;
+    config.fed_value_weight = 1.5;
+    let mut model = Llarva::random(config, tokenizer, 7, false, &Device::Cpu).unwrap();
+    let mut instruction = common::short_instruction([0.0, 0.0], true);
+    instruction.control = llarva_prompt::ControlPhrase::EndEffectorKeyframe;
+    let answers = [[0.2, -0.4, 0.8], [0.6, 0.4, 1.2]].map(|a| Response {
+        trace: Some(vec![Point { x: 1, y: 1 }, Point { x: 2, y: 2 }]),
+        actions: vec![a.iter().copied().chain([0.0, 0.0, 0.0, 1.0]).collect()],
+    });
+    let stats = llarva_model::NormStats::from_samples_scaled(
+        answers.iter().map(|a| (&instruction, a)),
+        llarva_model::ActionScale::UnitRange,
+    );
+    model.set_stats(Some(stats.clone()));
+    let image = common::two_squares((0, 24), (24, 0));
+    let item = |position| GroundingItem {
+        image: "frame.png".into(),
+        episode: "e".into(),
+        object: "red square".into(),
+        at: Point { x: 4, y: 28 },
+        position,
+    };
+    let example = model
+        .example_of_grounding(&item(Some([0.4, 0.0, 1.0])), image.clone())
+        .unwrap();
+    let want = stats
+        .normalize(
+            &instruction,
+            &Response {
+                trace: None,
+                actions: vec![vec![0.4, 0.0, 1.0]],
+            },
+        )
+        .unwrap()
+        .1
+        .actions[0]
+        .iter()
+        .map(|v| *v as f32)
+        .collect::<Vec<_>>();
+    assert_eq!(example.fed_actions.len(), 1);
+    assert_eq!(example.fed_actions[0].values, want);
+    assert!(example.fed_actions[0].tokens.is_empty());
+    // The loss grows by the weight times the squared error at the object's token.
+    let read = model
+        .fed_values_at(&image, Point { x: 4, y: 28 })
+        .unwrap()
+        .unwrap();
+    let squared: f64 = read
+        .iter()
+        .zip(&want)
+        .map(|(r, w)| f64::from(r - w).powi(2))
+        .sum();
+    let plain = model
+        .example_of_grounding(&item(None), image.clone())
+        .unwrap();
+    assert!(plain.fed_actions.is_empty());
+    let with = model.loss(&[example]).unwrap().to_scalar::<f32>().unwrap();
+    let without = model.loss(&[plain]).unwrap().to_scalar::<f32>().unwrap();
+    let added = f64::from(with - without);
+    assert!(
+        squared > 0.0 && (added - 1.5 * squared).abs() < 1e-4 * added.abs().max(1.0),
+        "the loss grew by {added}, not {}",
+        1.5 * squared
+    );
+}

@@ -116,12 +116,17 @@ impl Frame {
         objects
             .iter()
             .zip(sums)
-            .filter(|(object, (_, _, n))| *n > 0 && !object.name.is_empty())
-            .map(|(object, (x, y, n))| VisibleObject {
+            .enumerate()
+            .filter(|(_, (object, (_, _, n)))| *n > 0 && !object.name.is_empty())
+            .map(|(k, (object, (x, y, n)))| VisibleObject {
                 name: object.name.clone(),
                 x: x / f64::from(n),
                 y: y / f64::from(n),
                 pixels: n,
+                position: world
+                    .object_pose(crate::ObjectHandle(k))
+                    .ok()
+                    .map(|pose| pose.translation.to_array()),
             })
             .collect()
     }
@@ -155,6 +160,11 @@ pub struct VisibleObject {
     pub y: f64,
     /// How many pixels show it.
     pub pixels: u32,
+    /// Where its origin is when the frame is taken (a sphere's centre), world frame, metres:
+    /// a dense 3-D target the renderer gives for every object seen (absent in episodes
+    /// written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<[f64; 3]>,
 }
 
 /// Renders `world` through `camera`: one ray through each pixel's centre.

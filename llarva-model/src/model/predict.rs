@@ -40,6 +40,34 @@ impl Llarva {
             && instruction.control == llarva_prompt::ControlPhrase::EndEffectorKeyframe
     }
 
+    /// What the fed-value head must read at the token of an object at `position` (world
+    /// frame, metres): the position normalised as a keyframe action's first three values
+    /// are written (by the statistics of Franka's keyframe control, or else the first
+    /// keyframe pair's), so that every object of a grounding frame trains the directions an
+    /// action at it reads ([`crate::LlarvaConfig::fed_value_weight`]). `None` without the
+    /// fed-value loss or keyframe statistics.
+    pub fn object_fed_values(&self, position: [f64; 3]) -> Option<Vec<f32>> {
+        if self.config.fed_value_weight <= 0.0 || !self.config.actions_at_points {
+            return None;
+        }
+        let control = llarva_prompt::ControlPhrase::EndEffectorKeyframe.to_string();
+        let robots = &self.stats.as_ref()?.robots;
+        let stats = robots.get(&format!("Franka/{control}")).or_else(|| {
+            robots
+                .iter()
+                .find(|(k, _)| k.ends_with(&format!("/{control}")))
+                .map(|(_, v)| v)
+        })?;
+        Some(
+            stats
+                .actions
+                .apply(&position)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+        )
+    }
+
     /// Predicts the trace (in pixels of `image`) and the next actions (in the robot's units),
     /// greedily.
     ///

@@ -37,6 +37,8 @@ pub struct GroundingItem {
     pub object: String,
     /// Where it is seen, floored to whole pixels (labels are centres of visible pixels).
     pub at: Point,
+    /// Where it is, world frame, metres ([`SeenObject::position`]), when the file says.
+    pub position: Option<[f64; 3]>,
 }
 
 /// The key that groups a dataset's records by episode for the validation split: records of one
@@ -145,6 +147,12 @@ pub struct SeenObject {
     pub y: f64,
     /// How many pixels show it.
     pub pixels: u32,
+    /// Where its origin is (a sphere's centre), world frame, metres (absent in files written
+    /// before it was recorded): with
+    /// [`LlarvaConfig::fed_value_weight`](crate::LlarvaConfig::fed_value_weight), a target of
+    /// the fed-value head at the object's token.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<[f64; 3]>,
 }
 
 /// Writes `frames` as `grounding.json` to `path`, atomically (a reader never sees half a file).
@@ -194,6 +202,7 @@ pub fn read_grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<Gr
                         x: object.x.floor() as i32,
                         y: object.y.floor() as i32,
                     },
+                    position: object.position,
                 });
             }
         }
@@ -221,7 +230,7 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e}"));
         let file = dir.path().join("grounding.json");
         let text = r#"[{"image": "reach/0/front_rgb/0.png", "objects": [
-            {"name": "red sphere", "x": 2.7, "y": 1.2, "pixels": 9},
+            {"name": "red sphere", "x": 2.7, "y": 1.2, "pixels": 9, "position": [0.5, 0.1, 1.0]},
             {"name": "tiny cube", "x": 0.5, "y": 0.5, "pixels": 1}]}]"#;
         std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
         let items =
@@ -231,6 +240,7 @@ mod tests {
             (items[0].object.as_str(), items[0].at),
             ("red sphere", Point { x: 2, y: 1 })
         );
+        assert_eq!(items[0].position, Some([0.5, 0.1, 1.0]));
         let none = read_grounding_items(&[file], 100)
             .err()
             .map(|e| e.to_string());

@@ -43,8 +43,20 @@ impl RunModel for Llarva {
         Ok(example)
     }
 
+    /// The question's example; with the fed-value loss, the object's 3-D position (when the
+    /// file gives it) is a target of the fed-value head at its token too
+    /// ([`Llarva::object_fed_values`]): a dense target for every object of every frame.
     fn example_of_grounding(&self, item: &GroundingItem, image: RgbImage) -> Result<TrainExample> {
-        self.grounding_example(image, &Grounding::new(item.object.clone()), item.at)
+        let mut example =
+            self.grounding_example(image, &Grounding::new(item.object.clone()), item.at)?;
+        if let Some(values) = item.position.and_then(|p| self.object_fed_values(p)) {
+            example.fed_actions.push(crate::FedAction {
+                point: 0,
+                tokens: 0..0,
+                values,
+            });
+        }
+        Ok(example)
     }
 }
 
