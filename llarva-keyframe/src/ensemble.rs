@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use llarva_nn::{write_json, NnError, Result};
+use llarva_nn::{
+    inside_folder, read_text_capped, shown_name, write_json, NnError, Result, MAX_JSON_BYTES,
+};
 
 use crate::readout::{read_out, QueryMaps};
 use crate::{KeyframeConfig, KeyframeNet, KeyframeQuery, KeyframeReadout, KEYFRAME_CONFIG};
@@ -71,14 +73,17 @@ impl KeyframeEnsemble {
     /// The member folders of the ensemble saved in `dir` (`[dir]` for a folder with one model).
     ///
     /// # Errors
-    /// [`NnError::Io`] or [`NnError::Json`] naming [`KEYFRAME_ENSEMBLE`]; a member that
-    /// leaves the folder or holds no model, as [`NnError::Config`] naming it.
+    /// [`NnError::Io`] or [`NnError::Json`] naming [`KEYFRAME_ENSEMBLE`], or its refusal as a
+    /// file that is not regular, lies outside the folder or holds more than
+    /// [`llarva_nn::MAX_JSON_BYTES`]; a member that leaves the folder (as written, or through
+    /// a symlink: [`llarva_nn::inside_folder`]) or holds no model, as [`NnError::Config`]
+    /// naming it.
     pub fn member_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
-        let path = dir.join(KEYFRAME_ENSEMBLE);
-        if !path.is_file() {
+        let path = inside_folder(dir, KEYFRAME_ENSEMBLE)?;
+        if !path.exists() {
             return Ok(vec![dir.to_path_buf()]);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
+        let text = read_text_capped(&path, MAX_JSON_BYTES)?;
         let manifest: EnsembleManifest =
             serde_json::from_str(&text).map_err(|source| NnError::Json {
                 path: path.clone(),
@@ -94,25 +99,20 @@ impl KeyframeEnsemble {
             .members
             .iter()
             .map(|name| {
-                let relative = Path::new(name);
-                let inside = relative.components().all(|c| {
-                    matches!(
-                        c,
-                        std::path::Component::Normal(_) | std::path::Component::CurDir
-                    )
-                });
-                if !inside {
-                    return Err(NnError::Config(format!(
-                        "{}: member {name:?} is not a folder inside the ensemble's",
-                        path.display()
-                    )));
-                }
-                let member = dir.join(relative);
+                // Inside the ensemble's folder as written and once symlinks are followed.
+                let member = inside_folder(dir, name).map_err(|e| {
+                    NnError::Config(format!(
+                        "{}: member {:?} is not a folder inside the ensemble's ({e})",
+                        path.display(),
+                        shown_name(name)
+                    ))
+                })?;
                 if !member.join(KEYFRAME_CONFIG).is_file() {
                     return Err(NnError::Config(format!(
-                        "{}: member {name:?} holds no keyframe model ({} has no {KEYFRAME_CONFIG})",
+                        "{}: member {:?} holds no keyframe model ({} has no {KEYFRAME_CONFIG})",
                         path.display(),
-                        member.display()
+                        shown_name(name),
+                        dir.join(shown_name(name)).display()
                     )));
                 }
                 Ok(member)

@@ -206,15 +206,19 @@ impl KeyframeNet {
     /// Loads a model saved by [`KeyframeNet::save`]; `trainable` makes its weights variables.
     ///
     /// # Errors
-    /// [`NnError::Io`] or [`NnError::Json`] naming the file; a missing or misshapen
-    /// weight as a tensor error naming it.
+    /// [`NnError::Io`] or [`NnError::Json`] naming the file, or its refusal
+    /// ([`llarva_nn::inside_folder`], [`llarva_nn::read_text_capped`]) when it leads out of the
+    /// folder, is not a regular file or is too large; a missing or misshapen weight as a tensor
+    /// error naming it.
     pub fn load(dir: impl AsRef<Path>, trainable: bool, device: &Device) -> Result<KeyframeNet> {
         let dir = dir.as_ref();
+        // Both files inside the folder, regular, the config read under a cap (issue 42).
         let path = dir.join(KEYFRAME_CONFIG);
-        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
+        let text = llarva_nn::read_folder_text(dir, KEYFRAME_CONFIG, llarva_nn::MAX_JSON_BYTES)?;
         let config: KeyframeConfig =
             serde_json::from_str(&text).map_err(|source| NnError::Json { path, source })?;
-        let mut tensors = read_safetensors(&dir.join(KEYFRAME_WEIGHTS), device)?;
+        let weights = llarva_nn::inside_folder(dir, KEYFRAME_WEIGHTS)?;
+        let mut tensors = read_safetensors(&weights, device)?;
         let mut running = BTreeMap::new();
         tensors.retain(|name, t| {
             if name.ends_with(".running_mean") || name.ends_with(".running_var") {

@@ -345,6 +345,84 @@ fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
     Ok(())
 }
 
+/// An ensemble folder (`keyframe_ensemble.json` naming `m`) and, beside it, a saved model.
+fn ensemble_and_outside() -> Result<(tempfile::TempDir, std::path::PathBuf, std::path::PathBuf)> {
+    let root = tempfile::tempdir().map_err(|e| NnError::io(Path::new("tempdir"), e))?;
+    let (ensemble, outside) = (root.path().join("ensemble"), root.path().join("outside"));
+    KeyframeNet::new(config(), 0, &Device::Cpu)?.save(&outside)?;
+    std::fs::create_dir_all(&ensemble).map_err(|e| NnError::io(&ensemble, e))?;
+    let manifest = ensemble.join(KEYFRAME_ENSEMBLE);
+    std::fs::write(&manifest, r#"{"members": ["m"]}"#).map_err(|e| NnError::io(&manifest, e))?;
+    Ok((root, ensemble, outside))
+}
+
+/// Issue 42: a member that is a symlink leading out of the ensemble's folder is refused.
+#[test]
+fn an_ensemble_member_that_is_a_symlink_out_of_the_folder_is_refused() -> Result<()> {
+    let (_root, ensemble, outside) = ensemble_and_outside()?;
+    let member = ensemble.join("m");
+    std::os::unix::fs::symlink(&outside, &member).map_err(|e| NnError::io(&member, e))?;
+    let err = KeyframeEnsemble::load(&ensemble, &Device::Cpu)
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(
+        err.contains("member \"m\"") && err.contains("symlink"),
+        "loaded, or: {err}"
+    );
+    // A symlink inside the folder is a member like any other.
+    std::fs::remove_file(&member).map_err(|e| NnError::io(&member, e))?;
+    KeyframeNet::new(config(), 1, &Device::Cpu)?.save(ensemble.join("real"))?;
+    std::os::unix::fs::symlink("real", &member).map_err(|e| NnError::io(&member, e))?;
+    assert_eq!(
+        KeyframeEnsemble::load(&ensemble, &Device::Cpu)?
+            .members()
+            .len(),
+        1
+    );
+    Ok(())
+}
+
+/// Issue 42: a member whose weights are a FIFO is refused at once (it blocked for ever), and
+/// so is a FIFO as its config or the manifest.
+#[test]
+fn a_fifo_in_an_ensemble_is_refused_without_blocking() -> Result<()> {
+    let (_root, ensemble, _outside) = ensemble_and_outside()?;
+    let member = ensemble.join("m");
+    KeyframeNet::new(config(), 0, &Device::Cpu)?.save(&member)?;
+    for name in [KEYFRAME_WEIGHTS, KEYFRAME_CONFIG] {
+        let fifo = member.join(name);
+        std::fs::rename(&fifo, member.join("aside")).map_err(|e| NnError::io(&fifo, e))?;
+        let status = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .map_err(|e| NnError::io(&fifo, e))?;
+        assert!(status.success());
+        let (send, receive) = std::sync::mpsc::channel();
+        let dir = ensemble.clone();
+        std::thread::spawn(move || {
+            let _ = send.send(
+                KeyframeEnsemble::load(&dir, &Device::Cpu)
+                    .err()
+                    .map(|e| e.to_string()),
+            );
+        });
+        let err = receive
+            .recv_timeout(std::time::Duration::from_secs(5))
+            .unwrap_or_else(|_| panic!("{name}: still blocked after 5 s"))
+            .unwrap_or_default();
+        // A FIFO config makes the member hold no model (its config is not a file).
+        assert!(
+            err.contains(name)
+                && (err.contains("not a regular file") || err.contains("holds no keyframe model")),
+            "{name}: loaded, or: {err}"
+        );
+        std::fs::remove_file(&fifo).map_err(|e| NnError::io(&fifo, e))?;
+        std::fs::rename(member.join("aside"), &fifo).map_err(|e| NnError::io(&fifo, e))?;
+    }
+    Ok(())
+}
+
 #[test]
 fn a_model_that_reads_the_first_frame_finds_what_only_that_frame_shows() -> Result<()> {
     let dev = Device::Cpu;

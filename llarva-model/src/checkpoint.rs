@@ -8,8 +8,8 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use llarva_nn::{
-    files_bytes, read_weights, read_weights_in, safetensors_bytes, write_atomic, write_json,
-    ParamStore, Precision,
+    files_bytes, inside_folder, read_folder_text, read_weights, read_weights_in, safetensors_bytes,
+    write_atomic, write_json, ParamStore, Precision, MAX_JSON_BYTES,
 };
 use serde::{Deserialize, Serialize};
 
@@ -376,9 +376,10 @@ impl Llarva {
         precision: Precision,
     ) -> Result<Llarva> {
         let precision = if trainable { Precision::F32 } else { precision };
+        // The folder's files stay inside it, and are regular files read under a cap
+        // (`llarva_nn::inside_folder`, issue 42).
         let config_path = dir.join("config.json");
-        let text =
-            std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+        let text = read_folder_text(dir, "config.json", MAX_JSON_BYTES)?;
         let json: serde_json::Value =
             serde_json::from_str(&text).map_err(|source| ModelError::Json {
                 path: config_path.clone(),
@@ -395,8 +396,14 @@ impl Llarva {
                 (original.config, original.tokenizer, original.tensors)
             }
             Layout::LlavaHf => {
-                let config = LlarvaConfig::from_file(&config_path)?;
-                let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+                // `LlarvaConfig::from_file` on the text already read.
+                let config: LlarvaConfig =
+                    serde_json::from_str(&text).map_err(|source| ModelError::Json {
+                        path: config_path.clone(),
+                        source,
+                    })?;
+                config.validate()?;
+                let tokenizer = Tokenizer::from_file(inside_folder(dir, "tokenizer.json")?)?;
                 let mut tensors = BTreeMap::new();
                 let files = llarva_nn::weight_files(dir)?;
                 let half = precision.half_for(files_bytes(&files)?, false);
@@ -406,7 +413,7 @@ impl Llarva {
                 (config, tokenizer, llava_hf_names(tensors))
             }
         };
-        let stats_path = dir.join("normalization.json");
+        let stats_path = inside_folder(dir, "normalization.json")?;
         let stats = if stats_path.exists() {
             Some(NormStats::from_file(&stats_path)?)
         } else {
@@ -505,19 +512,18 @@ enum Layout {
 
 fn read_adapter(dir: &Path, device: &Device, layout: Layout) -> Result<Adapter> {
     let config_path = dir.join("adapter_config.json");
-    let text =
-        std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+    let text = read_folder_text(dir, "adapter_config.json", MAX_JSON_BYTES)?;
     let config: AdapterConfig = serde_json::from_str(&text).map_err(|source| ModelError::Json {
         path: config_path.clone(),
         source,
     })?;
     let named = |e: ModelError| ModelError::Config(format!("{}: {e}", config_path.display()));
     config.check().map_err(named)?;
-    let safetensors = dir.join("adapter_model.safetensors");
+    let safetensors = inside_folder(dir, "adapter_model.safetensors")?;
     let path = if safetensors.exists() || !dir.join("adapter_model.bin").exists() {
         safetensors
     } else {
-        dir.join("adapter_model.bin")
+        inside_folder(dir, "adapter_model.bin")?
     };
     let stripped: BTreeMap<String, Tensor> = read_weights(&path, device)?
         .into_iter()

@@ -25,7 +25,9 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ModelError, Result};
 use crate::stats::NormStats;
 use crate::Llarva;
-use llarva_nn::write_atomic;
+use llarva_nn::{
+    inside_folder, read_text_capped, shown_name, write_atomic, MAX_JSON_BYTES, MAX_NAME_FILE_BYTES,
+};
 
 /// The file in a model folder that names its default adapter: one line, the name of a folder
 /// under the model's `adapters/` (the shipped model's says `rlbench`).
@@ -69,7 +71,11 @@ impl AdapterChoice {
 /// # Errors
 /// [`ModelError::MissingAdapter`] when the adapter named does not exist;
 /// [`ModelError::DefaultAdapter`] when the default-adapter file names a missing folder;
-/// [`ModelError::Io`] when that file cannot be read.
+/// [`ModelError::Nn`] when that file cannot be read, is not a regular file, holds more than
+/// [`MAX_NAME_FILE_BYTES`], or names no folder under `adapters/` (an absolute name, a `..`
+/// segment) or one that leads out of the model folder through a symlink (as does an adapter
+/// named under `adapters/`): the model folder's names stay inside it
+/// ([`llarva_nn::inside_folder`]).
 pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Option<PathBuf>> {
     match choice {
         AdapterChoice::None => Ok(None),
@@ -77,7 +83,9 @@ pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Optio
         AdapterChoice::Given(given) => {
             let named = model_dir.join("adapters").join(given);
             if given.components().count() == 1 && named.is_dir() {
-                return Ok(Some(named));
+                // A folder of the model's own: it must not lead out of the model folder.
+                let name = format!("adapters/{}", given.to_string_lossy());
+                return Ok(Some(inside_folder(model_dir, &name)?));
             }
             Err(ModelError::MissingAdapter {
                 given: given.clone(),
@@ -85,18 +93,26 @@ pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Optio
             })
         }
         AdapterChoice::Default => {
-            let file = model_dir.join(DEFAULT_ADAPTER_FILE);
-            if !file.is_file() {
-                return Ok(None);
+            let file = inside_folder(model_dir, DEFAULT_ADAPTER_FILE)?;
+            match std::fs::symlink_metadata(&file) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+                _ => {}
             }
-            let text = std::fs::read_to_string(&file).map_err(|e| ModelError::io(&file, e))?;
+            // One line: read under a small cap, and only from a regular file.
+            let text = read_text_capped(&file, MAX_NAME_FILE_BYTES)?;
             let name = text.trim();
-            let dir = model_dir.join("adapters").join(name);
-            if name.is_empty() || !dir.is_dir() {
+            let named = |e: llarva_nn::NnError| {
+                ModelError::from(e).context(format!("the default adapter in {}", file.display()))
+            };
+            // The name is a folder under `adapters/`, and that folder lies inside the model's.
+            let dir = inside_folder(&model_dir.join("adapters"), name)
+                .and_then(|_| inside_folder(model_dir, &format!("adapters/{name}")))
+                .map_err(named)?;
+            if !dir.is_dir() {
                 return Err(ModelError::DefaultAdapter {
                     file,
-                    name: name.to_string(),
-                    dir,
+                    name: shown_name(name),
+                    dir: model_dir.join("adapters").join(shown_name(name)),
                 });
             }
             Ok(Some(dir))
@@ -147,8 +163,8 @@ pub fn load_with_adapter(
                 model_dir.display()
             ))
         })?;
-        let stats = adapter.join(NORMALIZATION_FILE);
-        if stats.is_file() {
+        let stats = inside_folder(adapter, NORMALIZATION_FILE)?;
+        if stats.exists() {
             model.set_stats(Some(NormStats::from_file(&stats)?));
         }
     }
@@ -307,11 +323,11 @@ impl PromptSpec {
     /// [`ModelError::Io`] or [`ModelError::Json`] when the file exists but cannot be read or
     /// parsed.
     pub fn read(dir: &Path) -> Result<Option<PromptSpec>> {
-        let path = dir.join(PROMPT_SPEC_FILE);
+        let path = inside_folder(dir, PROMPT_SPEC_FILE)?;
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::io(&path, e))?;
+        let text = read_text_capped(&path, MAX_JSON_BYTES)?;
         let spec = serde_json::from_str(&text).map_err(|source| ModelError::Json {
             path: path.clone(),
             source,

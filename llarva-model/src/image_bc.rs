@@ -329,21 +329,21 @@ impl ImageBc {
     pub fn load(dir: impl AsRef<Path>, trainable: bool) -> Result<ImageBc> {
         let dir = dir.as_ref();
         let config_path = dir.join(IMAGE_BC_CONFIG);
-        let text =
-            std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+        let text = llarva_nn::read_folder_text(dir, IMAGE_BC_CONFIG, llarva_nn::MAX_JSON_BYTES)?;
         let config: ImageBcConfig =
             serde_json::from_str(&text).map_err(|source| ModelError::Json {
                 path: config_path.clone(),
                 source,
             })?;
         let device = Device::Cpu;
-        let tensors = read_safetensors(&dir.join("model.safetensors"), &device)?;
+        let weights = llarva_nn::inside_folder(dir, "model.safetensors")?;
+        let tensors = read_safetensors(&weights, &device)?;
         let mut model = ImageBc::from_store(
             config,
             ParamStore::from_tensors(tensors, trainable),
             &device,
         )?;
-        let stats_path = dir.join("normalization.json");
+        let stats_path = llarva_nn::inside_folder(dir, "normalization.json")?;
         if stats_path.exists() {
             model.stats = Some(NormStats::from_file(&stats_path)?);
         }

@@ -126,7 +126,7 @@ fn config_error(path: &Path, message: String) -> ModelError {
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+    let text = llarva_nn::read_text_capped(path, llarva_nn::MAX_JSON_BYTES)?;
     serde_json::from_str(&text).map_err(|source| ModelError::Json {
         path: path.to_path_buf(),
         source,
@@ -200,7 +200,7 @@ pub(crate) fn load(
     let weights_dir = match own {
         Ok(_) => dir.to_path_buf(),
         Err(missing) => {
-            let adapter = dir.join("adapter_config.json");
+            let adapter = llarva_nn::inside_folder(dir, "adapter_config.json")?;
             let base = if adapter.exists() {
                 read_json(&adapter)?
                     .get("base_model_name_or_path")
@@ -237,7 +237,7 @@ pub(crate) fn load(
             }
         }
     }
-    let non_lora = dir.join("non_lora_trainables.bin");
+    let non_lora = llarva_nn::inside_folder(dir, "non_lora_trainables.bin")?;
     if non_lora.exists() {
         for (name, t) in read_weights_in(&non_lora, device, half)? {
             if let Some(name) = original_name(&non_lora_name(&name)) {
@@ -281,10 +281,10 @@ pub(crate) fn load(
                 }
             }
         }
-        let clip = read_json(&tower.join("config.json"))?;
+        let clip = read_json(&llarva_nn::inside_folder(&tower, "config.json")?)?;
         clip.get("vision_config").cloned().unwrap_or(clip)
     };
-    let tokenizer_path = dir.join("tokenizer.json");
+    let tokenizer_path = llarva_nn::inside_folder(dir, "tokenizer.json")?;
     if !tokenizer_path.exists() {
         return Err(config_error(
             &tokenizer_path,

@@ -294,10 +294,11 @@ impl NormStats {
     /// Reads `normalization.json`.
     ///
     /// # Errors
-    /// [`ModelError::Io`] or [`ModelError::Json`] naming the file.
+    /// [`ModelError::Json`] naming the file; [`ModelError::Nn`] naming it when it cannot be
+    /// read, is not a regular file or holds more than [`llarva_nn::MAX_JSON_BYTES`].
     pub fn from_file(path: impl AsRef<Path>) -> Result<NormStats> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let text = llarva_nn::read_text_capped(path, llarva_nn::MAX_JSON_BYTES)?;
         serde_json::from_str(&text).map_err(|source| ModelError::Json {
             path: path.to_path_buf(),
             source,

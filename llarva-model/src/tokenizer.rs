@@ -317,10 +317,11 @@ impl Tokenizer {
     /// Loads `tokenizer.json` as is (a LLaVA/Vicuna file, or one this crate wrote).
     ///
     /// # Errors
-    /// [`ModelError::Io`] or [`ModelError::Tokenizer`] naming the file.
+    /// [`ModelError::Tokenizer`] naming the file; [`ModelError::Nn`] naming it when it cannot
+    /// be read, is not a regular file or holds more than [`llarva_nn::MAX_TOKENIZER_BYTES`].
     pub fn from_file(path: impl AsRef<Path>) -> Result<Tokenizer> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let text = llarva_nn::read_text_capped(path, llarva_nn::MAX_TOKENIZER_BYTES)?;
         Tokenizer::from_json(&text)
             .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))
     }

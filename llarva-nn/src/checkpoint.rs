@@ -228,6 +228,8 @@ fn read_safetensors_each(
 ) -> Result<()> {
     use std::io::{Read, Seek, SeekFrom};
     let io = |e| NnError::io(path, e);
+    // A FIFO would block the open and a device stream forever: regular files only.
+    crate::regular_file(path)?;
     let mut file = std::fs::File::open(path).map_err(io)?;
     let file_len = file.metadata().map_err(io)?.len();
     let mut len = [0u8; 8];
@@ -335,6 +337,7 @@ pub fn read_weights_in(
         read_safetensors_each(path, device, keep)?;
         return Ok(out);
     }
+    crate::regular_file(path)?;
     let tensors = candle_core::pickle::read_all(path).map_err(|e| {
         invalid_data(
             path,
@@ -394,21 +397,35 @@ fn files_named(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<PathBuf>> {
 }
 
 /// `model.safetensors`, or every `model-*.safetensors` shard, sorted; without those,
-/// `pytorch_model.bin` or its `pytorch_model-*.bin` shards.
+/// `pytorch_model.bin` or its `pytorch_model-*.bin` shards. Each is a regular file inside
+/// `dir` ([`crate::inside_folder`], [`crate::regular_file`]).
+///
+/// # Errors
+/// [`NnError::Io`] when the folder holds none; [`NnError::LeavesFolder`] or
+/// [`NnError::NotAFile`] naming a weights file that leads out of the folder or is not a file.
 pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let confined = |files: Vec<PathBuf>| -> Result<Vec<PathBuf>> {
+        for file in &files {
+            let name = file.file_name().map(|n| n.to_string_lossy().into_owned());
+            crate::inside_folder(dir, &name.unwrap_or_default())?;
+            crate::regular_file(file)?;
+        }
+        Ok(files)
+    };
     let single = dir.join("model.safetensors");
     if single.exists() {
-        return Ok(vec![single]);
+        return confined(vec![single]);
     }
     let bin = dir.join("pytorch_model.bin");
     if bin.exists() {
-        return Ok(vec![bin]);
+        return confined(vec![bin]);
     }
     let mut shards = files_named(dir, "model-", ".safetensors")?;
     if shards.is_empty() {
         shards = files_named(dir, "pytorch_model-", ".bin")?;
     }
     shards.sort();
+    let shards = confined(shards)?;
     if shards.is_empty() {
         return Err(NnError::io(
             &single,

@@ -94,6 +94,41 @@ pub enum NnError {
         /// The schedule's peak learning rate.
         peak_lr: f64,
     },
+    /// A name that a folder's own file gives (a default adapter, an ensemble member) is not a
+    /// relative name inside the folder; refused as written, before anything is opened.
+    #[error("{name:?} is not a name inside {}: {why}", folder.display())]
+    NameOutsideFolder {
+        /// The name as written (cut when long).
+        name: String,
+        /// The folder it should lie in.
+        folder: PathBuf,
+        /// Which rule it breaks.
+        why: &'static str,
+    },
+    /// A file or folder of a folder leads out of it through a symlink.
+    #[error("{} leads out of {} through a symlink", path.display(), folder.display())]
+    LeavesFolder {
+        /// The path inside the folder, as named.
+        path: PathBuf,
+        /// The folder it should lie in.
+        folder: PathBuf,
+    },
+    /// Something to be read as a file is a folder, a FIFO, a socket or a device.
+    #[error("{} is not a regular file (a folder, a FIFO or a device)", path.display())]
+    NotAFile {
+        /// The path.
+        path: PathBuf,
+    },
+    /// A file holds more bytes than a file of its kind may.
+    #[error("{} holds {bytes} bytes, more than the {cap} bytes a file of its kind may hold", path.display())]
+    FileTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Its size (at least `cap + 1` when it grew while read).
+        bytes: u64,
+        /// The cap for its kind.
+        cap: u64,
+    },
     /// An error of the model being trained or loaded (its loss, its own files), passed
     /// through a [`Trainable`](crate::Trainable) method.
     #[error(transparent)]

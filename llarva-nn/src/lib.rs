@@ -8,6 +8,8 @@
 //!   [`RmsNorm`] and [`LayerNorm`] from differentiable ops, [`BatchNormNhwc`] on the fused kernels;
 //! - checkpoint files: [`write_atomic`], checkpoint folders committed in one rename and
 //!   recovered after a kill ([`recover_checkpoint`]), [`read_safetensors`] one tensor at a time;
+//! - model folders' files: [`inside_folder`] (names confined to the folder, symlinks out
+//!   refused), [`regular_file`] and [`read_text_capped`] (only regular files, read under a cap);
 //! - images: [`read_rgb`] (sizes checked from the header before any pixel is decoded),
 //!   [`preprocess`] and [`Augment`];
 //! - training: [`Trainable`], the [`Trainer`] (AdamW, warmup and cosine decay, clipping,
@@ -23,6 +25,7 @@
 mod batch_norm;
 mod checkpoint;
 mod error;
+mod folder_file;
 mod image_file;
 mod layers;
 mod logs;
@@ -40,6 +43,10 @@ pub use checkpoint::{
     Precision,
 };
 pub use error::{NnError, Result};
+pub use folder_file::{
+    inside_folder, read_capped, read_folder_text, read_text_capped, regular_file, shown_name,
+    MAX_JSON_BYTES, MAX_NAME_FILE_BYTES, MAX_SHOWN_NAME_CHARS, MAX_TOKENIZER_BYTES,
+};
 pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX, MAX_PIXELS_PER_FILE_BYTE};
 pub use layers::{LayerNorm, RmsNorm};
 pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, VAL_LOG};
