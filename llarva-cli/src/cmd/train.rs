@@ -69,6 +69,9 @@ pub struct CommonArgs {
     /// Replace what `OUT` holds.
     #[arg(long)]
     pub overwrite: bool,
+    /// Clip the gradient's global norm to this before each update (0: no clipping).
+    #[arg(long, default_value_t = 1.0, value_name = "NORM")]
+    pub max_grad_norm: f64,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     pub json: bool,
@@ -191,6 +194,7 @@ impl CommonArgs {
             stop_after: self.stop_after,
             resume: self.resume,
             overwrite: self.overwrite,
+            max_grad_norm: Some(self.max_grad_norm).filter(|n| *n != 0.0),
         })
     }
 }

@@ -102,6 +102,7 @@ impl ImageBcTraining {
                     ..Augment::default()
                 }),
                 log: Some(config.out.join(TRAIN_LOG)),
+                max_grad_norm: config.max_grad_norm,
                 ..TrainConfig::default()
             };
             let trainer = Trainer::new(&model, trainer_config)?;

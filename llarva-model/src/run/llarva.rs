@@ -319,6 +319,7 @@ impl LlarvaTraining {
                 } => vec![VISION_TOWER.to_string()],
                 _ => Vec::new(),
             },
+            max_grad_norm: config.max_grad_norm,
             ..TrainConfig::default()
         };
         let trainer = Trainer::new(&model, trainer_config)?;

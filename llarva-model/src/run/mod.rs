@@ -81,6 +81,11 @@ pub struct RunConfig {
     pub resume: bool,
     /// Replace what `out` holds.
     pub overwrite: bool,
+    /// Clip the gradient's global norm to this before each update (`None`: no clipping).
+    /// Where batches differ in kind (grounding steps beside keyframe steps, or a heavy
+    /// auxiliary loss), a low clip makes the steps of large gradient move the weights that
+    /// they share with the others far less than those steps do.
+    pub max_grad_norm: Option<f64>,
 }
 
 impl Default for RunConfig {
@@ -101,6 +106,7 @@ impl Default for RunConfig {
             stop_after: None,
             resume: false,
             overwrite: false,
+            max_grad_norm: Some(1.0),
         }
     }
 }
@@ -132,6 +138,11 @@ impl RunConfig {
         if let Some(lr) = self.lr.filter(|lr| !(lr.is_finite() && *lr > 0.0)) {
             return Err(ModelError::Config(format!(
                 "lr {lr} must be a finite number above 0"
+            )));
+        }
+        if let Some(n) = self.max_grad_norm.filter(|n| !(n.is_finite() && *n > 0.0)) {
+            return Err(ModelError::Config(format!(
+                "max_grad_norm {n} must be a finite number above 0 (or none)"
             )));
         }
         if !(0.0..1.0).contains(&self.val_fraction) {
@@ -253,6 +264,14 @@ impl RunConfig {
         }
         if self.seed != saved.seed {
             return differs("--seed", self.seed.to_string(), saved.seed.to_string());
+        }
+        if self.max_grad_norm != saved.max_grad_norm {
+            let norm = |n: Option<f64>| n.map_or("0 (none)".to_string(), |n| n.to_string());
+            return differs(
+                "--max-grad-norm",
+                norm(self.max_grad_norm),
+                norm(saved.max_grad_norm),
+            );
         }
         Ok(())
     }
@@ -804,6 +823,13 @@ mod tests {
                     ..run()
                 },
                 "lr",
+            );
+            refused(
+                RunConfig {
+                    max_grad_norm: Some(lr),
+                    ..run()
+                },
+                "max_grad_norm",
             );
         }
         assert!(RunConfig {
