@@ -159,6 +159,13 @@ impl KeyframeTraining {
                 "a keyframe training run needs at least one task, step, example per batch and keyframe per task"
             );
         }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            // A NaN rate would train to `null` losses that the log cannot read back.
+            anyhow::bail!("--lr {} must be a finite number above 0", self.lr);
+        }
+        if self.checkpoint_every == 0 {
+            anyhow::bail!("--checkpoint-every must be at least 1");
+        }
         if !self.task_weights.is_empty() {
             if self.task_weights.len() != self.tasks.len() {
                 anyhow::bail!(
@@ -489,6 +496,33 @@ mod tests {
             .unwrap_err();
             assert!(err.to_string().contains("weight"), "{err}");
         }
+    }
+
+    /// Issue 42: `train-keyframes --lr NaN` trained to `null` losses that its log could not
+    /// read back; such a rate, and a checkpoint interval of 0, are refused by name before any
+    /// data is made.
+    #[test]
+    fn a_learning_rate_out_of_its_domain_is_refused_before_any_data_is_made() {
+        let dir = std::env::temp_dir().join("llarva-keyframe-lr-refused");
+        for lr in [f64::NAN, f64::INFINITY, -1.0, 0.0] {
+            let err = KeyframeTraining {
+                lr,
+                ..KeyframeTraining::default()
+            }
+            .run(&dir, false, |_| panic!("no data is made"))
+            .unwrap_err()
+            .to_string();
+            assert!(err.contains("--lr") && err.contains("finite"), "{err}");
+        }
+        let err = KeyframeTraining {
+            checkpoint_every: 0,
+            ..KeyframeTraining::default()
+        }
+        .run(&dir, false, |_| panic!("no data is made"))
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("--checkpoint-every"), "{err}");
+        assert!(!dir.exists());
     }
 
     #[test]
