@@ -6,20 +6,23 @@
 # where the ray through its point meets the height the decoder writes. Then the binding check
 # (grounding questions on held-out scenes) and the simulator's score.
 #
-# The model measured in docs/training.md (p6) reached its weights by a longer path, as the
-# design changed under it: this script's grounding part with the earlier preset, then 500 steps
-# of the mixed part on 1 500 scenes, its number rows set to the parabola, 500 more, 1 500 steps
-# on all 6 000, then 250 and 600 steps with the noisy demos too. This script runs the settled
-# recipe in one go; it has run at smoke scale.
+# The models measured in docs/training.md (p6, then p12) reached their weights by a longer path,
+# as the design changed under them: this script's grounding part with the earlier preset, then
+# 500 steps of the mixed part on 1 500 scenes, its number rows set to the parabola, 500 more,
+# 1 500 steps on all 6 000, then 250 and 600 steps with the noisy demos too (p6); then 600 steps
+# with the fed-value loss at weight 10, 800 at 30, 600 with the dense height targets and 600 more
+# without the gradient clip (p12). This script runs the settled recipe in one go; it has run at
+# smoke scale.
 #
-#   scripts/pointing_model.sh               # the full recipe (about 2 hours on 2 cores)
+#   scripts/pointing_model.sh               # the full recipe (about 3 hours on 2 cores)
 #   SCALE=smoke scripts/pointing_model.sh   # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/pointing-model), LLARVA (the binary; built
 # when unset), GROUND_STEPS (steps of 32 of the grounding part; 1 000 in full), STEPS (steps of
-# the mixed part; 2 500), NOISY_STEPS (steps of the part with the noisy demos; 850), SHARE (the
-# mixed parts' share of grounding steps; 0.2). Each stage is skipped when its output exists; training
-# resumes from its checkpoint.
+# the mixed part; 2 500), NOISY_STEPS (steps of the part with the noisy demos; 850), DENSE_STEPS
+# (steps of the last part, with the fed-value loss and the dense height targets; 1 200), SHARE
+# (the mixed parts' share of grounding steps; 0.2). Each stage is skipped when its output exists;
+# training resumes from its checkpoint. Needs python3 (to set the fed-value weight).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -28,9 +31,9 @@ WORK=${WORK:-target/pointing-model}
 SHARE=${SHARE:-0.2}
 case "$SCALE" in
   full) EPISODES=1500; MORE=4500; NOISY=3000; HELD_OUT=200; GROUND_STEPS=${GROUND_STEPS:-1000}
-    STEPS=${STEPS:-2500}; NOISY_STEPS=${NOISY_STEPS:-850}; BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
+    STEPS=${STEPS:-2500}; NOISY_STEPS=${NOISY_STEPS:-850}; DENSE_STEPS=${DENSE_STEPS:-1200}; BATCH=32; EVAL="--episodes 25 --seeds 5" ;;
   smoke) EPISODES=12; MORE=12; NOISY=4; HELD_OUT=4; GROUND_STEPS=${GROUND_STEPS:-4}; STEPS=${STEPS:-4}
-    NOISY_STEPS=${NOISY_STEPS:-4}; BATCH=4; EVAL="--episodes 2 --seeds 1" ;;
+    NOISY_STEPS=${NOISY_STEPS:-4}; DENSE_STEPS=${DENSE_STEPS:-4}; BATCH=4; EVAL="--episodes 2 --seeds 1" ;;
   *) echo "SCALE must be full or smoke" >&2; exit 2 ;;
 esac
 if [ -z "${LLARVA:-}" ]; then
@@ -73,13 +76,32 @@ mkdir -p "$WORK"
     --grounding-share "$SHARE" \
     --batch-size "$BATCH" --max-steps "$STEPS" --lr 3e-4 --warmup 20 --checkpoint-every 250 \
     --no-augment --resume --out "$WORK/mixed"
-[ -f "$WORK/model/model.safetensors" ] ||
+[ -f "$WORK/noisy/model.safetensors" ] ||
   "$LLARVA" pretrain --init "$WORK/mixed" \
     --data "$WORK/reach_train/annotations.json" "$WORK/reach_more/annotations.json" \
     "$WORK/reach_noisy/annotations.json" \
     --grounding "$WORK/reach_train/grounding.json" "$WORK/reach_more/grounding.json" \
     --grounding-share "$SHARE" \
     --batch-size "$BATCH" --max-steps "$NOISY_STEPS" --lr 2e-4 --warmup 20 --checkpoint-every 100 \
+    --no-augment --resume --out "$WORK/noisy"
+# Then the fed-value loss (weight 30): the image token each keyframe action is fed, and the
+# token of every sphere of every grounding frame, must say its 3-D position. Without the
+# gradient clip, so that the keyframe steps' large gradients do not shrink the decoder's updates
+# (docs/training.md, "Dense height targets for every object").
+if [ ! -f "$WORK/noisy_fed/config.json" ]; then
+  rm -rf "$WORK/noisy_fed.tmp" && cp -r "$WORK/noisy" "$WORK/noisy_fed.tmp"
+  rm -rf "$WORK/noisy_fed.tmp/checkpoints"
+  python3 -c 'import json, sys; p = sys.argv[1]; c = json.load(open(p)); c["fed_value_weight"] = 30.0; json.dump(c, open(p, "w"), indent=2)' \
+    "$WORK/noisy_fed.tmp/config.json"
+  mv "$WORK/noisy_fed.tmp" "$WORK/noisy_fed"
+fi
+[ -f "$WORK/model/model.safetensors" ] ||
+  "$LLARVA" pretrain --init "$WORK/noisy_fed" \
+    --data "$WORK/reach_train/annotations.json" "$WORK/reach_more/annotations.json" \
+    "$WORK/reach_noisy/annotations.json" \
+    --grounding "$WORK/reach_train/grounding.json" "$WORK/reach_more/grounding.json" \
+    --grounding-share 0.3 --max-grad-norm 0 \
+    --batch-size "$BATCH" --max-steps "$DENSE_STEPS" --lr 2e-4 --warmup 20 --checkpoint-every 100 \
     --no-augment --resume --out "$WORK/model"
 
 # Binding: where does it point for each named sphere of the held-out frames?
