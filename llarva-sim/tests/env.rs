@@ -254,7 +254,7 @@ mod fuzz {
 }
 
 #[test]
-fn visible_objects_are_named_and_seen_where_their_centres_project() {
+fn visible_objects_are_named_and_seen_where_their_centres_project_with_their_positions() {
     let mut env = Env::new(EnvConfig {
         camera: CameraSpec::front().with_size(128, 128),
         ..EnvConfig::default()
@@ -283,6 +283,8 @@ fn visible_objects_are_named_and_seen_where_their_centres_project() {
                 .object_pose(llarva_sim::ObjectHandle(object))
                 .unwrap()
                 .translation;
+            // Each carries its 3-D position: the sphere's centre, the keyframe a reach goes to.
+            assert_eq!(seen.position, Some(centre.to_array()), "seed {seed}");
             let p = env.camera().project(centre.to_array()).unwrap();
             let off = ((p.x - seen.x).powi(2) + (p.y - seen.y).powi(2)).sqrt();
             // A whole sphere's pixels centre on its projection (a ball projects to a near
