@@ -396,13 +396,7 @@ impl Llarva {
                 (original.config, original.tokenizer, original.tensors)
             }
             Layout::LlavaHf => {
-                // `LlarvaConfig::from_file` on the text already read.
-                let config: LlarvaConfig =
-                    serde_json::from_str(&text).map_err(|source| ModelError::Json {
-                        path: config_path.clone(),
-                        source,
-                    })?;
-                config.validate()?;
+                let config = LlarvaConfig::from_json(&text, &config_path)?;
                 let tokenizer = Tokenizer::from_file(inside_folder(dir, "tokenizer.json")?)?;
                 let mut tensors = BTreeMap::new();
                 let files = llarva_nn::weight_files(dir)?;

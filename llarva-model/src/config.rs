@@ -658,16 +658,28 @@ impl LlarvaConfig {
         }
     }
 
-    /// Reads `config.json`.
+    /// Reads `config.json`: a regular file of at most [`llarva_nn::MAX_JSON_BYTES`], checked
+    /// before it is read.
     ///
     /// # Errors
-    /// [`ModelError::Io`], [`ModelError::Json`], or [`ModelError::Config`] when the
-    /// dimensions do not fit together.
+    /// [`ModelError::Nn`] naming the file when it cannot be read, is not a regular file or is
+    /// larger; [`ModelError::Json`], or [`ModelError::Config`] when the dimensions do not fit
+    /// together.
     pub fn from_file(path: impl AsRef<Path>) -> Result<LlarvaConfig> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let text = llarva_nn::read_text_capped(path, llarva_nn::MAX_JSON_BYTES)?;
+        LlarvaConfig::from_json(&text, path)
+    }
+
+    /// Parses and checks the text of a `config.json` that was read from `path` (which names
+    /// it in errors).
+    ///
+    /// # Errors
+    /// [`ModelError::Json`] naming `path`, or [`ModelError::Config`] when the dimensions do
+    /// not fit together.
+    pub fn from_json(text: &str, path: &Path) -> Result<LlarvaConfig> {
         let config: LlarvaConfig =
-            serde_json::from_str(&text).map_err(|source| ModelError::Json {
+            serde_json::from_str(text).map_err(|source| ModelError::Json {
                 path: path.to_path_buf(),
                 source,
             })?;
