@@ -82,9 +82,9 @@ pub struct RunConfig {
     /// Replace what `out` holds.
     pub overwrite: bool,
     /// Clip the gradient's global norm to this before each update (`None`: no clipping).
-    /// Where batches differ in kind (grounding steps beside keyframe steps, or a heavy
-    /// auxiliary loss), a low clip makes the steps of large gradient move the weights that
-    /// they share with the others far less than those steps do.
+    /// Where steps differ in kind (grounding steps beside keyframe steps with a heavy
+    /// auxiliary loss), a low clip shrinks the steps of large gradient most, so the weights
+    /// all steps share learn mostly from the others.
     pub max_grad_norm: Option<f64>,
 }
 
