@@ -75,11 +75,11 @@ fn confining_root(real_dir: &Path) -> &Path {
     }
 }
 
-/// The path of `name` inside the folder `dir`, by the rules of the [module](self): `name` is
-/// relative to `dir` (`/` separators, `.` allowed), and once symlinks are followed it must
-/// still lie inside `dir`. A name that does not exist is returned unresolved (the caller's
-/// read then says it is missing). The path returned is `dir` joined with `name`, as an error
-/// message should show it.
+/// The path of `name` inside the folder `dir`, by the one confinement rule of model folders
+/// (this module's): `name` is relative to `dir` (`/` separators, `.` allowed), and once
+/// symlinks are followed it must still lie inside `dir`. A name that does not exist is
+/// returned unresolved (the caller's read then says it is missing). The path returned is `dir`
+/// joined with `name`, as an error message should show it.
 ///
 /// ```
 /// use llarva_nn::{inside_folder, NnError};
