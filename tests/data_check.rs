@@ -230,3 +230,89 @@ fn image_paths_cannot_leave_the_image_root() {
         common::assert_clear_error(&run, "`..` segment");
     }
 }
+
+fn lerobot(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../llarva-lerobot/tests/fixtures")
+        .join(name)
+}
+
+/// The LeRobot fixtures check as records, import into a records folder that `data check`
+/// accepts with every image decoded, and a video-mode dataset is one clear error.
+#[test]
+fn lerobot_datasets_check_and_import_as_records() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, name) in ["lerobot-0.4.4/image", "lerobot-0.3.3/image"]
+        .into_iter()
+        .enumerate()
+    {
+        let dataset = lerobot(name);
+        let check = llarva(&["data", "check", common::arg(&dataset)]);
+        assert!(
+            check.status.success(),
+            "{name}: {}",
+            common::text(&check.stderr)
+        );
+        assert_eq!(stdout(&check), "60 ok, 0 failed\n", "{name}");
+
+        let out = dir.path().join(format!("records-{i}"));
+        let import = llarva(&[
+            "data",
+            "import",
+            "lerobot",
+            common::arg(&dataset),
+            "--out",
+            common::arg(&out),
+            "--robot",
+            "Franka",
+        ]);
+        assert!(
+            import.status.success(),
+            "{name}: {}",
+            common::text(&import.stderr)
+        );
+        assert!(
+            stdout(&import).starts_with("60 records from 3 episodes"),
+            "{name}"
+        );
+        let annotations = out.join("annotations.json");
+        let check = llarva(&[
+            "data",
+            "check",
+            common::arg(&annotations),
+            "--image-root",
+            common::arg(&out),
+        ]);
+        assert!(check.status.success(), "{name}: {}", stdout(&check));
+        assert_eq!(stdout(&check), "60 ok, 0 failed\n", "{name}");
+
+        // The same import again: the output is taken, nothing is overwritten.
+        let again = llarva(&[
+            "data",
+            "import",
+            "lerobot",
+            common::arg(&dataset),
+            "--out",
+            common::arg(&out),
+        ]);
+        common::assert_clear_error(&again, "not empty");
+    }
+    let video = lerobot("lerobot-0.4.4/video");
+    common::assert_clear_error(
+        &llarva(&["data", "check", common::arg(&video)]),
+        "video-mode frames are not read yet",
+    );
+    let out = dir.path().join("video-records");
+    common::assert_clear_error(
+        &llarva(&[
+            "data",
+            "import",
+            "lerobot",
+            common::arg(&video),
+            "--out",
+            common::arg(&out),
+        ]),
+        "observation.images.front",
+    );
+    assert!(!out.exists());
+}

@@ -1,9 +1,14 @@
 //! Validating a LLaVA dataset on disk, as `llarva data check` does: every record parsed by
 //! the grammar of llarva-prompt and, where asked, its image decoded by llarva-model's reader
 //! and its trace checked against the image's size. The check needs both crates, so it is here.
+//! A LeRobot dataset folder is checked the same way, its frames mapped to records as
+//! `llarva data import lerobot` maps them ([`check_lerobot`]).
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use llarva_lerobot::records::{episode_records, RecordOptions};
+use llarva_lerobot::Dataset;
 use llarva_prompt::{read_dataset, ImageSize, PromptError, Sample};
 use serde::Serialize;
 
@@ -35,6 +40,110 @@ pub struct DatasetReport {
     pub failed: usize,
     /// The failures, in file order.
     pub failures: Vec<RecordFailure>,
+}
+
+impl DatasetReport {
+    /// Writes the report as `llarva data check` prints it: `N ok, M failed`, then a line per
+    /// failure (index, id, byte offset in the file where known, reason); or as JSON.
+    ///
+    /// # Errors
+    /// When `out` fails.
+    pub fn write(&self, out: &mut dyn Write, json: bool) -> std::io::Result<()> {
+        if json {
+            serde_json::to_writer_pretty(&mut *out, self).map_err(std::io::Error::from)?;
+            return writeln!(out);
+        }
+        writeln!(out, "{} ok, {} failed", self.ok, self.failed)?;
+        for f in &self.failures {
+            // The reason of a parse error names the byte inside the failing text already.
+            let at = f
+                .file_offset
+                .map_or_else(String::new, |o| format!(" (file byte {o})"));
+            writeln!(out, "#{} id {}{at}: {}", f.index, f.id, f.reason)?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks `path`: a LeRobot dataset folder ([`check_lerobot`]; `image_root` must be `None`,
+/// its frames are inside it) or an annotation file ([`check_dataset`]).
+///
+/// # Errors
+/// When the file or the dataset cannot be read at all.
+pub fn check_path(path: &Path, image_root: Option<&Path>) -> anyhow::Result<DatasetReport> {
+    if !llarva_lerobot::is_lerobot_dataset(path) {
+        return Ok(check_dataset(path, image_root)?);
+    }
+    if image_root.is_some() {
+        anyhow::bail!(
+            "{} is a LeRobot dataset, whose frames are inside it: drop --image-root",
+            path.display()
+        );
+    }
+    Ok(check_lerobot(&Dataset::open(path)?, None)?)
+}
+
+/// Checks a LeRobot dataset as the records `llarva data import lerobot` would write from it
+/// (the `camera` given, else the first image feature; the robot its `robot_type`, or
+/// `LeRobot` where it names none): every episode read, each of its frames decoded in full,
+/// every record made and parsed back. An episode that cannot be read is one failure (id
+/// `episode_E`, the reason naming the file); a record whose image does not decode is one too.
+///
+/// # Errors
+/// When the dataset has no image-mode camera (a video-mode dataset, a missing key).
+pub fn check_lerobot(
+    dataset: &Dataset,
+    camera: Option<&str>,
+) -> llarva_lerobot::Result<DatasetReport> {
+    let camera = dataset.camera(camera)?.to_string();
+    let robot = dataset.info().robot_type.is_none().then_some("LeRobot");
+    let options = RecordOptions::for_dataset(dataset, robot, None)?;
+    let side = llarva_lerobot::Limits::default().image_side;
+    let (mut records, mut failures) = (0, Vec::new());
+    let failure = |index: usize, id: String, reason: String| RecordFailure {
+        index,
+        id,
+        file_offset: None,
+        offset: None,
+        reason,
+    };
+    for episode in dataset.episodes() {
+        let made = dataset
+            .read_episode(episode.index, Some(&camera))
+            .and_then(|frames| {
+                let (made, _) =
+                    episode_records(dataset, episode, &frames, |t| t.to_string(), &options)?;
+                Ok((made, frames))
+            });
+        match made {
+            Err(e) => {
+                let id = format!("episode_{}", episode.index);
+                failures.push(failure(records + failures.len(), id, e.to_string()));
+            }
+            Ok((made, frames)) => {
+                for (record, frame) in made.iter().zip(&frames) {
+                    match frame.image.as_ref().map(|i| i.decode_rgb(side)) {
+                        Some(Err(reason)) => failures.push(failure(
+                            records + failures.len(),
+                            record.id.to_string(),
+                            format!(
+                                "{reason} (episode {}, frame {})",
+                                episode.index, frame.frame_index
+                            ),
+                        )),
+                        _ => records += 1,
+                    }
+                }
+            }
+        }
+    }
+    Ok(DatasetReport {
+        file: dataset.root().to_path_buf(),
+        records: records + failures.len(),
+        ok: records,
+        failed: failures.len(),
+        failures,
+    })
 }
 
 /// Checks every record of the annotation file `file` (a JSON array or JSON Lines): that it
@@ -115,5 +224,43 @@ fn check_image(sample: &Sample, root: &Path) -> Result<(), String> {
             .check(&sample.instruction, Some(size))
             .map_err(|e| format!("{e} ({})", path.display())),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An episode that cannot be read is one failure naming its file; the others check.
+    #[test]
+    fn a_broken_lerobot_episode_is_one_failure() {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../llarva-lerobot/tests/fixtures/lerobot-0.3.3/image");
+        let temp = tempfile::tempdir().unwrap();
+        let dir = temp.path().join("dataset");
+        let copy = |relative: &str| {
+            let target = dir.join(relative);
+            std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+            std::fs::write(&target, std::fs::read(fixture.join(relative)).unwrap()).unwrap();
+        };
+        for file in ["meta/info.json", "meta/tasks.jsonl", "meta/episodes.jsonl"] {
+            copy(file);
+        }
+        for e in 0..3 {
+            copy(&format!("data/chunk-000/episode_{e:06}.parquet"));
+        }
+        let torn = dir.join("data/chunk-000/episode_000001.parquet");
+        let bytes = std::fs::read(&torn).unwrap();
+        std::fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
+        let report = check_path(&dir, None).unwrap();
+        assert_eq!((report.ok, report.failed, report.records), (40, 1, 41));
+        let failure = &report.failures[0];
+        assert_eq!((failure.index, failure.id.as_str()), (20, "episode_1"));
+        assert!(
+            failure.reason.contains("episode_000001.parquet"),
+            "{}",
+            failure.reason
+        );
+        assert!(check_path(&dir, Some(&dir)).is_err());
     }
 }

@@ -41,7 +41,7 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Work with annotation files (LLaVA conversation records).
+    /// Check datasets (LLaVA records, LeRobot folders) and import LeRobot datasets as records.
     Data {
         #[command(subcommand)]
         command: data::DataCommand,

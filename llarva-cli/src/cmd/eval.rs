@@ -22,6 +22,7 @@ use llarva_sim::{
 
 use crate::cmd::sim_args::{progress, SceneArgs};
 use llarva_bridge::media::save_episode_media;
+use llarva_bridge::runs::command_line;
 use llarva_bridge::{ModelEpisodeStats, ModelSource, PolicyChoice};
 
 /// Which policy acts.
@@ -219,13 +220,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         return run_probe(&args, &tasks, &config, source.as_ref());
     }
     if let Some(max) = args.max_steps {
-        let limit = |t: &Task| {
-            if config.control.is_keyframe() {
-                t.keyframe_limit()
-            } else {
-                t.step_limit()
-            }
-        };
+        let limit = |t: &Task| t.action_limit(config.control);
         for task in tasks.iter().filter(|t| limit(t) < max) {
             tracing::warn!(
                 "--max-steps {max} is above {task}'s own limit of {} steps, which the simulator \
@@ -333,25 +328,6 @@ fn run_probe(
 /// Prints the table, or the JSON report to stdout or a file.
 fn emit(report: &EvalReport, json: Option<Option<PathBuf>>) -> anyhow::Result<()> {
     crate::cmd::output::emit(report, &report.table(), json, "report")
-}
-
-/// The command line of this process, shell-quoted where needed, the program as `llarva`.
-fn command_line() -> String {
-    let quote = |arg: String| {
-        let plain = !arg.is_empty()
-            && arg
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
-        if plain {
-            arg
-        } else {
-            format!("'{}'", arg.replace('\'', r"'\''"))
-        }
-    };
-    std::iter::once("llarva".to_string())
-        .chain(std::env::args().skip(1).map(quote))
-        .collect::<Vec<_>>()
-        .join(" ")
 }
 
 /// Join shard reports.

@@ -304,11 +304,6 @@ pub(crate) fn report(
             )
         })?);
     }
-    let what = if base.is_some() {
-        "the adapter"
-    } else {
-        "the model"
-    };
     let mut summary = TrainingSummary {
         command,
         out,
@@ -319,25 +314,9 @@ pub(crate) fn report(
         loss_curve: PathBuf::new(),
     };
     let text = summary.write(y_desc)?;
-    let o = outcome;
-    crate::cmd::output::print(|w| {
-        if common.json {
-            return writeln!(w, "{text}");
-        }
-        writeln!(
-            w,
-            "{command}: {} steps of {} on {} records ({} held out) in {:.1} s, {:.1} samples/s",
-            o.steps, o.batch_size, o.train_records, o.val_records, o.wall_time_s, o.samples_per_s
-        )?;
-        if let Some(loss) = o.final_train_loss {
-            write!(w, "final train loss {loss:.4}")?;
-            if let Some(val) = o.final_val_loss {
-                write!(w, ", validation loss {val:.4}")?;
-            }
-            writeln!(w)?;
-        }
-        let curve = summary.loss_curve.display();
-        writeln!(w, "saved {what} in {}; loss curve {curve}", out.display())
+    crate::cmd::output::print(|w| match common.json {
+        true => writeln!(w, "{text}"),
+        false => summary.write_text(w),
     })?;
     Ok(())
 }

@@ -148,6 +148,23 @@ impl Task {
         }
     }
 
+    /// Actions before an episode in `control` counts as failed: [`Task::keyframe_limit`] in
+    /// keyframe control, else [`Task::step_limit`].
+    ///
+    /// ```
+    /// use llarva_sim::{ControlMode, Task};
+    ///
+    /// assert_eq!(Task::ReachTarget.action_limit(ControlMode::EndEffectorKeyframe), 5);
+    /// assert_eq!(Task::ReachTarget.action_limit(ControlMode::JointVelocity), 100);
+    /// ```
+    pub fn action_limit(self, control: crate::ControlMode) -> usize {
+        if control.is_keyframe() {
+            self.keyframe_limit()
+        } else {
+            self.step_limit()
+        }
+    }
+
     /// The task's stages before success, in the order the expert passes them: what an
     /// evaluation counts per episode ([`Scene::stages_reached`]) to say where a failed episode
     /// stopped. Reach_target has none.
