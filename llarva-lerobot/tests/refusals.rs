@@ -342,3 +342,50 @@ fn corrupt_bytes_anywhere_never_panic() {
     }
     assert!(errors > 0);
 }
+
+/// LeRobot 0.7 names the tasks table's text column `task` (0.4 wrote the pandas index as
+/// `__index_level_0__`): a tasks table of that shape, written here without pandas metadata
+/// and in another row order, reads the same.
+#[test]
+fn a_tasks_table_with_a_task_column_reads_as_0_7_writes_it() {
+    use parquet::data_type::{ByteArray, ByteArrayType, Int64Type};
+    use parquet::file::writer::SerializedFileWriter;
+    let (_temp, dir) = copy_of(V3);
+    let schema = parquet::schema::parser::parse_message_type(
+        "message schema { REQUIRED INT64 task_index; REQUIRED BYTE_ARRAY task (UTF8); }",
+    )
+    .unwrap();
+    let file = std::fs::File::create(dir.join("meta/tasks.parquet")).unwrap();
+    let mut writer =
+        SerializedFileWriter::new(file, std::sync::Arc::new(schema), Default::default()).unwrap();
+    let mut group = writer.next_row_group().unwrap();
+    let mut column = group.next_column().unwrap().unwrap();
+    column
+        .typed::<Int64Type>()
+        .write_batch(&[1, 0], None, None)
+        .unwrap();
+    column.close().unwrap();
+    let mut column = group.next_column().unwrap().unwrap();
+    let texts = [
+        ByteArray::from("close the top drawer"),
+        ByteArray::from("open the top drawer"),
+    ];
+    column
+        .typed::<ByteArrayType>()
+        .write_batch(&texts, None, None)
+        .unwrap();
+    column.close().unwrap();
+    group.close().unwrap();
+    writer.close().unwrap();
+    let dataset = Dataset::open(&dir).unwrap();
+    let tasks: Vec<(usize, &str)> = dataset.tasks().collect();
+    assert_eq!(
+        tasks,
+        vec![(0, "open the top drawer"), (1, "close the top drawer")]
+    );
+    let frames = dataset.read_episode(1, None).unwrap();
+    assert_eq!(
+        dataset.task(frames[0].task_index),
+        Some("close the top drawer")
+    );
+}
