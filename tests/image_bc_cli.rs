@@ -237,7 +237,7 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
     let bc = root.join("bc");
     let out = train(&bc, &["--stop-after", "3"]);
     assert!(out.contains("stopped at step 3 of 4"), "{out}");
-    // Resuming on another split of the data is refused.
+    // Resuming on another split of the data is refused, naming the flag (issue 42).
     let run = llarva(&[
         "image-bc",
         "--config",
@@ -250,7 +250,7 @@ fn vision_pretraining_starts_step_one_and_the_baseline_acts() {
         "--val-fraction",
         "0",
     ]);
-    assert_clear_error(&run, "same data");
+    assert_clear_error(&run, "--val-fraction is 0 where the checkpoint's is 0.5");
     train(&bc, &["--resume"]);
     let (a, b) = (
         losses(&whole.join("train_log.jsonl")),

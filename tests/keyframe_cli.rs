@@ -289,3 +289,115 @@ fn a_keyframe_run_killed_after_a_checkpoint_and_moved_resumes_to_the_same_weight
     assert_eq!(log.lines().count(), 4, "{log}");
     assert!(moved.join("checkpoints/last/run_data.json").is_file());
 }
+
+/// Issue 42, for `train-keyframes`: a run started with a relative `--out` in one working
+/// directory, killed after a checkpoint, copied and resumed from a third working directory,
+/// logs only into the copy and leaves the original's log as it was; the original, moved,
+/// resumes too. Before, the checkpoint kept the log's path relative to the first working
+/// directory, and a resume from elsewhere appended there or failed. `--checkpoint-every`
+/// left out on the resume is the run's own; given and different, it is refused by name.
+#[test]
+fn a_keyframe_run_copied_or_moved_resumes_from_any_working_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let (first, third) = (root.join("w1"), root.join("w3"));
+    for cwd in [&first, &third] {
+        std::fs::create_dir_all(cwd).unwrap();
+    }
+    let command = |out: &'static str| {
+        let data = ["train-keyframes", "--out", out, "--task", "reach_target"];
+        let steps = [
+            "--keyframes-per-task",
+            "6",
+            "--steps",
+            "4",
+            "--batch-size",
+            "2",
+        ];
+        [&data[..], &steps].concat()
+    };
+    let run = |cwd: &Path, args: &[&str], abort: bool| {
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_llarva"));
+        command.args(args).current_dir(cwd);
+        if abort {
+            command.env("LLARVA_TEST_ABORT_AT", "checkpoint-old-removed:1");
+        }
+        command.output().unwrap()
+    };
+    let every = ["--checkpoint-every", "2"];
+    let killed = run(&first, &[&command("kf")[..], &every].concat(), true);
+    assert!(
+        !killed.status.success(),
+        "the crash hook did not stop the run"
+    );
+    let original = first.join("kf");
+    let log = |out: &Path| std::fs::read_to_string(out.join("keyframe_log.jsonl")).unwrap();
+    let original_log = log(&original);
+    assert_eq!(original_log.lines().count(), 2, "{original_log}");
+    let copy = root.join("copy");
+    std::fs::create_dir_all(copy.join("checkpoints/last")).unwrap();
+    for entry in walk(&original) {
+        let target = copy.join(entry.strip_prefix(&original).unwrap());
+        std::fs::copy(&entry, target).unwrap();
+    }
+
+    let resume = |out: &'static str, extra: &[&str]| {
+        run(
+            &third,
+            &[&command(out)[..], &["--resume"], extra].concat(),
+            false,
+        )
+    };
+    // A checkpoint interval other than the run's is refused by name (issue 42).
+    let refused = resume("../copy", &["--checkpoint-every", "3"]);
+    assert!(!refused.status.success());
+    let says = "--checkpoint-every is 3 where the checkpoint's is 2";
+    assert!(
+        text(&refused.stderr).contains(says),
+        "{}",
+        text(&refused.stderr)
+    );
+    let resumed = resume("../copy", &every);
+    assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    assert_eq!(log(&copy).lines().count(), 4);
+    assert_eq!(
+        log(&original),
+        original_log,
+        "the copy wrote into the original's log"
+    );
+    let written = |cwd: &Path| std::fs::read_dir(cwd).unwrap().count();
+    assert_eq!(
+        written(&third),
+        0,
+        "the resume wrote into its working directory"
+    );
+
+    std::fs::rename(&original, root.join("moved")).unwrap();
+    // Left out, the run's own interval comes back (before, the default 250 was refused).
+    let resumed = resume("../moved", &[]);
+    assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    assert_eq!(log(&root.join("moved")).lines().count(), 4);
+    let settings = std::fs::read_to_string(root.join("moved/keyframe_training.json")).unwrap();
+    let settings: serde_json::Value = serde_json::from_str(&settings).unwrap();
+    assert_eq!(settings["checkpoint_every"], 2, "{settings}");
+    assert!(!original.exists(), "the moved run wrote where it was");
+    assert_eq!(
+        written(&third),
+        0,
+        "the resume wrote into its working directory"
+    );
+}
+
+/// The files under `dir`, recursively.
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            files.extend(walk(&path));
+        } else {
+            files.push(path);
+        }
+    }
+    files
+}

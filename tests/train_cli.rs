@@ -188,7 +188,7 @@ fn demos_pretrain_fine_tune_resume_and_eval() {
     );
     assert!(media.join("reach_target/seed0_ep1_trace.png").is_file());
 
-    // Resuming on other data is refused.
+    // Resuming on another split of the data is refused, naming the flag (issue 42).
     let run = llarva(&[
         "fine-tune",
         "--base",
@@ -203,7 +203,7 @@ fn demos_pretrain_fine_tune_resume_and_eval() {
     ]);
     assert_ne!(run.status.code(), Some(0));
     assert!(
-        text(&run.stderr).contains("same data"),
+        text(&run.stderr).contains("--val-fraction is 0 where the checkpoint's is 0.05"),
         "{}",
         text(&run.stderr)
     );
@@ -453,4 +453,170 @@ fn the_same_command_with_resume_added_continues_the_run() {
     assert_eq!(summary["steps"], 4, "{summary}");
     assert_eq!(summary["resumed_from_step"], 2, "{summary}");
     assert_eq!(losses(&out.join("train_log.jsonl")).len(), 4);
+}
+
+/// Runs `llarva` with `args` in the working directory `cwd`.
+fn llarva_in(cwd: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_llarva"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .unwrap()
+}
+
+/// Copies the folder `from` to `to`, recursively.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
+/// A dataset of `episodes` reach_target demos at 32 px in `root/demos`.
+fn demos(root: &Path, episodes: &str) -> std::path::PathBuf {
+    let demos = root.join("demos");
+    let size = ["--image-size", "32", "--out", s(&demos)];
+    ok(&[
+        &["demos", "--task", "reach_target", "--episodes", episodes][..],
+        &size,
+    ]
+    .concat());
+    demos.join("annotations.json")
+}
+
+/// Issue 42: a run folder is self-contained. A run started with a relative `--out` in one
+/// working directory, copied elsewhere and resumed from a third, logs only into the copy and
+/// leaves the original's log as it was; the run folder moved resumes too. Before, the
+/// checkpoint kept the log's path relative to the first working directory, and a resume
+/// appended there (or failed: "No such file or directory").
+#[test]
+fn a_copied_or_moved_run_resumes_from_any_working_directory_writing_only_inside_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let data = demos(root, "1");
+    let (first, third) = (root.join("w1"), root.join("w3"));
+    for cwd in [&first, &third] {
+        std::fs::create_dir_all(cwd).unwrap();
+    }
+    let command = |out: &'static str| {
+        let steps = [
+            "--max-steps",
+            "4",
+            "--batch-size",
+            "2",
+            "--checkpoint-every",
+            "2",
+        ];
+        let data = [
+            "pretrain",
+            "--data",
+            s(&data),
+            "--out",
+            out,
+            "--config",
+            "micro",
+        ];
+        [&data[..], &steps, &["--val-fraction", "0"]].concat()
+    };
+    let run = llarva_in(
+        &first,
+        &[&command("run")[..], &["--stop-after", "2"]].concat(),
+    );
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let original = first.join("run");
+    let original_log = std::fs::read(original.join("train_log.jsonl")).unwrap();
+    copy_dir(&original, &root.join("copy"));
+
+    let resume =
+        |out: &'static str| llarva_in(&third, &[&command(out)[..], &["--resume"]].concat());
+    let run = resume("../copy");
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert_eq!(losses(&root.join("copy/train_log.jsonl")).len(), 4);
+    assert_eq!(json(&root.join("copy/training.json"))["steps"], 4);
+    assert_eq!(
+        std::fs::read(original.join("train_log.jsonl")).unwrap(),
+        original_log,
+        "the copy wrote into the original's log"
+    );
+    let written = |cwd: &Path| std::fs::read_dir(cwd).unwrap().count();
+    assert_eq!(
+        written(&third),
+        0,
+        "the resume wrote into its working directory"
+    );
+
+    std::fs::rename(&original, root.join("moved")).unwrap();
+    let run = resume("../moved");
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert_eq!(losses(&root.join("moved/train_log.jsonl")).len(), 4);
+    assert!(!original.exists(), "the moved run wrote where it was");
+    assert_eq!(
+        written(&third),
+        0,
+        "the resume wrote into its working directory"
+    );
+}
+
+/// Issue 42: `--val-fraction` and `--checkpoint-every` come back from the checkpoint. Left out
+/// on `--resume`, the run's own are used (the same two held-out episodes, a validation
+/// every 2 steps); given and different, the resume is refused naming the flag and both values.
+/// Before, a resume took the defaults (0.05 and 200) for them.
+#[test]
+fn a_resume_keeps_the_runs_val_fraction_and_checkpoint_interval() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let data = demos(root, "3");
+    let out = root.join("run");
+    let base = [
+        "pretrain",
+        "--data",
+        s(&data),
+        "--out",
+        s(&out),
+        "--config",
+        "micro",
+    ];
+    let steps = ["--max-steps", "6", "--batch-size", "2"];
+    let command = [&base[..], &steps].concat();
+    let settings = ["--checkpoint-every", "2", "--val-fraction", "0.67"];
+    ok(&[&command[..], &settings, &["--stop-after", "2"]].concat());
+    // Two of the three episodes held out (the default, 0.05, holds out one).
+    let val_records = json(&out.join("checkpoints/last/run_data.json"))["val_records"].clone();
+    let records = json(&data).as_array().unwrap().len() as u64;
+    assert!(
+        val_records.as_u64().unwrap() * 2 > records,
+        "{val_records} of {records}"
+    );
+
+    for (flag, given, kept) in [
+        ("--val-fraction", "0.25", "0.67"),
+        ("--checkpoint-every", "3", "2"),
+    ] {
+        let run = llarva(&[&command[..], &["--resume", flag, given]].concat());
+        let stderr = text(&run.stderr);
+        assert_ne!(run.status.code(), Some(0), "{stderr}");
+        let named = format!("{flag} is {given} where the checkpoint's is {kept}");
+        assert!(stderr.contains(&named), "{stderr}");
+    }
+
+    ok(&[&command[..], &["--resume"]].concat());
+    let summary = json(&out.join("training.json"));
+    assert_eq!(summary["steps"], 6, "{summary}");
+    assert_eq!(summary["val_records"], val_records, "{summary}");
+    let val_steps: Vec<u64> = std::fs::read_to_string(out.join("val_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(val_steps, [2, 4, 6]);
 }

@@ -67,8 +67,8 @@ fn training(data: &Path, out: &Path) -> LlarvaTraining {
             out: out.to_path_buf(),
             max_steps: Some(5),
             batch_size: 2,
-            checkpoint_every: 2,
-            val_fraction: 0.25,
+            checkpoint_every: Some(2),
+            val_fraction: Some(0.25),
             val_records: 3,
             seed: 1,
             ..RunConfig::default()

@@ -55,4 +55,6 @@ pub use params::{seeded_init, ParamStore, SplitMix64};
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use run_data::{RunData, RUN_DATA_FILE};
 pub use run_loop::{check_resume, run_steps, Batches, LoopOutcome, LoopSettings, RunEvent};
-pub use train::{batch_indices, LrSchedule, StepReport, TrainConfig, Trainable, Trainer};
+pub use train::{
+    batch_indices, run_folder, LrSchedule, StepReport, TrainConfig, Trainable, Trainer,
+};

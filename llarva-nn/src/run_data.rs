@@ -22,6 +22,14 @@ pub struct RunData {
     /// Grounding questions co-trained on.
     #[serde(default)]
     pub grounding_records: usize,
+    /// The share of episodes held out for validation, where the run chose one (`None` in
+    /// checkpoints written before it was recorded): a resume splits the data as the run did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_fraction: Option<f64>,
+    /// Steps between checkpoints, where the run chose it (`None` as for `val_fraction`): a
+    /// resume keeps the run's cadence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_every: Option<usize>,
 }
 
 impl RunData {
@@ -31,12 +39,7 @@ impl RunData {
     /// [`NnError::OtherData`] naming the checkpoint and both counts; [`NnError::Io`] or
     /// [`NnError::Json`] when the checkpoint's record cannot be read.
     pub fn check_resume(&self, ckpt: &Path) -> Result<()> {
-        let path = ckpt.join(RUN_DATA_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
-        let saved: RunData = serde_json::from_str(&text).map_err(|source| NnError::Json {
-            path: path.clone(),
-            source,
-        })?;
+        let saved = RunData::read(ckpt)?;
         let counts = |d: &RunData| (d.train_records, d.val_records, d.grounding_records);
         if counts(&saved) != counts(self) {
             let names: Vec<String> = saved
@@ -58,6 +61,16 @@ impl RunData {
             });
         }
         Ok(())
+    }
+
+    /// The record in the checkpoint `ckpt`.
+    ///
+    /// # Errors
+    /// [`NnError::Io`] or [`NnError::Json`] naming the file.
+    pub fn read(ckpt: &Path) -> Result<RunData> {
+        let path = ckpt.join(RUN_DATA_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
+        serde_json::from_str(&text).map_err(|source| NnError::Json { path, source })
     }
 
     /// Writes the checkpoint of `model` and `trainer` to `ckpt`, with this record inside it,
@@ -92,6 +105,8 @@ mod tests {
             train_records: train,
             val_records: 2,
             grounding_records: 0,
+            val_fraction: None,
+            checkpoint_every: None,
         }
     }
 

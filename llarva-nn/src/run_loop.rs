@@ -265,6 +265,8 @@ mod tests {
                 train_records: self.values.len(),
                 val_records: 1,
                 grounding_records: 0,
+                val_fraction: None,
+                checkpoint_every: None,
             }
         }
     }
@@ -331,6 +333,56 @@ mod tests {
         let done = run_steps(&mut again, &resumed, &data, &rest, &mut |_| {})?;
         assert_eq!((done.first_step, done.steps), (2, 6));
         assert_eq!(resumed.value().to_bits(), whole.value().to_bits());
+        Ok(())
+    }
+
+    /// Issue 42: a checkpoint recorded its log as given on the run's first invocation
+    /// (relative to that working directory, or absolute), and a resume appended there. Now it
+    /// records the paths inside its run folder relative to it: the checkpoint of a run folder
+    /// moved elsewhere resumes logging into the folder where it is now. One written before
+    /// gives its recorded path back as it was.
+    #[test]
+    fn a_checkpoint_records_its_paths_relative_to_its_run_folder() -> Result<()> {
+        let dir = tempfile::tempdir().map_err(|e| NnError::io("tempdir", e))?;
+        let io = |e| NnError::io("test", e);
+        let (before, after) = (dir.path().join("before"), dir.path().join("after"));
+        std::fs::create_dir_all(&before).map_err(io)?;
+        let model = Toy::new(0.0);
+        let mut first = trainer(&model);
+        first.set_log(Some(before.join("train_log.jsonl")));
+        let settings = LoopSettings {
+            checkpoint_dir: before.join("checkpoints/last"),
+            val_log: None,
+            checkpoint_every: 2,
+            stop_after: Some(2),
+            validate_at_stop: false,
+        };
+        let data = Targets {
+            values: vec![1.0],
+            diverge_at: None,
+        };
+        run_steps(&mut first, &model, &data, &settings, &mut |_| {})?;
+        let state_file = |run: &Path| run.join("checkpoints/last/trainer_state.json");
+        let state = std::fs::read_to_string(state_file(&before)).map_err(io)?;
+        let recorded: serde_json::Value =
+            serde_json::from_str(&state).map_err(|e| NnError::Data(e.to_string()))?;
+        assert_eq!(recorded["config"]["log"], "train_log.jsonl", "{state}");
+        assert!(!state.contains(&*dir.path().to_string_lossy()), "{state}");
+
+        std::fs::rename(&before, &after).map_err(io)?;
+        let ckpt = after.join("checkpoints/last");
+        let resumed = Trainer::resume_for(&model, &ckpt, &Device::Cpu)?;
+        assert_eq!(resumed.config().log, Some(after.join("train_log.jsonl")));
+        assert_eq!(crate::run_folder(&ckpt), after);
+
+        // A checkpoint of before the rule: its path as it recorded it.
+        let old = state
+            .replace("\"train_log.jsonl\"", "\"elsewhere/train_log.jsonl\"")
+            .replace("\"paths_in_run\": true", "\"paths_in_run\": false");
+        std::fs::write(state_file(&after), old).map_err(io)?;
+        let resumed = Trainer::resume_for(&model, &ckpt, &Device::Cpu)?;
+        let elsewhere = std::path::PathBuf::from("elsewhere/train_log.jsonl");
+        assert_eq!(resumed.config().log, Some(elsewhere));
         Ok(())
     }
 

@@ -184,6 +184,38 @@ pub struct StepReport {
 struct TrainerState {
     step: usize,
     config: TrainConfig,
+    /// Whether the config's paths (`log`, `checkpoint_dir`) are relative to the checkpoint's
+    /// [`run_folder`]; checkpoints written before recorded them as given, relative to the
+    /// working directory of the run's first invocation.
+    #[serde(default)]
+    paths_in_run: bool,
+}
+
+/// The run folder of the checkpoint folder `checkpoint`: the folder two levels up (`OUT` for
+/// a run's `OUT/checkpoints/last`; for [`Trainer::fit`]'s `<checkpoint_dir>/last`, the folder
+/// holding `checkpoint_dir`). The paths a checkpoint records (the log, the checkpoint folder)
+/// are relative to it when they lie inside it, so a run folder moved or copied resumes where
+/// it is now, from any working directory, and writes nothing where it was.
+pub fn run_folder(checkpoint: &Path) -> PathBuf {
+    match checkpoint.parent().and_then(Path::parent) {
+        Some(run) => run.to_path_buf(),
+        None => checkpoint.join("..").join(".."),
+    }
+}
+
+/// `path` as a checkpoint in `run` records it: relative to `run` when it lies inside it,
+/// else absolute (never relative to the working directory).
+fn recorded(path: &Path, run: &Path) -> PathBuf {
+    match path.strip_prefix(run) {
+        Ok(inside)
+            if inside
+                .components()
+                .all(|c| matches!(c, std::path::Component::Normal(_))) =>
+        {
+            inside.to_path_buf()
+        }
+        _ => std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf()),
+    }
 }
 
 const STATE_FILE: &str = "trainer_state.json";
@@ -545,9 +577,14 @@ impl Trainer {
                 )
             })?;
         write_atomic(&path, &bytes)?;
+        let run = run_folder(dir);
+        let mut config = self.config.clone();
+        config.log = config.log.map(|p| recorded(&p, &run));
+        config.checkpoint_dir = config.checkpoint_dir.map(|p| recorded(&p, &run));
         let state = TrainerState {
             step: self.step,
-            config: self.config.clone(),
+            config,
+            paths_in_run: true,
         };
         let state_path = staging.join(STATE_FILE);
         let text = serde_json::to_string_pretty(&state).map_err(|source| NnError::Json {
@@ -562,7 +599,10 @@ impl Trainer {
     }
 
     /// The trainer state saved in `dir` by [`Trainer::save_checkpoint`] (step, config, AdamW
-    /// moments), for `model` loaded from the same checkpoint by its own loader.
+    /// moments), for `model` loaded from the same checkpoint by its own loader. The log and
+    /// checkpoint folder it recorded inside its [`run_folder`] are resolved against the run
+    /// folder `dir` is in now; a checkpoint written before that rule gives them back as it
+    /// recorded them, which a caller that knows its run folder replaces ([`Trainer::set_log`]).
     ///
     /// # Errors
     /// [`NnError::Io`] or [`NnError::Json`] naming the trainer's files.
@@ -573,10 +613,17 @@ impl Trainer {
     ) -> Result<Trainer> {
         let state_path = dir.join(STATE_FILE);
         let text = std::fs::read_to_string(&state_path).map_err(|e| NnError::io(&state_path, e))?;
-        let state: TrainerState = serde_json::from_str(&text).map_err(|source| NnError::Json {
-            path: state_path.clone(),
-            source,
-        })?;
+        let mut state: TrainerState =
+            serde_json::from_str(&text).map_err(|source| NnError::Json {
+                path: state_path.clone(),
+                source,
+            })?;
+        if state.paths_in_run {
+            let run = run_folder(dir);
+            let config = &mut state.config;
+            config.log = config.log.take().map(|p| run.join(p));
+            config.checkpoint_dir = config.checkpoint_dir.take().map(|p| run.join(p));
+        }
         let mut trainer = Trainer::new(model, state.config)?;
         trainer.step = state.step;
         trainer.optimizer.t = state.step;

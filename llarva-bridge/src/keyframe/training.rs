@@ -79,8 +79,9 @@ pub struct KeyframeTraining {
     pub lr: f64,
     /// Seed of the weights and of the sampling.
     pub seed: u64,
-    /// Steps between checkpoints.
-    pub checkpoint_every: usize,
+    /// Steps between checkpoints (`None`: a resumed run's own, else
+    /// [`KeyframeTraining::DEFAULT_CHECKPOINT_EVERY`]).
+    pub checkpoint_every: Option<usize>,
     /// Whether the model reads the episode's first frame beside the current one
     /// ([`llarva_keyframe::KeyframeConfig::first_frame`]); off in runs saved before it existed.
     #[serde(default)]
@@ -103,7 +104,7 @@ impl Default for KeyframeTraining {
             batch_size: 16,
             lr: 2e-3,
             seed: 0,
-            checkpoint_every: 250,
+            checkpoint_every: None,
             first_frame: false,
             height_reading: false,
         }
@@ -131,6 +132,9 @@ pub const KEYFRAME_LOG: &str = "keyframe_log.jsonl";
 pub const TRAINING_FILE: &str = "keyframe_training.json";
 
 impl KeyframeTraining {
+    /// Steps between checkpoints when a fresh run gives none.
+    pub const DEFAULT_CHECKPOINT_EVERY: usize = 250;
+
     /// Where the run's checkpoint is, under its output folder.
     pub fn checkpoint_dir(out: &Path) -> PathBuf {
         out.join("checkpoints").join("last")
@@ -163,7 +167,7 @@ impl KeyframeTraining {
             // A NaN rate would train to `null` losses that the log cannot read back.
             anyhow::bail!("--lr {} must be a finite number above 0", self.lr);
         }
-        if self.checkpoint_every == 0 {
+        if self.checkpoint_every == Some(0) {
             anyhow::bail!("--checkpoint-every must be at least 1");
         }
         if !self.task_weights.is_empty() {
@@ -199,12 +203,26 @@ impl KeyframeTraining {
         } else {
             None
         };
+        let every = self.checkpoint_every;
+        let mut settled = KeyframeTraining {
+            checkpoint_every: Some(every.unwrap_or(KeyframeTraining::DEFAULT_CHECKPOINT_EVERY)),
+            ..self.clone()
+        };
         if resumed.is_some() {
             let text = std::fs::read_to_string(&settings_path)
                 .with_context(|| format!("cannot read {}", settings_path.display()))?;
             let before: KeyframeTraining = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a training file", settings_path.display()))?;
-            if &before != self {
+            // Left out, the run's own checkpoint cadence; given, it must be the run's.
+            match (every, before.checkpoint_every) {
+                (Some(given), Some(kept)) if given != kept => anyhow::bail!(
+                    "--resume continues the checkpoint's settings, but --checkpoint-every is \
+                     {given} where the checkpoint's is {kept}; resume with {kept} (or leave it \
+                     out), or use another --out"
+                ),
+                (_, kept) => settled.checkpoint_every = kept.or(settled.checkpoint_every),
+            }
+            if before != settled {
                 anyhow::bail!(
                     "--resume: {} was trained with other settings ({before:?}); use the same ones or another --out",
                     out.display()
@@ -224,7 +242,7 @@ impl KeyframeTraining {
         }
         llarva_nn::write_atomic(
             &settings_path,
-            serde_json::to_string_pretty(self)?.as_bytes(),
+            serde_json::to_string_pretty(&settled)?.as_bytes(),
         )?;
 
         let data = self.data(&mut progress)?;
@@ -264,7 +282,9 @@ impl KeyframeTraining {
         let settings = LoopSettings {
             checkpoint_dir: checkpoint,
             val_log: None,
-            checkpoint_every: self.checkpoint_every.max(1),
+            checkpoint_every: settled
+                .checkpoint_every
+                .unwrap_or(KeyframeTraining::DEFAULT_CHECKPOINT_EVERY),
             stop_after: None,
             validate_at_stop: false,
         };
@@ -435,6 +455,9 @@ impl Batches<KeyframeNet> for KeyframeBatches<'_> {
             train_records: self.train_len(),
             val_records: 0,
             grounding_records: 0,
+            // The keyframe run's settings are in its `keyframe_training.json`.
+            val_fraction: None,
+            checkpoint_every: None,
         }
     }
 }
@@ -515,7 +538,7 @@ mod tests {
             assert!(err.contains("--lr") && err.contains("finite"), "{err}");
         }
         let err = KeyframeTraining {
-            checkpoint_every: 0,
+            checkpoint_every: Some(0),
             ..KeyframeTraining::default()
         }
         .run(&dir, false, |_| panic!("no data is made"))

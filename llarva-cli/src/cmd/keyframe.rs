@@ -46,9 +46,9 @@ pub struct TrainKeyframesArgs {
     /// Seed of the weights and of the sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Steps between checkpoints.
-    #[arg(long, default_value_t = 250)]
-    checkpoint_every: usize,
+    /// Steps between checkpoints [default: 250; on resume, the run's]
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
     /// Give the model the episode's first frame beside the current one (what the scene looked
     /// like before the arm moved in front of it).
     #[arg(long)]
@@ -58,7 +58,7 @@ pub struct TrainKeyframesArgs {
     /// their depth changes with the scene.
     #[arg(long)]
     height_reading: bool,
-    /// Continue from OUT's checkpoint (the settings must be the same).
+    /// Continue from OUT's checkpoint (the settings given must be the run's).
     #[arg(long)]
     resume: bool,
 }

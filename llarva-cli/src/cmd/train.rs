@@ -47,12 +47,12 @@ pub struct CommonArgs {
     /// Seed of the initialisation, the split, the shuffle, augmentation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Write a checkpoint (and compute the validation loss) every this many steps.
-    #[arg(long, default_value_t = 200)]
-    pub checkpoint_every: usize,
-    /// Share of the episodes held out for the validation loss (0 turns it off).
-    #[arg(long, default_value_t = 0.05)]
-    pub val_fraction: f64,
+    /// A checkpoint and validation loss every this many steps [default: 200; on resume, the run's]
+    #[arg(long)]
+    pub checkpoint_every: Option<usize>,
+    /// Share of episodes held out for validation, 0 for none [default: 0.05; on resume, the run's]
+    #[arg(long)]
+    pub val_fraction: Option<f64>,
     /// Validation records used at each evaluation (the first ones of the held-out episodes).
     #[arg(long, default_value_t = 64)]
     pub val_records: usize,
@@ -172,10 +172,10 @@ impl CommonArgs {
         if self.batch_size == 0 {
             bail!("--batch-size must be at least 1");
         }
-        if !(0.0..1.0).contains(&self.val_fraction) {
-            bail!("--val-fraction {} must be in [0, 1)", self.val_fraction);
+        if let Some(f) = self.val_fraction.filter(|f| !(0.0..1.0).contains(f)) {
+            bail!("--val-fraction {f} must be in [0, 1)");
         }
-        if self.checkpoint_every == 0 {
+        if self.checkpoint_every == Some(0) {
             bail!("--checkpoint-every must be at least 1");
         }
         Ok(RunConfig {

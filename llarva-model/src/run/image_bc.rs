@@ -58,11 +58,13 @@ impl ImageBcTraining {
         let config = &self.config;
         config.validate()?;
         config.prepare_out()?;
+        // A resumed run's own checkpoint cadence and validation split.
+        let config = &config.settled()?;
         let items = match self.grounding {
             Some(min_pixels) => grounding_items(&config.datasets, min_pixels)?,
             None => read_items(&config.datasets)?,
         };
-        let (train, val) = split_by_episode(items, config.val_fraction, config.seed);
+        let (train, val) = split_by_episode(items, config.held_out_fraction(), config.seed);
         if train.is_empty() {
             return Err(ModelError::Data(
                 "no training records are left after the validation split".into(),

@@ -147,8 +147,10 @@ impl LlarvaTraining {
             }
         }
         config.prepare_out()?;
+        // A resumed run's own checkpoint cadence and validation split.
+        let config = &config.settled()?;
         let items = read_items(&config.datasets)?;
-        let (train, val) = split_by_episode(items, config.val_fraction, config.seed);
+        let (train, val) = split_by_episode(items, config.held_out_fraction(), config.seed);
         if train.is_empty() {
             return Err(ModelError::Data(
                 "no training records are left after the validation split".into(),

@@ -67,10 +67,12 @@ pub struct RunConfig {
     pub warmup: Option<usize>,
     /// Seed of the initialisation, the split, the shuffle, augmentation and dropout.
     pub seed: u64,
-    /// Write a checkpoint (and compute the validation loss) every this many steps.
-    pub checkpoint_every: usize,
-    /// Share of the episodes held out for the validation loss (0 turns it off).
-    pub val_fraction: f64,
+    /// Write a checkpoint (and compute the validation loss) every this many steps (`None`:
+    /// a resumed run's own, else [`RunConfig::DEFAULT_CHECKPOINT_EVERY`]).
+    pub checkpoint_every: Option<usize>,
+    /// Share of the episodes held out for the validation loss, 0 turning it off (`None`: a
+    /// resumed run's own, else [`RunConfig::DEFAULT_VAL_FRACTION`]).
+    pub val_fraction: Option<f64>,
     /// Validation records used at each evaluation, spread over the held-out episodes.
     pub val_records: usize,
     /// Augment the images (brightness and contrast jitter).
@@ -99,8 +101,8 @@ impl Default for RunConfig {
             batch_size: 8,
             warmup: None,
             seed: 0,
-            checkpoint_every: 200,
-            val_fraction: 0.05,
+            checkpoint_every: None,
+            val_fraction: None,
             val_records: 64,
             augment: true,
             stop_after: None,
@@ -112,6 +114,44 @@ impl Default for RunConfig {
 }
 
 impl RunConfig {
+    /// Steps between checkpoints when a fresh run gives none.
+    pub const DEFAULT_CHECKPOINT_EVERY: usize = 200;
+    /// The share of episodes held out when a fresh run gives none.
+    pub const DEFAULT_VAL_FRACTION: f64 = 0.05;
+
+    /// Steps between checkpoints: [`RunConfig::checkpoint_every`], else the default (after
+    /// [`RunConfig::settled`], a resumed run's own).
+    pub fn checkpoint_interval(&self) -> usize {
+        self.checkpoint_every
+            .unwrap_or(RunConfig::DEFAULT_CHECKPOINT_EVERY)
+    }
+
+    /// The share of episodes held out: [`RunConfig::val_fraction`], else the default (after
+    /// [`RunConfig::settled`], a resumed run's own).
+    pub fn held_out_fraction(&self) -> f64 {
+        self.val_fraction.unwrap_or(RunConfig::DEFAULT_VAL_FRACTION)
+    }
+
+    /// These settings with the ones a resumed run keeps from its checkpoint's record
+    /// ([`RunData`]) filled in: `checkpoint_every` and `val_fraction` left out are the run's
+    /// own, and given, must be the run's. A fresh run, or a checkpoint written before they
+    /// were recorded, keeps them as given. Call it after [`RunConfig::prepare_out`].
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the flag, its value and the checkpoint's; as
+    /// [`RunData::read`].
+    pub fn settled(&self) -> Result<RunConfig> {
+        let mut settled = self.clone();
+        if !self.resumes() {
+            return Ok(settled);
+        }
+        let saved = RunData::read(&self.checkpoint_dir())?;
+        let every = (self.checkpoint_every, saved.checkpoint_every);
+        settled.checkpoint_every = runs_own("--checkpoint-every", every)?;
+        settled.val_fraction = runs_own("--val-fraction", (self.val_fraction, saved.val_fraction))?;
+        Ok(settled)
+    }
+
     /// Checks the values that have a range.
     ///
     /// # Errors
@@ -120,7 +160,7 @@ impl RunConfig {
         if self.batch_size == 0 {
             return Err(ModelError::Config("batch_size must be at least 1".into()));
         }
-        if self.checkpoint_every == 0 {
+        if self.checkpoint_every == Some(0) {
             return Err(ModelError::Config(
                 "checkpoint_every must be at least 1".into(),
             ));
@@ -145,10 +185,9 @@ impl RunConfig {
                 "max_grad_norm {n} must be a finite number above 0 (or none)"
             )));
         }
-        if !(0.0..1.0).contains(&self.val_fraction) {
+        if let Some(f) = self.val_fraction.filter(|f| !(0.0..1.0).contains(f)) {
             return Err(ModelError::Config(format!(
-                "val_fraction {} must be in [0, 1)",
-                self.val_fraction
+                "val_fraction {f} must be in [0, 1)"
             )));
         }
         Ok(())
@@ -232,12 +271,7 @@ impl RunConfig {
     /// [`ModelError::Config`] naming the setting, its value and the checkpoint's.
     pub fn check_resumed(&self, saved: &TrainConfig) -> Result<()> {
         let schedule = &saved.schedule;
-        let differs = |name: &str, given: String, kept: String| {
-            Err(ModelError::Config(format!(
-                "--resume continues the checkpoint's settings, but {name} is {given} where the \
-                 checkpoint's is {kept}; resume with {kept} (or leave it out), or start a new run"
-            )))
-        };
+        let differs = |name: &str, given: String, kept: String| Err(differs(name, given, kept));
         if let Some(steps) = self.max_steps.filter(|&s| s != schedule.total_steps) {
             return differs(
                 "--max-steps",
@@ -343,6 +377,26 @@ impl RunConfig {
             min_ratio: 0.1,
         }
     }
+}
+
+/// A resumed run's value of `flag`: the checkpoint's (else the one given), and a given one
+/// that differs from it refused.
+fn runs_own<T: PartialEq + std::fmt::Display>(
+    flag: &str,
+    (given, kept): (Option<T>, Option<T>),
+) -> Result<Option<T>> {
+    match (given, kept) {
+        (Some(given), Some(kept)) if given != kept => Err(differs(flag, given, kept)),
+        (given, kept) => Ok(kept.or(given)),
+    }
+}
+
+/// The error of a resume that gives `name` as `given` where the checkpoint's is `kept`.
+fn differs(name: &str, given: impl std::fmt::Display, kept: impl std::fmt::Display) -> ModelError {
+    ModelError::Config(format!(
+        "--resume continues the checkpoint's settings, but {name} is {given} where the \
+         checkpoint's is {kept}; resume with {kept} (or leave it out), or start a new run"
+    ))
 }
 
 /// The first setting (a dotted path) whose value differs between `a` and `b`, with both
@@ -579,6 +633,8 @@ impl TrainingRun<'_> {
             train_records: self.train.len(),
             val_records: self.val.len(),
             grounding_records: self.grounding.len(),
+            val_fraction: Some(self.config.held_out_fraction()),
+            checkpoint_every: Some(self.config.checkpoint_interval()),
         }
     }
 
@@ -601,7 +657,7 @@ impl TrainingRun<'_> {
         let settings = LoopSettings {
             checkpoint_dir: config.checkpoint_dir(),
             val_log: Some(config.out.join(VAL_LOG)),
-            checkpoint_every: config.checkpoint_every,
+            checkpoint_every: config.checkpoint_interval(),
             stop_after: config.stop_after,
             validate_at_stop: self.validate_at_stop,
         };
@@ -784,7 +840,7 @@ mod tests {
         let schedule = config.schedule(100, 1e-3);
         assert_eq!((schedule.peak, schedule.warmup_steps), (1e-3, 5));
         assert!(RunConfig {
-            val_fraction: 1.0,
+            val_fraction: Some(1.0),
             ..RunConfig::default()
         }
         .validate()
