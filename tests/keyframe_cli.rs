@@ -389,6 +389,64 @@ fn a_keyframe_run_copied_or_moved_resumes_from_any_working_directory() {
 }
 
 /// The files under `dir`, recursively.
+#[test]
+fn demos_played_by_a_model_record_the_experts_keyframes_from_the_states_it_reaches() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny");
+    let demos = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "demos",
+            "--task",
+            "reach_target",
+            "--control",
+            "keyframe",
+            "--episodes",
+            "2",
+            "--seed",
+            "900000",
+            "--json",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        llarva(&args)
+    };
+    let expert = dir.path().join("expert");
+    assert!(demos(&expert, &[]).status.success());
+    let played = dir.path().join("played");
+    let run = demos(&played, &["--executor", s(&model)]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(summary["episodes_kept"], 2, "{summary}");
+    let read = |dir: &Path| -> Vec<llarva_prompt::Sample> {
+        let samples = llarva_prompt::read_dataset(dir.join("annotations.json")).unwrap();
+        samples.into_iter().map(|s| s.unwrap()).collect()
+    };
+    let (expert, played) = (read(&expert), read(&played));
+    // Whatever state the model reached, the recorded keyframe is the expert's: reach_target's
+    // one keyframe, the target (the plain demo's keyframe of the same scene).
+    assert!(played.len() >= 2);
+    for sample in &played {
+        let id = sample.id.to_string();
+        let episode = id.rsplit_once('_').unwrap().0;
+        let plain = expert
+            .iter()
+            .find(|e| e.id.to_string().rsplit_once('_').unwrap().0 == episode)
+            .unwrap();
+        assert_eq!(
+            sample.response.as_ref().unwrap().actions,
+            plain.response.as_ref().unwrap().actions,
+            "{id}"
+        );
+    }
+    // A model that plays takes no noise.
+    let run = demos(
+        &dir.path().join("both"),
+        &["--executor", s(&model), "--noise", "0.5"],
+    );
+    assert!(!run.status.success());
+}
+
 fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut files = Vec::new();
     for entry in std::fs::read_dir(dir).unwrap() {

@@ -4,7 +4,8 @@
 //! solved (its frames and `episode.json`, [`llarva_sim::Episode::save`]), `annotations.json`
 //! (the records of [`crate::records::episode_records`], a JSON array; images are named
 //! relative to the output folder) and `grounding.json` (where every named object is seen in
-//! each frame, [`llarva_model::run::write_grounding`]). Episodes the expert fails are dropped.
+//! each frame, [`llarva_model::run::write_grounding`]). Episodes the expert fails are dropped,
+//! unless a model played them ([`DemoOptions::executor`]).
 //! llarva-model's training run reads this layout back (the episode of a record is its
 //! `episodes/<task>/<seed>` folder, which keeps the validation split by whole episodes).
 
@@ -13,11 +14,13 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use llarva_prompt::{write_dataset, Layout};
 use llarva_sim::{
-    frame_name, record_episode_with, ActionNoise, Env, EnvConfig, ExpertPolicy, Task,
+    frame_name, record_episode_labelled, record_episode_with, ActionNoise, Env, EnvConfig,
+    ExpertPolicy, Policy, Task,
 };
 use serde::Serialize;
 
 use crate::records::{episode_records, RecordCounts, RecordOptions};
+use crate::{ModelSource, PolicyChoice};
 use llarva_model::run::{GroundingFrame, SeenObject};
 
 /// What [`write_demos`] records.
@@ -38,6 +41,11 @@ pub struct DemoOptions {
     /// Record the expert that servoes from the measured pose
     /// ([`ExpertPolicy::with_feedback`]) instead of following its plan's clock.
     pub feedback_expert: bool,
+    /// A model that plays the episodes instead of the expert, whose keyframes or commands are
+    /// recorded at the states the model reaches (DAgger,
+    /// [`llarva_sim::record_episode_labelled`]). Its episodes are kept whether the model
+    /// succeeds or not. The folder is read with its default adapter. Not with `noise`.
+    pub executor: Option<PathBuf>,
 }
 
 /// One event of [`write_demos`], for a progress display.
@@ -94,6 +102,17 @@ pub fn write_demos(
     options: &DemoOptions,
     mut progress: impl FnMut(DemoEvent),
 ) -> anyhow::Result<DemoSummary> {
+    if options.executor.is_some() && options.noise.is_some() {
+        anyhow::bail!("a model that plays the demos (--executor) takes no --noise");
+    }
+    let mut executor = match &options.executor {
+        Some(dir) => Some(
+            ModelSource::resolve(PolicyChoice::Model, Some(dir), None)
+                .and_then(|source| source.load(&options.config))
+                .with_context(|| format!("loading the executor {}", dir.display()))?,
+        ),
+        None => None,
+    };
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the output folder {}", out.display()))?;
     let mut env = Env::new(options.config.clone())?;
@@ -109,15 +128,22 @@ pub fn write_demos(
             if options.feedback_expert {
                 expert = expert.with_feedback();
             }
-            let (episode, outcome) =
-                record_episode_with(&mut env, &mut expert, task, seed, options.noise)
-                    .with_context(|| format!("recording {task} with seed {seed}"))?;
+            let (episode, outcome) = match executor.as_mut() {
+                Some(model) => {
+                    let model: &mut dyn Policy = model;
+                    record_episode_labelled(&mut env, model, &mut expert, task, seed)
+                }
+                None => record_episode_with(&mut env, &mut expert, task, seed, options.noise),
+            }
+            .with_context(|| format!("recording {task} with seed {seed}"))?;
+            // The expert's lessons hold whether the model that played succeeded or not.
+            let keep = outcome.success || executor.is_some();
             progress(DemoEvent::Recorded {
                 task,
                 seed,
-                kept: outcome.success,
+                kept: keep,
             });
-            if !outcome.success {
+            if !keep {
                 dropped += 1;
                 tracing::warn!(%task, seed, "the expert failed; demo dropped");
                 continue;

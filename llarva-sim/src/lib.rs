@@ -24,7 +24,8 @@
 //!   action is the next TCP pose, reached by the segment planner over many ticks.
 //! - [`ExpertPolicy`], [`RandomPolicy`]; [`record_episode`] and [`Episode`] for datasets on
 //!   disk; [`record_episode_with`] and [`ActionNoise`] for demos that show the way back from
-//!   off-path states.
+//!   off-path states; [`record_episode_labelled`] for the expert's lessons on the states
+//!   another policy reaches (DAgger).
 //! - Evaluation: [`play_episode`] (the one episode loop) and [`evaluate`] over a list of seeds;
 //!   [`EvalGrid`] (tasks x seeds x episodes, scene seeds from [`EVAL_SEED_BASE`], [`Shard`]s)
 //!   played by [`evaluate_grid`] on worker threads into an [`EvalReport`] with plain-text and
@@ -88,8 +89,8 @@ pub use llarva_trace::Camera;
 pub use math::{smoothstep, Pose};
 pub use policy::{keyframe_action, ExpertPolicy, Policy, PolicyCounts, RandomPolicy};
 pub use record::{
-    frame_name, record_episode, record_episode_with, ActionNoise, Episode, StepRecord,
-    EPISODE_FORMAT_VERSION,
+    frame_name, record_episode, record_episode_labelled, record_episode_with, ActionNoise, Episode,
+    StepRecord, EPISODE_FORMAT_VERSION,
 };
 pub use render::{render, Frame, RenderSettings, VisibleObject};
 pub use rng::SimRng;

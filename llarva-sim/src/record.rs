@@ -332,6 +332,63 @@ impl Policy for Perturbed<'_> {
     }
 }
 
+/// An executor that records other commands than it executes: [`Perturbed`] and [`Labelled`].
+trait Relabel: Policy {
+    /// The command to record for the step just executed.
+    fn take_label(&mut self) -> Option<Action>;
+}
+
+impl Relabel for Perturbed<'_> {
+    fn take_label(&mut self) -> Option<Action> {
+        self.clean.pop_front()
+    }
+}
+
+/// `executor` acts; `labeller` is asked at the same observations, and its commands are the
+/// ones recorded (DAgger).
+struct Labelled<'a> {
+    executor: &'a mut dyn Policy,
+    labeller: &'a mut dyn Policy,
+    labels: VecDeque<Action>,
+}
+
+impl Policy for Labelled<'_> {
+    fn name(&self) -> &str {
+        self.executor.name()
+    }
+
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        self.labels.clear();
+        self.labeller.reset(env)?;
+        self.executor.reset(env)
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        let labels = self.labeller.act(observation)?;
+        let mut chunk = self.executor.act(observation)?;
+        // One label per executed command: the shorter chunk sets the length.
+        let n = labels.len().min(chunk.len());
+        chunk.truncate(n);
+        self.labels.extend(labels.into_iter().take(n));
+        Ok(chunk)
+    }
+
+    fn observe(&mut self, observation: &Observation) {
+        self.labeller.observe(observation);
+        self.executor.observe(observation);
+    }
+
+    fn counts(&self) -> crate::PolicyCounts {
+        self.executor.counts()
+    }
+}
+
+impl Relabel for Labelled<'_> {
+    fn take_label(&mut self) -> Option<Action> {
+        self.labels.pop_front()
+    }
+}
+
 /// [`record_episode`], optionally executing the policy's commands with [`ActionNoise`]; the
 /// episode holds the policy's clean commands and the states the noisy ones led to.
 ///
@@ -357,6 +414,67 @@ pub fn record_episode_with(
     seed: u64,
     noise: Option<ActionNoise>,
 ) -> Result<(Episode, EpisodeOutcome), SimError> {
+    match noise {
+        None => record_relabelled(env, policy, task, seed, |_| None),
+        Some(noise) => {
+            noise.check()?;
+            let mut perturbed = Perturbed {
+                inner: policy,
+                noise,
+                rng: SimRng::new(noise.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+                state: Vec::new(),
+                dt: 0.05,
+                clean: VecDeque::new(),
+            };
+            record_relabelled(env, &mut perturbed, task, seed, Relabel::take_label)
+        }
+    }
+}
+
+/// Records an episode that `executor` plays, with `labeller`'s commands at the same
+/// observations as its actions (DAgger): the states are those the executor reaches, the
+/// lessons the labeller's. With the scripted expert as the labeller and a model as the
+/// executor, the records show the expert's way from the states the model gets itself into,
+/// such as the frames after its own missed keyframes. The outcome is the executor's; the
+/// chunk each step executes is as long as the shorter of the two policies' chunks.
+///
+/// ```
+/// use llarva_sim::{record_episode_labelled, CameraSpec, Env, EnvConfig, ExpertPolicy, RandomPolicy, Task};
+///
+/// let mut env = Env::new(EnvConfig { camera: CameraSpec::front().with_size(32, 32), ..EnvConfig::default() })?;
+/// let (mut random, mut expert) = (RandomPolicy::new(3, 0.5), ExpertPolicy::new());
+/// let (episode, outcome) =
+///     record_episode_labelled(&mut env, &mut random, &mut expert, Task::ReachTarget, 5)?;
+/// assert_eq!(episode.steps.len(), outcome.steps + 1);
+/// # Ok::<(), llarva_sim::SimError>(())
+/// ```
+///
+/// # Errors
+/// As [`record_episode`], and either policy's error.
+pub fn record_episode_labelled(
+    env: &mut Env,
+    executor: &mut dyn Policy,
+    labeller: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+) -> Result<(Episode, EpisodeOutcome), SimError> {
+    let mut labelled = Labelled {
+        executor,
+        labeller,
+        labels: VecDeque::new(),
+    };
+    record_relabelled(env, &mut labelled, task, seed, Relabel::take_label)
+}
+
+/// Plays `policy` and records each step with the command `label` gives for it (`None`: the
+/// command executed).
+fn record_relabelled<P: Policy + ?Sized>(
+    env: &mut Env,
+    policy: &mut P,
+    task: Task,
+    seed: u64,
+    mut label: impl FnMut(&mut P) -> Option<Action>,
+) -> Result<(Episode, EpisodeOutcome), SimError> {
     if !env.config().render_images {
         return Err(SimError::EpisodeState(
             "recording needs an environment that renders images (render_images = true)",
@@ -374,31 +492,14 @@ pub fn record_episode_with(
             }
         }
     };
-    let outcome = match noise {
-        None => play_episode(policy, env, task, seed, None, |_, event| {
-            visit(None, event);
-            Ok(())
-        })?,
-        Some(noise) => {
-            noise.check()?;
-            let mut perturbed = Perturbed {
-                inner: policy,
-                noise,
-                rng: SimRng::new(noise.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
-                state: Vec::new(),
-                dt: 0.05,
-                clean: VecDeque::new(),
-            };
-            play_episode(&mut perturbed, env, task, seed, None, |p, event| {
-                let clean = match event {
-                    EpisodeEvent::Step { .. } => p.clean.pop_front(),
-                    EpisodeEvent::Start(_) => None,
-                };
-                visit(clean, event);
-                Ok(())
-            })?
-        }
-    };
+    let outcome = play_episode(policy, env, task, seed, None, |p, event| {
+        let clean = match event {
+            EpisodeEvent::Step { .. } => label(p),
+            EpisodeEvent::Start(_) => None,
+        };
+        visit(clean, event);
+        Ok(())
+    })?;
     if let Ok(observation) = env.observe() {
         last = Some(observation);
     }

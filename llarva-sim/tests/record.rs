@@ -3,9 +3,71 @@
 #![allow(clippy::unwrap_used)] // helpers outside #[test] functions unwrap too
 
 use llarva_sim::{
-    record_episode, record_episode_with, ActionNoise, CameraSpec, ControlMode, Env, EnvConfig,
-    Episode, ExpertPolicy, SimError, Task,
+    record_episode, record_episode_labelled, record_episode_with, Action, ActionNoise, CameraSpec,
+    ControlMode, Env, EnvConfig, Episode, ExpertPolicy, Observation, Policy, SimError, Task,
 };
+
+/// The expert's keyframes, 10 cm too high: a policy that always misses reach_target's sphere.
+struct TooHigh(ExpertPolicy);
+
+impl Policy for TooHigh {
+    fn reset(&mut self, env: &Env) -> Result<(), SimError> {
+        self.0.reset(env)
+    }
+
+    fn act(&mut self, observation: &Observation) -> Result<Vec<Action>, SimError> {
+        let mut chunk = self.0.act(observation)?;
+        for action in &mut chunk {
+            action.values[2] += 0.10;
+        }
+        Ok(chunk)
+    }
+}
+
+#[test]
+fn a_labelled_episode_goes_where_the_executor_goes_and_records_the_experts_keyframes() {
+    let mut env = Env::new(EnvConfig {
+        camera: CameraSpec::front().with_size(32, 32),
+        control: ControlMode::EndEffectorKeyframe,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let task = Task::ReachTarget;
+    let (clean, _) = record_episode(&mut env, &mut ExpertPolicy::new(), task, 4).unwrap();
+    let target = clean.steps[0].action.clone().unwrap();
+    let (episode, outcome) = record_episode_labelled(
+        &mut env,
+        &mut TooHigh(ExpertPolicy::new()),
+        &mut ExpertPolicy::new(),
+        task,
+        4,
+    )
+    .unwrap();
+    assert!(!outcome.success, "10 cm above the sphere is a miss");
+    assert!(
+        outcome.steps > 1,
+        "the executor tries again: {}",
+        outcome.steps
+    );
+    assert_eq!(episode.steps.len(), outcome.steps + 1);
+    for (i, step) in episode.steps[..outcome.steps].iter().enumerate() {
+        // The recorded keyframe is the expert's, from the state the executor reached...
+        let action = step.action.as_ref().unwrap();
+        assert!(
+            (action[2] - target[2]).abs() < 0.01,
+            "step {i}: recorded z {} where the expert's is {}",
+            action[2],
+            target[2]
+        );
+        // ...and the gripper went where the executor sent it, 10 cm above.
+        let reached = episode.steps[i + 1].tcp_position_m[2];
+        assert!(
+            (reached - action[2] - 0.10).abs() < 0.03,
+            "step {i}: reached z {reached}, recorded {}",
+            action[2]
+        );
+    }
+}
 
 #[test]
 fn an_episode_round_trips_through_disk() {

@@ -71,6 +71,10 @@ pub struct DemosArgs {
     /// joints.
     #[arg(long)]
     feedback_expert: bool,
+    /// A model (folder, with its default adapter) that plays the episodes, the expert's
+    /// actions recorded at the states it reaches (DAgger); its failed episodes are kept.
+    #[arg(long, value_name = "MODEL", conflicts_with = "noise")]
+    executor: Option<PathBuf>,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
@@ -120,6 +124,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         records,
         noise,
         feedback_expert: args.feedback_expert,
+        executor: args.executor,
     };
     let bar = progress(
         options.tasks.len() as u64 * args.episodes,
