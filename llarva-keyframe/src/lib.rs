@@ -9,9 +9,12 @@
 //! model is a folder ([`KEYFRAME_CONFIG`], [`KEYFRAME_WEIGHTS`]), several of them an ensemble
 //! ([`KEYFRAME_ENSEMBLE`]).
 //!
+//! [`mod@bench`] times its training step at the shipped shapes (`llarva bench --train` reports it).
+//!
 //! It depends on `llarva-nn` (parameters, files, the trainer) and `llarva-kernels` (its layers'
 //! fused ops, [`layers::ConvKernels`]) and never on the Llama decoder.
 
+pub mod bench;
 mod config;
 mod ensemble;
 mod example;
