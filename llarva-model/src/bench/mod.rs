@@ -4,8 +4,9 @@
 //! decoder against candle's stock llama at equal dimensions. `llarva bench` prints it.
 //!
 //! Built with the crate's `bench` feature only (it needs `candle-transformers` for the stock
-//! llama). Its parts: `training` (training throughput), `predict` (predict latency, prefill and
-//! decode rates, the stock comparison) and `table` (the plain-text report). Predictions and
+//! llama). Its parts: `training` (training throughput), `conv` (the training step of the
+//! LLARVA keyframe model that points, [`conv_training`]), `predict` (predict latency, prefill
+//! and decode rates, the stock comparison) and `table` (the plain-text report). Predictions and
 //! decoding run with [`DecodeThreads::for_machine`](crate::DecodeThreads::for_machine), as the
 //! `llarva` binary predicts; nothing here is part of the model.
 //!
@@ -29,10 +30,15 @@ use llarva_kernels::Kernels;
 use llarva_nn::ParamStore;
 use llarva_nn::TrainingMode;
 
+mod conv;
 mod predict;
 mod table;
 mod training;
 
+pub use conv::{
+    conv_training, conv_training_flops, llarva_tiny_conv_config, reach_target_batch, ConvFlops,
+    ConvTrainingFigure, SequenceLayout, CONV_BATCH, STATS_RECORDS,
+};
 pub use predict::{decoder, predict, stock_llama};
 pub use training::{decoder_training, training, DECODER_SUPERVISED};
 
@@ -314,6 +320,35 @@ pub fn matmul_peak(size: usize, iterations: usize) -> Result<MatmulPeak> {
     })
 }
 
+/// Trainable parameters of llarva-tiny (every weight), as [`training`] trains it.
+///
+/// # Errors
+/// Only on backend failure.
+pub fn parameters(seed: u64) -> Result<usize> {
+    Ok(model(seed, true, AnswerOrder::TraceFirst)?
+        .trainable_vars()
+        .iter()
+        .map(|v| v.elem_count())
+        .sum())
+}
+
+/// Trainable parameters of llarva-tiny's decoder alone (embeddings and head included), as
+/// [`decoder_training`] trains it.
+///
+/// # Errors
+/// Only on backend failure.
+pub fn decoder_parameters(seed: u64) -> Result<usize> {
+    let cfg = LlarvaConfig::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
+    let store = ParamStore::random(seed, true);
+    Llama::new(
+        &cfg,
+        store.var_builder(&Device::Cpu),
+        None,
+        TrainingMode::default(),
+    )?;
+    Ok(store.vars().iter().map(|v| v.elem_count()).sum())
+}
+
 /// Runs every measurement, calling `progress` with a line before each.
 ///
 /// # Errors
@@ -321,11 +356,7 @@ pub fn matmul_peak(size: usize, iterations: usize) -> Result<MatmulPeak> {
 pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<ModelBenchReport> {
     progress("matmul peak (1024 x 1024 x 1024 f32)");
     let matmul = matmul_peak(1024, config.iterations(10))?;
-    let parameters = model(config.seed, true, AnswerOrder::TraceFirst)?
-        .trainable_vars()
-        .iter()
-        .map(|v| v.elem_count())
-        .sum();
+    let parameters = parameters(config.seed)?;
     progress(&format!(
         "training, layer, fused and reference kernels in turn ({} positions, batch {})",
         config.train_positions, config.train_batch
@@ -339,17 +370,7 @@ pub fn run(config: &BenchConfig, progress: &mut dyn FnMut(&str)) -> Result<Model
     progress("training the decoder alone, layer and reference kernels in turn");
     let decoder_training =
         decoder_training(config, &[Kernels::Layer, Kernels::Reference], matmul.gflops)?;
-    let decoder_parameters = {
-        let cfg = LlarvaConfig::llarva_tiny(Tokenizer::grammar()?.vocab_size()).text_config;
-        let store = ParamStore::random(config.seed, true);
-        Llama::new(
-            &cfg,
-            store.var_builder(&Device::Cpu),
-            None,
-            TrainingMode::default(),
-        )?;
-        store.vars().iter().map(|v| v.elem_count()).sum()
-    };
+    let decoder_parameters = decoder_parameters(config.seed)?;
     let cases = [
         (
             "h5_n1_trace16_trace_first",

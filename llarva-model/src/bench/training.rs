@@ -264,7 +264,7 @@ pub fn decoder_training(
 }
 
 /// The trainer settings of every timed step (AdamW, no augmentation).
-fn train_config(batch_size: usize) -> TrainConfig {
+pub(super) fn train_config(batch_size: usize) -> TrainConfig {
     TrainConfig {
         schedule: LrSchedule {
             peak: 1e-4,

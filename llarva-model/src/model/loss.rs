@@ -15,7 +15,7 @@ pub(super) struct PointingHead {
 }
 
 /// Width of the pointing head's queries and keys.
-pub(super) const POINTING_WIDTH: usize = 64;
+pub(crate) const POINTING_WIDTH: usize = 64;
 
 /// The seed of the fed-value head's directions: the same in every model.
 const FED_VALUE_SEED: u64 = 0xfed0_a1e5;

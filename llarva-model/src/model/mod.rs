@@ -34,7 +34,8 @@ mod prompt;
 pub use examples::{FedAction, Pointing, TrainExample};
 use generate::ConstrainedVocab;
 pub use generate::{Generation, GenerationConfig, Sampling};
-use loss::{PointingHead, POINTING_WIDTH};
+use loss::PointingHead;
+pub(crate) use loss::POINTING_WIDTH;
 
 /// A LoRA adapter: its hyper-parameters and its trainable store (A/B of every targeted
 /// Linear, and the projector, which LLaVA trains fully).
