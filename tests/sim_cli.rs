@@ -329,3 +329,29 @@ fn bench_sim_reports_the_simulator_and_names_a_failing_peer() {
     let err = text(&run.stderr);
     assert!(err.contains("peer.py") && err.contains("steps/s"), "{err}");
 }
+
+#[test]
+fn bench_train_says_how_to_build_it_and_checks_its_flags() {
+    // `--torch` and `--peers` only go with `--train` (and `--peers` with `--torch`), and
+    // `--train` not with `--sim`: refused before anything runs, in any build.
+    for args in [
+        &["bench", "--torch", "python3"][..],
+        &["bench", "--train", "--peers", "/tmp"],
+        &["bench", "--train", "--sim"],
+    ] {
+        let run = llarva(args);
+        assert!(!run.status.success(), "{args:?}");
+    }
+    // The default build has no training bench (it is behind the `bench` feature, as
+    // `llarva bench` is): it says how to build one. llarva-bridge's `bench::train` tests run
+    // the command's every step at tiny sizes with stand-in peers.
+    if !cfg!(feature = "bench") {
+        let run = llarva(&["bench", "--train", "--quick"]);
+        assert!(!run.status.success());
+        assert!(
+            text(&run.stderr).contains("--features bench"),
+            "{}",
+            text(&run.stderr)
+        );
+    }
+}

@@ -4,7 +4,8 @@
 //! which reads a model folder once and loads the policy it holds), simulated episodes written
 //! as LLaVA records ([`records`]) and whole demonstration datasets ([`demos`]) and their
 //! validation ([`dataset`]), the media of played episodes ([`media`]), the loss curves and
-//! summaries of training runs ([`plot`], [`runs`]), and the control mode as the simulator runs it and as an
+//! summaries of training runs ([`plot`], [`runs`]), the benchmarks that join libraries
+//! ([`mod@bench`]: the simulator beside MuJoCo, the training steps beside PyTorch), and the control mode as the simulator runs it and as an
 //! instruction writes it ([`control`]). The `llarva` binary is built on them; a Rust program can
 //! use them the same way.
 //!
@@ -37,6 +38,7 @@
 //! none uses it.
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod control;
 pub mod dataset;
 pub mod demos;

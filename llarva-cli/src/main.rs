@@ -62,8 +62,8 @@ enum Command {
     TrainKeyframes(keyframe::TrainKeyframesArgs),
     /// Evaluate a policy in the simulator: success rate per task, mean ± std over seeds.
     Eval(eval::EvalArgs),
-    /// Measure this machine on the default model: training, predict latency, decoding (needs
-    /// a binary built with `--features bench`).
+    /// Measure this machine: the default model, or every model's training step (--train),
+    /// both with `--features bench`; or the simulator (--sim).
     Bench(bench::BenchArgs),
     /// Work with evaluation reports.
     Report {

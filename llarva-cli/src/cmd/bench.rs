@@ -1,11 +1,14 @@
 //! `llarva bench`: measures this machine on the default model and prints a table, or a JSON
 //! report with `--json`. The measurements are llarva-model's `bench` module, built with this
-//! crate's `bench` feature; without it the command says how to build it. `llarva bench --sim`
-//! measures the simulator instead (`llarva_sim::bench`), in any build, with MuJoCo beside it
+//! crate's `bench` feature; without it the command says how to build it. `--train` measures
+//! the training step of every model the project trains instead, with each PyTorch peer beside
+//! it under `--torch PYTHON` (llarva-bridge's `bench::train`, same feature). `--sim` measures
+//! the simulator (`llarva_bridge::bench::sim_report`), in any build, with MuJoCo beside it
 //! when `--mujoco SCRIPT` names the peer.
 use std::path::PathBuf;
 
 use clap::Args;
+use llarva_bridge::bench::{progress_to_stderr, sim_report};
 
 /// Arguments of `llarva bench`.
 #[derive(Debug, Args)]
@@ -23,6 +26,19 @@ pub struct BenchArgs {
     /// Sequences per training step.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// Measure the training step of every model the project trains instead, at the shipped
+    /// shapes (keyframe U-Net, llarva-tiny whole and decoder alone, llarva-tiny-conv):
+    /// samples/s, FLOPs from the shapes, share of the matmul peak.
+    #[arg(long, conflicts_with = "sim")]
+    pub train: bool,
+    /// With --train: run each model's PyTorch peer with this Python (one with torch) in the
+    /// same run, and print the ratio ours / theirs in samples/s.
+    #[arg(long, value_name = "PYTHON", requires = "train")]
+    pub torch: Option<PathBuf>,
+    /// With --torch: the folder of the peer scripts (default: ../shared/bench beside the
+    /// repository, then the repository's scripts/bench).
+    #[arg(long, value_name = "DIR", requires = "torch")]
+    pub peers: Option<PathBuf>,
     /// Measure the simulator instead of the model (needs no feature): physics steps/s per task
     /// scene, renders/s with and without shadows, control steps/s with and without rendering.
     #[arg(long)]
@@ -44,34 +60,8 @@ pub struct BenchArgs {
 
 /// `llarva bench --sim`.
 fn run_sim(args: &BenchArgs) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let settings = if args.quick {
-        llarva_sim::bench::BenchSettings::quick()
-    } else {
-        llarva_sim::bench::BenchSettings::default()
-    };
-    let started = std::time::Instant::now();
-    let sim = llarva_sim::bench::run_bench(&settings, |what| {
-        eprintln!("[{:>5.1} s] {what}", started.elapsed().as_secs_f64());
-    })
-    .context("the simulator benchmark failed")?;
-    let mujoco = match &args.mujoco {
-        Some(script) => {
-            eprintln!(
-                "[{:>5.1} s] MuJoCo: {} {}",
-                started.elapsed().as_secs_f64(),
-                args.python.display(),
-                script.display()
-            );
-            Some(llarva_sim::bench::MujocoFigure::measure(
-                &args.python,
-                script,
-                &sim,
-            )?)
-        }
-        None => None,
-    };
-    let report = llarva_sim::bench::SimBenchReport { sim, mujoco };
+    let mujoco = args.mujoco.as_deref().map(|s| (args.python.as_path(), s));
+    let report = sim_report(args.quick, mujoco, &mut progress_to_stderr())?;
     write_report(
         args,
         &report.table(),
@@ -116,6 +106,19 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     )
 }
 
+/// `llarva bench --train`: the report, then an error if a peer asked for did not run.
+#[cfg(feature = "bench")]
+fn run_train(args: &BenchArgs) -> anyhow::Result<()> {
+    use llarva_bridge::bench::train::{self, TorchPeers, TrainBenchSettings};
+    let torch =
+        (args.torch.clone()).map(|python| TorchPeers::new(python, args.peers.clone(), args.quick));
+    let settings = TrainBenchSettings::shipped(args.quick, torch)?;
+    let report = train::run(&settings, &mut progress_to_stderr())?;
+    let json = serde_json::to_string_pretty(&report)?;
+    write_report(args, &report.table(), &json)?;
+    report.check_peers()
+}
+
 /// Runs the benchmark.
 ///
 /// # Errors
@@ -128,18 +131,16 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     if args.sim {
         return run_sim(&args);
     }
-
+    if args.train {
+        return run_train(&args).context("the training benchmark failed");
+    }
     let config = BenchConfig {
         quick: args.quick,
         train_positions: args.positions,
         train_batch: args.batch,
         ..BenchConfig::default()
     };
-    let started = std::time::Instant::now();
-    let report = bench::run(&config, &mut |what| {
-        eprintln!("[{:>5.1} s] {what}", started.elapsed().as_secs_f64());
-    })
-    .context("the benchmark failed")?;
+    let report = bench::run(&config, &mut progress_to_stderr()).context("the benchmark failed")?;
     write_report(
         &args,
         &report.table(),
