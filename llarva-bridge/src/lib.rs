@@ -3,8 +3,9 @@
 //! model, [`LlarvaPolicy`], [`ImageBcPolicy`] and [`KeyframePolicy`], and [`ModelSource`],
 //! which reads a model folder once and loads the policy it holds), simulated episodes written
 //! as LLaVA records ([`records`]) and whole demonstration datasets ([`demos`]) and their
-//! validation ([`dataset`]), the media of played episodes ([`media`]), the loss curves and
-//! summaries of training runs ([`plot`], [`runs`]), the benchmarks that join libraries
+//! validation ([`dataset`]), LeRobot datasets as training data ([`lerobot`]), the media of
+//! played episodes ([`media`]), the loss curves and summaries of training runs ([`plot`],
+//! [`runs`]), the benchmarks that join libraries
 //! ([`mod@bench`]: the simulator beside MuJoCo, the training steps beside PyTorch), and the control mode as the simulator runs it and as an
 //! instruction writes it ([`control`]). The `llarva` binary is built on them; a Rust program can
 //! use them the same way.
@@ -43,6 +44,7 @@ pub mod control;
 pub mod dataset;
 pub mod demos;
 pub mod keyframe;
+pub mod lerobot;
 pub mod media;
 pub mod models;
 pub mod plot;

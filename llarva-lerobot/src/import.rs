@@ -13,11 +13,13 @@
 
 use std::path::{Path, PathBuf};
 
-use llarva_prompt::{write_dataset, Layout};
+use llarva_prompt::{write_dataset, Layout, Record};
 use serde::Serialize;
 
 use crate::dataset::Dataset;
 use crate::error::{LeRobotError, Result};
+use crate::frame::Frame;
+use crate::meta::Episode;
 use crate::records::{episode_records, RecordOptions};
 
 /// What [`import`] reads and how it maps it.
@@ -34,6 +36,87 @@ pub struct ImportOptions {
     pub history: usize,
     /// Actions in each answer (n).
     pub steps: usize,
+}
+
+impl ImportOptions {
+    /// The camera key and record options these options give for `dataset`: the camera asked
+    /// for or the first one, the robot given or `robot_type`, the control mode given or
+    /// absolute joint positions ([`RecordOptions::for_dataset`]), h and n as given.
+    ///
+    /// ```
+    /// use llarva_lerobot::{import::ImportOptions, Dataset};
+    /// let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot-0.4.4/image");
+    /// let options = ImportOptions { history: 2, ..ImportOptions::default() };
+    /// let (camera, records) = options.resolve(&Dataset::open(dir)?)?;
+    /// assert_eq!((camera.as_str(), records.history), ("observation.images.front", 2));
+    /// # Ok::<(), llarva_lerobot::LeRobotError>(())
+    /// ```
+    ///
+    /// # Errors
+    /// As [`Dataset::camera`] and [`RecordOptions::for_dataset`].
+    pub fn resolve(&self, dataset: &Dataset) -> Result<(String, RecordOptions)> {
+        let camera = dataset.camera(self.camera.as_deref())?.to_string();
+        let mut records =
+            RecordOptions::for_dataset(dataset, self.robot.as_deref(), self.control.as_deref())?;
+        records.history = self.history;
+        records.steps = self.steps;
+        Ok((camera, records))
+    }
+}
+
+/// The path of frame `t` of episode `episode`, relative to a records folder, as an import
+/// writes it and its records name it: `episodes/episode_NNNNNN/<camera>/frame_NNNNNN.<ext>`.
+/// Records of one episode share its grandparent folder, which training's validation split
+/// groups by.
+///
+/// ```
+/// let path = llarva_lerobot::import::frame_path(2, "observation.images.front", 7, "png");
+/// assert_eq!(path, "episodes/episode_000002/observation.images.front/frame_000007.png");
+/// ```
+pub fn frame_path(episode: usize, camera: &str, t: usize, extension: &str) -> String {
+    format!("episodes/episode_{episode:06}/{camera}/frame_{t:06}.{extension}")
+}
+
+/// Reads every episode of `dataset` with the frames of `camera` and maps it to records
+/// ([`episode_records`], frame `t` named by [`frame_path`]), handing each to `each`: the
+/// episode, its frames, and its records, record `t` being frame `t`'s (the frames with fewer
+/// than n actions after them, at the end, make none). One episode is in memory at a time.
+/// Returns how many frames made no record.
+///
+/// ```
+/// use llarva_lerobot::{import::{for_each_episode, ImportOptions}, Dataset};
+/// let dataset = Dataset::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot-0.3.3/image"))?;
+/// let (camera, options) = ImportOptions { steps: 2, ..ImportOptions::default() }.resolve(&dataset)?;
+/// let mut records = 0;
+/// let skipped = for_each_episode(&dataset, &camera, &options, |_, frames, mapped| {
+///     assert_eq!(mapped.len(), frames.len() - 1);
+///     records += mapped.len();
+///     Ok(())
+/// })?;
+/// assert_eq!((records, skipped), (57, 3));
+/// # Ok::<(), llarva_lerobot::LeRobotError>(())
+/// ```
+///
+/// # Errors
+/// As [`Dataset::read_episode`] and [`episode_records`], and what `each` returns.
+pub fn for_each_episode(
+    dataset: &Dataset,
+    camera: &str,
+    options: &RecordOptions,
+    mut each: impl FnMut(&Episode, &[Frame], Vec<Record>) -> Result<()>,
+) -> Result<usize> {
+    let mut skipped = 0;
+    for episode in dataset.episodes() {
+        let frames = dataset.read_episode(episode.index, Some(camera))?;
+        let name = |t: usize| {
+            let extension = frames[t].image.as_ref().map_or("png", |i| i.extension());
+            frame_path(episode.index, camera, t, extension)
+        };
+        let (records, short) = episode_records(dataset, episode, &frames, name, options)?;
+        skipped += short;
+        each(episode, &frames, records)?;
+    }
+    Ok(skipped)
 }
 
 impl Default for ImportOptions {
@@ -150,14 +233,7 @@ pub fn import(
         });
     }
     let dataset = Dataset::open(dir)?;
-    let camera = dataset.camera(options.camera.as_deref())?.to_string();
-    let mut records = RecordOptions::for_dataset(
-        &dataset,
-        options.robot.as_deref(),
-        options.control.as_deref(),
-    )?;
-    records.history = options.history;
-    records.steps = options.steps;
+    let (camera, records) = options.resolve(&dataset)?;
     let temp = temp_folder(out);
     let _ = std::fs::remove_dir_all(&temp);
     let written = write_folder(&dataset, &camera, &records, &temp, &mut progress);
@@ -193,39 +269,28 @@ fn write_folder(
         frames: frames_total,
     });
     let mut all = Vec::new();
-    let (mut frames_written, mut skipped) = (0, 0);
-    for episode in dataset.episodes() {
-        let frames = dataset.read_episode(episode.index, Some(camera))?;
-        let relative = format!("episodes/episode_{:06}/{camera}", episode.index);
-        let images = folder.join(&relative);
-        std::fs::create_dir_all(&images)
-            .map_err(|e| LeRobotError::io(&images, "cannot create", &e))?;
-        let mut names = Vec::with_capacity(frames.len());
+    let mut frames_written = 0;
+    let skipped = for_each_episode(dataset, camera, options, |episode, frames, records| {
+        let first = folder.join(frame_path(episode.index, camera, 0, "png"));
+        let images = first.parent().unwrap_or(folder);
+        std::fs::create_dir_all(images)
+            .map_err(|e| LeRobotError::io(images, "cannot create", &e))?;
         for (t, frame) in frames.iter().enumerate() {
             let Some(image) = &frame.image else {
                 continue;
             };
-            let name = format!("frame_{t:06}.{}", image.extension());
-            let path = images.join(&name);
+            let path = folder.join(frame_path(episode.index, camera, t, image.extension()));
             std::fs::write(&path, &image.bytes)
                 .map_err(|e| LeRobotError::io(&path, "cannot write", &e))?;
-            names.push(format!("{relative}/{name}"));
         }
-        let (mut records, short) = episode_records(
-            dataset,
-            episode,
-            &frames,
-            |t| names.get(t).cloned().unwrap_or_default(),
-            options,
-        )?;
-        all.append(&mut records);
-        skipped += short;
+        all.extend(records);
         frames_written += frames.len();
         progress(ImportEvent::Episode {
             index: episode.index,
             frames: frames.len(),
         });
-    }
+        Ok(())
+    })?;
     let annotations = folder.join("annotations.json");
     write_dataset(&annotations, &all, Layout::Array).map_err(|e| LeRobotError::Io {
         path: annotations.clone(),

@@ -13,7 +13,7 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::Args;
 use indicatif::ProgressBar;
-use llarva_bridge::runs::TrainingSummary;
+use llarva_bridge::{lerobot, runs::TrainingSummary};
 use llarva_model::run::{
     named_config, LlarvaStart, LlarvaTraining, RunConfig, RunEvent, RunOutcome,
 };
@@ -22,8 +22,8 @@ use llarva_model::{LoraConfig, ModelError};
 /// Options shared by both training steps.
 #[derive(Debug, Clone, Args)]
 pub struct CommonArgs {
-    /// Dataset files (LLaVA JSON or JSON Lines, as `llarva demos` writes); images are read
-    /// relative to each file's folder.
+    /// Dataset files (LLaVA JSON or JSON Lines; images relative to each file's folder), or
+    /// LeRobot folders (`lerobot:DIR[#camera=KEY,robot=R,steps=N]`: docs/datasets.md).
     #[arg(long, required = true, num_args = 1.., value_name = "DATASET")]
     pub data: Vec<PathBuf>,
     /// The output folder.
@@ -332,7 +332,7 @@ fn train(command: &'static str, common: &CommonArgs, start: LlarvaStart) -> anyh
         start,
     };
     let mut progress = Progress::new(command, common.json);
-    let outcome = training.run(&Device::Cpu, &mut |event| progress.observe(event));
+    let outcome = training.run_with(&Device::Cpu, &lerobot::read, &mut |e| progress.observe(e));
     progress.finish();
     let outcome = outcome.map_err(cli_error)?;
     report(

@@ -4,19 +4,114 @@
 //!
 //! Only the paths and texts are read here; images are decoded batch by batch when their
 //! step comes ([`crate::read_rgb`]), so a data set of any size trains in constant memory.
+//! Items may also carry their image in memory ([`ImageSource::Encoded`],
+//! [`ImageSource::Decoded`]): what a caller that reads another format (a LeRobot dataset, in
+//! llarva-bridge) supplies through [`read_items_with`].
 
+use std::fmt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::RgbImage;
 
 use llarva_prompt::{read_dataset, Instruction, Point, Response};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 
+/// Where a training item's camera image comes from; it is decoded when its batch comes.
+///
+/// ```
+/// use std::sync::Arc;
+/// use llarva_model::run::ImageSource;
+///
+/// let mut png = Vec::new();
+/// image::RgbImage::from_pixel(4, 3, image::Rgb([9, 8, 7]))
+///     .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+/// let source = ImageSource::Encoded { bytes: Arc::from(png), name: "episode 0 frame 0".into() };
+/// assert_eq!(source.read_rgb()?.get_pixel(3, 2).0, [9, 8, 7]);
+/// assert_eq!((source.to_string(), source.path()), ("episode 0 frame 0".to_string(), None));
+/// let file = ImageSource::from(std::path::PathBuf::from("d/episodes/0/front_rgb/0.png"));
+/// assert!(file.path().is_some());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub enum ImageSource {
+    /// A PNG or JPEG file, read with the file checks of [`crate::read_rgb`].
+    File(PathBuf),
+    /// An encoded PNG or JPEG held in memory (a frame of a LeRobot dataset), shared by the
+    /// clones of the item.
+    Encoded {
+        /// The file's bytes.
+        bytes: Arc<[u8]>,
+        /// Where the frame is from, for error messages.
+        name: String,
+    },
+    /// Pixels already decoded.
+    Decoded {
+        /// The image.
+        image: Arc<RgbImage>,
+        /// Where the frame is from, for error messages.
+        name: String,
+    },
+}
+
+impl ImageSource {
+    /// The image as 8-bit RGB (an encoded one refused over [`llarva_nn::MAX_IMAGE_SIDE_PX`]
+    /// a side, before its pixels are decoded).
+    ///
+    /// # Errors
+    /// As [`crate::read_rgb`] for a file; [`ModelError::Data`] naming the frame for bytes that
+    /// do not decode.
+    pub fn read_rgb(&self) -> Result<RgbImage> {
+        let (bytes, name) = match self {
+            ImageSource::File(path) => return Ok(llarva_nn::read_rgb(path)?),
+            ImageSource::Decoded { image, .. } => return Ok(RgbImage::clone(image)),
+            ImageSource::Encoded { bytes, name } => (bytes, name),
+        };
+        let fault = |e: image::ImageError| ModelError::Data(format!("{name}: {e}"));
+        let mut reader = image::ImageReader::new(std::io::Cursor::new(&bytes[..]))
+            .with_guessed_format()
+            .map_err(|e| fault(e.into()))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(llarva_nn::MAX_IMAGE_SIDE_PX);
+        limits.max_image_height = Some(llarva_nn::MAX_IMAGE_SIDE_PX);
+        reader.limits(limits);
+        Ok(reader.decode().map_err(fault)?.to_rgb8())
+    }
+
+    /// The file, for an image read from one.
+    pub fn path(&self) -> Option<&Path> {
+        match self {
+            ImageSource::File(path) => Some(path),
+            _ => None,
+        }
+    }
+}
+
+impl From<PathBuf> for ImageSource {
+    fn from(path: PathBuf) -> Self {
+        ImageSource::File(path)
+    }
+}
+
+/// The file's path, or the in-memory frame's name.
+impl fmt::Display for ImageSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ImageSource::File(path) => write!(f, "{}", path.display()),
+            ImageSource::Encoded { name, .. } | ImageSource::Decoded { name, .. } => {
+                f.write_str(name)
+            }
+        }
+    }
+}
+
 /// One training record, its image decoded when its batch comes.
 #[derive(Debug, Clone)]
 pub struct TrainingItem {
     /// The camera image.
-    pub image: PathBuf,
+    pub image: ImageSource,
     /// The record's episode ([`episode_key`]), for the validation split.
     pub episode: String,
     /// The question.
@@ -71,8 +166,43 @@ pub(crate) fn episode_dir(image: &Path) -> Option<&Path> {
 /// [`ModelError::Context`] for a file that cannot be read; [`ModelError::Data`] when no
 /// record has an answer.
 pub fn read_items(paths: &[PathBuf]) -> Result<Vec<TrainingItem>> {
+    read_items_with(paths, &|_| None)
+}
+
+/// Reads the items of one `--data` argument that is not a records file (a LeRobot dataset
+/// folder, say): `None` when it is one, which [`read_items`] then reads.
+pub type DataReader<'a> = &'a dyn Fn(&Path) -> Option<Result<Vec<TrainingItem>>>;
+
+/// [`read_items`], each argument first offered to `other`: the items it gives for the
+/// arguments it claims, the records of the others, in the order given.
+///
+/// ```
+/// use std::path::{Path, PathBuf};
+/// use llarva_model::run::{read_items_with, ImageSource, TrainingItem};
+/// use llarva_prompt::{Instruction, Response};
+///
+/// let mine = |arg: &Path| {
+///     arg.to_string_lossy().starts_with("mine:").then(|| Ok(vec![TrainingItem {
+///         image: ImageSource::File("frame.png".into()),
+///         episode: "mine:0".into(),
+///         instruction: Instruction::example(),
+///         response: Response::example(),
+///     }]))
+/// };
+/// let items = read_items_with(&[PathBuf::from("mine:x")], &mine)?;
+/// assert_eq!(items.len(), 1);
+/// # Ok::<(), llarva_model::ModelError>(())
+/// ```
+///
+/// # Errors
+/// As [`read_items`], and what `other` returns.
+pub fn read_items_with(paths: &[PathBuf], other: DataReader) -> Result<Vec<TrainingItem>> {
     let mut items = Vec::new();
     for path in paths {
+        if let Some(claimed) = other(path) {
+            items.extend(claimed?);
+            continue;
+        }
         let records = read_dataset(path).map_err(|e| {
             ModelError::from(e).context(format!("cannot read the dataset {}", path.display()))
         })?;
@@ -99,7 +229,7 @@ pub fn read_items(paths: &[PathBuf]) -> Result<Vec<TrainingItem>> {
                         .map_err(|e| fault(format!("record {}: {e}", sample.id)))?;
                     items.push(TrainingItem {
                         episode: episode_key(path, &relative),
-                        image,
+                        image: ImageSource::File(image),
                         instruction: sample.instruction,
                         response,
                     });

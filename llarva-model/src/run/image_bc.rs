@@ -139,7 +139,7 @@ impl ImageBcTraining {
             if action_dim == 0 {
                 return Err(ModelError::Data(format!(
                     "the record of {} has no action to learn",
-                    first.image.display()
+                    first.image
                 )));
             }
             ImageBcConfig::baseline(architecture, self.trace_points, action_dim, state_dim)
@@ -176,7 +176,7 @@ pub fn grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<Trainin
     Ok(read_grounding_items(paths, min_pixels)?
         .into_iter()
         .map(|g| TrainingItem {
-            image: g.image,
+            image: g.image.into(),
             episode: g.episode,
             instruction: Instruction {
                 robot: String::new(),

@@ -14,8 +14,8 @@ use image::RgbImage;
 use llarva_prompt::Grounding;
 
 use super::{
-    extend_stats, read_grounding_items, read_items, split_by_episode, GroundingItem, RunConfig,
-    RunEvent, RunModel, RunOutcome, TrainingItem, TrainingRun,
+    extend_stats, read_grounding_items, read_items_with, split_by_episode, DataReader,
+    GroundingItem, RunConfig, RunEvent, RunModel, RunOutcome, TrainingItem, TrainingRun,
 };
 use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
@@ -125,12 +125,28 @@ impl LlarvaTraining {
     /// Runs it on `device`, telling `observe` of each step and validation.
     ///
     /// # Errors
-    /// As [`RunConfig::prepare_out`], [`read_items`], [`read_grounding_items`] and
+    /// As [`RunConfig::prepare_out`], [`super::read_items`], [`read_grounding_items`] and
     /// [`TrainingRun::run`]; [`ModelError::Config`] for a grounding share outside (0, 1) or a
     /// base that holds an adapter already; [`ModelError::VisionInit`] for a vision encoder that
     /// does not load or fit; [`ModelError::Context`] naming the base or checkpoint that does not
     /// load.
     pub fn run(&self, device: &Device, observe: &mut dyn FnMut(&RunEvent)) -> Result<RunOutcome> {
+        self.run_with(device, &|_| None, observe)
+    }
+
+    /// [`LlarvaTraining::run`], the [`RunConfig::datasets`] that `other` claims read by it
+    /// ([`read_items_with`]): how llarva-bridge trains on LeRobot datasets
+    /// (`llarva_bridge::lerobot::read`). The datasets' names, whoever reads them, are
+    /// what the checkpoints record, and a resume on other data is refused as ever.
+    ///
+    /// # Errors
+    /// As [`LlarvaTraining::run`], and what `other` returns.
+    pub fn run_with(
+        &self,
+        device: &Device,
+        other: DataReader,
+        observe: &mut dyn FnMut(&RunEvent),
+    ) -> Result<RunOutcome> {
         let config = &self.config;
         config.validate()?;
         if let LlarvaStart::Pretrain {
@@ -149,7 +165,7 @@ impl LlarvaTraining {
         config.prepare_out()?;
         // A resumed run's own checkpoint cadence and validation split.
         let config = &config.settled()?;
-        let items = read_items(&config.datasets)?;
+        let items = read_items_with(&config.datasets, other)?;
         let (train, val) = split_by_episode(items, config.held_out_fraction(), config.seed);
         if train.is_empty() {
             return Err(ModelError::Data(
@@ -221,7 +237,7 @@ impl LlarvaTraining {
         }
         let held_out: BTreeSet<&Path> = val
             .iter()
-            .filter_map(|i| super::data::episode_dir(&i.image))
+            .filter_map(|i| super::data::episode_dir(i.image.path()?))
             .collect();
         let items: Vec<GroundingItem> = read_grounding_items(files, 4)?
             .into_iter()

@@ -35,8 +35,8 @@ use llarva_nn::{
 };
 
 pub use data::{
-    episode_key, read_grounding_items, read_items, write_grounding, GroundingFrame, GroundingItem,
-    SeenObject, TrainingItem,
+    episode_key, read_grounding_items, read_items, read_items_with, write_grounding, DataReader,
+    GroundingFrame, GroundingItem, ImageSource, SeenObject, TrainingItem,
 };
 pub use image_bc::{grounding_items, ImageBcTraining};
 pub use llarva::{LlarvaStart, LlarvaTraining};
@@ -496,13 +496,10 @@ fn record_examples<M: RunModel>(model: &M, items: &[&TrainingItem]) -> Result<Ve
     items
         .iter()
         .map(|item| {
-            let image = read_rgb(&item.image)?;
-            model.example_of_record(item, image).map_err(|e| {
-                e.context(format!(
-                    "cannot make a training example of {}",
-                    item.image.display()
-                ))
-            })
+            let image = item.image.read_rgb()?;
+            model
+                .example_of_record(item, image)
+                .map_err(|e| e.context(format!("cannot make a training example of {}", item.image)))
         })
         .collect()
 }

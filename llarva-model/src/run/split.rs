@@ -47,7 +47,7 @@ mod tests {
 
     fn item(episode: &str) -> TrainingItem {
         TrainingItem {
-            image: PathBuf::from("x.png"),
+            image: PathBuf::from("x.png").into(),
             episode: episode.into(),
             instruction: Instruction::example(),
             response: Response::example(),
