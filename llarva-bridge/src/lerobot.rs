@@ -212,3 +212,41 @@ pub fn read(arg: &Path) -> Option<llarva_model::Result<Vec<TrainingItem>>> {
         Err(message) => Err(fault(message)),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(arg: &str) -> Option<Result<LeRobotData, String>> {
+        LeRobotData::parse(Path::new(arg))
+    }
+
+    #[test]
+    fn arguments_read_as_lerobot_datasets_or_not() {
+        // Without the prefix only a folder with meta/info.json is one.
+        assert!(parse("no/such/folder").is_none());
+        assert!(parse("no/such/folder#steps=2").is_none());
+        // A `#` without `=` after it is part of the folder's name.
+        let data = parse("lerobot:a#b").and_then(Result::ok);
+        assert_eq!(data.map(|d| d.dir), Some(PathBuf::from("a#b")));
+        // The last `#` followed by options starts them; spaces around them are trimmed.
+        let data = parse("lerobot:a#b=c#control=joint velocity, robot = Sawyer ,history=3,")
+            .and_then(Result::ok);
+        let data = data.unwrap_or_else(|| LeRobotData::plain("none"));
+        assert_eq!(data.dir, PathBuf::from("a#b=c"));
+        assert_eq!(data.options.control.as_deref(), Some("joint velocity"));
+        assert_eq!(data.options.robot.as_deref(), Some("Sawyer"));
+        assert_eq!((data.options.history, data.options.steps), (3, 1));
+        for (arg, needle) in [
+            (
+                "lerobot:a#history=two",
+                "history=two must be a whole number",
+            ),
+            ("lerobot:a#steps=-1", "steps=-1 must be a whole number"),
+            ("lerobot:a#fps=10", "unknown option \"fps\""),
+        ] {
+            let err = parse(arg).and_then(Result::err).unwrap_or_default();
+            assert!(err.contains(needle), "{arg}: {err}");
+        }
+    }
+}

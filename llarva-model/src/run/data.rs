@@ -350,6 +350,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn bytes_that_do_not_decode_are_an_error_naming_the_frame() {
+        let source = ImageSource::Encoded {
+            bytes: Arc::from(&b"\x89PNG\r\n\x1a\n not the rest"[..]),
+            name: "DIR episode 2 frame 7 (observation.images.front)".into(),
+        };
+        let err = source.read_rgb().err().map(|e| e.to_string());
+        assert!(
+            err.as_deref()
+                .is_some_and(|m| m.contains("episode 2 frame 7")),
+            "{err:?}"
+        );
+        let pixels = Arc::new(RgbImage::from_pixel(2, 2, image::Rgb([1, 2, 3])));
+        let decoded = ImageSource::Decoded {
+            image: pixels.clone(),
+            name: "memory".into(),
+        };
+        assert_eq!(decoded.read_rgb().ok().as_ref(), Some(&*pixels));
+        assert_eq!(decoded.to_string(), "memory");
+    }
+
+    #[test]
     fn grounding_files_give_one_item_per_object_seen_enough() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let frame = dir.path().join("reach/0/front_rgb/0.png");
