@@ -138,3 +138,40 @@ fn bad_inputs_are_clear_errors() {
         .unwrap();
     assert_clear_error(&predict(&good, &["--adapter", s(&adapter)]), "adapter");
 }
+
+/// Issue 42: `predict` accepted an empty or 2-state history where the model was trained on
+/// h = 5, values of 1e308, and tokenized whatever it was given.
+#[test]
+fn a_history_of_another_length_than_h_or_with_absurd_values_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    write_micro_model(&model, 32, 5);
+    llarva_model::PromptSpec::default().write(&model).unwrap();
+    let image = sample_png(dir.path());
+    let predict = |history: &str| {
+        let args = ["predict", s(&image), "--task", "x", "--model", s(&model)];
+        llarva(&[&args[..], &["--history", history]].concat())
+    };
+    let state = "[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]";
+    let five = format!("[{}]", [state; 5].join(", "));
+    let run = predict(&five);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    for (history, needle) in [
+        ("[]".to_string(), "--history holds 0 states"),
+        (format!("[{state}, {state}]"), "--history holds 2 states"),
+        (five.replace("0.3", "1e308"), "holds 100000000000000000000"),
+        (five.replace("0.3", "-2e6"), "state 0 holds -2000000"),
+    ] {
+        let run = predict(&history);
+        assert_clear_error(&run, needle);
+    }
+    // The same from a file, which names the file.
+    let file = dir.path().join("history.json");
+    std::fs::write(&file, format!("[{state}]")).unwrap();
+    let args = ["predict", s(&image), "--task", "x", "--model", s(&model)];
+    let run = llarva(&[&args[..], &["--history-file", s(&file)]].concat());
+    assert_clear_error(
+        &run,
+        "history.json holds 1 states; the model was trained on the previous h = 5",
+    );
+}

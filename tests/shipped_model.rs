@@ -208,3 +208,21 @@ fn the_per_step_adapter_still_runs_in_joint_velocity_control() {
         .ends_with("adapters/rlbench"));
     assert_eq!(report["runs"][0]["predictions"], 3);
 }
+
+/// Issue 42: `predict --keyframe 18446744073709551615` was read as the model's last keyframe.
+#[test]
+fn an_absurd_keyframe_count_is_refused_naming_the_flag() {
+    let sample = repo().join("samples/open_drawer.png");
+    let depth = repo().join("samples/open_drawer_depth.png");
+    let run = llarva_default(&[
+        "predict",
+        sample.to_str().unwrap(),
+        "--task",
+        "open the top drawer",
+        "--depth",
+        depth.to_str().unwrap(),
+        "--keyframe",
+        &u64::MAX.to_string(),
+    ]);
+    common::assert_clear_error(&run, "--keyframe 18446744073709551615");
+}

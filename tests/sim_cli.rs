@@ -355,3 +355,22 @@ fn bench_train_says_how_to_build_it_and_checks_its_flags() {
         );
     }
 }
+
+/// Issue 42: `eval --task reach_target,reach_target` counted its scenes twice. Refused since
+/// `Task::parse_list` (commit 126d548), naming the task; this holds the command to it.
+#[test]
+fn an_eval_naming_a_task_twice_is_refused_naming_it() {
+    let run = llarva(&[
+        "eval",
+        "--sim",
+        "--policy",
+        "expert",
+        "--task",
+        "reach_target,reach_target",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+    ]);
+    common::assert_clear_error(&run, "the task reach_target is named twice");
+}

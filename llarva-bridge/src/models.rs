@@ -47,3 +47,67 @@ pub fn resolve(model: Option<&Path>) -> anyhow::Result<PathBuf> {
         ),
     }
 }
+
+/// The largest magnitude of a state value [`read_history`] accepts: joint angles, gripper
+/// positions and their velocities are within a few units, and a value of 1e308 gave answers
+/// far outside anything the model was trained on.
+pub const MAX_STATE_MAGNITUDE: f64 = 1e6;
+
+/// Reads the previous joint states `llarva predict` is given, as `--history` text or from a
+/// `--history-file` (a regular file of at most [`llarva_nn::MAX_JSON_BYTES`], checked before
+/// it is read), and checks them before anything is tokenized: with `h`, exactly `h` states
+/// (the model was trained on the last `h`); every value finite and at most
+/// [`MAX_STATE_MAGNITUDE`] in magnitude. `None` when neither is given.
+///
+/// ```
+/// use llarva_bridge::models::read_history;
+/// let two = read_history(Some("[[0.1, 0.2], [0.1, 0.3]]"), None, Some(2))?;
+/// assert_eq!(two.map(|h| h.len()), Some(2));
+/// assert!(read_history(Some("[[0.1, 0.2]]"), None, Some(5)).is_err());
+/// assert!(read_history(Some("[[1e308, 0.2]]"), None, None).is_err());
+/// assert!(read_history(None, None, Some(5))?.is_none());
+/// # Ok::<(), anyhow::Error>(())
+/// ```
+///
+/// # Errors
+/// Naming `--history` or the file: a file that cannot be read, is not a regular file or is
+/// larger than the cap; text that is not a JSON list of lists of numbers; another count of
+/// states than `h`; a value out of range.
+pub fn read_history(
+    text: Option<&str>,
+    file: Option<&Path>,
+    h: Option<usize>,
+) -> anyhow::Result<Option<Vec<Vec<f64>>>> {
+    use anyhow::Context;
+    let (text, source) = match (text, file) {
+        (Some(text), _) => (text.to_string(), "--history".to_string()),
+        (None, Some(path)) => (
+            llarva_nn::read_text_capped(path, llarva_nn::MAX_JSON_BYTES)
+                .with_context(|| format!("cannot read --history-file {}", path.display()))?,
+            format!("--history-file {}", path.display()),
+        ),
+        (None, None) => return Ok(None),
+    };
+    let history: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| {
+        format!("{source} must be a JSON list of lists of numbers, like [[0.1, 0.2], [0.1, 0.3]]")
+    })?;
+    if let Some(h) = h.filter(|h| *h != history.len()) {
+        bail!(
+            "{source} holds {} states; the model was trained on the previous h = {h} (pad the \
+             start of an episode with zero states, as the training data does)",
+            history.len()
+        );
+    }
+    for (index, state) in history.iter().enumerate() {
+        if let Some(v) = state
+            .iter()
+            .find(|v| !(v.is_finite() && v.abs() <= MAX_STATE_MAGNITUDE))
+        {
+            bail!(
+                "{source}: state {index} holds {v}, outside the +-{MAX_STATE_MAGNITUDE} a joint \
+                 state can take"
+            );
+        }
+    }
+    Ok(Some(history))
+}

@@ -240,9 +240,8 @@ impl AdapterConfig {
                 self.bias
             )));
         }
-        if self.r == 0 {
-            return Err(ModelError::Config("LoRA rank r must be at least 1".into()));
-        }
+        // The rank, the scale and the dropout in their domains (issue 42).
+        self.lora(None).check().map_err(ModelError::Config)?;
         for (key, value) in &self.other {
             let neutral = match value {
                 serde_json::Value::Null | serde_json::Value::Bool(false) => true,

@@ -156,6 +156,11 @@ impl TextConfig {
             ))
         } else if self.vocab_size == 0 || self.num_hidden_layers == 0 {
             Some("text_config.vocab_size and num_hidden_layers must be positive".to_string())
+        } else if !(self.rms_norm_eps.is_finite() && self.rms_norm_eps > 0.0) {
+            let eps = self.rms_norm_eps;
+            Some(format!(
+                "text_config.rms_norm_eps {eps} must be a finite number above 0"
+            ))
         } else if !(self.rope_base().is_finite() && self.rope_base() > 1.0) {
             Some(format!(
                 "text_config's RoPE base {} must be a number above 1",
@@ -282,6 +287,11 @@ impl VisionConfig {
             ))
         } else if self.num_hidden_layers == 0 {
             Some("vision_config.num_hidden_layers must be positive".to_string())
+        } else if !(self.layer_norm_eps.is_finite() && self.layer_norm_eps > 0.0) {
+            let eps = self.layer_norm_eps;
+            Some(format!(
+                "vision_config.layer_norm_eps {eps} must be a finite number above 0"
+            ))
         } else if self.stem_channels.contains(&0) {
             Some("vision_config.stem_channels must all be positive".to_string())
         } else if self.stem_stride() == 0 || !self.patch_size.is_multiple_of(self.stem_stride()) {

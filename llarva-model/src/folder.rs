@@ -241,6 +241,15 @@ impl ModelFolder {
         })
     }
 
+    /// The count of previous states (h) the model was trained on, when its adapter or its
+    /// folder records its prompt (`llarva_prompt.json`); `None` for a folder that does not,
+    /// whose [`ModelFolder::spec`] is the default.
+    pub fn trained_history(&self) -> Option<usize> {
+        let mut folders = self.adapter.iter().chain(std::iter::once(&self.dir));
+        let recorded = folders.any(|d| d.join(PROMPT_SPEC_FILE).is_file());
+        recorded.then_some(self.spec.history)
+    }
+
     /// Which part of the answer the model writes first (its config's answer format).
     pub fn answer_order(&self) -> AnswerOrder {
         self.model.config().answer_format.order

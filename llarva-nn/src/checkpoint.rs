@@ -221,6 +221,39 @@ fn invalid_data(path: &Path, message: impl std::fmt::Display) -> NnError {
 /// Calls `each` with every tensor of a safetensors file, read one at a time: the file is
 /// never held whole in memory (the workspace forbids the `unsafe` of an mmap), so loading a
 /// model takes its weights' memory and one tensor more.
+/// A safetensors header's entries in file order, refusing a name given twice (a JSON map
+/// would keep the last silently).
+struct UniqueEntries(Vec<(String, serde_json::Value)>);
+
+impl<'de> serde::Deserialize<'de> for UniqueEntries {
+    fn deserialize<D: serde::Deserializer<'de>>(de: D) -> std::result::Result<Self, D::Error> {
+        struct Entries;
+        impl<'de> serde::de::Visitor<'de> for Entries {
+            type Value = UniqueEntries;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a JSON object of tensor entries")
+            }
+            fn visit_map<M: serde::de::MapAccess<'de>>(
+                self,
+                mut map: M,
+            ) -> std::result::Result<UniqueEntries, M::Error> {
+                let mut names = std::collections::BTreeSet::new();
+                let mut entries = Vec::new();
+                while let Some((name, value)) = map.next_entry::<String, serde_json::Value>()? {
+                    if !names.insert(name.clone()) {
+                        return Err(serde::de::Error::custom(format!(
+                            "the tensor name `{name}` is given twice"
+                        )));
+                    }
+                    entries.push((name, value));
+                }
+                Ok(UniqueEntries(entries))
+            }
+        }
+        de.deserialize_map(Entries)
+    }
+}
+
 fn read_safetensors_each(
     path: &Path,
     device: &Device,
@@ -246,13 +279,10 @@ fn read_safetensors_each(
     }
     let mut header = vec![0u8; header_len as usize];
     file.read_exact(&mut header).map_err(io)?;
-    let header: BTreeMap<String, serde_json::Value> =
-        serde_json::from_slice(&header).map_err(|e| {
-            invalid_data(
-                path,
-                format!("the safetensors header is not valid JSON: {e}"),
-            )
-        })?;
+    // Read as a list of entries, not a map: a name given twice is refused, not overwritten.
+    let header: UniqueEntries = serde_json::from_slice(&header)
+        .map_err(|e| invalid_data(path, format!("the safetensors header cannot be read: {e}")))?;
+    let header = header.0;
     let data_start = 8 + header_len;
     let mut infos = header
         .into_iter()
@@ -263,7 +293,23 @@ fn read_safetensors_each(
                 .map_err(|e| invalid_data(path, format!("tensor `{name}` in the header: {e}")))
         })
         .collect::<Result<Vec<_>>>()?;
-    infos.sort_by_key(|(_, info)| info.data_offsets.0);
+    infos.sort_by_key(|(_, info)| info.data_offsets);
+    // Each tensor's bytes are its own: two that share bytes (a crafted header) are refused.
+    for pair in infos.windows(2) {
+        let ((a, first), (b, second)) = (&pair[0], &pair[1]);
+        if second.data_offsets.0 < first.data_offsets.1 {
+            return Err(invalid_data(
+                path,
+                format!(
+                    "tensors `{a}` (bytes {}..{}) and `{b}` (bytes {}..{}) overlap",
+                    first.data_offsets.0,
+                    first.data_offsets.1,
+                    second.data_offsets.0,
+                    second.data_offsets.1
+                ),
+            ));
+        }
+    }
     for (name, info) in infos {
         let dtype = candle_core::DType::try_from(info.dtype)
             .map_err(|e| invalid_data(path, format!("tensor `{name}`: {e}")))?;

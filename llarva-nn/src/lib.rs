@@ -50,7 +50,7 @@ pub use folder_file::{
 pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX, MAX_PIXELS_PER_FILE_BYTE};
 pub use layers::{LayerNorm, RmsNorm};
 pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, VAL_LOG};
-pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode};
+pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode, MAX_LORA_SCALE};
 pub use params::{seeded_init, ParamStore, SplitMix64};
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use run_data::{RunData, RUN_DATA_FILE};

@@ -109,7 +109,51 @@ impl LoraConfig {
     pub fn scale(&self) -> f64 {
         self.lora_alpha / self.r.max(1) as f64
     }
+
+    /// Checks the values that have a domain: `r` at least 1, `lora_alpha` a finite number
+    /// above 0 whose scale `lora_alpha / r` is at most [`MAX_LORA_SCALE`] (an `adapter_config.json`
+    /// with `lora_alpha` 1e308 answered with actions in the hundreds), and `lora_dropout` in
+    /// `[0, 1)`.
+    ///
+    /// ```
+    /// use llarva_nn::LoraConfig;
+    /// assert!(LoraConfig::new(16, 32.0).check().is_ok());
+    /// for alpha in [0.0, -1.0, f64::NAN, f64::INFINITY, 1e308] {
+    ///     let err = LoraConfig::new(16, alpha).check().unwrap_err();
+    ///     assert!(err.contains("lora_alpha"), "{err}");
+    /// }
+    /// ```
+    ///
+    /// # Errors
+    /// A message naming the value at fault.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let alpha = self.lora_alpha;
+        if self.r == 0 {
+            Err("LoRA rank r must be at least 1".into())
+        } else if !(alpha.is_finite() && alpha > 0.0) {
+            Err(format!(
+                "lora_alpha {alpha} must be a finite number above 0"
+            ))
+        } else if self.scale() > MAX_LORA_SCALE {
+            Err(format!(
+                "lora_alpha {alpha} with r {} scales the update by {}, above the {MAX_LORA_SCALE} accepted",
+                self.r,
+                self.scale()
+            ))
+        } else if !(0.0..1.0).contains(&self.lora_dropout) {
+            Err(format!(
+                "lora_dropout {} must be in [0, 1)",
+                self.lora_dropout
+            ))
+        } else {
+            Ok(())
+        }
+    }
 }
+
+/// The largest LoRA scale `lora_alpha / r` [`LoraConfig::check`] accepts (PEFT's defaults
+/// are 1 to 2; the paper's 2).
+pub const MAX_LORA_SCALE: f64 = 1e3;
 
 /// Training-time switches shared by every layer of one model: whether dropout is on, and the
 /// generator that draws its masks (so a seeded run is reproducible).

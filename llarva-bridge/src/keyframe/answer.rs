@@ -29,6 +29,10 @@ pub struct KeyframeQuestion<'a> {
     pub now: Option<[f64; 6]>,
 }
 
+/// The largest [`KeyframeQuestion::keyframe`] [`answer`] accepts: an episode's keyframes are
+/// a few dozen at most (the models read every index past their last as the last).
+pub const MAX_KEYFRAME_INDEX: usize = 1_000;
+
 /// A keyframe model's answer to a [`KeyframeQuestion`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeyframeAnswer {
@@ -77,6 +81,12 @@ pub fn answer(
     question: &KeyframeQuestion<'_>,
     camera: &Camera,
 ) -> anyhow::Result<KeyframeAnswer> {
+    if question.keyframe > MAX_KEYFRAME_INDEX {
+        anyhow::bail!(
+            "--keyframe {} is not a count of keyframes an episode takes (at most {MAX_KEYFRAME_INDEX})",
+            question.keyframe
+        );
+    }
     let rays = net.reads_rays().then(|| ray_depths(camera, net.config()));
     let (first_rgb, first_depth_m) = question.first.unwrap_or((question.rgb, question.depth_m));
     let readout = net

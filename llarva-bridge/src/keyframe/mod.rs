@@ -23,7 +23,7 @@ mod training;
 use llarva_keyframe::KeyframeConfig;
 use llarva_sim::{Env, EnvConfig, SimError, Task, PALETTE};
 
-pub use answer::{answer, pose_of_history, KeyframeAnswer, KeyframeQuestion};
+pub use answer::{answer, pose_of_history, KeyframeAnswer, KeyframeQuestion, MAX_KEYFRAME_INDEX};
 pub use data::{expert_examples, ExpertData};
 pub use lift::{answer_at_points, lift, ray_depths};
 pub use training::{task_weights, KeyframeProgress, KeyframeTraining, KEYFRAME_LOG, TRAINING_FILE};

@@ -78,19 +78,10 @@ struct Prediction<'a> {
     trace: Option<Vec<[i32; 2]>>,
 }
 
-fn read_history(args: &PredictArgs, default_len: usize) -> anyhow::Result<Vec<Vec<f64>>> {
-    let (text, source) = match (&args.history, &args.history_file) {
-        (Some(text), _) => (text.clone(), "--history".to_string()),
-        (None, Some(path)) => (
-            std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read --history-file {}", path.display()))?,
-            path.display().to_string(),
-        ),
-        (None, None) => return Ok(vec![vec![0.0; 7]; default_len]),
-    };
-    serde_json::from_str(&text).with_context(|| {
-        format!("{source} must be a JSON list of lists of numbers, like [[0.1, 0.2], [0.1, 0.3]]")
-    })
+/// `--history` or `--history-file`, checked ([`llarva_bridge::models::read_history`]).
+fn read_history(args: &PredictArgs, h: Option<usize>) -> anyhow::Result<Option<Vec<Vec<f64>>>> {
+    let file = args.history_file.as_deref();
+    llarva_bridge::models::read_history(args.history.as_deref(), file, h)
 }
 
 /// Reads a depth PNG (`--depth`, `--first-depth`) for a frame of `width x height`.
@@ -118,10 +109,7 @@ fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()>
         ),
         None => None,
     };
-    let history = match (&args.history, &args.history_file) {
-        (None, None) => None,
-        _ => Some(read_history(args, 1)?),
-    };
+    let history = read_history(args, None)?;
     let first = match &args.first_image {
         Some(path) => {
             let first = read_rgb(path)?;
@@ -172,7 +160,8 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     if steps == 0 {
         anyhow::bail!("--steps must be at least 1");
     }
-    let history = read_history(&args, spec.history)?;
+    let history =
+        read_history(&args, folder.trained_history())?.unwrap_or(vec![vec![0.0; 7]; spec.history]);
     let instruction = Instruction {
         robot: args.robot.clone(),
         control: match (&args.control, source.trained_control()) {

@@ -308,9 +308,7 @@ impl Llarva {
     /// # Errors
     /// As [`Llarva::new`].
     pub fn with_new_adapter(&self, lora: LoraConfig, seed: u64) -> Result<Llarva> {
-        if lora.r == 0 {
-            return Err(ModelError::Config("LoRA rank r must be at least 1".into()));
-        }
+        lora.check().map_err(ModelError::Config)?;
         // An adapter already there is folded in first, so step 2 can follow a LoRA step 1.
         let tensors = match &self.adapter {
             Some(_) => self.merge_adapter()?.base_tensors()?,

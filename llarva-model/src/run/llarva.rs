@@ -149,6 +149,9 @@ impl LlarvaTraining {
     ) -> Result<RunOutcome> {
         let config = &self.config;
         config.validate()?;
+        if let LlarvaStart::FineTune { lora, .. } = &self.start {
+            lora.check().map_err(ModelError::Config)?;
+        }
         if let LlarvaStart::Pretrain {
             grounding,
             grounding_share: share,

@@ -138,13 +138,15 @@ pub fn merge_with(
     let mut seen = HashSet::new();
     for run in &report.runs {
         let task = run.outcome.task;
-        let scene = report.first_seed
-            + super::grid::SEED_STRIDE * run.seed_index as u64
-            + run.episode as u64;
+        // Checked: a report file's numbers may be anything, and a wrapped sum could match.
+        let scene = super::grid::SEED_STRIDE
+            .checked_mul(run.seed_index as u64)
+            .and_then(|s| s.checked_add(report.first_seed))
+            .and_then(|s| s.checked_add(run.episode as u64));
         if !tasks.contains(&task)
             || run.seed_index >= report.seeds
             || run.episode >= report.episodes
-            || run.outcome.seed != scene
+            || scene != Some(run.outcome.seed)
         {
             return Err(SimError::MergeInvalid(format!(
                 "episode {} of seed {} of {task} (scene seed {}) is not in the grid of {} \
@@ -165,7 +167,9 @@ pub fn merge_with(
             });
         }
     }
-    let expected = tasks.len() * report.seeds * report.episodes;
+    let expected = (tasks.len())
+        .saturating_mul(report.seeds)
+        .saturating_mul(report.episodes);
     if seen.len() < expected {
         if !options.allow_partial {
             let missing = tasks

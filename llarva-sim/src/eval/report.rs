@@ -174,6 +174,12 @@ pub(super) fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.min(sorted.len() - 1)]
 }
 
+/// The sum of `counts`, saturated at `usize::MAX` (counts read from a report file may be
+/// anything: `report merge` must not wrap, nor panic).
+fn total(counts: impl Iterator<Item = usize>) -> usize {
+    counts.fold(0, usize::saturating_add)
+}
+
 /// The table rows, in suite order, from the runs.
 pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
     let mut by_task: BTreeMap<usize, Vec<&Run>> = BTreeMap::new();
@@ -205,7 +211,8 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
             } else {
                 0.0
             };
-            let steps: usize = runs.iter().map(|r| r.outcome.steps).sum();
+            // Counts read from a report file may be anything: saturate, never wrap.
+            let steps = total(runs.iter().map(|r| r.outcome.steps));
             let mut per_step_ms: Vec<f64> = runs
                 .iter()
                 .map(|r| 1e3 * r.outcome.policy_time_s / r.outcome.steps.max(1) as f64)
@@ -222,10 +229,13 @@ pub fn summarize(runs: &[Run]) -> Vec<TaskSummary> {
                 success_std_pct: std,
                 per_seed_pct,
                 mean_steps: steps as f64 / runs.len() as f64,
-                predictions: runs.iter().map(|r| r.predictions).sum(),
-                parse_failures: runs.iter().map(|r| r.parse_failures).sum(),
-                decoded: runs.iter().map(|r| r.decoded).sum(),
-                short_keyframes: runs.iter().map(|r| r.outcome.short_keyframes).sum(),
+                predictions: total(runs.iter().map(|r| r.predictions)),
+                parse_failures: total(runs.iter().map(|r| r.parse_failures)),
+                decoded: runs
+                    .iter()
+                    .map(|r| r.decoded)
+                    .try_fold(0usize, |sum, d| Some(sum.saturating_add(d?))),
+                short_keyframes: total(runs.iter().map(|r| r.outcome.short_keyframes)),
                 stages_pct: stages_pct(task, &runs),
                 policy_ms_per_step_p50: percentile(&per_step_ms, 0.5),
                 policy_ms_per_step_p95: percentile(&per_step_ms, 0.95),
@@ -341,8 +351,12 @@ fn table_rows(report: &EvalReport) -> Vec<[String; 7]> {
             .map(|r| r.episodes)
             .sum::<usize>()
             .to_string();
-        let (fails, decoded) = report.summary.iter().fold((0, 0), |(f, p), r| {
-            (f + r.parse_failures, p + r.decoded.unwrap_or(r.predictions))
+        let (fails, decoded) = report.summary.iter().fold((0usize, 0usize), |(f, p), r| {
+            let decoded = r.decoded.unwrap_or(r.predictions);
+            (
+                r.parse_failures.saturating_add(f),
+                decoded.saturating_add(p),
+            )
         });
         if decoded > 0 || fails > 0 {
             last[4] = format!("{fails}/{decoded}");
@@ -668,6 +682,37 @@ mod tests {
             "{err}"
         );
         assert!(matches!(merge([]), Err(SimError::NoReports)));
+    }
+
+    /// Issue 42: a step count of 2^64-1 in a shard's file wrapped the merged sums (a panic
+    /// in a debug build), and a seed index that large overflowed its scene seed.
+    #[test]
+    fn a_merge_saturates_counts_read_from_files_and_never_wraps() {
+        let mut a = report(vec![run(0, 0, true, 1.0), run(1, 0, true, 1.0)]);
+        let b = report(vec![run(0, 1, false, 1.0), run(1, 1, true, 1.0)]);
+        for r in &mut a.runs {
+            r.outcome.steps = usize::MAX;
+            r.predictions = usize::MAX;
+            r.parse_failures = usize::MAX;
+            r.decoded = Some(usize::MAX);
+        }
+        let merged = merge([a.clone(), b.clone()]).unwrap_or_else(|e| panic!("{e}"));
+        let row = &merged.summary[0];
+        assert_eq!(
+            (row.predictions, row.parse_failures),
+            (usize::MAX, usize::MAX)
+        );
+        assert_eq!(row.decoded, Some(usize::MAX));
+        assert!(
+            row.mean_steps.is_finite() && row.mean_steps > 1e18,
+            "{}",
+            row.mean_steps
+        );
+        assert!(merged.markdown(None).contains(&usize::MAX.to_string()));
+        let mut far = b;
+        far.runs[0].seed_index = usize::MAX;
+        let err = merge([a, far]).unwrap_err();
+        assert!(matches!(err, SimError::MergeInvalid(_)), "{err}");
     }
 
     #[test]
