@@ -227,6 +227,23 @@ fn check_image(sample: &Sample, root: &Path) -> Result<(), String> {
     }
 }
 
+/// `llarva data import lerobot`: [`llarva_lerobot::import::import`] holding the output
+/// folder's lock ([`llarva_nn::OutLock`]) for the whole import, so that a second import into
+/// the same `out` is refused naming the first one's pid.
+///
+/// # Errors
+/// [`llarva_nn::NnError::OutputLocked`] while another process writes `out`; as
+/// [`llarva_lerobot::import::import`].
+pub fn import_lerobot(
+    dir: &Path,
+    out: &Path,
+    options: &llarva_lerobot::import::ImportOptions,
+    progress: impl FnMut(llarva_lerobot::import::ImportEvent),
+) -> anyhow::Result<llarva_lerobot::import::ImportSummary> {
+    let _lock = llarva_nn::OutLock::acquire(out)?;
+    Ok(llarva_lerobot::import::import(dir, out, options, progress)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

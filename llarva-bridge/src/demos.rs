@@ -113,6 +113,8 @@ pub fn write_demos(
         ),
         None => None,
     };
+    // One writer per output folder: two runs' annotations would drop each other's records.
+    let _lock = llarva_nn::OutLock::acquire(out)?;
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the output folder {}", out.display()))?;
     let mut env = Env::new(options.config.clone())?;

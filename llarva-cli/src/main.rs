@@ -132,6 +132,7 @@ fn tune_threads() {
 
 fn main() -> ExitCode {
     tune_threads();
+    llarva_nn::ignore_file_size_signal();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     let result = match cli.command {

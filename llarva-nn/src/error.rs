@@ -129,6 +129,18 @@ pub enum NnError {
         /// The cap for its kind.
         cap: u64,
     },
+    /// Another process holds the output folder's lock ([`crate::OutLock`]): one writer per
+    /// output folder.
+    #[error("{} is being written by another llarva process (pid {pid}, lock file {}); wait for it to finish or choose another output folder", out.display(), lock.display())]
+    OutputLocked {
+        /// The output folder.
+        out: PathBuf,
+        /// Its lock file.
+        lock: PathBuf,
+        /// The holder's process id, as it wrote it into the lock file ("unknown" when
+        /// unreadable).
+        pid: String,
+    },
     /// An error of the model being trained or loaded (its loss, its own files), passed
     /// through a [`Trainable`](crate::Trainable) method.
     #[error(transparent)]

@@ -30,6 +30,7 @@ mod image_file;
 mod layers;
 mod logs;
 mod lora;
+mod out_lock;
 mod params;
 mod preprocess;
 mod run_data;
@@ -51,6 +52,7 @@ pub use image_file::{image_dimensions, read_rgb, MAX_IMAGE_SIDE_PX, MAX_PIXELS_P
 pub use layers::{LayerNorm, RmsNorm};
 pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, VAL_LOG};
 pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode, MAX_LORA_SCALE};
+pub use out_lock::{ignore_file_size_signal, OutLock};
 pub use params::{seeded_init, ParamStore, SplitMix64};
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use run_data::{RunData, RUN_DATA_FILE};

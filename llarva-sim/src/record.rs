@@ -116,6 +116,21 @@ impl Episode {
         if tmp.exists() {
             fs::remove_dir_all(&tmp).map_err(io("remove", &tmp))?;
         }
+        let written = self.write_into(&tmp).and_then(|()| {
+            if folder.exists() {
+                fs::remove_dir_all(folder).map_err(io("remove", folder))?;
+            }
+            fs::rename(&tmp, folder).map_err(io("rename", &tmp))
+        });
+        if written.is_err() {
+            // A failed save (a full disk, a file-size limit) leaves no temporary folder.
+            let _ = fs::remove_dir_all(&tmp);
+        }
+        written
+    }
+
+    /// The frames and `episode.json` into the folder `tmp`.
+    fn write_into(&self, tmp: &Path) -> Result<(), SimError> {
         let images = tmp.join("front_rgb");
         fs::create_dir_all(&images).map_err(io("create", &images))?;
         for (i, frame) in self.frames.iter().enumerate() {
@@ -131,12 +146,7 @@ impl Episode {
             path: json_path.clone(),
             source,
         })?;
-        fs::write(&json_path, json).map_err(io("write", &json_path))?;
-        if folder.exists() {
-            fs::remove_dir_all(folder).map_err(io("remove", folder))?;
-        }
-        fs::rename(&tmp, folder).map_err(io("rename", &tmp))?;
-        Ok(())
+        fs::write(&json_path, json).map_err(io("write", &json_path))
     }
 
     /// Reads an episode written by [`Episode::save`], frames included.

@@ -190,6 +190,8 @@ impl KeyframeTraining {
                 );
             }
         }
+        // One writer per output folder, for the whole run (issue 42).
+        let _lock = llarva_nn::OutLock::acquire(out)?;
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
         let settings_path = out.join(TRAINING_FILE);
         let checkpoint = KeyframeTraining::checkpoint_dir(out);

@@ -95,7 +95,7 @@ pub fn run(command: DataCommand) -> anyhow::Result<ExitCode> {
             };
             let bar = crate::cmd::sim_args::progress(0, "import", json);
             let summary =
-                llarva_lerobot::import::import(&dir, &out, &options, |event| match event {
+                llarva_bridge::dataset::import_lerobot(&dir, &out, &options, |ev| match ev {
                     ImportEvent::Started { frames, .. } => bar.set_length(frames as u64),
                     ImportEvent::Episode { frames, .. } => bar.inc(frames as u64),
                 });

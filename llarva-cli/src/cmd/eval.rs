@@ -232,6 +232,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if args.jobs == 0 {
         anyhow::bail!("--jobs must be at least 1");
     }
+    let _lock = llarva_nn::OutLock::acquire_some(args.save_episodes.as_deref())?;
     let grid = EvalGrid {
         tasks,
         episodes: args.episodes,

@@ -57,6 +57,8 @@ impl ImageBcTraining {
     pub fn run(&self, observe: &mut dyn FnMut(&RunEvent)) -> Result<(ImageBc, RunOutcome)> {
         let config = &self.config;
         config.validate()?;
+        // One writer per output folder, for the whole run (issue 42).
+        let _lock = llarva_nn::OutLock::acquire(&config.out)?;
         config.prepare_out()?;
         // A resumed run's own checkpoint cadence and validation split.
         let config = &config.settled()?;

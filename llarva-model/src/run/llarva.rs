@@ -165,6 +165,8 @@ impl LlarvaTraining {
                 )));
             }
         }
+        // One writer per output folder, for the whole run (issue 42).
+        let _lock = llarva_nn::OutLock::acquire(&config.out)?;
         config.prepare_out()?;
         // A resumed run's own checkpoint cadence and validation split.
         let config = &config.settled()?;
