@@ -280,8 +280,10 @@ fn read_safetensors_each(
     let mut header = vec![0u8; header_len as usize];
     file.read_exact(&mut header).map_err(io)?;
     // Read as a list of entries, not a map: a name given twice is refused, not overwritten.
-    let header: UniqueEntries = serde_json::from_slice(&header)
-        .map_err(|e| invalid_data(path, format!("the safetensors header cannot be read: {e}")))?;
+    let header: UniqueEntries = serde_json::from_slice(&header).map_err(|e| {
+        let why = format!("the safetensors header is not valid JSON, one entry per tensor: {e}");
+        invalid_data(path, why)
+    })?;
     let header = header.0;
     let data_start = 8 + header_len;
     let mut infos = header
