@@ -19,7 +19,7 @@ records = [r for r in json.load(open(f'{a.root}/annotations.json'))
            if r['id'].endswith('_0') != a.retries][:a.n]
 if not records:
     raise SystemExit(f'{a.root}/annotations.json has no such records')
-errors, heights, gripper = [], [], []
+errors, heights, gripper, depths = [], [], [], []
 for r in records:
     question, answer = r['conversations'][0]['value'], r['conversations'][1]['value']
     task = re.search(r'The task is "([^"]+)"', question).group(1)
@@ -31,10 +31,22 @@ for r in records:
     want = np.array(json.loads(answer.split('step: ')[1])[:3])
     errors.append(np.linalg.norm(got - want))
     heights.append(got[2] - want[2])
-    gripper.append(np.linalg.norm(np.array(json.loads(history)[-1][:3]) - want))
+    grip = np.array(json.loads(history)[-1][:3])
+    gripper.append(np.linalg.norm(grip - want))
+    episode = json.load(open(f"{a.root}/{r['image'].split('/front_rgb/')[0]}/episode.json"))
+    axis = np.array(episode['camera']['rotation'])[2]
+    # Depths along the camera's axis, relative to the demo's keyframe: the gripper's, the model's.
+    depths.append(((grip - want) @ axis, (got - want) @ axis))
 e, z, g = np.array(errors), np.array(heights), np.array(gripper)
 which = 'later keyframes (after a miss)' if a.retries else 'first keyframes'
 print(f'{a.model}: {len(e)} {which}: 3-D error {100 * np.median(e):.2f} cm median, '
       f'{100 * np.mean(e < 0.04):.0f} % within 4 cm; height error {100 * np.median(np.abs(z)):.2f} cm '
       f'median (mean signed {100 * np.mean(z):+.2f} cm)'
       + (f'; the gripper {100 * np.median(g):.2f} cm from the demo\'s keyframe' if a.retries else ''))
+if a.retries:
+    dg, dp = np.array(depths).T
+    moved = np.mean(np.sign(dp - dg) == -np.sign(dg))
+    print(f'along the camera\'s axis: the gripper {100 * np.median(np.abs(dg)):.2f} cm off, the keyframe '
+          f'{100 * np.median(np.abs(dp)):.2f} cm (median); keyframe error against the gripper\'s: slope '
+          f'{np.polyfit(dg, dp, 1)[0]:.2f}, correlation {np.corrcoef(dg, dp)[0, 1]:.2f}; '
+          f'{100 * moved:.0f} % moved from the gripper towards the target')
