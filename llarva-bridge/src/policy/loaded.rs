@@ -37,6 +37,18 @@ impl LoadedPolicy {
         }
     }
 
+    /// Whether a LLaVA model samples its answers after the episode's first, at this
+    /// temperature ([`LlarvaPolicy::sample_retries`]); the other models ignore it.
+    ///
+    /// # Errors
+    /// A temperature that is not a finite number above 0.
+    pub fn sample_retries(&mut self, temperature: Option<f64>) -> anyhow::Result<()> {
+        match self {
+            LoadedPolicy::Llarva(p) => p.sample_retries(temperature),
+            _ => Ok(()),
+        }
+    }
+
     /// What the current episode did so far.
     pub fn stats(&self) -> &ModelEpisodeStats {
         match self {

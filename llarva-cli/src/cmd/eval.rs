@@ -92,6 +92,9 @@ pub struct EvalArgs {
     /// DIR/TASK/seedS_epE.gif and DIR/TASK/seedS_epE_trace.png (S the seed, E the episode).
     #[arg(long, value_name = "DIR")]
     save_episodes: Option<PathBuf>,
+    /// A LLaVA model samples its answers after each episode's first at temperature T, not greedily.
+    #[arg(long, value_name = "T")]
+    retry_temperature: Option<f64>,
     /// Instead of playing closed loop, probe the policy's keyframes (needs `--control
     /// keyframe`): the expert plays --episodes scenes per task from --first-seed, and before
     /// each of its keyframes the policy is asked for its own; the table gives the position
@@ -258,6 +261,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let mut report = if let Some(source) = &source {
         let mut policy = source.load(&config)?;
         policy.keep_traces(args.save_episodes.is_some());
+        policy.sample_retries(args.retry_temperature)?;
         let mut report = evaluate_grid_with(
             &grid,
             &config,
