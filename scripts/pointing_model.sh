@@ -139,7 +139,8 @@ done
 # Binding: where does it point for each named sphere of the held-out frames?
 cargo run --release -q -p llarva-research --example bc_probe -- "$model" \
   "$WORK/reach_heldout/grounding.json" "$HELD_OUT"
-# The simulator's score in keyframe control, on the evaluation scenes.
+# The simulator's score in keyframe control, on the evaluation scenes, with the tries after a
+# miss sampled (greedy, they go back to the spot they missed from: docs/training.md).
 # shellcheck disable=SC2086
 "$LLARVA" eval --sim --model "$model" --adapter none --task reach_target $EVAL --jobs 2 \
-  --json "$WORK/eval_reach_target.json"
+  --retry-temperature 1 --json "$WORK/eval_reach_target.json"
