@@ -74,7 +74,7 @@ impl LlarvaPolicy {
     /// distribution, no nucleus cut) instead of choosing greedily; `None` (the default) keeps
     /// every answer greedy. In keyframe control a greedy try after a miss writes nearly the
     /// spot it missed from, so a sampled one explores instead: on reach_target it converted
-    /// 71 % of p16's misses where greedy tries converted 56 % (docs/training.md). The first
+    /// 71 % of p16's misses where greedy tries converted 60 % (docs/training.md). The first
     /// answer stays greedy. The sampler's seed comes from the step and the joint positions, so
     /// an episode replays the same.
     ///
