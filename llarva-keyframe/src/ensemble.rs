@@ -15,6 +15,10 @@ use crate::{KeyframeConfig, KeyframeNet, KeyframeQuery, KeyframeReadout, KEYFRAM
 /// The file that makes a folder a [`KeyframeEnsemble`]: the member folders, relative to it.
 pub const KEYFRAME_ENSEMBLE: &str = "keyframe_ensemble.json";
 
+/// The most members an ensemble manifest may name (the shipped default has three): each is a
+/// whole model in memory, so a manifest is refused before any member loads.
+pub const MAX_ENSEMBLE_MEMBERS: usize = 16;
+
 /// What [`KEYFRAME_ENSEMBLE`] holds.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EnsembleManifest {
@@ -75,9 +79,10 @@ impl KeyframeEnsemble {
     /// # Errors
     /// [`NnError::Io`] or [`NnError::Json`] naming [`KEYFRAME_ENSEMBLE`], or its refusal as a
     /// file that is not regular, lies outside the folder or holds more than
-    /// [`llarva_nn::MAX_JSON_BYTES`]; a member that leaves the folder (as written, or through
-    /// a symlink: [`llarva_nn::inside_folder`]) or holds no model, as [`NnError::Config`]
-    /// naming it.
+    /// [`llarva_nn::MAX_JSON_BYTES`]; more than [`MAX_ENSEMBLE_MEMBERS`] members, a member
+    /// named twice (once symlinks are followed), or one that leaves the folder (as written, or
+    /// through a symlink: [`llarva_nn::inside_folder`]) or holds no model, as
+    /// [`NnError::Config`] naming it.
     pub fn member_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
         let path = inside_folder(dir, KEYFRAME_ENSEMBLE)?;
         if !path.exists() {
@@ -95,6 +100,14 @@ impl KeyframeEnsemble {
                 path.display()
             )));
         }
+        if manifest.members.len() > MAX_ENSEMBLE_MEMBERS {
+            return Err(NnError::Config(format!(
+                "{}: the ensemble names {} members, more than the {MAX_ENSEMBLE_MEMBERS} accepted",
+                path.display(),
+                manifest.members.len()
+            )));
+        }
+        let mut seen = std::collections::BTreeSet::new();
         manifest
             .members
             .iter()
@@ -113,6 +126,15 @@ impl KeyframeEnsemble {
                         path.display(),
                         shown_name(name),
                         dir.join(shown_name(name)).display()
+                    )));
+                }
+                // The same weights twice would only weigh that member double.
+                let canonical = member.canonicalize().map_err(|e| NnError::io(&member, e))?;
+                if !seen.insert(canonical) {
+                    return Err(NnError::Config(format!(
+                        "{}: member {:?} is named twice (once symlinks are followed)",
+                        path.display(),
+                        shown_name(name)
                     )));
                 }
                 Ok(member)

@@ -35,7 +35,7 @@ const COND_HIDDEN: usize = 128;
 const FILMED: usize = 5;
 
 pub use config::{colour_match, HeightReading, KeyframeConfig};
-pub use ensemble::{EnsembleManifest, KeyframeEnsemble, KEYFRAME_ENSEMBLE};
+pub use ensemble::{EnsembleManifest, KeyframeEnsemble, KEYFRAME_ENSEMBLE, MAX_ENSEMBLE_MEMBERS};
 pub use example::{EpisodeFrame, KeyframeExample, KeyframeQuery, KeyframeReadout, KeyframeTarget};
 pub use net::KeyframeNet;
 

@@ -330,11 +330,16 @@ fn a_bad_ensemble_is_refused_by_name() -> Result<()> {
     );
     let dir = tempfile::tempdir().map_err(|e| NnError::io(Path::new("tempdir"), e))?;
     let manifest = dir.path().join(KEYFRAME_ENSEMBLE);
+    KeyframeNet::new(config(), 0, &dev)?.save(dir.path())?;
+    let many = format!(r#"{{"members": {:?}}}"#, vec!["."; 3000]);
     for (text, want) in [
         (r#"{"members": ["../elsewhere"]}"#, "not a folder inside"),
         (r#"{"members": ["missing"]}"#, "holds no keyframe model"),
         (r#"{"members": []}"#, "names no members"),
         (r#"{"members": "a"}"#, KEYFRAME_ENSEMBLE),
+        // Issue 42: one member named 3 000 times loaded 5 GB.
+        (many.as_str(), "more than the 16 accepted"),
+        (r#"{"members": [".", "./"]}"#, "named twice"),
     ] {
         std::fs::write(&manifest, text).map_err(|e| NnError::io(&manifest, e))?;
         let err = KeyframeEnsemble::load(dir.path(), &dev)

@@ -164,12 +164,18 @@ impl ImageBcConfig {
         words.into_iter().collect()
     }
 
-    /// Checks the sizes.
+    /// Checks the sizes: among them, at most [`MAX_TRACE_POINTS`] trace points.
     ///
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
         self.vision_config.validate()?;
+        if self.trace_points > MAX_TRACE_POINTS {
+            return Err(ModelError::Config(format!(
+                "image-BC trace_points {} is above the {MAX_TRACE_POINTS} accepted",
+                self.trace_points
+            )));
+        }
         if self.outputs() == 0 {
             return Err(ModelError::Config(
                 "an image-BC model needs trace_points or action_dim above 0".into(),
@@ -199,6 +205,10 @@ impl ImageBcConfig {
         Ok(())
     }
 }
+
+/// The most trace points an [`ImageBcConfig`] regresses (the release writes 30): its output
+/// layer grows with them, and a count from a flag is bounded before it allocates (issue 42).
+pub const MAX_TRACE_POINTS: usize = 1024;
 
 /// The lower-case words of a task text.
 fn task_words_of(task: &str) -> impl Iterator<Item = String> + '_ {

@@ -82,7 +82,7 @@ pub use folder::{
     DEFAULT_ADAPTER_FILE, NORMALIZATION_FILE, NO_ADAPTER, PROMPT_SPEC_FILE,
 };
 pub use gguf::read_gguf_llama;
-pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG};
+pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG, MAX_TRACE_POINTS};
 pub use llarva_kernels::Activation;
 pub use llarva_kernels::{DecodeThreads, Kernels};
 pub use llarva_nn::Augment;

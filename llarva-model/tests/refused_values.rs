@@ -2,14 +2,16 @@
 //! a `config.json` whose `rms_norm_eps` or `layer_norm_eps` is not a finite number above 0
 //! (a negative epsilon loaded and answered with actions in the hundreds), and an
 //! `adapter_config.json` whose `lora_alpha` is not a finite number above 0 or scales the update
-//! past `MAX_LORA_SCALE` (1e308 loaded).
+//! past `MAX_LORA_SCALE` (1e308 loaded). Counts from flags are bounded before they allocate: a
+//! LoRA rank above the decoder's width (`--lora-r 4294967296` aborted) and more image-BC trace
+//! points than `MAX_TRACE_POINTS` (`--trace-points 100000000` aborted).
 #![allow(clippy::unwrap_used)]
 mod common;
 
 use std::path::Path;
 
 use candle_core::Device;
-use llarva_model::{Llarva, LoraConfig};
+use llarva_model::{ImageBc, ImageBcConfig, Llarva, LoraConfig, Tokenizer, MAX_TRACE_POINTS};
 
 /// `dir/file` with `edit` applied to its JSON.
 fn edit_json(dir: &Path, file: &str, edit: impl FnOnce(&mut serde_json::Value)) {
@@ -65,5 +67,38 @@ fn an_adapter_whose_lora_alpha_is_out_of_its_domain_is_refused_at_load() {
             .with_new_adapter(LoraConfig::new(4, alpha), 5)
             .unwrap_err();
         assert!(err.to_string().contains("lora_alpha"), "{alpha}: {err}");
+    }
+}
+
+#[test]
+fn a_lora_rank_above_the_decoders_width_is_refused_before_it_allocates() {
+    let base = common::micro_model(3, false);
+    let width = base.config().text_config.hidden_size;
+    base.with_new_adapter(LoraConfig::new(width, 2.0 * width as f64), 5)
+        .unwrap();
+    for r in [width + 1, 1 << 32] {
+        let err = base
+            .with_new_adapter(LoraConfig::new(r, 2.0 * r as f64), 5)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&format!("rank r {r}")) && err.contains(&format!("hidden size {width}")),
+            "{r}: {err}"
+        );
+    }
+}
+
+#[test]
+fn more_image_bc_trace_points_than_the_cap_are_refused_before_they_allocate() {
+    let model = common::micro_config(&Tokenizer::grammar().unwrap());
+    ImageBc::random(ImageBcConfig::trace_only(&model, 30), 1, true).unwrap();
+    for points in [MAX_TRACE_POINTS + 1, 100_000_000] {
+        let err = ImageBc::random(ImageBcConfig::trace_only(&model, points), 1, true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&format!("trace_points {points}")) && err.contains("1024"),
+            "{points}: {err}"
+        );
     }
 }

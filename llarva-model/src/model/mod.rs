@@ -306,9 +306,19 @@ impl Llarva {
     /// the base first.
     ///
     /// # Errors
-    /// As [`Llarva::new`].
+    /// [`ModelError::Config`] for a `lora` that [`LoraConfig::check`] refuses or whose rank is
+    /// above the decoder's hidden size; as [`Llarva::new`].
     pub fn with_new_adapter(&self, lora: LoraConfig, seed: u64) -> Result<Llarva> {
         lora.check().map_err(ModelError::Config)?;
+        // A rank past the decoder's width adds no freedom, only memory (issue 42: a rank of
+        // 2^32 aborted on allocation).
+        let width = self.config.text_config.hidden_size;
+        if lora.r > width {
+            return Err(ModelError::Config(format!(
+                "LoRA rank r {} is above the decoder's hidden size {width}, the most a rank can use",
+                lora.r
+            )));
+        }
         // An adapter already there is folded in first, so step 2 can follow a LoRA step 1.
         let tensors = match &self.adapter {
             Some(_) => self.merge_adapter()?.base_tensors()?,
