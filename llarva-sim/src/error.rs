@@ -194,6 +194,14 @@ pub enum SimError {
         /// The frame's.
         expected: (u32, u32),
     },
+    /// A depth image that is not a 16-bit grey PNG in a regular file.
+    #[error("the depth image {path} is {found}, not a 16-bit grey PNG (millimetres)")]
+    DepthFormat {
+        /// The depth image's file.
+        path: PathBuf,
+        /// What it is instead ("8-bit grey", "not a regular file").
+        found: String,
+    },
     /// A list of tasks names one twice.
     #[error("the task {0} is named twice")]
     DuplicateTask(&'static str),

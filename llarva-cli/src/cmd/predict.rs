@@ -87,8 +87,10 @@ fn read_history(args: &PredictArgs, h: Option<usize>) -> anyhow::Result<Option<V
 /// Reads a depth PNG (`--depth`, `--first-depth`) for a frame of `width x height`.
 fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result<Vec<f32>> {
     llarva_sim::read_depth_png(path, width, height).map_err(|err| match err {
-        // The size error names the file already; a decoding error is said as before.
-        llarva_sim::SimError::DepthSize { .. } => err.into(),
+        // The size and format errors name the file already; a decoding error is said as before.
+        llarva_sim::SimError::DepthSize { .. } | llarva_sim::SimError::DepthFormat { .. } => {
+            err.into()
+        }
         other => anyhow::Error::new(other)
             .context(format!("cannot read the depth image {}", path.display())),
     })
