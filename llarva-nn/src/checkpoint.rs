@@ -355,8 +355,9 @@ pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String,
 }
 
 /// Reads a weights file: safetensors, or a PyTorch `.bin`/`.pt`/`.pth` archive through
-/// candle's pickle reader, which rebuilds the tensors and executes nothing. Every tensor is
-/// f32 and checked to be finite.
+/// candle's pickle reader, which rebuilds the tensors and executes nothing, once
+/// [`crate::check_pickle`] has found its objects within their depth and size caps. Every
+/// tensor is f32 and checked to be finite.
 ///
 /// # Errors
 /// [`NnError::Io`] naming the file.
@@ -386,6 +387,8 @@ pub fn read_weights_in(
         return Ok(out);
     }
     crate::regular_file(path)?;
+    // candle's reader recurses on nesting and trusts lengths: its input is dry-run first.
+    crate::check_pickle(path)?;
     let tensors = candle_core::pickle::read_all(path).map_err(|e| {
         invalid_data(
             path,

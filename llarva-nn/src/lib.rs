@@ -32,6 +32,7 @@ mod logs;
 mod lora;
 mod out_lock;
 mod params;
+mod pickle_scan;
 mod preprocess;
 mod run_data;
 mod run_loop;
@@ -54,6 +55,7 @@ pub use logs::{append_json_line, read_points, repair_log, LogPoint, TRAIN_LOG, V
 pub use lora::{Linear, LoraAdapter, LoraConfig, TrainingMode, MAX_LORA_SCALE};
 pub use out_lock::{ignore_file_size_signal, OutLock};
 pub use params::{seeded_init, ParamStore, SplitMix64};
+pub use pickle_scan::{check_pickle, MAX_PICKLE_BYTES, MAX_PICKLE_DEPTH, MAX_PICKLE_NODES};
 pub use preprocess::{expand_to_square, preprocess, Augment};
 pub use run_data::{RunData, RUN_DATA_FILE};
 pub use run_loop::{check_resume, run_steps, Batches, LoopOutcome, LoopSettings, RunEvent};
