@@ -175,6 +175,32 @@ fn stopped_and_resumed_runs_continue_the_same_curve() {
     assert!(err.to_string().contains("same data"), "{err}");
 }
 
+/// Issue 42: a resume on other records of the same counts was accepted. The checkpoint's digest
+/// of the records now refuses it, and the same records found through another folder resume.
+#[test]
+fn a_resume_on_other_records_of_the_same_counts_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(&dir.path().join("a"), 4);
+    let out = dir.path().join("out");
+    let device = candle_core::Device::Cpu;
+    let mut first = training(&data, &out);
+    first.config.stop_after = Some(3);
+    assert!(first.run(&device, &mut |_| {}).unwrap().stopped_early);
+    let edited = dataset(&dir.path().join("b"), 4);
+    let text = std::fs::read_to_string(&edited).unwrap();
+    assert!(text.contains("-0.02"), "{text}");
+    std::fs::write(&edited, text.replacen("-0.02", "-0.03", 1)).unwrap();
+    let mut wrong = training(&edited, &out);
+    wrong.config.resume = true;
+    let err = wrong.run(&device, &mut |_| {}).unwrap_err().to_string();
+    assert!(err.contains("another content"), "{err}");
+    let same = dataset(&dir.path().join("c"), 4);
+    let mut rest = training(&same, &out);
+    rest.config.resume = true;
+    let resumed = rest.run(&device, &mut |_| {}).unwrap();
+    assert_eq!(resumed.resumed_from_step, Some(3));
+}
+
 /// The file operations of a checkpoint commit, where `LLARVA_TEST_ABORT_AT` can stop the
 /// process as `kill -9` would.
 const COMMIT_POINTS: [&str; 4] = [

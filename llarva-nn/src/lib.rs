@@ -57,7 +57,7 @@ pub use out_lock::{ignore_file_size_signal, OutLock};
 pub use params::{seeded_init, ParamStore, SplitMix64};
 pub use pickle_scan::{check_pickle, MAX_PICKLE_BYTES, MAX_PICKLE_DEPTH, MAX_PICKLE_NODES};
 pub use preprocess::{expand_to_square, preprocess, Augment};
-pub use run_data::{RunData, RUN_DATA_FILE};
+pub use run_data::{ContentDigest, RunData, RUN_DATA_FILE};
 pub use run_loop::{check_resume, run_steps, Batches, LoopOutcome, LoopSettings, RunEvent};
 pub use train::{
     batch_indices, run_folder, LrSchedule, StepReport, TrainConfig, Trainable, Trainer,

@@ -30,13 +30,57 @@ pub struct RunData {
     /// resume keeps the run's cadence.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint_every: Option<usize>,
+    /// A digest of the records' content ([`ContentDigest`]: their texts and their images'
+    /// names), where the run computed one (`None` in older checkpoints): a resume on other
+    /// records of the same counts is refused too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub content: Option<String>,
+}
+
+/// A digest of a run's records, in the order given: 64-bit FNV-1a over each part's length and
+/// bytes, written as 16 hex digits. It tells records apart, not adversaries: it is what
+/// [`RunData::check_resume`] compares beside the counts.
+///
+/// ```
+/// let mut a = llarva_nn::ContentDigest::default();
+/// a.add(b"reach the red target");
+/// let mut b = llarva_nn::ContentDigest::default();
+/// b.add(b"reach the blue target");
+/// assert_ne!(a.finish(), b.finish());
+/// assert_eq!(a.finish().len(), 16);
+/// ```
+#[derive(Default)]
+pub struct ContentDigest(fnv::FnvHasher);
+
+impl std::fmt::Debug for ContentDigest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("ContentDigest")
+            .field(&self.finish())
+            .finish()
+    }
+}
+
+impl ContentDigest {
+    /// Adds one part (its length first, so that parts do not run into each other).
+    pub fn add(&mut self, part: &[u8]) {
+        use std::hash::Hasher;
+        self.0.write(&(part.len() as u64).to_le_bytes());
+        self.0.write(part);
+    }
+
+    /// The digest so far, as 16 hex digits.
+    pub fn finish(&self) -> String {
+        use std::hash::Hasher;
+        format!("{:016x}", self.0.finish())
+    }
 }
 
 impl RunData {
     /// Refuses to resume the checkpoint `ckpt` on other data than it was trained on.
     ///
     /// # Errors
-    /// [`NnError::OtherData`] naming the checkpoint and both counts; [`NnError::Io`] or
+    /// [`NnError::OtherData`] naming the checkpoint and both counts, or both content digests
+    /// where the counts match and both are recorded; [`NnError::Io`] or
     /// [`NnError::Json`] when the checkpoint's record cannot be read.
     pub fn check_resume(&self, ckpt: &Path) -> Result<()> {
         let saved = RunData::read(ckpt)?;
@@ -59,6 +103,17 @@ impl RunData {
                     self.val_records
                 ),
             });
+        }
+        if let (Some(saved_content), Some(content)) = (&saved.content, &self.content) {
+            if saved_content != content {
+                return Err(NnError::OtherData {
+                    checkpoint: ckpt.to_path_buf(),
+                    message: format!(
+                        "the checkpoint in {} was trained on records of another content (digest {saved_content}; the data given: {content}), though their counts match; resume with the same data",
+                        ckpt.display()
+                    ),
+                });
+            }
         }
         Ok(())
     }
@@ -107,6 +162,7 @@ mod tests {
             grounding_records: 0,
             val_fraction: None,
             checkpoint_every: None,
+            content: Some("00000000000000aa".into()),
         }
     }
 
@@ -131,5 +187,28 @@ mod tests {
             ..data(10)
         };
         assert!(grounded.check_resume(dir.path()).is_err());
+        // Issue 42: the same counts of other records were accepted.
+        let other = RunData {
+            content: Some("00000000000000bb".into()),
+            ..data(10)
+        };
+        let refused = other.check_resume(dir.path()).err().map(|e| e.to_string());
+        assert!(
+            refused
+                .as_deref()
+                .is_some_and(|m| m.contains("another content")
+                    && m.contains("00000000000000aa")
+                    && m.contains("00000000000000bb")),
+            "{refused:?}"
+        );
+        // A checkpoint from before the digest resumes on its counts.
+        let older = RunData {
+            content: None,
+            ..data(10)
+        };
+        assert!(other.check_resume(dir.path()).is_err());
+        let text = serde_json::to_string(&older).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::write(dir.path().join(RUN_DATA_FILE), text).unwrap_or_else(|e| panic!("{e}"));
+        assert!(other.check_resume(dir.path()).is_ok());
     }
 }

@@ -267,6 +267,7 @@ mod tests {
                 grounding_records: 0,
                 val_fraction: None,
                 checkpoint_every: None,
+                content: None,
             }
         }
     }

@@ -460,6 +460,8 @@ impl Batches<KeyframeNet> for KeyframeBatches<'_> {
             // The keyframe run's settings are in its `keyframe_training.json`.
             val_fraction: None,
             checkpoint_every: None,
+            // The keyframe run renders its scenes from seeds its settings file records.
+            content: None,
         }
     }
 }

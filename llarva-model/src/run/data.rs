@@ -107,6 +107,43 @@ impl fmt::Display for ImageSource {
     }
 }
 
+/// The digest of a run's records ([`llarva_nn::ContentDigest`]) that its checkpoints record, so
+/// that a resume on other records of the same counts is refused: each record's instruction
+/// and answer texts and its image's name, each grounding question's object, point and image.
+/// An image file is named by its last four path components (`<task>/<seed>/<camera>/<frame>`
+/// in the layout `llarva demos` writes), so that the same data given through another path,
+/// from another working directory, digests the same.
+pub fn content_digest(
+    train: &[TrainingItem],
+    val: &[TrainingItem],
+    grounding: &[GroundingItem],
+) -> String {
+    let name = |path: &Path| {
+        let parts: Vec<_> = path.components().map(|c| c.as_os_str()).collect();
+        let tail = &parts[parts.len().saturating_sub(4)..];
+        tail.iter()
+            .map(|p| p.to_string_lossy())
+            .collect::<Vec<_>>()
+            .join("/")
+    };
+    let mut digest = llarva_nn::ContentDigest::default();
+    for item in train.iter().chain(val) {
+        digest.add(item.instruction.to_string().as_bytes());
+        digest.add(item.response.to_string().as_bytes());
+        let image = match &item.image {
+            ImageSource::File(path) => name(path),
+            other => other.to_string(),
+        };
+        digest.add(image.as_bytes());
+    }
+    for item in grounding {
+        digest.add(item.object.as_bytes());
+        digest.add(format!("{} {}", item.at.x, item.at.y).as_bytes());
+        digest.add(name(&item.image).as_bytes());
+    }
+    digest.finish()
+}
+
 /// One training record, its image decoded when its batch comes.
 #[derive(Debug, Clone)]
 pub struct TrainingItem {

@@ -632,6 +632,7 @@ impl TrainingRun<'_> {
             grounding_records: self.grounding.len(),
             val_fraction: Some(self.config.held_out_fraction()),
             checkpoint_every: Some(self.config.checkpoint_interval()),
+            content: Some(data::content_digest(self.train, self.val, self.grounding)),
         }
     }
 
