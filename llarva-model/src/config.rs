@@ -133,11 +133,12 @@ impl TextConfig {
             .unwrap_or(self.rope_theta)
     }
 
-    /// Checks the dimensions fit together.
+    /// Checks the dimensions fit together, each within [`crate::MAX_WIDTH`] and its kin.
     ///
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
+        crate::limits::text_sizes(self)?;
         let heads = self.num_attention_heads;
         let fault = if heads == 0 || !self.hidden_size.is_multiple_of(heads) {
             Some(format!(
@@ -268,11 +269,12 @@ impl VisionConfig {
             .unwrap_or(0)
     }
 
-    /// Checks the dimensions fit together.
+    /// Checks the dimensions fit together, each within [`crate::MAX_WIDTH`] and its kin.
     ///
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
+        crate::limits::vision_sizes(self)?;
         let fault = if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             Some(format!(
                 "vision_config.image_size {} is not a multiple of patch_size {}",

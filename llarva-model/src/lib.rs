@@ -64,6 +64,7 @@ mod folder;
 mod gguf;
 mod image_bc;
 pub mod layers;
+mod limits;
 mod llama;
 mod llava_original;
 mod model;
@@ -83,6 +84,7 @@ pub use folder::{
 };
 pub use gguf::read_gguf_llama;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG, MAX_TRACE_POINTS};
+pub use limits::{MAX_LAYERS, MAX_POSITIONS, MAX_VOCAB, MAX_WIDTH};
 pub use llarva_kernels::Activation;
 pub use llarva_kernels::{DecodeThreads, Kernels};
 pub use llarva_nn::Augment;

@@ -102,3 +102,27 @@ fn more_image_bc_trace_points_than_the_cap_are_refused_before_they_allocate() {
         );
     }
 }
+
+/// Found by `folder_fuzz.rs`: a `config.json` whose vocabulary is 2^64-1 overflowed an addition
+/// at load (a panic). Sizes past their bounds are refused by name before anything is sized
+/// from them.
+#[test]
+fn config_sizes_past_their_bounds_are_refused_by_name() {
+    let root = tempfile::tempdir().unwrap();
+    let model = common::micro_model(3, false);
+    for (part, key, value) in [
+        ("text_config", "vocab_size", u64::MAX),
+        ("text_config", "max_position_embeddings", 1 << 32),
+        ("text_config", "num_hidden_layers", 1 << 20),
+        ("vision_config", "image_size", 1 << 30),
+    ] {
+        let dir = root.path().join(key);
+        model.save(&dir).unwrap();
+        edit_json(&dir, "config.json", |c| c[part][key] = value.into());
+        let err = Llarva::load(&dir, &Device::Cpu).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("{part}.{key} {value} is above")),
+            "{key} {value}: {err}"
+        );
+    }
+}
