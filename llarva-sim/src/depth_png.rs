@@ -124,13 +124,17 @@ pub fn read_depth_png(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, 
 mod tests {
     use super::*;
 
-    #[test]
-    fn depth_round_trips_to_the_millimetre_and_keeps_misses() -> Result<(), SimError> {
-        let dir = tempfile::tempdir().map_err(|source| SimError::Io {
+    fn temp_dir() -> Result<tempfile::TempDir, SimError> {
+        tempfile::tempdir().map_err(|source| SimError::Io {
             action: "create",
             path: "a temporary folder".into(),
             source,
-        })?;
+        })
+    }
+
+    #[test]
+    fn depth_round_trips_to_the_millimetre_and_keeps_misses() -> Result<(), SimError> {
+        let dir = temp_dir()?;
         let path = dir.path().join("depth.png");
         let depth = [0.5, 1.2344, f32::INFINITY, 0.0001, 70.0, 2.0];
         write_depth_png(&path, 3, 2, &depth)?;
@@ -146,11 +150,7 @@ mod tests {
     /// decoded (520 MB for 16 000²) before its size was checked, and a FIFO blocked.
     #[test]
     fn a_depth_png_of_another_kind_or_size_is_refused_from_its_header() -> Result<(), SimError> {
-        let dir = tempfile::tempdir().map_err(|source| SimError::Io {
-            action: "create",
-            path: "a temporary folder".into(),
-            source,
-        })?;
+        let dir = temp_dir()?;
         let grey8 = dir.path().join("grey8.png");
         image::GrayImage::from_pixel(3, 2, Luma([200]))
             .save(&grey8)
