@@ -160,6 +160,57 @@ fn key(instruction: &Instruction) -> String {
 }
 
 impl NormStats {
+    /// `known` with `fresh`'s pairs of robot and control mode that it lacks. A pair in both
+    /// keeps `known`'s map; where that map is a unit range ([`ActionScale::UnitRange`]) that
+    /// `fresh`'s actions leave (a base trained on reach_target, whose yaw and gripper never
+    /// change, fine-tuned on tasks that turn and grasp), each such dimension is returned as a
+    /// sentence naming the pair, the dimension and both ranges: those values fall outside
+    /// `[0.05, 0.95]`, which the answer's `0.` and three digits cannot write.
+    ///
+    /// ```
+    /// use llarva_model::{Moments, NormStats, RobotStats};
+    /// let stats = |lo: f64, hi: f64| NormStats {
+    ///     robots: [("Franka/keyframe".to_string(), RobotStats {
+    ///         actions: Moments::unit_range(&[&[lo], &[hi]]).unwrap(),
+    ///         states: None,
+    ///     })]
+    ///     .into(),
+    /// };
+    /// let (merged, gaps) = NormStats::extended(Some(&stats(0.0, 1.0)), stats(-2.0, 1.0));
+    /// assert_eq!(merged, stats(0.0, 1.0));
+    /// assert!(gaps[0].contains("dimension 0 spans [-2.0000, 1.0000]"), "{gaps:?}");
+    /// assert!(NormStats::extended(Some(&stats(0.0, 1.0)), stats(0.2, 0.9)).1.is_empty());
+    /// ```
+    pub fn extended(known: Option<&NormStats>, fresh: NormStats) -> (NormStats, Vec<String>) {
+        let mut stats = known.cloned().unwrap_or_default();
+        let mut gaps = Vec::new();
+        let range = |m: &Moments, i: usize| {
+            let (mean, std) = (m.mean[i], m.std[i]);
+            (mean + 0.05 * std, mean + 0.95 * std)
+        };
+        for (key, value) in fresh.robots {
+            match stats.robots.get(&key) {
+                Some(old) if old.actions.scale == ActionScale::UnitRange => {
+                    let (a, b) = (&old.actions, &value.actions);
+                    for i in 0..a.mean.len().min(b.mean.len()) {
+                        let ((lo, hi), (new_lo, new_hi)) = (range(a, i), range(b, i));
+                        let slack = 1e-3 * (hi - lo).abs().max(Moments::MIN_STD);
+                        if new_lo < lo - slack || new_hi > hi + slack {
+                            gaps.push(format!(
+                                "{key}: action dimension {i} spans [{new_lo:.4}, {new_hi:.4}] in the data, outside the map of the statistics started from, [{lo:.4}, {hi:.4}]; start from a copy of the model without normalization.json to recompute them"
+                            ));
+                        }
+                    }
+                }
+                Some(_) => {}
+                None => {
+                    stats.robots.insert(key, value);
+                }
+            }
+        }
+        (stats, gaps)
+    }
+
     /// Statistics of the actions and states of `samples`, per robot and control mode, both
     /// standardised.
     pub fn from_samples<'a>(

@@ -453,7 +453,9 @@ pub fn named_config(name: &str) -> Result<LlarvaConfig> {
 }
 
 /// `known` statistics, with those of the pairs of robot and control mode in `items` that it
-/// lacks (fine-tuning on a robot the base never saw), their actions normalised as `scale` says.
+/// lacks (fine-tuning on a robot the base never saw), their actions normalised as `scale` says;
+/// a warning for each dimension whose data leave a known unit-range map
+/// ([`NormStats::extended`]).
 pub fn extend_stats(
     known: Option<&NormStats>,
     items: &[TrainingItem],
@@ -461,10 +463,8 @@ pub fn extend_stats(
 ) -> NormStats {
     let fresh =
         NormStats::from_samples_scaled(items.iter().map(|i| (&i.instruction, &i.response)), scale);
-    let mut stats = known.cloned().unwrap_or_default();
-    for (key, value) in fresh.robots {
-        stats.robots.entry(key).or_insert(value);
-    }
+    let (stats, gaps) = NormStats::extended(known, fresh);
+    gaps.iter().for_each(|gap| tracing::warn!("{gap}"));
     stats
 }
 
