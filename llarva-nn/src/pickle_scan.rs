@@ -75,6 +75,7 @@ pub fn check_pickle(path: &Path) -> Result<()> {
 pub(crate) fn scan(bytes: &[u8]) -> std::result::Result<(), String> {
     let mut stack: Vec<Slot> = Vec::new();
     let mut memo: HashMap<u32, Slot> = HashMap::new();
+    let mut copied = 0u64;
     let mut at = 0usize;
     let take = |at: &mut usize, n: usize| -> std::result::Result<&[u8], String> {
         let end = at
@@ -156,6 +157,16 @@ pub(crate) fn scan(bytes: &[u8]) -> std::result::Result<(), String> {
                     u32_at(take(&mut at, 4)?)
                 };
                 let got = *memo.get(&key).ok_or("a memo get of a key never put")?;
+                // Each fetch is a copy in candle's reader: their sum is capped too, so that
+                // many copies of one large value do not add up past the cap.
+                if let Slot::Value { nodes, .. } = got {
+                    copied = copied.saturating_add(nodes);
+                    if copied > MAX_PICKLE_NODES {
+                        return Err(format!(
+                            "its memo fetches copy more than {MAX_PICKLE_NODES} values"
+                        ));
+                    }
+                }
                 stack.push(got);
             }
             // One value in, one (wrapping it) out.
@@ -276,6 +287,20 @@ mod tests {
         pickle.push(b'.');
         let err = scan(&pickle).unwrap_err();
         assert!(err.contains("more than 10000000 values"), "{err}");
+    }
+
+    #[test]
+    fn many_copies_of_a_value_under_the_cap_are_refused_together() {
+        // x = (x, x) 21 times (2^22 values, 4 M copied), then x fetched three times more:
+        // no one value passes the cap, their copies do.
+        let mut pickle = b"\x80\x02Nq\x00".to_vec();
+        for _ in 0..21 {
+            pickle.extend_from_slice(b"h\x00h\x00\x86q\x00");
+        }
+        assert_eq!(scan(&[&pickle[..], b"."].concat()), Ok(()));
+        pickle.extend_from_slice(b"h\x00h\x00h\x00.");
+        let err = scan(&pickle).unwrap_err();
+        assert!(err.contains("memo fetches copy more than"), "{err}");
     }
 
     #[test]
