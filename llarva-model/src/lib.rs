@@ -64,7 +64,6 @@ mod folder;
 mod gguf;
 mod image_bc;
 pub mod layers;
-mod limits;
 mod llama;
 mod llava_original;
 mod model;
@@ -75,7 +74,10 @@ mod train;
 mod vision;
 
 pub use checkpoint::{AdapterConfig, PeftLayout, TargetModules, PEFT_PREFIX};
-pub use config::{LlarvaConfig, PromptTemplate, TextConfig, VisionConfig};
+pub use config::{
+    LlarvaConfig, PromptTemplate, TextConfig, VisionConfig, MAX_LAYERS, MAX_POSITIONS, MAX_VOCAB,
+    MAX_WIDTH,
+};
 pub use conv_tower::{is_running_statistic, ConvTower, ConvTowerConfig};
 pub use error::{ModelError, Result};
 pub use folder::{
@@ -84,7 +86,6 @@ pub use folder::{
 };
 pub use gguf::read_gguf_llama;
 pub use image_bc::{ImageBc, ImageBcConfig, ImageBcExample, IMAGE_BC_CONFIG, MAX_TRACE_POINTS};
-pub use limits::{MAX_LAYERS, MAX_POSITIONS, MAX_VOCAB, MAX_WIDTH};
 pub use llarva_kernels::Activation;
 pub use llarva_kernels::{DecodeThreads, Kernels};
 pub use llarva_nn::Augment;

@@ -6,7 +6,7 @@
 //! `llarva-model/tests/folder_fuzz.rs` found the need: a vocabulary of 2^64-1 overflowed an
 //! addition at load.
 
-use crate::config::{TextConfig, VisionConfig};
+use super::{TextConfig, VisionConfig};
 use crate::error::{ModelError, Result};
 
 /// The largest vocabulary a config may give.

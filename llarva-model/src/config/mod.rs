@@ -7,6 +7,9 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ModelError, Result};
 use llarva_kernels::Activation;
 
+mod limits;
+pub use limits::{MAX_LAYERS, MAX_POSITIONS, MAX_VOCAB, MAX_WIDTH};
+
 /// The Llama decoder's configuration, as Hugging Face's `LlamaConfig` names it.
 ///
 /// Missing keys take Llama-2-7B / Vicuna-7B values, as llava-hf's `text_config` expects.
@@ -138,7 +141,7 @@ impl TextConfig {
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
-        crate::limits::text_sizes(self)?;
+        limits::text_sizes(self)?;
         let heads = self.num_attention_heads;
         let fault = if heads == 0 || !self.hidden_size.is_multiple_of(heads) {
             Some(format!(
@@ -274,7 +277,7 @@ impl VisionConfig {
     /// # Errors
     /// [`ModelError::Config`] naming the field at fault.
     pub fn validate(&self) -> Result<()> {
-        crate::limits::vision_sizes(self)?;
+        limits::vision_sizes(self)?;
         let fault = if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             Some(format!(
                 "vision_config.image_size {} is not a multiple of patch_size {}",
