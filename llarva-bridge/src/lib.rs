@@ -3,7 +3,8 @@
 //! model, [`LlarvaPolicy`], [`ImageBcPolicy`] and [`KeyframePolicy`], and [`ModelSource`],
 //! which reads a model folder once and loads the policy it holds), simulated episodes written
 //! as LLaVA records ([`records`]) and whole demonstration datasets ([`demos`]) and their
-//! validation ([`dataset`]), LeRobot datasets as training data ([`lerobot`]), the media of
+//! validation ([`dataset`]), one frame and one instruction answered by whatever model a folder
+//! holds ([`predict`]), LeRobot datasets as training data ([`lerobot`]), the media of
 //! played episodes ([`media`]), the loss curves and summaries of training runs ([`plot`],
 //! [`runs`]), the benchmarks that join libraries
 //! ([`mod@bench`]: the simulator beside MuJoCo, the training steps beside PyTorch), and the control mode as the simulator runs it and as an
@@ -49,6 +50,7 @@ pub mod media;
 pub mod models;
 pub mod plot;
 mod policy;
+pub mod predict;
 pub mod records;
 pub mod runs;
 

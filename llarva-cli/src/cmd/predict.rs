@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use llarva_prompt::{ControlPhrase, Format, Instruction, Response};
+use llarva_bridge::predict::{Predictor, Question};
+use llarva_prompt::{Format, Response};
 use llarva_trace::draw::{overlay, save_png, OverlayStyle};
 use llarva_trace::{IntPixel, Trace};
 use serde::Serialize;
@@ -78,12 +79,6 @@ struct Prediction<'a> {
     trace: Option<Vec<[i32; 2]>>,
 }
 
-/// `--history` or `--history-file`, checked ([`llarva_bridge::models::read_history`]).
-fn read_history(args: &PredictArgs, h: Option<usize>) -> anyhow::Result<Option<Vec<Vec<f64>>>> {
-    let file = args.history_file.as_deref();
-    llarva_bridge::models::read_history(args.history.as_deref(), file, h)
-}
-
 /// Reads a depth PNG (`--depth`, `--first-depth`) for a frame of `width x height`.
 fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result<Vec<f32>> {
     llarva_sim::read_depth_png(path, width, height).map_err(|err| match err {
@@ -96,103 +91,47 @@ fn read_depth(path: &std::path::Path, width: u32, height: u32) -> anyhow::Result
     })
 }
 
-/// `llarva predict` with a keyframe model: the next keyframe, lifted through the simulator's
-/// default camera ([`llarva_bridge::keyframe::answer`]), written as a LLARVA answer (its trace
-/// is the keyframe's pixel).
-fn run_keyframe(args: &PredictArgs, dir: &std::path::Path) -> anyhow::Result<()> {
-    let net = llarva_keyframe::KeyframeEnsemble::load(dir, &candle_core::Device::Cpu)
-        .with_context(|| format!("cannot load the keyframe model in {}", dir.display()))?;
+/// Runs `llarva predict` ([`llarva_bridge::predict::Predictor`]).
+pub fn run(args: PredictArgs) -> anyhow::Result<()> {
+    let model = crate::cmd::model_dir::resolve(args.model.as_deref())?;
+    let predictor = Predictor::open(&model, args.adapter.as_deref())?;
+    let history = llarva_bridge::models::read_history(
+        args.history.as_deref(),
+        args.history_file.as_deref(),
+        predictor.trained_history(),
+    )?;
     let image = read_rgb(&args.image)?;
     let depth = match &args.depth {
         Some(path) => Some(read_depth(path, image.width(), image.height())?),
-        None if net.reads_depth() => anyhow::bail!(
-            "{} is a keyframe model, which reads the frame's depth too: pass --depth FILE (a 16-bit PNG in millimetres, as samples/open_drawer_depth.png), or --adapter rlbench for the per-step model",
-            dir.display()
-        ),
         None => None,
     };
-    let history = read_history(args, None)?;
     let first = match &args.first_image {
         Some(path) => {
             let first = read_rgb(path)?;
             let depth = match &args.first_depth {
                 Some(d) => Some(read_depth(d, first.width(), first.height())?),
-                None if net.reads_first_frame() && net.reads_depth() => anyhow::bail!(
-                    "{} reads the first frame's depth too: pass --first-depth FILE with --first-image",
-                    dir.display()
-                ),
                 None => None,
             };
             Some((first, depth))
         }
-        None if args.first_depth.is_some() => {
-            anyhow::bail!("--first-depth needs --first-image")
-        }
+        None if args.first_depth.is_some() => anyhow::bail!("--first-depth needs --first-image"),
         None => None,
     };
-    let camera = llarva_sim::EnvConfig::default().camera.camera()?;
-    let question = llarva_bridge::keyframe::KeyframeQuestion {
-        rgb: &image,
-        depth_m: depth.as_deref(),
-        task: &args.task,
-        keyframe: args.keyframe,
-        first: first.as_ref().map(|(rgb, depth)| (rgb, depth.as_deref())),
-        now: history
-            .as_deref()
-            .and_then(llarva_bridge::keyframe::pose_of_history),
-    };
-    let answer = llarva_bridge::keyframe::answer(&net, &question, &camera)?;
-    emit(args, &image, &answer.response(!args.no_trace))
-}
-
-/// Runs `llarva predict`.
-pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let model = crate::cmd::model_dir::resolve(args.model.as_deref())?;
-    let source = llarva_bridge::ModelSource::resolve(
-        llarva_bridge::PolicyChoice::Model,
-        Some(&model),
-        args.adapter.as_deref(),
-    )?;
-    if source.kind == llarva_bridge::ModelKind::KeyframeEnsemble {
-        return run_keyframe(&args, source.weights_dir());
-    }
-    let folder = llarva_bridge::models::open(Some(&model), args.adapter.as_deref())?;
-    let spec = &folder.spec;
-    let steps = args.steps.unwrap_or(spec.steps);
-    if steps == 0 {
+    if args.steps == Some(0) {
         anyhow::bail!("--steps must be at least 1");
     }
-    let history =
-        read_history(&args, folder.trained_history())?.unwrap_or(vec![vec![0.0; 7]; spec.history]);
-    let instruction = Instruction {
-        robot: args.robot.clone(),
-        control: match (&args.control, source.trained_control()) {
-            (Some(text), _) => ControlPhrase::from_text(text),
-            (None, Some(mode)) => llarva_bridge::control::phrase(mode),
-            (None, None) => ControlPhrase::JointVelocity,
-        },
-        task: args.task.clone(),
+    let question = Question {
+        robot: &args.robot,
+        control: args.control.as_deref(),
         history,
-        horizon: Some(steps),
-        ask_trace: !args.no_trace,
+        steps: args.steps,
+        trace: !args.no_trace,
+        depth_m: depth.as_deref(),
+        keyframe: args.keyframe,
+        first: first.as_ref().map(|(rgb, depth)| (rgb, depth.as_deref())),
+        ..Question::new(&image, &args.task)
     };
-    instruction
-        .check()
-        .context("the previous joint states (--history) are malformed")?;
-    let image = read_rgb(&args.image)?;
-    let response: Response = folder
-        .model
-        .predict(&image, &instruction)
-        .context("prediction failed")?;
-    let response = match folder.model.actions_sit_at_points(&instruction) {
-        true => llarva_bridge::keyframe::answer_at_points(
-            &response,
-            &llarva_sim::EnvConfig::default().camera.camera()?,
-            image.dimensions(),
-        )?,
-        false => response,
-    };
-    emit(&args, &image, &response)
+    emit(&args, &image, &predictor.predict(&question)?)
 }
 
 /// Prints an answer (and draws its overlay).
