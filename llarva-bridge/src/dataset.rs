@@ -7,7 +7,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use llarva_lerobot::records::{episode_records, RecordOptions};
+use llarva_lerobot::import::ImportOptions;
+use llarva_lerobot::records::episode_records;
 use llarva_lerobot::Dataset;
 use llarva_prompt::{read_dataset, ImageSize, PromptError, Sample};
 use serde::Serialize;
@@ -65,39 +66,48 @@ impl DatasetReport {
     }
 }
 
-/// Checks `path`: a LeRobot dataset folder ([`check_lerobot`]; `image_root` must be `None`,
-/// its frames are inside it) or an annotation file ([`check_dataset`]).
+/// Checks `path`: a LeRobot dataset ([`check_lerobot`]; a folder with `meta/info.json`, or
+/// `lerobot:DIR[#camera=KEY,robot=R,control=C,history=H,steps=N]` as `--data` takes it;
+/// `image_root` must be `None`, its frames are inside it) or an annotation file
+/// ([`check_dataset`]).
 ///
 /// # Errors
-/// When the file or the dataset cannot be read at all.
+/// When the file or the dataset cannot be read at all, or an option after `#` is not one a
+/// LeRobot dataset takes.
 pub fn check_path(path: &Path, image_root: Option<&Path>) -> anyhow::Result<DatasetReport> {
-    if !llarva_lerobot::is_lerobot_dataset(path) {
-        return Ok(check_dataset(path, image_root)?);
-    }
+    let data = match crate::lerobot::LeRobotData::parse(path) {
+        None => return Ok(check_dataset(path, image_root)?),
+        Some(Err(message)) => anyhow::bail!("{}: {message}", path.display()),
+        Some(Ok(data)) => data,
+    };
     if image_root.is_some() {
         anyhow::bail!(
             "{} is a LeRobot dataset, whose frames are inside it: drop --image-root",
             path.display()
         );
     }
-    Ok(check_lerobot(&Dataset::open(path)?, None)?)
+    Ok(check_lerobot(&Dataset::open(&data.dir)?, &data.options)?)
 }
 
 /// Checks a LeRobot dataset as the records `llarva data import lerobot` would write from it
-/// (the `camera` given, else the first image feature; the robot its `robot_type`, or
-/// `LeRobot` where it names none): every episode read, each of its frames decoded in full,
-/// every record made and parsed back. An episode that cannot be read is one failure (id
-/// `episode_E`, the reason naming the file); a record whose image does not decode is one too.
+/// with `options` (the camera given, else the first image feature; the robot given, else its
+/// `robot_type`, or `LeRobot` where it names none; h and n as given): every episode read, each
+/// of its frames decoded in full, every record made and parsed back. An episode that cannot
+/// be read is one failure (id `episode_E`, the reason naming the file); a record whose image
+/// does not decode is one too.
 ///
 /// # Errors
-/// When the dataset has no image-mode camera (a video-mode dataset, a missing key).
+/// When the dataset has no image-mode camera (a video-mode dataset, a missing key), or
+/// `options` do not apply to it.
 pub fn check_lerobot(
     dataset: &Dataset,
-    camera: Option<&str>,
+    options: &ImportOptions,
 ) -> llarva_lerobot::Result<DatasetReport> {
-    let camera = dataset.camera(camera)?.to_string();
-    let robot = dataset.info().robot_type.is_none().then_some("LeRobot");
-    let options = RecordOptions::for_dataset(dataset, robot, None)?;
+    let mut options = options.clone();
+    if options.robot.is_none() && dataset.info().robot_type.is_none() {
+        options.robot = Some("LeRobot".into());
+    }
+    let (camera, options) = options.resolve(dataset)?;
     let side = llarva_lerobot::Limits::default().image_side;
     let (mut records, mut failures) = (0, Vec::new());
     let failure = |index: usize, id: String, reason: String| RecordFailure {
@@ -279,5 +289,32 @@ mod tests {
             failure.reason
         );
         assert!(check_path(&dir, Some(&dir)).is_err());
+    }
+
+    /// `data check` takes a dataset as `--data` spells it: `lerobot:DIR`, with options.
+    #[test]
+    fn a_lerobot_dataset_is_checked_as_data_spells_it() {
+        let dir = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../llarva-lerobot/tests/fixtures/lerobot-0.4.4/image"
+        );
+        // 3 episodes of 20 frames; with n = 3 the last 2 frames of each have no 3 actions.
+        for (arg, records) in [
+            (dir.to_string(), 60),
+            (format!("lerobot:{dir}"), 60),
+            (format!("lerobot:{dir}#history=2,steps=3"), 54),
+        ] {
+            let report = check_path(Path::new(&arg), None).unwrap();
+            assert_eq!((report.ok, report.failed), (records, 0), "{arg}");
+        }
+        let camera = format!("lerobot:{dir}#camera=observation.images.wrist");
+        let refused = check_path(Path::new(&camera), None).unwrap_err();
+        assert!(
+            refused.to_string().contains("observation.images.wrist"),
+            "{refused}"
+        );
+        let unknown = format!("lerobot:{dir}#frames=3");
+        let refused = check_path(Path::new(&unknown), None).unwrap_err();
+        assert!(refused.to_string().contains("frames"), "{refused}");
     }
 }

@@ -20,7 +20,8 @@ pub enum DataCommand {
     /// failing text, and the reason. Exits with 1 when any record fails, 2 when the file cannot
     /// be read at all.
     Check {
-        /// The annotation file, or a LeRobot dataset folder (one with meta/info.json).
+        /// The annotation file, or a LeRobot dataset: a folder with meta/info.json, or
+        /// `lerobot:DIR[#camera=KEY,steps=N]` as --data takes it.
         file: PathBuf,
         /// Print a machine-readable JSON report instead.
         #[arg(long)]
