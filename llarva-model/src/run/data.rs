@@ -111,8 +111,9 @@ impl fmt::Display for ImageSource {
 /// that a resume on other records of the same counts is refused: each record's instruction
 /// and answer texts and its image's name, each grounding question's object, point and image.
 /// An image file is named by its last four path components (`<task>/<seed>/<camera>/<frame>`
-/// in the layout `llarva demos` writes), so that the same data given through another path,
-/// from another working directory, digests the same.
+/// in the layout `llarva demos` writes), and an image held in memory (a LeRobot dataset's
+/// frame) by its bytes, so that the same data given through another path, from another
+/// working directory or as `lerobot:DIR` rather than `DIR`, digests the same.
 pub fn content_digest(
     train: &[TrainingItem],
     val: &[TrainingItem],
@@ -130,11 +131,11 @@ pub fn content_digest(
     for item in train.iter().chain(val) {
         digest.add(item.instruction.to_string().as_bytes());
         digest.add(item.response.to_string().as_bytes());
-        let image = match &item.image {
-            ImageSource::File(path) => name(path),
-            other => other.to_string(),
-        };
-        digest.add(image.as_bytes());
+        match &item.image {
+            ImageSource::File(path) => digest.add(name(path).as_bytes()),
+            ImageSource::Encoded { bytes, .. } => digest.add(bytes),
+            ImageSource::Decoded { image, .. } => digest.add(image.as_raw()),
+        }
     }
     for item in grounding {
         digest.add(item.object.as_bytes());
@@ -405,6 +406,36 @@ mod tests {
         };
         assert_eq!(decoded.read_rgb().ok().as_ref(), Some(&*pixels));
         assert_eq!(decoded.to_string(), "memory");
+    }
+
+    /// The same frames through another path digest the same; other frames do not.
+    #[test]
+    fn frames_in_memory_are_digested_by_their_bytes_not_their_names() {
+        let item = |bytes: &[u8], name: &str| TrainingItem {
+            image: ImageSource::Encoded {
+                bytes: Arc::from(bytes),
+                name: name.into(),
+            },
+            episode: "e0".into(),
+            instruction: llarva_prompt::Instruction {
+                robot: "Franka".into(),
+                control: llarva_prompt::ControlPhrase::JointVelocity,
+                task: "open the top drawer".into(),
+                history: vec![vec![0.0; 2]],
+                horizon: Some(1),
+                ask_trace: false,
+            },
+            response: llarva_prompt::Response {
+                trace: None,
+                actions: vec![vec![0.5]],
+            },
+        };
+        let digest = |i: TrainingItem| content_digest(&[i], &[], &[]);
+        let here = digest(item(b"frame", "data/ds episode 0 frame 0 (front)"));
+        let there = digest(item(b"frame", "/abs/data/ds episode 0 frame 0 (front)"));
+        let other = digest(item(b"other frame", "data/ds episode 0 frame 0 (front)"));
+        assert_eq!(here, there);
+        assert_ne!(here, other);
     }
 
     #[test]
