@@ -2,7 +2,8 @@
 //! (`--data lerobot:DIR`, or a folder detected by its `meta/info.json`), a few steps of a
 //! micro model on each image-mode fixture, the records the run saw checked by their counts and
 //! tasks; such a run is the run on the records of `llarva data import lerobot`, loss for loss;
-//! a resume on other data is refused, and a broken dataset is one clear error naming the file.
+//! a resume on other data is refused, and a broken dataset is one clear error naming the file;
+//! `llarva image-bc` reads them as well.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -273,4 +274,53 @@ fn a_broken_lerobot_dataset_is_one_clear_error_naming_the_file() {
         let run = fine_tune(&base, data, &out(&format!("case-{i}")), &[]);
         assert_clear_error(&run, needle);
     }
+}
+
+/// `llarva image-bc` takes a LeRobot dataset as `--data` too, as the records of its import.
+#[test]
+fn image_bc_trains_on_a_lerobot_dataset_as_on_its_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let records = dir.path().join("records");
+    ok(&[
+        "data",
+        "import",
+        "lerobot",
+        s(&fixture(V3)),
+        "--out",
+        s(&records),
+    ]);
+    let imported = records.join("annotations.json");
+    let (direct, via_import) = (dir.path().join("direct"), dir.path().join("imported"));
+    for (data, out) in [
+        (spec(&fixture(V3), ""), &direct),
+        (s(&imported).to_string(), &via_import),
+    ] {
+        ok(&[
+            "image-bc",
+            "--config",
+            "micro",
+            "--data",
+            &data,
+            "--out",
+            s(out),
+            "--max-steps",
+            "2",
+            "--batch-size",
+            "4",
+            "--val-fraction",
+            "0.3",
+            "--seed",
+            "3",
+            // The fixtures have no end-effector positions, so no trace.
+            "--trace-points",
+            "0",
+        ]);
+    }
+    let losses = |out: &Path| common::losses(&out.join("train_log.jsonl"));
+    assert_eq!(losses(&direct).len(), 2);
+    assert_eq!(losses(&direct), losses(&via_import));
+    let summary = json(&direct.join("training.json"));
+    let counted =
+        summary["train_records"].as_u64().unwrap() + summary["val_records"].as_u64().unwrap();
+    assert_eq!(counted, 60, "3 episodes of 20 frames: {summary}");
 }

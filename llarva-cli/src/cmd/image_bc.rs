@@ -81,7 +81,7 @@ pub fn run(args: ImageBcArgs) -> anyhow::Result<()> {
         grounding: args.grounding.then_some(args.min_pixels),
     };
     let mut progress = Progress::new("image-bc", common.json);
-    let done = training.run(&mut |event| progress.observe(event));
+    let done = training.run_with(&llarva_bridge::lerobot::read, &mut |e| progress.observe(e));
     progress.finish();
     let (model, outcome) = done.map_err(cli_error)?;
     report(

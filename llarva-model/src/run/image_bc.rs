@@ -8,8 +8,8 @@ use candle_core::Device;
 use llarva_prompt::{ControlPhrase, Instruction, Response};
 
 use super::{
-    read_grounding_items, read_items, split_by_episode, RunConfig, RunEvent, RunOutcome,
-    TrainingItem, TrainingRun, TRAIN_LOG,
+    read_grounding_items, read_items_with, split_by_episode, DataReader, RunConfig, RunEvent,
+    RunOutcome, TrainingItem, TrainingRun, TRAIN_LOG,
 };
 use crate::config::LlarvaConfig;
 use crate::error::{ModelError, Result};
@@ -50,11 +50,25 @@ impl ImageBcTraining {
     /// output folder unless the run stopped early.
     ///
     /// # Errors
-    /// As [`RunConfig::prepare_out`], [`read_items`], [`read_grounding_items`] and
+    /// As [`RunConfig::prepare_out`], [`read_items_with`], [`read_grounding_items`] and
     /// [`TrainingRun::run`]; [`ModelError::Config`] for a trace-only model without trace
     /// points; [`ModelError::Data`] for records with no action to learn;
     /// [`ModelError::Context`] naming a checkpoint that does not load.
     pub fn run(&self, observe: &mut dyn FnMut(&RunEvent)) -> Result<(ImageBc, RunOutcome)> {
+        self.run_with(&|_| None, observe)
+    }
+
+    /// [`ImageBcTraining::run`], each `--data` argument first offered to `reader` (the
+    /// LeRobot reader `llarva image-bc` passes, `llarva_bridge::lerobot::read`), as
+    /// [`read_items_with`] does.
+    ///
+    /// # Errors
+    /// As [`ImageBcTraining::run`], and what `reader` returns.
+    pub fn run_with(
+        &self,
+        reader: DataReader,
+        observe: &mut dyn FnMut(&RunEvent),
+    ) -> Result<(ImageBc, RunOutcome)> {
         let config = &self.config;
         config.validate()?;
         // One writer per output folder, for the whole run (issue 42).
@@ -64,7 +78,7 @@ impl ImageBcTraining {
         let config = &config.settled()?;
         let items = match self.grounding {
             Some(min_pixels) => grounding_items(&config.datasets, min_pixels)?,
-            None => read_items(&config.datasets)?,
+            None => read_items_with(&config.datasets, reader)?,
         };
         let (train, val) = split_by_episode(items, config.held_out_fraction(), config.seed);
         if train.is_empty() {
