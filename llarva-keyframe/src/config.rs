@@ -8,6 +8,20 @@ use llarva_nn::{NnError, Result};
 
 use crate::*;
 
+/// The widest U-Net a keyframe config may ask for (channels of its first level; the shipped
+/// ones are 64 wide).
+pub const MAX_WIDTH: usize = 1_024;
+
+/// The most keyframe indices a config may condition on (the shipped ones: 24; an episode takes
+/// a few dozen at most).
+pub const MAX_KEYFRAMES: usize = 1_024;
+
+/// The most object slots a config may read (the shipped ones: 3).
+pub const MAX_SLOTS: usize = 64;
+
+/// The most task or slot words a config may list (the shipped ones: 26 and 23).
+pub const MAX_WORDS: usize = 65_536;
+
 /// The shape of a [`KeyframeNet`] and how it is trained.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KeyframeConfig {
@@ -184,12 +198,32 @@ impl KeyframeConfig {
         self.task_words.len() + self.keyframes + self.slots * self.slot_words.len()
     }
 
-    /// Checks that the sizes fit together.
+    /// Checks that the sizes fit together, each within its bound ([`MAX_WIDTH`],
+    /// [`MAX_KEYFRAMES`], [`MAX_SLOTS`], [`MAX_WORDS`], the image side of
+    /// [`llarva_nn::MAX_IMAGE_SIDE_PX`], a readout radius within the map).
     ///
     /// # Errors
     /// [`NnError::Config`] naming the value at fault.
     pub fn validate(&self) -> Result<()> {
         let bad = |what: String| Err(NnError::Config(format!("keyframe model: {what}")));
+        // Sizes first, so that nothing below computes with an absurd one (issue 42: a
+        // `keyframes` of 2^64-1 overflowed `condition_len`).
+        let bounds = [
+            (
+                "image_size",
+                self.image_size,
+                llarva_nn::MAX_IMAGE_SIDE_PX as usize,
+            ),
+            ("width", self.width, MAX_WIDTH),
+            ("keyframes", self.keyframes, MAX_KEYFRAMES),
+            ("slots", self.slots, MAX_SLOTS),
+            ("task_words", self.task_words.len(), MAX_WORDS),
+            ("slot_words", self.slot_words.len(), MAX_WORDS),
+            ("readout_radius", self.readout_radius, self.map_size),
+        ];
+        if let Some((name, value, cap)) = bounds.iter().find(|(_, value, cap)| value > cap) {
+            return bad(format!("{name} {value} is more than the {cap} accepted"));
+        }
         if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) {
             return bad(format!(
                 "image_size {} is not a multiple of patch {}",

@@ -34,7 +34,9 @@ const COND_HIDDEN: usize = 128;
 /// Blocks that FiLM scales and shifts.
 const FILMED: usize = 5;
 
-pub use config::{colour_match, HeightReading, KeyframeConfig};
+pub use config::{
+    colour_match, HeightReading, KeyframeConfig, MAX_KEYFRAMES, MAX_SLOTS, MAX_WIDTH, MAX_WORDS,
+};
 pub use ensemble::{EnsembleManifest, KeyframeEnsemble, KEYFRAME_ENSEMBLE, MAX_ENSEMBLE_MEMBERS};
 pub use example::{EpisodeFrame, KeyframeExample, KeyframeQuery, KeyframeReadout, KeyframeTarget};
 pub use net::KeyframeNet;

@@ -535,3 +535,28 @@ fn a_height_reading_carries_a_fixed_height_to_each_scenes_depth() -> Result<()> 
     );
     Ok(())
 }
+
+/// A size past its bound is refused naming it, before anything computes with it (the
+/// ensemble fuzz found `keyframes: 2^64-1` overflowing `condition_len`, a panic).
+#[test]
+fn config_sizes_past_their_bounds_are_refused_by_name() {
+    assert!(config().validate().is_ok());
+    type Change = fn(&mut KeyframeConfig);
+    let cases: [(&str, Change); 5] = [
+        ("keyframes", |c| c.keyframes = usize::MAX),
+        ("width", |c| c.width = MAX_WIDTH + 1),
+        ("slots", |c| c.slots = usize::MAX),
+        ("image_size", |c| c.image_size = 1 << 40),
+        ("readout_radius", |c| c.readout_radius = usize::MAX),
+    ];
+    for (name, change) in cases {
+        let mut c = config();
+        change(&mut c);
+        let refused = c
+            .validate()
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(refused.contains(name), "{name}: {refused:?}");
+    }
+}
