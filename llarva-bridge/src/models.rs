@@ -91,6 +91,23 @@ pub fn read_history(
     let history: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| {
         format!("{source} must be a JSON list of lists of numbers, like [[0.1, 0.2], [0.1, 0.3]]")
     })?;
+    check_history(&history, h, &source)?;
+    Ok(Some(history))
+}
+
+/// Checks previous states as [`read_history`] does, `source` naming where they came from in
+/// the error: with `h`, exactly `h` states; every value finite and at most
+/// [`MAX_STATE_MAGNITUDE`] in magnitude.
+///
+/// ```
+/// use llarva_bridge::models::check_history;
+/// assert!(check_history(&[vec![0.1, 0.2]], Some(1), "history").is_ok());
+/// assert!(check_history(&[vec![f64::NAN]], None, "history").is_err());
+/// ```
+///
+/// # Errors
+/// Another count of states than `h`; a value out of range; each naming `source`.
+pub fn check_history(history: &[Vec<f64>], h: Option<usize>, source: &str) -> anyhow::Result<()> {
     if let Some(h) = h.filter(|h| *h != history.len()) {
         bail!(
             "{source} holds {} states; the model was trained on the previous h = {h} (pad the \
@@ -109,5 +126,5 @@ pub fn read_history(
             );
         }
     }
-    Ok(Some(history))
+    Ok(())
 }

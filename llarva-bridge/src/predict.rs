@@ -33,6 +33,7 @@ use llarva_model::ModelFolder;
 use llarva_prompt::{ControlPhrase, Instruction, Response};
 
 use crate::keyframe::{pose_of_history, KeyframeQuestion};
+use crate::models::check_history;
 use crate::{ModelKind, ModelSource, PolicyChoice};
 
 /// What a [`Predictor`] is asked: the frame, the task, and what the instruction says besides
@@ -161,7 +162,7 @@ impl Predictor {
     /// # Errors
     /// A depth or first frame the model needs and was not given; `steps` of 0; a history of
     /// another length than the model was trained on, or with a value out of range
-    /// ([`crate::models::read_history`]'s checks); a prediction that fails.
+    /// ([`check_history`]); a prediction that fails.
     pub fn predict(&self, question: &Question<'_>) -> anyhow::Result<Response> {
         let camera = llarva_sim::EnvConfig::default().camera.camera()?;
         let folder = match &self.loaded {
@@ -175,9 +176,8 @@ impl Predictor {
         }
         let history = match &question.history {
             Some(states) => {
-                let text = serde_json::to_string(states)?;
-                crate::models::read_history(Some(&text), None, folder.trained_history())?
-                    .unwrap_or_default()
+                check_history(states, folder.trained_history(), "the history")?;
+                states.clone()
             }
             None => vec![vec![0.0; 7]; spec.history],
         };
@@ -229,8 +229,7 @@ impl Predictor {
             }
         }
         if let Some(states) = &question.history {
-            let text = serde_json::to_string(states)?;
-            crate::models::read_history(Some(&text), None, None)?;
+            check_history(states, None, "the history")?;
         }
         let asked = KeyframeQuestion {
             rgb: question.image,

@@ -12,7 +12,6 @@ Every error of the Rust side is a ``ValueError`` with the message the ``llarva``
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any, Optional, Sequence
 
@@ -127,7 +126,7 @@ class Model:
             task,
             robot,
             control,
-            None if history is None else json.dumps([[float(v) for v in s] for s in history]),
+            None if history is None else [[float(v) for v in s] for s in np.asarray(history, dtype=np.float64)],
             steps,
             trace,
             depth_bytes,

@@ -90,7 +90,7 @@ impl Model {
     }
 
     /// The answer for one frame: `(text, actions, trace)`, the trace a list of `(x, y)` or
-    /// `None`. `history` is a JSON list of lists; `depth` float32 bytes in metres.
+    /// `None`. `history` is a list of states; `depth` float32 bytes in metres.
     #[pyo3(signature = (image, height, width, task, robot, control, history, steps, trace, depth, keyframe))]
     #[allow(clippy::too_many_arguments)]
     fn predict(
@@ -102,7 +102,7 @@ impl Model {
         task: &str,
         robot: &str,
         control: Option<&str>,
-        history: Option<&str>,
+        history: Option<Vec<Vec<f64>>>,
         steps: Option<usize>,
         trace: bool,
         depth: Option<&[u8]>,
@@ -112,7 +112,6 @@ impl Model {
         let depth = depth
             .map(|d| floats_from(d, height as usize * width as usize, "depth"))
             .transpose()?;
-        let history = llarva_bridge::models::read_history(history, None, None).map_err(py_err)?;
         let question = Question {
             robot,
             control,
