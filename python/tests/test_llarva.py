@@ -136,3 +136,10 @@ def test_a_lerobot_dataset_reads_as_lerobot_wrote_it(fixture):
 def test_a_bad_lerobot_folder_is_a_value_error_naming_it(tmp_path):
     with pytest.raises(ValueError, match=str(tmp_path.name)):
         llarva.data.read_lerobot(tmp_path)
+
+
+def test_a_video_mode_dataset_reads_its_episodes_and_refuses_its_frames_by_name():
+    dataset = llarva.data.read_lerobot(FIXTURES / "lerobot-0.4.4" / "video")
+    assert len(dataset) == 3
+    with pytest.raises(ValueError, match="video"):
+        dataset.read_episode(0)
