@@ -374,3 +374,119 @@ fn an_eval_naming_a_task_twice_is_refused_naming_it() {
     ]);
     common::assert_clear_error(&run, "the task reach_target is named twice");
 }
+
+#[test]
+fn demos_as_a_lerobot_dataset_hold_the_episodes_frames_and_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = |format: &str, out: &std::path::Path| {
+        let run = llarva(&[
+            "demos",
+            "--task",
+            "reach_target",
+            "--control",
+            "keyframe",
+            "--episodes",
+            "2",
+            "--image-size",
+            "64",
+            "--format",
+            format,
+            "--json",
+            "--out",
+            path(out),
+        ]);
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        serde_json::from_slice::<serde_json::Value>(&run.stdout).unwrap()
+    };
+    let (llava, lerobot) = (dir.path().join("llava"), dir.path().join("lerobot"));
+    demos("llava", &llava);
+    let summary = demos("lerobot", &lerobot);
+    assert_eq!(summary["format"], "lerobot", "{summary}");
+    assert_eq!(summary["annotations"], serde_json::Value::Null);
+
+    let dataset = llarva_lerobot::Dataset::open(&lerobot).unwrap();
+    assert_eq!(dataset.info().fps, 1.0);
+    assert_eq!(dataset.episodes().len(), 2);
+    let mut frames_written = 0;
+    for (e, episode) in dataset.episodes().iter().enumerate() {
+        let folder = llava.join(format!("episodes/reach_target/{e:06}"));
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(folder.join("episode.json")).unwrap())
+                .unwrap();
+        assert_eq!(episode.task(), json["descriptions"][0].as_str().unwrap());
+        let steps = json["steps"].as_array().unwrap();
+        let frames = dataset
+            .read_episode(e, Some("observation.images.front"))
+            .unwrap();
+        // One frame per action: the last state, which no action follows, is left out.
+        assert_eq!(frames.len(), steps.len() - 1);
+        for (t, frame) in frames.iter().enumerate() {
+            let action: Vec<f32> = serde_json::from_value(steps[t]["action"].clone()).unwrap();
+            let written: Vec<f32> = frame.action.iter().map(|&v| v as f32).collect();
+            assert_eq!(written, action, "episode {e} frame {t}");
+            // In keyframe control the state is the gripper's pose: its position first.
+            let tcp: Vec<f32> = serde_json::from_value(steps[t]["tcp_position_m"].clone()).unwrap();
+            let state: Vec<f32> = frame.state.iter().map(|&v| v as f32).collect();
+            let off = state
+                .iter()
+                .zip(&tcp)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                off < 1e-6,
+                "episode {e} frame {t}: {state:?} against {tcp:?}"
+            );
+            let png = image::open(folder.join(format!("front_rgb/{t:06}.png"))).unwrap();
+            let image = frame.image.as_ref().unwrap().decode_rgb(8192).unwrap();
+            assert_eq!(image, png.to_rgb8(), "episode {e} frame {t}");
+        }
+        frames_written += frames.len();
+    }
+    assert_eq!(summary["frames"], frames_written);
+
+    // The dataset is training data as `--data` spells it.
+    let check = llarva(&[
+        "data",
+        "check",
+        &format!(
+            "lerobot:{}#control=end-effector keyframe",
+            lerobot.display()
+        ),
+    ]);
+    assert!(
+        check.status.success(),
+        "{}{}",
+        text(&check.stdout),
+        text(&check.stderr)
+    );
+    assert_eq!(
+        text(&check.stdout),
+        format!("{frames_written} ok, 0 failed\n")
+    );
+
+    // A second run on the same folder is refused, and the dataset kept.
+    let again = llarva(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "1",
+        "--format",
+        "lerobot",
+        "--out",
+        path(&lerobot),
+    ]);
+    assert!(!again.status.success());
+    assert!(
+        text(&again.stderr).contains("already holds files"),
+        "{}",
+        text(&again.stderr)
+    );
+    assert_eq!(
+        llarva_lerobot::Dataset::open(&lerobot)
+            .unwrap()
+            .episodes()
+            .len(),
+        2
+    );
+}

@@ -28,9 +28,12 @@
 //! h states, the next n actions; no visual trace), and [`import`] writes a whole dataset as a
 //! LLaVA records folder, as `llarva data import lerobot` does.
 //!
+//! [`DatasetWriter`] writes a dataset (v3.0, image mode) that LeRobot's own
+//! `LeRobotDataset(repo_id, root=DIR)` loads, as `llarva demos --format lerobot` does.
+//!
 //! Not read yet: video-mode cameras (frames in mp4 files; [`Dataset::camera`] refuses them
 //! with [`LeRobotError::VideoNotRead`]), and LeRobot 0.7's opt-in lance storage
-//! ([`LeRobotError::StorageFormat`]). Nothing here writes a LeRobot dataset.
+//! ([`LeRobotError::StorageFormat`]). Nothing here writes video.
 #![warn(missing_docs)]
 
 mod dataset;
@@ -42,12 +45,14 @@ mod meta;
 pub mod records;
 mod rows;
 mod table;
+pub mod write;
 
 pub use dataset::{is_lerobot_dataset, Dataset};
 pub use error::{LeRobotError, Result};
 pub use frame::{EncodedImage, Frame};
 pub use info::{CodebaseVersion, Feature, Info};
 pub use meta::{Episode, ACTION, STATE};
+pub use write::{DatasetWriter, FrameToWrite, WriteSummary, WriterOptions};
 
 /// Caps on what a reader allocates for, checked before reading: a dataset that needs more is
 /// refused with [`LeRobotError::TooLarge`] naming the file, what was counted and the cap.

@@ -6,19 +6,19 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use llarva_bridge::demos::{write_demos, DemoEvent, DemoOptions};
+use llarva_bridge::demos::{write_demos, DemoEvent, DemoFormat, DemoOptions};
 use llarva_bridge::records::RecordOptions;
 use llarva_prompt::{AnswerOrder, Format};
 use llarva_sim::{ActionNoise, CameraSpec, EnvConfig};
 
 use crate::cmd::sim_args::{progress, SceneArgs};
 
-/// Record expert demonstrations and write them as a LLaVA-format dataset.
+/// Record expert demonstrations and write them as a LLaVA-format or a LeRobot dataset.
 ///
 /// Writes `OUT/episodes/<task>/<seed>/` (frames and `episode.json`) for each successful
 /// episode, `OUT/annotations.json`, the records, and `OUT/grounding.json`, where every named
-/// object is seen in each frame (the targets of `llarva image-bc --grounding`). Failed demos
-/// are dropped.
+/// object is seen in each frame (the targets of `llarva image-bc --grounding`); with
+/// `--format lerobot`, a LeRobot v3.0 dataset at OUT instead. Failed demos are dropped.
 #[derive(Debug, Args)]
 pub struct DemosArgs {
     #[command(flatten)]
@@ -75,6 +75,10 @@ pub struct DemosArgs {
     /// actions recorded at the states it reaches (DAgger); its failed episodes are kept.
     #[arg(long, value_name = "MODEL", conflicts_with = "noise")]
     executor: Option<PathBuf>,
+    /// The dataset written: `llava` (records, episode folders, grounding questions) or
+    /// `lerobot` (a LeRobot v3.0 dataset, image mode, as LeRobot's LeRobotDataset loads it).
+    #[arg(long, default_value = "llava")]
+    format: DemoFormat,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
@@ -125,6 +129,7 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
         noise,
         feedback_expert: args.feedback_expert,
         executor: args.executor,
+        format: args.format,
     };
     let bar = progress(
         options.tasks.len() as u64 * args.episodes,
@@ -142,13 +147,16 @@ pub fn run(args: DemosArgs) -> anyhow::Result<()> {
             serde_json::to_writer_pretty(&mut *out, &summary)?;
             writeln!(out)
         } else {
+            let (count, place) = match &summary.annotations {
+                Some(path) => (format!("{} records", summary.records), path),
+                None => (format!("{} LeRobot frames", summary.frames), &summary.out),
+            };
             writeln!(
                 out,
-                "{} episodes kept, {} dropped (expert failed); {} records in {}",
+                "{} episodes kept, {} dropped (expert failed); {count} in {}",
                 summary.episodes_kept,
                 summary.episodes_dropped,
-                summary.records,
-                summary.annotations.display()
+                place.display()
             )
         }
     })

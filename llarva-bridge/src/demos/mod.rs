@@ -1,6 +1,7 @@
-//! A LLaVA dataset of scripted-expert demonstrations, as `llarva demos` writes it.
+//! A dataset of scripted-expert demonstrations, as `llarva demos` writes it: LLaVA records
+//! (the default), or a LeRobot dataset ([`DemoFormat::LeRobot`], the mapping in [`lerobot`]).
 //!
-//! Layout under the output folder: `episodes/<task>/<seed:06>/` for each episode the expert
+//! The LLaVA layout under the output folder: `episodes/<task>/<seed:06>/` for each episode the expert
 //! solved (its frames and `episode.json`, [`llarva_sim::Episode::save`]), `annotations.json`
 //! (the records of [`crate::records::episode_records`], a JSON array; images are named
 //! relative to the output folder) and `grounding.json` (where every named object is seen in
@@ -8,6 +9,8 @@
 //! unless a model played them ([`DemoOptions::executor`]).
 //! llarva-model's training run reads this layout back (the episode of a record is its
 //! `episodes/<task>/<seed>` folder, which keeps the validation split by whole episodes).
+
+pub mod lerobot;
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +25,17 @@ use serde::Serialize;
 use crate::records::{episode_records, RecordCounts, RecordOptions};
 use crate::{ModelSource, PolicyChoice};
 use llarva_model::run::{GroundingFrame, SeenObject};
+
+/// The dataset [`write_demos`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DemoFormat {
+    /// LLaVA records: the episode folders, `annotations.json` and `grounding.json`.
+    #[default]
+    Llava,
+    /// A LeRobot dataset (codebase v3.0, image mode) that LeRobot's `LeRobotDataset` loads;
+    /// no records or grounding file.
+    LeRobot,
+}
 
 /// What [`write_demos`] records.
 #[derive(Debug, Clone)]
@@ -46,6 +60,8 @@ pub struct DemoOptions {
     /// [`llarva_sim::record_episode_labelled`]). Its episodes are kept whether the model
     /// succeeds or not. The folder is read with its default adapter. Not with `noise`.
     pub executor: Option<PathBuf>,
+    /// The dataset written.
+    pub format: DemoFormat,
 }
 
 /// One event of [`write_demos`], for a progress display.
@@ -74,21 +90,52 @@ pub enum DemoEvent {
 pub struct DemoSummary {
     /// The output folder.
     pub out: PathBuf,
-    /// The records file, `OUT/annotations.json`.
-    pub annotations: PathBuf,
-    /// The grounding file, `OUT/grounding.json`.
-    pub grounding: PathBuf,
+    /// The format written.
+    #[serde(serialize_with = "format_name")]
+    pub format: DemoFormat,
+    /// The records file, `OUT/annotations.json` (none in a LeRobot dataset).
+    pub annotations: Option<PathBuf>,
+    /// The grounding file, `OUT/grounding.json` (none in a LeRobot dataset).
+    pub grounding: Option<PathBuf>,
+    /// Frames written to a LeRobot dataset (0 for LLaVA records).
+    pub frames: usize,
     /// Episodes the expert solved, in the dataset.
     pub episodes_kept: usize,
     /// Episodes the expert failed, left out.
     pub episodes_dropped: usize,
-    /// Records written.
+    /// Records written (0 for a LeRobot dataset).
     pub records: usize,
     /// Frames with fewer than n actions after them, which make no record.
     pub frames_skipped_short_tail: usize,
     /// Frames left out because the tool centre point was out of view for the rest of the
     /// episode.
     pub frames_skipped_no_trace: usize,
+}
+
+fn format_name<S: serde::Serializer>(format: &DemoFormat, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(&format.to_string())
+}
+
+impl std::fmt::Display for DemoFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            DemoFormat::Llava => "llava",
+            DemoFormat::LeRobot => "lerobot",
+        })
+    }
+}
+
+impl std::str::FromStr for DemoFormat {
+    type Err = String;
+
+    /// `llava` or `lerobot`, in any case.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "llava" => Ok(DemoFormat::Llava),
+            "lerobot" => Ok(DemoFormat::LeRobot),
+            _ => Err(format!("unknown format {s:?}: llava or lerobot")),
+        }
+    }
 }
 
 /// Records `options.episodes` expert episodes of each task and writes them under `out` as
@@ -115,8 +162,16 @@ pub fn write_demos(
     };
     // One writer per output folder: two runs' annotations would drop each other's records.
     let _lock = llarva_nn::OutLock::acquire(out)?;
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("cannot create the output folder {}", out.display()))?;
+    let mut lerobot = match options.format {
+        // Refuses an `out` that holds files before any episode is played.
+        DemoFormat::LeRobot => Some(lerobot::LeRobotSink::create(out, &options.config)?),
+        DemoFormat::Llava => {
+            std::fs::create_dir_all(out)
+                .with_context(|| format!("cannot create the output folder {}", out.display()))?;
+            None
+        }
+    };
+    let mut frames = 0;
     let mut env = Env::new(options.config.clone())?;
     let mut records = Vec::new();
     let mut grounding = Vec::new();
@@ -150,6 +205,13 @@ pub fn write_demos(
                 tracing::warn!(%task, seed, "the expert failed; demo dropped");
                 continue;
             }
+            kept += 1;
+            if let Some(sink) = lerobot.as_mut() {
+                frames += sink
+                    .add(&episode)
+                    .with_context(|| format!("writing {task} with seed {seed}"))?;
+                continue;
+            }
             let folder = format!("episodes/{task}/{seed:06}");
             episode.save(out.join(&folder))?;
             let (mut new, counts) = episode_records(
@@ -178,8 +240,22 @@ pub fn write_demos(
             totals.records += counts.records;
             totals.short_tail += counts.short_tail;
             totals.no_trace += counts.no_trace;
-            kept += 1;
         }
+    }
+    if let Some(sink) = lerobot {
+        sink.finish()?;
+        return Ok(DemoSummary {
+            out: out.to_path_buf(),
+            format: DemoFormat::LeRobot,
+            annotations: None,
+            grounding: None,
+            frames,
+            episodes_kept: kept,
+            episodes_dropped: dropped,
+            records: 0,
+            frames_skipped_short_tail: 0,
+            frames_skipped_no_trace: 0,
+        });
     }
     let annotations = out.join("annotations.json");
     write_dataset(&annotations, &records, Layout::Array)?;
@@ -188,8 +264,10 @@ pub fn write_demos(
         .with_context(|| format!("cannot write {}", grounding_path.display()))?;
     Ok(DemoSummary {
         out: out.to_path_buf(),
-        annotations,
-        grounding: grounding_path,
+        format: DemoFormat::Llava,
+        annotations: Some(annotations),
+        grounding: Some(grounding_path),
+        frames: 0,
         episodes_kept: kept,
         episodes_dropped: dropped,
         records: totals.records,
