@@ -14,7 +14,7 @@ if ! command -v cargo-fuzz > /dev/null; then
 fi
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-  targets=(instruction response records report_merge)
+  targets=(instruction response records report_merge model_folder)
 fi
 cd fuzz
 for target in "${targets[@]}"; do
