@@ -34,8 +34,8 @@ fn pristine() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
         Llarva::random(config, tokenizer, 3, false, &Device::Cpu)
             .and_then(|m| m.save(&model))
             .expect("a micro model saved");
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../models/llarva-tiny/adapters/keyframe");
+        let shipped =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny/adapters/keyframe");
         let keyframe = root.path().join("keyframe");
         copy_dir(&shipped, &keyframe);
         (root, model, keyframe)
