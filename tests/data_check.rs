@@ -237,15 +237,22 @@ fn lerobot(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// The LeRobot fixtures check as records, import into a records folder that `data check`
-/// accepts with every image decoded, and a video-mode dataset is one clear error.
+/// The LeRobot fixtures check as records and import into a records folder that `data check`
+/// accepts with every image decoded; the video-mode one too where the `ffmpeg` binary is, and
+/// where it is not, it is one clear error saying what to install.
 #[test]
 fn lerobot_datasets_check_and_import_as_records() {
     let dir = tempfile::tempdir().unwrap();
-    for (i, name) in ["lerobot-0.4.4/image", "lerobot-0.3.3/image"]
-        .into_iter()
-        .enumerate()
-    {
+    let ffmpeg =
+        std::process::Command::new(std::env::var("LLARVA_FFMPEG").unwrap_or("ffmpeg".into()))
+            .arg("-version")
+            .output()
+            .is_ok_and(|o| o.status.success());
+    let mut names = vec!["lerobot-0.4.4/image", "lerobot-0.3.3/image"];
+    if ffmpeg {
+        names.push("lerobot-0.4.4/video");
+    }
+    for (i, name) in names.into_iter().enumerate() {
         let dataset = lerobot(name);
         let check = llarva(&["data", "check", common::arg(&dataset)]);
         assert!(
@@ -297,10 +304,22 @@ fn lerobot_datasets_check_and_import_as_records() {
         ]);
         common::assert_clear_error(&again, "not empty");
     }
+    if ffmpeg {
+        return;
+    }
     let video = lerobot("lerobot-0.4.4/video");
-    common::assert_clear_error(
-        &llarva(&["data", "check", common::arg(&video)]),
-        "video-mode frames are not read yet",
+    // Each episode is one failure, saying what to install.
+    let check = llarva(&["data", "check", common::arg(&video)]);
+    assert_eq!(check.status.code(), Some(1));
+    assert!(
+        stdout(&check).starts_with("0 ok, 3 failed\n"),
+        "{}",
+        stdout(&check)
+    );
+    assert!(
+        stdout(&check).contains("install ffmpeg"),
+        "{}",
+        stdout(&check)
     );
     let out = dir.path().join("video-records");
     common::assert_clear_error(
@@ -312,7 +331,7 @@ fn lerobot_datasets_check_and_import_as_records() {
             "--out",
             common::arg(&out),
         ]),
-        "observation.images.front",
+        "install ffmpeg",
     );
     assert!(!out.exists());
 }

@@ -113,8 +113,9 @@ fn pretrain_and_fine_tune_run_on_each_lerobot_fixture() {
         serde_json::json!([{"synthetic": 60}, {"absolute joint position": 60}])
     );
 
-    // Step 2 on each fixture, in each spelling.
-    for (i, (name, data, records, (h, n))) in [
+    // Step 2 on each fixture, in each spelling, and on the video-mode one where the ffmpeg
+    // binary that decodes it is (without it, llarva-lerobot's tests check the error).
+    let mut cases = vec![
         (V3, spec(&fixture(V3), ""), 60, (5, 1)),
         (V2, spec(&fixture(V2), ""), 60, (5, 1)),
         // A folder with meta/info.json is detected without the prefix; options after `#`.
@@ -124,10 +125,17 @@ fn pretrain_and_fine_tune_run_on_each_lerobot_fixture() {
             54,
             (2, 3),
         ),
-    ]
-    .into_iter()
-    .enumerate()
-    {
+    ];
+    let ffmpeg =
+        std::process::Command::new(std::env::var("LLARVA_FFMPEG").unwrap_or("ffmpeg".into()))
+            .arg("-version")
+            .output()
+            .is_ok_and(|o| o.status.success());
+    if ffmpeg {
+        let video = "lerobot-0.4.4/video";
+        cases.push((video, spec(&fixture(video), ""), 60, (5, 1)));
+    }
+    for (i, (name, data, records, (h, n))) in cases.into_iter().enumerate() {
         let out = root.join(format!("adapter-{i}"));
         let started = std::time::Instant::now();
         let run = fine_tune(&base, &data, &out, &["--val-fraction", "0.3"]);
@@ -253,13 +261,9 @@ fn a_broken_lerobot_dataset_is_one_clear_error_naming_the_file() {
     assert_clear_error(&run, "file-000.parquet");
     assert_clear_error(&run, "PAR1");
 
-    // A folder that is not a dataset, a video-mode camera, an unknown camera, a bad option.
+    // A folder that is not a dataset, an unknown camera, a bad option.
     let cases = [
         (spec(&dir.path().join("nothing"), ""), "meta/info.json"),
-        (
-            spec(&fixture("lerobot-0.4.4/video"), ""),
-            "video-mode frames are not read yet",
-        ),
         (
             spec(&fixture(V3), "camera=observation.images.wrist"),
             "observation.images.front",

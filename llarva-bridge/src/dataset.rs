@@ -97,8 +97,7 @@ pub fn check_path(path: &Path, image_root: Option<&Path>) -> anyhow::Result<Data
 /// does not decode is one too.
 ///
 /// # Errors
-/// When the dataset has no image-mode camera (a video-mode dataset, a missing key), or
-/// `options` do not apply to it.
+/// When the dataset has no camera (or not the one named), or `options` do not apply to it.
 pub fn check_lerobot(
     dataset: &Dataset,
     options: &ImportOptions,

@@ -1,5 +1,5 @@
 //! LeRobot datasets as training data: `llarva pretrain --data lerobot:DIR` and `llarva
-//! fine-tune --data lerobot:DIR` train on a LeRobot dataset folder (image mode) without an
+//! fine-tune --data lerobot:DIR` train on a LeRobot dataset folder (image or video mode) without an
 //! import first.
 //!
 //! A `--data` argument is a LeRobot dataset when it starts with `lerobot:`, or when it is a

@@ -15,8 +15,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::error::{LeRobotError, Result};
-use crate::frame::Frame;
-use crate::info::{CodebaseVersion, Info};
+use image::ImageEncoder;
+
+use crate::frame::{EncodedImage, Frame};
+use crate::info::{CodebaseVersion, Feature, Info};
 use crate::meta::{
     check_features, read_episodes_v2, read_episodes_v3, read_tasks_v2, read_tasks_v3, read_text,
     Episode, Location, ACTION, INDEX_COLUMNS, STATE,
@@ -172,12 +174,12 @@ impl Dataset {
         self.info.cameras().map(|f| f.key.as_str()).collect()
     }
 
-    /// The camera to read: `key`, or without one the first image-mode camera of `info.json`.
+    /// The camera to read: `key`, or without one the first image-mode camera of `info.json`
+    /// (the first video camera where there is none).
     ///
     /// # Errors
-    /// [`LeRobotError::MissingCamera`] listing the cameras there are,
-    /// [`LeRobotError::VideoNotRead`] for a video feature (and without `key`, when every
-    /// camera is one).
+    /// [`LeRobotError::MissingCamera`] listing the cameras there are;
+    /// [`LeRobotError::Invalid`] when the dataset has no camera.
     pub fn camera(&self, key: Option<&str>) -> Result<&str> {
         let info_path = || self.root.join("meta").join("info.json");
         let feature = match key {
@@ -200,17 +202,12 @@ impl Dataset {
                 cameras.find(|f| f.dtype == "image").unwrap_or(first)
             }
         };
-        if feature.dtype == "video" {
-            return Err(LeRobotError::VideoNotRead {
-                path: info_path(),
-                feature: feature.key.clone(),
-            });
-        }
         Ok(&feature.key)
     }
 
-    /// Reads the rows of episode `index`, with the images of `camera` (an image-mode key,
-    /// see [`Dataset::camera`]; `None` reads states and actions only).
+    /// Reads the rows of episode `index`, with the images of `camera` (see
+    /// [`Dataset::camera`]; `None` reads states and actions only). A video camera's frames are
+    /// decoded by the `ffmpeg` binary and kept as PNG ([video mode](crate#video-mode)).
     ///
     /// # Errors
     /// [`LeRobotError::NoEpisode`]; as [`Dataset::camera`]; [`LeRobotError::Footer`] and
@@ -218,7 +215,8 @@ impl Dataset {
     /// the episodes table points past the file's rows or at rows of another episode;
     /// [`LeRobotError::Shape`] for a state, action or image of another shape than declared;
     /// [`LeRobotError::Image`] for a frame that is not an image; [`LeRobotError::TooLarge`]
-    /// past the [`Limits`]. Each names the file and the episode.
+    /// past the [`Limits`]; [`LeRobotError::VideoDecoder`] for a video camera without
+    /// `ffmpeg` or with a broken file. Each names the file and the episode.
     pub fn read_episode(&self, index: usize, camera: Option<&str>) -> Result<Vec<Frame>> {
         let episode = self.episode(index)?;
         let camera = match camera {
@@ -270,6 +268,8 @@ impl Dataset {
         };
         let mut columns = vec![STATE, ACTION];
         columns.extend(INDEX_COLUMNS);
+        let video = camera.filter(|c| c.dtype == "video");
+        let camera = camera.filter(|c| c.dtype != "video");
         if let Some(camera) = camera {
             columns.push(&camera.key);
         }
@@ -311,7 +311,99 @@ impl Dataset {
                 ),
             });
         }
+        if let Some(video) = video {
+            self.read_video(episode, video, &mut frames)?;
+        }
         Ok(frames)
+    }
+
+    /// Decodes a video camera's frames of `episode` into `frames` (as PNG, as image mode
+    /// holds them): the row with timestamp `t` gets decoded frame `round(t * fps)` of the
+    /// episode's span ([`crate::video`]).
+    fn read_video(&self, episode: &Episode, camera: &Feature, frames: &mut [Frame]) -> Result<()> {
+        let index = episode.index;
+        let info_path = self.root.join("meta/info.json");
+        let span = episode
+            .videos
+            .iter()
+            .find(|v| v.key == camera.key)
+            .ok_or_else(|| {
+                LeRobotError::invalid(
+                    &self.root.join("meta/episodes"),
+                    Some(index),
+                    format!("no video file is listed for {}", camera.key),
+                )
+            })?;
+        let (height, width) = camera.image_size().ok_or_else(|| {
+            LeRobotError::shape(
+                &info_path,
+                None,
+                format!(
+                    "{} has the shape {:?}, not an image's",
+                    camera.key, camera.shape
+                ),
+            )
+        })?;
+        let side = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+        let (width, height) = (side(width), side(height));
+        if width.max(height) > self.limits.image_side || width == 0 || height == 0 {
+            return Err(LeRobotError::TooLarge {
+                path: info_path,
+                episode: Some(index),
+                what: format!("a side of {}'s frames (pixels)", camera.key),
+                size: u64::from(width.max(height)),
+                limit: u64::from(self.limits.image_side),
+            });
+        }
+        let at = |frame: &Frame| (frame.timestamp_s * self.info.fps).round().max(0.0) as usize;
+        let count = frames.iter().map(|f| at(f) + 1).max().unwrap_or(0);
+        if count > episode.length.saturating_mul(2) + 1 {
+            return Err(LeRobotError::EpisodeRange {
+                path: self.root.join("meta/episodes"),
+                episode: index,
+                message: format!(
+                    "its timestamps reach frame {count} of a {}-frame episode",
+                    episode.length
+                ),
+            });
+        }
+        let path = self.data_file(&span.file, index)?;
+        let decoded = crate::video::decode(
+            &path,
+            index,
+            span.from_s,
+            count,
+            (width, height),
+            &self.limits,
+        )?;
+        for (i, frame) in frames.iter_mut().enumerate() {
+            let image = &decoded[at(frame)];
+            let mut png = Vec::new();
+            image::codecs::png::PngEncoder::new_with_quality(
+                &mut png,
+                image::codecs::png::CompressionType::Fast,
+                image::codecs::png::FilterType::NoFilter,
+            )
+            .write_image(
+                image.as_raw(),
+                width,
+                height,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| LeRobotError::Image {
+                path: path.clone(),
+                episode: index,
+                frame: i,
+                message: format!("cannot keep the decoded frame as PNG ({e})"),
+            })?;
+            frame.image = Some(EncodedImage {
+                bytes: png,
+                format: image::ImageFormat::Png,
+                width,
+                height,
+            });
+        }
+        Ok(())
     }
 
     /// A data file's path, confined to the dataset folder and checked to be a regular file.

@@ -111,17 +111,16 @@ pub enum LeRobotError {
         /// The image and video features there are.
         available: Vec<String>,
     },
-    /// The camera is a video feature: its frames are in mp4 files, which this crate does not
-    /// decode yet.
-    #[error(
-        "{}: the camera {feature:?} is stored as video; video-mode frames are not read yet (only image-mode datasets, PNG frames in the parquet files, are)",
-        path.display()
-    )]
-    VideoNotRead {
-        /// `meta/info.json`.
+    /// A video camera's frames could not be decoded: no `ffmpeg` binary (the message says what
+    /// to install), a broken or short mp4, frames of another size than declared.
+    #[error("{}: episode {episode}: {message}", path.display())]
+    VideoDecoder {
+        /// The mp4 file.
         path: PathBuf,
-        /// The video feature.
-        feature: String,
+        /// The episode being read.
+        episode: usize,
+        /// What failed, with the decoder's own words where it gave any.
+        message: String,
     },
     /// A file, table or value is larger than the reader's [`crate::Limits`] allow.
     #[error("{}{}: {what} is {size}, over the limit of {limit}", path.display(), episode_suffix(*episode))]

@@ -4,8 +4,8 @@
 //! `meta/info.json` (features, frame rate, path templates), a tasks table, an episodes table,
 //! and parquet files of rows (a camera frame, `observation.state`, `action`, timestamps and
 //! indices). This crate reads such a folder, as LeRobot 0.4 to 0.7 write it (codebase v3.0)
-//! and as LeRobot 0.3 writes it (v2.1), in image mode: the frames are PNG bytes inside the
-//! parquet files (or, in v2.1, files LeRobot left beside them). It promises no panic on any
+//! and as LeRobot 0.3 writes it (v2.1), in image mode (the frames are PNG bytes inside the
+//! parquet files or, in v2.1, files LeRobot left beside them) and in video mode. It promises no panic on any
 //! input: a bad file is a [`LeRobotError`] naming the file and the episode, and sizes and
 //! counts are checked against [`Limits`] before anything is allocated for them.
 //!
@@ -31,9 +31,19 @@
 //! [`DatasetWriter`] writes a dataset (v3.0, image mode) that LeRobot's own
 //! `LeRobotDataset(repo_id, root=DIR)` loads, as `llarva demos --format lerobot` does.
 //!
-//! Not read yet: video-mode cameras (frames in mp4 files; [`Dataset::camera`] refuses them
-//! with [`LeRobotError::VideoNotRead`]), and LeRobot 0.7's opt-in lance storage
-//! ([`LeRobotError::StorageFormat`]). Nothing here writes video.
+//! # Video mode
+//!
+//! A video camera's frames are in mp4 files (AV1 as LeRobot writes them, or H.264), which
+//! [`Dataset::read_episode`] decodes with the **`ffmpeg` binary** (no AV1 decoder builds from
+//! crates.io on stable Rust without an assembler or a C library; ffmpeg is one package
+//! everywhere, and what LeRobot's own video backends wrap). It seeks to the episode's
+//! `from_timestamp`, converts to RGB (BT.601 where the file names no matrix, as LeRobot's do),
+//! gives the row with timestamp `t` decoded frame `round(t * fps)`, and keeps each frame as a
+//! PNG, as image mode holds them. Without ffmpeg on `PATH` (or in `LLARVA_FFMPEG`), reading a
+//! video camera is [`LeRobotError::VideoDecoder`] saying what to install.
+//!
+//! Not read: LeRobot 0.7's opt-in lance storage ([`LeRobotError::StorageFormat`]). Nothing
+//! here writes video.
 #![warn(missing_docs)]
 
 mod dataset;
@@ -45,6 +55,7 @@ mod meta;
 pub mod records;
 mod rows;
 mod table;
+mod video;
 pub mod write;
 
 pub use dataset::{is_lerobot_dataset, Dataset};

@@ -9,7 +9,7 @@ use parquet::record::Field;
 
 use crate::error::{LeRobotError, Result};
 use crate::info::{fill_template, Info, Slot};
-use crate::table::{as_i64, as_str_list, field, Table};
+use crate::table::{as_f64, as_i64, as_str_list, field, Table};
 use crate::Limits;
 
 /// The state feature: the history of an instruction.
@@ -26,7 +26,7 @@ pub(crate) const INDEX_COLUMNS: [&str; 5] = [
 ];
 
 /// One episode of the episodes table.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
     /// The episode's index (`episode_index`).
     pub index: usize,
@@ -35,6 +35,38 @@ pub struct Episode {
     /// Its frames (data rows).
     pub length: usize,
     pub(crate) location: Location,
+    /// Where each video feature's frames of the episode are.
+    pub(crate) videos: Vec<VideoSpan>,
+}
+
+/// An episode's frames of one video feature: the mp4 file and the time its first frame is at.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct VideoSpan {
+    /// The video feature's key.
+    pub(crate) key: String,
+    /// The mp4 file, relative to the dataset folder.
+    pub(crate) file: PathBuf,
+    /// The episode's first frame's time in the file, seconds (0 in v2.1's per-episode files).
+    pub(crate) from_s: f64,
+}
+
+/// A dataset's video feature keys.
+fn video_keys(info: &Info) -> Vec<String> {
+    info.cameras()
+        .filter(|f| f.dtype == "video")
+        .map(|f| f.key.clone())
+        .collect()
+}
+
+/// The video path template, which a dataset with video features must have.
+fn video_template<'a>(info: &'a Info, info_path: &Path) -> Result<&'a str> {
+    info.video_path.as_deref().ok_or_else(|| {
+        LeRobotError::invalid(
+            info_path,
+            None,
+            "the dataset has video features but no video_path template",
+        )
+    })
 }
 
 impl Episode {
@@ -45,7 +77,7 @@ impl Episode {
 }
 
 /// Where an episode's rows are.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Location {
     /// v3.0: the rows of global index `from..from + length` in a file that holds several
     /// episodes.
@@ -265,11 +297,29 @@ pub(crate) fn read_episodes_v2(root: &Path, info: &Info, limits: &Limits) -> Res
             ],
             &info_path,
         )?;
+        let mut videos = Vec::new();
+        for key in video_keys(info) {
+            let file = fill_template(
+                video_template(info, &info_path)?,
+                &[
+                    ("episode_chunk", Slot::Number(index / info.chunks_size)),
+                    ("video_key", Slot::Text(&key)),
+                    ("episode_index", Slot::Number(index)),
+                ],
+                &info_path,
+            )?;
+            videos.push(VideoSpan {
+                key,
+                file,
+                from_s: 0.0,
+            });
+        }
         episodes.push(Episode {
             index,
             tasks: line.tasks,
             length: checked_length(&path, index, line.length, limits)?,
             location: Location::PerEpisode { data },
+            videos,
         });
     }
     sorted(&path, episodes)
@@ -289,7 +339,8 @@ pub(crate) fn read_episodes_v3(root: &Path, info: &Info, limits: &Limits) -> Res
             message: "no episodes table (chunk-*/file-*.parquet)".into(),
         });
     }
-    let columns = [
+    let keys = video_keys(info);
+    let mut columns: Vec<String> = [
         "episode_index",
         "tasks",
         "length",
@@ -297,7 +348,15 @@ pub(crate) fn read_episodes_v3(root: &Path, info: &Info, limits: &Limits) -> Res
         "data/file_index",
         "dataset_from_index",
         "dataset_to_index",
-    ];
+    ]
+    .map(String::from)
+    .to_vec();
+    for key in &keys {
+        for part in ["chunk_index", "file_index", "from_timestamp"] {
+            columns.push(format!("videos/{key}/{part}"));
+        }
+    }
+    let columns: Vec<&str> = columns.iter().map(String::as_str).collect();
     let mut episodes = Vec::new();
     for path in files {
         let table = Table::open(&path, None, limits)?;
@@ -338,11 +397,40 @@ pub(crate) fn read_episodes_v3(root: &Path, info: &Info, limits: &Limits) -> Res
                 ],
                 &info_path,
             )?;
+            let mut videos = Vec::new();
+            for key in &keys {
+                let column = |part: &str| format!("videos/{key}/{part}");
+                let from_s = field(&row, &column("from_timestamp"))
+                    .and_then(as_f64)
+                    .filter(|t| t.is_finite() && *t >= 0.0)
+                    .ok_or_else(|| {
+                        LeRobotError::invalid(
+                            &path,
+                            Some(index),
+                            format!("{} is not a time in seconds", column("from_timestamp")),
+                        )
+                    })?;
+                let file = fill_template(
+                    video_template(info, &info_path)?,
+                    &[
+                        ("video_key", Slot::Text(key)),
+                        ("chunk_index", Slot::Number(to_usize(int(&column("chunk_index"))?))),
+                        ("file_index", Slot::Number(to_usize(int(&column("file_index"))?))),
+                    ],
+                    &info_path,
+                )?;
+                videos.push(VideoSpan {
+                    key: key.clone(),
+                    file,
+                    from_s,
+                });
+            }
             episodes.push(Episode {
                 index,
                 tasks,
                 length,
                 location: Location::Concatenated { data, from },
+                videos,
             });
             Ok(())
         })?;

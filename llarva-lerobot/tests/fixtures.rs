@@ -67,8 +67,10 @@ fn expected(path: &Path) -> Expected {
     }
 }
 
-/// Checks one image-mode dataset against its expectations.
-fn check_dataset(dir: &Path, expected: &Expected, version: CodebaseVersion) {
+/// Checks one dataset against its expectations: image mode pixel for pixel; video mode
+/// (`video`) by each frame's mean error, at most 3/255 as LeRobot's own reader gives. Returns
+/// the largest mean error of a frame.
+fn check_dataset(dir: &Path, expected: &Expected, version: CodebaseVersion, video: bool) -> f64 {
     let dataset = Dataset::open(dir).unwrap();
     assert_eq!(dataset.version(), version, "{}", dir.display());
     assert_eq!(dataset.info().fps, expected.fps);
@@ -76,6 +78,7 @@ fn check_dataset(dir: &Path, expected: &Expected, version: CodebaseVersion) {
     assert_eq!(dataset.camera(None).unwrap(), expected.camera);
     assert_eq!(dataset.cameras(), vec![expected.camera.as_str()]);
     let [x0, dx, y0, dy] = expected.corner;
+    let mut worst = 0.0f64;
     for (e, episode) in dataset.episodes().iter().enumerate() {
         assert_eq!(episode.index, e);
         assert_eq!(episode.task(), expected.tasks[e]);
@@ -101,6 +104,7 @@ fn check_dataset(dir: &Path, expected: &Expected, version: CodebaseVersion) {
             assert_eq!((encoded.width, encoded.height), expected.size);
             let image = encoded.decode_rgb(8192).unwrap();
             let (sx, sy) = (x0 + dx * f as u32, y0 + dy * e as u32);
+            let mut error = 0.0;
             for (x, y, pixel) in image.enumerate_pixels() {
                 let inside = (sx..sx + expected.square).contains(&x)
                     && (sy..sy + expected.square).contains(&y);
@@ -109,10 +113,26 @@ fn check_dataset(dir: &Path, expected: &Expected, version: CodebaseVersion) {
                 } else {
                     expected.backgrounds[e]
                 };
-                assert_eq!(pixel.0, want, "episode {e} frame {f} pixel ({x}, {y})");
+                if video {
+                    error += pixel
+                        .0
+                        .iter()
+                        .zip(want)
+                        .map(|(&a, b)| f64::from(a.abs_diff(b)))
+                        .sum::<f64>();
+                } else {
+                    assert_eq!(pixel.0, want, "episode {e} frame {f} pixel ({x}, {y})");
+                }
             }
+            let mean = error / f64::from(image.width() * image.height() * 3);
+            assert!(
+                mean <= 3.0,
+                "episode {e} frame {f}: mean error {mean:.2}/255"
+            );
+            worst = worst.max(mean);
         }
     }
+    worst
 }
 
 #[test]
@@ -122,6 +142,7 @@ fn lerobot_0_4_4_image_mode_v3_0_reads_exactly() {
         &fixture("lerobot-0.4.4/image"),
         &expected,
         CodebaseVersion::V3_0,
+        false,
     );
 }
 
@@ -132,6 +153,7 @@ fn lerobot_0_3_3_image_mode_v2_1_reads_exactly() {
         &fixture("lerobot-0.3.3/image"),
         &expected,
         CodebaseVersion::V2_1,
+        false,
     );
 }
 
@@ -155,7 +177,7 @@ fn every_shared_image_mode_fixture_reads_exactly() {
             continue;
         }
         let version = Dataset::open(&dir).unwrap().version();
-        check_dataset(&dir, &expected(&expected_path), version);
+        check_dataset(&dir, &expected(&expected_path), version, false);
         checked.push(entry.file_name().to_string_lossy().into_owned());
     }
     eprintln!("checked the shared image-mode fixtures of {checked:?}");
@@ -196,29 +218,39 @@ fn tasks_come_from_the_pandas_index_column() {
     );
 }
 
+/// Whether the `ffmpeg` binary video mode needs is here (`LLARVA_FFMPEG`, else on `PATH`).
+fn ffmpeg_found() -> bool {
+    let binary = std::env::var("LLARVA_FFMPEG").unwrap_or_else(|_| "ffmpeg".into());
+    std::process::Command::new(binary)
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
 #[test]
-fn a_video_mode_dataset_reads_states_and_refuses_its_frames() {
-    let dataset = Dataset::open(fixture("lerobot-0.4.4/video")).unwrap();
-    for key in [None, Some("observation.images.front")] {
-        match dataset.camera(key) {
-            Err(LeRobotError::VideoNotRead { feature, .. }) => {
-                assert_eq!(feature, "observation.images.front")
-            }
-            other => panic!("{other:?}"),
-        }
-    }
-    let refused = dataset
-        .read_episode(1, Some("observation.images.front"))
-        .unwrap_err();
-    assert!(
-        refused
-            .to_string()
-            .contains("video-mode frames are not read yet"),
-        "{refused}"
-    );
+fn lerobot_0_4_4_video_mode_reads_within_3_of_255_or_names_ffmpeg() {
+    let dir = fixture("lerobot-0.4.4/video");
+    let dataset = Dataset::open(&dir).unwrap();
+    assert_eq!(dataset.camera(None).unwrap(), "observation.images.front");
+    // States and actions read without the decoder.
     let frames = dataset.read_episode(1, None).unwrap();
     assert_eq!(frames.len(), 20);
     assert_eq!(frames[19].state[7], 1197.0);
     assert_eq!(frames[19].index, 39);
     assert!(frames.iter().all(|f| f.image.is_none()));
+    if ffmpeg_found() {
+        let expected = expected(&fixture("lerobot-0.4.4/EXPECTED.json"));
+        let worst = check_dataset(&dir, &expected, CodebaseVersion::V3_0, true);
+        println!("video frames: largest mean error {worst:.2}/255");
+    } else {
+        // Without ffmpeg: one error, saying what to install.
+        let refused = dataset
+            .read_episode(1, Some("observation.images.front"))
+            .unwrap_err();
+        assert!(
+            matches!(refused, LeRobotError::VideoDecoder { .. }),
+            "{refused}"
+        );
+        assert!(refused.to_string().contains("install ffmpeg"), "{refused}");
+    }
 }

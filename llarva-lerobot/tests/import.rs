@@ -118,23 +118,35 @@ fn an_import_refuses_an_occupied_output_and_leaves_nothing_on_failure() {
         "mine"
     );
 
-    // A video-mode dataset fails before anything is written; an empty folder is kept as is.
+    // A dataset whose data file is torn fails part way, and leaves nothing but what was
+    // there: an empty folder is kept as is.
+    let torn = temp.path().join("torn");
+    for dir in ["meta/episodes/chunk-000", "data/chunk-000"] {
+        std::fs::create_dir_all(torn.join(dir)).unwrap();
+    }
+    for file in [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        std::fs::copy(fixture("lerobot-0.4.4/image").join(file), torn.join(file)).unwrap();
+    }
+    let data = torn.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() - 100]).unwrap();
     let empty = temp.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let err = import(
-        &fixture("lerobot-0.4.4/video"),
-        &empty,
-        &ImportOptions::default(),
-        |_| {},
-    )
-    .unwrap_err();
-    assert!(matches!(err, LeRobotError::VideoNotRead { .. }), "{err:?}");
+    let err = import(&torn, &empty, &ImportOptions::default(), |_| {}).unwrap_err();
+    assert!(matches!(err, LeRobotError::Footer { .. }), "{err:?}");
+    assert_eq!(std::fs::read_dir(&empty).unwrap().count(), 0);
     let mut names: Vec<_> = std::fs::read_dir(temp.path())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     names.sort();
-    assert_eq!(names, vec!["empty", "records"]);
+    assert_eq!(names, vec!["empty", "records", "torn"]);
 
     // A missing camera fails the same way, naming the cameras there are.
     let err = import(

@@ -1,5 +1,6 @@
 """LeRobot datasets (codebase v3.0 as LeRobot 0.4 to 0.7 write them, v2.1 as LeRobot 0.3
-does; image mode), read by the Rust reader ``llarva-lerobot``.
+does; image mode, and video mode through the ffmpeg binary), read by the Rust reader
+``llarva-lerobot``.
 
 >>> ds = llarva.data.read_lerobot("path/to/dataset")      # doctest: +SKIP
 >>> episode = ds.read_episode(0)                          # doctest: +SKIP

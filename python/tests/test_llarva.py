@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 
 import gymnasium as gym
@@ -138,8 +139,16 @@ def test_a_bad_lerobot_folder_is_a_value_error_naming_it(tmp_path):
         llarva.data.read_lerobot(tmp_path)
 
 
-def test_a_video_mode_dataset_reads_its_episodes_and_refuses_its_frames_by_name():
+def test_a_video_mode_dataset_decodes_with_ffmpeg_or_says_to_install_it():
     dataset = llarva.data.read_lerobot(FIXTURES / "lerobot-0.4.4" / "video")
     assert len(dataset) == 3
-    with pytest.raises(ValueError, match="video"):
-        dataset.read_episode(0)
+    if shutil.which(os.environ.get("LLARVA_FFMPEG", "ffmpeg")) is None:
+        with pytest.raises(ValueError, match="install ffmpeg"):
+            dataset.read_episode(0)
+        return
+    episode = dataset.read_episode(1)
+    assert episode["images"].shape == (20, 128, 128, 3)
+    # Frame 3 of episode 1: the green square at x = 8 + 4 * 3, y = 48 on a grey background.
+    frame = episode["images"][3].astype(int)
+    assert abs(frame[48 + 16, 20 + 16] - [0, 160, 0]).max() <= 8
+    assert abs(frame[5, 5] - [200, 200, 200]).max() <= 8
