@@ -254,3 +254,62 @@ fn lerobot_0_4_4_video_mode_reads_within_3_of_255_or_names_ffmpeg() {
         assert!(refused.to_string().contains("install ffmpeg"), "{refused}");
     }
 }
+
+/// Copies a folder tree.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
+/// v2.1's video layout, one mp4 per episode from time 0 (no fixture LeRobot 0.3 wrote is
+/// here): LeRobot 0.3.3's image-mode fixture with its camera made a video feature and each
+/// episode's PNG frames encoded by ffmpeg (H.264, nearly lossless) where LeRobot 0.3 puts them.
+#[test]
+fn a_v2_1_video_dataset_reads_each_episodes_file_where_ffmpeg_is() {
+    if !ffmpeg_found() {
+        eprintln!("no ffmpeg: lerobot_0_4_4_video_mode_reads_within_3_of_255_or_names_ffmpeg checks the error");
+        return;
+    }
+    let temp = tempfile::tempdir().unwrap();
+    let dir = temp.path().join("v21-video");
+    copy_tree(&fixture("lerobot-0.3.3/image"), &dir);
+    let info_path = dir.join("meta/info.json");
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"]["observation.images.front"]["dtype"] = "video".into();
+    info["video_path"] =
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4".into();
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let frames = dir.join("images/observation.images.front");
+    for e in 0..3 {
+        let out = dir.join(format!(
+            "videos/chunk-000/observation.images.front/episode_{e:06}.mp4"
+        ));
+        std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+        let encoded = std::process::Command::new("ffmpeg")
+            .args(["-v", "error", "-framerate", "10", "-i"])
+            .arg(frames.join(format!("episode_{e:06}/frame_%06d.png")))
+            .args(["-c:v", "libx264", "-crf", "1", "-pix_fmt", "yuv444p"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            encoded.status.success(),
+            "{}",
+            String::from_utf8_lossy(&encoded.stderr)
+        );
+    }
+    // The PNGs LeRobot left are gone, so the frames can come from the videos only.
+    std::fs::remove_dir_all(dir.join("images")).unwrap();
+    let expected = expected(&fixture("lerobot-0.3.3/EXPECTED.json"));
+    let worst = check_dataset(&dir, &expected, CodebaseVersion::V2_1, true);
+    println!("v2.1 video frames: largest mean error {worst:.2}/255");
+}
