@@ -262,10 +262,29 @@ mod json {
     /// file is not valid JSON.
     pub fn read_dataset(path: impl AsRef<Path>) -> Result<Vec<Result<Sample>>> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| PromptError::Io {
+        let io = |message: String| PromptError::Io {
             path: path.to_path_buf(),
-            message: format!("cannot read the dataset ({e})"),
-        })?;
+            message,
+        };
+        // Only a regular file is opened: a FIFO would block the open, a device never end.
+        let metadata =
+            std::fs::metadata(path).map_err(|e| io(format!("cannot read the dataset ({e})")))?;
+        if !metadata.is_file() {
+            return Err(io(
+                "not a regular file (a folder, FIFO or device): a dataset is read from a file"
+                    .into(),
+            ));
+        }
+        let mut text = String::new();
+        std::fs::File::open(path)
+            .and_then(|file| {
+                // No more than the size the metadata gave, whatever the file does since.
+                std::io::Read::read_to_string(
+                    &mut std::io::Read::take(file, metadata.len().saturating_add(1)),
+                    &mut text,
+                )
+            })
+            .map_err(|e| io(format!("cannot read the dataset ({e})")))?;
         parse_dataset_at(&text, path)
     }
 

@@ -79,7 +79,7 @@ pub use eval::{
     probe_keyframes, probe_keyframes_with, read_report, success_rate, summarize, EpisodeEvent,
     EpisodeOutcome, EvalGrid, EvalJob, EvalOptions, EvalReport, KeyframeError, MergeOptions,
     PlayedEpisode, ProbeOptions, ProbeReport, ProbeSummary, Run, Shard, TaskSummary,
-    EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE,
+    EVAL_SEED_BASE, MAX_GRID_EPISODES, MAX_REPORT_BYTES, SEED_STRIDE,
 };
 pub use glam;
 pub use keyframe::{

@@ -357,6 +357,14 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     // starts from the beginning, with the given one.
     let run = args.common.run_config()?;
     let resumes = args.common.resume && run.has_checkpoint();
+    if args.common.resume && !resumes && args.config.is_none() && args.init.is_none() {
+        // Nothing to continue: a new run, whose architecture must be named rather than fall
+        // to a default the user may not have meant.
+        bail!(
+            "--resume found no checkpoint in {}: to begin the run there, name its --config (tiny, micro, llarva-tiny-conv or a file) or --init",
+            run.out.display()
+        );
+    }
     let given =
         args.config.is_some() || args.answer_order.is_some() || args.pointing_weight.is_some();
     let config = if args.init.is_some() || (resumes && !given) {

@@ -335,6 +335,10 @@ pub fn write_grounding(path: &Path, frames: &[GroundingFrame]) -> Result<()> {
     Ok(llarva_nn::write_atomic(path, &bytes)?)
 }
 
+/// The largest `grounding.json` [`read_grounding_items`] reads, bytes (`llarva demos` writes
+/// about 3 KB a frame).
+pub const MAX_GROUNDING_BYTES: u64 = 8 << 30;
+
 /// The objects of `grounding.json` files (as `llarva demos` writes them) seen by at least
 /// `min_pixels` pixels, one item each.
 ///
@@ -345,9 +349,8 @@ pub fn read_grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<Gr
     let mut items = Vec::new();
     for path in paths {
         let root = path.parent().unwrap_or(Path::new("."));
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            ModelError::io(path, e).context(format!("cannot read {}", path.display()))
-        })?;
+        // A regular file only (a FIFO would block), of at most MAX_GROUNDING_BYTES.
+        let text = llarva_nn::read_text_capped(path, MAX_GROUNDING_BYTES)?;
         let frames: Vec<GroundingFrame> =
             serde_json::from_str(&text).map_err(|e| ModelError::Dataset {
                 path: path.clone(),

@@ -1,22 +1,50 @@
 //! Joining the reports of an evaluation's shards ([`merge_with`]), from memory or from the
 //! JSON files `llarva eval --sim --shard i/n --json FILE` wrote ([`merge_files`]).
 use std::collections::HashSet;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use super::report::{summarize, EvalReport};
 use crate::SimError;
 
-/// Reads an evaluation report written as JSON (`llarva eval --sim --json FILE`).
+/// The largest report file [`read_report`] reads, bytes (a full grid's report with every
+/// episode is a few megabytes).
+pub const MAX_REPORT_BYTES: u64 = 256 << 20;
+
+/// Reads an evaluation report written as JSON (`llarva eval --sim --json FILE`), a regular
+/// file of at most [`MAX_REPORT_BYTES`].
 ///
 /// # Errors
 /// [`SimError::Io`] when the file cannot be read; [`SimError::ReportFile`] when it is not a
 /// report.
 pub fn read_report(path: &Path) -> Result<EvalReport, SimError> {
-    let text = std::fs::read_to_string(path).map_err(|source| SimError::Io {
+    let io = |source| SimError::Io {
         action: "read report",
         path: path.to_path_buf(),
         source,
-    })?;
+    };
+    // Only a regular file of at most MAX_REPORT_BYTES is read: a FIFO would block the open,
+    // a device never end.
+    let metadata = std::fs::metadata(path).map_err(io)?;
+    if !metadata.is_file() {
+        return Err(io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file (a folder, FIFO or device): a report is a JSON file",
+        )));
+    }
+    if metadata.len() > MAX_REPORT_BYTES {
+        return Err(io(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "{} bytes, over the {MAX_REPORT_BYTES} bytes a report may have",
+                metadata.len()
+            ),
+        )));
+    }
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|file| std::io::Read::take(file, MAX_REPORT_BYTES + 1).read_to_string(&mut text))
+        .map_err(io)?;
     serde_json::from_str(&text).map_err(|source| SimError::ReportFile {
         path: path.to_path_buf(),
         source,

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use episode::{evaluate, play_episode, success_rate, EpisodeEvent, EpisodeOutcome};
 pub use grid::{EvalGrid, EvalJob, Shard, EVAL_SEED_BASE, MAX_GRID_EPISODES, SEED_STRIDE};
-pub use merge::{merge, merge_files, merge_with, read_report, MergeOptions};
+pub use merge::{merge, merge_files, merge_with, read_report, MergeOptions, MAX_REPORT_BYTES};
 pub use probe::{
     probe_keyframes, probe_keyframes_with, KeyframeError, ProbeOptions, ProbeReport, ProbeSummary,
 };
