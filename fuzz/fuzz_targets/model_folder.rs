@@ -3,12 +3,13 @@
 //! refused with an error: a panic, an abort, a hang (libFuzzer's `-timeout`) or a run-away
 //! allocation (`-rss_limit_mb`) is a finding.
 //!
-//! | first byte % 4 | the file replaced | loaded by |
+//! | first byte % 5 | the file replaced | loaded by |
 //! | --- | --- | --- |
 //! | 0 | a micro LLaVA-style model's `config.json` | `Llarva::load` |
 //! | 1 | its `model.safetensors` header (the 8-byte length is the input's; the tensors' bytes stay) | `Llarva::load` |
 //! | 2 | the shipped default's `keyframe_ensemble.json` | `KeyframeEnsemble::load` |
 //! | 3 | its first member's `keyframe_config.json` | `KeyframeEnsemble::load` |
+//! | 4 | a LoRA adapter's `adapter_config.json` | `Llarva::with_adapter_from` |
 //!
 //! proptest drives the same corruptions in CI (`llarva-model/tests/folder_fuzz.rs`,
 //! `llarva-keyframe/tests/ensemble_fuzz.rs`); this target lets coverage guide the search.
@@ -20,25 +21,41 @@ use std::sync::OnceLock;
 use candle_core::Device;
 use libfuzzer_sys::fuzz_target;
 use llarva_keyframe::KeyframeEnsemble;
-use llarva_model::{Llarva, LlarvaConfig, Tokenizer};
+use llarva_model::{Llarva, LlarvaConfig, LoraConfig, Tokenizer};
 
-/// The pristine folders, made once per process: a micro model, and a copy of the shipped
-/// default's keyframe ensemble.
-fn pristine() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
-    static DIRS: OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> = OnceLock::new();
+/// The pristine folders, made once per process: a micro model and a LoRA adapter of it, and
+/// a copy of the shipped default's keyframe ensemble.
+struct Pristine {
+    _root: tempfile::TempDir,
+    model: PathBuf,
+    base: Llarva,
+    adapter: PathBuf,
+    keyframe: PathBuf,
+}
+
+fn pristine() -> &'static Pristine {
+    static DIRS: OnceLock<Pristine> = OnceLock::new();
     DIRS.get_or_init(|| {
         let root = tempfile::tempdir().expect("a temporary folder");
-        let model = root.path().join("model");
+        let (model, adapter) = (root.path().join("model"), root.path().join("adapter"));
         let tokenizer = Tokenizer::grammar().expect("the grammar tokenizer");
         let config = LlarvaConfig::llarva_micro(tokenizer.vocab_size());
-        Llarva::random(config, tokenizer, 3, false, &Device::Cpu)
-            .and_then(|m| m.save(&model))
-            .expect("a micro model saved");
+        let base = Llarva::random(config, tokenizer, 3, false, &Device::Cpu).expect("a model");
+        base.save(&model).expect("a micro model saved");
+        base.with_new_adapter(LoraConfig::new(4, 8.0), 5)
+            .and_then(|m| m.save_adapter(&adapter))
+            .expect("an adapter saved");
         let shipped =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny/adapters/keyframe");
         let keyframe = root.path().join("keyframe");
         copy_dir(&shipped, &keyframe);
-        (root, model, keyframe)
+        Pristine {
+            _root: root,
+            model,
+            base,
+            adapter,
+            keyframe,
+        }
     })
 }
 
@@ -59,13 +76,24 @@ fuzz_target!(|data: &[u8]| {
     let Some((&kind, rest)) = data.split_first() else {
         return;
     };
-    let (_, model, keyframe) = pristine();
+    let Pristine {
+        model,
+        base,
+        adapter,
+        keyframe,
+        ..
+    } = pristine();
     let dir = tempfile::tempdir().expect("a temporary folder");
     let copy = dir.path().join("folder");
-    match kind % 4 {
+    match kind % 5 {
+        4 => {
+            copy_dir(adapter, &copy);
+            std::fs::write(copy.join("adapter_config.json"), rest).expect("a write");
+            let _ = base.with_adapter_from(&copy);
+        }
         0 | 1 => {
             copy_dir(model, &copy);
-            if kind % 4 == 0 {
+            if kind % 5 == 0 {
                 std::fs::write(copy.join("config.json"), rest).expect("a write");
             } else {
                 let weights = std::fs::read(model.join("model.safetensors")).expect("weights");
@@ -79,7 +107,7 @@ fuzz_target!(|data: &[u8]| {
         }
         _ => {
             copy_dir(keyframe, &copy);
-            let file = if kind % 4 == 2 {
+            let file = if kind % 5 == 2 {
                 "keyframe_ensemble.json"
             } else {
                 "height/keyframe_config.json"
