@@ -124,7 +124,8 @@ impl RunData {
     /// [`NnError::Io`] or [`NnError::Json`] naming the file.
     pub fn read(ckpt: &Path) -> Result<RunData> {
         let path = ckpt.join(RUN_DATA_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| NnError::io(&path, e))?;
+        // A regular file under the JSON cap only (a run folder may be copied from anywhere).
+        let text = crate::read_text_capped(&path, crate::MAX_JSON_BYTES)?;
         serde_json::from_str(&text).map_err(|source| NnError::Json { path, source })
     }
 
@@ -153,6 +154,30 @@ impl RunData {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 42: a run folder may be copied from anywhere; its record is read only as a
+    /// regular file (a FIFO there blocked the resume's open before).
+    #[cfg(unix)]
+    #[test]
+    fn a_checkpoints_record_that_is_a_fifo_is_refused_without_blocking() {
+        let dir = tempfile::tempdir().unwrap();
+        let status = std::process::Command::new("mkfifo")
+            .arg(dir.path().join(RUN_DATA_FILE))
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let (send, receive) = std::sync::mpsc::channel();
+        let ckpt = dir.path().to_path_buf();
+        std::thread::spawn(move || {
+            let _ = send.send(RunData::read(&ckpt).map(|_| ()));
+        });
+        let err = receive
+            .recv_timeout(std::time::Duration::from_secs(5))
+            .expect("still blocked after 5 s")
+            .unwrap_err();
+        assert!(err.to_string().contains("not a regular file"), "{err}");
+        assert!(err.to_string().contains(RUN_DATA_FILE), "{err}");
+    }
 
     fn data(train: usize) -> RunData {
         RunData {

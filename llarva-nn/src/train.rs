@@ -612,7 +612,8 @@ impl Trainer {
         device: &candle_core::Device,
     ) -> Result<Trainer> {
         let state_path = dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&state_path).map_err(|e| NnError::io(&state_path, e))?;
+        // A run folder may be copied from anywhere: a regular file under the JSON cap only.
+        let text = crate::read_text_capped(&state_path, crate::MAX_JSON_BYTES)?;
         let mut state: TrainerState =
             serde_json::from_str(&text).map_err(|source| NnError::Json {
                 path: state_path.clone(),

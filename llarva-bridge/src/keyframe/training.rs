@@ -211,7 +211,7 @@ impl KeyframeTraining {
             ..self.clone()
         };
         if resumed.is_some() {
-            let text = std::fs::read_to_string(&settings_path)
+            let text = llarva_nn::read_text_capped(&settings_path, llarva_nn::MAX_JSON_BYTES)
                 .with_context(|| format!("cannot read {}", settings_path.display()))?;
             let before: KeyframeTraining = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a training file", settings_path.display()))?;
