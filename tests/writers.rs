@@ -8,14 +8,15 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{arg as s, assert_clear_error, llarva, text};
+use common::{arg as s, assert_clear_error, llarva, ok, text};
 
-/// Every entry under `dir` whose name holds `.tmp-`.
+/// Every entry under `dir` whose name holds `.tmp-` (a file or dataset being written) or ends
+/// in `.partial` (a checkpoint being staged).
 fn temporaries(dir: &Path) -> Vec<String> {
     let mut found = Vec::new();
     for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        if name.contains(".tmp-") {
+        if name.contains(".tmp-") || name.ends_with(".partial") {
             found.push(entry.path().display().to_string());
         }
         if entry.path().is_dir() {
@@ -140,22 +141,111 @@ fn every_writer_of_an_output_folder_is_refused_while_another_holds_it() {
 #[cfg(unix)]
 #[test]
 fn a_file_size_limit_is_the_writes_own_error_and_leaves_no_temporary_folder() {
-    use std::os::unix::process::ExitStatusExt;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demos");
+    let run = under_a_file_size_limit(
+        2,
+        &["demos", "--task", "reach_target", "--episodes", "1"],
+        &["--image-size", "128", "--out", s(&out)],
+    );
+    assert_clear_error(&run, "File too large");
+    assert_eq!(temporaries(dir.path()), Vec::<String>::new());
+}
+
+/// `llarva` run with `ulimit -f blocks` (512-byte blocks in `sh`), checked not to have died of
+/// a signal.
+#[cfg(unix)]
+fn under_a_file_size_limit(blocks: u32, args: &[&str], more: &[&str]) -> std::process::Output {
+    use std::os::unix::process::ExitStatusExt;
     let run = Command::new("sh")
-        .args(["-c", "ulimit -f 2 && exec \"$0\" \"$@\""])
+        .args(["-c", &format!("ulimit -f {blocks} && exec \"$0\" \"$@\"")])
         .arg(env!("CARGO_BIN_EXE_llarva"))
-        .args(["demos", "--task", "reach_target", "--episodes", "1"])
-        .args(["--image-size", "128", "--out", s(&out)])
+        .args(args)
+        .args(more)
         .output()
         .unwrap();
     assert_eq!(
         run.status.signal(),
         None,
-        "killed by a signal: {:?}",
+        "{args:?} killed by a signal: {:?}",
         run.status
     );
+    run
+}
+
+/// The other writers under a file-size limit: a LeRobot dataset (`demos --format lerobot`),
+/// and the checkpoints of `pretrain` and `train-keyframes`, whose staging folder
+/// (`.last.partial`) a failed write used to leave behind. The limit (750 KB) lets the demos,
+/// the logs and a micro model's weights through and stops the checkpoint's optimizer moments.
+#[cfg(unix)]
+#[test]
+fn a_failed_dataset_or_checkpoint_write_leaves_no_temporary_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let lerobot = dir.path().join("lerobot");
+    let run = under_a_file_size_limit(
+        2,
+        &["demos", "--task", "reach_target", "--episodes", "1"],
+        &["--format", "lerobot", "--out", s(&lerobot)],
+    );
     assert_clear_error(&run, "File too large");
+    assert!(!lerobot.exists(), "a failed dataset was left in place");
     assert_eq!(temporaries(dir.path()), Vec::<String>::new());
+
+    let demos = dir.path().join("demos");
+    ok(&[
+        "demos",
+        "--task",
+        "reach_target",
+        "--episodes",
+        "2",
+        "--image-size",
+        "32",
+        "--out",
+        s(&demos),
+    ]);
+    let runs = dir.path().join("runs");
+    let base = runs.join("base");
+    let data = demos.join("annotations.json");
+    let run = under_a_file_size_limit(
+        1500,
+        &["pretrain", "--data", s(&data), "--config", "micro"],
+        &[
+            "--max-steps",
+            "4",
+            "--batch-size",
+            "4",
+            "--checkpoint-every",
+            "2",
+            "--out",
+            s(&base),
+        ],
+    );
+    assert_clear_error(&run, "File too large");
+    let keyframes = runs.join("keyframes");
+    let run = under_a_file_size_limit(
+        1500,
+        &["train-keyframes", "--task", "reach_target"],
+        &[
+            "--keyframes-per-task",
+            "6",
+            "--steps",
+            "4",
+            "--batch-size",
+            "2",
+            "--checkpoint-every",
+            "2",
+            "--out",
+            s(&keyframes),
+        ],
+    );
+    // Its progress lines come first on stderr; the error is the last line.
+    let stderr = text(&run.stderr);
+    assert_ne!(run.status.code(), Some(0));
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.starts_with("error: cannot write the checkpoint") && last.contains("File too large"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(temporaries(&runs), Vec::<String>::new());
 }

@@ -559,7 +559,25 @@ impl Trainer {
         if staging.exists() {
             std::fs::remove_dir_all(&staging).map_err(|e| NnError::io(&staging, e))?;
         }
-        model.save_to(&staging)?;
+        // A write that fails (a full disk, a file-size limit) takes the staging folder with
+        // it: the previous checkpoint stays the run's, and nothing half-written is left.
+        self.stage_checkpoint(model, dir, &staging, extra)
+            .inspect_err(|_| {
+                let _ = std::fs::remove_dir_all(&staging);
+            })?;
+        crate::checkpoint::commit_dir(&staging, dir)
+    }
+
+    /// Writes every file of a checkpoint of `dir` into `staging` (see
+    /// [`Trainer::save_checkpoint_with`]).
+    fn stage_checkpoint(
+        &self,
+        model: &impl Trainable,
+        dir: &Path,
+        staging: &Path,
+        extra: &[(&str, &[u8])],
+    ) -> Result<()> {
+        model.save_to(staging)?;
         let mut moments = BTreeMap::new();
         for (k, v) in &self.optimizer.first {
             moments.insert(format!("first.{k}"), v.detach());
@@ -595,7 +613,7 @@ impl Trainer {
         for (name, bytes) in extra {
             write_atomic(&staging.join(name), bytes)?;
         }
-        crate::checkpoint::commit_dir(&staging, dir)
+        Ok(())
     }
 
     /// The trainer state saved in `dir` by [`Trainer::save_checkpoint`] (step, config, AdamW

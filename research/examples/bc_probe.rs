@@ -59,25 +59,52 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
     let frames: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(data)?)?;
     let stride = (frames.len() / n.max(1)).max(1);
     let (mut found, mut truth) = (Vec::new(), Vec::new());
+    let dist = |a: (f64, f64), b: (f64, f64)| ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    // Per kind of object (the name's last word): errors, and how many points land within 4 px
+    // of another object of the frame (the wrong object named) rather than the one asked.
+    let mut kinds: std::collections::BTreeMap<String, (Vec<f64>, usize)> = Default::default();
     for frame in frames.iter().step_by(stride).take(n) {
         let image = frame["image"].as_str().ok_or("a frame without an image")?;
         let image = image::open(root.join(image))?.to_rgb8();
-        for object in frame["objects"]
+        let objects = frame["objects"]
             .as_array()
-            .ok_or("a frame without objects")?
-        {
+            .ok_or("a frame without objects")?;
+        let at = |o: &serde_json::Value| {
+            let v = |k: &str| o[k].as_f64().unwrap_or(f64::NAN);
+            (v("x"), v("y"))
+        };
+        for (i, object) in objects.iter().enumerate() {
             if object["pixels"].as_u64().unwrap_or(0) < 4 {
                 continue;
             }
-            let (x, y) = model.locate(&image, object["name"].as_str().unwrap_or_default())?;
+            let name = object["name"].as_str().unwrap_or_default();
+            let (x, y) = model.locate(&image, name)?;
             // Predicted points are pixel indices; a pixel's centre is at +0.5.
-            found.push((f64::from(x) + 0.5, f64::from(y) + 0.5));
-            let at = |k: &str| object[k].as_f64().unwrap_or(f64::NAN);
-            truth.push((at("x"), at("y")));
+            let point = (f64::from(x) + 0.5, f64::from(y) + 0.5);
+            let wrong = objects
+                .iter()
+                .enumerate()
+                .any(|(j, o)| j != i && dist(point, at(o)) <= 4.0 && dist(point, at(object)) > 4.0);
+            let kind = kinds
+                .entry(name.rsplit(' ').next().unwrap_or_default().to_owned())
+                .or_default();
+            kind.0.push(dist(point, at(object)));
+            kind.1 += usize::from(wrong);
+            found.push(point);
+            truth.push(at(object));
         }
     }
+    for (kind, (mut errors, wrong)) in kinds {
+        errors.sort_by(f64::total_cmp);
+        println!(
+            "  {kind}: {} objects, median {:.1} px, {:.0} % beyond 8 px, {:.0} % at another object",
+            errors.len(),
+            errors[errors.len() / 2],
+            100.0 * errors.iter().filter(|e| **e > 8.0).count() as f64 / errors.len() as f64,
+            100.0 * wrong as f64 / errors.len() as f64
+        );
+    }
     let k = truth.len().max(1) as f64;
-    let dist = |a: (f64, f64), b: (f64, f64)| ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
     let errors: Vec<f64> = found
         .iter()
         .zip(&truth)
