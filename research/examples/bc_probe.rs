@@ -7,7 +7,8 @@
 //!
 //! Given a `grounding.json` of `llarva demos` instead, it asks a grounding model
 //! (`llarva image-bc --grounding`, or a LLARVA model co-trained on grounding questions with
-//! `llarva pretrain --grounding`) where each named object of N frames is, and prints the mean
+//! `llarva pretrain --grounding`) where each object of N frames named once in its frame is
+//! (per kind of object too: how many points land on another object), and prints the mean
 //! pixel error, its median, the shares within 3 and 8 px (a sphere is about 8 px wide at
 //! 128 px) and beyond 16 px (a patch: another object, or the wrong patch), and what the mean
 //! position scores.
@@ -74,10 +75,15 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
             (v("x"), v("y"))
         };
         for (i, object) in objects.iter().enumerate() {
-            if object["pixels"].as_u64().unwrap_or(0) < 4 {
+            let name = object["name"].as_str().unwrap_or_default();
+            // Named once in the frame only: "the button base" of three has no one answer.
+            let named = objects
+                .iter()
+                .filter(|o| o["name"] == object["name"])
+                .count();
+            if object["pixels"].as_u64().unwrap_or(0) < 4 || named > 1 {
                 continue;
             }
-            let name = object["name"].as_str().unwrap_or_default();
             let (x, y) = model.locate(&image, name)?;
             // Predicted points are pixel indices; a pixel's centre is at +0.5.
             let point = (f64::from(x) + 0.5, f64::from(y) + 0.5);

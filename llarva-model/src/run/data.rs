@@ -340,7 +340,8 @@ pub fn write_grounding(path: &Path, frames: &[GroundingFrame]) -> Result<()> {
 pub const MAX_GROUNDING_BYTES: u64 = 8 << 30;
 
 /// The objects of `grounding.json` files (as `llarva demos` writes them) seen by at least
-/// `min_pixels` pixels, one item each.
+/// `min_pixels` pixels, one item each; an object whose name the frame gives another object
+/// too is left out, as the question names no one of them.
 ///
 /// # Errors
 /// A file that does not read or parse, or a frame that does not exist, named; no object at
@@ -364,7 +365,15 @@ pub fn read_grounding_items(paths: &[PathBuf], min_pixels: u32) -> Result<Vec<Gr
                 }
             })?;
             let episode = episode_key(path, &frame.image);
-            for object in frame.objects.iter().filter(|o| o.pixels >= min_pixels) {
+            // A name the frame gives more than one object (three "button base"s, the two
+            // "magenta block"s to stack) has no one answer: asked, it would teach the pointer
+            // that either will do.
+            let shared = |name: &str| frame.objects.iter().filter(|o| o.name == name).count() > 1;
+            for object in frame
+                .objects
+                .iter()
+                .filter(|o| o.pixels >= min_pixels && !shared(&o.name))
+            {
                 items.push(GroundingItem {
                     image: image.clone(),
                     episode: episode.clone(),
@@ -442,7 +451,7 @@ mod tests {
     }
 
     #[test]
-    fn grounding_files_give_one_item_per_object_seen_enough() {
+    fn grounding_files_give_one_item_per_object_seen_enough_and_named_once() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let frame = dir.path().join("reach/0/front_rgb/0.png");
         std::fs::create_dir_all(frame.parent().unwrap_or(dir.path()))
@@ -453,7 +462,9 @@ mod tests {
         let file = dir.path().join("grounding.json");
         let text = r#"[{"image": "reach/0/front_rgb/0.png", "objects": [
             {"name": "red sphere", "x": 2.7, "y": 1.2, "pixels": 9, "position": [0.5, 0.1, 1.0]},
-            {"name": "tiny cube", "x": 0.5, "y": 0.5, "pixels": 1}]}]"#;
+            {"name": "tiny cube", "x": 0.5, "y": 0.5, "pixels": 1},
+            {"name": "button base", "x": 1.5, "y": 3.5, "pixels": 9},
+            {"name": "button base", "x": 3.5, "y": 3.5, "pixels": 9}]}]"#;
         std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
         let items =
             read_grounding_items(std::slice::from_ref(&file), 4).unwrap_or_else(|e| panic!("{e}"));

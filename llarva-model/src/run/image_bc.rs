@@ -183,7 +183,7 @@ impl ImageBcTraining {
 }
 
 /// The items of `grounding.json` files: one per frame and object seen by at least
-/// `min_pixels` pixels, whose task is the object's name and whose trace is the one point where
+/// `min_pixels` pixels and named once in its frame, whose task is the object's name and whose trace is the one point where
 /// it is seen (the rest of the instruction is not read by a trace-only model).
 ///
 /// # Errors
