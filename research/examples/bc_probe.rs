@@ -64,6 +64,7 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
     // Per kind of object (the name's last word): errors, and how many points land within 4 px
     // of another object of the frame (the wrong object named) rather than the one asked.
     let mut kinds: std::collections::BTreeMap<String, (Vec<f64>, usize)> = Default::default();
+    let mut confusions: std::collections::BTreeMap<String, usize> = Default::default();
     for frame in frames.iter().step_by(stride).take(n) {
         let image = frame["image"].as_str().ok_or("a frame without an image")?;
         let image = image::open(root.join(image))?.to_rgb8();
@@ -87,10 +88,14 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
             let (x, y) = model.locate(&image, name)?;
             // Predicted points are pixel indices; a pixel's centre is at +0.5.
             let point = (f64::from(x) + 0.5, f64::from(y) + 0.5);
-            let wrong = objects
-                .iter()
-                .enumerate()
-                .any(|(j, o)| j != i && dist(point, at(o)) <= 4.0 && dist(point, at(object)) > 4.0);
+            let landed = objects.iter().enumerate().find(|(j, o)| {
+                *j != i && dist(point, at(o)) <= 4.0 && dist(point, at(object)) > 4.0
+            });
+            let wrong = landed.is_some();
+            if let Some((_, o)) = landed {
+                let pair = format!("{name} -> {}", o["name"].as_str().unwrap_or_default());
+                *confusions.entry(pair).or_insert(0usize) += 1;
+            }
             let kind = kinds
                 .entry(name.rsplit(' ').next().unwrap_or_default().to_owned())
                 .or_default();
@@ -110,6 +115,14 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
             100.0 * wrong as f64 / errors.len() as f64
         );
     }
+    let mut confusions: Vec<_> = confusions.into_iter().collect();
+    confusions.sort_by(|a, b| b.1.cmp(&a.1));
+    let top: Vec<String> = confusions
+        .iter()
+        .take(12)
+        .map(|(pair, n)| format!("{pair} {n}"))
+        .collect();
+    println!("  asked -> pointed at, most often: {}", top.join(", "));
     let k = truth.len().max(1) as f64;
     let errors: Vec<f64> = found
         .iter()
