@@ -116,7 +116,7 @@ fn grounding(model: &Locator, data: &Path, n: usize) -> Result<(), Box<dyn std::
         );
     }
     let mut confusions: Vec<_> = confusions.into_iter().collect();
-    confusions.sort_by(|a, b| b.1.cmp(&a.1));
+    confusions.sort_by_key(|c| std::cmp::Reverse(c.1));
     let top: Vec<String> = confusions
         .iter()
         .take(12)
