@@ -2,17 +2,19 @@
 # The eight-task LLARVA keyframe model from scratch (issue 39): llarva-tiny's decoder over the
 # convolutional tower (`--config llarva-tiny-conv`), from the RGB frame and the instruction
 # alone, trained on the scripted expert's keyframe demos of all eight tasks in two parts of
-# step 1, as models/llarva-kf8 was (docs/training.md, "s8: eight tasks from scratch").
+# step 1, as s8 was (docs/training.md, "s8: eight tasks from scratch"; s8 is the
+# models/llarva-kf8 of commit 391e5df; the folder now holds a10d, s8 trained on as
+# docs/training.md's "a10" section says, with the commands given there).
 #
-#   scripts/eight_task_model.sh                   # the recipe of models/llarva-kf8
+#   scripts/eight_task_model.sh                   # the recipe of s8
 #   INIT=models/llarva-kf8 STEPS=1500 scripts/eight_task_model.sh   # continue from it instead
 #   SCALE=smoke scripts/eight_task_model.sh       # the same pipeline at toy size, in minutes
 #
 # Environment: SCALE (full | smoke), WORK (target/eight-task-model), LLARVA (the binary; built
 # when unset), EPISODES (clean demos per task; 800), REACH_MORE (more reach_target demos, which
 # have one keyframe each; 4 000), NOISY (noisy demos per task; 250), GROUND_STEPS (steps of 32
-# of the grounding part; 600), STEPS (steps of the mixed part; 1 500; models/llarva-kf8 is its
-# checkpoint at 1 250), INIT (a model folder to continue from: the grounding part is skipped
+# of the grounding part; 600), STEPS (steps of the mixed part; 1 500; s8 is its checkpoint at
+# 1 250), INIT (a model folder to continue from: the grounding part is skipped
 # and the mixed part starts from it). Each stage is skipped when its output exists. Needs
 # python3 (the balance file and the fed-value weight).
 set -euo pipefail
