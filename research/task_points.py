@@ -5,12 +5,14 @@
 # sphere; for pick_and_lift, the block; for push_buttons, the first button) and the model's
 # point of the same index, and how often the trace has the demo's length. Per
 # task: records, median and p90 distance, share within 8 px, share of the demo's length.
-#   python3 research/task_points.py LLARVA MODEL_DIR DEMOS_DIR [PER_TASK]   (no packages)
+#   python3 research/task_points.py LLARVA MODEL_DIR DEMOS_DIR [PER_TASK [ADAPTER]]   (no packages)
+# ADAPTER is passed to `--adapter` (default `none`: the bare model; `by-task`: each task's own).
 import json, re, subprocess, sys
 from collections import defaultdict
 
 llarva, model, root = sys.argv[1:4]
 per_task = int(sys.argv[4]) if len(sys.argv) > 4 else 25
+adapter = sys.argv[5] if len(sys.argv) > 5 else "none"
 seen = defaultdict(int)
 rows = defaultdict(list)
 for r in json.load(open(f"{root}/annotations.json")):
@@ -22,7 +24,7 @@ for r in json.load(open(f"{root}/annotations.json")):
     words = re.search(r'The task is "([^"]+)"', human).group(1)
     history = re.search(r"the previous \d+ steps are (\[\[.*?\]\])", human).group(1)
     run = subprocess.run([llarva, "predict", f"{root}/{r['image']}", "--task", words,
-                          "--history", history, "--model", model, "--adapter", "none", "--json"],
+                          "--history", history, "--model", model, "--adapter", adapter, "--json"],
                          capture_output=True, text=True)
     if run.returncode != 0:
         sys.exit(f"{r['id']}: llarva predict failed: {run.stderr.strip()}")

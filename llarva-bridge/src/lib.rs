@@ -56,5 +56,5 @@ pub mod runs;
 
 pub use policy::{
     hold_action, ImageBcPolicy, KeyframePolicy, LlarvaPolicy, LoadedPolicy, ModelEpisodeStats,
-    ModelKind, ModelSource, PolicyChoice,
+    ModelKind, ModelSource, PolicyChoice, TaskModels,
 };

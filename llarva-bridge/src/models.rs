@@ -24,9 +24,7 @@ use llarva_model::{AdapterChoice, DecodeThreads, ModelFolder};
 pub fn open(model: Option<&Path>, adapter: Option<&Path>) -> anyhow::Result<ModelFolder> {
     let dir = resolve(model)?;
     let mut folder = ModelFolder::open(dir, AdapterChoice::from_arg(adapter))?;
-    folder
-        .model
-        .set_decode_threads(DecodeThreads::for_machine());
+    folder.set_decode_threads(DecodeThreads::for_machine());
     Ok(folder)
 }
 

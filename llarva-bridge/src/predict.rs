@@ -196,11 +196,11 @@ impl Predictor {
         instruction
             .check()
             .context("the previous states (--history, or history=) are malformed")?;
-        let response = folder
-            .model
+        let model = folder.model_for(&instruction.task);
+        let response = model
             .predict(question.image, &instruction)
             .context("prediction failed")?;
-        match folder.model.actions_sit_at_points(&instruction) {
+        match model.actions_sit_at_points(&instruction) {
             true => {
                 crate::keyframe::answer_at_points(&response, &camera, question.image.dimensions())
             }

@@ -51,22 +51,29 @@ pub enum AdapterChoice {
     None,
     /// A folder, or the name of one under the model's `adapters/`.
     Given(PathBuf),
+    /// One adapter per task: every adapter under the model's `adapters/`, each instruction
+    /// answered by the one trained on its task words ([`crate::TaskAdapters`]).
+    ByTask,
 }
 
 impl AdapterChoice {
     /// The choice a command-line value makes: absent is [`AdapterChoice::Default`],
-    /// [`NO_ADAPTER`] is [`AdapterChoice::None`], anything else [`AdapterChoice::Given`].
+    /// [`NO_ADAPTER`] is [`AdapterChoice::None`], [`crate::BY_TASK`] is
+    /// [`AdapterChoice::ByTask`], anything else [`AdapterChoice::Given`].
     pub fn from_arg(arg: Option<&Path>) -> AdapterChoice {
         match arg {
             None => AdapterChoice::Default,
             Some(given) if given.as_os_str() == NO_ADAPTER => AdapterChoice::None,
+            Some(given) if given.as_os_str() == crate::BY_TASK => AdapterChoice::ByTask,
             Some(given) => AdapterChoice::Given(given.to_path_buf()),
         }
     }
 }
 
 /// The adapter folder that `choice` names for the model in `model_dir`, or `None` for the
-/// bare base.
+/// bare base. One adapter per task ([`AdapterChoice::ByTask`], or a default-adapter file that
+/// says [`crate::BY_TASK`]) is no single folder: `None` too, and [`wants_by_task`] tells it
+/// apart.
 ///
 /// # Errors
 /// [`ModelError::MissingAdapter`] when the adapter named does not exist;
@@ -78,7 +85,7 @@ impl AdapterChoice {
 /// ([`llarva_nn::inside_folder`]).
 pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Option<PathBuf>> {
     match choice {
-        AdapterChoice::None => Ok(None),
+        AdapterChoice::None | AdapterChoice::ByTask => Ok(None),
         AdapterChoice::Given(given) if given.is_dir() => Ok(Some(given.clone())),
         AdapterChoice::Given(given) => {
             let named = model_dir.join("adapters").join(given);
@@ -101,6 +108,9 @@ pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Optio
             // One line: read under a small cap, and only from a regular file.
             let text = read_text_capped(&file, MAX_NAME_FILE_BYTES)?;
             let name = text.trim();
+            if name == crate::BY_TASK {
+                return Ok(None);
+            }
             let named = |e: llarva_nn::NnError| {
                 ModelError::from(e).context(format!("the default adapter in {}", file.display()))
             };
@@ -117,6 +127,27 @@ pub fn resolve_adapter(model_dir: &Path, choice: &AdapterChoice) -> Result<Optio
             }
             Ok(Some(dir))
         }
+    }
+}
+
+/// Whether `choice` asks for one adapter per task for the model in `model_dir`:
+/// [`AdapterChoice::ByTask`], or [`AdapterChoice::Default`] where the folder's
+/// [`DEFAULT_ADAPTER_FILE`] says [`crate::BY_TASK`].
+///
+/// # Errors
+/// As [`resolve_adapter`] for a default-adapter file that cannot be read.
+pub fn wants_by_task(model_dir: &Path, choice: &AdapterChoice) -> Result<bool> {
+    match choice {
+        AdapterChoice::ByTask => Ok(true),
+        AdapterChoice::Default => {
+            let file = inside_folder(model_dir, DEFAULT_ADAPTER_FILE)?;
+            if !file.is_file() {
+                return Ok(false);
+            }
+            let text = read_text_capped(&file, MAX_NAME_FILE_BYTES)?;
+            Ok(text.trim() == crate::BY_TASK)
+        }
+        _ => Ok(false),
     }
 }
 
@@ -203,6 +234,9 @@ pub struct ModelFolder {
     pub adapter: Option<PathBuf>,
     /// The prompt the model (or its adapter) was trained with.
     pub spec: PromptSpec,
+    /// With [`AdapterChoice::ByTask`]: the per-task adapters, which answer in place of
+    /// [`ModelFolder::model`] (the bare base) through [`ModelFolder::model_for`].
+    pub by_task: Option<crate::TaskAdapters>,
 }
 
 impl ModelFolder {
@@ -230,6 +264,16 @@ impl ModelFolder {
                 path: dir.to_path_buf(),
             });
         }
+        if wants_by_task(dir, &choice)? {
+            let by_task = crate::TaskAdapters::open(dir, device)?;
+            return Ok(ModelFolder {
+                model: by_task.base().clone(),
+                dir: dir.to_path_buf(),
+                adapter: None,
+                spec: by_task.spec().clone(),
+                by_task: Some(by_task),
+            });
+        }
         let adapter = resolve_adapter(dir, &choice)?;
         let spec = PromptSpec::find(dir, adapter.as_deref())?;
         let model = load_with_adapter(dir, adapter.as_deref(), device)?;
@@ -238,7 +282,27 @@ impl ModelFolder {
             dir: dir.to_path_buf(),
             adapter,
             spec,
+            by_task: None,
         })
+    }
+
+    /// The model that answers an instruction of task phrase `task`: with per-task adapters,
+    /// the adapter [`crate::TaskAdapters::choose`] picks (the base where none does); else
+    /// [`ModelFolder::model`].
+    pub fn model_for(&self, task: &str) -> &Llarva {
+        match &self.by_task {
+            Some(by_task) => by_task.model_for(task),
+            None => &self.model,
+        }
+    }
+
+    /// Decodes on `threads` in every model the folder answers with
+    /// ([`Llarva::set_decode_threads`]).
+    pub fn set_decode_threads(&mut self, threads: llarva_kernels::DecodeThreads) {
+        self.model.set_decode_threads(threads);
+        if let Some(by_task) = &mut self.by_task {
+            by_task.set_decode_threads(threads);
+        }
     }
 
     /// The count of previous states (h) the model was trained on, when its adapter or its

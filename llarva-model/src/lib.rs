@@ -69,6 +69,7 @@ mod llava_original;
 mod model;
 pub mod run;
 mod stats;
+mod task_adapters;
 mod tokenizer;
 mod train;
 mod vision;
@@ -81,7 +82,7 @@ pub use config::{
 pub use conv_tower::{is_running_statistic, ConvTower, ConvTowerConfig};
 pub use error::{ModelError, Result};
 pub use folder::{
-    load_with_adapter, resolve_adapter, AdapterChoice, ModelFolder, PromptSpec,
+    load_with_adapter, resolve_adapter, wants_by_task, AdapterChoice, ModelFolder, PromptSpec,
     DEFAULT_ADAPTER_FILE, NORMALIZATION_FILE, NO_ADAPTER, PROMPT_SPEC_FILE,
 };
 pub use gguf::read_gguf_llama;
@@ -98,6 +99,7 @@ pub use model::{
     VISION_TOWER,
 };
 pub use stats::{ActionScale, Moments, NormStats, RobotStats};
+pub use task_adapters::{TaskAdapter, TaskAdapters, BY_TASK, MIN_WORD_OVERLAP};
 pub use tokenizer::{
     grammar_vocab_size, Tokenizer, BOS_ID, EOS_ID, IMAGE_ID, IMAGE_TOKEN, PAD_ID, UNK_ID,
 };

@@ -285,6 +285,51 @@ fn model_loss_and_gradients_fused_match_reference() {
     }
 }
 
+/// Training a LoRA adapter: the whole-layer op over the folded weights (`W + s B A`) gives the
+/// loss and the adapter's gradients of the per-op reference, `B` made non-zero so that `A`'s
+/// gradients are too.
+#[test]
+fn adapter_loss_and_gradients_through_the_folded_layer_op_match_reference() {
+    let base = common::micro_model(5, true);
+    let model = base
+        .with_new_adapter(llarva_model::LoraConfig::new(4, 8.0), 3)
+        .unwrap();
+    assert_eq!(model.kernels(), Kernels::Layer);
+    let vars = model.named_trainable_vars();
+    let mut seed = 100;
+    for (name, var) in &vars {
+        if name.contains("lora_B") {
+            seed += 1;
+            let values = (randn(var.as_tensor().dims(), seed) * 0.05).unwrap();
+            var.set(&values).unwrap();
+        }
+    }
+    let mut reference = model.clone();
+    reference.set_kernels(Kernels::Reference);
+    let examples = common::synthetic_examples(&model, 3);
+    let lr = reference.loss(&examples).unwrap();
+    let lf = model.loss(&examples).unwrap();
+    assert!(rel(&lf, &lr) < 1e-5, "loss {lf} vs {lr}");
+    let (gr, gf) = (lr.backward().unwrap(), lf.backward().unwrap());
+    let max_abs = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
+    let mut adapters = 0;
+    for (name, var) in &vars {
+        let (a, b) = (
+            gf.get(var.as_tensor()).unwrap(),
+            gr.get(var.as_tensor()).unwrap(),
+        );
+        assert!(max_abs(b) > 0.0, "{name}: no gradient");
+        let r = max_abs(&(a - b).unwrap()) / max_abs(b);
+        assert!(r < 1e-4, "{name}: gradients differ by {r:e} relative");
+        adapters += usize::from(name.contains("lora_A"));
+    }
+    assert_eq!(
+        adapters,
+        2 * 7,
+        "an A for every decoder Linear of both layers"
+    );
+}
+
 /// A Llama of odd sizes (width 24, three query heads of 8 over one key head, MLP 40, and
 /// 7 positions, then 150: three causal query blocks of the op, the last one partial), the
 /// whole-layer op against the plain-op reference: hidden states, the input's

@@ -338,6 +338,25 @@ impl Linear {
             && self.weight.is_contiguous()
     }
 
+    /// The weight with the adapter folded in, `W + (alpha / r) B A`, as tensor ops (so that a
+    /// whole-layer kernel reading one matrix trains `A` and `B` through it); the weight itself
+    /// without adapter. `None` where the product must run as ops: a bias, a weight that is not
+    /// a contiguous f32 matrix, or adapter dropout while training.
+    ///
+    /// # Errors
+    /// On backend failure.
+    pub fn folded_weight(&self) -> candle_core::Result<Option<Tensor>> {
+        let plain = self.bias.is_none()
+            && self.weight.dtype() == candle_core::DType::F32
+            && self.weight.is_contiguous();
+        match &self.lora {
+            _ if !plain => Ok(None),
+            None => Ok(Some(self.weight.clone())),
+            Some(l) if l.dropout > 0.0 && self.mode.is_training() => Ok(None),
+            Some(l) => Ok(Some((&self.weight + (l.b.matmul(&l.a)? * l.scale)?)?)),
+        }
+    }
+
     /// The bias, if any.
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()

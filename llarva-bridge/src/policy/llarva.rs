@@ -7,16 +7,45 @@
 //! ([`llarva_model::LlarvaConfig::actions_at_points`]) has each action's x and y lifted from its
 //! point through the episode's camera ([`crate::keyframe::answer_at_points`]).
 
-use llarva_model::ModelError;
+use llarva_model::{DecodeThreads, ModelError, TaskAdapters};
 use llarva_model::{GenerationConfig, Llarva, PromptSpec, Sampling};
 use llarva_sim::{Action, Camera, Env, Observation, Policy, PolicyCounts, SimError};
 
 use super::prompted::Prompted;
 use super::ModelEpisodeStats;
 
-/// A [`Llarva`] model (its adapter applied) driving the simulated robot.
+/// The model or models a [`LlarvaPolicy`] answers with.
+#[derive(Debug, Clone)]
+pub enum TaskModels {
+    /// One model, its adapter (if any) applied, for every task.
+    One(Box<Llarva>),
+    /// One adapter per task ([`TaskAdapters`]): each instruction answered by the adapter
+    /// trained on its task words.
+    ByTask(Box<TaskAdapters>),
+}
+
+impl TaskModels {
+    /// The model that answers an instruction of task phrase `task`.
+    pub fn model_for(&self, task: &str) -> &Llarva {
+        match self {
+            TaskModels::One(model) => model,
+            TaskModels::ByTask(set) => set.model_for(task),
+        }
+    }
+
+    /// Decodes on `threads` in every model.
+    pub fn set_decode_threads(&mut self, threads: DecodeThreads) {
+        match self {
+            TaskModels::One(model) => model.set_decode_threads(threads),
+            TaskModels::ByTask(set) => set.set_decode_threads(threads),
+        }
+    }
+}
+
+/// A [`Llarva`] model (its adapter applied), or one adapter per task, driving the simulated
+/// robot.
 pub struct LlarvaPolicy {
-    model: Llarva,
+    models: TaskModels,
     generation: GenerationConfig,
     prompted: Prompted,
     /// The episode's camera (from [`Policy::reset`]), which lifts actions at points.
@@ -38,8 +67,13 @@ impl std::fmt::Debug for LlarvaPolicy {
 impl LlarvaPolicy {
     /// A policy from a loaded model and the prompt it was trained with.
     pub fn new(model: Llarva, spec: PromptSpec) -> Self {
+        LlarvaPolicy::with_models(TaskModels::One(Box::new(model)), spec)
+    }
+
+    /// A policy from one model or one adapter per task, and the prompt they were trained with.
+    pub fn with_models(models: TaskModels, spec: PromptSpec) -> Self {
         LlarvaPolicy {
-            model,
+            models,
             // A model that writes the actions first need not write the trace to act; a
             // trace-first answer is unaffected.
             generation: GenerationConfig {
@@ -56,7 +90,7 @@ impl LlarvaPolicy {
     /// generation settings, with a fresh episode state.
     pub fn duplicate(&self) -> Self {
         LlarvaPolicy {
-            model: self.model.clone(),
+            models: self.models.clone(),
             generation: self.generation,
             prompted: self.prompted.fresh(),
             camera: None,
@@ -124,9 +158,10 @@ impl Policy for LlarvaPolicy {
                     seed.rotate_left(7) ^ q.to_bits()
                 });
         }
-        let (model, generation, camera) = (&self.model, &generation, self.camera);
+        let (models, generation, camera) = (&self.models, &generation, self.camera);
         self.prompted
             .act("model", observation, |image, instruction| {
+                let model = models.model_for(&instruction.task);
                 let answer = model.predict_with(image, instruction, generation)?;
                 match (model.actions_sit_at_points(instruction), camera) {
                     (true, Some(camera)) => {

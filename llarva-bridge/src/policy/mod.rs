@@ -39,7 +39,7 @@ use llarva_sim::{Action, BoxError, ControlMode, Env, Frame, Observation, PolicyC
 
 pub use image_bc::ImageBcPolicy;
 pub use keyframe::KeyframePolicy;
-pub use llarva::LlarvaPolicy;
+pub use llarva::{LlarvaPolicy, TaskModels};
 pub use loaded::LoadedPolicy;
 pub use source::{ModelKind, ModelSource, PolicyChoice};
 

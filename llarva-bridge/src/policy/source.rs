@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use candle_core::Device;
 use llarva_keyframe::KeyframeEnsemble;
-use llarva_model::{AdapterChoice, DecodeThreads, ImageBc, PromptSpec};
+use llarva_model::{AdapterChoice, DecodeThreads, ImageBc, PromptSpec, TaskAdapters};
 use llarva_sim::{ControlMode, EnvConfig};
 
-use super::{ImageBcPolicy, KeyframePolicy, LlarvaPolicy, LoadedPolicy};
+use super::{ImageBcPolicy, KeyframePolicy, LlarvaPolicy, LoadedPolicy, TaskModels};
 use crate::control::phrase;
 
 /// Which learned policy is asked for (`llarva eval --policy model` or `--policy image-bc`):
@@ -33,6 +33,10 @@ pub enum ModelKind {
     Llarva {
         /// The prompt settings found for the model and adapter ([`PromptSpec::find`]).
         spec: PromptSpec,
+        /// One adapter per task ([`llarva_model::TaskAdapters`], `--adapter by-task`): each
+        /// episode is driven by the adapter trained on its task words; [`ModelSource::adapter`]
+        /// is then `None`.
+        by_task: bool,
     },
     /// The image-only behaviour-cloning baseline ([`ImageBc`]).
     ImageBc,
@@ -95,7 +99,9 @@ impl ModelSource {
                 kind: ModelKind::KeyframeEnsemble,
             });
         }
-        let adapter = llarva_model::resolve_adapter(&dir, &AdapterChoice::from_arg(adapter))?;
+        let choice = AdapterChoice::from_arg(adapter);
+        let by_task = llarva_model::wants_by_task(&dir, &choice)?;
+        let adapter = llarva_model::resolve_adapter(&dir, &choice)?;
         if adapter
             .as_deref()
             .is_some_and(KeyframeEnsemble::is_saved_in)
@@ -119,7 +125,7 @@ impl ModelSource {
         Ok(ModelSource {
             dir,
             adapter,
-            kind: ModelKind::Llarva { spec },
+            kind: ModelKind::Llarva { spec, by_task },
         })
     }
 
@@ -139,7 +145,7 @@ impl ModelSource {
         match &self.kind {
             ModelKind::KeyframeEnsemble => Some(ControlMode::EndEffectorKeyframe),
             ModelKind::ImageBc => None,
-            ModelKind::Llarva { spec } => {
+            ModelKind::Llarva { spec, .. } => {
                 let mut modes = spec.controls.keys().filter_map(|text| {
                     crate::control::mode(&llarva_prompt::ControlPhrase::from_text(text))
                 });
@@ -166,8 +172,8 @@ impl ModelSource {
             ModelKind::KeyframeEnsemble => self
                 .load_keyframe(config)
                 .map(|p| LoadedPolicy::Keyframe(Box::new(p))),
-            ModelKind::Llarva { spec } => self
-                .load_llarva(spec, config)
+            ModelKind::Llarva { spec, by_task } => self
+                .load_llarva(spec, *by_task, config)
                 .map(|p| LoadedPolicy::Llarva(Box::new(p))),
         }
     }
@@ -204,12 +210,23 @@ impl ModelSource {
         Ok(KeyframePolicy::new(net))
     }
 
-    fn load_llarva(&self, spec: &PromptSpec, config: &EnvConfig) -> anyhow::Result<LlarvaPolicy> {
+    fn load_llarva(
+        &self,
+        spec: &PromptSpec,
+        by_task: bool,
+        config: &EnvConfig,
+    ) -> anyhow::Result<LlarvaPolicy> {
         let (model_dir, adapter) = (&self.dir, &self.adapter);
-        let mut model =
-            llarva_model::load_with_adapter(model_dir, adapter.as_deref(), &Device::Cpu)?;
+        let mut models = match by_task {
+            true => TaskModels::ByTask(Box::new(TaskAdapters::open(model_dir, &Device::Cpu)?)),
+            false => TaskModels::One(Box::new(llarva_model::load_with_adapter(
+                model_dir,
+                adapter.as_deref(),
+                &Device::Cpu,
+            )?)),
+        };
         // Two decoding threads where the machine has a core to spare; the answers are the same.
-        model.set_decode_threads(DecodeThreads::for_machine());
+        models.set_decode_threads(DecodeThreads::for_machine());
         if spec.steps == 0 {
             anyhow::bail!(
                 "the prompt spec of {} asks for n = 0 actions per answer; it must be at least 1",
@@ -240,7 +257,7 @@ impl ModelSource {
             "model loaded from {}",
             model_dir.display()
         );
-        Ok(LlarvaPolicy::new(model, spec.clone()))
+        Ok(LlarvaPolicy::with_models(models, spec.clone()))
     }
 }
 
@@ -299,7 +316,7 @@ mod tests {
         assert_eq!(bare.weights_dir(), shipped());
 
         let rlbench = resolve(&shipped(), Some("rlbench"));
-        let ModelKind::Llarva { spec } = &rlbench.kind else {
+        let ModelKind::Llarva { spec, .. } = &rlbench.kind else {
             panic!("{rlbench:?}");
         };
         assert_eq!(
@@ -348,6 +365,51 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e:#}"));
         assert_eq!(source.kind, ModelKind::ImageBc);
         assert_eq!(source.trained_control(), None);
+    }
+
+    #[test]
+    fn by_task_gives_the_llava_model_with_every_adapter_of_the_folder() {
+        let root = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let model = root.path().join("model");
+        let adapter = model.join("adapters/drawers");
+        std::fs::create_dir_all(&adapter).unwrap_or_else(|e| panic!("{e}"));
+        let copy = |from: &Path, to: &Path, files: &[&str]| {
+            for file in files {
+                std::fs::copy(from.join(file), to.join(file)).unwrap_or_else(|e| panic!("{e}"));
+            }
+        };
+        let base = ["config.json", "model.safetensors", "tokenizer.json"];
+        copy(&shipped(), &model, &base);
+        copy(
+            &shipped(),
+            &model,
+            &["normalization.json", "llarva_prompt.json"],
+        );
+        let rlbench = shipped().join("adapters/rlbench");
+        let parts = ["adapter_config.json", "adapter_model.safetensors"];
+        copy(&rlbench, &adapter, &parts);
+        copy(
+            &rlbench,
+            &adapter,
+            &["normalization.json", "llarva_prompt.json"],
+        );
+        let source = resolve(&model, Some(llarva_model::BY_TASK));
+        assert!(
+            matches!(source.kind, ModelKind::Llarva { by_task: true, .. }),
+            "{source:?}"
+        );
+        assert_eq!(source.adapter, None);
+        let policy = source
+            .load(&config(ControlMode::JointVelocity))
+            .unwrap_or_else(|e| panic!("{e:#}"));
+        assert!(matches!(policy, LoadedPolicy::Llarva(_)), "{policy:?}");
+        // Without adapters there is nothing to choose from: the error says how to train one.
+        std::fs::remove_dir_all(&adapter).unwrap_or_else(|e| panic!("{e}"));
+        let empty = resolve(&model, Some(llarva_model::BY_TASK));
+        let err = empty
+            .load(&config(ControlMode::JointVelocity))
+            .expect_err("no adapter to choose");
+        assert!(format!("{err:#}").contains("llarva fine-tune"), "{err:#}");
     }
 
     #[test]

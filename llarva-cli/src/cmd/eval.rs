@@ -23,7 +23,7 @@ use llarva_sim::{
 use crate::cmd::sim_args::{progress, SceneArgs};
 use llarva_bridge::media::save_episode_media;
 use llarva_bridge::runs::command_line;
-use llarva_bridge::{ModelEpisodeStats, ModelSource, PolicyChoice};
+use llarva_bridge::{ModelEpisodeStats, ModelKind, ModelSource, PolicyChoice};
 
 /// Which policy acts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -55,8 +55,8 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
     /// A LoRA adapter (PEFT layout) to apply on top of `--model`: a folder, the name of one
-    /// under the model's `adapters/`, or `none`; default: the one the model's
-    /// `default_adapter` file names, if any.
+    /// under the model's `adapters/`, `none`, or `by-task` (each task's own adapter); default:
+    /// the one the model's `default_adapter` file names, if any.
     #[arg(long, value_name = "DIR|NAME")]
     adapter: Option<PathBuf>,
     /// Episodes per task and seed.
@@ -270,7 +270,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             |played, policy, env| finish_episode(&args, played, Some(policy.stats()), env, &bar),
         )?;
         report.model = Some(source.dir.display().to_string());
-        report.adapter = source.adapter.as_ref().map(|a| a.display().to_string());
+        report.adapter = match &source.kind {
+            ModelKind::Llarva { by_task: true, .. } => Some(llarva_model::BY_TASK.to_string()),
+            _ => source.adapter.as_ref().map(|a| a.display().to_string()),
+        };
         report
     } else {
         evaluate_grid_with(

@@ -46,8 +46,8 @@ pub struct PredictArgs {
     #[arg(long, value_name = "DIR")]
     model: Option<PathBuf>,
     /// A LoRA adapter (PEFT layout) to apply on top of the model: a folder, the name of one
-    /// under the model's `adapters/`, or `none`; default: the one the model's
-    /// `default_adapter` file names, if any.
+    /// under the model's `adapters/`, `none`, or `by-task` (each task's own adapter); default:
+    /// the one the model's `default_adapter` file names, if any.
     #[arg(long, value_name = "DIR|NAME")]
     adapter: Option<PathBuf>,
     /// Draw the predicted trace on the image and save it as this PNG.

@@ -321,6 +321,50 @@ impl DecoderLayer {
         Tensor::cat(&parts, 0)
     }
 
+    /// The layer's weights packed as [`DecoderLayer::packed`] does, each adapter folded into
+    /// its weight ([`Linear::folded_weight`]): training a LoRA adapter through the whole-layer
+    /// op, its gradient reaching `A` and `B` through the fold. `None` where a Linear does not
+    /// fold (a bias, adapter dropout, an f16 weight).
+    fn packed_folded(&self) -> Result<Option<Tensor>> {
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        let linears = [
+            &a.q_proj,
+            &a.k_proj,
+            &a.v_proj,
+            &a.o_proj,
+            &m.gate_proj,
+            &m.up_proj,
+            &m.down_proj,
+        ];
+        let mut folded = Vec::with_capacity(linears.len());
+        for linear in linears {
+            match linear.folded_weight()? {
+                Some(w) => folded.push(w),
+                None => return Ok(None),
+            }
+        }
+        let [q, k, v, o, gate, up, down] = folded.as_slice() else {
+            return Ok(None);
+        };
+        let order = [
+            self.input_layernorm.weight(),
+            q,
+            k,
+            v,
+            o,
+            self.post_attention_layernorm.weight(),
+            gate,
+            up,
+            down,
+        ];
+        let parts = order
+            .iter()
+            .map(|w| w.flatten_all())
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Some(Tensor::cat(&parts, 0)?))
+    }
+
     /// Whether the layer can run as one op: no Linear carries an adapter or a bias, and every
     /// weight is a contiguous f32 matrix.
     fn packed_ready(&self) -> bool {
@@ -487,6 +531,16 @@ impl DecoderLayer {
             {
                 let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
                 llarva_kernels::layer::decoder_layer(x, &self.packed()?, self.dims()?, &cos, &sin)
+            }
+            // Training an adapter: the whole-layer op over the folded weights, where they fold.
+            (None, KernelPath::Train(Kernels::Layer)) if offset == 0 => {
+                match self.packed_folded()? {
+                    Some(packed) => {
+                        let (cos, sin) = rotary.tables(0, x.dim(1)?)?;
+                        llarva_kernels::layer::decoder_layer(x, &packed, self.dims()?, &cos, &sin)
+                    }
+                    None => self.forward_ops(x, rotary, offset, None, path),
+                }
             }
             (cache, path) => self.forward_ops(x, rotary, offset, cache, path),
         }

@@ -1,0 +1,130 @@
+//! One adapter per task (`--adapter by-task`): a model folder's adapters each answer the task
+//! phrases they were trained on, the closest template for an unseen phrase, and the bare base
+//! answers what no adapter comes close to.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+
+use llarva_model::{
+    AdapterChoice, ModelFolder, PromptSpec, TaskAdapters, BY_TASK, DEFAULT_ADAPTER_FILE,
+};
+use llarva_prompt::ControlPhrase;
+
+fn shipped() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-tiny")
+}
+
+/// The shipped base, with copies of its LoRA adapter as `adapters/<name>`, each recording
+/// `tasks` as the phrases it was trained on.
+fn folder_with(adapters: &[(&str, &[&str], usize)]) -> (tempfile::TempDir, PathBuf) {
+    let root = tempfile::tempdir().unwrap();
+    let model = root.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "normalization.json",
+        "llarva_prompt.json",
+    ] {
+        std::fs::copy(shipped().join(file), model.join(file)).unwrap();
+    }
+    let source = shipped().join("adapters/rlbench");
+    for (name, tasks, history) in adapters {
+        let dir = model.join("adapters").join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        for file in [
+            "adapter_config.json",
+            "adapter_model.safetensors",
+            "normalization.json",
+        ] {
+            std::fs::copy(source.join(file), dir.join(file)).unwrap();
+        }
+        let mut spec = PromptSpec::read(&source).unwrap().unwrap();
+        spec.history = *history;
+        spec.tasks = tasks.iter().map(|t| (t.to_string(), 10)).collect();
+        spec.write(&dir).unwrap();
+    }
+    (root, model)
+}
+
+#[test]
+fn each_task_is_answered_by_its_own_adapter_and_the_rest_by_the_base() {
+    let (_root, model) = folder_with(&[
+        (
+            "drawer",
+            &["open the top drawer", "open the bottom drawer"],
+            5,
+        ),
+        (
+            "reach",
+            &["reach the red target", "reach the azure target"],
+            5,
+        ),
+    ]);
+    // A folder that is not a LoRA adapter (no adapter_config.json) is not one of the set.
+    std::fs::create_dir_all(model.join("adapters/notes")).unwrap();
+    let set = TaskAdapters::open(&model, &candle_core::Device::Cpu).unwrap();
+    let names: Vec<&str> = set.adapters().iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["drawer", "reach"]);
+    let chosen = |task: &str| set.choose(task).map(|a| a.name.clone());
+    assert_eq!(chosen("open the top drawer").as_deref(), Some("drawer"));
+    // Unseen phrases of a known template go to that template's adapter.
+    assert_eq!(chosen("open the middle drawer").as_deref(), Some("drawer"));
+    assert_eq!(chosen("reach the olive target").as_deref(), Some("reach"));
+    // Nothing close: the bare base.
+    assert_eq!(chosen("stack 2 red blocks on the green platform"), None);
+
+    // Through the folder: `by-task` by name, and by the default-adapter file.
+    let by_name = ModelFolder::open(&model, AdapterChoice::from_arg(Some(Path::new(BY_TASK))));
+    let by_name = by_name.unwrap();
+    assert!(by_name.by_task.is_some() && by_name.adapter.is_none());
+    std::fs::write(model.join(DEFAULT_ADAPTER_FILE), format!("{BY_TASK}\n")).unwrap();
+    let folder = ModelFolder::open(&model, AdapterChoice::Default).unwrap();
+    assert!(folder.by_task.is_some());
+    let bare = ModelFolder::open(&model, AdapterChoice::None).unwrap();
+    let one = ModelFolder::open(&model, AdapterChoice::Given("drawer".into())).unwrap();
+    assert!(bare.by_task.is_none());
+
+    let image = image::RgbImage::from_pixel(128, 128, image::Rgb([90, 120, 150]));
+    let ask = |folder: &ModelFolder, task: &str| {
+        let instruction = folder.spec.instruction(
+            "Franka",
+            ControlPhrase::JointVelocity,
+            task,
+            vec![vec![0.1; 7]; folder.spec.history],
+        );
+        folder
+            .model_for(task)
+            .predict(&image, &instruction)
+            .unwrap()
+    };
+    let drawer = "open the top drawer";
+    // The set folds each adapter into the base's weights.
+    let merged = ModelFolder {
+        model: one.model.merge_adapter().unwrap(),
+        ..one
+    };
+    assert_eq!(ask(&folder, drawer), ask(&merged, drawer));
+    let stack = "stack 2 red blocks on the green platform";
+    assert_eq!(ask(&folder, stack), ask(&bare, stack));
+    assert_ne!(
+        ask(&merged, drawer),
+        ask(&bare, drawer),
+        "the adapter changes the answer, so the routes above are told apart"
+    );
+}
+
+#[test]
+fn a_folder_without_adapters_or_with_another_prompt_is_refused_by_name() {
+    let (_root, model) = folder_with(&[]);
+    let err = TaskAdapters::open(&model, &candle_core::Device::Cpu).unwrap_err();
+    assert!(err.to_string().contains("llarva fine-tune"), "{err}");
+    let (_root, model) = folder_with(&[("odd", &["open the top drawer"], 3)]);
+    let err = TaskAdapters::open(&model, &candle_core::Device::Cpu).unwrap_err();
+    let text = err.to_string();
+    assert!(
+        text.contains("adapters/odd") && text.contains("h = 3"),
+        "{text}"
+    );
+}
