@@ -326,19 +326,8 @@ impl DecoderLayer {
     /// op, its gradient reaching `A` and `B` through the fold. `None` where a Linear does not
     /// fold (a bias, adapter dropout, an f16 weight).
     fn packed_folded(&self) -> Result<Option<Tensor>> {
-        let a = &self.self_attn;
-        let m = &self.mlp;
-        let linears = [
-            &a.q_proj,
-            &a.k_proj,
-            &a.v_proj,
-            &a.o_proj,
-            &m.gate_proj,
-            &m.up_proj,
-            &m.down_proj,
-        ];
-        let mut folded = Vec::with_capacity(linears.len());
-        for linear in linears {
+        let mut folded = Vec::with_capacity(7);
+        for linear in self.linears() {
             match linear.folded_weight()? {
                 Some(w) => folded.push(w),
                 None => return Ok(None),
@@ -368,8 +357,12 @@ impl DecoderLayer {
     /// Whether the layer can run as one op: no Linear carries an adapter or a bias, and every
     /// weight is a contiguous f32 matrix.
     fn packed_ready(&self) -> bool {
-        let a = &self.self_attn;
-        let m = &self.mlp;
+        self.linears().iter().all(|l| l.is_plain_f32())
+    }
+
+    /// The Linears in the packed order: q, k, v, o, gate, up, down.
+    fn linears(&self) -> [&Linear; 7] {
+        let (a, m) = (&self.self_attn, &self.mlp);
         [
             &a.q_proj,
             &a.k_proj,
@@ -379,8 +372,6 @@ impl DecoderLayer {
             &m.up_proj,
             &m.down_proj,
         ]
-        .iter()
-        .all(|l| l.is_plain_f32())
     }
 
     fn dims(&self) -> Result<llarva_kernels::layer::LayerDims> {
