@@ -3,12 +3,14 @@
 # instruction (task words, history, keyframes taken), then the frame with the demo's trace in
 # white and the model's in green, four tasks a row, each titled with the task, its words and
 # the two end points' pixel distance.
-#   python3 research/trace_panel.py LLARVA MODEL_DIR DEMOS_DIR OUT.png [SCALE]   (Pillow)
+#   python3 research/trace_panel.py LLARVA MODEL_DIR DEMOS_DIR OUT.png [SCALE [ADAPTER]]   (Pillow)
+# ADAPTER is passed to `--adapter` (default `none`; `by-task`: each task's own adapter).
 import json, re, subprocess, sys
 from PIL import Image, ImageDraw
 
 llarva, model, root, out = sys.argv[1:5]
 scale = int(sys.argv[5]) if len(sys.argv) > 5 else 2
+adapter = sys.argv[6] if len(sys.argv) > 6 else "none"
 records = json.load(open(f"{root}/annotations.json"))
 first = {}
 for r in records:
@@ -28,7 +30,7 @@ for task, r in first.items():
     history = re.search(r"the previous \d+ steps are (\[\[.*?\]\])", human).group(1)
     keyframe = re.search(r"(\d+) keyframes? taken", human)
     args = [llarva, "predict", f"{root}/{r['image']}", "--task", words, "--history", history,
-            "--model", model, "--adapter", "none", "--json"]
+            "--model", model, "--adapter", adapter, "--json"]
     if keyframe:
         args += ["--keyframe", keyframe.group(1)]
     run = subprocess.run(args, capture_output=True, text=True)
