@@ -20,14 +20,12 @@ fn folder_with(adapters: &[(&str, &[&str], usize)]) -> (tempfile::TempDir, PathB
     let root = tempfile::tempdir().unwrap();
     let model = root.path().join("model");
     std::fs::create_dir_all(&model).unwrap();
-    for file in [
-        "config.json",
-        "model.safetensors",
-        "tokenizer.json",
-        "normalization.json",
-        "llarva_prompt.json",
-    ] {
-        std::fs::copy(shipped().join(file), model.join(file)).unwrap();
+    // The base's files (not its adapters, nor its default-adapter file).
+    for entry in std::fs::read_dir(shipped()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_file() && !path.ends_with(DEFAULT_ADAPTER_FILE) {
+            std::fs::copy(&path, model.join(path.file_name().unwrap())).unwrap();
+        }
     }
     let source = shipped().join("adapters/rlbench");
     for (name, tasks, history) in adapters {
