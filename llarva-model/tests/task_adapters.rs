@@ -126,3 +126,36 @@ fn a_folder_without_adapters_or_with_another_prompt_is_refused_by_name() {
         "{text}"
     );
 }
+
+/// The eight-task model's own adapters: every task phrase the base was trained on goes to the
+/// adapter of its task (the folder's name), and the two tasks without one to the base.
+#[test]
+fn the_eight_task_model_answers_each_phrase_with_its_tasks_adapter() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/llarva-kf8");
+    let folder = ModelFolder::open(&model, AdapterChoice::Default).unwrap();
+    let set = folder
+        .by_task
+        .as_ref()
+        .expect("its default adapter is by-task");
+    let kept: Vec<&str> = set.adapters().iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(kept.len(), 6, "{kept:?}");
+    let task_of = |phrase: &str| match phrase.split(' ').next() {
+        Some("reach") => Some("reach_target"),
+        Some("pick") => Some("pick_and_lift"),
+        Some("push") => Some("push_buttons"),
+        Some("slide") => Some("slide_block"),
+        Some("stack") => Some("stack_blocks"),
+        Some("put") => Some("put_in_drawer"),
+        _ => None, // destack ("take the ... off the stack") and open_drawer: the base
+    };
+    for phrase in folder.spec.tasks.keys() {
+        let chosen = set.choose(phrase).map(|a| a.name.as_str());
+        assert_eq!(chosen, task_of(phrase), "{phrase}");
+    }
+    // A combination of buttons no demo asked for still goes to the buttons' adapter.
+    let unseen = "push the red button, then push the red button";
+    assert_eq!(
+        set.choose(unseen).map(|a| a.name.as_str()),
+        Some("push_buttons")
+    );
+}
