@@ -38,6 +38,8 @@ pub struct TaskAdapter {
     pub dir: PathBuf,
     /// The task phrases it was trained on.
     pub tasks: BTreeSet<String>,
+    /// The words of each of them, for [`TaskAdapters::choose`].
+    words: Vec<BTreeSet<String>>,
     /// The base with this adapter folded in ([`Llarva::merge_adapter`]), and the normalisation
     /// it was trained with.
     pub model: Llarva,
@@ -137,6 +139,7 @@ impl TaskAdapters {
                 name,
                 dir,
                 tasks: own.tasks.keys().cloned().collect(),
+                words: own.tasks.keys().map(|t| words(t)).collect(),
                 model,
             });
         }
@@ -169,9 +172,9 @@ impl TaskAdapters {
         let mut best: Option<(&TaskAdapter, f64)> = None;
         for adapter in &self.adapters {
             let score = adapter
-                .tasks
+                .words
                 .iter()
-                .map(|t| overlap(&asked, &words(t)))
+                .map(|t| overlap(&asked, t))
                 .fold(0.0, f64::max);
             if score >= MIN_WORD_OVERLAP && best.is_none_or(|(_, b)| score > b) {
                 best = Some((adapter, score));
