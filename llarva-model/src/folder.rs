@@ -168,36 +168,47 @@ pub fn load_with_adapter(
             path: model_dir.to_path_buf(),
         });
     }
-    let mut model = Llarva::load(model_dir, device)
+    let model = Llarva::load(model_dir, device)
         .map_err(|e| e.context(format!("cannot load the model in {}", model_dir.display())))?;
-    if let Some(adapter) = adapter_dir {
-        if !adapter.is_dir() {
-            return Err(ModelError::MissingFolder {
-                what: "adapter",
-                path: adapter.to_path_buf(),
-            });
-        }
-        // The keyframe network's folder (llarva-keyframe's `KEYFRAME_CONFIG`), which this crate
-        // does not load: say so rather than fail on a missing adapter_config.json.
-        if adapter.join("keyframe_config.json").is_file() {
-            return Err(ModelError::Config(format!(
-                "{} is a keyframe model (KeyframeNet), not a LoRA adapter of the base: load it \
-                 with KeyframeNet::load, or choose a LoRA adapter (the shipped model's is \
-                 adapters/rlbench)",
-                adapter.display()
-            )));
-        }
-        model = model.with_adapter_from(adapter).map_err(|e| {
-            e.context(format!(
-                "cannot apply the adapter in {} to the model in {}",
-                adapter.display(),
-                model_dir.display()
-            ))
-        })?;
-        let stats = inside_folder(adapter, NORMALIZATION_FILE)?;
-        if stats.exists() {
-            model.set_stats(Some(NormStats::from_file(&stats)?));
-        }
+    match adapter_dir {
+        Some(adapter) => apply_adapter(&model, model_dir, adapter),
+        None => Ok(model),
+    }
+}
+
+/// `base` (loaded from `model_dir`) with the adapter in `adapter` applied, and the
+/// normalisation statistics the adapter was trained with when it carries them: the adapter
+/// half of [`load_with_adapter`], for a caller that applies several adapters to one loaded base.
+///
+/// # Errors
+/// As [`load_with_adapter`] for the adapter.
+pub(crate) fn apply_adapter(base: &Llarva, model_dir: &Path, adapter: &Path) -> Result<Llarva> {
+    if !adapter.is_dir() {
+        return Err(ModelError::MissingFolder {
+            what: "adapter",
+            path: adapter.to_path_buf(),
+        });
+    }
+    // The keyframe network's folder (llarva-keyframe's `KEYFRAME_CONFIG`), which this crate
+    // does not load: say so rather than fail on a missing adapter_config.json.
+    if adapter.join("keyframe_config.json").is_file() {
+        return Err(ModelError::Config(format!(
+            "{} is a keyframe model (KeyframeNet), not a LoRA adapter of the base: load it \
+             with KeyframeNet::load, or choose a LoRA adapter (the shipped model's is \
+             adapters/rlbench)",
+            adapter.display()
+        )));
+    }
+    let mut model = base.with_adapter_from(adapter).map_err(|e| {
+        e.context(format!(
+            "cannot apply the adapter in {} to the model in {}",
+            adapter.display(),
+            model_dir.display()
+        ))
+    })?;
+    let stats = inside_folder(adapter, NORMALIZATION_FILE)?;
+    if stats.exists() {
+        model.set_stats(Some(NormStats::from_file(&stats)?));
     }
     Ok(model)
 }

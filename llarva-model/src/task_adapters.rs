@@ -18,7 +18,7 @@ use candle_core::Device;
 use llarva_kernels::DecodeThreads;
 
 use crate::error::{ModelError, Result};
-use crate::folder::{load_with_adapter, PromptSpec};
+use crate::folder::{apply_adapter, load_with_adapter, PromptSpec};
 use crate::Llarva;
 
 /// The adapter name that asks for one adapter per task ([`TaskAdapters`]), on the command line
@@ -134,7 +134,7 @@ impl TaskAdapters {
                 )));
             }
             // Folded into the base's weights: the whole-layer kernels decode it, as the base.
-            let model = load_with_adapter(model_dir, Some(&dir), device)?.merge_adapter()?;
+            let model = apply_adapter(&base, model_dir, &dir)?.merge_adapter()?;
             adapters.push(TaskAdapter {
                 name,
                 dir,
